@@ -1,0 +1,13 @@
+//! fovea: simulated microscope-assisted retinal surgery, labelled microscope frames as Parquet
+//! datasets, and learning controllers that keep the instrument centred. See ARCHITECTURE.md.
+
+pub mod bench;
+pub mod dataset;
+pub mod env;
+pub mod geometry;
+pub mod pipeline;
+pub mod progress;
+pub mod render;
+pub mod rng;
+pub mod scene;
+pub mod stage;

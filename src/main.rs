@@ -1,0 +1,114 @@
+//! The `fovea` command line: validate and run pipelines, inspect datasets, run benchmarks.
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "fovea", version, about = "Simulated microscope-assisted retinal surgery: scenes, labelled frames, datasets")]
+struct Cli {
+    /// Print no progress.
+    #[arg(long, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Check a pipeline file without running it.
+    Validate { file: PathBuf },
+    /// Run a pipeline's stages in dependency order.
+    Run {
+        file: PathBuf,
+        /// Output root (outputs go to DIR/datasets/<name>/ and DIR/reports/<name>/).
+        #[arg(long, default_value = ".")]
+        out: PathBuf,
+        /// Replace stage folders even if they hold files fovea did not write.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Describe a Parquet dataset (a file or a folder of files).
+    Inspect { path: PathBuf },
+    /// Throughput benchmarks.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Frames simulated + rendered + PNG-encoded + written per second.
+    Frames {
+        #[arg(long, default_value_t = 128)]
+        resolution: u32,
+        /// Thread counts to measure, comma-separated; the first is the baseline.
+        #[arg(long, default_value = "1,2", value_delimiter = ',')]
+        threads: Vec<usize>,
+        #[arg(long, default_value_t = 40)]
+        episodes: u32,
+        #[arg(long, default_value_t = 100)]
+        steps: u32,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
+    match cli.command {
+        Command::Validate { file } => {
+            let p = fovea::pipeline::load(&file)?;
+            println!("{}: ok ({} stages: {})", file.display(), p.order.len(), p.order.join(" -> "));
+        }
+        Command::Run { file, out, force } => {
+            let p = fovea::pipeline::load(&file)?;
+            let summaries = fovea::stage::run_pipeline(&p, &out, cli.quiet, force)?;
+            for s in summaries {
+                println!("{} ({}): {} rows in {:.1} s -> {}", s.stage, s.kind, s.rows, s.wall_s, s.dir.display());
+            }
+        }
+        Command::Inspect { path } => {
+            print!("{}", fovea::dataset::inspect(&path)?);
+        }
+        Command::Bench { what: BenchCommand::Frames { resolution, threads, episodes, steps } } => {
+            use fovea::pipeline::config::*;
+            let sim = SimulateConfig {
+                episodes,
+                steps_per_episode: steps,
+                splits: Splits::default(),
+                control_hz: 10.0,
+                physics_substeps: 8,
+                eye: EyeConfig::default(),
+                instrument: InstrumentConfig::default(),
+                microscope: MicroscopeConfig::default(),
+                behaviour: BehaviourConfig::default(),
+            };
+            let render = RenderConfig {
+                inputs: vec![],
+                resolution,
+                lighting: LightingConfig::default(),
+                optics: OpticsConfig::default(),
+                row_group_rows: 4096,
+            };
+            let mut baseline = None;
+            for t in threads {
+                let r = fovea::bench::frames(&sim, &render, 1, t)?;
+                let base = *baseline.get_or_insert(r.frames_per_s);
+                let mut v = serde_json::to_value(&r)?;
+                v["speedup_vs_first"] = serde_json::json!(r.frames_per_s / base);
+                println!("{v}");
+            }
+        }
+    }
+    Ok(())
+}

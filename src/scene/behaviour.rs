@@ -1,0 +1,111 @@
+//! Recording episodes: the microscope driven by a behaviour policy (default: the oracle with a
+//! share of random actions), every step written down as a transition.
+
+use super::episode::Simulation;
+use crate::dataset::{Split, StateRecord};
+use crate::pipeline::config::{BehaviourPolicy, SimulateConfig};
+use crate::rng::{episode_rng, unit};
+use rand::Rng;
+
+/// Rolls out episode `episode` (seeded from the pipeline `seed`) with the configured behaviour
+/// policy and returns its rows: one per observation, the last with no action (see
+/// `dataset::record` for the transition convention).
+pub fn record_episode(cfg: &SimulateConfig, seed: u64, episode: u32, split: Split) -> Vec<StateRecord> {
+    let mut sim = Simulation::new(cfg, seed, episode as u64);
+    let mut rng = episode_rng(seed, "behaviour", episode as u64);
+    let n = sim.actions().len();
+    let mut rows = Vec::with_capacity(cfg.steps_per_episode as usize + 1);
+    loop {
+        let mut row = sim.state_record(episode, split);
+        if sim.is_done() {
+            rows.push(row);
+            return rows;
+        }
+        let explore = unit(&mut rng) < cfg.behaviour.random_fraction;
+        let random_action = (rng.next_u32() as usize) % n;
+        let (action, random) = match cfg.behaviour.policy {
+            BehaviourPolicy::Random => (random_action, true),
+            BehaviourPolicy::Oracle if explore => (random_action, true),
+            BehaviourPolicy::Oracle => (row.oracle_action as usize, false),
+        };
+        let out = sim.step(action);
+        row.action = Some(action as u8);
+        row.action_random = Some(random);
+        row.reward = Some(out.reward);
+        row.terminated = out.terminated;
+        row.truncated = out.truncated;
+        rows.push(row);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::config::*;
+
+    fn cfg() -> SimulateConfig {
+        SimulateConfig {
+            episodes: 1,
+            steps_per_episode: 40,
+            splits: Splits::default(),
+            control_hz: 10.0,
+            physics_substeps: 8,
+            eye: EyeConfig::default(),
+            instrument: InstrumentConfig::default(),
+            microscope: MicroscopeConfig::default(),
+            behaviour: BehaviourConfig { policy: BehaviourPolicy::Oracle, random_fraction: 0.0 },
+        }
+    }
+
+    #[test]
+    fn episode_starts_centred_and_rows_chain() {
+        let rows = record_episode(&cfg(), 11, 0, Split::Train);
+        let first = &rows[0];
+        assert!(first.centring_error_mm < 0.05, "starts centred: {}", first.centring_error_mm);
+        assert!(first.marker_visible);
+        for (i, r) in rows.iter().enumerate() {
+            assert_eq!(r.step as usize, i);
+        }
+        let last = rows.last().unwrap();
+        assert!(last.action.is_none() && last.reward.is_none());
+        let ends = rows.iter().filter(|r| r.terminated || r.truncated).count();
+        assert_eq!(ends, 1, "exactly one row ends the episode");
+        assert!(rows.iter().all(|r| !(r.terminated && r.truncated)));
+    }
+
+    #[test]
+    fn oracle_keeps_the_marker_in_view_and_near_centre() {
+        let mut c = cfg();
+        c.steps_per_episode = 100;
+        let rows = record_episode(&c, 5, 3, Split::Train);
+        assert_eq!(rows.len(), 101, "the oracle should never lose the marker");
+        let mean = rows.iter().map(|r| r.centring_error_mm).sum::<f64>() / rows.len() as f64;
+        assert!(mean < 0.5, "mean centring error {mean} mm");
+        // The reward is Eq. 8 measured on the next row.
+        for w in rows.windows(2) {
+            assert!((w[0].reward.unwrap() + w[1].centring_error_mm).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn same_seed_same_episode_different_seed_different() {
+        let a = record_episode(&cfg(), 1, 2, Split::Val);
+        let b = record_episode(&cfg(), 1, 2, Split::Val);
+        let c = record_episode(&cfg(), 2, 2, Split::Val);
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+    }
+
+    #[test]
+    fn an_idle_microscope_loses_a_wandering_marker() {
+        // With the random policy and a fast wander the marker leaves the view: terminated.
+        let mut c = cfg();
+        c.steps_per_episode = 600;
+        c.behaviour.policy = BehaviourPolicy::Random;
+        c.instrument.wander_speed_mm_s = [3.0, 3.0];
+        let rows = record_episode(&c, 9, 0, Split::Test);
+        let end = rows.iter().find(|r| r.terminated || r.truncated).unwrap();
+        assert!(end.terminated, "expected the marker to leave the view");
+        assert!(!rows.last().unwrap().marker_visible);
+    }
+}

@@ -1,0 +1,308 @@
+//! One episode of the surgical scene: the eye, the instrument moving randomly in its trocar, and
+//! the microscope arm that the agent moves. This is the environment's physics and bookkeeping;
+//! `crate::env` adds the rendered observation on top.
+//!
+//! Each episode starts with the arm at the same home pose and the marker at the centre of the
+//! view (paper 3.4). Per control step the action shifts the arm's x/y joint targets, then the
+//! physics runs `physics_substeps` steps while the instrument's set-point moves; the reward is
+//! Eq. 8 measured after the step. Terminated: the marker's centre left the field stop.
+//! Truncated: the step limit was reached first. The two are never both true.
+
+use super::action::ActionSet;
+use super::kinematics::{rcm_joints, retina_distance_mm, sphere_point};
+use super::motion::InstrumentMotion;
+use super::oracle::oracle_action;
+use super::physics::{ArmJoints, PhysicsParams, SurgicalPhysics};
+use super::snapshot::SceneSnapshot;
+use crate::dataset::{SceneParams, Split, StateRecord};
+use crate::geometry::{plane_distance_mm, CameraPose, Pinhole, Point3, Vec3};
+use crate::pipeline::config::SimulateConfig;
+use crate::rng::{episode_rng, gaussian, uniform, FoveaRng};
+
+/// Servo bandwidth of the instrument holder, Hz: well above tremor so tremor reaches the tip.
+const INSTRUMENT_SERVO_HZ: f64 = 25.0;
+/// Pixels of the reference pinhole used for resolution-free visibility tests.
+const REFERENCE_PX: u32 = 1024;
+
+/// What one control step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutcome {
+    /// Eq. 8: minus the marker-to-field-of-view-centre distance in the retina plane, mm.
+    pub reward: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+    /// The tip came within the contact distance of the retina during the step.
+    pub retina_contact: bool,
+}
+
+/// A running episode.
+pub struct Simulation {
+    cfg: SimulateConfig,
+    actions: ActionSet,
+    physics: SurgicalPhysics,
+    motion: InstrumentMotion,
+    rng: FoveaRng,
+    params: SceneParams,
+    reference: Pinhole,
+    /// Trocar relative to the eye centre, mm.
+    trocar_in_eye: Vec3,
+    /// The eye centre's drift in the retina plane, mm.
+    eye_offset: Vec3,
+    retina_radius_mm: f64,
+    step: u32,
+    time_s: f64,
+    last_contact: bool,
+    done: bool,
+}
+
+impl Simulation {
+    /// Sets up episode `episode` of a pipeline seeded with `seed`.
+    pub fn new(cfg: &SimulateConfig, seed: u64, episode: u64) -> Self {
+        let mut rng = episode_rng(seed, "scene", episode);
+        let retina_radius_mm = cfg.eye.radius_mm - cfg.eye.wall_thickness_mm;
+        let azimuth = uniform(&mut rng, cfg.instrument.trocar_azimuth_deg).to_radians();
+        let trocar_in_eye = sphere_point(
+            &Point3::origin(),
+            cfg.eye.radius_mm,
+            cfg.instrument.trocar_polar_deg.to_radians(),
+            azimuth,
+        )
+        .coords;
+        let motion = InstrumentMotion::new(&cfg.instrument, &mut rng);
+        let params = SceneParams {
+            trocar_azimuth_rad: azimuth,
+            tremor_hz: motion.params.tremor_hz,
+            tremor_amplitude_mm: motion.params.tremor_amplitude_mm,
+            wander_speed_mm_s: motion.params.wander_speed_mm_s,
+        };
+        let home = Point3::new(0.0, 0.0, -retina_radius_mm + cfg.microscope.working_distance_mm);
+        let dt = 1.0 / (cfg.control_hz * cfg.physics_substeps as f64);
+        let physics_params = PhysicsParams {
+            dt_s: dt,
+            arm_servo_hz: cfg.microscope.servo_hz,
+            arm_travel_mm: cfg.microscope.joint_travel_mm,
+            instrument_servo_hz: INSTRUMENT_SERVO_HZ,
+        };
+        let mut sim = Simulation {
+            cfg: cfg.clone(),
+            actions: ActionSet::from_config(&cfg.microscope),
+            physics: SurgicalPhysics::new(
+                physics_params,
+                home,
+                Point3::from(trocar_in_eye),
+                rcm_joints(&Point3::from(trocar_in_eye), &Point3::new(0.0, 0.0, -retina_radius_mm + 1.0)),
+            ),
+            motion,
+            rng,
+            params,
+            reference: Pinhole::from_fov(REFERENCE_PX, cfg.microscope.field_of_view_deg.to_radians()),
+            trocar_in_eye,
+            eye_offset: Vec3::zeros(),
+            retina_radius_mm,
+            step: 0,
+            time_s: 0.0,
+            last_contact: false,
+            done: false,
+        };
+        // Place the instrument exactly at its starting set-point (marker centred in the view).
+        let (trocar, tip) = sim.instrument_setpoint();
+        sim.physics = SurgicalPhysics::new(physics_params, home, trocar, rcm_joints(&trocar, &tip));
+        sim
+    }
+
+    pub fn actions(&self) -> &ActionSet {
+        &self.actions
+    }
+
+    pub fn params(&self) -> SceneParams {
+        self.params
+    }
+
+    pub fn eye_centre(&self) -> Point3 {
+        Point3::from(self.eye_offset)
+    }
+
+    /// The instrument's set-point now: trocar position and desired tip, world frame. The tip is
+    /// kept inside the vitreous cavity by raising the marker if the tip would reach the retina.
+    fn instrument_setpoint(&self) -> (Point3, Point3) {
+        let centre = self.eye_centre();
+        let trocar = centre + self.trocar_in_eye;
+        let offset = self.cfg.instrument.marker_offset_mm;
+        let rel = self.motion.marker_setpoint(self.time_s);
+        let mut marker = centre + Vec3::new(rel.x, rel.y, -self.retina_radius_mm + rel.z);
+        let mut tip = marker;
+        for _ in 0..40 {
+            let d = (marker - trocar).normalize();
+            tip = marker + d * offset;
+            if retina_distance_mm(&centre, self.retina_radius_mm, &tip) > 0.0 {
+                break;
+            }
+            marker.z += 0.05;
+        }
+        (trocar, tip)
+    }
+
+    /// The camera's pose, from the arm's last link and the camera mount.
+    pub fn camera(&self) -> CameraPose {
+        let mount = CameraPose::looking_down(Point3::origin()).world_from_camera;
+        CameraPose { world_from_camera: self.physics.arm_head_pose() * mount }
+    }
+
+    /// The scene's geometry now.
+    pub fn snapshot(&self) -> SceneSnapshot {
+        let (tip, axis) = self.physics.tip_and_axis();
+        let i = &self.cfg.instrument;
+        SceneSnapshot {
+            time_s: self.time_s,
+            camera: self.camera(),
+            focus_height_mm: 0.0,
+            eye_centre_mm: self.eye_centre(),
+            retina_radius_mm: self.retina_radius_mm,
+            trocar_mm: self.physics.trocar(),
+            tip_mm: tip,
+            shaft_axis: axis,
+            marker_centre_mm: tip + axis * i.marker_offset_mm,
+            marker_radius_mm: i.marker_diameter_mm / 2.0,
+            shaft_radius_mm: i.shaft_diameter_mm / 2.0,
+        }
+    }
+
+    /// Where the optical axis meets the retina plane (Eq. 8's `p_arm`), mm.
+    pub fn fov_centre(&self, snap: &SceneSnapshot) -> [f64; 2] {
+        let cam = snap.camera;
+        snap.retina_plane()
+            .intersect_ray(&cam.position(), &cam.optical_axis())
+            .unwrap_or([cam.position().x, cam.position().y])
+    }
+
+    /// Eq. 8's distance for a snapshot, mm.
+    pub fn centring_error_mm(&self, snap: &SceneSnapshot) -> f64 {
+        plane_distance_mm(snap.retina_plane().project(&snap.marker_centre_mm), self.fov_centre(snap))
+    }
+
+    /// Whether the marker centre images inside the field stop.
+    pub fn marker_visible(&self, snap: &SceneSnapshot) -> bool {
+        snap.camera.sees(&self.reference, self.cfg.microscope.field_stop_fraction, &snap.marker_centre_mm)
+    }
+
+    /// The oracle's action now.
+    pub fn oracle_action(&self) -> usize {
+        let snap = self.snapshot();
+        oracle_action(&self.actions, snap.retina_plane().project(&snap.marker_centre_mm), self.fov_centre(&snap))
+    }
+
+    pub fn step_index(&self) -> u32 {
+        self.step
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.done
+    }
+
+    /// Applies an action (an index into `actions()`) and advances one control step.
+    /// Stepping a finished episode, or with an out-of-range action, is a programming error and
+    /// panics.
+    pub fn step(&mut self, action: usize) -> StepOutcome {
+        assert!(!self.done, "step() on a finished episode");
+        let a = self.actions.get(action).expect("action index out of range").delta_mm;
+        let t = self.physics.arm_target();
+        self.physics.command_arm(ArmJoints { x_mm: t.x_mm + a[0], y_mm: t.y_mm + a[1], ..t });
+        let substeps = self.cfg.physics_substeps;
+        let dt = 1.0 / (self.cfg.control_hz * substeps as f64);
+        let eye = self.cfg.eye.clone();
+        let mut contact = false;
+        for _ in 0..substeps {
+            self.time_s += dt;
+            self.motion.advance(self.time_s, dt, &mut self.rng);
+            if eye.motion_mm > 0.0 {
+                // Ornstein-Uhlenbeck drift of the globe in the retina plane.
+                let tau = eye.motion_time_constant_s.max(1e-6);
+                let decay = (-dt / tau).exp();
+                let kick = eye.motion_mm * (1.0 - decay * decay).sqrt();
+                self.eye_offset.x = self.eye_offset.x * decay + kick * gaussian(&mut self.rng);
+                self.eye_offset.y = self.eye_offset.y * decay + kick * gaussian(&mut self.rng);
+            }
+            let (trocar, tip) = self.instrument_setpoint();
+            self.physics.command_instrument(trocar, rcm_joints(&trocar, &tip));
+            self.physics.step();
+            let (tip_now, _) = self.physics.tip_and_axis();
+            if retina_distance_mm(&self.eye_centre(), self.retina_radius_mm, &tip_now)
+                < self.cfg.instrument.contact_distance_mm
+            {
+                contact = true;
+            }
+        }
+        self.step += 1;
+        self.last_contact = contact;
+        let snap = self.snapshot();
+        let terminated = !self.marker_visible(&snap);
+        let truncated = !terminated && self.step >= self.cfg.steps_per_episode;
+        self.done = terminated || truncated;
+        StepOutcome { reward: -self.centring_error_mm(&snap), terminated, truncated, retina_contact: contact }
+    }
+
+    /// The current state as a dataset row, without the transition fields (action, reward,
+    /// terminated, truncated), which the caller fills once the step is taken.
+    pub fn state_record(&self, episode: u32, split: Split) -> StateRecord {
+        let snap = self.snapshot();
+        let cam = snap.camera;
+        let tip_cam = cam.to_camera(&snap.tip_mm);
+        let q = cam.world_from_camera.rotation.quaternion().coords;
+        let j = self.physics.arm_joints();
+        let arr = |p: &Point3| [p.x, p.y, p.z];
+        StateRecord {
+            episode,
+            step: self.step,
+            time_s: self.time_s,
+            split,
+            marker_mm: arr(&snap.marker_centre_mm),
+            tip_mm: arr(&snap.tip_mm),
+            tip_camera_mm: arr(&tip_cam),
+            shaft_axis: [snap.shaft_axis.x, snap.shaft_axis.y, snap.shaft_axis.z],
+            trocar_mm: arr(&snap.trocar_mm),
+            eye_centre_mm: arr(&snap.eye_centre_mm),
+            insertion_depth_mm: (snap.trocar_mm - snap.tip_mm).norm(),
+            tip_retina_distance_mm: retina_distance_mm(&snap.eye_centre_mm, snap.retina_radius_mm, &snap.tip_mm),
+            retina_contact: self.last_contact,
+            camera_mm: arr(&cam.position()),
+            camera_quat: [q.w, q.x, q.y, q.z],
+            arm_joints: [j.x_mm, j.y_mm, j.focus_mm, j.tilt_rad],
+            fov_centre_mm: self.fov_centre(&snap),
+            centring_error_mm: self.centring_error_mm(&snap),
+            marker_visible: self.marker_visible(&snap),
+            action: None,
+            action_random: None,
+            reward: None,
+            terminated: false,
+            truncated: false,
+            oracle_action: self.oracle_action() as u8,
+            params: self.params,
+        }
+    }
+}
+
+/// Rebuilds the geometric snapshot a state row describes (the render stage uses it).
+pub fn snapshot_from_record(cfg: &SimulateConfig, r: &StateRecord) -> SceneSnapshot {
+    let p = |a: [f64; 3]| Point3::new(a[0], a[1], a[2]);
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        r.camera_quat[0],
+        r.camera_quat[1],
+        r.camera_quat[2],
+        r.camera_quat[3],
+    ));
+    SceneSnapshot {
+        time_s: r.time_s,
+        camera: CameraPose {
+            world_from_camera: crate::geometry::Iso3::from_parts(p(r.camera_mm).coords.into(), q),
+        },
+        focus_height_mm: 0.0,
+        eye_centre_mm: p(r.eye_centre_mm),
+        retina_radius_mm: cfg.eye.radius_mm - cfg.eye.wall_thickness_mm,
+        trocar_mm: p(r.trocar_mm),
+        tip_mm: p(r.tip_mm),
+        shaft_axis: Vec3::new(r.shaft_axis[0], r.shaft_axis[1], r.shaft_axis[2]),
+        marker_centre_mm: p(r.marker_mm),
+        marker_radius_mm: cfg.instrument.marker_diameter_mm / 2.0,
+        shaft_radius_mm: cfg.instrument.shaft_diameter_mm / 2.0,
+    }
+}

@@ -1,0 +1,234 @@
+//! Where a stage writes, and how it avoids leaving half-written or clobbered outputs.
+//!
+//! A stage writes every file into a hidden partial folder `datasets/<pipeline>/.<stage>.partial-<pid>`
+//! and, when all are complete, writes its manifest (`fovea-stage.json`) and swaps the folder into
+//! place. A crash or Ctrl-C therefore leaves at most a hidden partial folder (removed by the next
+//! run), never a stage folder that looks finished. An existing stage folder is replaced only if
+//! fovea made it (its manifest lists every file in it); anything else there is a user's data,
+//! and the stage refuses to touch it unless asked to with `--force`.
+
+use serde::{Deserialize, Serialize};
+use std::path::{Component, Path, PathBuf};
+
+/// Name of the manifest every finished stage folder holds.
+pub const MANIFEST: &str = "fovea-stage.json";
+
+/// Errors about output locations.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{path}: holds files fovea did not write ({files}); move them away or pass --force")]
+    Foreign { path: PathBuf, files: String },
+    #[error("{name:?}: not a plain file or folder name inside the output root")]
+    Escapes { name: String },
+    #[error("{path}: manifest is not valid: {message}")]
+    BadManifest { path: PathBuf, message: String },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
+    move |source| OutputError::Io { path: path.to_path_buf(), source }
+}
+
+/// Checks that `name` is one plain path component (no separators, `..`, or root).
+pub fn plain_name(name: &str) -> Result<&str, OutputError> {
+    let mut comps = Path::new(name).components();
+    match (comps.next(), comps.next()) {
+        (Some(Component::Normal(c)), None) if c == name && !name.starts_with('.') => Ok(name),
+        _ => Err(OutputError::Escapes { name: name.to_string() }),
+    }
+}
+
+/// What a finished stage folder contains.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub pipeline: String,
+    pub stage: String,
+    pub kind: String,
+    pub config_hash: String,
+    pub stage_hash: String,
+    pub fovea_version: String,
+    /// Files of the stage, relative to its folder, with their sizes in bytes.
+    pub files: Vec<(String, u64)>,
+    /// Rows written, all files together.
+    pub rows: u64,
+    /// Wall time of the stage, s.
+    pub wall_s: f64,
+}
+
+impl Manifest {
+    pub fn read(dir: &Path) -> Result<Manifest, OutputError> {
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+        serde_json::from_str(&text)
+            .map_err(|e| OutputError::BadManifest { path: path.clone(), message: e.to_string() })
+    }
+}
+
+/// The folder of one stage's outputs while it is being written.
+pub struct StageDir {
+    final_dir: PathBuf,
+    partial_dir: PathBuf,
+    committed: bool,
+}
+
+impl StageDir {
+    /// Prepares `<root>/<area>/<pipeline>/<stage>/` (area: `datasets` or `reports`).
+    pub fn begin(root: &Path, area: &str, pipeline: &str, stage: &str, force: bool) -> Result<StageDir, OutputError> {
+        let parent = root.join(area).join(plain_name(pipeline)?);
+        let final_dir = parent.join(plain_name(stage)?);
+        if final_dir.exists() && !force {
+            check_owned(&final_dir)?;
+        }
+        std::fs::create_dir_all(&parent).map_err(io(&parent))?;
+        // Remove partial folders that crashed runs of this stage left behind.
+        let prefix = format!(".{stage}.partial-");
+        if let Ok(entries) = std::fs::read_dir(&parent) {
+            for e in entries.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&prefix) {
+                    let _ = std::fs::remove_dir_all(e.path());
+                }
+            }
+        }
+        let partial_dir = parent.join(format!("{prefix}{}", std::process::id()));
+        std::fs::create_dir_all(&partial_dir).map_err(io(&partial_dir))?;
+        Ok(StageDir { final_dir, partial_dir, committed: false })
+    }
+
+    /// Where to write the stage's file `name` (a plain file name) while the stage runs.
+    pub fn file(&self, name: &str) -> Result<PathBuf, OutputError> {
+        Ok(self.partial_dir.join(plain_name(name)?))
+    }
+
+    /// The folder the outputs will have once committed.
+    pub fn final_dir(&self) -> &Path {
+        &self.final_dir
+    }
+
+    /// Writes the manifest (file sizes filled in here) and moves the outputs into place.
+    pub fn commit(mut self, mut manifest: Manifest) -> Result<PathBuf, OutputError> {
+        manifest.files.clear();
+        let mut names: Vec<String> = std::fs::read_dir(&self.partial_dir)
+            .map_err(io(&self.partial_dir))?
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        for n in names {
+            let p = self.partial_dir.join(&n);
+            let len = std::fs::metadata(&p).map_err(io(&p))?.len();
+            manifest.files.push((n, len));
+        }
+        let mpath = self.partial_dir.join(MANIFEST);
+        let text = serde_json::to_string_pretty(&manifest).map_err(|e| OutputError::BadManifest {
+            path: mpath.clone(),
+            message: e.to_string(),
+        })?;
+        std::fs::write(&mpath, text).map_err(io(&mpath))?;
+        if self.final_dir.exists() {
+            let old = self.partial_dir.with_extension("old");
+            std::fs::rename(&self.final_dir, &old).map_err(io(&self.final_dir))?;
+            std::fs::rename(&self.partial_dir, &self.final_dir).map_err(io(&self.partial_dir))?;
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        } else {
+            std::fs::rename(&self.partial_dir, &self.final_dir).map_err(io(&self.partial_dir))?;
+        }
+        self.committed = true;
+        Ok(self.final_dir.clone())
+    }
+}
+
+impl Drop for StageDir {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.partial_dir);
+        }
+    }
+}
+
+/// Refuses a folder unless fovea's manifest accounts for every file in it.
+fn check_owned(dir: &Path) -> Result<(), OutputError> {
+    let listed: Vec<String> = match Manifest::read(dir) {
+        Ok(m) => m.files.into_iter().map(|(n, _)| n).collect(),
+        Err(_) => Vec::new(),
+    };
+    let mut foreign = Vec::new();
+    for e in std::fs::read_dir(dir).map_err(io(dir))?.flatten() {
+        let n = e.file_name().to_string_lossy().into_owned();
+        if n != MANIFEST && !listed.contains(&n) {
+            foreign.push(n);
+        }
+    }
+    if foreign.is_empty() {
+        Ok(())
+    } else {
+        foreign.sort();
+        Err(OutputError::Foreign { path: dir.to_path_buf(), files: foreign.join(", ") })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn manifest() -> Manifest {
+        Manifest {
+            pipeline: "p".into(),
+            stage: "s".into(),
+            kind: "simulate".into(),
+            config_hash: "h".into(),
+            stage_hash: "h".into(),
+            fovea_version: "0".into(),
+            files: vec![],
+            rows: 0,
+            wall_s: 0.0,
+        }
+    }
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("fovea-output-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn names_cannot_escape_the_root() {
+        assert!(plain_name("render").is_ok());
+        for bad in ["../x", "a/b", "/etc", "..", ".hidden", ""] {
+            assert!(plain_name(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn uncommitted_output_leaves_nothing_and_commit_replaces_own_output() {
+        let root = tmp("commit");
+        {
+            let d = StageDir::begin(&root, "datasets", "p", "s", false).unwrap();
+            std::fs::write(d.file("a.parquet").unwrap(), b"x").unwrap();
+            // dropped without commit
+        }
+        assert!(!root.join("datasets/p/s").exists());
+        assert_eq!(std::fs::read_dir(root.join("datasets/p")).unwrap().count(), 0);
+        let d = StageDir::begin(&root, "datasets", "p", "s", false).unwrap();
+        std::fs::write(d.file("a.parquet").unwrap(), b"one").unwrap();
+        let out = d.commit(manifest()).unwrap();
+        assert_eq!(Manifest::read(&out).unwrap().files, vec![("a.parquet".to_string(), 3)]);
+        // A second run replaces fovea's own output.
+        let d = StageDir::begin(&root, "datasets", "p", "s", false).unwrap();
+        std::fs::write(d.file("b.parquet").unwrap(), b"two").unwrap();
+        d.commit(manifest()).unwrap();
+        assert!(!out.join("a.parquet").exists() && out.join("b.parquet").exists());
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn refuses_to_replace_a_folder_with_user_files() {
+        let root = tmp("foreign");
+        std::fs::create_dir_all(root.join("datasets/p/s")).unwrap();
+        std::fs::write(root.join("datasets/p/s/notes.txt"), b"mine").unwrap();
+        let err = StageDir::begin(&root, "datasets", "p", "s", false).err().unwrap();
+        assert!(err.to_string().contains("notes.txt"), "{err}");
+        assert!(root.join("datasets/p/s/notes.txt").exists());
+        let _ = std::fs::remove_dir_all(&root);
+    }
+}

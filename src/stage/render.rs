@@ -1,0 +1,127 @@
+//! The `render` stage: renders a microscope frame for every state of a simulate stage's
+//! episodes and writes the labelled datasets (`train.parquet`, `val.parquet`, `test.parquet`).
+//!
+//! Episodes are rendered in parallel in chunks and written in episode order, so memory stays
+//! bounded (a chunk of frames at a time) and the files do not depend on the thread count.
+
+use super::output::{Manifest, StageDir};
+use super::{StageContext, StageError, StageSummary};
+use crate::dataset::{read_states, FrameRecord, FrameWriter, Split, StateRecord, WriteOptions};
+use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
+use crate::progress::Progress;
+use crate::render::{encode_png, Renderer};
+use crate::rng::derive_seed;
+use crate::scene::episode::snapshot_from_record;
+use crate::scene::ActionSet;
+use rayon::prelude::*;
+
+/// Episodes rendered per parallel chunk, per worker thread.
+const EPISODES_PER_CHUNK_PER_THREAD: usize = 4;
+
+/// Renders one episode's states into frames.
+pub fn render_episode(
+    sim: &SimulateConfig,
+    cfg: &RenderConfig,
+    seed: u64,
+    states: &[StateRecord],
+) -> Result<Vec<FrameRecord>, StageError> {
+    let Some(first) = states.first() else { return Ok(Vec::new()) };
+    let mut renderer = Renderer::new(cfg, &sim.microscope, derive_seed(seed, "render", first.episode as u64));
+    states
+        .iter()
+        .map(|s| {
+            let snap = snapshot_from_record(sim, s);
+            let frame = renderer.render(&snap);
+            Ok(FrameRecord {
+                state: s.clone(),
+                png: encode_png(&frame.rgb, cfg.resolution)?,
+                resolution: cfg.resolution,
+                pixels: frame.pixels,
+                look: frame.look,
+            })
+        })
+        .collect()
+}
+
+/// Splits rows (in file order) into episodes.
+fn episodes(rows: Vec<StateRecord>) -> Vec<Vec<StateRecord>> {
+    let mut out: Vec<Vec<StateRecord>> = Vec::new();
+    for r in rows {
+        match out.last_mut() {
+            Some(ep) if ep[0].episode == r.episode => ep.push(r),
+            _ => out.push(vec![r]),
+        }
+    }
+    out
+}
+
+pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSummary, StageError> {
+    let input = cfg.inputs.first().cloned().unwrap_or_default();
+    let sim = match ctx.pipeline.config.stages.get(&input) {
+        Some(StageConfig::Simulate(s)) => s.clone(),
+        _ => {
+            return Err(StageError::Input { stage: name.into(), message: format!("input {input:?} is not a simulate stage") })
+        }
+    };
+    let in_dir = ctx.dataset_dir(&input);
+    let mut splits = Vec::new();
+    for split in Split::ALL {
+        let path = in_dir.join(format!("{}.parquet", split.name()));
+        if path.exists() {
+            let (rows, _) = read_states(&path)?;
+            splits.push((split, episodes(rows)));
+        }
+    }
+    if splits.is_empty() {
+        return Err(StageError::Input {
+            stage: name.into(),
+            message: format!("no trajectories in {}: run stage {input:?} first", in_dir.display()),
+        });
+    }
+    let total: u64 = splits.iter().flat_map(|(_, eps)| eps.iter()).map(|e| e.len() as u64).sum();
+    let dir = StageDir::begin(&ctx.root, "datasets", &ctx.pipeline.config.name, name, ctx.force)?;
+    let progress = Progress::new(name, total, "frames", ctx.quiet);
+    let meta = ctx.meta(name, ActionSet::from_config(&sim.microscope).names());
+    let seed = ctx.pipeline.config.seed;
+    let chunk = (ctx.pipeline.config.threads * EPISODES_PER_CHUNK_PER_THREAD).max(1);
+    let mut rows = 0u64;
+    for (split, eps) in &splits {
+        let path = dir.file(&format!("{}.parquet", split.name()))?;
+        let opts = WriteOptions { row_group_rows: cfg.row_group_rows, ..WriteOptions::default() };
+        let mut w = FrameWriter::create(&path, &meta, opts)?;
+        for group in eps.chunks(chunk) {
+            let frames: Vec<Result<Vec<FrameRecord>, StageError>> = ctx.pool.install(|| {
+                group
+                    .par_iter()
+                    .map(|ep| {
+                        let f = render_episode(&sim, cfg, seed, ep);
+                        progress.inc(ep.len() as u64);
+                        f
+                    })
+                    .collect()
+            });
+            for ep in frames {
+                for f in ep? {
+                    w.push(&f)?;
+                    rows += 1;
+                }
+            }
+        }
+        w.finish()?;
+    }
+    let wall_s = progress.elapsed_s();
+    progress.finish();
+    let manifest = Manifest {
+        pipeline: ctx.pipeline.config.name.clone(),
+        stage: name.to_string(),
+        kind: "render".into(),
+        config_hash: ctx.pipeline.config_hash(),
+        stage_hash: ctx.pipeline.stage_hash(name),
+        fovea_version: env!("CARGO_PKG_VERSION").into(),
+        files: vec![],
+        rows,
+        wall_s,
+    };
+    let out = dir.commit(manifest)?;
+    Ok(StageSummary { stage: name.to_string(), kind: "render", dir: out, rows, wall_s })
+}
