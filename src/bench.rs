@@ -31,7 +31,9 @@ pub fn frames(
     seed: u64,
     threads: usize,
 ) -> Result<FramesResult, Box<dyn std::error::Error>> {
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
     let dir = std::env::temp_dir().join(format!("fovea-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let path = dir.join(format!("frames-{threads}.parquet"));
@@ -44,7 +46,14 @@ pub fn frames(
         action_names: ActionSet::from_config(&sim.microscope).names(),
     };
     let start = Instant::now();
-    let mut w = FrameWriter::create(&path, &meta, WriteOptions { overwrite: true, ..WriteOptions::default() })?;
+    let mut w = FrameWriter::create(
+        &path,
+        &meta,
+        WriteOptions {
+            overwrite: true,
+            ..WriteOptions::default()
+        },
+    )?;
     let chunk = (threads * 4) as u32;
     let mut frames = 0u64;
     let mut e0 = 0;

@@ -81,7 +81,14 @@ impl Environment {
         let (sim, renderer) = self.running.as_mut().expect("reset() before observing");
         let state = sim.state_record(self.episode, self.split);
         let frame = renderer.render(&sim.snapshot());
-        (Observation { rgb: frame.rgb, resolution: self.render_cfg.resolution }, state, frame.pixels)
+        (
+            Observation {
+                rgb: frame.rgb,
+                resolution: self.render_cfg.resolution,
+            },
+            state,
+            frame.pixels,
+        )
     }
 
     /// Applies `action` (an index into `actions()`). Panics if no episode is running or it has
@@ -95,7 +102,11 @@ impl Environment {
             reward: out.reward,
             terminated: out.terminated,
             truncated: out.truncated,
-            info: StepInfo { state, pixels, retina_contact: out.retina_contact },
+            info: StepInfo {
+                state,
+                pixels,
+                retina_contact: out.retina_contact,
+            },
         }
     }
 }

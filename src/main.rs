@@ -5,7 +5,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "fovea", version, about = "Simulated microscope-assisted retinal surgery: scenes, labelled frames, datasets")]
+#[command(
+    name = "fovea",
+    version,
+    about = "Simulated microscope-assisted retinal surgery: scenes, labelled frames, datasets"
+)]
 struct Cli {
     /// Print no progress.
     #[arg(long, global = true)]
@@ -68,19 +72,39 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
     match cli.command {
         Command::Validate { file } => {
             let p = fovea::pipeline::load(&file)?;
-            println!("{}: ok ({} stages: {})", file.display(), p.order.len(), p.order.join(" -> "));
+            println!(
+                "{}: ok ({} stages: {})",
+                file.display(),
+                p.order.len(),
+                p.order.join(" -> ")
+            );
         }
         Command::Run { file, out, force } => {
             let p = fovea::pipeline::load(&file)?;
             let summaries = fovea::stage::run_pipeline(&p, &out, cli.quiet, force)?;
             for s in summaries {
-                println!("{} ({}): {} rows in {:.1} s -> {}", s.stage, s.kind, s.rows, s.wall_s, s.dir.display());
+                println!(
+                    "{} ({}): {} rows in {:.1} s -> {}",
+                    s.stage,
+                    s.kind,
+                    s.rows,
+                    s.wall_s,
+                    s.dir.display()
+                );
             }
         }
         Command::Inspect { path } => {
             print!("{}", fovea::dataset::inspect(&path)?);
         }
-        Command::Bench { what: BenchCommand::Frames { resolution, threads, episodes, steps } } => {
+        Command::Bench {
+            what:
+                BenchCommand::Frames {
+                    resolution,
+                    threads,
+                    episodes,
+                    steps,
+                },
+        } => {
             use fovea::pipeline::config::*;
             let sim = SimulateConfig {
                 episodes,

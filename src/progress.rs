@@ -40,8 +40,18 @@ impl Progress {
             b.set_prefix(label.to_string());
             b
         });
-        let lines = (!quiet && !terminal).then(|| LineState { last: Mutex::new(Instant::now()) });
-        Progress { bar, lines, done: AtomicU64::new(0), total, unit, label: label.to_string(), start: Instant::now() }
+        let lines = (!quiet && !terminal).then(|| LineState {
+            last: Mutex::new(Instant::now()),
+        });
+        Progress {
+            bar,
+            lines,
+            done: AtomicU64::new(0),
+            total,
+            unit,
+            label: label.to_string(),
+            start: Instant::now(),
+        }
     }
 
     /// Records `n` more items done.
@@ -63,7 +73,11 @@ impl Progress {
     fn line(&self, done: u64) -> String {
         let secs = self.start.elapsed().as_secs_f64().max(1e-9);
         let rate = done as f64 / secs;
-        let eta = if rate > 0.0 { (self.total.saturating_sub(done)) as f64 / rate } else { f64::NAN };
+        let eta = if rate > 0.0 {
+            (self.total.saturating_sub(done)) as f64 / rate
+        } else {
+            f64::NAN
+        };
         format!(
             "{}: {done}/{} {} ({rate:.0} {}/s, ETA {eta:.0} s)",
             self.label, self.total, self.unit, self.unit

@@ -18,7 +18,9 @@ fn mix64(mut z: u64) -> u64 {
 
 /// Stable 64-bit hash of a stream name (FNV-1a), independent of Rust's hasher.
 fn stream_id(stream: &str) -> u64 {
-    stream.bytes().fold(0xCBF2_9CE4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01B3))
+    stream.bytes().fold(0xCBF2_9CE4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01B3)
+    })
 }
 
 /// Seed for one (pipeline seed, stream, episode) triple.

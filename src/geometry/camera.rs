@@ -25,7 +25,12 @@ impl Pinhole {
     /// Intrinsics from the full field-of-view angle across the image side (radians).
     pub fn from_fov(size_px: u32, fov_rad: f64) -> Self {
         let half = size_px as f64 / 2.0;
-        Pinhole { size_px, focal_px: half / (fov_rad / 2.0).tan(), cx: half, cy: half }
+        Pinhole {
+            size_px,
+            focal_px: half / (fov_rad / 2.0).tan(),
+            cx: half,
+            cy: half,
+        }
     }
 
     /// Projects a point given in the camera frame; `None` behind or on the lens plane.
@@ -33,18 +38,33 @@ impl Pinhole {
         if p.z <= 1e-9 {
             return None;
         }
-        Some([self.cx + self.focal_px * p.x / p.z, self.cy + self.focal_px * p.y / p.z])
+        Some([
+            self.cx + self.focal_px * p.x / p.z,
+            self.cy + self.focal_px * p.y / p.z,
+        ])
     }
 
     /// Unnormalised direction, camera frame, of the ray through pixel coordinates `(u, v)`.
     pub fn ray_camera(&self, u: f64, v: f64) -> Vec3 {
-        Vec3::new((u - self.cx) / self.focal_px, (v - self.cy) / self.focal_px, 1.0)
+        Vec3::new(
+            (u - self.cx) / self.focal_px,
+            (v - self.cy) / self.focal_px,
+            1.0,
+        )
     }
 
     /// The intrinsic matrix K.
     pub fn k(&self) -> nalgebra::Matrix3<f64> {
         nalgebra::Matrix3::new(
-            self.focal_px, 0.0, self.cx, 0.0, self.focal_px, self.cy, 0.0, 0.0, 1.0,
+            self.focal_px,
+            0.0,
+            self.cx,
+            0.0,
+            self.focal_px,
+            self.cy,
+            0.0,
+            0.0,
+            1.0,
         )
     }
 
@@ -68,7 +88,9 @@ impl CameraPose {
         // Columns: camera x, y, z axes expressed in the world frame.
         let r = nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0);
         let rot = nalgebra::UnitQuaternion::from_matrix(&r);
-        CameraPose { world_from_camera: Iso3::from_parts(position.coords.into(), rot) }
+        CameraPose {
+            world_from_camera: Iso3::from_parts(position.coords.into(), rot),
+        }
     }
 
     /// The lens centre in the world, mm.

@@ -66,7 +66,11 @@ pub struct Splits {
 
 impl Default for Splits {
     fn default() -> Self {
-        Splits { train: 0.7, val: 0.15, test: 0.15 }
+        Splits {
+            train: 0.7,
+            val: 0.15,
+            test: 0.15,
+        }
     }
 }
 
@@ -338,7 +342,10 @@ fn d_random_fraction() -> f64 {
 
 impl Default for BehaviourConfig {
     fn default() -> Self {
-        BehaviourConfig { policy: BehaviourPolicy::Oracle, random_fraction: d_random_fraction() }
+        BehaviourConfig {
+            policy: BehaviourPolicy::Oracle,
+            random_fraction: d_random_fraction(),
+        }
     }
 }
 

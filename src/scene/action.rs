@@ -20,13 +20,28 @@ impl ActionSet {
     /// The paper's four moves of `step_mm`, in this order: +x, -x, +y, -y; then `stay` if asked.
     pub fn new(step_mm: f64, stay: bool) -> Self {
         let mut actions = vec![
-            Action { name: "fov_plus_x", delta_mm: [step_mm, 0.0] },
-            Action { name: "fov_minus_x", delta_mm: [-step_mm, 0.0] },
-            Action { name: "fov_plus_y", delta_mm: [0.0, step_mm] },
-            Action { name: "fov_minus_y", delta_mm: [0.0, -step_mm] },
+            Action {
+                name: "fov_plus_x",
+                delta_mm: [step_mm, 0.0],
+            },
+            Action {
+                name: "fov_minus_x",
+                delta_mm: [-step_mm, 0.0],
+            },
+            Action {
+                name: "fov_plus_y",
+                delta_mm: [0.0, step_mm],
+            },
+            Action {
+                name: "fov_minus_y",
+                delta_mm: [0.0, -step_mm],
+            },
         ];
         if stay {
-            actions.push(Action { name: "stay", delta_mm: [0.0, 0.0] });
+            actions.push(Action {
+                name: "stay",
+                delta_mm: [0.0, 0.0],
+            });
         }
         ActionSet { actions }
     }

@@ -10,7 +10,12 @@ use rand::Rng;
 /// Rolls out episode `episode` (seeded from the pipeline `seed`) with the configured behaviour
 /// policy and returns its rows: one per observation, the last with no action (see
 /// `dataset::record` for the transition convention).
-pub fn record_episode(cfg: &SimulateConfig, seed: u64, episode: u32, split: Split) -> Vec<StateRecord> {
+pub fn record_episode(
+    cfg: &SimulateConfig,
+    seed: u64,
+    episode: u32,
+    split: Split,
+) -> Vec<StateRecord> {
     let mut sim = Simulation::new(cfg, seed, episode as u64);
     let mut rng = episode_rng(seed, "behaviour", episode as u64);
     let n = sim.actions().len();
@@ -53,7 +58,10 @@ mod tests {
             eye: EyeConfig::default(),
             instrument: InstrumentConfig::default(),
             microscope: MicroscopeConfig::default(),
-            behaviour: BehaviourConfig { policy: BehaviourPolicy::Oracle, random_fraction: 0.0 },
+            behaviour: BehaviourConfig {
+                policy: BehaviourPolicy::Oracle,
+                random_fraction: 0.0,
+            },
         }
     }
 
@@ -61,7 +69,11 @@ mod tests {
     fn episode_starts_centred_and_rows_chain() {
         let rows = record_episode(&cfg(), 11, 0, Split::Train);
         let first = &rows[0];
-        assert!(first.centring_error_mm < 0.05, "starts centred: {}", first.centring_error_mm);
+        assert!(
+            first.centring_error_mm < 0.05,
+            "starts centred: {}",
+            first.centring_error_mm
+        );
         assert!(first.marker_visible);
         for (i, r) in rows.iter().enumerate() {
             assert_eq!(r.step as usize, i);

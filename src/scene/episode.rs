@@ -75,7 +75,11 @@ impl Simulation {
             tremor_amplitude_mm: motion.params.tremor_amplitude_mm,
             wander_speed_mm_s: motion.params.wander_speed_mm_s,
         };
-        let home = Point3::new(0.0, 0.0, -retina_radius_mm + cfg.microscope.working_distance_mm);
+        let home = Point3::new(
+            0.0,
+            0.0,
+            -retina_radius_mm + cfg.microscope.working_distance_mm,
+        );
         let dt = 1.0 / (cfg.control_hz * cfg.physics_substeps as f64);
         let physics_params = PhysicsParams {
             dt_s: dt,
@@ -90,12 +94,18 @@ impl Simulation {
                 physics_params,
                 home,
                 Point3::from(trocar_in_eye),
-                rcm_joints(&Point3::from(trocar_in_eye), &Point3::new(0.0, 0.0, -retina_radius_mm + 1.0)),
+                rcm_joints(
+                    &Point3::from(trocar_in_eye),
+                    &Point3::new(0.0, 0.0, -retina_radius_mm + 1.0),
+                ),
             ),
             motion,
             rng,
             params,
-            reference: Pinhole::from_fov(REFERENCE_PX, cfg.microscope.field_of_view_deg.to_radians()),
+            reference: Pinhole::from_fov(
+                REFERENCE_PX,
+                cfg.microscope.field_of_view_deg.to_radians(),
+            ),
             trocar_in_eye,
             eye_offset: Vec3::zeros(),
             retina_radius_mm,
@@ -145,7 +155,9 @@ impl Simulation {
     /// The camera's pose, from the arm's last link and the camera mount.
     pub fn camera(&self) -> CameraPose {
         let mount = CameraPose::looking_down(Point3::origin()).world_from_camera;
-        CameraPose { world_from_camera: self.physics.arm_head_pose() * mount }
+        CameraPose {
+            world_from_camera: self.physics.arm_head_pose() * mount,
+        }
     }
 
     /// The scene's geometry now.
@@ -177,18 +189,29 @@ impl Simulation {
 
     /// Eq. 8's distance for a snapshot, mm.
     pub fn centring_error_mm(&self, snap: &SceneSnapshot) -> f64 {
-        plane_distance_mm(snap.retina_plane().project(&snap.marker_centre_mm), self.fov_centre(snap))
+        plane_distance_mm(
+            snap.retina_plane().project(&snap.marker_centre_mm),
+            self.fov_centre(snap),
+        )
     }
 
     /// Whether the marker centre images inside the field stop.
     pub fn marker_visible(&self, snap: &SceneSnapshot) -> bool {
-        snap.camera.sees(&self.reference, self.cfg.microscope.field_stop_fraction, &snap.marker_centre_mm)
+        snap.camera.sees(
+            &self.reference,
+            self.cfg.microscope.field_stop_fraction,
+            &snap.marker_centre_mm,
+        )
     }
 
     /// The oracle's action now.
     pub fn oracle_action(&self) -> usize {
         let snap = self.snapshot();
-        oracle_action(&self.actions, snap.retina_plane().project(&snap.marker_centre_mm), self.fov_centre(&snap))
+        oracle_action(
+            &self.actions,
+            snap.retina_plane().project(&snap.marker_centre_mm),
+            self.fov_centre(&snap),
+        )
     }
 
     pub fn step_index(&self) -> u32 {
@@ -204,9 +227,17 @@ impl Simulation {
     /// panics.
     pub fn step(&mut self, action: usize) -> StepOutcome {
         assert!(!self.done, "step() on a finished episode");
-        let a = self.actions.get(action).expect("action index out of range").delta_mm;
+        let a = self
+            .actions
+            .get(action)
+            .expect("action index out of range")
+            .delta_mm;
         let t = self.physics.arm_target();
-        self.physics.command_arm(ArmJoints { x_mm: t.x_mm + a[0], y_mm: t.y_mm + a[1], ..t });
+        self.physics.command_arm(ArmJoints {
+            x_mm: t.x_mm + a[0],
+            y_mm: t.y_mm + a[1],
+            ..t
+        });
         let substeps = self.cfg.physics_substeps;
         let dt = 1.0 / (self.cfg.control_hz * substeps as f64);
         let eye = self.cfg.eye.clone();
@@ -223,7 +254,8 @@ impl Simulation {
                 self.eye_offset.y = self.eye_offset.y * decay + kick * gaussian(&mut self.rng);
             }
             let (trocar, tip) = self.instrument_setpoint();
-            self.physics.command_instrument(trocar, rcm_joints(&trocar, &tip));
+            self.physics
+                .command_instrument(trocar, rcm_joints(&trocar, &tip));
             self.physics.step();
             let (tip_now, _) = self.physics.tip_and_axis();
             if retina_distance_mm(&self.eye_centre(), self.retina_radius_mm, &tip_now)
@@ -238,7 +270,12 @@ impl Simulation {
         let terminated = !self.marker_visible(&snap);
         let truncated = !terminated && self.step >= self.cfg.steps_per_episode;
         self.done = terminated || truncated;
-        StepOutcome { reward: -self.centring_error_mm(&snap), terminated, truncated, retina_contact: contact }
+        StepOutcome {
+            reward: -self.centring_error_mm(&snap),
+            terminated,
+            truncated,
+            retina_contact: contact,
+        }
     }
 
     /// The current state as a dataset row, without the transition fields (action, reward,
@@ -262,7 +299,11 @@ impl Simulation {
             trocar_mm: arr(&snap.trocar_mm),
             eye_centre_mm: arr(&snap.eye_centre_mm),
             insertion_depth_mm: (snap.trocar_mm - snap.tip_mm).norm(),
-            tip_retina_distance_mm: retina_distance_mm(&snap.eye_centre_mm, snap.retina_radius_mm, &snap.tip_mm),
+            tip_retina_distance_mm: retina_distance_mm(
+                &snap.eye_centre_mm,
+                snap.retina_radius_mm,
+                &snap.tip_mm,
+            ),
             retina_contact: self.last_contact,
             camera_mm: arr(&cam.position()),
             camera_quat: [q.w, q.x, q.y, q.z],

@@ -40,7 +40,11 @@ pub fn rcm_joints(trocar: &Point3, tip: &Point3) -> RcmJoints {
     // Rz(psi) Ry(alpha) (0,0,-1) = (-sin a cos psi, -sin a sin psi, -cos a).
     let alpha = -(-d.z).clamp(-1.0, 1.0).acos();
     let psi = d.y.atan2(d.x);
-    RcmJoints { yaw_rad: psi, pitch_rad: alpha, depth_mm: depth }
+    RcmJoints {
+        yaw_rad: psi,
+        pitch_rad: alpha,
+        depth_mm: depth,
+    }
 }
 
 /// A point on the sphere of radius `r` about `centre` at polar angle `polar_rad` from +z and
@@ -66,7 +70,11 @@ mod tests {
     #[test]
     fn inverse_kinematics_round_trips() {
         let trocar = sphere_point(&Point3::origin(), 12.0, 50f64.to_radians(), 3.0);
-        for tip in [Point3::new(0.5, -1.0, -9.0), Point3::new(-2.0, 2.5, -8.0), Point3::new(0.0, 0.0, -10.5)] {
+        for tip in [
+            Point3::new(0.5, -1.0, -9.0),
+            Point3::new(-2.0, 2.5, -8.0),
+            Point3::new(0.0, 0.0, -10.5),
+        ] {
             let j = rcm_joints(&trocar, &tip);
             let back = rcm_tip(&trocar, &j);
             assert!((back - tip).norm() < 1e-9, "{back} vs {tip}");

@@ -1,10 +1,10 @@
 pub mod action;
+pub mod behaviour;
+pub mod episode;
 pub mod kinematics;
 pub mod motion;
 pub mod oracle;
 pub mod physics;
-pub mod episode;
-pub mod behaviour;
 pub mod snapshot;
 pub use action::{Action, ActionSet};
 pub use snapshot::SceneSnapshot;

@@ -22,7 +22,11 @@ pub struct MotionParams {
 impl MotionParams {
     pub fn draw(cfg: &InstrumentConfig, rng: &mut FoveaRng) -> Self {
         let dir = Vec3::new(gaussian(rng), gaussian(rng), 0.5 * gaussian(rng));
-        let dir = if dir.norm() > 1e-9 { dir.normalize() } else { Vec3::x() };
+        let dir = if dir.norm() > 1e-9 {
+            dir.normalize()
+        } else {
+            Vec3::x()
+        };
         MotionParams {
             wander_speed_mm_s: uniform(rng, cfg.wander_speed_mm_s),
             tremor_hz: uniform(rng, cfg.tremor_hz),
@@ -126,7 +130,9 @@ impl InstrumentMotion {
             }
         }
         let [lo, hi] = c.marker_height_mm;
-        if (self.base.z < lo && self.velocity.z < 0.0) || (self.base.z > hi && self.velocity.z > 0.0) {
+        if (self.base.z < lo && self.velocity.z < 0.0)
+            || (self.base.z > hi && self.velocity.z > 0.0)
+        {
             self.velocity.z = -self.velocity.z;
         }
         self.base = self.clamp_to_workspace(self.base);
@@ -135,8 +141,16 @@ impl InstrumentMotion {
     fn clamp_to_workspace(&self, p: Vec3) -> Vec3 {
         let c = &self.cfg;
         let r = (p.x.powi(2) + p.y.powi(2)).sqrt();
-        let s = if r > c.workspace_radius_mm { c.workspace_radius_mm / r } else { 1.0 };
-        Vec3::new(p.x * s, p.y * s, p.z.clamp(c.marker_height_mm[0], c.marker_height_mm[1]))
+        let s = if r > c.workspace_radius_mm {
+            c.workspace_radius_mm / r
+        } else {
+            1.0
+        };
+        Vec3::new(
+            p.x * s,
+            p.y * s,
+            p.z.clamp(c.marker_height_mm[0], c.marker_height_mm[1]),
+        )
     }
 
     /// The tremor displacement at time `t_s`, mm.
@@ -178,7 +192,10 @@ mod tests {
 
     #[test]
     fn wander_stays_in_the_workspace_and_moves() {
-        let cfg = InstrumentConfig { quick_move_rate_hz: 0.5, ..Default::default() };
+        let cfg = InstrumentConfig {
+            quick_move_rate_hz: 0.5,
+            ..Default::default()
+        };
         let mut rng = episode_rng(3, "scene", 0);
         let mut m = InstrumentMotion::new(&cfg, &mut rng);
         let start = m.marker_setpoint(0.0);
@@ -191,7 +208,10 @@ mod tests {
             assert!(p.z >= cfg.marker_height_mm[0] - 1e-9 && p.z <= cfg.marker_height_mm[1] + 1e-9);
             moved = moved.max((m.marker_setpoint(i as f64 * dt) - start).norm());
         }
-        assert!(moved > 0.5, "the instrument should wander, moved {moved} mm");
+        assert!(
+            moved > 0.5,
+            "the instrument should wander, moved {moved} mm"
+        );
     }
 
     #[test]
@@ -199,7 +219,9 @@ mod tests {
         let cfg = InstrumentConfig::default();
         let mut rng = episode_rng(5, "scene", 2);
         let m = InstrumentMotion::new(&cfg, &mut rng);
-        let peak = (0..2000).map(|i| m.tremor(i as f64 * 1e-3).norm()).fold(0.0, f64::max);
+        let peak = (0..2000)
+            .map(|i| m.tremor(i as f64 * 1e-3).norm())
+            .fold(0.0, f64::max);
         assert!((peak - m.params.tremor_amplitude_mm).abs() < 0.02 * m.params.tremor_amplitude_mm);
         assert!(peak >= 0.01 && peak <= 0.04);
     }

@@ -42,7 +42,7 @@ mod tests {
         assert_eq!(oracle_action(&a, [-1.0, 0.2], [0.0, 0.0]), 1); // -x
         assert_eq!(oracle_action(&a, [0.1, 2.0], [0.0, 0.0]), 2); // +y
         assert_eq!(oracle_action(&a, [0.1, -2.0], [0.0, 0.0]), 3); // -y
-        // Relative to the current field of view, not the origin.
+                                                                   // Relative to the current field of view, not the origin.
         assert_eq!(oracle_action(&a, [5.0, 5.0], [5.0, 6.0]), 3);
     }
 

@@ -42,11 +42,15 @@ fn quat(q: &nalgebra::UnitQuaternion<f64>) -> Rotation {
     Rotation::from_xyzw(c.x as f32, c.y as f32, c.z as f32, c.w as f32).normalize()
 }
 
-/// A nominal link: unit mass, unit inertia, a little damping for numerical calm.
-fn link(at: Vector, rot: Rotation) -> RigidBodyBuilder {
+/// A link of nominal mass and inertia, with a little damping for numerical calm.
+fn link(at: Vector, rot: Rotation, mass: f32, inertia: f32) -> RigidBodyBuilder {
     RigidBodyBuilder::dynamic()
         .pose(Pose::from_parts(at, rot))
-        .additional_mass_properties(MassProperties::new(Vector::ZERO, 1.0, Vector::splat(1.0)))
+        .additional_mass_properties(MassProperties::new(
+            Vector::ZERO,
+            mass,
+            Vector::splat(inertia),
+        ))
         .linear_damping(0.5)
         .angular_damping(0.5)
         .gravity_scale(0.0)
@@ -91,6 +95,11 @@ pub struct SurgicalPhysics {
 const ARM_FOCUS_TRAVEL_MM: f32 = 5.0;
 const ARM_TILT_LIMIT_RAD: f32 = 0.2;
 const MAX_INSERTION_MM: f32 = 35.0;
+/// The gimbals carry the instrument; the shaft is light. Acceleration-based motors scale with
+/// the inertia of their own two links only, so a heavy shaft far out on the chain would make
+/// the gimbal servos soft and leave a steady-state error; a light shaft keeps them stiff.
+const GIMBAL_INERTIA: f32 = 10.0;
+const SHAFT_MASS: f32 = 0.01;
 
 impl SurgicalPhysics {
     /// Builds the scene with the arm at `home_mm` (the camera's lens centre at home) and the
@@ -110,7 +119,7 @@ impl SurgicalPhysics {
         let mut arm_bodies = [base; 4];
         let mut arm_joints = Vec::with_capacity(4);
         for i in 0..4 {
-            let body = world.insert_body(link(home, Rotation::IDENTITY));
+            let body = world.insert_body(link(home, Rotation::IDENTITY, 1.0, 1.0));
             let joint: GenericJoint = match i {
                 0 | 1 | 2 => {
                     let axis = [Vector::X, Vector::Y, Vector::Z][i];
@@ -141,10 +150,10 @@ impl SurgicalPhysics {
         let (ki, ci) = gains(params.instrument_servo_hz, 0.9);
         let yaw_rot = quat(&shaft_rotation(rcm.yaw_rad, 0.0));
         let shaft_rot = quat(&shaft_rotation(rcm.yaw_rad, rcm.pitch_rad));
-        let yaw_body = world.insert_body(link(trocar, yaw_rot));
-        let pitch_body = world.insert_body(link(trocar, shaft_rot));
+        let yaw_body = world.insert_body(link(trocar, yaw_rot, 1.0, GIMBAL_INERTIA));
+        let pitch_body = world.insert_body(link(trocar, shaft_rot, 1.0, GIMBAL_INERTIA));
         let tip = trocar + shaft_rot * Vector::new(0.0, 0.0, -(rcm.depth_mm as f32));
-        let shaft_body = world.insert_body(link(tip, shaft_rot));
+        let shaft_body = world.insert_body(link(tip, shaft_rot, SHAFT_MASS, SHAFT_MASS));
         let j_yaw = world.impulse_joints.insert(
             trocar_body,
             yaw_body,
@@ -180,7 +189,12 @@ impl SurgicalPhysics {
             trocar_body,
             shaft_body,
             rcm_joints: [j_yaw, j_pitch, j_depth],
-            arm_target: ArmJoints { x_mm: 0.0, y_mm: 0.0, focus_mm: 0.0, tilt_rad: 0.0 },
+            arm_target: ArmJoints {
+                x_mm: 0.0,
+                y_mm: 0.0,
+                focus_mm: 0.0,
+                tilt_rad: 0.0,
+            },
         }
     }
 
@@ -190,15 +204,23 @@ impl SurgicalPhysics {
         let t = ArmJoints {
             x_mm: target.x_mm.clamp(-travel, travel),
             y_mm: target.y_mm.clamp(-travel, travel),
-            focus_mm: target.focus_mm.clamp(-ARM_FOCUS_TRAVEL_MM as f64, ARM_FOCUS_TRAVEL_MM as f64),
-            tilt_rad: target.tilt_rad.clamp(-ARM_TILT_LIMIT_RAD as f64, ARM_TILT_LIMIT_RAD as f64),
+            focus_mm: target
+                .focus_mm
+                .clamp(-ARM_FOCUS_TRAVEL_MM as f64, ARM_FOCUS_TRAVEL_MM as f64),
+            tilt_rad: target
+                .tilt_rad
+                .clamp(-ARM_TILT_LIMIT_RAD as f64, ARM_TILT_LIMIT_RAD as f64),
         };
         self.arm_target = t;
         let (k, c) = gains(self.params.arm_servo_hz, 0.9);
         let values = [t.x_mm, t.y_mm, t.focus_mm, t.tilt_rad];
         for (i, h) in self.arm_joints.iter().enumerate() {
             if let Some(j) = self.world.impulse_joints.get_mut(*h, true) {
-                let axis = if i == 3 { JointAxis::AngX } else { JointAxis::LinX };
+                let axis = if i == 3 {
+                    JointAxis::AngX
+                } else {
+                    JointAxis::LinX
+                };
                 j.data.set_motor_position(axis, values[i] as f32, k, c);
             }
         }
@@ -233,7 +255,11 @@ impl SurgicalPhysics {
     }
 
     fn pose(&self, h: RigidBodyHandle) -> Iso3 {
-        self.world.bodies.get(h).map(|b| to_iso(b.position())).unwrap_or_else(Iso3::identity)
+        self.world
+            .bodies
+            .get(h)
+            .map(|b| to_iso(b.position()))
+            .unwrap_or_else(Iso3::identity)
     }
 
     /// The last arm link's pose (the camera mount), world frame.
@@ -272,7 +298,12 @@ mod tests {
     use crate::scene::kinematics::{rcm_joints, rcm_tip, sphere_point};
 
     fn params() -> PhysicsParams {
-        PhysicsParams { dt_s: 0.0125, arm_servo_hz: 6.0, arm_travel_mm: 8.0, instrument_servo_hz: 15.0 }
+        PhysicsParams {
+            dt_s: 0.0125,
+            arm_servo_hz: 6.0,
+            arm_travel_mm: 8.0,
+            instrument_servo_hz: 15.0,
+        }
     }
 
     #[test]
@@ -281,7 +312,12 @@ mod tests {
         let tip = Point3::new(0.0, 0.0, -9.0);
         let home = Point3::new(0.0, 0.0, 29.0);
         let mut ph = SurgicalPhysics::new(params(), home, trocar, rcm_joints(&trocar, &tip));
-        ph.command_arm(ArmJoints { x_mm: 1.0, y_mm: -0.5, focus_mm: 0.0, tilt_rad: 0.0 });
+        ph.command_arm(ArmJoints {
+            x_mm: 1.0,
+            y_mm: -0.5,
+            focus_mm: 0.0,
+            tilt_rad: 0.0,
+        });
         ph.step();
         let early = ph.arm_joints();
         assert!(early.x_mm < 0.5, "a servo cannot jump: {early:?}");
@@ -289,12 +325,20 @@ mod tests {
             ph.step();
         }
         let j = ph.arm_joints();
-        assert!((j.x_mm - 1.0).abs() < 0.01 && (j.y_mm + 0.5).abs() < 0.01, "{j:?}");
+        assert!(
+            (j.x_mm - 1.0).abs() < 0.01 && (j.y_mm + 0.5).abs() < 0.01,
+            "{j:?}"
+        );
         assert!(j.focus_mm.abs() < 0.01 && j.tilt_rad.abs() < 0.01, "{j:?}");
         let head = ph.arm_head_pose().translation.vector;
         assert!((head.x - 1.0).abs() < 0.01 && (head.y + 0.5).abs() < 0.01);
         // Joint limits hold.
-        ph.command_arm(ArmJoints { x_mm: 50.0, y_mm: 0.0, focus_mm: 0.0, tilt_rad: 0.0 });
+        ph.command_arm(ArmJoints {
+            x_mm: 50.0,
+            y_mm: 0.0,
+            focus_mm: 0.0,
+            tilt_rad: 0.0,
+        });
         assert_eq!(ph.arm_target().x_mm, 8.0);
     }
 
@@ -302,7 +346,12 @@ mod tests {
     fn instrument_tracks_its_setpoint_about_the_trocar() {
         let trocar = sphere_point(&Point3::origin(), 12.0, 50f64.to_radians(), 3.1);
         let tip0 = Point3::new(0.0, 0.0, -9.0);
-        let mut ph = SurgicalPhysics::new(params(), Point3::new(0.0, 0.0, 29.0), trocar, rcm_joints(&trocar, &tip0));
+        let mut ph = SurgicalPhysics::new(
+            params(),
+            Point3::new(0.0, 0.0, 29.0),
+            trocar,
+            rcm_joints(&trocar, &tip0),
+        );
         let (t, axis) = ph.tip_and_axis();
         assert!((t - tip0).norm() < 1e-3, "starts where placed: {t}");
         assert!(((trocar - t).normalize() - axis).norm() < 1e-3);
@@ -317,6 +366,10 @@ mod tests {
         // The shaft still passes through the trocar (remote centre of motion).
         let back = rcm_tip(&trocar, &RcmJoints { depth_mm: 0.0, ..j });
         let along = t + axis * (trocar - t).norm();
-        assert!((along - back).norm() < 0.02, "shaft misses the trocar by {}", (along - back).norm());
+        assert!(
+            (along - back).norm() < 0.02,
+            "shaft misses the trocar by {}",
+            (along - back).norm()
+        );
     }
 }

@@ -33,6 +33,8 @@ pub struct SceneSnapshot {
 impl SceneSnapshot {
     /// The plane tangent to the retina at the posterior pole.
     pub fn retina_plane(&self) -> RetinaPlane {
-        RetinaPlane { z_mm: self.eye_centre_mm.z - self.retina_radius_mm }
+        RetinaPlane {
+            z_mm: self.eye_centre_mm.z - self.retina_radius_mm,
+        }
     }
 }

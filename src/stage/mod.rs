@@ -24,7 +24,10 @@ pub struct StageContext<'a> {
 impl StageContext<'_> {
     /// The folder of a stage's dataset outputs.
     pub fn dataset_dir(&self, stage: &str) -> PathBuf {
-        self.root.join("datasets").join(&self.pipeline.config.name).join(stage)
+        self.root
+            .join("datasets")
+            .join(&self.pipeline.config.name)
+            .join(stage)
     }
 
     pub fn meta(&self, stage: &str, action_names: Vec<String>) -> crate::dataset::DatasetMeta {
@@ -65,16 +68,32 @@ pub struct StageSummary {
 }
 
 /// Runs every stage in dependency order.
-pub fn run_pipeline(pipeline: &Pipeline, root: &Path, quiet: bool, force: bool) -> Result<Vec<StageSummary>, StageError> {
+pub fn run_pipeline(
+    pipeline: &Pipeline,
+    root: &Path,
+    quiet: bool,
+    force: bool,
+) -> Result<Vec<StageSummary>, StageError> {
     let threads = pipeline.config.threads;
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
-        .map_err(|e| StageError::Threads { threads, message: e.to_string() })?;
-    let ctx = StageContext { pipeline, root: root.to_path_buf(), quiet, force, pool: &pool };
+        .map_err(|e| StageError::Threads {
+            threads,
+            message: e.to_string(),
+        })?;
+    let ctx = StageContext {
+        pipeline,
+        root: root.to_path_buf(),
+        quiet,
+        force,
+        pool: &pool,
+    };
     let mut out = Vec::new();
     for name in &pipeline.order {
-        let Some(stage) = pipeline.config.stages.get(name) else { continue };
+        let Some(stage) = pipeline.config.stages.get(name) else {
+            continue;
+        };
         let summary = match stage {
             StageConfig::Simulate(c) => simulate::run(&ctx, name, c)?,
             StageConfig::Render(c) => render::run(&ctx, name, c)?,

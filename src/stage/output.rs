@@ -17,7 +17,10 @@ pub const MANIFEST: &str = "fovea-stage.json";
 #[derive(Debug, thiserror::Error)]
 pub enum OutputError {
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}: holds files fovea did not write ({files}); move them away or pass --force")]
     Foreign { path: PathBuf, files: String },
     #[error("{name:?}: not a plain file or folder name inside the output root")]
@@ -27,7 +30,10 @@ pub enum OutputError {
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
-    move |source| OutputError::Io { path: path.to_path_buf(), source }
+    move |source| OutputError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// Checks that `name` is one plain path component (no separators, `..`, or root).
@@ -35,7 +41,9 @@ pub fn plain_name(name: &str) -> Result<&str, OutputError> {
     let mut comps = Path::new(name).components();
     match (comps.next(), comps.next()) {
         (Some(Component::Normal(c)), None) if c == name && !name.starts_with('.') => Ok(name),
-        _ => Err(OutputError::Escapes { name: name.to_string() }),
+        _ => Err(OutputError::Escapes {
+            name: name.to_string(),
+        }),
     }
 }
 
@@ -60,8 +68,10 @@ impl Manifest {
     pub fn read(dir: &Path) -> Result<Manifest, OutputError> {
         let path = dir.join(MANIFEST);
         let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-        serde_json::from_str(&text)
-            .map_err(|e| OutputError::BadManifest { path: path.clone(), message: e.to_string() })
+        serde_json::from_str(&text).map_err(|e| OutputError::BadManifest {
+            path: path.clone(),
+            message: e.to_string(),
+        })
     }
 }
 
@@ -74,7 +84,13 @@ pub struct StageDir {
 
 impl StageDir {
     /// Prepares `<root>/<area>/<pipeline>/<stage>/` (area: `datasets` or `reports`).
-    pub fn begin(root: &Path, area: &str, pipeline: &str, stage: &str, force: bool) -> Result<StageDir, OutputError> {
+    pub fn begin(
+        root: &Path,
+        area: &str,
+        pipeline: &str,
+        stage: &str,
+        force: bool,
+    ) -> Result<StageDir, OutputError> {
         let parent = root.join(area).join(plain_name(pipeline)?);
         let final_dir = parent.join(plain_name(stage)?);
         if final_dir.exists() && !force {
@@ -92,7 +108,11 @@ impl StageDir {
         }
         let partial_dir = parent.join(format!("{prefix}{}", std::process::id()));
         std::fs::create_dir_all(&partial_dir).map_err(io(&partial_dir))?;
-        Ok(StageDir { final_dir, partial_dir, committed: false })
+        Ok(StageDir {
+            final_dir,
+            partial_dir,
+            committed: false,
+        })
     }
 
     /// Where to write the stage's file `name` (a plain file name) while the stage runs.
@@ -120,10 +140,11 @@ impl StageDir {
             manifest.files.push((n, len));
         }
         let mpath = self.partial_dir.join(MANIFEST);
-        let text = serde_json::to_string_pretty(&manifest).map_err(|e| OutputError::BadManifest {
-            path: mpath.clone(),
-            message: e.to_string(),
-        })?;
+        let text =
+            serde_json::to_string_pretty(&manifest).map_err(|e| OutputError::BadManifest {
+                path: mpath.clone(),
+                message: e.to_string(),
+            })?;
         std::fs::write(&mpath, text).map_err(io(&mpath))?;
         if self.final_dir.exists() {
             let old = self.partial_dir.with_extension("old");
@@ -163,7 +184,10 @@ fn check_owned(dir: &Path) -> Result<(), OutputError> {
         Ok(())
     } else {
         foreign.sort();
-        Err(OutputError::Foreign { path: dir.to_path_buf(), files: foreign.join(", ") })
+        Err(OutputError::Foreign {
+            path: dir.to_path_buf(),
+            files: foreign.join(", "),
+        })
     }
 }
 
@@ -208,11 +232,17 @@ mod tests {
             // dropped without commit
         }
         assert!(!root.join("datasets/p/s").exists());
-        assert_eq!(std::fs::read_dir(root.join("datasets/p")).unwrap().count(), 0);
+        assert_eq!(
+            std::fs::read_dir(root.join("datasets/p")).unwrap().count(),
+            0
+        );
         let d = StageDir::begin(&root, "datasets", "p", "s", false).unwrap();
         std::fs::write(d.file("a.parquet").unwrap(), b"one").unwrap();
         let out = d.commit(manifest()).unwrap();
-        assert_eq!(Manifest::read(&out).unwrap().files, vec![("a.parquet".to_string(), 3)]);
+        assert_eq!(
+            Manifest::read(&out).unwrap().files,
+            vec![("a.parquet".to_string(), 3)]
+        );
         // A second run replaces fovea's own output.
         let d = StageDir::begin(&root, "datasets", "p", "s", false).unwrap();
         std::fs::write(d.file("b.parquet").unwrap(), b"two").unwrap();
@@ -226,7 +256,9 @@ mod tests {
         let root = tmp("foreign");
         std::fs::create_dir_all(root.join("datasets/p/s")).unwrap();
         std::fs::write(root.join("datasets/p/s/notes.txt"), b"mine").unwrap();
-        let err = StageDir::begin(&root, "datasets", "p", "s", false).err().unwrap();
+        let err = StageDir::begin(&root, "datasets", "p", "s", false)
+            .err()
+            .unwrap();
         assert!(err.to_string().contains("notes.txt"), "{err}");
         assert!(root.join("datasets/p/s/notes.txt").exists());
         let _ = std::fs::remove_dir_all(&root);

@@ -25,8 +25,14 @@ pub fn render_episode(
     seed: u64,
     states: &[StateRecord],
 ) -> Result<Vec<FrameRecord>, StageError> {
-    let Some(first) = states.first() else { return Ok(Vec::new()) };
-    let mut renderer = Renderer::new(cfg, &sim.microscope, derive_seed(seed, "render", first.episode as u64));
+    let Some(first) = states.first() else {
+        return Ok(Vec::new());
+    };
+    let mut renderer = Renderer::new(
+        cfg,
+        &sim.microscope,
+        derive_seed(seed, "render", first.episode as u64),
+    );
     states
         .iter()
         .map(|s| {
@@ -60,7 +66,10 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSu
     let sim = match ctx.pipeline.config.stages.get(&input) {
         Some(StageConfig::Simulate(s)) => s.clone(),
         _ => {
-            return Err(StageError::Input { stage: name.into(), message: format!("input {input:?} is not a simulate stage") })
+            return Err(StageError::Input {
+                stage: name.into(),
+                message: format!("input {input:?} is not a simulate stage"),
+            })
         }
     };
     let in_dir = ctx.dataset_dir(&input);
@@ -75,11 +84,24 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSu
     if splits.is_empty() {
         return Err(StageError::Input {
             stage: name.into(),
-            message: format!("no trajectories in {}: run stage {input:?} first", in_dir.display()),
+            message: format!(
+                "no trajectories in {}: run stage {input:?} first",
+                in_dir.display()
+            ),
         });
     }
-    let total: u64 = splits.iter().flat_map(|(_, eps)| eps.iter()).map(|e| e.len() as u64).sum();
-    let dir = StageDir::begin(&ctx.root, "datasets", &ctx.pipeline.config.name, name, ctx.force)?;
+    let total: u64 = splits
+        .iter()
+        .flat_map(|(_, eps)| eps.iter())
+        .map(|e| e.len() as u64)
+        .sum();
+    let dir = StageDir::begin(
+        &ctx.root,
+        "datasets",
+        &ctx.pipeline.config.name,
+        name,
+        ctx.force,
+    )?;
     let progress = Progress::new(name, total, "frames", ctx.quiet);
     let meta = ctx.meta(name, ActionSet::from_config(&sim.microscope).names());
     let seed = ctx.pipeline.config.seed;
@@ -87,7 +109,10 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSu
     let mut rows = 0u64;
     for (split, eps) in &splits {
         let path = dir.file(&format!("{}.parquet", split.name()))?;
-        let opts = WriteOptions { row_group_rows: cfg.row_group_rows, ..WriteOptions::default() };
+        let opts = WriteOptions {
+            row_group_rows: cfg.row_group_rows,
+            ..WriteOptions::default()
+        };
         let mut w = FrameWriter::create(&path, &meta, opts)?;
         for group in eps.chunks(chunk) {
             let frames: Vec<Result<Vec<FrameRecord>, StageError>> = ctx.pool.install(|| {
@@ -123,5 +148,11 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSu
         wall_s,
     };
     let out = dir.commit(manifest)?;
-    Ok(StageSummary { stage: name.to_string(), kind: "render", dir: out, rows, wall_s })
+    Ok(StageSummary {
+        stage: name.to_string(),
+        kind: "render",
+        dir: out,
+        rows,
+        wall_s,
+    })
 }

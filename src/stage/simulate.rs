@@ -13,7 +13,11 @@ use rayon::prelude::*;
 
 /// Rolls out all episodes of a simulate stage, in episode order (the thread count changes only
 /// the speed: each episode's randomness comes from the pipeline seed and its index).
-pub fn rollouts(ctx: &StageContext, cfg: &SimulateConfig, progress: &Progress) -> Vec<Vec<StateRecord>> {
+pub fn rollouts(
+    ctx: &StageContext,
+    cfg: &SimulateConfig,
+    progress: &Progress,
+) -> Vec<Vec<StateRecord>> {
     let seed = ctx.pipeline.config.seed;
     let counts = split_counts(cfg.episodes, &cfg.splits);
     ctx.pool.install(|| {
@@ -28,15 +32,28 @@ pub fn rollouts(ctx: &StageContext, cfg: &SimulateConfig, progress: &Progress) -
     })
 }
 
-pub fn run(ctx: &StageContext, name: &str, cfg: &SimulateConfig) -> Result<StageSummary, StageError> {
-    let dir = StageDir::begin(&ctx.root, "datasets", &ctx.pipeline.config.name, name, ctx.force)?;
+pub fn run(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &SimulateConfig,
+) -> Result<StageSummary, StageError> {
+    let dir = StageDir::begin(
+        &ctx.root,
+        "datasets",
+        &ctx.pipeline.config.name,
+        name,
+        ctx.force,
+    )?;
     let expected = cfg.episodes as u64 * (cfg.steps_per_episode as u64 + 1);
     let progress = Progress::new(name, expected, "steps", ctx.quiet);
     let episodes = rollouts(ctx, cfg, &progress);
     let meta = ctx.meta(name, ActionSet::from_config(&cfg.microscope).names());
     let mut rows = 0u64;
     for split in Split::ALL {
-        let mut in_split = episodes.iter().filter(|ep| ep.first().map(|r| r.split) == Some(split)).peekable();
+        let mut in_split = episodes
+            .iter()
+            .filter(|ep| ep.first().map(|r| r.split) == Some(split))
+            .peekable();
         if in_split.peek().is_none() {
             continue;
         }
@@ -64,5 +81,11 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &SimulateConfig) -> Result<Stage
         wall_s,
     };
     let out = dir.commit(manifest)?;
-    Ok(StageSummary { stage: name.to_string(), kind: "simulate", dir: out, rows, wall_s })
+    Ok(StageSummary {
+        stage: name.to_string(),
+        kind: "simulate",
+        dir: out,
+        rows,
+        wall_s,
+    })
 }

@@ -18,7 +18,9 @@ pub fn split_counts(episodes: u32, splits: &Splits) -> [u32; 3] {
     order.sort_by(|&a, &b| {
         let ra = exact[a] - exact[a].floor();
         let rb = exact[b] - exact[b].floor();
-        rb.partial_cmp(&ra).unwrap_or(std::cmp::Ordering::Equal).then(a.cmp(&b))
+        rb.partial_cmp(&ra)
+            .unwrap_or(std::cmp::Ordering::Equal)
+            .then(a.cmp(&b))
     });
     for i in order {
         if left == 0 {
@@ -47,7 +49,11 @@ mod tests {
 
     #[test]
     fn counts_sum_to_the_episodes() {
-        let s = Splits { train: 0.7, val: 0.15, test: 0.15 };
+        let s = Splits {
+            train: 0.7,
+            val: 0.15,
+            test: 0.15,
+        };
         for n in 1..200 {
             assert_eq!(split_counts(n, &s).iter().sum::<u32>(), n);
         }

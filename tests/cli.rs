@@ -1,0 +1,93 @@
+//! The command line as a user meets it: errors name file, line, column and field before any
+//! work starts; a good pipeline runs and `inspect` describes its output.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn fovea() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_fovea"))
+}
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fovea-cli-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+const GOOD: &str = "name: clitest
+seed: 3
+stages:
+  simulate:
+    kind: simulate
+    episodes: 3
+    steps_per_episode: 5
+    splits: {train: 0.34, val: 0.33, test: 0.33}
+  render:
+    kind: render
+    inputs: [simulate]
+    resolution: 24
+";
+
+#[test]
+fn a_bad_value_is_reported_with_its_position_and_nothing_runs() {
+    let dir = temp_dir("bad");
+    let file = dir.join("bad.yaml");
+    std::fs::write(&file, GOOD.replace("resolution: 24", "resolution: big")).unwrap();
+    for cmd in ["validate", "run"] {
+        let out = fovea()
+            .arg(cmd)
+            .arg(&file)
+            .arg("--out")
+            .arg(&dir)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        let expected = format!("{}:12:17: stages.render.resolution:", file.display());
+        assert!(err.contains(&expected), "{cmd}: {err}");
+    }
+    assert!(
+        !dir.join("datasets").exists(),
+        "no work may start on a bad file"
+    );
+}
+
+#[test]
+fn validate_run_and_inspect_a_good_pipeline() {
+    let dir = temp_dir("good");
+    let file = dir.join("good.yaml");
+    std::fs::write(&file, GOOD).unwrap();
+    let v = fovea().arg("validate").arg(&file).output().unwrap();
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
+    let r = fovea()
+        .args(["--quiet", "run"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(
+        r.stderr.is_empty(),
+        "--quiet prints no progress: {}",
+        String::from_utf8_lossy(&r.stderr)
+    );
+    let i = fovea()
+        .arg("inspect")
+        .arg(dir.join("datasets/clitest/render"))
+        .output()
+        .unwrap();
+    assert!(i.status.success(), "{}", String::from_utf8_lossy(&i.stderr));
+    let text = String::from_utf8_lossy(&i.stdout);
+    for word in [
+        "marker_u_px",
+        "oracle_action",
+        "train",
+        "test",
+        "fov_plus_x",
+    ] {
+        assert!(text.contains(word), "inspect output lacks {word}:\n{text}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
