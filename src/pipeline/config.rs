@@ -330,12 +330,16 @@ impl Default for MicroscopeConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BehaviourConfig {
+    #[serde(default = "d_policy")]
     pub policy: BehaviourPolicy,
     /// Share of steps on which a uniformly random action replaces the policy's, [0, 1].
     #[serde(default = "d_random_fraction")]
     pub random_fraction: f64,
 }
 
+fn d_policy() -> BehaviourPolicy {
+    BehaviourPolicy::Oracle
+}
 fn d_random_fraction() -> f64 {
     0.2
 }
