@@ -1,0 +1,21 @@
+//! fovea's Parquet datasets: the row types ([`record`]), their column layout ([`schema`]),
+//! atomic buffered writers ([`StateWriter`], [`FrameWriter`]), exact readers ([`read_states`],
+//! [`read_frames`]) and a Polars-based summary ([`inspect`]). `datasets/README.md` documents
+//! every column for the Python side.
+
+pub mod atomic;
+mod error;
+pub mod inspect;
+pub mod reader;
+pub mod record;
+pub mod schema;
+pub mod writer;
+
+pub use error::DatasetError;
+pub use inspect::inspect;
+pub use reader::{read_frames, read_meta, read_states};
+pub use record::*;
+pub use writer::{FrameWriter, StateWriter, WriteOptions, WriteSummary};
+
+#[cfg(test)]
+mod tests;
