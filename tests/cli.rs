@@ -35,13 +35,12 @@ fn a_bad_value_is_reported_with_its_position_and_nothing_runs() {
     let file = dir.join("bad.yaml");
     std::fs::write(&file, GOOD.replace("resolution: 24", "resolution: big")).unwrap();
     for cmd in ["validate", "run"] {
-        let out = fovea()
-            .arg(cmd)
-            .arg(&file)
-            .arg("--out")
-            .arg(&dir)
-            .output()
-            .unwrap();
+        let mut c = fovea();
+        c.arg(cmd);
+        if cmd == "run" {
+            c.arg("--out").arg(&dir);
+        }
+        let out = c.arg(&file).output().unwrap();
         assert!(!out.status.success());
         let err = String::from_utf8_lossy(&out.stderr);
         let expected = format!("{}:12:17: stages.render.resolution:", file.display());

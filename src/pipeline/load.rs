@@ -57,8 +57,11 @@ impl Pipeline {
     /// Hex BLAKE3 of the resolved config's canonical JSON (struct fields in declaration order,
     /// stages sorted by name, defaults filled in): the same settings give the same hash however
     /// the YAML is formatted, commented or ordered, and whether a default is written or not.
+    /// `threads` is left out: it changes how fast outputs are made, never what they are.
     pub fn config_hash(&self) -> String {
-        hash_json(CONFIG_HASH_DOMAIN, &self.config)
+        let mut c = self.config.clone();
+        c.threads = 0;
+        hash_json(CONFIG_HASH_DOMAIN, &c)
     }
 
     /// Hex BLAKE3 of one stage's resolved config (its kind, inputs and parameters). It covers
@@ -655,5 +658,13 @@ name: "quick"
         assert_ne!(a.config_hash(), b.config_hash());
         assert_ne!(a.stage_hash("nope"), a.stage_hash("simulate"));
         assert_eq!(a.config_hash().len(), 64);
+    }
+
+    #[test]
+    fn config_hash_ignores_the_thread_count() {
+        let two = parse(QUICK, "q.yaml").unwrap();
+        let one = parse(&QUICK.replace("threads: 2", "threads: 1"), "q.yaml").unwrap();
+        assert_eq!(one.config.threads, 1);
+        assert_eq!(one.config_hash(), two.config_hash());
     }
 }
