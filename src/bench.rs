@@ -7,8 +7,7 @@ use crate::dataset::{DatasetMeta, FrameWriter, Split, WriteOptions};
 use crate::pipeline::config::{RenderConfig, SimulateConfig};
 use crate::scene::behaviour::record_episode;
 use crate::scene::ActionSet;
-use crate::stage::render::render_episode;
-use rayon::prelude::*;
+use crate::stage::render::{render_episode, render_ordered};
 use std::time::Instant;
 
 /// One measured case.
@@ -46,7 +45,7 @@ pub fn frames(
         action_names: ActionSet::from_config(&sim.microscope).names(),
     };
     let start = Instant::now();
-    let mut w = FrameWriter::create(
+    let w = FrameWriter::create(
         &path,
         &meta,
         WriteOptions {
@@ -54,29 +53,10 @@ pub fn frames(
             ..WriteOptions::default()
         },
     )?;
-    let chunk = (threads * 4) as u32;
-    let mut frames = 0u64;
-    let mut e0 = 0;
-    while e0 < sim.episodes {
-        let e1 = (e0 + chunk).min(sim.episodes);
-        let eps: Vec<_> = pool.install(|| {
-            (e0..e1)
-                .into_par_iter()
-                .map(|e| {
-                    let states = record_episode(sim, seed, e, Split::Train);
-                    render_episode(sim, render, seed, &states)
-                })
-                .collect()
-        });
-        for ep in eps {
-            for f in ep? {
-                w.push(&f)?;
-                frames += 1;
-            }
-        }
-        e0 = e1;
-    }
-    w.finish()?;
+    let frames = render_ordered(&pool, sim.episodes as usize, threads * 4, w, |e| {
+        let states = record_episode(sim, seed, e as u32, Split::Train);
+        render_episode(sim, render, seed, &states)
+    })?;
     let seconds = start.elapsed().as_secs_f64();
     let _ = std::fs::remove_dir_all(&dir);
     Ok(FramesResult {
@@ -87,5 +67,70 @@ pub fn frames(
         frames,
         seconds,
         frames_per_s: frames as f64 / seconds,
+    })
+}
+
+/// Time spent in each part of the frame pipeline, on one thread: simulation, rendering with
+/// PNG encoding, and Parquet writing, so a slow total can be traced to its stage.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Breakdown {
+    pub case: &'static str,
+    pub resolution: u32,
+    pub frames: u64,
+    pub simulate_us_per_frame: f64,
+    pub render_png_us_per_frame: f64,
+    pub write_us_per_frame: f64,
+}
+
+/// Measures [`Breakdown`] on the calling thread.
+pub fn breakdown(
+    sim: &SimulateConfig,
+    render: &RenderConfig,
+    seed: u64,
+) -> Result<Breakdown, Box<dyn std::error::Error>> {
+    let t0 = Instant::now();
+    let states: Vec<_> = (0..sim.episodes)
+        .map(|e| record_episode(sim, seed, e, Split::Train))
+        .collect();
+    let t_sim = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
+    let mut frames = Vec::new();
+    for ep in &states {
+        frames.extend(render_episode(sim, render, seed, ep)?);
+    }
+    let t_render = t1.elapsed().as_secs_f64();
+    let dir = std::env::temp_dir().join(format!("fovea-bench-b-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let meta = DatasetMeta {
+        pipeline: "bench".into(),
+        stage: "bench".into(),
+        seed,
+        config_hash: String::new(),
+        fovea_version: env!("CARGO_PKG_VERSION").into(),
+        action_names: ActionSet::from_config(&sim.microscope).names(),
+    };
+    let t2 = Instant::now();
+    let mut w = FrameWriter::create(
+        &dir.join("b.parquet"),
+        &meta,
+        WriteOptions {
+            overwrite: true,
+            ..WriteOptions::default()
+        },
+    )?;
+    for f in &frames {
+        w.push(f)?;
+    }
+    w.finish()?;
+    let t_write = t2.elapsed().as_secs_f64();
+    let _ = std::fs::remove_dir_all(&dir);
+    let n = frames.len() as f64;
+    Ok(Breakdown {
+        case: "frames_breakdown_1_thread",
+        resolution: render.resolution,
+        frames: frames.len() as u64,
+        simulate_us_per_frame: t_sim / n * 1e6,
+        render_png_us_per_frame: t_render / n * 1e6,
+        write_us_per_frame: t_write / n * 1e6,
     })
 }

@@ -110,3 +110,77 @@ impl Environment {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::config::*;
+
+    fn configs() -> (SimulateConfig, RenderConfig) {
+        let sim = SimulateConfig {
+            episodes: 1,
+            steps_per_episode: 5,
+            splits: Splits::default(),
+            control_hz: 10.0,
+            physics_substeps: 8,
+            eye: EyeConfig::default(),
+            instrument: InstrumentConfig::default(),
+            microscope: MicroscopeConfig::default(),
+            behaviour: BehaviourConfig::default(),
+        };
+        let render = RenderConfig {
+            inputs: vec!["simulate".into()],
+            resolution: 32,
+            lighting: LightingConfig::default(),
+            optics: OpticsConfig::default(),
+            row_group_rows: 64,
+        };
+        (sim, render)
+    }
+
+    #[test]
+    fn reset_and_step_follow_the_gym_contract() {
+        let (sim, render) = configs();
+        let mut env = Environment::new(&sim, &render, 9);
+        let obs = env.reset(3, Split::Test);
+        assert_eq!(obs.rgb.len(), 32 * 32 * 3);
+        let mut last = None;
+        for i in 0..5 {
+            let s = env.step(i % 4);
+            assert_eq!(s.observation.rgb.len(), 32 * 32 * 3);
+            assert!(
+                (s.reward + s.info.state.centring_error_mm).abs() < 1e-12,
+                "Eq. 8 on the new state"
+            );
+            assert_eq!(s.info.state.step, i as u32 + 1);
+            assert!(!(s.terminated && s.truncated));
+            last = Some(s);
+            if last.as_ref().is_some_and(|s| s.terminated) {
+                break;
+            }
+        }
+        let last = last.unwrap();
+        assert!(
+            last.terminated || last.truncated,
+            "the step limit ends the episode"
+        );
+        // The same episode index replays exactly.
+        let again = env.reset(3, Split::Test);
+        assert_eq!(again, obs);
+        assert_ne!(env.reset(4, Split::Test), obs);
+    }
+
+    #[test]
+    fn environments_run_in_parallel_and_agree_with_sequential_runs() {
+        use rayon::prelude::*;
+        let (sim, render) = configs();
+        let run = |e: u32| {
+            let mut env = Environment::new(&sim, &render, 1);
+            env.reset(e, Split::Train);
+            (0..3).map(|a| env.step(a).reward).collect::<Vec<f64>>()
+        };
+        let seq: Vec<_> = (0..4).map(run).collect();
+        let par: Vec<_> = (0..4).into_par_iter().map(run).collect();
+        assert_eq!(seq, par);
+    }
+}

@@ -124,6 +124,10 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                 optics: OpticsConfig::default(),
                 row_group_rows: 4096,
             };
+            println!(
+                "{}",
+                serde_json::to_string(&fovea::bench::breakdown(&sim, &render, 1)?)?
+            );
             let mut baseline = None;
             for t in threads {
                 let r = fovea::bench::frames(&sim, &render, 1, t)?;

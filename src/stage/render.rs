@@ -49,6 +49,56 @@ pub fn render_episode(
         .collect()
 }
 
+/// Produces episodes `0..n` in parallel on `pool`, `chunk` at a time, and writes their frames in
+/// episode order on a separate writer thread while the next chunk renders. The order (and so
+/// the file) does not depend on the thread count; memory holds at most three chunks.
+/// Returns the number of frames written.
+pub fn render_ordered<F>(
+    pool: &rayon::ThreadPool,
+    n: usize,
+    chunk: usize,
+    mut writer: FrameWriter,
+    produce: F,
+) -> Result<u64, StageError>
+where
+    F: Fn(usize) -> Result<Vec<FrameRecord>, StageError> + Sync,
+{
+    type Chunk = Vec<Result<Vec<FrameRecord>, StageError>>;
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Chunk>(1);
+        let handle = scope.spawn(move || -> Result<u64, StageError> {
+            let mut rows = 0u64;
+            for group in rx {
+                for ep in group {
+                    for f in ep? {
+                        writer.push(&f)?;
+                        rows += 1;
+                    }
+                }
+            }
+            writer.finish()?;
+            Ok(rows)
+        });
+        let mut start = 0;
+        while start < n {
+            let end = (start + chunk.max(1)).min(n);
+            let group: Chunk =
+                pool.install(|| (start..end).into_par_iter().map(&produce).collect());
+            if tx.send(group).is_err() {
+                break; // the writer failed; its error is returned below
+            }
+            start = end;
+        }
+        drop(tx);
+        handle.join().unwrap_or_else(|_| {
+            Err(StageError::Input {
+                stage: "render".into(),
+                message: "the writer thread panicked".into(),
+            })
+        })
+    })
+}
+
 /// Splits rows (in file order) into episodes.
 fn episodes(rows: Vec<StateRecord>) -> Vec<Vec<StateRecord>> {
     let mut out: Vec<Vec<StateRecord>> = Vec::new();
@@ -113,26 +163,12 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSu
             row_group_rows: cfg.row_group_rows,
             ..WriteOptions::default()
         };
-        let mut w = FrameWriter::create(&path, &meta, opts)?;
-        for group in eps.chunks(chunk) {
-            let frames: Vec<Result<Vec<FrameRecord>, StageError>> = ctx.pool.install(|| {
-                group
-                    .par_iter()
-                    .map(|ep| {
-                        let f = render_episode(&sim, cfg, seed, ep);
-                        progress.inc(ep.len() as u64);
-                        f
-                    })
-                    .collect()
-            });
-            for ep in frames {
-                for f in ep? {
-                    w.push(&f)?;
-                    rows += 1;
-                }
-            }
-        }
-        w.finish()?;
+        let w = FrameWriter::create(&path, &meta, opts)?;
+        rows += render_ordered(ctx.pool, eps.len(), chunk, w, |i| {
+            let f = render_episode(&sim, cfg, seed, &eps[i]);
+            progress.inc(eps[i].len() as u64);
+            f
+        })?;
     }
     let wall_s = progress.elapsed_s();
     progress.finish();
