@@ -105,7 +105,8 @@ pub struct StateRecord {
 pub struct LookParams {
     /// Seed of the episode's procedural fundus (vessels, optic disc).
     pub fundus_seed: u64,
-    /// Endo-illuminator spot centre in the retina plane, mm.
+    /// Endo-illuminator spot centre in the retina plane relative to the posterior pole (it moves
+    /// with the eye), mm.
     pub light_spot_x_mm: f64,
     pub light_spot_y_mm: f64,
     /// Spot radius, mm.
@@ -124,7 +125,8 @@ pub struct LookParams {
     pub focus_height_mm: f64,
 }
 
-/// Where the marker images, pixels (origin top-left corner, u right, v down).
+/// Where the marker images, pixels (origin top-left corner, u right, v down). Fields are NaN
+/// when undefined (the marker behind the lens plane, or the disc seen exactly edge-on).
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PixelLabels {
     /// Projection of the marker disc's centre.

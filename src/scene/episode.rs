@@ -167,7 +167,7 @@ impl Simulation {
         SceneSnapshot {
             time_s: self.time_s,
             camera: self.camera(),
-            focus_height_mm: 0.0,
+            focus_height_mm: self.physics.arm_joints().focus_mm,
             eye_centre_mm: self.eye_centre(),
             retina_radius_mm: self.retina_radius_mm,
             trocar_mm: self.physics.trocar(),
@@ -336,7 +336,7 @@ pub fn snapshot_from_record(cfg: &SimulateConfig, r: &StateRecord) -> SceneSnaps
         camera: CameraPose {
             world_from_camera: crate::geometry::Iso3::from_parts(p(r.camera_mm).coords.into(), q),
         },
-        focus_height_mm: 0.0,
+        focus_height_mm: r.arm_joints[2],
         eye_centre_mm: p(r.eye_centre_mm),
         retina_radius_mm: cfg.eye.radius_mm - cfg.eye.wall_thickness_mm,
         trocar_mm: p(r.trocar_mm),

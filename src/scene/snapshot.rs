@@ -10,7 +10,9 @@ pub struct SceneSnapshot {
     pub time_s: f64,
     /// The microscope camera's pose (from the simulated arm).
     pub camera: CameraPose,
-    /// Height above the retina plane of the plane in focus, mm.
+    /// How far the arm's focus joint has moved the focal plane from its home height, mm
+    /// (0 at home). The renderer adds it to the episode's drawn focal-plane height above the
+    /// retina (`LookParams::focus_height_mm` reports the sum).
     pub focus_height_mm: f64,
     /// Centre of the eye globe (moves with the patient's eye motion), mm.
     pub eye_centre_mm: Point3,

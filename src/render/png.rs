@@ -1,0 +1,63 @@
+//! PNG encoding of rendered frames: RGB, 8 bit, fdeflate's fast path with adaptive row
+//! filters (a few times faster than zlib level 6 and, on noisy frames, nearly as small).
+
+use super::RenderError;
+
+/// Encodes a square RGB8 frame (`size * size * 3` bytes, row-major, top row first) as PNG.
+pub fn encode_png(rgb: &[u8], size: u32) -> Result<Vec<u8>, RenderError> {
+    let side = size as usize;
+    let expected = side * side * 3;
+    if rgb.len() != expected || size == 0 {
+        return Err(RenderError::BufferSize {
+            expected,
+            actual: rgb.len(),
+        });
+    }
+    // Noisy 8-bit frames compress to roughly their raw size; reserve that once.
+    let mut out = Vec::with_capacity(expected + expected / 8 + 256);
+    let mut encoder = png::Encoder::new(&mut out, size, size);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Fastest);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(rgb)?;
+    writer.finish()?;
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Decodes a PNG into (width, height, colour type, bytes).
+    fn decode(bytes: &[u8]) -> (u32, u32, png::ColorType, Vec<u8>) {
+        let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+        let mut reader = decoder.read_info().unwrap();
+        let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+        let info = reader.next_frame(&mut buf).unwrap();
+        buf.truncate(info.buffer_size());
+        (info.width, info.height, info.color_type, buf)
+    }
+
+    #[test]
+    fn png_round_trips() {
+        let size = 37u32;
+        let rgb: Vec<u8> = (0..size * size * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let bytes = encode_png(&rgb, size).unwrap();
+        let (w, h, colour, back) = decode(&bytes);
+        assert_eq!((w, h, colour), (size, size, png::ColorType::Rgb));
+        assert_eq!(back, rgb);
+    }
+
+    #[test]
+    fn wrong_buffer_size_is_an_error() {
+        assert!(matches!(
+            encode_png(&[0u8; 10], 2),
+            Err(RenderError::BufferSize {
+                expected: 12,
+                actual: 10
+            })
+        ));
+        assert!(encode_png(&[], 0).is_err());
+    }
+}
