@@ -102,9 +102,7 @@ fn rerun_replaces_own_outputs_but_not_user_files() {
     run(2, &root); // fovea's own output is replaced
     std::fs::write(root.join("datasets/tiny/render/my-notes.txt"), "keep").unwrap();
     let p = parse(&tiny(2), "tiny.yaml").unwrap();
-    let err = run_pipeline(&p, &root, true, false)
-        .err()
-        .expect("must refuse");
+    let err = run_pipeline(&p, &root, true, false).expect_err("must refuse");
     assert!(err.to_string().contains("my-notes.txt"), "{err}");
     assert_eq!(
         std::fs::read_to_string(root.join("datasets/tiny/render/my-notes.txt")).unwrap(),

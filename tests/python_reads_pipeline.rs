@@ -63,7 +63,11 @@ fn python_reads_the_frames_and_labels_fovea_rendered() {
     let mut start = 0;
     while start < states.len() {
         let ep = states[start].episode;
-        let end = start + states[start..].iter().take_while(|s| s.episode == ep).count();
+        let end = start
+            + states[start..]
+                .iter()
+                .take_while(|s| s.episode == ep)
+                .count();
         expected.extend(render_episode(sim, ren, p.config.seed, &states[start..end]).unwrap());
         start = end;
     }
@@ -74,9 +78,16 @@ fn python_reads_the_frames_and_labels_fovea_rendered() {
         .arg(root.join("datasets/pyview/render/train.parquet"))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let got: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(got["actions"], serde_json::json!(["fov_plus_x", "fov_minus_x", "fov_plus_y", "fov_minus_y"]));
+    assert_eq!(
+        got["actions"],
+        serde_json::json!(["fov_plus_x", "fov_minus_x", "fov_plus_y", "fov_minus_y"])
+    );
     let rows = got["rows"].as_array().unwrap();
     assert_eq!(rows.len(), expected.len());
     assert!(!rows.is_empty());
@@ -84,11 +95,16 @@ fn python_reads_the_frames_and_labels_fovea_rendered() {
         // The frame fovea rendered, as raw RGB, against what Python decoded.
         let rgb = png_rgb(&f.png);
         let n = (f.resolution * f.resolution) as usize;
-        let sums: Vec<u64> = (0..3).map(|c| (0..n).map(|i| rgb[3 * i + c] as u64).sum()).collect();
+        let sums: Vec<u64> = (0..3)
+            .map(|c| (0..n).map(|i| rgb[3 * i + c] as u64).sum())
+            .collect();
         assert_eq!(r["shape"], serde_json::json!([40, 40, 3]));
         assert_eq!(r["sum"], serde_json::json!(sums));
         let c = (20 * 40 + 20) * 3;
-        assert_eq!(r["centre_pixel"], serde_json::json!([rgb[c], rgb[c + 1], rgb[c + 2]]));
+        assert_eq!(
+            r["centre_pixel"],
+            serde_json::json!([rgb[c], rgb[c + 1], rgb[c + 2]])
+        );
         assert_eq!(r["episode"], f.state.episode);
         assert_eq!(r["step"], f.state.step);
         assert_eq!(r["split"], "train");

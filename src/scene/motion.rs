@@ -223,6 +223,6 @@ mod tests {
             .map(|i| m.tremor(i as f64 * 1e-3).norm())
             .fold(0.0, f64::max);
         assert!((peak - m.params.tremor_amplitude_mm).abs() < 0.02 * m.params.tremor_amplitude_mm);
-        assert!(peak >= 0.01 && peak <= 0.04);
+        assert!((0.01..=0.04).contains(&peak));
     }
 }

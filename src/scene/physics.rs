@@ -121,7 +121,7 @@ impl SurgicalPhysics {
         for i in 0..4 {
             let body = world.insert_body(link(home, Rotation::IDENTITY, 1.0, 1.0));
             let joint: GenericJoint = match i {
-                0 | 1 | 2 => {
+                0..=2 => {
                     let axis = [Vector::X, Vector::Y, Vector::Z][i];
                     let lim = if i == 2 { ARM_FOCUS_TRAVEL_MM } else { travel };
                     PrismaticJointBuilder::new(axis)
