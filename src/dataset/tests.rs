@@ -298,8 +298,13 @@ fn image_column_has_no_statistics_and_others_do() {
     let mut seen_image = 0;
     for rg in md.row_groups() {
         for col in rg.columns() {
-            assert_eq!(col.compression(), Compression::ZSTD(Default::default()));
             let name = col.column_path().string();
+            let expected = if name.starts_with("image.") {
+                Compression::UNCOMPRESSED // PNG is compressed already
+            } else {
+                Compression::ZSTD(Default::default())
+            };
+            assert_eq!(col.compression(), expected, "{name}");
             if name.starts_with("image.") {
                 seen_image += 1;
                 assert!(col.statistics().is_none(), "{name} has statistics");

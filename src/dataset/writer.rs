@@ -246,7 +246,10 @@ fn writer_properties<R>(
             builder = builder
                 .set_column_statistics_enabled(path.clone(), EnabledStatistics::None)
                 .set_column_write_page_header_statistics(path.clone(), false)
-                .set_column_dictionary_enabled(path, false);
+                .set_column_dictionary_enabled(path.clone(), false)
+                // PNG bytes are deflate-compressed already: zstd on them costs about half
+                // of the write time and saves under 1%.
+                .set_column_compression(path, Compression::UNCOMPRESSED);
         }
     }
     builder.build()

@@ -99,6 +99,10 @@ const MAX_INSERTION_MM: f32 = 35.0;
 /// the inertia of their own two links only, so a heavy shaft far out on the chain would make
 /// the gimbal servos soft and leave a steady-state error; a light shaft keeps them stiff.
 const GIMBAL_INERTIA: f32 = 10.0;
+/// Solver iterations per physics step. Two chains of four joints with no contacts converge in
+/// two (the servo tests hold the set-points to 0.01 mm either way); rapier's default of four
+/// doubles the cost of the simulation for nothing measurable.
+const SOLVER_ITERATIONS: usize = 2;
 const SHAFT_MASS: f32 = 0.01;
 
 impl SurgicalPhysics {
@@ -108,6 +112,7 @@ impl SurgicalPhysics {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::ZERO;
         world.integration_parameters.dt = params.dt_s as f32;
+        world.integration_parameters.num_solver_iterations = SOLVER_ITERATIONS;
         let home = v3(&home_mm.coords);
 
         // The arm: a fixed base, then x, y, focus (prismatic) and tilt (revolute) links, all at
