@@ -1,6 +1,7 @@
 //! fovea: simulated microscope-assisted retinal surgery, labelled microscope frames as Parquet
 //! datasets, and learning controllers that keep the instrument centred. See ARCHITECTURE.md.
 
+pub mod agent;
 pub mod bench;
 pub mod dataset;
 pub mod env;

@@ -55,6 +55,26 @@ enum BenchCommand {
         #[arg(long, default_value_t = 100)]
         steps: u32,
     },
+    /// Q-network timings (inference, batch forward, DQN training step), one JSON line per case
+    /// with the keys of shared/bench/torch_reference.py.
+    Net {
+        #[arg(long, default_value_t = 128)]
+        resolution: usize,
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long, default_value_t = 4)]
+        actions: usize,
+        /// Threads for every compute pool (rayon, gemm, candle's element-wise pool).
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long, default_value_t = 2)]
+        warmup: usize,
+        /// Timed iterations (5x for infer_b1, as the reference).
+        #[arg(long, default_value_t = 10)]
+        iters: usize,
+        #[arg(long, default_value = "infer_b1,forward_b,train_step", value_delimiter = ',')]
+        cases: Vec<String>,
+    },
 }
 
 fn main() -> ExitCode {
@@ -95,6 +115,38 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
         }
         Command::Inspect { path } => {
             print!("{}", fovea::dataset::inspect(&path)?);
+        }
+        Command::Bench {
+            what:
+                BenchCommand::Net {
+                    resolution,
+                    batch,
+                    actions,
+                    threads,
+                    warmup,
+                    iters,
+                    cases,
+                },
+        } => {
+            // candle sizes its element-wise pool from these on first use; set them while this
+            // is still the only thread so `--threads` bounds every pool.
+            for (key, value) in fovea::agent::bench::thread_env(threads) {
+                std::env::set_var(key, value);
+            }
+            let opts = fovea::agent::bench::NetBenchOptions {
+                resolution,
+                batch,
+                actions,
+                threads,
+                warmup,
+                iters,
+                cases,
+            };
+            fovea::agent::bench::run(&opts, |r| {
+                if let Ok(line) = serde_json::to_string(r) {
+                    println!("{line}");
+                }
+            })?;
         }
         Command::Bench {
             what:

@@ -79,8 +79,12 @@ impl Progress {
             f64::NAN
         };
         format!(
-            "{}: {done}/{} {} ({rate:.0} {}/s, ETA {eta:.0} s)",
-            self.label, self.total, self.unit, self.unit
+            "{}: {done}/{} {} ({} {}/s, ETA {eta:.0} s)",
+            self.label,
+            self.total,
+            self.unit,
+            format_rate(rate),
+            self.unit
         )
     }
 
@@ -99,10 +103,10 @@ impl Progress {
         let done = self.done();
         let secs = self.elapsed_s();
         let msg = format!(
-            "{}: {done} {} in {secs:.1} s ({:.0} {}/s)",
+            "{}: {done} {} in {secs:.1} s ({} {}/s)",
             self.label,
             self.unit,
-            done as f64 / secs.max(1e-9),
+            format_rate(done as f64 / secs.max(1e-9)),
             self.unit
         );
         if let Some(b) = &self.bar {
@@ -112,5 +116,16 @@ impl Progress {
             eprintln!("{msg}");
         }
         msg
+    }
+}
+
+/// A rate with about three significant figures (`2901`, `24.3`, `0.154`).
+fn format_rate(rate: f64) -> String {
+    if rate >= 100.0 {
+        format!("{rate:.0}")
+    } else if rate >= 1.0 {
+        format!("{rate:.1}")
+    } else {
+        format!("{rate:.3}")
     }
 }

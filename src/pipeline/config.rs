@@ -35,6 +35,8 @@ pub enum StageConfig {
     Simulate(SimulateConfig),
     /// Renders microscope frames for a simulate stage's episodes and writes the datasets.
     Render(RenderConfig),
+    /// Trains an agent online against the simulated scene (paper Algorithm 1).
+    Train(TrainConfig),
 }
 
 impl StageConfig {
@@ -43,6 +45,7 @@ impl StageConfig {
         match self {
             StageConfig::Simulate(_) => "simulate",
             StageConfig::Render(_) => "render",
+            StageConfig::Train(_) => "train",
         }
     }
 
@@ -51,6 +54,7 @@ impl StageConfig {
         match self {
             StageConfig::Simulate(_) => &[],
             StageConfig::Render(r) => &r.inputs,
+            StageConfig::Train(t) => &t.inputs,
         }
     }
 }
@@ -484,5 +488,222 @@ impl Default for OpticsConfig {
             defocus_px_per_mm: d_defocus(),
             focus_height_mm: d_focus(),
         }
+    }
+}
+
+/// Parameters of a `train` stage. Defaults follow Stable-Baselines3's and CleanRL's published
+/// DQN defaults, scaled to episodes of tens of steps; `pipelines/*.yaml` explain their choices.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// The simulate stage (the scene to train in) and the render stage (the look and
+    /// resolution of the frames, and the labelled frames used for evaluation), in that order.
+    pub inputs: Vec<String>,
+    /// Which agent learns.
+    #[serde(default)]
+    pub agent: AgentKind,
+    /// Training episodes (the paper's "epochs": 1000). Each is a fresh scene, never a test one.
+    pub episodes: u32,
+    /// Episodes collected in parallel between learner updates with the same policy. Fixed here,
+    /// not tied to `threads`, so the thread count changes only the speed.
+    #[serde(default = "d_round")]
+    pub episodes_per_round: u32,
+    #[serde(default)]
+    pub network: NetworkConfig,
+    /// Discount factor.
+    #[serde(default = "d_gamma")]
+    pub gamma: f64,
+    /// Adam's learning rate.
+    #[serde(default = "d_lr")]
+    pub learning_rate: f64,
+    /// Mini-batch size (paper Table 2: 64).
+    #[serde(default = "d_batch")]
+    pub batch_size: usize,
+    /// Replay buffer capacity, transitions.
+    #[serde(default = "d_buffer")]
+    pub buffer_size: usize,
+    /// Environment steps before learning starts.
+    #[serde(default = "d_learning_starts")]
+    pub learning_starts: u64,
+    /// Environment steps per gradient step.
+    #[serde(default = "d_train_every")]
+    pub train_every: u64,
+    /// Gradient steps between target-network refreshes (with `tau` = 1: a hard copy).
+    #[serde(default = "d_target_every")]
+    pub target_update_every: u64,
+    /// Soft-update rate of the target network at each refresh, (0, 1].
+    #[serde(default = "d_tau")]
+    pub tau: f64,
+    /// Double DQN: the online network picks the next action, the target network values it.
+    #[serde(default)]
+    pub double_dqn: bool,
+    #[serde(default)]
+    pub loss: LossKind,
+    #[serde(default)]
+    pub exploration: ExplorationConfig,
+    /// Evaluate the greedy policy on the render stage's train and val frames every this many
+    /// episodes (and after the last).
+    #[serde(default = "d_eval_every")]
+    pub eval_every: u32,
+    /// At most this many frames per split in each evaluation.
+    #[serde(default = "d_eval_frames")]
+    pub eval_frames: usize,
+    /// Fill the replay buffer with the render stage's train-split transitions before training.
+    #[serde(default)]
+    pub offline_pretrain: bool,
+    /// Write a resumable checkpoint every this many episodes.
+    #[serde(default = "d_checkpoint_every")]
+    pub checkpoint_every: u32,
+    #[serde(default)]
+    pub tabular: TabularConfig,
+}
+
+fn d_round() -> u32 {
+    2
+}
+fn d_gamma() -> f64 {
+    0.9
+}
+fn d_lr() -> f64 {
+    1e-4
+}
+fn d_batch() -> usize {
+    64
+}
+fn d_buffer() -> usize {
+    20_000
+}
+fn d_learning_starts() -> u64 {
+    500
+}
+fn d_train_every() -> u64 {
+    4
+}
+fn d_target_every() -> u64 {
+    250
+}
+fn d_tau() -> f64 {
+    1.0
+}
+fn d_eval_every() -> u32 {
+    10
+}
+fn d_eval_frames() -> usize {
+    256
+}
+fn d_checkpoint_every() -> u32 {
+    25
+}
+
+/// Agents a train stage can run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AgentKind {
+    /// The paper's CNN-DQN on frames.
+    #[default]
+    Dqn,
+    /// Tabular Q-learning (Eq. 10) on the binned marker offset.
+    Tabular,
+}
+
+/// The TD loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LossKind {
+    /// Huber (smooth L1), robust to large TD errors early on.
+    #[default]
+    Huber,
+    /// Squared error, as Eq. 12.
+    Mse,
+}
+
+/// The CNN of paper Table 1, with widths configurable so smaller presets keep its shape.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetworkConfig {
+    /// Filters of the three 3x3 convolutions.
+    #[serde(default = "d_channels")]
+    pub channels: [usize; 3],
+    /// Widths of the two dense layers.
+    #[serde(default = "d_dense")]
+    pub dense: [usize; 2],
+    /// Dropout after each dense layer, [0, 1).
+    #[serde(default = "d_dropout")]
+    pub dropout: f64,
+}
+
+fn d_channels() -> [usize; 3] {
+    [32, 64, 128]
+}
+fn d_dense() -> [usize; 2] {
+    [256, 128]
+}
+fn d_dropout() -> f64 {
+    0.5
+}
+
+impl Default for NetworkConfig {
+    fn default() -> Self {
+        NetworkConfig { channels: d_channels(), dense: d_dense(), dropout: d_dropout() }
+    }
+}
+
+/// Epsilon-greedy exploration (Eq. 9), decaying linearly over the first `fraction` of the
+/// training steps from `initial` to `final`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExplorationConfig {
+    #[serde(default = "d_eps0")]
+    pub initial: f64,
+    #[serde(default = "d_eps1", rename = "final")]
+    pub final_: f64,
+    #[serde(default = "d_eps_fraction")]
+    pub fraction: f64,
+}
+
+fn d_eps0() -> f64 {
+    1.0
+}
+fn d_eps1() -> f64 {
+    0.05
+}
+fn d_eps_fraction() -> f64 {
+    0.3
+}
+
+impl Default for ExplorationConfig {
+    fn default() -> Self {
+        ExplorationConfig { initial: d_eps0(), final_: d_eps1(), fraction: d_eps_fraction() }
+    }
+}
+
+/// The tabular agent's state discretisation and step size.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TabularConfig {
+    /// Bins per image axis of the marker's offset from the centre (odd keeps a centre bin).
+    #[serde(default = "d_bins")]
+    pub bins_per_axis: usize,
+    /// Half-width of the binned offset range, as a fraction of the half image side.
+    #[serde(default = "d_bin_range")]
+    pub range_fraction: f64,
+    /// Step size alpha of Eq. 10.
+    #[serde(default = "d_alpha")]
+    pub learning_rate: f64,
+}
+
+fn d_bins() -> usize {
+    9
+}
+fn d_bin_range() -> f64 {
+    0.5
+}
+fn d_alpha() -> f64 {
+    0.1
+}
+
+impl Default for TabularConfig {
+    fn default() -> Self {
+        TabularConfig { bins_per_axis: d_bins(), range_fraction: d_bin_range(), learning_rate: d_alpha() }
     }
 }

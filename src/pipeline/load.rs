@@ -14,7 +14,7 @@
 //! Positions always come from the position map, looked up by field path, so every error is
 //! located the same way.
 
-use super::config::{PipelineConfig, RenderConfig, SimulateConfig, StageConfig};
+use super::config::{PipelineConfig, RenderConfig, SimulateConfig, StageConfig, TrainConfig};
 use super::error::{ConfigError, ErrorKind};
 use super::graph;
 use super::path::{FieldPath, Seg};
@@ -36,7 +36,7 @@ pub struct Pipeline {
 }
 
 /// Stage kinds as written in YAML, in the order error messages list them.
-const STAGE_KINDS: [&str; 2] = ["simulate", "render"];
+const STAGE_KINDS: [&str; 3] = ["simulate", "render", "train"];
 
 /// Version tags of the hashed serialisations: bump when the canonical form changes, so that
 /// old hashes stop matching instead of matching something else.
@@ -526,6 +526,9 @@ fn check_stage(
         "render" => serde_path_to_error::deserialize::<_, RenderConfig>(body)
             .map(StageConfig::Render)
             .map_err(to_error(Scope::Render)),
+        "train" => serde_path_to_error::deserialize::<_, TrainConfig>(body)
+            .map(StageConfig::Train)
+            .map_err(to_error(Scope::Train)),
         unknown => {
             let message = format!(
                 "unknown stage kind {}, expected {}",
@@ -562,8 +565,11 @@ stages:
 
     #[test]
     fn stage_kinds_match_the_schema() {
-        let p = parse(QUICK, "q.yaml").unwrap();
-        let kinds: Vec<&str> = ["simulate", "render"]
+        let with_train = format!(
+            "{QUICK}  train:\n    kind: train\n    inputs: [simulate, render]\n    episodes: 4\n"
+        );
+        let p = parse(&with_train, "q.yaml").unwrap();
+        let kinds: Vec<&str> = ["simulate", "render", "train"]
             .iter()
             .map(|n| p.config.stages[*n].kind())
             .collect();

@@ -29,7 +29,11 @@ impl FieldPath {
             dotted
                 .split('.')
                 .filter(|s| !s.is_empty())
-                .map(|s| Seg::Key(s.to_string()))
+                .map(|s| match s.parse::<usize>() {
+                    // No key of the schema is a number: a numeric segment indexes a list.
+                    Ok(i) => Seg::Index(i),
+                    Err(_) => Seg::Key(s.to_string()),
+                })
                 .collect(),
         )
     }

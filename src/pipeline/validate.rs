@@ -47,6 +47,8 @@ pub enum Scope {
     Simulate,
     /// A stage of kind `render`.
     Render,
+    /// A stage of kind `train`.
+    Train,
 }
 
 impl Scope {
@@ -54,6 +56,7 @@ impl Scope {
         match stage {
             StageConfig::Simulate(_) => Scope::Simulate,
             StageConfig::Render(_) => Scope::Render,
+            StageConfig::Train(_) => Scope::Train,
         }
     }
 }
@@ -67,7 +70,7 @@ pub struct FieldRule {
 }
 
 use Bound::{Excl, Free, Incl};
-use Scope::{Render, Simulate, Top};
+use Scope::{Render, Simulate, Top, Train};
 
 const fn int(scope: Scope, field: &'static str, min: u64, max: Option<u64>) -> FieldRule {
     FieldRule {
@@ -184,6 +187,30 @@ pub const RULES: &[FieldRule] = &[
     range(Render, "optics.noise_sigma", Incl(0.0), Free),
     num(Render, "optics.defocus_px_per_mm", Incl(0.0), Free),
     range(Render, "optics.focus_height_mm", Free, Free),
+    int(Train, "episodes", 1, None),
+    int(Train, "episodes_per_round", 1, Some(256)),
+    num(Train, "gamma", Incl(0.0), Excl(1.0)),
+    num(Train, "learning_rate", Excl(0.0), Incl(1.0)),
+    int(Train, "batch_size", 1, Some(4096)),
+    int(Train, "buffer_size", 1, None),
+    int(Train, "train_every", 1, None),
+    int(Train, "target_update_every", 1, None),
+    num(Train, "tau", Excl(0.0), Incl(1.0)),
+    num(Train, "exploration.initial", Incl(0.0), Incl(1.0)),
+    num(Train, "exploration.final", Incl(0.0), Incl(1.0)),
+    num(Train, "exploration.fraction", Excl(0.0), Incl(1.0)),
+    int(Train, "eval_every", 1, None),
+    int(Train, "eval_frames", 1, None),
+    int(Train, "checkpoint_every", 1, None),
+    int(Train, "network.channels.0", 1, Some(1024)),
+    int(Train, "network.channels.1", 1, Some(1024)),
+    int(Train, "network.channels.2", 1, Some(1024)),
+    int(Train, "network.dense.0", 1, Some(65536)),
+    int(Train, "network.dense.1", 1, Some(65536)),
+    num(Train, "network.dropout", Incl(0.0), Excl(1.0)),
+    int(Train, "tabular.bins_per_axis", 1, Some(101)),
+    num(Train, "tabular.range_fraction", Excl(0.0), Incl(1.0)),
+    num(Train, "tabular.learning_rate", Excl(0.0), Incl(1.0)),
 ];
 
 fn lower_text(b: Bound) -> Option<String> {
@@ -315,6 +342,9 @@ pub fn expectation(path: &FieldPath, stage_scope: Option<Scope>) -> Option<Strin
         (Scope::Render, "inputs") => {
             Some("a list holding the name of one simulate stage".to_string())
         }
+        (Scope::Train, "inputs") => Some(
+            "a list of a simulate stage and a render stage that reads it".to_string(),
+        ),
         _ => None,
     }
 }
@@ -612,6 +642,26 @@ fn check_graph(config: &PipelineConfig, stages_path: &FieldPath, out: &mut Vec<I
         return;
     }
     for (name, stage) in &config.stages {
+        let StageConfig::Train(t) = stage else {
+            continue;
+        };
+        let inputs_path = stages_path.key(name).key("inputs");
+        let ok = match t.inputs.as_slice() {
+            [sim, ren] => match (config.stages.get(sim), config.stages.get(ren)) {
+                (Some(StageConfig::Simulate(_)), Some(StageConfig::Render(r))) => {
+                    r.inputs.first() == Some(sim)
+                }
+                (None, _) | (_, None) => true, // unknown names are reported above
+                _ => false,
+            },
+            _ => false,
+        };
+        if !ok {
+            let message = "expected [simulate stage, render stage that reads it]".to_string();
+            out.push(Issue::graph(inputs_path, message));
+        }
+    }
+    for (name, stage) in &config.stages {
         let StageConfig::Render(r) = stage else {
             continue;
         };
@@ -644,7 +694,7 @@ mod tests {
     use super::*;
     use crate::pipeline::positions::walk;
 
-    const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n";
+    const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n";
 
     fn parse(text: &str) -> (PipelineConfig, PositionMap) {
         (serde_yaml::from_str(text).unwrap(), walk(text).map)
@@ -659,6 +709,7 @@ mod tests {
                 Scope::Top => &json,
                 Scope::Simulate => &json["stages"]["sim"],
                 Scope::Render => &json["stages"]["ren"],
+                Scope::Train => &json["stages"]["tr"],
             };
             let v = json_at(root, &FieldPath::from_dotted(r.field));
             assert!(v.is_some(), "rule for {} names no field", r.field);

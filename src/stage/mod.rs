@@ -5,6 +5,7 @@ pub mod output;
 pub mod render;
 pub mod simulate;
 pub mod split;
+pub mod train;
 
 use crate::pipeline::config::StageConfig;
 use crate::pipeline::Pipeline;
@@ -97,6 +98,7 @@ pub fn run_pipeline(
         let summary = match stage {
             StageConfig::Simulate(c) => simulate::run(&ctx, name, c)?,
             StageConfig::Render(c) => render::run(&ctx, name, c)?,
+            StageConfig::Train(c) => train::run(&ctx, name, c)?,
         };
         out.push(summary);
     }

@@ -120,6 +120,11 @@ impl StageDir {
         Ok(self.partial_dir.join(plain_name(name)?))
     }
 
+    /// The folder being written (for writers that take a folder).
+    pub fn partial(&self) -> &Path {
+        &self.partial_dir
+    }
+
     /// The folder the outputs will have once committed.
     pub fn final_dir(&self) -> &Path {
         &self.final_dir

@@ -1,0 +1,115 @@
+//! Fully connected layer (`y = x W + b`, optionally followed by ReLU) as a candle custom op.
+//!
+//! Why not candle's `matmul` + `broadcast_add` + `relu`: those are three passes and three graph
+//! nodes, and candle's matmul sizes its gemm thread count from `RAYON_NUM_THREADS` instead of
+//! the rayon pool the caller installed. Here the bias is pre-filled into the output and added by
+//! the gemm itself, the ReLU mask in the backward is read from the op's own result, and every
+//! gemm uses the current rayon pool. Weights are `[in, out]` so the forward reads both operands
+//! row-major; the backward's transposes are stride swaps.
+
+use super::kernels::{fill_bias, matmul, pool_parallelism, MatRef, Real};
+use super::storage::{slice, with_slice};
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+
+/// The op; `relu` fuses the activation.
+pub struct Dense {
+    pub relu: bool,
+}
+
+fn dims(x: &Layout, w: &Layout, b: &Layout) -> Result<(usize, usize, usize)> {
+    match (x.dims(), w.dims(), b.dims()) {
+        (&[n, fin], &[wi, fout], &[bo]) if wi == fin && bo == fout => Ok((n, fin, fout)),
+        (xd, wd, bd) => bail!("dense: want x [N,I], w [I,O], b [O]; got {xd:?}, {wd:?}, {bd:?}"),
+    }
+}
+
+fn forward<T: Real>(x: &[T], w: &[T], b: &[T], (n, fin, fout): (usize, usize, usize), relu: bool) -> Vec<T> {
+    let mut y = vec![T::from_f64(0.0); n * fout];
+    fill_bias(&mut y, b);
+    matmul(n, fout, fin, &mut y, true, MatRef::rows(x, fin), MatRef::rows(w, fout), pool_parallelism());
+    if relu {
+        let zero = T::from_f64(0.0);
+        y.iter_mut().for_each(|v| {
+            if *v < zero {
+                *v = zero
+            }
+        });
+    }
+    y
+}
+
+impl Dense {
+    fn bwd_typed<T: Real>(&self, x: &Tensor, w: &Tensor, b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<[Option<Tensor>; 3]> {
+        let (n, fin, fout) = dims(x.layout(), w.layout(), b.layout())?;
+        let zero = T::from_f64(0.0);
+        // Gradient of the pre-activation: PyTorch's ReLU passes nothing at exactly 0.
+        let mut dz = with_slice::<T, _>(grad, |g| g.to_vec())?;
+        if self.relu {
+            with_slice::<T, _>(res, |y| {
+                dz.iter_mut().zip(y).for_each(|(g, &y)| {
+                    if y <= zero {
+                        *g = zero
+                    }
+                })
+            })?;
+        }
+        let mut db = vec![zero; fout];
+        for row in dz.chunks_exact(fout) {
+            db.iter_mut().zip(row).for_each(|(a, &g)| *a += g);
+        }
+        let par = pool_parallelism();
+        let mut dw = vec![zero; fin * fout];
+        with_slice::<T, _>(x, |xs| {
+            matmul(fin, fout, n, &mut dw, false, MatRef::transposed(xs, fin), MatRef::rows(&dz, fout), par)
+        })?;
+        let dx = if x.track_op() {
+            let mut dx = vec![zero; n * fin];
+            with_slice::<T, _>(w, |ws| {
+                matmul(n, fin, fout, &mut dx, false, MatRef::rows(&dz, fout), MatRef::transposed(ws, fout), par)
+            })?;
+            Some(Tensor::from_vec(dx, (n, fin), x.device())?)
+        } else {
+            None
+        };
+        let dev = w.device();
+        Ok([dx, Some(Tensor::from_vec(dw, (fin, fout), dev)?), Some(Tensor::from_vec(db, fout, dev)?)])
+    }
+}
+
+impl CustomOp3 for Dense {
+    fn name(&self) -> &'static str {
+        if self.relu {
+            "fovea-dense-relu"
+        } else {
+            "fovea-dense"
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = dims(l1, l2, l3)?;
+        let y = match s2 {
+            CpuStorage::F32(_) => CpuStorage::F32(forward(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d, self.relu)),
+            CpuStorage::F64(_) => CpuStorage::F64(forward(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d, self.relu)),
+            _ => bail!("dense: weights must be f32 or f64, got {:?}", s2.dtype()),
+        };
+        Ok((y, Shape::from((d.0, d.2))))
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let [dx, dw, db] = match w.dtype() {
+            DType::F32 => self.bwd_typed::<f32>(x, w, b, res, grad)?,
+            DType::F64 => self.bwd_typed::<f64>(x, w, b, res, grad)?,
+            other => bail!("dense: weights must be f32 or f64, got {other:?}"),
+        };
+        Ok((dx, dw, db))
+    }
+}

@@ -1,0 +1,53 @@
+//! The learning agent's Q-network: the paper's CNN (three conv/ReLU/max-pool blocks, two dense
+//! layers with dropout, one Q-value per action) built on candle, with hand-written CPU kernels
+//! for the parts where stock candle is slow or wrong (convolution backward, max-pool backward,
+//! the optimiser), so a DQN training step runs at least as fast as PyTorch's on the same cores.
+//!
+//! * [`QNet`]: construction from a [`NetConfig`] and a seed, eval-mode [`QNet::q_values`], the
+//!   DQN [`QNet::train_step`], target-network [`QNet::copy_from`] / [`QNet::soft_update`], and
+//!   safetensors [`QNet::save`] / [`QNet::load`] of weights plus [`Adam`] state.
+//! * [`bench`]: `fovea bench net`, timing the same cases as `shared/bench/torch_reference.py`.
+//!
+//! All randomness (initial weights, dropout masks) comes from `crate::rng`, so a seed and a
+//! thread count fix a run bit for bit.
+
+pub mod adam;
+pub mod bench;
+pub mod conv;
+pub mod dense;
+pub mod explore;
+pub mod init;
+pub mod kernels;
+pub mod log;
+pub mod net;
+pub mod replay;
+pub mod tabular;
+mod storage;
+#[cfg(test)]
+mod tests;
+
+pub use adam::{Adam, AdamConfig};
+pub use net::{Batch, LayerInfo, NetConfig, QNet, StepStats, TdLoss};
+
+use std::path::PathBuf;
+
+/// Errors of the agent module.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    #[error("invalid agent configuration: {0}")]
+    Config(String),
+    #[error("invalid training batch: {0}")]
+    Batch(String),
+    #[error("frame {index} has {found} bytes, expected {expected} ({resolution}x{resolution} RGB)")]
+    Frame { index: usize, found: usize, expected: usize, resolution: usize },
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("tensor computation failed: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("thread pool: {0}")]
+    ThreadPool(#[from] rayon::ThreadPoolBuildError),
+}
+
+pub type Result<T> = std::result::Result<T, AgentError>;

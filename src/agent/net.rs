@@ -1,0 +1,557 @@
+//! The paper's Q-network and its DQN training step.
+//!
+//! Architecture (Table 1 of the paper, for 128x128x3 input and 4 actions, 8,515,524
+//! parameters): three blocks of 3x3 'same' convolution (32, 64, 128 filters) + ReLU + 2x2 max
+//! pooling, flatten (16 x 16 x 128 = 32,768), dense 256 and 128 with ReLU and dropout 0.5, and a
+//! linear output with one Q-value per action. Resolution and widths come from [`NetConfig`], so
+//! smaller presets keep the same shape.
+//!
+//! Internally activations are NHWC (frames arrive as row-major `H x W x 3` bytes, so the first
+//! layer reads them as they are), convolution kernels are HWIO `[3, 3, c_in, c_out]` and dense
+//! weights `[in, out]`. Flattening is therefore in (row, column, channel) order where PyTorch's
+//! NCHW flatten is (channel, row, column): the same function up to a fixed permutation of the
+//! first dense layer's rows. Everything runs on the CPU, in the rayon pool the caller is in
+//! (install a pool to choose the thread count).
+
+use super::adam::{Adam, AdamConfig, Lerp};
+use super::conv::ConvBlock;
+use super::dense::Dense;
+use super::init::{kaiming_uniform_bound, uniform_tensor};
+use super::{AgentError, Result};
+use candle_core::{DType, Device, Tensor, Var};
+use rand::Rng;
+use std::collections::{HashMap, HashSet};
+use std::path::Path;
+
+/// Shape of the network. `channels` are the three convolution widths, `dense` the two hidden
+/// dense widths; `dropout` is the drop probability after each hidden dense layer (training only).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NetConfig {
+    /// Side of the square input frame, pixels.
+    pub resolution: usize,
+    pub channels: [usize; 3],
+    pub dense: [usize; 2],
+    pub actions: usize,
+    pub dropout: f64,
+}
+
+impl NetConfig {
+    /// The paper's network: 128x128 input, widths 32/64/128 and 256/128, dropout 0.5.
+    pub fn paper(actions: usize) -> Self {
+        Self { resolution: 128, channels: [32, 64, 128], dense: [256, 128], actions, dropout: 0.5 }
+    }
+
+    /// The paper's widths on 64x64 frames (2,224,068 parameters with 4 actions): a faster preset
+    /// with the same shape.
+    pub fn preset64(actions: usize) -> Self {
+        Self { resolution: 64, ..Self::paper(actions) }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let mut problems = Vec::new();
+        if self.resolution < 8 {
+            problems.push(format!("resolution {} is below 8 (three 2x2 poolings)", self.resolution));
+        }
+        if self.channels.contains(&0) || self.dense.contains(&0) {
+            problems.push(format!("zero width in channels {:?} / dense {:?}", self.channels, self.dense));
+        }
+        if self.actions == 0 {
+            problems.push("no actions".into());
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            problems.push(format!("dropout {} is outside [0, 1)", self.dropout));
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(AgentError::Config(problems.join("; ")))
+        }
+    }
+
+    /// Bytes of one input frame (`resolution^2 * 3`, RGB).
+    pub fn frame_len(&self) -> usize {
+        self.resolution * self.resolution * 3
+    }
+
+    /// Spatial side after the `k`-th pooling (floor division, as PyTorch).
+    fn side_after(&self, k: usize) -> usize {
+        (0..k).fold(self.resolution, |s, _| s / 2)
+    }
+
+    /// Length of the flattened features fed to the first dense layer.
+    pub fn flat_features(&self) -> usize {
+        let s = self.side_after(3);
+        s * s * self.channels[2]
+    }
+
+    /// Every layer's name, output shape (per sample: `[H, W, C]` or `[features]`) and parameter
+    /// count, as in the paper's Table 1.
+    pub fn layers(&self) -> Vec<LayerInfo> {
+        let mut out = vec![LayerInfo::new("input", vec![self.resolution, self.resolution, 3], 0)];
+        let mut cin = 3;
+        for (k, &c) in self.channels.iter().enumerate() {
+            let s = self.side_after(k);
+            out.push(LayerInfo::new(format!("conv{}", k + 1), vec![s, s, c], 9 * cin * c + c));
+            out.push(LayerInfo::new(format!("pool{}", k + 1), vec![s / 2, s / 2, c], 0));
+            cin = c;
+        }
+        out.push(LayerInfo::new("flatten", vec![self.flat_features()], 0));
+        let mut fin = self.flat_features();
+        for (k, &f) in self.dense.iter().enumerate() {
+            out.push(LayerInfo::new(format!("dense{}", k + 1), vec![f], fin * f + f));
+            out.push(LayerInfo::new(format!("dropout{}", k + 1), vec![f], 0));
+            fin = f;
+        }
+        out.push(LayerInfo::new("output", vec![self.actions], fin * self.actions + self.actions));
+        out
+    }
+
+    /// Total number of parameters.
+    pub fn param_count(&self) -> usize {
+        self.layers().iter().map(|l| l.params).sum()
+    }
+
+    /// Name, shape and fan-in of every parameter, in the network's order.
+    fn param_specs(&self) -> Vec<ParamSpec> {
+        let mut specs = Vec::new();
+        let mut cin = 3;
+        for (k, &c) in self.channels.iter().enumerate() {
+            specs.push(ParamSpec::new(format!("conv{}.weight", k + 1), vec![3, 3, cin, c], 9 * cin));
+            specs.push(ParamSpec::new(format!("conv{}.bias", k + 1), vec![c], 9 * cin));
+            cin = c;
+        }
+        let mut fin = self.flat_features();
+        let outs = [self.dense[0], self.dense[1], self.actions];
+        for (k, &f) in outs.iter().enumerate() {
+            let name = if k < 2 { format!("dense{}", k + 1) } else { "output".to_string() };
+            specs.push(ParamSpec::new(format!("{name}.weight"), vec![fin, f], fin));
+            specs.push(ParamSpec::new(format!("{name}.bias"), vec![f], fin));
+            fin = f;
+        }
+        specs
+    }
+}
+
+/// One row of Table 1.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct LayerInfo {
+    pub name: String,
+    pub output: Vec<usize>,
+    pub params: usize,
+}
+
+impl LayerInfo {
+    fn new(name: impl Into<String>, output: Vec<usize>, params: usize) -> Self {
+        Self { name: name.into(), output, params }
+    }
+}
+
+#[derive(Clone, Debug)]
+struct ParamSpec {
+    name: String,
+    shape: Vec<usize>,
+    fan_in: usize,
+}
+
+impl ParamSpec {
+    fn new(name: String, shape: Vec<usize>, fan_in: usize) -> Self {
+        Self { name, shape, fan_in }
+    }
+}
+
+/// The TD loss on the taken actions' Q-values.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TdLoss {
+    /// Huber with threshold 1 (PyTorch's `smooth_l1_loss`), mean over the batch.
+    #[default]
+    Huber,
+    /// Mean squared error.
+    Mse,
+}
+
+/// One minibatch of transitions. Frames are `resolution^2 * 3` RGB bytes; `dones` marks
+/// terminated transitions only (a time-limit truncation must keep bootstrapping, so pass
+/// `false` for it).
+#[derive(Clone, Debug)]
+pub struct Batch<'a> {
+    pub states: Vec<&'a [u8]>,
+    pub actions: Vec<usize>,
+    pub rewards: Vec<f32>,
+    pub next_states: Vec<&'a [u8]>,
+    pub dones: Vec<bool>,
+    /// Discount factor.
+    pub gamma: f32,
+    pub loss: TdLoss,
+    /// Double DQN: the online network picks the next action, the target network values it.
+    pub double_dqn: bool,
+}
+
+impl Batch<'_> {
+    pub fn len(&self) -> usize {
+        self.states.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.states.is_empty()
+    }
+
+    fn validate(&self, cfg: &NetConfig) -> Result<()> {
+        let n = self.states.len();
+        if n == 0 {
+            return Err(AgentError::Batch("empty batch".into()));
+        }
+        let lens = [self.actions.len(), self.rewards.len(), self.next_states.len(), self.dones.len()];
+        if lens.iter().any(|&l| l != n) {
+            return Err(AgentError::Batch(format!(
+                "{n} states but {} actions, {} rewards, {} next states, {} dones",
+                lens[0], lens[1], lens[2], lens[3]
+            )));
+        }
+        if let Some(a) = self.actions.iter().find(|&&a| a >= cfg.actions) {
+            return Err(AgentError::Batch(format!("action {a} out of range (network has {})", cfg.actions)));
+        }
+        if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
+            return Err(AgentError::Batch(format!("gamma {} is outside [0, 1]", self.gamma)));
+        }
+        if let Some(r) = self.rewards.iter().find(|r| !r.is_finite()) {
+            return Err(AgentError::Batch(format!("non-finite reward {r}")));
+        }
+        Ok(())
+    }
+}
+
+/// What one training step measured.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct StepStats {
+    /// The TD loss before the update.
+    pub loss: f32,
+    /// Mean over the batch of max_a Q(s, a) from the online network's training forward.
+    pub mean_max_q: f32,
+}
+
+/// The Q-network: parameters as candle `Var`s, in [`NetConfig::param_specs`] order.
+pub struct QNet {
+    cfg: NetConfig,
+    dtype: DType,
+    params: Vec<Var>,
+}
+
+impl std::fmt::Debug for QNet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("QNet").field("cfg", &self.cfg).field("dtype", &self.dtype).finish_non_exhaustive()
+    }
+}
+
+impl QNet {
+    /// A freshly initialised f32 network; `seed` fixes every initial weight.
+    pub fn new(cfg: NetConfig, seed: u64) -> Result<Self> {
+        Self::with_dtype(cfg, seed, DType::F32)
+    }
+
+    /// The same initialisation in another float type (f64 for gradient checks).
+    pub(crate) fn with_dtype(cfg: NetConfig, seed: u64, dtype: DType) -> Result<Self> {
+        cfg.validate()?;
+        let mut rng = crate::rng::episode_rng(seed, "agent-init", 0);
+        let mut params = Vec::new();
+        for spec in cfg.param_specs() {
+            let t = uniform_tensor(&mut rng, &spec.shape, kaiming_uniform_bound(spec.fan_in), dtype)?;
+            params.push(Var::from_tensor(&t)?);
+        }
+        Ok(Self { cfg, dtype, params })
+    }
+
+    pub fn config(&self) -> &NetConfig {
+        &self.cfg
+    }
+
+    /// Number of scalar parameters (8,515,524 for [`NetConfig::paper`] with 4 actions).
+    pub fn param_count(&self) -> usize {
+        self.params.iter().map(|p| p.elem_count()).sum()
+    }
+
+    /// Parameter names in order (the keys of a saved checkpoint).
+    pub fn param_names(&self) -> Vec<String> {
+        self.cfg.param_specs().into_iter().map(|s| s.name).collect()
+    }
+
+    #[cfg(test)]
+    pub(crate) fn params(&self) -> &[Var] {
+        &self.params
+    }
+
+    /// Fresh Adam state for this network.
+    pub fn adam(&self, config: AdamConfig) -> Result<Adam> {
+        let sizes: Vec<usize> = self.params.iter().map(|p| p.elem_count()).collect();
+        Adam::with_sizes(config, &sizes)
+    }
+
+    /// Stacks frames into a `[N, H, W, 3]` u8 tensor, checking each one's size.
+    pub(crate) fn frames_tensor(&self, frames: &[&[u8]]) -> Result<Tensor> {
+        let want = self.cfg.frame_len();
+        let mut bytes = Vec::with_capacity(frames.len() * want);
+        for (index, f) in frames.iter().enumerate() {
+            if f.len() != want {
+                return Err(AgentError::Frame { index, found: f.len(), expected: want, resolution: self.cfg.resolution });
+            }
+            bytes.extend_from_slice(f);
+        }
+        let r = self.cfg.resolution;
+        Ok(Tensor::from_vec(bytes, (frames.len(), r, r, 3), &Device::Cpu)?)
+    }
+
+    /// The network on `x` (`[N, H, W, 3]` u8). With `train`, the graph is recorded for the
+    /// backward and `masks` (one `[N, width]` tensor per hidden dense layer, already scaled by
+    /// 1 / (1 - p); empty for no dropout) are applied; without it this is inference.
+    pub(crate) fn forward(&self, x: &Tensor, train: bool, masks: &[Tensor]) -> Result<Tensor> {
+        let p = |i: usize| self.params[i].as_tensor();
+        let mut h = x.clone();
+        for l in 0..3 {
+            h = if train {
+                h.apply_op3(p(2 * l), p(2 * l + 1), ConvBlock::train())?
+            } else {
+                h.apply_op3_no_bwd(p(2 * l), p(2 * l + 1), &ConvBlock::eval())?
+            };
+        }
+        let n = h.dim(0)?;
+        h = h.reshape((n, self.cfg.flat_features()))?;
+        for l in 0..3 {
+            let (w, b) = (p(6 + 2 * l), p(7 + 2 * l));
+            let op = Dense { relu: l < 2 };
+            h = if train { h.apply_op3(w, b, op)? } else { h.apply_op3_no_bwd(w, b, &op)? };
+            if let Some(mask) = masks.get(l).filter(|_| l < 2 && train) {
+                h = h.mul(mask)?;
+            }
+        }
+        Ok(h)
+    }
+
+    /// Q-values of a batch of frames, row-major `[N * actions]`, in eval mode.
+    fn q_flat(&self, frames: &[&[u8]]) -> Result<Vec<f32>> {
+        if frames.is_empty() {
+            return Ok(Vec::new());
+        }
+        let x = self.frames_tensor(frames)?;
+        let q = self.forward(&x, false, &[])?;
+        Ok(q.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+    }
+
+    /// Q-values of each frame (one `Vec` of `actions` values per frame), in eval mode (no
+    /// dropout).
+    pub fn q_values(&self, frames: &[&[u8]]) -> Result<Vec<Vec<f32>>> {
+        let q = self.q_flat(frames)?;
+        Ok(q.chunks(self.cfg.actions).map(<[f32]>::to_vec).collect())
+    }
+
+    /// Dropout masks for a training forward of `n` samples: keep with probability 1 - p, scaled
+    /// by 1 / (1 - p), drawn from `rng`. Empty when dropout is off.
+    pub(crate) fn dropout_masks(&self, n: usize, rng: &mut impl Rng) -> Result<Vec<Tensor>> {
+        let p = self.cfg.dropout;
+        if p == 0.0 {
+            return Ok(Vec::new());
+        }
+        let scale = 1.0 / (1.0 - p);
+        self.cfg
+            .dense
+            .iter()
+            .map(|&width| {
+                let m: Vec<f64> = (0..n * width).map(|_| if crate::rng::unit(rng) < p { 0.0 } else { scale }).collect();
+                Ok(Tensor::from_vec(m, (n, width), &Device::Cpu)?.to_dtype(self.dtype)?)
+            })
+            .collect()
+    }
+
+    /// The TD loss graph: training forward on `x`, Q of the taken actions, loss against the
+    /// fixed targets `y`. Returns (loss scalar, Q-values `[N, actions]`).
+    pub(crate) fn loss_graph(&self, x: &Tensor, actions: &[usize], y: &[f64], masks: &[Tensor], loss: TdLoss) -> Result<(Tensor, Tensor)> {
+        let (n, a) = (actions.len(), self.cfg.actions);
+        let q = self.forward(x, true, masks)?;
+        let mut onehot = vec![0.0f64; n * a];
+        for (i, &act) in actions.iter().enumerate() {
+            onehot[i * a + act] = 1.0;
+        }
+        let onehot = Tensor::from_vec(onehot, (n, a), &Device::Cpu)?.to_dtype(self.dtype)?;
+        let y = Tensor::from_vec(y.to_vec(), n, &Device::Cpu)?.to_dtype(self.dtype)?;
+        let diff = q.mul(&onehot)?.sum(1)?.sub(&y)?;
+        let loss = match loss {
+            TdLoss::Huber => {
+                // 0.5 d^2 for |d| < 1, |d| - 0.5 beyond: with c = min(|d|, 1) that is
+                // 0.5 c^2 + (|d| - c).
+                let ad = diff.abs()?;
+                let c = ad.minimum(1.0)?;
+                (c.sqr()?.affine(0.5, 0.0)? + ad.sub(&c)?)?.mean_all()?
+            }
+            TdLoss::Mse => diff.sqr()?.mean_all()?,
+        };
+        Ok((loss, q))
+    }
+
+    /// One DQN update on `batch`: targets `r + gamma * (1 - done) * max_a Q_target(s', a)`
+    /// (Double DQN: the online network's argmax valued by the target network), computed without
+    /// gradients and without dropout; online forward with fresh dropout masks from `rng`; loss
+    /// on the taken actions; backward; one Adam update of this network.
+    pub fn train_step(&mut self, target: &QNet, batch: &Batch<'_>, opt: &mut Adam, rng: &mut impl Rng) -> Result<StepStats> {
+        if target.cfg != self.cfg {
+            return Err(AgentError::Config(format!("target network {:?} differs from online {:?}", target.cfg, self.cfg)));
+        }
+        batch.validate(&self.cfg)?;
+        let (n, a) = (batch.len(), self.cfg.actions);
+        let q_next = target.q_flat(&batch.next_states)?;
+        let chooser = if batch.double_dqn { self.q_flat(&batch.next_states)? } else { q_next.clone() };
+        let y = td_targets(&q_next, &chooser, a, &batch.rewards, &batch.dones, batch.gamma);
+        let x = self.frames_tensor(&batch.states)?;
+        let masks = self.dropout_masks(n, rng)?;
+        let (loss, q) = self.loss_graph(&x, &batch.actions, &y, &masks, batch.loss)?;
+        let grads = loss.backward()?;
+        opt.step(&self.params, &grads)?;
+        let q = q.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let mean_max_q = q.chunks(a).map(|r| r[argmax(r)]).sum::<f32>() / n as f32;
+        Ok(StepStats { loss: loss.to_dtype(DType::F32)?.to_scalar::<f32>()?, mean_max_q })
+    }
+
+    fn check_same_shape(&self, other: &QNet) -> Result<()> {
+        if other.cfg != self.cfg || other.dtype != self.dtype {
+            return Err(AgentError::Config(format!(
+                "networks differ: {:?} ({:?}) vs {:?} ({:?})",
+                self.cfg, self.dtype, other.cfg, other.dtype
+            )));
+        }
+        Ok(())
+    }
+
+    /// Copies every weight of `other` into this network (a deep copy: later updates of either
+    /// leave the other alone). Used to refresh the target network.
+    pub fn copy_from(&mut self, other: &QNet) -> Result<()> {
+        self.check_same_shape(other)?;
+        for (p, o) in self.params.iter().zip(&other.params) {
+            p.set(o.as_tensor())?;
+        }
+        Ok(())
+    }
+
+    /// Polyak update `self <- tau * other + (1 - tau) * self`, in place (`tau` in [0, 1]).
+    pub fn soft_update(&mut self, other: &QNet, tau: f64) -> Result<()> {
+        self.check_same_shape(other)?;
+        if !(0.0..=1.0).contains(&tau) {
+            return Err(AgentError::Config(format!("soft update tau {tau} is outside [0, 1]")));
+        }
+        for (p, o) in self.params.iter().zip(&other.params) {
+            p.as_tensor().inplace_op2(o.as_tensor(), &Lerp { tau })?;
+        }
+        Ok(())
+    }
+
+    /// Writes the weights (and, if given, the Adam state) to a safetensors file, atomically
+    /// (temporary file + rename). Keys: the parameter names, `adam.m.<name>`, `adam.v.<name>`,
+    /// `adam.step` (i64) and `adam.hyper` (f64: lr, beta1, beta2, eps).
+    pub fn save(&self, path: &Path, opt: Option<&Adam>) -> Result<()> {
+        let names = self.param_names();
+        let mut map: HashMap<String, Tensor> = HashMap::new();
+        for (name, p) in names.iter().zip(&self.params) {
+            map.insert(name.clone(), p.as_tensor().to_dtype(DType::F32)?);
+        }
+        if let Some(opt) = opt {
+            let (m, v) = opt.moments();
+            if m.len() != self.params.len() {
+                return Err(AgentError::Config("Adam state belongs to another network".into()));
+            }
+            for ((name, p), (m, v)) in names.iter().zip(&self.params).zip(m.iter().zip(v)) {
+                map.insert(format!("adam.m.{name}"), Tensor::from_slice(m, p.shape(), &Device::Cpu)?);
+                map.insert(format!("adam.v.{name}"), Tensor::from_slice(v, p.shape(), &Device::Cpu)?);
+            }
+            map.insert("adam.step".into(), Tensor::from_vec(vec![opt.steps() as i64], 1, &Device::Cpu)?);
+            let c = opt.config();
+            map.insert("adam.hyper".into(), Tensor::from_vec(vec![c.lr, c.beta1, c.beta2, c.eps], 4, &Device::Cpu)?);
+        }
+        let tmp = path.with_extension("safetensors.tmp");
+        candle_core::safetensors::save(&map, &tmp)
+            .map_err(|e| AgentError::Checkpoint { path: path.to_path_buf(), message: e.to_string() })?;
+        std::fs::rename(&tmp, path).map_err(|e| AgentError::Io { path: path.to_path_buf(), source: e })
+    }
+
+    /// Reads a file written by [`QNet::save`] into a network of shape `cfg`, with the Adam state
+    /// when the file has one. Every tensor must be present with the shape `cfg` implies, and
+    /// nothing else may be in the file, so a checkpoint of another configuration is refused
+    /// with the first differing tensor named.
+    pub fn load(cfg: NetConfig, path: &Path) -> Result<(QNet, Option<Adam>)> {
+        cfg.validate()?;
+        let err = |message: String| AgentError::Checkpoint { path: path.to_path_buf(), message };
+        let map = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| err(e.to_string()))?;
+        let specs = cfg.param_specs();
+        let has_adam = map.contains_key("adam.step");
+        let mut expected: HashSet<String> = specs.iter().map(|s| s.name.clone()).collect();
+        if has_adam {
+            for s in &specs {
+                expected.insert(format!("adam.m.{}", s.name));
+                expected.insert(format!("adam.v.{}", s.name));
+            }
+            expected.insert("adam.step".into());
+            expected.insert("adam.hyper".into());
+        }
+        let mut unexpected: Vec<&String> = map.keys().filter(|k| !expected.contains(*k)).collect();
+        unexpected.sort();
+        if let Some(k) = unexpected.first() {
+            return Err(err(format!("unexpected tensor {k:?} (written for another network?)")));
+        }
+        let get = |name: &str, shape: &[usize]| -> Result<Tensor> {
+            let t = map.get(name).ok_or_else(|| err(format!("missing tensor {name:?}")))?;
+            if t.dims() != shape {
+                return Err(err(format!(
+                    "tensor {name:?} has shape {:?} but the config {cfg:?} expects {shape:?}",
+                    t.dims()
+                )));
+            }
+            Ok(t.to_dtype(DType::F32)?)
+        };
+        let mut params = Vec::new();
+        for s in &specs {
+            params.push(Var::from_tensor(&get(&s.name, &s.shape)?)?);
+        }
+        let net = QNet { cfg: cfg.clone(), dtype: DType::F32, params };
+        let adam = if has_adam {
+            let mut m = Vec::new();
+            let mut v = Vec::new();
+            for s in &specs {
+                m.push(get(&format!("adam.m.{}", s.name), &s.shape)?.flatten_all()?.to_vec1::<f32>()?);
+                v.push(get(&format!("adam.v.{}", s.name), &s.shape)?.flatten_all()?.to_vec1::<f32>()?);
+            }
+            let step = map.get("adam.step").map(|t| t.to_dtype(DType::I64)?.to_vec1::<i64>()).transpose()?;
+            let hyper = map.get("adam.hyper").map(|t| t.to_dtype(DType::F64)?.to_vec1::<f64>()).transpose()?;
+            match (step.as_deref(), hyper.as_deref()) {
+                (Some(&[step]), Some(&[lr, beta1, beta2, eps])) if step >= 0 => {
+                    Some(Adam::from_parts(AdamConfig { lr, beta1, beta2, eps }, step as u64, m, v)?)
+                }
+                _ => return Err(err("adam.step / adam.hyper are malformed".into())),
+            }
+        } else {
+            None
+        };
+        Ok((net, adam))
+    }
+}
+
+/// TD targets `r + gamma * (1 - done) * q_next[argmax chooser]`, per transition: `chooser` is
+/// `q_next` itself for DQN and the online network's next-state values for Double DQN.
+pub fn td_targets(q_next: &[f32], chooser: &[f32], actions: usize, rewards: &[f32], dones: &[bool], gamma: f32) -> Vec<f64> {
+    rewards
+        .iter()
+        .zip(dones)
+        .enumerate()
+        .map(|(i, (&r, &done))| {
+            let best = argmax(&chooser[i * actions..(i + 1) * actions]);
+            let bootstrap = if done { 0.0 } else { q_next[i * actions + best] as f64 };
+            r as f64 + gamma as f64 * bootstrap
+        })
+        .collect()
+}
+
+/// Index of the first maximum (NaN never wins).
+fn argmax(row: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in row.iter().enumerate() {
+        if v > row[best] {
+            best = i;
+        }
+    }
+    best
+}

@@ -1,0 +1,629 @@
+//! The experience replay buffer of Algorithm 1: a bounded ring of transitions
+//! `(s, a, R(s, a), s', terminated)`, sampled uniformly with replacement for DQN mini-batches.
+//!
+//! Memory: a 128 x 128 RGB frame is 49 KB, so 100k transitions holding two private copies each
+//! would need ~9.8 GB. Frames are [`Frame`]s (`Arc<[u8]>`): the transition that ends at a frame
+//! and the one that starts from it share one allocation, which halves that, and a frame is freed
+//! as soon as the last transition naming it is evicted. Producers keep the previous step's
+//! `Frame` and pass clones of it (see [`ReplayBuffer::push`]).
+//!
+//! Bootstrapping: only `terminated` (the marker left the field stop) ends the return; a
+//! truncated transition (step limit) still bootstraps from `s'` in Eq. 12, so truncation is not
+//! stored at all.
+
+use crate::dataset::FrameRecord;
+use crate::rng::FoveaRng;
+use rand::RngExt;
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+/// One observation's RGB bytes, `resolution * resolution * 3`, top row first, shared between
+/// the transitions that start and end at it.
+pub type Frame = Arc<[u8]>;
+
+/// Why a transition or a dataset cannot go into the buffer.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("replay capacity must be at least 1")]
+    ZeroCapacity,
+    #[error("frame resolution must be at least 1 pixel")]
+    ZeroResolution,
+    #[error("frame has {actual} bytes; resolution {resolution} needs {expected}")]
+    FrameSize {
+        resolution: u32,
+        expected: usize,
+        actual: usize,
+    },
+    #[error("cannot sample from an empty replay buffer")]
+    Empty,
+    #[error("episode {episode} step {step}: PNG frame does not decode: {source}")]
+    Png {
+        episode: u32,
+        step: u32,
+        #[source]
+        source: png::DecodingError,
+    },
+    #[error("episode {episode} step {step}: PNG is {found}, expected 8-bit RGB")]
+    PngFormat {
+        episode: u32,
+        step: u32,
+        found: String,
+    },
+    #[error(
+        "episode {episode} step {step}: row has an action but the next row is not \
+         (episode {episode}, step {next_step}); rows must be ordered by episode and step"
+    )]
+    MissingNext {
+        episode: u32,
+        step: u32,
+        next_step: u32,
+    },
+    #[error("episode {episode} step {step}: row has an action but no reward")]
+    MissingReward { episode: u32, step: u32 },
+}
+
+/// One stored step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Transition {
+    /// Observation the action was taken from.
+    pub state: Frame,
+    /// Index into the environment's action set.
+    pub action: usize,
+    /// Eq. 8 reward received after the action, mm (negative distance).
+    pub reward: f64,
+    /// Observation after the action.
+    pub next_state: Frame,
+    /// The action ended the episode (marker lost): the target is `reward` alone.
+    pub terminated: bool,
+}
+
+/// A bounded FIFO of transitions: when full, a push evicts the oldest.
+#[derive(Debug, Clone)]
+pub struct ReplayBuffer {
+    capacity: usize,
+    resolution: u32,
+    frame_len: usize,
+    items: VecDeque<Transition>,
+}
+
+impl ReplayBuffer {
+    /// An empty buffer for `capacity` transitions of `resolution`-pixel square RGB frames.
+    /// Storage grows with use, not up front.
+    pub fn new(capacity: usize, resolution: u32) -> Result<Self, ReplayError> {
+        if capacity == 0 {
+            return Err(ReplayError::ZeroCapacity);
+        }
+        if resolution == 0 {
+            return Err(ReplayError::ZeroResolution);
+        }
+        let side = resolution as usize;
+        Ok(ReplayBuffer {
+            capacity,
+            resolution,
+            frame_len: side * side * 3,
+            items: VecDeque::new(),
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.items.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.items.is_empty()
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    pub fn resolution(&self) -> u32 {
+        self.resolution
+    }
+
+    /// Bytes of one frame.
+    pub fn frame_len(&self) -> usize {
+        self.frame_len
+    }
+
+    fn check_frame(&self, f: &[u8]) -> Result<(), ReplayError> {
+        if f.len() == self.frame_len {
+            Ok(())
+        } else {
+            Err(ReplayError::FrameSize {
+                resolution: self.resolution,
+                expected: self.frame_len,
+                actual: f.len(),
+            })
+        }
+    }
+
+    /// Appends a transition, evicting the oldest when full. To share frames, build each
+    /// observation's [`Frame`] once and pass clones (a pointer copy):
+    ///
+    /// ```ignore
+    /// let mut s: Frame = env.reset(ep, split).rgb.into();
+    /// loop {
+    ///     let step = env.step(a);
+    ///     let s2: Frame = step.observation.rgb.into();
+    ///     buffer.push(Transition { state: s, action: a, reward: step.reward,
+    ///                              next_state: s2.clone(), terminated: step.terminated })?;
+    ///     s = s2;
+    /// }
+    /// ```
+    pub fn push(&mut self, t: Transition) -> Result<(), ReplayError> {
+        self.check_frame(&t.state)?;
+        self.check_frame(&t.next_state)?;
+        if self.items.len() == self.capacity {
+            self.items.pop_front();
+        }
+        self.items.push_back(t);
+        Ok(())
+    }
+
+    /// The stored transitions, oldest first.
+    pub fn iter(&self) -> impl Iterator<Item = &Transition> {
+        self.items.iter()
+    }
+
+    /// The `i`-th stored transition, oldest first.
+    pub fn get(&self, i: usize) -> Option<&Transition> {
+        self.items.get(i)
+    }
+
+    pub fn clear(&mut self) {
+        self.items.clear();
+    }
+
+    /// Number of distinct frame allocations the buffer holds (for memory accounting: with
+    /// shared frames an unbroken run of `n` transitions holds `n + 1`).
+    pub fn distinct_frames(&self) -> usize {
+        let mut ptrs: Vec<*const u8> = self
+            .items
+            .iter()
+            .flat_map(|t| [t.state.as_ptr(), t.next_state.as_ptr()])
+            .collect();
+        ptrs.sort_unstable();
+        ptrs.dedup();
+        ptrs.len()
+    }
+
+    /// Bytes of frame data held (distinct frames times frame size).
+    pub fn frame_bytes(&self) -> usize {
+        self.distinct_frames() * self.frame_len
+    }
+
+    /// A mini-batch of `batch` transitions drawn uniformly with replacement (DQN's usual rule).
+    /// The draws depend only on `rng` and the buffer's length.
+    pub fn sample(
+        &self,
+        batch: usize,
+        rng: &mut FoveaRng,
+    ) -> Result<Vec<&Transition>, ReplayError> {
+        if self.items.is_empty() {
+            return Err(ReplayError::Empty);
+        }
+        let n = self.items.len() as u64;
+        Ok((0..batch)
+            .map(|_| &self.items[rng.random_range(0..n) as usize])
+            .collect())
+    }
+
+    /// Rebuilds transitions from a render-stage dataset for offline pre-training and appends
+    /// them, in row order. `rows` must be ordered by episode and step (as the datasets are
+    /// written). Row `t` with an action gives `(row t image, action, reward, row t+1 image,
+    /// terminated)`; rows without an action (an episode's last observation) give none. Only the
+    /// frames of transitions that survive the capacity are decoded, and consecutive transitions
+    /// share their common frame. Returns the number of transitions the rows contain (more than
+    /// were kept when they exceed the capacity). On error the buffer is unchanged.
+    pub fn extend_from_frames(&mut self, rows: &[FrameRecord]) -> Result<usize, ReplayError> {
+        // Validate the whole structure before decoding anything.
+        let mut starts = Vec::new();
+        for (i, row) in rows.iter().enumerate() {
+            let s = &row.state;
+            let Some(action) = s.action else { continue };
+            let next_step = s.step + 1;
+            let next_ok = rows
+                .get(i + 1)
+                .is_some_and(|n| n.state.episode == s.episode && n.state.step == next_step);
+            if !next_ok {
+                return Err(ReplayError::MissingNext {
+                    episode: s.episode,
+                    step: s.step,
+                    next_step,
+                });
+            }
+            let Some(reward) = s.reward else {
+                return Err(ReplayError::MissingReward {
+                    episode: s.episode,
+                    step: s.step,
+                });
+            };
+            starts.push((i, action as usize, reward, s.terminated));
+        }
+        let total = starts.len();
+        let kept = &starts[total.saturating_sub(self.capacity)..];
+
+        // Decode each needed row once (row i+1 serves as next of i and state of i+1).
+        let mut needed: Vec<usize> = kept.iter().flat_map(|&(i, ..)| [i, i + 1]).collect();
+        needed.dedup(); // `kept` is in row order, so duplicates are adjacent
+        let decoded: Vec<Result<(usize, Frame), ReplayError>> = {
+            use rayon::prelude::*;
+            needed
+                .par_iter()
+                .map(|&i| self.decode_row(&rows[i]).map(|f| (i, f)))
+                .collect()
+        };
+        let mut frames: std::collections::HashMap<usize, Frame> =
+            std::collections::HashMap::with_capacity(decoded.len());
+        for d in decoded {
+            let (i, f) = d?;
+            frames.insert(i, f);
+        }
+        for &(i, action, reward, terminated) in kept {
+            // Both present: every index in `kept` and its successor was decoded above.
+            if let (Some(state), Some(next_state)) = (frames.get(&i), frames.get(&(i + 1))) {
+                if self.items.len() == self.capacity {
+                    self.items.pop_front();
+                }
+                self.items.push_back(Transition {
+                    state: state.clone(),
+                    action,
+                    reward,
+                    next_state: next_state.clone(),
+                    terminated,
+                });
+            }
+        }
+        Ok(total)
+    }
+
+    fn decode_row(&self, row: &FrameRecord) -> Result<Frame, ReplayError> {
+        let (episode, step) = (row.state.episode, row.state.step);
+        let rgb = decode_rgb_png(&row.png).map_err(|e| match e {
+            DecodeFailure::Png(source) => ReplayError::Png {
+                episode,
+                step,
+                source,
+            },
+            DecodeFailure::Format(found) => ReplayError::PngFormat {
+                episode,
+                step,
+                found,
+            },
+        })?;
+        self.check_frame(&rgb)?;
+        Ok(rgb.into())
+    }
+}
+
+enum DecodeFailure {
+    Png(png::DecodingError),
+    Format(String),
+}
+
+/// Decodes an 8-bit RGB PNG into its raw bytes, rows top first.
+fn decode_rgb_png(bytes: &[u8]) -> Result<Vec<u8>, DecodeFailure> {
+    let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    let mut reader = decoder.read_info().map_err(DecodeFailure::Png)?;
+    let size = reader.output_buffer_size().ok_or_else(|| {
+        DecodeFailure::Format("an image too large for this platform's memory".into())
+    })?;
+    let mut buf = vec![0; size];
+    let info = reader.next_frame(&mut buf).map_err(DecodeFailure::Png)?;
+    if info.color_type != png::ColorType::Rgb || info.bit_depth != png::BitDepth::Eight {
+        return Err(DecodeFailure::Format(format!(
+            "{:?} at {:?} bits",
+            info.color_type, info.bit_depth
+        )));
+    }
+    buf.truncate(info.buffer_size());
+    Ok(buf)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::{LookParams, PixelLabels, SceneParams, Split, StateRecord};
+    use crate::render::encode_png;
+    use crate::rng::episode_rng;
+
+    const RES: u32 = 4;
+
+    fn frame(tag: u8) -> Frame {
+        vec![tag; (RES * RES * 3) as usize].into()
+    }
+
+    /// A chain of `n` transitions sharing frames as a producer would build it.
+    fn chain(buffer: &mut ReplayBuffer, n: usize) {
+        let mut s = frame(0);
+        for i in 0..n {
+            let s2 = frame((i + 1) as u8);
+            buffer
+                .push(Transition {
+                    state: s,
+                    action: i % 4,
+                    reward: -(i as f64),
+                    next_state: s2.clone(),
+                    terminated: false,
+                })
+                .unwrap();
+            s = s2;
+        }
+    }
+
+    #[test]
+    fn ring_evicts_oldest_first_and_frees_their_frames() {
+        let mut b = ReplayBuffer::new(3, RES).unwrap();
+        let first = frame(200);
+        let weak = Arc::downgrade(&first);
+        b.push(Transition {
+            state: first,
+            action: 0,
+            reward: 0.0,
+            next_state: frame(201),
+            terminated: false,
+        })
+        .unwrap();
+        assert!(weak.upgrade().is_some());
+        chain(&mut b, 5);
+        assert_eq!((b.len(), b.capacity()), (3, 3));
+        let rewards: Vec<f64> = b.iter().map(|t| t.reward).collect();
+        assert_eq!(
+            rewards,
+            vec![-2.0, -3.0, -4.0],
+            "the last three remain, in order"
+        );
+        assert!(weak.upgrade().is_none(), "an evicted frame is freed");
+        assert_eq!(b.get(0).unwrap().state[0], 2);
+    }
+
+    #[test]
+    fn consecutive_transitions_share_one_frame() {
+        let mut b = ReplayBuffer::new(100, RES).unwrap();
+        chain(&mut b, 10);
+        assert_eq!(b.distinct_frames(), 11);
+        assert_eq!(b.frame_bytes(), 11 * 48);
+        let (t0, t1) = (b.get(0).unwrap(), b.get(1).unwrap());
+        assert!(Arc::ptr_eq(&t0.next_state, &t1.state));
+        // Once full, still one frame per transition plus one.
+        let mut small = ReplayBuffer::new(4, RES).unwrap();
+        chain(&mut small, 10);
+        assert_eq!(small.distinct_frames(), 5);
+    }
+
+    #[test]
+    fn wrong_sizes_are_errors() {
+        assert!(matches!(
+            ReplayBuffer::new(0, RES),
+            Err(ReplayError::ZeroCapacity)
+        ));
+        assert!(matches!(
+            ReplayBuffer::new(5, 0),
+            Err(ReplayError::ZeroResolution)
+        ));
+        let mut b = ReplayBuffer::new(5, RES).unwrap();
+        let err = b
+            .push(Transition {
+                state: frame(1),
+                action: 0,
+                reward: 0.0,
+                next_state: vec![0u8; 47].into(),
+                terminated: true,
+            })
+            .unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ReplayError::FrameSize {
+                    expected: 48,
+                    actual: 47,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        assert!(b.is_empty());
+        let mut rng = episode_rng(1, "replay-test", 0);
+        assert!(matches!(b.sample(4, &mut rng), Err(ReplayError::Empty)));
+    }
+
+    #[test]
+    fn sampling_is_uniform_with_replacement_and_seeded() {
+        let mut b = ReplayBuffer::new(8, RES).unwrap();
+        chain(&mut b, 8);
+        let mut rng = episode_rng(5, "replay-test", 0);
+        let draws = b.sample(16_000, &mut rng).unwrap();
+        let mut counts = [0usize; 8];
+        for t in &draws {
+            counts[t.state[0] as usize] += 1;
+        }
+        for c in counts {
+            assert!((c as f64 / 2000.0 - 1.0).abs() < 0.1, "counts {counts:?}");
+        }
+        // With replacement: a batch larger than the buffer works and repeats.
+        assert_eq!(b.sample(20, &mut rng).unwrap().len(), 20);
+        let pick = |seed| {
+            let mut rng = episode_rng(seed, "replay-test", 1);
+            b.sample(32, &mut rng)
+                .unwrap()
+                .iter()
+                .map(|t| t.state[0])
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(pick(9), pick(9));
+        assert_ne!(pick(9), pick(10));
+    }
+
+    fn state(episode: u32, step: u32, action: Option<u8>, terminated: bool) -> StateRecord {
+        StateRecord {
+            episode,
+            step,
+            time_s: step as f64 * 0.1,
+            split: Split::Train,
+            marker_mm: [0.0; 3],
+            tip_mm: [0.0; 3],
+            tip_camera_mm: [0.0; 3],
+            shaft_axis: [0.0, 0.0, 1.0],
+            trocar_mm: [0.0; 3],
+            eye_centre_mm: [0.0; 3],
+            insertion_depth_mm: 0.0,
+            tip_retina_distance_mm: 1.0,
+            retina_contact: false,
+            camera_mm: [0.0; 3],
+            camera_quat: [1.0, 0.0, 0.0, 0.0],
+            arm_joints: [0.0; 4],
+            fov_centre_mm: [0.0; 2],
+            centring_error_mm: 0.0,
+            marker_visible: true,
+            action,
+            action_random: action.map(|_| false),
+            reward: action.map(|a| -(episode as f64) - a as f64 / 10.0 - step as f64 / 100.0),
+            terminated,
+            truncated: false,
+            oracle_action: 0,
+            params: SceneParams::default(),
+        }
+    }
+
+    /// A frame whose bytes encode (episode, step), as PNG.
+    fn row(episode: u32, step: u32, action: Option<u8>, terminated: bool) -> FrameRecord {
+        let mut rgb = vec![0u8; (RES * RES * 3) as usize];
+        rgb[0] = episode as u8;
+        rgb[1] = step as u8;
+        rgb[2] = 77;
+        FrameRecord {
+            state: state(episode, step, action, terminated),
+            png: encode_png(&rgb, RES).unwrap(),
+            resolution: RES,
+            pixels: PixelLabels::default(),
+            look: LookParams::default(),
+        }
+    }
+
+    /// Episode 0: three actions then truncation's last row; episode 1: terminated after two.
+    fn dataset() -> Vec<FrameRecord> {
+        vec![
+            row(0, 0, Some(1), false),
+            row(0, 1, Some(2), false),
+            row(0, 2, Some(3), false),
+            row(0, 3, None, false),
+            row(1, 0, Some(0), false),
+            row(1, 1, Some(1), true),
+            row(1, 2, None, false),
+        ]
+    }
+
+    #[test]
+    fn frames_dataset_rebuilds_transitions() {
+        let rows = dataset();
+        let mut b = ReplayBuffer::new(100, RES).unwrap();
+        assert_eq!(b.extend_from_frames(&rows).unwrap(), 5);
+        assert_eq!(b.len(), 5);
+        let got: Vec<(u8, u8, usize, u8, u8, bool)> = b
+            .iter()
+            .map(|t| {
+                (
+                    t.state[0],
+                    t.state[1],
+                    t.action,
+                    t.next_state[0],
+                    t.next_state[1],
+                    t.terminated,
+                )
+            })
+            .collect();
+        assert_eq!(
+            got,
+            vec![
+                (0, 0, 1, 0, 1, false),
+                (0, 1, 2, 0, 2, false),
+                (0, 2, 3, 0, 3, false),
+                (1, 0, 0, 1, 1, false),
+                (1, 1, 1, 1, 2, true),
+            ]
+        );
+        assert_eq!(b.get(4).unwrap().reward, -1.0 - 0.1 - 0.01);
+        assert!(b.iter().all(|t| t.state[2] == 77 && t.state.len() == 48));
+        // One frame per row: episode 0 has 4 rows, episode 1 has 3.
+        assert_eq!(b.distinct_frames(), 7);
+    }
+
+    #[test]
+    fn frames_dataset_over_capacity_keeps_the_newest() {
+        let rows = dataset();
+        let mut full = ReplayBuffer::new(100, RES).unwrap();
+        full.extend_from_frames(&rows).unwrap();
+        let mut small = ReplayBuffer::new(2, RES).unwrap();
+        chain(&mut small, 2); // old content, evicted
+        assert_eq!(small.extend_from_frames(&rows).unwrap(), 5);
+        let tail: Vec<&Transition> = full.iter().skip(3).collect();
+        assert_eq!(small.iter().collect::<Vec<_>>(), tail);
+        // Fewer new transitions than the capacity: older content is evicted oldest first.
+        let mut mixed = ReplayBuffer::new(4, RES).unwrap();
+        chain(&mut mixed, 3);
+        mixed.extend_from_frames(&rows[4..]).unwrap();
+        assert_eq!(mixed.len(), 4);
+        assert_eq!(mixed.get(0).unwrap().reward, -1.0);
+        assert!(mixed.get(3).unwrap().terminated);
+    }
+
+    #[test]
+    fn malformed_datasets_are_rejected_without_changes() {
+        let mut b = ReplayBuffer::new(10, RES).unwrap();
+        let mut rows = dataset();
+        rows.remove(3); // episode 0's last row
+        let err = b.extend_from_frames(&rows).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                ReplayError::MissingNext {
+                    episode: 0,
+                    step: 2,
+                    ..
+                }
+            ),
+            "{err}"
+        );
+        let mut rows = dataset();
+        rows.swap(0, 1);
+        assert!(b.extend_from_frames(&rows).is_err());
+        let mut rows = dataset();
+        rows[1].state.reward = None;
+        assert!(matches!(
+            b.extend_from_frames(&rows),
+            Err(ReplayError::MissingReward { .. })
+        ));
+        let mut rows = dataset();
+        rows[2].png.truncate(20);
+        assert!(matches!(
+            b.extend_from_frames(&rows),
+            Err(ReplayError::Png { step: 2, .. })
+        ));
+        let mut rows = dataset();
+        rows[2].png = encode_png(&[0u8; 75], 5).unwrap();
+        assert!(matches!(
+            b.extend_from_frames(&rows),
+            Err(ReplayError::FrameSize { actual: 75, .. })
+        ));
+        let mut rows = dataset();
+        rows[2].png = grey_png();
+        assert!(matches!(
+            b.extend_from_frames(&rows),
+            Err(ReplayError::PngFormat { step: 2, .. })
+        ));
+        assert!(b.is_empty());
+    }
+
+    /// A valid 4 x 4 greyscale PNG (not the RGB the buffer expects).
+    fn grey_png() -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut enc = png::Encoder::new(&mut out, RES, RES);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().unwrap();
+        w.write_image_data(&[9u8; (RES * RES) as usize]).unwrap();
+        w.finish().unwrap();
+        out
+    }
+}

@@ -1,0 +1,381 @@
+//! The `train` stage: the paper's CNN-DQN (Algorithm 1) or tabular Q-learning (Eq. 10),
+//! trained online against the simulated scene, with periodic evaluation on the render stage's
+//! labelled frames.
+//!
+//! Scenes: training episodes come from their own seed stream (`train-scenes`), disjoint from the
+//! dataset episodes, so no val or test scene is ever trained on. Rounds: `episodes_per_round`
+//! episodes are played in parallel with the same frozen policy, then their transitions enter the
+//! replay buffer in episode order and the learner takes its gradient steps; the result depends on
+//! the seed (and, through floating-point summation order in parallel kernels, on the thread
+//! count), never on thread timing.
+
+use super::output::{Manifest, StageDir};
+use super::{StageContext, StageError, StageSummary};
+use crate::agent::explore::{greedy, EpsilonSchedule};
+use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
+use crate::agent::replay::{Frame, ReplayBuffer, Transition};
+use crate::agent::tabular::{self, SceneStates, StateBins, TabularQ, TabularTrainConfig};
+use crate::agent::{AdamConfig, Batch, NetConfig, QNet, TdLoss};
+use crate::dataset::{read_frames, FrameRecord, Split};
+use crate::env::Environment;
+use crate::pipeline::config::{AgentKind, LossKind, RenderConfig, SimulateConfig, StageConfig, TrainConfig};
+use crate::progress::Progress;
+use crate::rng::{derive_seed, episode_rng, unit};
+use crate::scene::ActionSet;
+use rand::RngExt;
+use rayon::prelude::*;
+use std::sync::Arc;
+
+fn agent_err(stage: &str) -> impl Fn(crate::agent::AgentError) -> StageError + '_ {
+    move |e| StageError::Input { stage: stage.to_string(), message: e.to_string() }
+}
+
+fn other_err<E: std::fmt::Display>(stage: &str) -> impl Fn(E) -> StageError + '_ {
+    move |e| StageError::Input { stage: stage.to_string(), message: e.to_string() }
+}
+
+/// The scene and render configurations a train stage reads.
+fn inputs<'a>(ctx: &'a StageContext, name: &str, cfg: &TrainConfig) -> Result<(&'a SimulateConfig, &'a RenderConfig, String), StageError> {
+    let stages = &ctx.pipeline.config.stages;
+    match cfg.inputs.as_slice() {
+        [s, r] => match (stages.get(s), stages.get(r)) {
+            (Some(StageConfig::Simulate(sim)), Some(StageConfig::Render(ren))) => Ok((sim, ren, r.clone())),
+            _ => Err(StageError::Input { stage: name.into(), message: "inputs must be [simulate, render]".into() }),
+        },
+        _ => Err(StageError::Input { stage: name.into(), message: "inputs must be [simulate, render]".into() }),
+    }
+}
+
+/// Labelled frames for evaluation: whole episodes, spread over the split, at most `max` frames.
+pub struct EvalSet {
+    pub split: Split,
+    pub frames: Vec<Frame>,
+    pub oracle: Vec<usize>,
+    /// Transitions within the selected episodes (for the TD loss).
+    pub transitions: Vec<Transition>,
+}
+
+fn decode(png_bytes: &[u8]) -> Result<Vec<u8>, String> {
+    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes)).read_info().map_err(|e| e.to_string())?;
+    let mut buf = vec![0; reader.output_buffer_size().ok_or("PNG too large")?];
+    let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
+    buf.truncate(info.buffer_size());
+    Ok(buf)
+}
+
+/// Picks every k-th episode of `rows` so that at most `max` frames are kept.
+pub fn eval_set(split: Split, rows: &[FrameRecord], max: usize) -> Result<EvalSet, String> {
+    let mut episodes: Vec<&[FrameRecord]> = Vec::new();
+    let mut start = 0;
+    while start < rows.len() {
+        let ep = rows[start].state.episode;
+        let len = rows[start..].iter().take_while(|r| r.state.episode == ep).count();
+        episodes.push(&rows[start..start + len]);
+        start += len;
+    }
+    let stride = rows.len().div_ceil(max.max(1)).max(1);
+    let mut set = EvalSet { split, frames: Vec::new(), oracle: Vec::new(), transitions: Vec::new() };
+    for ep in episodes.into_iter().step_by(stride) {
+        if set.frames.len() + ep.len() > max && !set.frames.is_empty() {
+            break;
+        }
+        let frames: Vec<Frame> = ep.iter().map(|r| decode(&r.png).map(Arc::from)).collect::<Result<_, _>>()?;
+        for (i, r) in ep.iter().enumerate() {
+            if let (Some(a), Some(rew), Some(next)) = (r.state.action, r.state.reward, frames.get(i + 1)) {
+                set.transitions.push(Transition {
+                    state: frames[i].clone(),
+                    action: a as usize,
+                    reward: rew,
+                    next_state: next.clone(),
+                    terminated: r.state.terminated,
+                });
+            }
+            set.oracle.push(r.state.oracle_action as usize);
+        }
+        set.frames.extend(frames);
+    }
+    Ok(set)
+}
+
+/// Greedy accuracy against the oracle label, and the TD loss (Huber or MSE, as trained) on the
+/// set's transitions with the online and target networks, in eval mode.
+pub fn evaluate(online: &QNet, target: &QNet, set: &EvalSet, gamma: f64, loss: LossKind) -> crate::agent::Result<(f64, Option<f64>)> {
+    let mut agree = 0usize;
+    for (chunk, labels) in set.frames.chunks(64).zip(set.oracle.chunks(64)) {
+        let views: Vec<&[u8]> = chunk.iter().map(|f| &f[..]).collect();
+        let q = online.q_values(&views)?;
+        agree += q.iter().zip(labels).filter(|(q, l)| greedy(q) == **l).count();
+    }
+    let accuracy = agree as f64 / set.frames.len().max(1) as f64;
+    if set.transitions.is_empty() {
+        return Ok((accuracy, None));
+    }
+    let mut total = 0.0;
+    for chunk in set.transitions.chunks(64) {
+        let s: Vec<&[u8]> = chunk.iter().map(|t| &t.state[..]).collect();
+        let n: Vec<&[u8]> = chunk.iter().map(|t| &t.next_state[..]).collect();
+        let q = online.q_values(&s)?;
+        let qn = target.q_values(&n)?;
+        for ((t, q), qn) in chunk.iter().zip(&q).zip(&qn) {
+            let max_next = qn.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64;
+            let y = t.reward + if t.terminated { 0.0 } else { gamma * max_next };
+            let d = q[t.action] as f64 - y;
+            total += match loss {
+                LossKind::Mse => d * d,
+                LossKind::Huber if d.abs() <= 1.0 => 0.5 * d * d,
+                LossKind::Huber => d.abs() - 0.5,
+            };
+        }
+    }
+    Ok((accuracy, Some(total / set.transitions.len() as f64)))
+}
+
+/// What one played episode produced.
+struct Played {
+    transitions: Vec<Transition>,
+    reward_sum: f64,
+    max_q: Vec<f64>,
+    terminated: bool,
+    truncated: bool,
+}
+
+/// Plays one training episode with the frozen `net`, epsilon-greedy from `schedule` starting at
+/// global step `step0`. The network is only run on greedy steps.
+#[allow(clippy::too_many_arguments)]
+fn play(
+    net: &QNet,
+    sim: &SimulateConfig,
+    ren: &RenderConfig,
+    scene_seed: u64,
+    explore_seed: u64,
+    episode: u32,
+    index_in_run: u32,
+    schedule: &EpsilonSchedule,
+    step0: u64,
+) -> crate::agent::Result<Played> {
+    let mut env = Environment::new(sim, ren, scene_seed);
+    let n_actions = env.actions().len();
+    let mut rng = episode_rng(explore_seed, "train-explore", episode as u64);
+    let mut frame: Frame = Arc::from(env.reset(episode, Split::Train).rgb);
+    let mut out = Played { transitions: Vec::new(), reward_sum: 0.0, max_q: Vec::new(), terminated: false, truncated: false };
+    let mut t = 0u64;
+    loop {
+        let eps = schedule.epsilon(step0 + t, index_in_run);
+        let action = if unit(&mut rng) < eps {
+            rng.random_range(0..n_actions as u64) as usize
+        } else {
+            let q = net.q_values(&[&frame[..]])?.remove(0);
+            out.max_q.push(q.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64);
+            greedy(&q)
+        };
+        let s = env.step(action);
+        let next: Frame = Arc::from(s.observation.rgb);
+        out.reward_sum += s.reward;
+        out.transitions.push(Transition { state: frame, action, reward: s.reward, next_state: next.clone(), terminated: s.terminated });
+        frame = next;
+        t += 1;
+        if s.terminated || s.truncated {
+            out.terminated = s.terminated;
+            out.truncated = s.truncated;
+            return Ok(out);
+        }
+    }
+}
+
+pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSummary, StageError> {
+    let (sim, ren, render_stage) = inputs(ctx, name, cfg)?;
+    let seed = ctx.pipeline.config.seed;
+    let scene_seed = derive_seed(seed, "train-scenes", 0);
+    let dir = StageDir::begin(&ctx.root, "datasets", &ctx.pipeline.config.name, name, ctx.force)?;
+    let ren_dir = ctx.dataset_dir(&render_stage);
+    let mut eval_sets = Vec::new();
+    for split in [Split::Train, Split::Val] {
+        let path = ren_dir.join(format!("{}.parquet", split.name()));
+        if path.exists() {
+            let (rows, _) = read_frames(&path)?;
+            eval_sets.push(eval_set(split, &rows, cfg.eval_frames).map_err(other_err(name))?);
+        }
+    }
+    let total_steps = cfg.episodes as u64 * sim.steps_per_episode as u64;
+    let schedule = EpsilonSchedule::Linear {
+        initial_eps: cfg.exploration.initial,
+        final_eps: cfg.exploration.final_,
+        fraction: cfg.exploration.fraction,
+        total_steps,
+    };
+    let progress = Progress::new(name, cfg.episodes as u64, "episodes", ctx.quiet);
+    let mut log = TrainingLog { episodes: Vec::new(), evals: Vec::new() };
+    let rows = match cfg.agent {
+        AgentKind::Dqn => train_dqn(ctx, name, cfg, sim, ren, scene_seed, &schedule, &eval_sets, &progress, &dir, &mut log)?,
+        AgentKind::Tabular => train_tabular(name, cfg, sim, ren, scene_seed, &schedule, &progress, &dir, &mut log)?,
+    };
+    log.write(dir.partial())
+        .map_err(other_err(name))?;
+    let wall_s = progress.elapsed_s();
+    progress.finish();
+    let manifest = Manifest {
+        pipeline: ctx.pipeline.config.name.clone(),
+        stage: name.to_string(),
+        kind: "train".into(),
+        config_hash: ctx.pipeline.config_hash(),
+        stage_hash: ctx.pipeline.stage_hash(name),
+        fovea_version: env!("CARGO_PKG_VERSION").into(),
+        files: vec![],
+        rows,
+        wall_s,
+    };
+    let out = dir.commit(manifest)?;
+    Ok(StageSummary { stage: name.to_string(), kind: "train", dir: out, rows, wall_s })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn train_dqn(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &TrainConfig,
+    sim: &SimulateConfig,
+    ren: &RenderConfig,
+    scene_seed: u64,
+    schedule: &EpsilonSchedule,
+    eval_sets: &[EvalSet],
+    progress: &Progress,
+    dir: &StageDir,
+    log: &mut TrainingLog,
+) -> Result<u64, StageError> {
+    let seed = ctx.pipeline.config.seed;
+    let actions = ActionSet::from_config(&sim.microscope).len();
+    let net_cfg = NetConfig {
+        resolution: ren.resolution as usize,
+        channels: cfg.network.channels,
+        dense: cfg.network.dense,
+        actions,
+        dropout: cfg.network.dropout,
+    };
+    let ae = agent_err(name);
+    let mut online = QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
+    let mut target = QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
+    target.copy_from(&online).map_err(&ae)?;
+    let mut opt = online.adam(AdamConfig { lr: cfg.learning_rate, ..AdamConfig::default() }).map_err(&ae)?;
+    let mut replay = ReplayBuffer::new(cfg.buffer_size, ren.resolution).map_err(other_err(name))?;
+    if cfg.offline_pretrain {
+        let path = ctx.dataset_dir(&cfg.inputs[1]).join("train.parquet");
+        let (rows, _) = read_frames(&path)?;
+        replay.extend_from_frames(&rows).map_err(other_err(name))?;
+    }
+    let loss = match cfg.loss {
+        LossKind::Huber => TdLoss::Huber,
+        LossKind::Mse => TdLoss::Mse,
+    };
+    let mut steps = 0u64;
+    let mut grad_steps = 0u64;
+    let mut episode = 0u32;
+    while episode < cfg.episodes {
+        let round: Vec<u32> = (episode..(episode + cfg.episodes_per_round).min(cfg.episodes)).collect();
+        let step0 = steps;
+        let played: Vec<crate::agent::Result<Played>> = ctx.pool.install(|| {
+            round
+                .par_iter()
+                .map(|&e| {
+                    // Each episode of a round starts its epsilon count at the round's step.
+                    let p = play(&online, sim, ren, scene_seed, seed, e, e, schedule, step0);
+                    progress.inc(1);
+                    p
+                })
+                .collect()
+        });
+        for (e, p) in round.iter().zip(played) {
+            let p = p.map_err(&ae)?;
+            let mut losses = Vec::new();
+            let mut qs = p.max_q.clone();
+            let (length, terminated, truncated, reward_sum) = (p.transitions.len() as u32, p.terminated, p.truncated, p.reward_sum);
+            for t in p.transitions {
+                replay.push(t).map_err(other_err(name))?;
+                steps += 1;
+                if steps >= cfg.learning_starts && steps % cfg.train_every == 0 {
+                    let mut rng = episode_rng(seed, "learner", grad_steps);
+                    let sample = replay.sample(cfg.batch_size, &mut rng).map_err(other_err(name))?;
+                    let batch = Batch {
+                        states: sample.iter().map(|t| &t.state[..]).collect(),
+                        actions: sample.iter().map(|t| t.action).collect(),
+                        rewards: sample.iter().map(|t| t.reward as f32).collect(),
+                        next_states: sample.iter().map(|t| &t.next_state[..]).collect(),
+                        dones: sample.iter().map(|t| t.terminated).collect(),
+                        gamma: cfg.gamma as f32,
+                        loss,
+                        double_dqn: cfg.double_dqn,
+                    };
+                    let stats = online.train_step(&target, &batch, &mut opt, &mut rng).map_err(&ae)?;
+                    losses.push(stats.loss as f64);
+                    qs.push(stats.mean_max_q as f64);
+                    grad_steps += 1;
+                    if grad_steps % cfg.target_update_every == 0 {
+                        if cfg.tau >= 1.0 {
+                            target.copy_from(&online).map_err(&ae)?;
+                        } else {
+                            target.soft_update(&online, cfg.tau).map_err(&ae)?;
+                        }
+                    }
+                }
+            }
+            let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+            log.episodes.push(EpisodeRow {
+                episode: *e,
+                reward_sum,
+                length,
+                mean_loss: mean(&losses),
+                epsilon: schedule.epsilon(step0, *e),
+                mean_max_q: mean(&qs),
+                terminated,
+                truncated,
+            });
+            let done = e + 1;
+            if done % cfg.eval_every == 0 || done == cfg.episodes {
+                for set in eval_sets {
+                    let (accuracy, l) = evaluate(&online, &target, set, cfg.gamma, cfg.loss).map_err(&ae)?;
+                    log.evals.push(EvalRow { episode: *e, split: set.split, accuracy_vs_oracle: accuracy, loss: l });
+                }
+            }
+            if done % cfg.checkpoint_every == 0 || done == cfg.episodes {
+                online.save(&dir.file("model.safetensors")?, Some(&opt)).map_err(&ae)?;
+                target.save(&dir.file("target.safetensors")?, None).map_err(&ae)?;
+            }
+        }
+        episode += round.len() as u32;
+    }
+    Ok(steps)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn train_tabular(
+    name: &str,
+    cfg: &TrainConfig,
+    sim: &SimulateConfig,
+    ren: &RenderConfig,
+    scene_seed: u64,
+    schedule: &EpsilonSchedule,
+    progress: &Progress,
+    dir: &StageDir,
+    log: &mut TrainingLog,
+) -> Result<u64, StageError> {
+    let half = ren.resolution as f64 / 2.0;
+    let bins = StateBins::new(cfg.tabular.bins_per_axis as u32, cfg.tabular.range_fraction * half).map_err(other_err(name))?;
+    let actions = ActionSet::from_config(&sim.microscope).len();
+    let mut q = TabularQ::new(bins.n_states(), actions, cfg.tabular.learning_rate, cfg.gamma).map_err(other_err(name))?;
+    let mut env = SceneStates::new(sim, ren, scene_seed, bins.clone(), Split::Train);
+    let rows = tabular::train(
+        &mut env,
+        &mut q,
+        &TabularTrainConfig {
+            episodes: cfg.episodes,
+            first_episode: 0,
+            schedule: *schedule,
+            seed: derive_seed(scene_seed, "tabular", 0),
+            max_steps_per_episode: sim.steps_per_episode,
+        },
+    );
+    progress.inc(cfg.episodes as u64);
+    let steps = rows.iter().map(|r| r.length as u64).sum();
+    log.episodes = rows;
+    q.save_json(&dir.file("q_table.json")?, Some(&bins)).map_err(other_err(name))?;
+    Ok(steps)
+}
