@@ -539,6 +539,12 @@ pub struct TrainConfig {
     pub double_dqn: bool,
     #[serde(default)]
     pub loss: LossKind,
+    /// Subtracted from the reward of the step that loses the marker (terminates), mm. Eq. 8
+    /// alone pays minus the distance on every step and nothing after the end, so a far-sighted
+    /// agent would rather lose the marker than centre it; this makes losing it cost more than
+    /// any centring. The datasets keep the plain Eq. 8 reward.
+    #[serde(default = "d_lost_penalty")]
+    pub lost_marker_penalty_mm: f64,
     #[serde(default)]
     pub exploration: ExplorationConfig,
     /// Evaluate the greedy policy on the render stage's train and val frames every this many
@@ -584,6 +590,9 @@ fn d_target_every() -> u64 {
 }
 fn d_tau() -> f64 {
     1.0
+}
+fn d_lost_penalty() -> f64 {
+    10.0
 }
 fn d_eval_every() -> u32 {
     10

@@ -14,7 +14,7 @@ use super::{StageContext, StageError, StageSummary};
 use crate::agent::explore::{greedy, EpsilonSchedule};
 use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
 use crate::agent::replay::{Frame, ReplayBuffer, Transition};
-use crate::agent::tabular::{self, SceneStates, StateBins, TabularQ, TabularTrainConfig};
+use crate::agent::tabular::{self, DiscreteEnv, DiscreteStep, SceneStates, StateBins, TabularQ, TabularTrainConfig};
 use crate::agent::{AdamConfig, Batch, NetConfig, QNet, TdLoss};
 use crate::dataset::{read_frames, FrameRecord, Split};
 use crate::env::Environment;
@@ -288,7 +288,10 @@ fn train_dqn(
             let mut losses = Vec::new();
             let mut qs = p.max_q.clone();
             let (length, terminated, truncated, reward_sum) = (p.transitions.len() as u32, p.terminated, p.truncated, p.reward_sum);
-            for t in p.transitions {
+            for mut t in p.transitions {
+                if t.terminated {
+                    t.reward -= cfg.lost_marker_penalty_mm;
+                }
                 replay.push(t).map_err(other_err(name))?;
                 steps += 1;
                 if steps >= cfg.learning_starts && steps % cfg.train_every == 0 {
@@ -361,7 +364,10 @@ fn train_tabular(
     let bins = StateBins::new(cfg.tabular.bins_per_axis as u32, cfg.tabular.range_fraction * half).map_err(other_err(name))?;
     let actions = ActionSet::from_config(&sim.microscope).len();
     let mut q = TabularQ::new(bins.n_states(), actions, cfg.tabular.learning_rate, cfg.gamma).map_err(other_err(name))?;
-    let mut env = SceneStates::new(sim, ren, scene_seed, bins.clone(), Split::Train);
+    let mut env = Penalised {
+        inner: SceneStates::new(sim, ren, scene_seed, bins, Split::Train),
+        penalty: cfg.lost_marker_penalty_mm,
+    };
     let rows = tabular::train(
         &mut env,
         &mut q,
@@ -378,4 +384,29 @@ fn train_tabular(
     log.episodes = rows;
     q.save_json(&dir.file("q_table.json")?, Some(&bins)).map_err(other_err(name))?;
     Ok(steps)
+}
+
+/// The scene for the tabular agent, with the lost-marker penalty on terminating steps.
+struct Penalised<E> {
+    inner: E,
+    penalty: f64,
+}
+
+impl<E: DiscreteEnv> DiscreteEnv for Penalised<E> {
+    fn n_states(&self) -> usize {
+        self.inner.n_states()
+    }
+    fn n_actions(&self) -> usize {
+        self.inner.n_actions()
+    }
+    fn reset(&mut self, episode: u32) -> usize {
+        self.inner.reset(episode)
+    }
+    fn step(&mut self, action: usize) -> DiscreteStep {
+        let mut s = self.inner.step(action);
+        if s.terminated {
+            s.reward -= self.penalty;
+        }
+        s
+    }
 }
