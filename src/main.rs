@@ -72,7 +72,11 @@ enum BenchCommand {
         /// Timed iterations (5x for infer_b1, as the reference).
         #[arg(long, default_value_t = 10)]
         iters: usize,
-        #[arg(long, default_value = "infer_b1,forward_b,train_step", value_delimiter = ',')]
+        #[arg(
+            long,
+            default_value = "infer_b1,forward_b,train_step",
+            value_delimiter = ','
+        )]
         cases: Vec<String>,
     },
 }

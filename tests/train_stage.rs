@@ -50,17 +50,38 @@ fn both_agents_train_log_and_save_and_the_seed_fixes_the_model() {
     let log = TrainingLog::read(&dqn).unwrap();
     assert_eq!(log.episodes.len(), 6);
     assert!(log.episodes.iter().all(|e| e.length >= 1 && e.length <= 12));
-    assert!(log.episodes.iter().any(|e| e.mean_loss.is_some()), "learning started");
+    assert!(
+        log.episodes.iter().any(|e| e.mean_loss.is_some()),
+        "learning started"
+    );
     // Evaluations after episodes 3 and 6, on train and val.
     assert_eq!(log.evals.len(), 4);
-    assert!(log.evals.iter().all(|e| (0.0..=1.0).contains(&e.accuracy_vs_oracle)));
+    assert!(log
+        .evals
+        .iter()
+        .all(|e| (0.0..=1.0).contains(&e.accuracy_vs_oracle)));
 
-    let cfg = NetConfig { resolution: 24, channels: [4, 8, 8], dense: [16, 8], actions: 4, dropout: 0.5 };
+    let cfg = NetConfig {
+        resolution: 24,
+        channels: [4, 8, 8],
+        dense: [16, 8],
+        actions: 4,
+        dropout: 0.5,
+    };
     let (net, adam) = QNet::load(cfg.clone(), &dqn.join("model.safetensors")).unwrap();
-    assert!(adam.is_some(), "the optimiser state is saved with the model");
+    assert!(
+        adam.is_some(),
+        "the optimiser state is saved with the model"
+    );
     assert_eq!(net.param_count(), cfg.param_count());
-    let wrong = NetConfig { channels: [4, 8, 9], ..cfg };
-    assert!(QNet::load(wrong, &dqn.join("model.safetensors")).is_err(), "a mismatched network is refused");
+    let wrong = NetConfig {
+        channels: [4, 8, 9],
+        ..cfg
+    };
+    assert!(
+        QNet::load(wrong, &dqn.join("model.safetensors")).is_err(),
+        "a mismatched network is refused"
+    );
 
     let model_a = std::fs::read(dqn.join("model.safetensors")).unwrap();
     let model_b = std::fs::read(b.join("datasets/trtiny/dqn/model.safetensors")).unwrap();

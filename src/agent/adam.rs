@@ -1,11 +1,12 @@
 //! Adam with the update fused into one pass over each parameter buffer.
 //!
 //! candle-nn's optimisers express the update as ~10 tensor ops per parameter, each a full pass
-//! over memory with a fresh allocation; for the paper network's 8.5 M parameters that is most of
-//! a second per step on two cores. Here the parameter is updated in place (candle's
+//! over memory with a fresh allocation; for the paper network's 8.5 M parameters that took
+//! 0.2 s per step on two cores (shared/crates.md), four times PyTorch's. Here the parameter is updated in place (candle's
 //! `InplaceOp2`, so the `Var` keeps its storage) while the moments live in plain vectors, and
 //! the arithmetic follows `torch.optim.Adam` (no weight decay, no amsgrad) operation for
-//! operation, so the two match to float rounding.
+//! operation, so the two match to float rounding. On AVX-512 CPUs the same operations run 16
+//! lanes at a time, with bit-identical results.
 
 use super::storage::slice;
 use super::{AgentError, Result};
@@ -28,7 +29,12 @@ pub struct AdamConfig {
 
 impl Default for AdamConfig {
     fn default() -> Self {
-        Self { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+        Self {
+            lr: 1e-3,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
     }
 }
 
@@ -43,7 +49,9 @@ impl AdamConfig {
         if ok {
             Ok(())
         } else {
-            Err(AgentError::Config(format!("invalid Adam settings {self:?}")))
+            Err(AgentError::Config(format!(
+                "invalid Adam settings {self:?}"
+            )))
         }
     }
 }
@@ -70,7 +78,12 @@ impl Adam {
     }
 
     /// Rebuilds saved state (see `QNet::load`).
-    pub(crate) fn from_parts(config: AdamConfig, step: u64, m: Vec<Vec<f32>>, v: Vec<Vec<f32>>) -> Result<Self> {
+    pub(crate) fn from_parts(
+        config: AdamConfig,
+        step: u64,
+        m: Vec<Vec<f32>>,
+        v: Vec<Vec<f32>>,
+    ) -> Result<Self> {
         config.validate()?;
         Ok(Self { config, step, m, v })
     }
@@ -112,7 +125,9 @@ impl Adam {
         let bias1 = 1.0 - c.beta1.powf(t);
         let bias2 = 1.0 - c.beta2.powf(t);
         for ((p, m), v) in params.iter().zip(&mut self.m).zip(&mut self.v) {
-            let Some(g) = grads.get(p.as_tensor()) else { continue };
+            let Some(g) = grads.get(p.as_tensor()) else {
+                continue;
+            };
             if p.dtype() != DType::F32 || g.dtype() != DType::F32 || p.elem_count() != m.len() {
                 return Err(AgentError::Config(format!(
                     "Adam: parameter {:?} {:?} / gradient {:?} do not match the state ({} values, f32)",
@@ -151,7 +166,17 @@ struct AdamUpdate<'a> {
 /// `m.lerp_(g, 1 - b1)`, `v.mul_(b2).addcmul_(g, g, 1 - b2)`,
 /// `p.addcdiv_(m, v.sqrt() / sqrt(1 - b2^t) + eps, -lr / (1 - b1^t))`.
 #[allow(clippy::too_many_arguments)]
-pub fn adam_kernel(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], beta1: f32, beta2: f32, step_size: f32, bias2_sqrt: f32, eps: f32) {
+pub fn adam_kernel(
+    p: &mut [f32],
+    g: &[f32],
+    m: &mut [f32],
+    v: &mut [f32],
+    beta1: f32,
+    beta2: f32,
+    step_size: f32,
+    bias2_sqrt: f32,
+    eps: f32,
+) {
     let (w1, w2) = (1.0 - beta1, 1.0 - beta2);
     for i in 0..p.len() {
         let gi = g[i];
@@ -168,12 +193,25 @@ impl InplaceOp2 for AdamUpdate<'_> {
         "fovea-adam"
     }
 
-    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
         let g = slice::<f32>(s2, l2)?;
-        let Some((start, end)) = l1.contiguous_offsets() else { bail!("adam: parameter is not contiguous") };
-        let CpuStorage::F32(p) = s1 else { bail!("adam: parameter is not f32") };
+        let Some((start, end)) = l1.contiguous_offsets() else {
+            bail!("adam: parameter is not contiguous")
+        };
+        let CpuStorage::F32(p) = s1 else {
+            bail!("adam: parameter is not f32")
+        };
         let p = &mut p[start..end];
-        let mut guard = self.moments.lock().map_err(|_| candle_core::Error::Msg("adam: poisoned lock".into()))?;
+        let mut guard = self
+            .moments
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("adam: poisoned lock".into()))?;
         let (m, v) = &mut *guard;
         if g.len() != p.len() || m.len() != p.len() || v.len() != p.len() {
             bail!("adam: parameter, gradient and moments differ in length");
@@ -183,7 +221,16 @@ impl InplaceOp2 for AdamUpdate<'_> {
             .zip(m.par_chunks_mut(CHUNK))
             .zip(v.par_chunks_mut(CHUNK))
             .for_each(|(((p, g), m), v)| {
-                adam_kernel(p, g, m, v, self.beta1, self.beta2, self.step_size, self.bias2_sqrt, self.eps)
+                let (b1, b2, s, bs, e) = (
+                    self.beta1,
+                    self.beta2,
+                    self.step_size,
+                    self.bias2_sqrt,
+                    self.eps,
+                );
+                if !super::simd::adam(p, g, m, v, b1, b2, s, bs, e) {
+                    adam_kernel(p, g, m, v, b1, b2, s, bs, e)
+                }
             });
         Ok(())
     }
@@ -199,17 +246,31 @@ impl InplaceOp2 for Lerp {
         "fovea-lerp"
     }
 
-    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> candle_core::Result<()> {
-        let Some((start, end)) = l1.contiguous_offsets() else { bail!("lerp: target is not contiguous") };
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
+        let Some((start, end)) = l1.contiguous_offsets() else {
+            bail!("lerp: target is not contiguous")
+        };
         match s1 {
             CpuStorage::F32(p) => {
                 let src = slice::<f32>(s2, l2)?;
                 let tau = self.tau as f32;
-                p[start..end].iter_mut().zip(src).for_each(|(p, &s)| *p += tau * (s - *p));
+                p[start..end]
+                    .iter_mut()
+                    .zip(src)
+                    .for_each(|(p, &s)| *p += tau * (s - *p));
             }
             CpuStorage::F64(p) => {
                 let src = slice::<f64>(s2, l2)?;
-                p[start..end].iter_mut().zip(src).for_each(|(p, &s)| *p += self.tau * (s - *p));
+                p[start..end]
+                    .iter_mut()
+                    .zip(src)
+                    .for_each(|(p, &s)| *p += self.tau * (s - *p));
             }
             _ => bail!("lerp: parameters must be f32 or f64"),
         }
@@ -237,18 +298,41 @@ mod tests {
             p64 -= lr * mhat / (vhat.sqrt() + eps);
             let step_size = (lr / (1.0 - b1.powf(t))) as f32;
             let bias2_sqrt = (1.0 - b2.powf(t)).sqrt() as f32;
-            adam_kernel(&mut p, &[g as f32], &mut m, &mut v, b1 as f32, b2 as f32, step_size, bias2_sqrt, eps as f32);
+            adam_kernel(
+                &mut p,
+                &[g as f32],
+                &mut m,
+                &mut v,
+                b1 as f32,
+                b2 as f32,
+                step_size,
+                bias2_sqrt,
+                eps as f32,
+            );
         }
         assert!((p[0] as f64 - p64).abs() < 1e-6, "{} vs {p64}", p[0]);
         // The first step moves by ~lr whatever the gradient's scale (Adam's normalisation).
         let mut q = [0.0f32];
-        adam_kernel(&mut q, &[1e-3], &mut [0.0], &mut [0.0], 0.9, 0.999, 0.1 / 0.1, (0.001f32).sqrt(), 1e-8);
+        adam_kernel(
+            &mut q,
+            &[1e-3],
+            &mut [0.0],
+            &mut [0.0],
+            0.9,
+            0.999,
+            0.1 / 0.1,
+            (0.001f32).sqrt(),
+            1e-8,
+        );
         assert!((q[0] + 0.1).abs() < 1e-4, "{}", q[0]);
     }
 
     #[test]
     fn invalid_settings_are_rejected() {
-        let bad = AdamConfig { beta1: 1.0, ..AdamConfig::default() };
+        let bad = AdamConfig {
+            beta1: 1.0,
+            ..AdamConfig::default()
+        };
         assert!(Adam::with_sizes(bad, &[3]).is_err());
         assert!(Adam::with_sizes(AdamConfig::default(), &[3]).is_ok());
     }

@@ -79,27 +79,50 @@ pub fn median(v: &[f64]) -> f64 {
 /// candle's own element-wise kernels size a separate worker pool from `CANDLE_NUM_THREADS`
 /// (else `RAYON_NUM_THREADS`, else the core count) the first time they run; the binary sets
 /// those variables from `--threads` before any tensor exists (see [`thread_env`]).
-pub fn run(opts: &NetBenchOptions, mut emit: impl FnMut(&NetBenchResult) + Send) -> Result<Vec<NetBenchResult>> {
+pub fn run(
+    opts: &NetBenchOptions,
+    mut emit: impl FnMut(&NetBenchResult) + Send,
+) -> Result<Vec<NetBenchResult>> {
     if opts.batch == 0 || opts.iters == 0 || opts.threads == 0 {
-        return Err(AgentError::Config("batch, iters and threads must be positive".into()));
+        return Err(AgentError::Config(
+            "batch, iters and threads must be positive".into(),
+        ));
     }
     let known = ["infer_b1", "forward_b", "train_step"];
     if let Some(bad) = opts.cases.iter().find(|c| !known.contains(&c.as_str())) {
-        return Err(AgentError::Config(format!("unknown case {bad:?} (known: {})", known.join(", "))));
+        return Err(AgentError::Config(format!(
+            "unknown case {bad:?} (known: {})",
+            known.join(", ")
+        )));
     }
-    let cfg = NetConfig { resolution: opts.resolution, actions: opts.actions, ..NetConfig::paper(opts.actions) };
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(opts.threads).build()?;
+    let cfg = NetConfig {
+        resolution: opts.resolution,
+        actions: opts.actions,
+        ..NetConfig::paper(opts.actions)
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(opts.threads)
+        .build()?;
     pool.install(|| {
         let mut online = QNet::new(cfg.clone(), 0)?;
         let mut target = QNet::new(cfg.clone(), 1)?;
         target.copy_from(&online)?;
-        let mut opt = online.adam(AdamConfig { lr: 1e-4, ..AdamConfig::default() })?;
+        let mut opt = online.adam(AdamConfig {
+            lr: 1e-4,
+            ..AdamConfig::default()
+        })?;
         let mut rng = crate::rng::episode_rng(0, "bench-net", 0);
-        let frame = |rng: &mut crate::rng::FoveaRng| -> Vec<u8> { (0..cfg.frame_len()).map(|_| (rng.next_u32() >> 24) as u8).collect() };
+        let frame = |rng: &mut crate::rng::FoveaRng| -> Vec<u8> {
+            (0..cfg.frame_len())
+                .map(|_| (rng.next_u32() >> 24) as u8)
+                .collect()
+        };
         let states: Vec<Vec<u8>> = (0..opts.batch).map(|_| frame(&mut rng)).collect();
         let next_states: Vec<Vec<u8>> = (0..opts.batch).map(|_| frame(&mut rng)).collect();
         let one = frame(&mut rng);
-        let rewards: Vec<f32> = (0..opts.batch).map(|_| -(crate::rng::unit(&mut rng) as f32)).collect();
+        let rewards: Vec<f32> = (0..opts.batch)
+            .map(|_| -(crate::rng::unit(&mut rng) as f32))
+            .collect();
         let batch = Batch {
             states: states.iter().map(Vec::as_slice).collect(),
             actions: (0..opts.batch).map(|i| i % opts.actions).collect(),
@@ -164,7 +187,10 @@ pub fn run(opts: &NetBenchOptions, mut emit: impl FnMut(&NetBenchResult) + Send)
 /// thread count, to be set (by the binary, before any thread or tensor exists) so that
 /// `--threads` bounds every pool in the process.
 pub fn thread_env(threads: usize) -> [(&'static str, String); 2] {
-    [("CANDLE_NUM_THREADS", threads.to_string()), ("RAYON_NUM_THREADS", threads.to_string())]
+    [
+        ("CANDLE_NUM_THREADS", threads.to_string()),
+        ("RAYON_NUM_THREADS", threads.to_string()),
+    ]
 }
 
 #[cfg(test)]
@@ -196,8 +222,18 @@ mod tests {
         let v = serde_json::to_value(&r).unwrap();
         let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
         let mut want = vec![
-            "framework", "case", "resolution", "batch", "actions", "threads", "params", "layout", "median_ms", "min_ms",
-            "max_ms", "n",
+            "framework",
+            "case",
+            "resolution",
+            "batch",
+            "actions",
+            "threads",
+            "params",
+            "layout",
+            "median_ms",
+            "min_ms",
+            "max_ms",
+            "n",
         ];
         // serde_json's map is sorted unless preserve_order is on; compare as sets, and check
         // the serialised order separately on the string.
@@ -225,8 +261,18 @@ mod tests {
         assert_eq!(seen, ["infer_b1", "train_step"]);
         assert_eq!(out[0].n, 5);
         assert_eq!(out[0].batch, 1);
-        assert_eq!(out[1].params, NetConfig { resolution: 8, ..NetConfig::paper(3) }.param_count());
-        let bad = NetBenchOptions { cases: vec!["nope".into()], ..opts };
+        assert_eq!(
+            out[1].params,
+            NetConfig {
+                resolution: 8,
+                ..NetConfig::paper(3)
+            }
+            .param_count()
+        );
+        let bad = NetBenchOptions {
+            cases: vec!["nope".into()],
+            ..opts
+        };
         assert!(run(&bad, |_| {}).is_err());
     }
 }

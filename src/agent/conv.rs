@@ -9,11 +9,17 @@
 //! gradient as the 'same' convolution of `dY` with the flipped kernel; both are single gemms.
 //! The input gradient is skipped when the input needs none (the first layer's frames).
 //!
+//! The first layer (3 input channels) is a poor fit for gemm (k = 27), so on AVX-512 CPUs it is
+//! computed directly from the padded frame, forward and weight gradient alike, by the kernels of
+//! [`super::simd`]; everything else, and every layer on other CPUs or in f64, takes the
+//! im2col + gemm path.
+//!
 //! Parallelism runs over images (or bands of one image when the batch is smaller than the rayon
 //! pool); the weight gradient is summed per fixed group of images and the groups are added in
 //! order, so the result does not depend on how rayon schedules the tasks.
 
 use super::kernels::{self, flip_kernel, im2col, matmul, relu_pool, relu_pool_bwd, MatRef, Real};
+use super::simd;
 use super::storage::{scratch, slice, with_slice, Pixels};
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
@@ -25,8 +31,9 @@ use std::sync::Mutex;
 /// (pixels x 9 * c_in) then stays within the per-core L2 cache for the widths used here.
 const BAND_PIXELS: usize = 512;
 
-/// Most images whose weight gradients are summed by one backward task; a batch of 64 gives 8
-/// independent groups, enough to balance a small pool.
+/// Number of image groups the backward splits a batch into (each summing its own weight
+/// gradient): a batch of 64 gives 8 groups of 8, enough to balance a small pool, and the split
+/// depends only on the batch size, never on the thread count.
 const GROUPS: usize = 8;
 
 /// Shapes of one block: batch, input height/width/channels, output channels.
@@ -65,7 +72,9 @@ impl BlockDims {
             (&[n, h, w, cin], &[3, 3, wcin, cout], &[bc]) if wcin == cin && bc == cout => {
                 BlockDims { n, h, w, cin, cout }
             }
-            _ => bail!("conv block: want x [N,H,W,C], w [3,3,C,O], b [O]; got {xd:?}, {wd:?}, {bd:?}"),
+            _ => bail!(
+                "conv block: want x [N,H,W,C], w [3,3,C,O], b [O]; got {xd:?}, {wd:?}, {bd:?}"
+            ),
         };
         if d.h < 2 || d.w < 2 {
             bail!("conv block: input {}x{} is too small to pool", d.h, d.w);
@@ -80,11 +89,19 @@ struct Scratch<T> {
     cols: Vec<T>,
     y: Vec<T>,
     dy: Vec<T>,
+    /// Zero-padded f32 image for the direct first-layer kernels.
+    pad: Vec<f32>,
 }
 
 impl<T> Scratch<T> {
     fn new() -> Self {
-        Self { img: Vec::new(), cols: Vec::new(), y: Vec::new(), dy: Vec::new() }
+        Self {
+            img: Vec::new(),
+            cols: Vec::new(),
+            y: Vec::new(),
+            dy: Vec::new(),
+            pad: Vec::new(),
+        }
     }
 }
 
@@ -98,7 +115,9 @@ pub struct ConvBlock {
 
 impl ConvBlock {
     pub fn train() -> Self {
-        Self { codes: Some(Mutex::new(Vec::new())) }
+        Self {
+            codes: Some(Mutex::new(Vec::new())),
+        }
     }
     pub fn eval() -> Self {
         Self { codes: None }
@@ -127,9 +146,24 @@ fn forward_band<T: Real>(
         im2col(img, d.h, d.w, d.cin, 2 * p, 2 * pe, cols);
         let y = scratch(&mut s.y, pixels * d.cout);
         kernels::fill_bias(y, bias);
-        matmul(pixels, d.cout, k, y, true, MatRef::rows(cols, k), MatRef::rows(wk, d.cout), Parallelism::None);
+        matmul(
+            pixels,
+            d.cout,
+            k,
+            y,
+            true,
+            MatRef::rows(cols, k),
+            MatRef::rows(wk, d.cout),
+            Parallelism::None,
+        );
         let range = (p - p0) * row_out..(pe - p0) * row_out;
-        relu_pool(y, d.w, d.cout, &mut out[range.clone()], codes.as_deref_mut().map(|c| &mut c[range]));
+        relu_pool(
+            y,
+            d.w,
+            d.cout,
+            &mut out[range.clone()],
+            codes.as_deref_mut().map(|c| &mut c[range]),
+        );
         p = pe;
     }
 }
@@ -143,7 +177,11 @@ fn forward<T: Real>(
 ) -> (Vec<T>, Vec<u8>) {
     let threads = rayon::current_num_threads().max(1);
     // One task per image, or bands of each image when the batch cannot fill the pool.
-    let bands = if d.n >= 2 * threads { 1 } else { (2 * threads).div_ceil(d.n).min(d.hp()).max(1) };
+    let bands = if d.n >= 2 * threads {
+        1
+    } else {
+        (2 * threads).div_ceil(d.n).min(d.hp()).max(1)
+    };
     let per_band = d.hp().div_ceil(bands);
     let mut units = Vec::new();
     for i in 0..d.n {
@@ -153,22 +191,44 @@ fn forward<T: Real>(
             p += per_band;
         }
     }
-    let lengths: Vec<usize> = units.iter().map(|&(_, p0, p1)| (p1 - p0) * d.wp() * d.cout).collect();
+    let lengths: Vec<usize> = units
+        .iter()
+        .map(|&(_, p0, p1)| (p1 - p0) * d.wp() * d.cout)
+        .collect();
     let mut out = vec![T::from_f64(0.0); d.n * d.out_len()];
     let mut codes = vec![0u8; if keep_codes { out.len() } else { 0 }];
     let out_parts = kernels::split_lengths(&mut out, &lengths);
     let code_parts: Vec<Option<&mut [u8]>> = if keep_codes {
-        kernels::split_lengths(&mut codes, &lengths).into_iter().map(Some).collect()
+        kernels::split_lengths(&mut codes, &lengths)
+            .into_iter()
+            .map(Some)
+            .collect()
     } else {
         units.iter().map(|_| None).collect()
     };
-    units.into_par_iter().zip(out_parts).zip(code_parts).for_each_init(Scratch::new, |s, ((u, o), c)| {
-        let (i, p0, p1) = u;
-        let mut img_buf = std::mem::take(&mut s.img);
-        let img = x.image(i, d.in_len(), &mut img_buf);
-        forward_band(img, d, wk, bias, (p0, p1), o, c, s);
-        s.img = img_buf;
-    });
+    units
+        .into_par_iter()
+        .zip(out_parts)
+        .zip(code_parts)
+        .for_each_init(Scratch::new, |s, ((u, o), c)| {
+            let (i, p0, p1) = u;
+            let mut img_buf = std::mem::take(&mut s.img);
+            let img = x.image(i, d.in_len(), &mut img_buf);
+            let direct = simd::first_layer_applies(d.cin, d.cout);
+            match (
+                T::as_f32(img).filter(|_| direct),
+                T::as_f32(wk),
+                T::as_f32(bias),
+                T::as_f32_mut(o),
+            ) {
+                (Some(img32), Some(wk32), Some(b32), Some(o32)) => {
+                    simd::pad_image(img32, d.h, d.w, d.cin, &mut s.pad);
+                    simd::conv_pool(&s.pad, d.w, d.cin, d.cout, wk32, b32, (p0, p1), o32, c);
+                }
+                _ => forward_band(img, d, wk, bias, (p0, p1), o, c, s),
+            }
+            s.img = img_buf;
+        });
     (out, codes)
 }
 
@@ -192,8 +252,22 @@ fn backward_group<T: Real>(
     for i in images {
         let mut img_buf = std::mem::take(&mut s.img);
         let img = x.image(i, d.in_len(), &mut img_buf);
-        let dy = scratch(&mut s.dy, d.h * d.w * d.cout);
         let range = i * d.out_len()..(i + 1) * d.out_len();
+        if dx.is_none() && simd::first_layer_applies(d.cin, d.cout) {
+            let views = (
+                T::as_f32(img),
+                T::as_f32(&dp[range.clone()]),
+                T::as_f32_mut(dw),
+                T::as_f32_mut(db),
+            );
+            if let (Some(img32), Some(dp32), Some(dw32), Some(db32)) = views {
+                simd::pad_image(img32, d.h, d.w, d.cin, &mut s.pad);
+                simd::conv3_pool_dw(&s.pad, d.w, d.hp(), d.cout, dp32, &codes[range], dw32, db32);
+                s.img = img_buf;
+                continue;
+            }
+        }
+        let dy = scratch(&mut s.dy, d.h * d.w * d.cout);
         relu_pool_bwd(&dp[range.clone()], &codes[range], d.w, d.cout, dy, db);
         // Weight gradient over the rows that were pooled (an odd last row gets none).
         let mut r = 0;
@@ -203,7 +277,16 @@ fn backward_group<T: Real>(
             let cols = scratch(&mut s.cols, pixels * k);
             im2col(img, d.h, d.w, d.cin, r, re, cols);
             let dyb = &dy[r * d.w * d.cout..re * d.w * d.cout];
-            matmul(k, d.cout, pixels, dw, true, MatRef::transposed(cols, k), MatRef::rows(dyb, d.cout), Parallelism::None);
+            matmul(
+                k,
+                d.cout,
+                pixels,
+                dw,
+                true,
+                MatRef::transposed(cols, k),
+                MatRef::rows(dyb, d.cout),
+                Parallelism::None,
+            );
             r = re;
         }
         s.img = img_buf;
@@ -216,7 +299,16 @@ fn backward_group<T: Real>(
                 let cols = scratch(&mut s.cols, pixels * kt);
                 im2col(dy, d.h, d.w, d.cout, r, re, cols);
                 let dst = &mut dxi[r * d.w * d.cin..re * d.w * d.cin];
-                matmul(pixels, d.cin, kt, dst, false, MatRef::rows(cols, kt), MatRef::rows(wflip, d.cin), Parallelism::None);
+                matmul(
+                    pixels,
+                    d.cin,
+                    kt,
+                    dst,
+                    false,
+                    MatRef::rows(cols, kt),
+                    MatRef::rows(wflip, d.cin),
+                    Parallelism::None,
+                );
                 r = re;
             }
         }
@@ -229,16 +321,28 @@ struct Grads<T> {
     db: Vec<T>,
 }
 
-fn backward<T: Real>(x: Pixels<'_, T>, d: BlockDims, wk: &[T], dp: &[T], codes: &[u8], need_dx: bool) -> Grads<T> {
+fn backward<T: Real>(
+    x: Pixels<'_, T>,
+    d: BlockDims,
+    wk: &[T],
+    dp: &[T],
+    codes: &[u8],
+    need_dx: bool,
+) -> Grads<T> {
     let zero = T::from_f64(0.0);
     let per_group = d.n.div_ceil(GROUPS).max(1);
-    let groups: Vec<std::ops::Range<usize>> =
-        (0..d.n).step_by(per_group).map(|i| i..(i + per_group).min(d.n)).collect();
+    let groups: Vec<std::ops::Range<usize>> = (0..d.n)
+        .step_by(per_group)
+        .map(|i| i..(i + per_group).min(d.n))
+        .collect();
     let wflip = flip_kernel(wk, d.cin, d.cout);
     let mut dx = vec![zero; if need_dx { d.n * d.in_len() } else { 0 }];
     let dx_parts: Vec<Option<&mut [T]>> = if need_dx {
         let lengths: Vec<usize> = groups.iter().map(|g| g.len() * d.in_len()).collect();
-        kernels::split_lengths(&mut dx, &lengths).into_iter().map(Some).collect()
+        kernels::split_lengths(&mut dx, &lengths)
+            .into_iter()
+            .map(Some)
+            .collect()
     } else {
         groups.iter().map(|_| None).collect()
     };
@@ -258,7 +362,11 @@ fn backward<T: Real>(x: Pixels<'_, T>, d: BlockDims, wk: &[T], dp: &[T], codes: 
         dw.iter_mut().zip(&pw).for_each(|(a, b)| *a += *b);
         db.iter_mut().zip(&pb).for_each(|(a, b)| *a += *b);
     }
-    Grads { dx: need_dx.then_some(dx), dw, db }
+    Grads {
+        dx: need_dx.then_some(dx),
+        dw,
+        db,
+    }
 }
 
 impl ConvBlock {
@@ -273,25 +381,52 @@ impl ConvBlock {
     ) -> Result<(CpuStorage, Shape)> {
         let d = BlockDims::from_layouts(l1, l2, l3)?;
         let x = Pixels::<T>::from_storage(s1, l1)?;
-        let (out, codes) = forward(x, d, slice::<T>(s2, l2)?, slice::<T>(s3, l3)?, self.codes.is_some());
+        let (out, codes) = forward(
+            x,
+            d,
+            slice::<T>(s2, l2)?,
+            slice::<T>(s3, l3)?,
+            self.codes.is_some(),
+        );
         if let Some(saved) = &self.codes {
-            *saved.lock().map_err(|_| candle_core::Error::Msg("conv block: poisoned lock".into()))? = codes;
+            *saved
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("conv block: poisoned lock".into()))? = codes;
         }
-        Ok((T::to_cpu_storage_owned(out), Shape::from((d.n, d.hp(), d.wp(), d.cout))))
+        Ok((
+            T::to_cpu_storage_owned(out),
+            Shape::from((d.n, d.hp(), d.wp(), d.cout)),
+        ))
     }
 
-    fn bwd_typed<T: Real>(&self, x: &Tensor, wk: &Tensor, b: &Tensor, grad: &Tensor) -> Result<[Option<Tensor>; 3]> {
+    fn bwd_typed<T: Real>(
+        &self,
+        x: &Tensor,
+        wk: &Tensor,
+        b: &Tensor,
+        grad: &Tensor,
+    ) -> Result<[Option<Tensor>; 3]> {
         let (xl, wl, bl) = (x.layout().clone(), wk.layout().clone(), b.layout().clone());
         let d = BlockDims::from_layouts(&xl, &wl, &bl)?;
         let Some(saved) = &self.codes else {
             bail!("conv block: backward through an eval-mode forward");
         };
-        let codes = saved.lock().map_err(|_| candle_core::Error::Msg("conv block: poisoned lock".into()))?;
+        let codes = saved
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("conv block: poisoned lock".into()))?;
         if codes.len() != d.n * d.out_len() {
-            bail!("conv block: saved {} argmax codes, expected {}", codes.len(), d.n * d.out_len());
+            bail!(
+                "conv block: saved {} argmax codes, expected {}",
+                codes.len(),
+                d.n * d.out_len()
+            );
         }
         let need_dx = x.track_op() && x.dtype() == T::DTYPE;
-        let x = if x.is_contiguous() { x.clone() } else { x.contiguous()? };
+        let x = if x.is_contiguous() {
+            x.clone()
+        } else {
+            x.contiguous()?
+        };
         let (xg, xl) = x.storage_and_layout();
         let candle_core::Storage::Cpu(xs) = &*xg else {
             bail!("conv block: only the CPU device is supported");
@@ -305,7 +440,11 @@ impl ConvBlock {
             Some(dx) => Some(Tensor::from_vec(dx, (d.n, d.h, d.w, d.cin), dev)?),
             None => None,
         };
-        Ok([dx, Some(Tensor::from_vec(g.dw, (3, 3, d.cin, d.cout), dev)?), Some(Tensor::from_vec(g.db, d.cout, dev)?)])
+        Ok([
+            dx,
+            Some(Tensor::from_vec(g.dw, (3, 3, d.cin, d.cout), dev)?),
+            Some(Tensor::from_vec(g.db, d.cout, dev)?),
+        ])
     }
 }
 
@@ -326,7 +465,10 @@ impl CustomOp3 for ConvBlock {
         match s2 {
             CpuStorage::F32(_) => self.fwd_typed::<f32>(s1, l1, s2, l2, s3, l3),
             CpuStorage::F64(_) => self.fwd_typed::<f64>(s1, l1, s2, l2, s3, l3),
-            _ => bail!("conv block: weights must be f32 or f64, got {:?}", s2.dtype()),
+            _ => bail!(
+                "conv block: weights must be f32 or f64, got {:?}",
+                s2.dtype()
+            ),
         }
     }
 
@@ -344,43 +486,5 @@ impl CustomOp3 for ConvBlock {
             other => bail!("conv block: weights must be f32 or f64, got {other:?}"),
         };
         Ok((dx, dw, db))
-    }
-}
-
-#[cfg(test)]
-mod probe {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn probe_conv_speed() {
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-        pool.install(|| {
-            for (h, cin, cout) in [(64usize, 3usize, 32usize), (32, 32, 64), (16, 64, 128), (128, 3, 32), (64, 32, 64), (32, 64, 128)] {
-                let n = 64;
-                let d = BlockDims { n, h, w: h, cin, cout };
-                let x: Vec<f32> = (0..n * h * h * cin).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
-                let wk: Vec<f32> = (0..9 * cin * cout).map(|i| ((i * 31) % 100) as f32 / 100.0 - 0.5).collect();
-                let b = vec![0.01f32; cout];
-                let flops = 2.0 * (n * h * h * 9 * cin * cout) as f64;
-                let mut best = f64::MAX;
-                let mut codes = Vec::new();
-                for _ in 0..3 {
-                    let t = std::time::Instant::now();
-                    let (o, c) = forward(Pixels::Real(&x), d, &wk, &b, true);
-                    best = best.min(t.elapsed().as_secs_f64());
-                    std::hint::black_box(o);
-                    codes = c;
-                }
-                let dp = vec![0.1f32; n * d.out_len()];
-                let mut bbest = f64::MAX;
-                for _ in 0..2 {
-                    let t = std::time::Instant::now();
-                    let g = backward(Pixels::Real(&x), d, &wk, &dp, &codes, true);
-                    bbest = bbest.min(t.elapsed().as_secs_f64());
-                    std::hint::black_box(g.dw);
-                }
-                eprintln!("h={h} cin={cin} cout={cout}: fwd {:.1} ms ({:.1} GFLOP/s), bwd {:.1} ms ({:.1} GFLOP/s)", best * 1e3, flops / best / 1e9, bbest * 1e3, 2.0 * flops / bbest / 1e9);
-            }
-        });
     }
 }

@@ -11,6 +11,8 @@ use super::kernels::{fill_bias, matmul, pool_parallelism, MatRef, Real};
 use super::storage::{slice, with_slice};
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
 
 /// The op; `relu` fuses the activation.
 pub struct Dense {
@@ -24,10 +26,69 @@ fn dims(x: &Layout, w: &Layout, b: &Layout) -> Result<(usize, usize, usize)> {
     }
 }
 
-fn forward<T: Real>(x: &[T], w: &[T], b: &[T], (n, fin, fout): (usize, usize, usize), relu: bool) -> Vec<T> {
+/// Batches below this go through the latency path of [`forward`].
+const SMALL_BATCH: usize = 8;
+
+fn forward<T: Real>(
+    x: &[T],
+    w: &[T],
+    b: &[T],
+    (n, fin, fout): (usize, usize, usize),
+    relu: bool,
+) -> Vec<T> {
     let mut y = vec![T::from_f64(0.0); n * fout];
     fill_bias(&mut y, b);
-    matmul(n, fout, fin, &mut y, true, MatRef::rows(x, fin), MatRef::rows(w, fout), pool_parallelism());
+    let threads = rayon::current_num_threads();
+    if n < SMALL_BATCH && threads > 1 && fout >= 32 * threads {
+        // Latency path (greedy action selection): with a handful of rows the product is a
+        // matrix-vector product bound by reading the weights, which gemm runs on one thread;
+        // give each thread its own block of output columns (and so its share of the weights).
+        let chunk = fout.div_ceil(threads).next_multiple_of(16);
+        let starts: Vec<usize> = (0..fout).step_by(chunk).collect();
+        let parts: Vec<Vec<T>> = starts
+            .par_iter()
+            .map(|&c0| {
+                let cw = chunk.min(fout - c0);
+                let mut part = vec![T::from_f64(0.0); n * cw];
+                for (row, yrow) in part.chunks_exact_mut(cw).zip(y.chunks_exact(fout)) {
+                    row.copy_from_slice(&yrow[c0..c0 + cw]);
+                }
+                let wcols = MatRef {
+                    data: &w[c0..],
+                    row_stride: fout,
+                    col_stride: 1,
+                };
+                matmul(
+                    n,
+                    cw,
+                    fin,
+                    &mut part,
+                    true,
+                    MatRef::rows(x, fin),
+                    wcols,
+                    Parallelism::None,
+                );
+                part
+            })
+            .collect();
+        for (&c0, part) in starts.iter().zip(&parts) {
+            let cw = part.len() / n;
+            for (yrow, prow) in y.chunks_exact_mut(fout).zip(part.chunks_exact(cw)) {
+                yrow[c0..c0 + cw].copy_from_slice(prow);
+            }
+        }
+    } else {
+        matmul(
+            n,
+            fout,
+            fin,
+            &mut y,
+            true,
+            MatRef::rows(x, fin),
+            MatRef::rows(w, fout),
+            pool_parallelism(),
+        );
+    }
     if relu {
         let zero = T::from_f64(0.0);
         y.iter_mut().for_each(|v| {
@@ -40,7 +101,14 @@ fn forward<T: Real>(x: &[T], w: &[T], b: &[T], (n, fin, fout): (usize, usize, us
 }
 
 impl Dense {
-    fn bwd_typed<T: Real>(&self, x: &Tensor, w: &Tensor, b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<[Option<Tensor>; 3]> {
+    fn bwd_typed<T: Real>(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<[Option<Tensor>; 3]> {
         let (n, fin, fout) = dims(x.layout(), w.layout(), b.layout())?;
         let zero = T::from_f64(0.0);
         // Gradient of the pre-activation: PyTorch's ReLU passes nothing at exactly 0.
@@ -61,19 +129,41 @@ impl Dense {
         let par = pool_parallelism();
         let mut dw = vec![zero; fin * fout];
         with_slice::<T, _>(x, |xs| {
-            matmul(fin, fout, n, &mut dw, false, MatRef::transposed(xs, fin), MatRef::rows(&dz, fout), par)
+            matmul(
+                fin,
+                fout,
+                n,
+                &mut dw,
+                false,
+                MatRef::transposed(xs, fin),
+                MatRef::rows(&dz, fout),
+                par,
+            )
         })?;
         let dx = if x.track_op() {
             let mut dx = vec![zero; n * fin];
             with_slice::<T, _>(w, |ws| {
-                matmul(n, fin, fout, &mut dx, false, MatRef::rows(&dz, fout), MatRef::transposed(ws, fout), par)
+                matmul(
+                    n,
+                    fin,
+                    fout,
+                    &mut dx,
+                    false,
+                    MatRef::rows(&dz, fout),
+                    MatRef::transposed(ws, fout),
+                    par,
+                )
             })?;
             Some(Tensor::from_vec(dx, (n, fin), x.device())?)
         } else {
             None
         };
         let dev = w.device();
-        Ok([dx, Some(Tensor::from_vec(dw, (fin, fout), dev)?), Some(Tensor::from_vec(db, fout, dev)?)])
+        Ok([
+            dx,
+            Some(Tensor::from_vec(dw, (fin, fout), dev)?),
+            Some(Tensor::from_vec(db, fout, dev)?),
+        ])
     }
 }
 
@@ -97,14 +187,33 @@ impl CustomOp3 for Dense {
     ) -> Result<(CpuStorage, Shape)> {
         let d = dims(l1, l2, l3)?;
         let y = match s2 {
-            CpuStorage::F32(_) => CpuStorage::F32(forward(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d, self.relu)),
-            CpuStorage::F64(_) => CpuStorage::F64(forward(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, d, self.relu)),
+            CpuStorage::F32(_) => CpuStorage::F32(forward(
+                slice(s1, l1)?,
+                slice(s2, l2)?,
+                slice(s3, l3)?,
+                d,
+                self.relu,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(forward(
+                slice(s1, l1)?,
+                slice(s2, l2)?,
+                slice(s3, l3)?,
+                d,
+                self.relu,
+            )),
             _ => bail!("dense: weights must be f32 or f64, got {:?}", s2.dtype()),
         };
         Ok((y, Shape::from((d.0, d.2))))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, b: &Tensor, res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let [dx, dw, db] = match w.dtype() {
             DType::F32 => self.bwd_typed::<f32>(x, w, b, res, grad)?,
             DType::F64 => self.bwd_typed::<f64>(x, w, b, res, grad)?,

@@ -17,7 +17,12 @@ pub fn kaiming_uniform_bound(fan_in: usize) -> f64 {
 }
 
 /// A tensor of `shape` with entries U(-bound, bound) from `rng`, in `dtype`.
-pub fn uniform_tensor(rng: &mut impl Rng, shape: &[usize], bound: f64, dtype: DType) -> Result<Tensor> {
+pub fn uniform_tensor(
+    rng: &mut impl Rng,
+    shape: &[usize],
+    bound: f64,
+    dtype: DType,
+) -> Result<Tensor> {
     let n: usize = shape.iter().product();
     let values: Vec<f64> = (0..n).map(|_| uniform(rng, [-bound, bound])).collect();
     Tensor::from_vec(values, shape, &Device::Cpu)?.to_dtype(dtype)
@@ -43,7 +48,10 @@ mod tests {
         let mut r2 = crate::rng::episode_rng(3, "init-test", 0);
         let a = uniform_tensor(&mut r1, &[64, 10], 0.2, DType::F32).unwrap();
         let b = uniform_tensor(&mut r2, &[64, 10], 0.2, DType::F32).unwrap();
-        let (va, vb) = (a.flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        let (va, vb) = (
+            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
         assert_eq!(va, vb);
         assert!(va.iter().all(|v| v.abs() <= 0.2));
         let mean = va.iter().map(|&v| v as f64).sum::<f64>() / va.len() as f64;

@@ -17,10 +17,28 @@ use candle_core::WithDType;
 use gemm::Parallelism;
 
 /// The float types the network runs in: `f32` for training and inference, `f64` for the
-/// finite-difference gradient checks.
-pub trait Real: WithDType {}
-impl Real for f32 {}
-impl Real for f64 {}
+/// finite-difference gradient checks. The `f32` views let generic code hand f32 data to the
+/// SIMD kernels of [`super::simd`] without unsafe casts.
+pub trait Real: WithDType {
+    fn as_f32(s: &[Self]) -> Option<&[f32]>;
+    fn as_f32_mut(s: &mut [Self]) -> Option<&mut [f32]>;
+}
+impl Real for f32 {
+    fn as_f32(s: &[f32]) -> Option<&[f32]> {
+        Some(s)
+    }
+    fn as_f32_mut(s: &mut [f32]) -> Option<&mut [f32]> {
+        Some(s)
+    }
+}
+impl Real for f64 {
+    fn as_f32(_: &[f64]) -> Option<&[f32]> {
+        None
+    }
+    fn as_f32_mut(_: &mut [f64]) -> Option<&mut [f32]> {
+        None
+    }
+}
 
 /// Argmax code of a pooling window whose maximum is not positive: after the ReLU the output is
 /// 0 and no gradient flows (PyTorch's ReLU has gradient 0 at 0).
@@ -29,7 +47,15 @@ pub const NO_GRAD: u8 = 4;
 /// Writes the im2col matrix of conv rows `r0..r1` of one `h x w x c` image into `cols`
 /// (`(r1 - r0) * w` rows of `9 * c` values, column `(ky * 3 + kx) * c + ci`), with zero padding
 /// of one pixel on every side.
-pub fn im2col<T: Real>(img: &[T], h: usize, w: usize, c: usize, r0: usize, r1: usize, cols: &mut [T]) {
+pub fn im2col<T: Real>(
+    img: &[T],
+    h: usize,
+    w: usize,
+    c: usize,
+    r0: usize,
+    r1: usize,
+    cols: &mut [T],
+) {
     let k = 9 * c;
     let run = 3 * c;
     let zero = T::from_f64(0.0);
@@ -75,7 +101,29 @@ pub fn fill_bias<T: Real>(rows: &mut [T], bias: &[T]) {
 /// (`w x c` per row, pre-activation). Writes the pooled values to `out` (`wp = w / 2` columns)
 /// and, when asked, each output's argmax code `dy * 2 + dx` (the first maximum in row-major
 /// window order, as PyTorch picks it) or [`NO_GRAD`] when the window's maximum is not positive.
-pub fn relu_pool<T: Real>(y: &[T], w: usize, c: usize, out: &mut [T], mut codes: Option<&mut [u8]>) {
+pub fn relu_pool<T: Real>(
+    y: &[T],
+    w: usize,
+    c: usize,
+    out: &mut [T],
+    mut codes: Option<&mut [u8]>,
+) {
+    if let (Some(y32), Some(o32)) = (T::as_f32(y), T::as_f32_mut(out)) {
+        if super::simd::relu_pool(y32, w, c, o32, codes.as_deref_mut()) {
+            return;
+        }
+    }
+    relu_pool_scalar(y, w, c, out, codes)
+}
+
+/// The portable body of [`relu_pool`] (also the reference the SIMD version is tested against).
+pub fn relu_pool_scalar<T: Real>(
+    y: &[T],
+    w: usize,
+    c: usize,
+    out: &mut [T],
+    mut codes: Option<&mut [u8]>,
+) {
     let wp = w / 2;
     let zero = T::from_f64(0.0);
     let prows = out.len() / (wp * c);
@@ -135,7 +183,33 @@ pub fn relu_pool<T: Real>(y: &[T], w: usize, c: usize, out: &mut [T], mut codes:
 /// Adjoint of [`relu_pool`]: writes the gradient of the conv rows (`dy`, `w x c` per row, every
 /// value, zeros where no gradient flows) from the pooled gradient `dp` and the argmax `codes`,
 /// and adds each channel's total to `db` (the bias gradient).
-pub fn relu_pool_bwd<T: Real>(dp: &[T], codes: &[u8], w: usize, c: usize, dy: &mut [T], db: &mut [T]) {
+pub fn relu_pool_bwd<T: Real>(
+    dp: &[T],
+    codes: &[u8],
+    w: usize,
+    c: usize,
+    dy: &mut [T],
+    db: &mut [T],
+) {
+    if let (Some(dp32), Some(dy32), Some(db32)) =
+        (T::as_f32(dp), T::as_f32_mut(dy), T::as_f32_mut(db))
+    {
+        if super::simd::relu_pool_bwd(dp32, codes, w, c, dy32, db32) {
+            return;
+        }
+    }
+    relu_pool_bwd_scalar(dp, codes, w, c, dy, db)
+}
+
+/// The portable body of [`relu_pool_bwd`].
+pub fn relu_pool_bwd_scalar<T: Real>(
+    dp: &[T],
+    codes: &[u8],
+    w: usize,
+    c: usize,
+    dy: &mut [T],
+    db: &mut [T],
+) {
     let wp = w / 2;
     let zero = T::from_f64(0.0);
     let prows = dp.len() / (wp * c);
@@ -188,11 +262,19 @@ pub struct MatRef<'a, T> {
 impl<'a, T> MatRef<'a, T> {
     /// A row-major matrix with `cols` columns.
     pub fn rows(data: &'a [T], cols: usize) -> Self {
-        Self { data, row_stride: cols, col_stride: 1 }
+        Self {
+            data,
+            row_stride: cols,
+            col_stride: 1,
+        }
     }
     /// The transpose of a row-major matrix with `cols` columns.
     pub fn transposed(data: &'a [T], cols: usize) -> Self {
-        Self { data, row_stride: 1, col_stride: cols }
+        Self {
+            data,
+            row_stride: 1,
+            col_stride: cols,
+        }
     }
     fn check(&self, rows: usize, cols: usize) {
         if rows > 0 && cols > 0 {
@@ -205,6 +287,7 @@ impl<'a, T> MatRef<'a, T> {
 /// `dst[m x n] (row-major) = (accumulate ? dst : 0) + a[m x k] * b[k x n]`, through the `gemm`
 /// crate (which picks AVX-512, AVX2+FMA or scalar kernels at run time). Bounds are checked
 /// before the unsafe call.
+#[allow(clippy::too_many_arguments)] // the BLAS shape: sizes, destination, two operands
 pub fn matmul<T: Real>(
     m: usize,
     n: usize,
@@ -280,7 +363,14 @@ mod tests {
     use super::*;
 
     /// Direct 3x3 'same' convolution (the definition), for checking im2col + gemm.
-    fn conv_direct(img: &[f64], h: usize, w: usize, cin: usize, wk: &[f64], cout: usize) -> Vec<f64> {
+    fn conv_direct(
+        img: &[f64],
+        h: usize,
+        w: usize,
+        cin: usize,
+        wk: &[f64],
+        cout: usize,
+    ) -> Vec<f64> {
         let mut out = vec![0.0; h * w * cout];
         for y in 0..h {
             for x in 0..w {
@@ -288,7 +378,8 @@ mod tests {
                     let mut s = 0.0;
                     for ky in 0..3 {
                         for kx in 0..3 {
-                            let (iy, ix) = (y as isize + ky as isize - 1, x as isize + kx as isize - 1);
+                            let (iy, ix) =
+                                (y as isize + ky as isize - 1, x as isize + kx as isize - 1);
                             if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
                                 continue;
                             }
@@ -324,7 +415,16 @@ mod tests {
         let mut cols = vec![0.0; 3 * w * 9 * cin];
         im2col(&img, h, w, cin, 1, 4, &mut cols);
         let mut got = vec![0.0; 3 * w * cout];
-        matmul(3 * w, cout, 9 * cin, &mut got, false, MatRef::rows(&cols, 9 * cin), MatRef::rows(&wk, cout), Parallelism::None);
+        matmul(
+            3 * w,
+            cout,
+            9 * cin,
+            &mut got,
+            false,
+            MatRef::rows(&cols, 9 * cin),
+            MatRef::rows(&wk, cout),
+            Parallelism::None,
+        );
         for (g, e) in got.iter().zip(&want[w * cout..4 * w * cout]) {
             assert!((g - e).abs() < 1e-12, "{g} vs {e}");
         }
@@ -377,7 +477,16 @@ mod tests {
         let at = [1.0, 3.0, 2.0, 4.0];
         let b = [5.0, 6.0];
         let mut dst = [1.0, 1.0];
-        matmul(2, 1, 2, &mut dst, true, MatRef::transposed(&at, 2), MatRef::rows(&b, 1), Parallelism::None);
+        matmul(
+            2,
+            1,
+            2,
+            &mut dst,
+            true,
+            MatRef::transposed(&at, 2),
+            MatRef::rows(&b, 1),
+            Parallelism::None,
+        );
         assert_eq!(dst, [18.0, 40.0]);
     }
 

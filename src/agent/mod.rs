@@ -21,8 +21,9 @@ pub mod kernels;
 pub mod log;
 pub mod net;
 pub mod replay;
-pub mod tabular;
+pub mod simd;
 mod storage;
+pub mod tabular;
 #[cfg(test)]
 mod tests;
 
@@ -38,12 +39,22 @@ pub enum AgentError {
     Config(String),
     #[error("invalid training batch: {0}")]
     Batch(String),
-    #[error("frame {index} has {found} bytes, expected {expected} ({resolution}x{resolution} RGB)")]
-    Frame { index: usize, found: usize, expected: usize, resolution: usize },
+    #[error(
+        "frame {index} has {found} bytes, expected {expected} ({resolution}x{resolution} RGB)"
+    )]
+    Frame {
+        index: usize,
+        found: usize,
+        expected: usize,
+        resolution: usize,
+    },
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },
     #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("tensor computation failed: {0}")]
     Candle(#[from] candle_core::Error),
     #[error("thread pool: {0}")]

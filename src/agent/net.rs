@@ -39,22 +39,37 @@ pub struct NetConfig {
 impl NetConfig {
     /// The paper's network: 128x128 input, widths 32/64/128 and 256/128, dropout 0.5.
     pub fn paper(actions: usize) -> Self {
-        Self { resolution: 128, channels: [32, 64, 128], dense: [256, 128], actions, dropout: 0.5 }
+        Self {
+            resolution: 128,
+            channels: [32, 64, 128],
+            dense: [256, 128],
+            actions,
+            dropout: 0.5,
+        }
     }
 
     /// The paper's widths on 64x64 frames (2,224,068 parameters with 4 actions): a faster preset
     /// with the same shape.
     pub fn preset64(actions: usize) -> Self {
-        Self { resolution: 64, ..Self::paper(actions) }
+        Self {
+            resolution: 64,
+            ..Self::paper(actions)
+        }
     }
 
     pub fn validate(&self) -> Result<()> {
         let mut problems = Vec::new();
         if self.resolution < 8 {
-            problems.push(format!("resolution {} is below 8 (three 2x2 poolings)", self.resolution));
+            problems.push(format!(
+                "resolution {} is below 8 (three 2x2 poolings)",
+                self.resolution
+            ));
         }
         if self.channels.contains(&0) || self.dense.contains(&0) {
-            problems.push(format!("zero width in channels {:?} / dense {:?}", self.channels, self.dense));
+            problems.push(format!(
+                "zero width in channels {:?} / dense {:?}",
+                self.channels, self.dense
+            ));
         }
         if self.actions == 0 {
             problems.push("no actions".into());
@@ -88,22 +103,42 @@ impl NetConfig {
     /// Every layer's name, output shape (per sample: `[H, W, C]` or `[features]`) and parameter
     /// count, as in the paper's Table 1.
     pub fn layers(&self) -> Vec<LayerInfo> {
-        let mut out = vec![LayerInfo::new("input", vec![self.resolution, self.resolution, 3], 0)];
+        let mut out = vec![LayerInfo::new(
+            "input",
+            vec![self.resolution, self.resolution, 3],
+            0,
+        )];
         let mut cin = 3;
         for (k, &c) in self.channels.iter().enumerate() {
             let s = self.side_after(k);
-            out.push(LayerInfo::new(format!("conv{}", k + 1), vec![s, s, c], 9 * cin * c + c));
-            out.push(LayerInfo::new(format!("pool{}", k + 1), vec![s / 2, s / 2, c], 0));
+            out.push(LayerInfo::new(
+                format!("conv{}", k + 1),
+                vec![s, s, c],
+                9 * cin * c + c,
+            ));
+            out.push(LayerInfo::new(
+                format!("pool{}", k + 1),
+                vec![s / 2, s / 2, c],
+                0,
+            ));
             cin = c;
         }
         out.push(LayerInfo::new("flatten", vec![self.flat_features()], 0));
         let mut fin = self.flat_features();
         for (k, &f) in self.dense.iter().enumerate() {
-            out.push(LayerInfo::new(format!("dense{}", k + 1), vec![f], fin * f + f));
+            out.push(LayerInfo::new(
+                format!("dense{}", k + 1),
+                vec![f],
+                fin * f + f,
+            ));
             out.push(LayerInfo::new(format!("dropout{}", k + 1), vec![f], 0));
             fin = f;
         }
-        out.push(LayerInfo::new("output", vec![self.actions], fin * self.actions + self.actions));
+        out.push(LayerInfo::new(
+            "output",
+            vec![self.actions],
+            fin * self.actions + self.actions,
+        ));
         out
     }
 
@@ -117,14 +152,26 @@ impl NetConfig {
         let mut specs = Vec::new();
         let mut cin = 3;
         for (k, &c) in self.channels.iter().enumerate() {
-            specs.push(ParamSpec::new(format!("conv{}.weight", k + 1), vec![3, 3, cin, c], 9 * cin));
-            specs.push(ParamSpec::new(format!("conv{}.bias", k + 1), vec![c], 9 * cin));
+            specs.push(ParamSpec::new(
+                format!("conv{}.weight", k + 1),
+                vec![3, 3, cin, c],
+                9 * cin,
+            ));
+            specs.push(ParamSpec::new(
+                format!("conv{}.bias", k + 1),
+                vec![c],
+                9 * cin,
+            ));
             cin = c;
         }
         let mut fin = self.flat_features();
         let outs = [self.dense[0], self.dense[1], self.actions];
         for (k, &f) in outs.iter().enumerate() {
-            let name = if k < 2 { format!("dense{}", k + 1) } else { "output".to_string() };
+            let name = if k < 2 {
+                format!("dense{}", k + 1)
+            } else {
+                "output".to_string()
+            };
             specs.push(ParamSpec::new(format!("{name}.weight"), vec![fin, f], fin));
             specs.push(ParamSpec::new(format!("{name}.bias"), vec![f], fin));
             fin = f;
@@ -143,7 +190,11 @@ pub struct LayerInfo {
 
 impl LayerInfo {
     fn new(name: impl Into<String>, output: Vec<usize>, params: usize) -> Self {
-        Self { name: name.into(), output, params }
+        Self {
+            name: name.into(),
+            output,
+            params,
+        }
     }
 }
 
@@ -156,7 +207,11 @@ struct ParamSpec {
 
 impl ParamSpec {
     fn new(name: String, shape: Vec<usize>, fan_in: usize) -> Self {
-        Self { name, shape, fan_in }
+        Self {
+            name,
+            shape,
+            fan_in,
+        }
     }
 }
 
@@ -201,7 +256,12 @@ impl Batch<'_> {
         if n == 0 {
             return Err(AgentError::Batch("empty batch".into()));
         }
-        let lens = [self.actions.len(), self.rewards.len(), self.next_states.len(), self.dones.len()];
+        let lens = [
+            self.actions.len(),
+            self.rewards.len(),
+            self.next_states.len(),
+            self.dones.len(),
+        ];
         if lens.iter().any(|&l| l != n) {
             return Err(AgentError::Batch(format!(
                 "{n} states but {} actions, {} rewards, {} next states, {} dones",
@@ -209,10 +269,16 @@ impl Batch<'_> {
             )));
         }
         if let Some(a) = self.actions.iter().find(|&&a| a >= cfg.actions) {
-            return Err(AgentError::Batch(format!("action {a} out of range (network has {})", cfg.actions)));
+            return Err(AgentError::Batch(format!(
+                "action {a} out of range (network has {})",
+                cfg.actions
+            )));
         }
         if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
-            return Err(AgentError::Batch(format!("gamma {} is outside [0, 1]", self.gamma)));
+            return Err(AgentError::Batch(format!(
+                "gamma {} is outside [0, 1]",
+                self.gamma
+            )));
         }
         if let Some(r) = self.rewards.iter().find(|r| !r.is_finite()) {
             return Err(AgentError::Batch(format!("non-finite reward {r}")));
@@ -239,7 +305,10 @@ pub struct QNet {
 
 impl std::fmt::Debug for QNet {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("QNet").field("cfg", &self.cfg).field("dtype", &self.dtype).finish_non_exhaustive()
+        f.debug_struct("QNet")
+            .field("cfg", &self.cfg)
+            .field("dtype", &self.dtype)
+            .finish_non_exhaustive()
     }
 }
 
@@ -255,7 +324,12 @@ impl QNet {
         let mut rng = crate::rng::episode_rng(seed, "agent-init", 0);
         let mut params = Vec::new();
         for spec in cfg.param_specs() {
-            let t = uniform_tensor(&mut rng, &spec.shape, kaiming_uniform_bound(spec.fan_in), dtype)?;
+            let t = uniform_tensor(
+                &mut rng,
+                &spec.shape,
+                kaiming_uniform_bound(spec.fan_in),
+                dtype,
+            )?;
             params.push(Var::from_tensor(&t)?);
         }
         Ok(Self { cfg, dtype, params })
@@ -292,12 +366,21 @@ impl QNet {
         let mut bytes = Vec::with_capacity(frames.len() * want);
         for (index, f) in frames.iter().enumerate() {
             if f.len() != want {
-                return Err(AgentError::Frame { index, found: f.len(), expected: want, resolution: self.cfg.resolution });
+                return Err(AgentError::Frame {
+                    index,
+                    found: f.len(),
+                    expected: want,
+                    resolution: self.cfg.resolution,
+                });
             }
             bytes.extend_from_slice(f);
         }
         let r = self.cfg.resolution;
-        Ok(Tensor::from_vec(bytes, (frames.len(), r, r, 3), &Device::Cpu)?)
+        Ok(Tensor::from_vec(
+            bytes,
+            (frames.len(), r, r, 3),
+            &Device::Cpu,
+        )?)
     }
 
     /// The network on `x` (`[N, H, W, 3]` u8). With `train`, the graph is recorded for the
@@ -318,7 +401,11 @@ impl QNet {
         for l in 0..3 {
             let (w, b) = (p(6 + 2 * l), p(7 + 2 * l));
             let op = Dense { relu: l < 2 };
-            h = if train { h.apply_op3(w, b, op)? } else { h.apply_op3_no_bwd(w, b, &op)? };
+            h = if train {
+                h.apply_op3(w, b, op)?
+            } else {
+                h.apply_op3_no_bwd(w, b, &op)?
+            };
             if let Some(mask) = masks.get(l).filter(|_| l < 2 && train) {
                 h = h.mul(mask)?;
             }
@@ -355,7 +442,15 @@ impl QNet {
             .dense
             .iter()
             .map(|&width| {
-                let m: Vec<f64> = (0..n * width).map(|_| if crate::rng::unit(rng) < p { 0.0 } else { scale }).collect();
+                let m: Vec<f64> = (0..n * width)
+                    .map(|_| {
+                        if crate::rng::unit(rng) < p {
+                            0.0
+                        } else {
+                            scale
+                        }
+                    })
+                    .collect();
                 Ok(Tensor::from_vec(m, (n, width), &Device::Cpu)?.to_dtype(self.dtype)?)
             })
             .collect()
@@ -363,7 +458,14 @@ impl QNet {
 
     /// The TD loss graph: training forward on `x`, Q of the taken actions, loss against the
     /// fixed targets `y`. Returns (loss scalar, Q-values `[N, actions]`).
-    pub(crate) fn loss_graph(&self, x: &Tensor, actions: &[usize], y: &[f64], masks: &[Tensor], loss: TdLoss) -> Result<(Tensor, Tensor)> {
+    pub(crate) fn loss_graph(
+        &self,
+        x: &Tensor,
+        actions: &[usize],
+        y: &[f64],
+        masks: &[Tensor],
+        loss: TdLoss,
+    ) -> Result<(Tensor, Tensor)> {
         let (n, a) = (actions.len(), self.cfg.actions);
         let q = self.forward(x, true, masks)?;
         let mut onehot = vec![0.0f64; n * a];
@@ -390,15 +492,35 @@ impl QNet {
     /// (Double DQN: the online network's argmax valued by the target network), computed without
     /// gradients and without dropout; online forward with fresh dropout masks from `rng`; loss
     /// on the taken actions; backward; one Adam update of this network.
-    pub fn train_step(&mut self, target: &QNet, batch: &Batch<'_>, opt: &mut Adam, rng: &mut impl Rng) -> Result<StepStats> {
+    pub fn train_step(
+        &mut self,
+        target: &QNet,
+        batch: &Batch<'_>,
+        opt: &mut Adam,
+        rng: &mut impl Rng,
+    ) -> Result<StepStats> {
         if target.cfg != self.cfg {
-            return Err(AgentError::Config(format!("target network {:?} differs from online {:?}", target.cfg, self.cfg)));
+            return Err(AgentError::Config(format!(
+                "target network {:?} differs from online {:?}",
+                target.cfg, self.cfg
+            )));
         }
         batch.validate(&self.cfg)?;
         let (n, a) = (batch.len(), self.cfg.actions);
         let q_next = target.q_flat(&batch.next_states)?;
-        let chooser = if batch.double_dqn { self.q_flat(&batch.next_states)? } else { q_next.clone() };
-        let y = td_targets(&q_next, &chooser, a, &batch.rewards, &batch.dones, batch.gamma);
+        let chooser = if batch.double_dqn {
+            self.q_flat(&batch.next_states)?
+        } else {
+            q_next.clone()
+        };
+        let y = td_targets(
+            &q_next,
+            &chooser,
+            a,
+            &batch.rewards,
+            &batch.dones,
+            batch.gamma,
+        );
         let x = self.frames_tensor(&batch.states)?;
         let masks = self.dropout_masks(n, rng)?;
         let (loss, q) = self.loss_graph(&x, &batch.actions, &y, &masks, batch.loss)?;
@@ -406,7 +528,10 @@ impl QNet {
         opt.step(&self.params, &grads)?;
         let q = q.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         let mean_max_q = q.chunks(a).map(|r| r[argmax(r)]).sum::<f32>() / n as f32;
-        Ok(StepStats { loss: loss.to_dtype(DType::F32)?.to_scalar::<f32>()?, mean_max_q })
+        Ok(StepStats {
+            loss: loss.to_dtype(DType::F32)?.to_scalar::<f32>()?,
+            mean_max_q,
+        })
     }
 
     fn check_same_shape(&self, other: &QNet) -> Result<()> {
@@ -433,7 +558,9 @@ impl QNet {
     pub fn soft_update(&mut self, other: &QNet, tau: f64) -> Result<()> {
         self.check_same_shape(other)?;
         if !(0.0..=1.0).contains(&tau) {
-            return Err(AgentError::Config(format!("soft update tau {tau} is outside [0, 1]")));
+            return Err(AgentError::Config(format!(
+                "soft update tau {tau} is outside [0, 1]"
+            )));
         }
         for (p, o) in self.params.iter().zip(&other.params) {
             p.as_tensor().inplace_op2(o.as_tensor(), &Lerp { tau })?;
@@ -453,20 +580,39 @@ impl QNet {
         if let Some(opt) = opt {
             let (m, v) = opt.moments();
             if m.len() != self.params.len() {
-                return Err(AgentError::Config("Adam state belongs to another network".into()));
+                return Err(AgentError::Config(
+                    "Adam state belongs to another network".into(),
+                ));
             }
             for ((name, p), (m, v)) in names.iter().zip(&self.params).zip(m.iter().zip(v)) {
-                map.insert(format!("adam.m.{name}"), Tensor::from_slice(m, p.shape(), &Device::Cpu)?);
-                map.insert(format!("adam.v.{name}"), Tensor::from_slice(v, p.shape(), &Device::Cpu)?);
+                map.insert(
+                    format!("adam.m.{name}"),
+                    Tensor::from_slice(m, p.shape(), &Device::Cpu)?,
+                );
+                map.insert(
+                    format!("adam.v.{name}"),
+                    Tensor::from_slice(v, p.shape(), &Device::Cpu)?,
+                );
             }
-            map.insert("adam.step".into(), Tensor::from_vec(vec![opt.steps() as i64], 1, &Device::Cpu)?);
+            map.insert(
+                "adam.step".into(),
+                Tensor::from_vec(vec![opt.steps() as i64], 1, &Device::Cpu)?,
+            );
             let c = opt.config();
-            map.insert("adam.hyper".into(), Tensor::from_vec(vec![c.lr, c.beta1, c.beta2, c.eps], 4, &Device::Cpu)?);
+            map.insert(
+                "adam.hyper".into(),
+                Tensor::from_vec(vec![c.lr, c.beta1, c.beta2, c.eps], 4, &Device::Cpu)?,
+            );
         }
         let tmp = path.with_extension("safetensors.tmp");
-        candle_core::safetensors::save(&map, &tmp)
-            .map_err(|e| AgentError::Checkpoint { path: path.to_path_buf(), message: e.to_string() })?;
-        std::fs::rename(&tmp, path).map_err(|e| AgentError::Io { path: path.to_path_buf(), source: e })
+        candle_core::safetensors::save(&map, &tmp).map_err(|e| AgentError::Checkpoint {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        std::fs::rename(&tmp, path).map_err(|e| AgentError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })
     }
 
     /// Reads a file written by [`QNet::save`] into a network of shape `cfg`, with the Adam state
@@ -475,8 +621,12 @@ impl QNet {
     /// with the first differing tensor named.
     pub fn load(cfg: NetConfig, path: &Path) -> Result<(QNet, Option<Adam>)> {
         cfg.validate()?;
-        let err = |message: String| AgentError::Checkpoint { path: path.to_path_buf(), message };
-        let map = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| err(e.to_string()))?;
+        let err = |message: String| AgentError::Checkpoint {
+            path: path.to_path_buf(),
+            message,
+        };
+        let map =
+            candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| err(e.to_string()))?;
         let specs = cfg.param_specs();
         let has_adam = map.contains_key("adam.step");
         let mut expected: HashSet<String> = specs.iter().map(|s| s.name.clone()).collect();
@@ -491,10 +641,14 @@ impl QNet {
         let mut unexpected: Vec<&String> = map.keys().filter(|k| !expected.contains(*k)).collect();
         unexpected.sort();
         if let Some(k) = unexpected.first() {
-            return Err(err(format!("unexpected tensor {k:?} (written for another network?)")));
+            return Err(err(format!(
+                "unexpected tensor {k:?} (written for another network?)"
+            )));
         }
         let get = |name: &str, shape: &[usize]| -> Result<Tensor> {
-            let t = map.get(name).ok_or_else(|| err(format!("missing tensor {name:?}")))?;
+            let t = map
+                .get(name)
+                .ok_or_else(|| err(format!("missing tensor {name:?}")))?;
             if t.dims() != shape {
                 return Err(err(format!(
                     "tensor {name:?} has shape {:?} but the config {cfg:?} expects {shape:?}",
@@ -507,19 +661,47 @@ impl QNet {
         for s in &specs {
             params.push(Var::from_tensor(&get(&s.name, &s.shape)?)?);
         }
-        let net = QNet { cfg: cfg.clone(), dtype: DType::F32, params };
+        let net = QNet {
+            cfg: cfg.clone(),
+            dtype: DType::F32,
+            params,
+        };
         let adam = if has_adam {
             let mut m = Vec::new();
             let mut v = Vec::new();
             for s in &specs {
-                m.push(get(&format!("adam.m.{}", s.name), &s.shape)?.flatten_all()?.to_vec1::<f32>()?);
-                v.push(get(&format!("adam.v.{}", s.name), &s.shape)?.flatten_all()?.to_vec1::<f32>()?);
+                m.push(
+                    get(&format!("adam.m.{}", s.name), &s.shape)?
+                        .flatten_all()?
+                        .to_vec1::<f32>()?,
+                );
+                v.push(
+                    get(&format!("adam.v.{}", s.name), &s.shape)?
+                        .flatten_all()?
+                        .to_vec1::<f32>()?,
+                );
             }
-            let step = map.get("adam.step").map(|t| t.to_dtype(DType::I64)?.to_vec1::<i64>()).transpose()?;
-            let hyper = map.get("adam.hyper").map(|t| t.to_dtype(DType::F64)?.to_vec1::<f64>()).transpose()?;
+            let step = map
+                .get("adam.step")
+                .map(|t| t.to_dtype(DType::I64)?.to_vec1::<i64>())
+                .transpose()?;
+            let hyper = map
+                .get("adam.hyper")
+                .map(|t| t.to_dtype(DType::F64)?.to_vec1::<f64>())
+                .transpose()?;
             match (step.as_deref(), hyper.as_deref()) {
                 (Some(&[step]), Some(&[lr, beta1, beta2, eps])) if step >= 0 => {
-                    Some(Adam::from_parts(AdamConfig { lr, beta1, beta2, eps }, step as u64, m, v)?)
+                    Some(Adam::from_parts(
+                        AdamConfig {
+                            lr,
+                            beta1,
+                            beta2,
+                            eps,
+                        },
+                        step as u64,
+                        m,
+                        v,
+                    )?)
                 }
                 _ => return Err(err("adam.step / adam.hyper are malformed".into())),
             }
@@ -532,14 +714,25 @@ impl QNet {
 
 /// TD targets `r + gamma * (1 - done) * q_next[argmax chooser]`, per transition: `chooser` is
 /// `q_next` itself for DQN and the online network's next-state values for Double DQN.
-pub fn td_targets(q_next: &[f32], chooser: &[f32], actions: usize, rewards: &[f32], dones: &[bool], gamma: f32) -> Vec<f64> {
+pub fn td_targets(
+    q_next: &[f32],
+    chooser: &[f32],
+    actions: usize,
+    rewards: &[f32],
+    dones: &[bool],
+    gamma: f32,
+) -> Vec<f64> {
     rewards
         .iter()
         .zip(dones)
         .enumerate()
         .map(|(i, (&r, &done))| {
             let best = argmax(&chooser[i * actions..(i + 1) * actions]);
-            let bootstrap = if done { 0.0 } else { q_next[i * actions + best] as f64 };
+            let bootstrap = if done {
+                0.0
+            } else {
+                q_next[i * actions + best] as f64
+            };
             r as f64 + gamma as f64 * bootstrap
         })
         .collect()

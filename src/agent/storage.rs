@@ -9,13 +9,20 @@ use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor, WithDType};
 pub fn slice<'a, T: WithDType>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [T]> {
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&storage.as_slice::<T>()?[start..end]),
-        None => bail!("fovea agent: expected a contiguous tensor, got strides {:?}", layout.stride()),
+        None => bail!(
+            "fovea agent: expected a contiguous tensor, got strides {:?}",
+            layout.stride()
+        ),
     }
 }
 
 /// Runs `f` on the contiguous CPU data of `t` (read-locked for the duration).
 pub fn with_slice<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> R) -> Result<R> {
-    let t = if t.is_contiguous() { t.clone() } else { t.contiguous()? };
+    let t = if t.is_contiguous() {
+        t.clone()
+    } else {
+        t.contiguous()?
+    };
     let (guard, layout) = t.storage_and_layout();
     match &*guard {
         Storage::Cpu(cpu) => Ok(f(slice::<T>(cpu, layout)?)),

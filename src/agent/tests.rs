@@ -4,12 +4,18 @@
 
 use super::net::td_targets;
 use super::*;
-use rand::Rng;
 use candle_core::{DType, Device, Tensor};
+use rand::Rng;
 
 fn frames(cfg: &NetConfig, n: usize, seed: u64) -> Vec<Vec<u8>> {
     let mut rng = crate::rng::episode_rng(seed, "agent-test-frames", 0);
-    (0..n).map(|_| (0..cfg.frame_len()).map(|_| (rng.next_u32() >> 24) as u8).collect()).collect()
+    (0..n)
+        .map(|_| {
+            (0..cfg.frame_len())
+                .map(|_| (rng.next_u32() >> 24) as u8)
+                .collect()
+        })
+        .collect()
 }
 
 fn refs(f: &[Vec<u8>]) -> Vec<&[u8]> {
@@ -17,16 +23,32 @@ fn refs(f: &[Vec<u8>]) -> Vec<&[u8]> {
 }
 
 fn tiny(resolution: usize) -> NetConfig {
-    NetConfig { resolution, channels: [2, 3, 4], dense: [5, 4], actions: 3, dropout: 0.5 }
+    NetConfig {
+        resolution,
+        channels: [2, 3, 4],
+        dense: [5, 4],
+        actions: 3,
+        dropout: 0.5,
+    }
 }
 
 fn values(t: &Tensor) -> Vec<f64> {
-    t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap()
+    t.to_dtype(DType::F64)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap()
 }
 
 /// The same network written with stock candle ops (NCHW `conv2d`, broadcast bias, `relu`,
 /// pooling as trim + reshape + max, `matmul`), recording every layer's per-sample output shape.
-fn reference_forward(net: &QNet, frames: &Tensor, masks: &[Tensor], shapes: &mut Vec<(String, Vec<usize>)>) -> Tensor {
+fn reference_forward(
+    net: &QNet,
+    frames: &Tensor,
+    masks: &[Tensor],
+    shapes: &mut Vec<(String, Vec<usize>)>,
+) -> Tensor {
     let p = |i: usize| net.params()[i].as_tensor().clone();
     let dtype = p(0).dtype();
     let n = frames.dim(0).unwrap();
@@ -35,22 +57,49 @@ fn reference_forward(net: &QNet, frames: &Tensor, masks: &[Tensor], shapes: &mut
         vec![d[2], d[3], d[1]]
     };
     shapes.push(("input".into(), frames.dims()[1..].to_vec()));
-    let mut h = (frames.to_dtype(dtype).unwrap() / 255.0).unwrap().permute((0, 3, 1, 2)).unwrap().contiguous().unwrap();
+    let mut h = (frames.to_dtype(dtype).unwrap() / 255.0)
+        .unwrap()
+        .permute((0, 3, 1, 2))
+        .unwrap()
+        .contiguous()
+        .unwrap();
     for l in 0..3 {
-        let w = p(2 * l).permute((3, 2, 0, 1)).unwrap().contiguous().unwrap();
+        let w = p(2 * l)
+            .permute((3, 2, 0, 1))
+            .unwrap()
+            .contiguous()
+            .unwrap();
         let c = w.dim(0).unwrap();
-        h = h.conv2d(&w, 1, 1, 1, 1).unwrap().broadcast_add(&p(2 * l + 1).reshape((1, c, 1, 1)).unwrap()).unwrap();
+        h = h
+            .conv2d(&w, 1, 1, 1, 1)
+            .unwrap()
+            .broadcast_add(&p(2 * l + 1).reshape((1, c, 1, 1)).unwrap())
+            .unwrap();
         shapes.push((format!("conv{}", l + 1), hwc(&h)));
         h = h.relu().unwrap();
         let (hh, ww) = (h.dim(2).unwrap() / 2, h.dim(3).unwrap() / 2);
-        h = h.narrow(2, 0, 2 * hh).unwrap().narrow(3, 0, 2 * ww).unwrap();
-        h = h.reshape((n, c, hh, 2, ww, 2)).unwrap().max(5).unwrap().max(3).unwrap();
+        h = h
+            .narrow(2, 0, 2 * hh)
+            .unwrap()
+            .narrow(3, 0, 2 * ww)
+            .unwrap();
+        h = h
+            .reshape((n, c, hh, 2, ww, 2))
+            .unwrap()
+            .max(5)
+            .unwrap()
+            .max(3)
+            .unwrap();
         shapes.push((format!("pool{}", l + 1), hwc(&h)));
     }
     h = h.permute((0, 2, 3, 1)).unwrap().flatten_from(1).unwrap();
     shapes.push(("flatten".into(), h.dims()[1..].to_vec()));
     for l in 0..3 {
-        h = h.matmul(&p(6 + 2 * l)).unwrap().broadcast_add(&p(7 + 2 * l)).unwrap();
+        h = h
+            .matmul(&p(6 + 2 * l))
+            .unwrap()
+            .broadcast_add(&p(7 + 2 * l))
+            .unwrap();
         if l < 2 {
             h = h.relu().unwrap();
             shapes.push((format!("dense{}", l + 1), h.dims()[1..].to_vec()));
@@ -84,7 +133,10 @@ fn paper_network_matches_table_1() {
         ("output", vec![4], 516),
     ];
     let layers = cfg.layers();
-    let got: Vec<(&str, Vec<usize>, usize)> = layers.iter().map(|l| (l.name.as_str(), l.output.clone(), l.params)).collect();
+    let got: Vec<(&str, Vec<usize>, usize)> = layers
+        .iter()
+        .map(|l| (l.name.as_str(), l.output.clone(), l.params))
+        .collect();
     assert_eq!(got, want);
 
     // The built network has those parameters, and a real forward (stock candle ops, batch 1)
@@ -95,7 +147,10 @@ fn paper_network_matches_table_1() {
     let x = net.frames_tensor(&refs(&f)).unwrap();
     let mut shapes = Vec::new();
     let q_ref = values(&reference_forward(&net, &x, &[], &mut shapes));
-    let traced: Vec<(&str, Vec<usize>)> = shapes.iter().map(|(n, s)| (n.as_str(), s.clone())).collect();
+    let traced: Vec<(&str, Vec<usize>)> = shapes
+        .iter()
+        .map(|(n, s)| (n.as_str(), s.clone()))
+        .collect();
     let table: Vec<(&str, Vec<usize>)> = want.iter().map(|(n, s, _)| (*n, s.clone())).collect();
     assert_eq!(traced, table);
     let q = net.q_values(&refs(&f)).unwrap();
@@ -112,52 +167,128 @@ fn presets_keep_the_shape() {
     assert_eq!(p64.param_count(), 2_224_068); // torch_reference.py --resolution 64
     assert_eq!(p64.flat_features(), 8 * 8 * 128);
     // Odd sizes floor at each pooling, as PyTorch: 84 -> 42 -> 21 -> 10.
-    let p84 = NetConfig { resolution: 84, ..NetConfig::paper(4) };
+    let p84 = NetConfig {
+        resolution: 84,
+        ..NetConfig::paper(4)
+    };
     assert_eq!(p84.flat_features(), 10 * 10 * 128);
-    assert!(NetConfig { resolution: 4, ..tiny(8) }.validate().is_err());
-    assert!(NetConfig { dropout: 1.0, ..tiny(8) }.validate().is_err());
-    assert!(NetConfig { channels: [2, 0, 4], ..tiny(8) }.validate().is_err());
+    assert!(NetConfig {
+        resolution: 4,
+        ..tiny(8)
+    }
+    .validate()
+    .is_err());
+    assert!(NetConfig {
+        dropout: 1.0,
+        ..tiny(8)
+    }
+    .validate()
+    .is_err());
+    assert!(NetConfig {
+        channels: [2, 0, 4],
+        ..tiny(8)
+    }
+    .validate()
+    .is_err());
 }
 
-/// Fused forward and backward against the stock-candle reference, in f64, on sizes that
-/// exercise odd pooling (10 -> 5 -> 2 -> 1 and 12 -> 6 -> 3 -> 1), multi-image gradient groups
-/// (batch 9) and dropout.
-#[test]
-fn fused_ops_match_the_candle_reference_forward_and_backward() {
-    for (res, n) in [(10usize, 9usize), (12, 3)] {
-        let cfg = tiny(res);
-        let net = QNet::with_dtype(cfg.clone(), 11, DType::F64).unwrap();
-        let f = frames(&cfg, n, res as u64);
-        let x = net.frames_tensor(&refs(&f)).unwrap();
-        let mut rng = crate::rng::episode_rng(5, "agent-test-dropout", 0);
-        let masks = net.dropout_masks(n, &mut rng).unwrap();
-        let actions: Vec<usize> = (0..n).map(|i| i % 3).collect();
-        let y: Vec<f64> = (0..n).map(|i| [2.0, -0.3, 0.05][i % 3]).collect();
+/// Runs the fused network and the stock-candle reference on the same batch and dropout masks
+/// and checks the Q-values and every parameter's gradient of the Huber TD loss agree to `tol`
+/// (relative to the largest reference value of each tensor).
+fn check_against_reference(cfg: &NetConfig, dtype: DType, n: usize, tol: f64) {
+    let net = QNet::with_dtype(cfg.clone(), 3, dtype).unwrap();
+    let f = frames(cfg, n, 2);
+    let x = net.frames_tensor(&refs(&f)).unwrap();
+    let mut rng = crate::rng::episode_rng(5, "agent-test-dropout", 0);
+    let masks = net.dropout_masks(n, &mut rng).unwrap();
+    let a = cfg.actions;
+    let actions: Vec<usize> = (0..n).map(|i| i % a).collect();
+    let y: Vec<f64> = (0..n).map(|i| [2.0, -0.3, 0.05][i % 3]).collect();
 
-        let (loss, q) = net.loss_graph(&x, &actions, &y, &masks, TdLoss::Huber).unwrap();
-        let q_ref = reference_forward(&net, &x, &masks, &mut Vec::new());
-        for (a, b) in values(&q).iter().zip(values(&q_ref)) {
-            assert!((a - b).abs() < 1e-12, "forward {a} vs {b}");
-        }
-        let grads = loss.backward().unwrap();
-        // Reference loss on the reference forward, same formula.
-        let onehot: Vec<f64> = (0..n * 3).map(|k| if k % 3 == actions[k / 3] { 1.0 } else { 0.0 }).collect();
-        let onehot = Tensor::from_vec(onehot, (n, 3), &Device::Cpu).unwrap();
-        let yt = Tensor::from_vec(y.clone(), n, &Device::Cpu).unwrap();
-        let d = q_ref.mul(&onehot).unwrap().sum(1).unwrap().sub(&yt).unwrap();
-        let ad = d.abs().unwrap();
-        let c = ad.minimum(1.0).unwrap();
-        let ref_loss = (c.sqr().unwrap().affine(0.5, 0.0).unwrap() + ad.sub(&c).unwrap()).unwrap().mean_all().unwrap();
-        let ref_grads = ref_loss.backward().unwrap();
-        for (name, p) in net.param_names().iter().zip(net.params()) {
-            let a = values(grads.get(p.as_tensor()).unwrap());
-            let b = values(ref_grads.get(p.as_tensor()).unwrap());
-            let scale = b.iter().map(|v| v.abs()).fold(1e-12, f64::max);
-            for (u, v) in a.iter().zip(&b) {
-                assert!((u - v).abs() <= 1e-10 * scale, "{name} (res {res}): {u} vs {v}");
-            }
+    let (loss, q) = net
+        .loss_graph(&x, &actions, &y, &masks, TdLoss::Huber)
+        .unwrap();
+    let q_ref = reference_forward(&net, &x, &masks, &mut Vec::new());
+    let (qv, qr) = (values(&q), values(&q_ref));
+    let qscale = qr.iter().map(|v| v.abs()).fold(1e-12, f64::max);
+    for (u, v) in qv.iter().zip(&qr) {
+        assert!(
+            (u - v).abs() <= tol * qscale,
+            "forward {u} vs {v} ({cfg:?})"
+        );
+    }
+    let grads = loss.backward().unwrap();
+    let onehot: Vec<f64> = (0..n * a)
+        .map(|k| if k % a == actions[k / a] { 1.0 } else { 0.0 })
+        .collect();
+    let onehot = Tensor::from_vec(onehot, (n, a), &Device::Cpu)
+        .unwrap()
+        .to_dtype(dtype)
+        .unwrap();
+    let yt = Tensor::from_vec(y.clone(), n, &Device::Cpu)
+        .unwrap()
+        .to_dtype(dtype)
+        .unwrap();
+    let d = q_ref
+        .mul(&onehot)
+        .unwrap()
+        .sum(1)
+        .unwrap()
+        .sub(&yt)
+        .unwrap();
+    let ad = d.abs().unwrap();
+    let c = ad.minimum(1.0).unwrap();
+    let ref_loss = (c.sqr().unwrap().affine(0.5, 0.0).unwrap() + ad.sub(&c).unwrap())
+        .unwrap()
+        .mean_all()
+        .unwrap();
+    let ref_grads = ref_loss.backward().unwrap();
+    for (name, p) in net.param_names().iter().zip(net.params()) {
+        let g = values(grads.get(p.as_tensor()).unwrap());
+        let r = values(ref_grads.get(p.as_tensor()).unwrap());
+        let scale = r.iter().map(|v| v.abs()).fold(1e-12, f64::max);
+        assert!(
+            scale > 1e-9,
+            "{name}: zero reference gradient, the check would be vacuous"
+        );
+        for (u, v) in g.iter().zip(&r) {
+            assert!(
+                (u - v).abs() <= tol * scale,
+                "{name} ({cfg:?}, {dtype:?}): {u} vs {v}"
+            );
         }
     }
+}
+
+/// Fused forward and backward against the stock-candle reference, in f64 (the portable
+/// im2col + gemm kernels), on sizes that exercise odd pooling (10 -> 5 -> 2 -> 1 and
+/// 12 -> 6 -> 3 -> 1), multi-image gradient groups (batch 9) and dropout.
+#[test]
+fn fused_ops_match_the_candle_reference_forward_and_backward() {
+    check_against_reference(&tiny(10), DType::F64, 9, 1e-10);
+    check_against_reference(&tiny(12), DType::F64, 3, 1e-10);
+}
+
+/// The same in f32 with widths that take the AVX-512 paths where the CPU has them (direct
+/// first layer for 3 -> 32 channels, vector pooling for multiples of 16), including a batch
+/// smaller than the pool (band-split forward) and the latency path of the dense layers.
+#[test]
+fn f32_kernels_match_the_candle_reference() {
+    let cfg = NetConfig {
+        resolution: 10,
+        channels: [32, 32, 32],
+        dense: [64, 16],
+        actions: 3,
+        dropout: 0.5,
+    };
+    check_against_reference(&cfg, DType::F32, 9, 2e-4);
+    check_against_reference(&cfg, DType::F32, 1, 2e-4);
+    let wide = NetConfig {
+        resolution: 16,
+        channels: [32, 16, 48],
+        ..cfg
+    };
+    check_against_reference(&wide, DType::F32, 4, 2e-4);
 }
 
 /// Central finite differences of the whole network's TD loss (Huber and MSE, with dropout) with
@@ -175,7 +306,13 @@ fn whole_network_gradient_matches_finite_differences() {
     let eps = 1e-6;
     let mut worst: f64 = 0.0;
     for kind in [TdLoss::Huber, TdLoss::Mse] {
-        let loss_of = |net: &QNet| -> f64 { net.loss_graph(&x, &actions, &y, &masks, kind).unwrap().0.to_scalar::<f64>().unwrap() };
+        let loss_of = |net: &QNet| -> f64 {
+            net.loss_graph(&x, &actions, &y, &masks, kind)
+                .unwrap()
+                .0
+                .to_scalar::<f64>()
+                .unwrap()
+        };
         let (loss, _) = net.loss_graph(&x, &actions, &y, &masks, kind).unwrap();
         let grads = loss.backward().unwrap();
         for (name, p) in net.param_names().iter().zip(net.params()) {
@@ -185,17 +322,33 @@ fn whole_network_gradient_matches_finite_differences() {
             for j in 0..base.len() {
                 let mut v = base.clone();
                 v[j] = base[j] + eps;
-                p.set(&Tensor::from_vec(v.clone(), p.shape(), &Device::Cpu).unwrap()).unwrap();
+                p.set(&Tensor::from_vec(v.clone(), p.shape(), &Device::Cpu).unwrap())
+                    .unwrap();
                 let up = loss_of(&net);
                 v[j] = base[j] - eps;
-                p.set(&Tensor::from_vec(v, p.shape(), &Device::Cpu).unwrap()).unwrap();
+                p.set(&Tensor::from_vec(v, p.shape(), &Device::Cpu).unwrap())
+                    .unwrap();
                 let down = loss_of(&net);
                 numeric[j] = (up - down) / (2.0 * eps);
             }
-            p.set(&Tensor::from_vec(base, p.shape(), &Device::Cpu).unwrap()).unwrap();
-            let diff: f64 = analytic.iter().zip(&numeric).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
-            let norm = analytic.iter().map(|a| a * a).sum::<f64>().sqrt().max(numeric.iter().map(|a| a * a).sum::<f64>().sqrt());
-            assert!(norm > 0.0, "{name}: zero gradient, the check would be vacuous");
+            p.set(&Tensor::from_vec(base, p.shape(), &Device::Cpu).unwrap())
+                .unwrap();
+            let diff: f64 = analytic
+                .iter()
+                .zip(&numeric)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            let norm = analytic
+                .iter()
+                .map(|a| a * a)
+                .sum::<f64>()
+                .sqrt()
+                .max(numeric.iter().map(|a| a * a).sum::<f64>().sqrt());
+            assert!(
+                norm > 0.0,
+                "{name}: zero gradient, the check would be vacuous"
+            );
             let rel = diff / norm;
             worst = worst.max(rel);
             assert!(rel < 1e-6, "{name} ({kind:?}): relative error {rel:e}");
@@ -209,7 +362,9 @@ fn batch<'a>(states: &'a [Vec<u8>], next: &'a [Vec<u8>], actions: usize) -> Batc
     Batch {
         states: refs(states),
         actions: (0..n).map(|i| (i * 7 + 1) % actions).collect(),
-        rewards: (0..n).map(|i| if i % 3 == 0 { 1.0 } else { -0.1 }).collect(),
+        rewards: (0..n)
+            .map(|i| if i % 3 == 0 { 1.0 } else { -0.1 })
+            .collect(),
         next_states: refs(next),
         dones: (0..n).map(|i| i % 4 == 3).collect(),
         gamma: 0.9,
@@ -219,12 +374,18 @@ fn batch<'a>(states: &'a [Vec<u8>], next: &'a [Vec<u8>], actions: usize) -> Batc
 }
 
 fn flat_params(net: &QNet) -> Vec<f64> {
-    net.params().iter().flat_map(|p| values(p.as_tensor())).collect()
+    net.params()
+        .iter()
+        .flat_map(|p| values(p.as_tensor()))
+        .collect()
 }
 
 #[test]
 fn training_step_is_deterministic_and_learns() {
-    let cfg = NetConfig { dropout: 0.0, ..tiny(16) };
+    let cfg = NetConfig {
+        dropout: 0.0,
+        ..tiny(16)
+    };
     let s = frames(&cfg, 8, 20);
     let ns = frames(&cfg, 8, 21);
     let b = batch(&s, &ns, cfg.actions);
@@ -232,9 +393,16 @@ fn training_step_is_deterministic_and_learns() {
         let mut online = QNet::new(cfg.clone(), 4).unwrap();
         let mut target = QNet::new(cfg.clone(), 99).unwrap();
         target.copy_from(&online).unwrap();
-        let mut opt = online.adam(AdamConfig { lr: 1e-2, ..AdamConfig::default() }).unwrap();
+        let mut opt = online
+            .adam(AdamConfig {
+                lr: 1e-2,
+                ..AdamConfig::default()
+            })
+            .unwrap();
         let mut rng = crate::rng::episode_rng(1, "agent-test-train", 0);
-        let stats: Vec<StepStats> = (0..steps).map(|_| online.train_step(&target, &b, &mut opt, &mut rng).unwrap()).collect();
+        let stats: Vec<StepStats> = (0..steps)
+            .map(|_| online.train_step(&target, &b, &mut opt, &mut rng).unwrap())
+            .collect();
         (stats, flat_params(&online), flat_params(&target))
     };
     let (s1, p1, t1) = run(60);
@@ -243,8 +411,15 @@ fn training_step_is_deterministic_and_learns() {
     assert_eq!(p1, p2);
     // The target network was not touched by the online updates (copy_from is a deep copy).
     assert_eq!(t1, flat_params(&QNet::new(cfg.clone(), 4).unwrap()));
-    assert!(s1[59].loss < 0.2 * s1[0].loss, "loss {} -> {}", s1[0].loss, s1[59].loss);
-    assert!(s1.iter().all(|s| s.loss.is_finite() && s.mean_max_q.is_finite()));
+    assert!(
+        s1[59].loss < 0.2 * s1[0].loss,
+        "loss {} -> {}",
+        s1[0].loss,
+        s1[59].loss
+    );
+    assert!(s1
+        .iter()
+        .all(|s| s.loss.is_finite() && s.mean_max_q.is_finite()));
 }
 
 #[test]
@@ -267,10 +442,16 @@ fn double_dqn_mse_and_dropout_steps_run() {
     // Bad batches are refused before anything runs.
     let mut bad = b.clone();
     bad.actions[0] = 3;
-    assert!(matches!(online.train_step(&target, &bad, &mut opt, &mut rng), Err(AgentError::Batch(_))));
+    assert!(matches!(
+        online.train_step(&target, &bad, &mut opt, &mut rng),
+        Err(AgentError::Batch(_))
+    ));
     let mut short = b.clone();
     short.rewards.pop();
-    assert!(matches!(online.train_step(&target, &short, &mut opt, &mut rng), Err(AgentError::Batch(_))));
+    assert!(matches!(
+        online.train_step(&target, &short, &mut opt, &mut rng),
+        Err(AgentError::Batch(_))
+    ));
     let other = QNet::new(NetConfig { actions: 4, ..cfg }, 2).unwrap();
     assert!(online.train_step(&other, &b, &mut opt, &mut rng).is_err());
 }
@@ -288,7 +469,10 @@ fn td_targets_bootstrap_unless_terminated() {
 
 #[test]
 fn dropout_masks_are_seeded_scaled_bernoulli() {
-    let cfg = NetConfig { dense: [200, 100], ..tiny(8) };
+    let cfg = NetConfig {
+        dense: [200, 100],
+        ..tiny(8)
+    };
     let net = QNet::new(cfg, 0).unwrap();
     let mut r1 = crate::rng::episode_rng(2, "agent-test-dropout", 0);
     let mut r2 = crate::rng::episode_rng(2, "agent-test-dropout", 0);
@@ -316,7 +500,10 @@ fn inference_is_eval_mode_and_checks_frames() {
         assert!((u - v).abs() < 1e-6);
     }
     let short = vec![0u8; cfg.frame_len() - 1];
-    assert!(matches!(net.q_values(&[short.as_slice()]), Err(AgentError::Frame { index: 0, .. })));
+    assert!(matches!(
+        net.q_values(&[short.as_slice()]),
+        Err(AgentError::Frame { index: 0, .. })
+    ));
     assert!(net.q_values(&[]).unwrap().is_empty());
 }
 
@@ -336,13 +523,23 @@ fn copy_and_soft_update() {
     target.copy_from(&online).unwrap();
     assert_eq!(flat_params(&target), po);
     assert!(target.soft_update(&online, 1.5).is_err());
-    let other = QNet::new(NetConfig { dense: [6, 4], ..cfg }, 1).unwrap();
+    let other = QNet::new(
+        NetConfig {
+            dense: [6, 4],
+            ..cfg
+        },
+        1,
+    )
+    .unwrap();
     assert!(target.copy_from(&other).is_err());
 }
 
 #[test]
 fn checkpoint_round_trip_resumes_training_exactly() {
-    let cfg = NetConfig { dropout: 0.5, ..tiny(8) };
+    let cfg = NetConfig {
+        dropout: 0.5,
+        ..tiny(8)
+    };
     let dir = std::env::temp_dir().join(format!("fovea-agent-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("net.safetensors");
@@ -353,7 +550,12 @@ fn checkpoint_round_trip_resumes_training_exactly() {
     let mut online = QNet::new(cfg.clone(), 1).unwrap();
     let mut target = QNet::new(cfg.clone(), 1).unwrap();
     target.copy_from(&online).unwrap();
-    let mut opt = online.adam(AdamConfig { lr: 1e-3, ..AdamConfig::default() }).unwrap();
+    let mut opt = online
+        .adam(AdamConfig {
+            lr: 1e-3,
+            ..AdamConfig::default()
+        })
+        .unwrap();
     let mut rng = crate::rng::episode_rng(1, "agent-test-train", 0);
     online.train_step(&target, &b, &mut opt, &mut rng).unwrap();
     online.save(&path, Some(&opt)).unwrap();
@@ -366,7 +568,9 @@ fn checkpoint_round_trip_resumes_training_exactly() {
     assert_eq!(flat_params(&loaded), flat_params(&online));
 
     let a = online.train_step(&target, &b, &mut opt, &mut rng).unwrap();
-    let c = loaded.train_step(&target, &b, &mut opt_loaded, &mut rng_resumed).unwrap();
+    let c = loaded
+        .train_step(&target, &b, &mut opt_loaded, &mut rng_resumed)
+        .unwrap();
     assert_eq!(a, c);
     assert_eq!(flat_params(&loaded), flat_params(&online));
 
@@ -375,9 +579,28 @@ fn checkpoint_round_trip_resumes_training_exactly() {
     assert!(QNet::load(cfg.clone(), &path).unwrap().1.is_none());
 
     // Another configuration is refused, naming the tensor and both shapes.
-    let err = QNet::load(NetConfig { actions: 5, ..cfg.clone() }, &path).unwrap_err().to_string();
-    assert!(err.contains("output.weight") && err.contains("[4, 3]") && err.contains("[4, 5]"), "{err}");
-    let err = QNet::load(NetConfig { resolution: 16, ..cfg.clone() }, &path).unwrap_err().to_string();
+    let err = QNet::load(
+        NetConfig {
+            actions: 5,
+            ..cfg.clone()
+        },
+        &path,
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("output.weight") && err.contains("[4, 3]") && err.contains("[4, 5]"),
+        "{err}"
+    );
+    let err = QNet::load(
+        NetConfig {
+            resolution: 16,
+            ..cfg.clone()
+        },
+        &path,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(err.contains("dense1.weight"), "{err}");
     assert!(QNet::load(cfg, &dir.join("missing.safetensors")).is_err());
     std::fs::remove_dir_all(&dir).unwrap();

@@ -653,7 +653,11 @@ fn d_dropout() -> f64 {
 
 impl Default for NetworkConfig {
     fn default() -> Self {
-        NetworkConfig { channels: d_channels(), dense: d_dense(), dropout: d_dropout() }
+        NetworkConfig {
+            channels: d_channels(),
+            dense: d_dense(),
+            dropout: d_dropout(),
+        }
     }
 }
 
@@ -682,7 +686,11 @@ fn d_eps_fraction() -> f64 {
 
 impl Default for ExplorationConfig {
     fn default() -> Self {
-        ExplorationConfig { initial: d_eps0(), final_: d_eps1(), fraction: d_eps_fraction() }
+        ExplorationConfig {
+            initial: d_eps0(),
+            final_: d_eps1(),
+            fraction: d_eps_fraction(),
+        }
     }
 }
 
@@ -713,6 +721,10 @@ fn d_alpha() -> f64 {
 
 impl Default for TabularConfig {
     fn default() -> Self {
-        TabularConfig { bins_per_axis: d_bins(), range_fraction: d_bin_range(), learning_rate: d_alpha() }
+        TabularConfig {
+            bins_per_axis: d_bins(),
+            range_fraction: d_bin_range(),
+            learning_rate: d_alpha(),
+        }
     }
 }

@@ -343,9 +343,9 @@ pub fn expectation(path: &FieldPath, stage_scope: Option<Scope>) -> Option<Strin
         (Scope::Render, "inputs") => {
             Some("a list holding the name of one simulate stage".to_string())
         }
-        (Scope::Train, "inputs") => Some(
-            "a list of a simulate stage and a render stage that reads it".to_string(),
-        ),
+        (Scope::Train, "inputs") => {
+            Some("a list of a simulate stage and a render stage that reads it".to_string())
+        }
         _ => None,
     }
 }

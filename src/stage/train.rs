@@ -14,11 +14,15 @@ use super::{StageContext, StageError, StageSummary};
 use crate::agent::explore::{greedy, EpsilonSchedule};
 use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
 use crate::agent::replay::{Frame, ReplayBuffer, Transition};
-use crate::agent::tabular::{self, DiscreteEnv, DiscreteStep, SceneStates, StateBins, TabularQ, TabularTrainConfig};
+use crate::agent::tabular::{
+    self, DiscreteEnv, DiscreteStep, SceneStates, StateBins, TabularQ, TabularTrainConfig,
+};
 use crate::agent::{AdamConfig, Batch, NetConfig, QNet, TdLoss};
 use crate::dataset::{read_frames, FrameRecord, Split};
 use crate::env::Environment;
-use crate::pipeline::config::{AgentKind, LossKind, RenderConfig, SimulateConfig, StageConfig, TrainConfig};
+use crate::pipeline::config::{
+    AgentKind, LossKind, RenderConfig, SimulateConfig, StageConfig, TrainConfig,
+};
 use crate::progress::Progress;
 use crate::rng::{derive_seed, episode_rng, unit};
 use crate::scene::ActionSet;
@@ -27,22 +31,40 @@ use rayon::prelude::*;
 use std::sync::Arc;
 
 fn agent_err(stage: &str) -> impl Fn(crate::agent::AgentError) -> StageError + '_ {
-    move |e| StageError::Input { stage: stage.to_string(), message: e.to_string() }
+    move |e| StageError::Input {
+        stage: stage.to_string(),
+        message: e.to_string(),
+    }
 }
 
 fn other_err<E: std::fmt::Display>(stage: &str) -> impl Fn(E) -> StageError + '_ {
-    move |e| StageError::Input { stage: stage.to_string(), message: e.to_string() }
+    move |e| StageError::Input {
+        stage: stage.to_string(),
+        message: e.to_string(),
+    }
 }
 
 /// The scene and render configurations a train stage reads.
-fn inputs<'a>(ctx: &'a StageContext, name: &str, cfg: &TrainConfig) -> Result<(&'a SimulateConfig, &'a RenderConfig, String), StageError> {
+fn inputs<'a>(
+    ctx: &'a StageContext,
+    name: &str,
+    cfg: &TrainConfig,
+) -> Result<(&'a SimulateConfig, &'a RenderConfig, String), StageError> {
     let stages = &ctx.pipeline.config.stages;
     match cfg.inputs.as_slice() {
         [s, r] => match (stages.get(s), stages.get(r)) {
-            (Some(StageConfig::Simulate(sim)), Some(StageConfig::Render(ren))) => Ok((sim, ren, r.clone())),
-            _ => Err(StageError::Input { stage: name.into(), message: "inputs must be [simulate, render]".into() }),
+            (Some(StageConfig::Simulate(sim)), Some(StageConfig::Render(ren))) => {
+                Ok((sim, ren, r.clone()))
+            }
+            _ => Err(StageError::Input {
+                stage: name.into(),
+                message: "inputs must be [simulate, render]".into(),
+            }),
         },
-        _ => Err(StageError::Input { stage: name.into(), message: "inputs must be [simulate, render]".into() }),
+        _ => Err(StageError::Input {
+            stage: name.into(),
+            message: "inputs must be [simulate, render]".into(),
+        }),
     }
 }
 
@@ -56,7 +78,9 @@ pub struct EvalSet {
 }
 
 fn decode(png_bytes: &[u8]) -> Result<Vec<u8>, String> {
-    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes)).read_info().map_err(|e| e.to_string())?;
+    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes))
+        .read_info()
+        .map_err(|e| e.to_string())?;
     let mut buf = vec![0; reader.output_buffer_size().ok_or("PNG too large")?];
     let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
     buf.truncate(info.buffer_size());
@@ -69,19 +93,32 @@ pub fn eval_set(split: Split, rows: &[FrameRecord], max: usize) -> Result<EvalSe
     let mut start = 0;
     while start < rows.len() {
         let ep = rows[start].state.episode;
-        let len = rows[start..].iter().take_while(|r| r.state.episode == ep).count();
+        let len = rows[start..]
+            .iter()
+            .take_while(|r| r.state.episode == ep)
+            .count();
         episodes.push(&rows[start..start + len]);
         start += len;
     }
     let stride = rows.len().div_ceil(max.max(1)).max(1);
-    let mut set = EvalSet { split, frames: Vec::new(), oracle: Vec::new(), transitions: Vec::new() };
+    let mut set = EvalSet {
+        split,
+        frames: Vec::new(),
+        oracle: Vec::new(),
+        transitions: Vec::new(),
+    };
     for ep in episodes.into_iter().step_by(stride) {
         if set.frames.len() + ep.len() > max && !set.frames.is_empty() {
             break;
         }
-        let frames: Vec<Frame> = ep.iter().map(|r| decode(&r.png).map(Arc::from)).collect::<Result<_, _>>()?;
+        let frames: Vec<Frame> = ep
+            .iter()
+            .map(|r| decode(&r.png).map(Arc::from))
+            .collect::<Result<_, _>>()?;
         for (i, r) in ep.iter().enumerate() {
-            if let (Some(a), Some(rew), Some(next)) = (r.state.action, r.state.reward, frames.get(i + 1)) {
+            if let (Some(a), Some(rew), Some(next)) =
+                (r.state.action, r.state.reward, frames.get(i + 1))
+            {
                 set.transitions.push(Transition {
                     state: frames[i].clone(),
                     action: a as usize,
@@ -99,12 +136,22 @@ pub fn eval_set(split: Split, rows: &[FrameRecord], max: usize) -> Result<EvalSe
 
 /// Greedy accuracy against the oracle label, and the TD loss (Huber or MSE, as trained) on the
 /// set's transitions with the online and target networks, in eval mode.
-pub fn evaluate(online: &QNet, target: &QNet, set: &EvalSet, gamma: f64, loss: LossKind) -> crate::agent::Result<(f64, Option<f64>)> {
+pub fn evaluate(
+    online: &QNet,
+    target: &QNet,
+    set: &EvalSet,
+    gamma: f64,
+    loss: LossKind,
+) -> crate::agent::Result<(f64, Option<f64>)> {
     let mut agree = 0usize;
     for (chunk, labels) in set.frames.chunks(64).zip(set.oracle.chunks(64)) {
         let views: Vec<&[u8]> = chunk.iter().map(|f| &f[..]).collect();
         let q = online.q_values(&views)?;
-        agree += q.iter().zip(labels).filter(|(q, l)| greedy(q) == **l).count();
+        agree += q
+            .iter()
+            .zip(labels)
+            .filter(|(q, l)| greedy(q) == **l)
+            .count();
     }
     let accuracy = agree as f64 / set.frames.len().max(1) as f64;
     if set.transitions.is_empty() {
@@ -157,7 +204,13 @@ fn play(
     let n_actions = env.actions().len();
     let mut rng = episode_rng(explore_seed, "train-explore", episode as u64);
     let mut frame: Frame = Arc::from(env.reset(episode, Split::Train).rgb);
-    let mut out = Played { transitions: Vec::new(), reward_sum: 0.0, max_q: Vec::new(), terminated: false, truncated: false };
+    let mut out = Played {
+        transitions: Vec::new(),
+        reward_sum: 0.0,
+        max_q: Vec::new(),
+        terminated: false,
+        truncated: false,
+    };
     let mut t = 0u64;
     loop {
         let eps = schedule.epsilon(step0 + t, index_in_run);
@@ -165,13 +218,20 @@ fn play(
             rng.random_range(0..n_actions as u64) as usize
         } else {
             let q = net.q_values(&[&frame[..]])?.remove(0);
-            out.max_q.push(q.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64);
+            out.max_q
+                .push(q.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64);
             greedy(&q)
         };
         let s = env.step(action);
         let next: Frame = Arc::from(s.observation.rgb);
         out.reward_sum += s.reward;
-        out.transitions.push(Transition { state: frame, action, reward: s.reward, next_state: next.clone(), terminated: s.terminated });
+        out.transitions.push(Transition {
+            state: frame,
+            action,
+            reward: s.reward,
+            next_state: next.clone(),
+            terminated: s.terminated,
+        });
         frame = next;
         t += 1;
         if s.terminated || s.truncated {
@@ -186,7 +246,13 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
     let (sim, ren, render_stage) = inputs(ctx, name, cfg)?;
     let seed = ctx.pipeline.config.seed;
     let scene_seed = derive_seed(seed, "train-scenes", 0);
-    let dir = StageDir::begin(&ctx.root, "datasets", &ctx.pipeline.config.name, name, ctx.force)?;
+    let dir = StageDir::begin(
+        &ctx.root,
+        "datasets",
+        &ctx.pipeline.config.name,
+        name,
+        ctx.force,
+    )?;
     let ren_dir = ctx.dataset_dir(&render_stage);
     let mut eval_sets = Vec::new();
     for split in [Split::Train, Split::Val] {
@@ -204,13 +270,19 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
         total_steps,
     };
     let progress = Progress::new(name, cfg.episodes as u64, "episodes", ctx.quiet);
-    let mut log = TrainingLog { episodes: Vec::new(), evals: Vec::new() };
-    let rows = match cfg.agent {
-        AgentKind::Dqn => train_dqn(ctx, name, cfg, sim, ren, scene_seed, &schedule, &eval_sets, &progress, &dir, &mut log)?,
-        AgentKind::Tabular => train_tabular(name, cfg, sim, ren, scene_seed, &schedule, &progress, &dir, &mut log)?,
+    let mut log = TrainingLog {
+        episodes: Vec::new(),
+        evals: Vec::new(),
     };
-    log.write(dir.partial())
-        .map_err(other_err(name))?;
+    let rows = match cfg.agent {
+        AgentKind::Dqn => train_dqn(
+            ctx, name, cfg, sim, ren, scene_seed, &schedule, &eval_sets, &progress, &dir, &mut log,
+        )?,
+        AgentKind::Tabular => train_tabular(
+            name, cfg, sim, ren, scene_seed, &schedule, &progress, &dir, &mut log,
+        )?,
+    };
+    log.write(dir.partial()).map_err(other_err(name))?;
     let wall_s = progress.elapsed_s();
     progress.finish();
     let manifest = Manifest {
@@ -225,7 +297,13 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
         wall_s,
     };
     let out = dir.commit(manifest)?;
-    Ok(StageSummary { stage: name.to_string(), kind: "train", dir: out, rows, wall_s })
+    Ok(StageSummary {
+        stage: name.to_string(),
+        kind: "train",
+        dir: out,
+        rows,
+        wall_s,
+    })
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -255,7 +333,12 @@ fn train_dqn(
     let mut online = QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
     let mut target = QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
     target.copy_from(&online).map_err(&ae)?;
-    let mut opt = online.adam(AdamConfig { lr: cfg.learning_rate, ..AdamConfig::default() }).map_err(&ae)?;
+    let mut opt = online
+        .adam(AdamConfig {
+            lr: cfg.learning_rate,
+            ..AdamConfig::default()
+        })
+        .map_err(&ae)?;
     let mut replay = ReplayBuffer::new(cfg.buffer_size, ren.resolution).map_err(other_err(name))?;
     if cfg.offline_pretrain {
         let path = ctx.dataset_dir(&cfg.inputs[1]).join("train.parquet");
@@ -270,7 +353,8 @@ fn train_dqn(
     let mut grad_steps = 0u64;
     let mut episode = 0u32;
     while episode < cfg.episodes {
-        let round: Vec<u32> = (episode..(episode + cfg.episodes_per_round).min(cfg.episodes)).collect();
+        let round: Vec<u32> =
+            (episode..(episode + cfg.episodes_per_round).min(cfg.episodes)).collect();
         let step0 = steps;
         let played: Vec<crate::agent::Result<Played>> = ctx.pool.install(|| {
             round
@@ -287,7 +371,12 @@ fn train_dqn(
             let p = p.map_err(&ae)?;
             let mut losses = Vec::new();
             let mut qs = p.max_q.clone();
-            let (length, terminated, truncated, reward_sum) = (p.transitions.len() as u32, p.terminated, p.truncated, p.reward_sum);
+            let (length, terminated, truncated, reward_sum) = (
+                p.transitions.len() as u32,
+                p.terminated,
+                p.truncated,
+                p.reward_sum,
+            );
             for mut t in p.transitions {
                 if t.terminated {
                     t.reward -= cfg.lost_marker_penalty_mm;
@@ -296,7 +385,9 @@ fn train_dqn(
                 steps += 1;
                 if steps >= cfg.learning_starts && steps % cfg.train_every == 0 {
                     let mut rng = episode_rng(seed, "learner", grad_steps);
-                    let sample = replay.sample(cfg.batch_size, &mut rng).map_err(other_err(name))?;
+                    let sample = replay
+                        .sample(cfg.batch_size, &mut rng)
+                        .map_err(other_err(name))?;
                     let batch = Batch {
                         states: sample.iter().map(|t| &t.state[..]).collect(),
                         actions: sample.iter().map(|t| t.action).collect(),
@@ -307,7 +398,9 @@ fn train_dqn(
                         loss,
                         double_dqn: cfg.double_dqn,
                     };
-                    let stats = online.train_step(&target, &batch, &mut opt, &mut rng).map_err(&ae)?;
+                    let stats = online
+                        .train_step(&target, &batch, &mut opt, &mut rng)
+                        .map_err(&ae)?;
                     losses.push(stats.loss as f64);
                     qs.push(stats.mean_max_q as f64);
                     grad_steps += 1;
@@ -334,13 +427,23 @@ fn train_dqn(
             let done = e + 1;
             if done % cfg.eval_every == 0 || done == cfg.episodes {
                 for set in eval_sets {
-                    let (accuracy, l) = evaluate(&online, &target, set, cfg.gamma, cfg.loss).map_err(&ae)?;
-                    log.evals.push(EvalRow { episode: *e, split: set.split, accuracy_vs_oracle: accuracy, loss: l });
+                    let (accuracy, l) =
+                        evaluate(&online, &target, set, cfg.gamma, cfg.loss).map_err(&ae)?;
+                    log.evals.push(EvalRow {
+                        episode: *e,
+                        split: set.split,
+                        accuracy_vs_oracle: accuracy,
+                        loss: l,
+                    });
                 }
             }
             if done % cfg.checkpoint_every == 0 || done == cfg.episodes {
-                online.save(&dir.file("model.safetensors")?, Some(&opt)).map_err(&ae)?;
-                target.save(&dir.file("target.safetensors")?, None).map_err(&ae)?;
+                online
+                    .save(&dir.file("model.safetensors")?, Some(&opt))
+                    .map_err(&ae)?;
+                target
+                    .save(&dir.file("target.safetensors")?, None)
+                    .map_err(&ae)?;
             }
         }
         episode += round.len() as u32;
@@ -361,9 +464,19 @@ fn train_tabular(
     log: &mut TrainingLog,
 ) -> Result<u64, StageError> {
     let half = ren.resolution as f64 / 2.0;
-    let bins = StateBins::new(cfg.tabular.bins_per_axis as u32, cfg.tabular.range_fraction * half).map_err(other_err(name))?;
+    let bins = StateBins::new(
+        cfg.tabular.bins_per_axis as u32,
+        cfg.tabular.range_fraction * half,
+    )
+    .map_err(other_err(name))?;
     let actions = ActionSet::from_config(&sim.microscope).len();
-    let mut q = TabularQ::new(bins.n_states(), actions, cfg.tabular.learning_rate, cfg.gamma).map_err(other_err(name))?;
+    let mut q = TabularQ::new(
+        bins.n_states(),
+        actions,
+        cfg.tabular.learning_rate,
+        cfg.gamma,
+    )
+    .map_err(other_err(name))?;
     let mut env = Penalised {
         inner: SceneStates::new(sim, ren, scene_seed, bins, Split::Train),
         penalty: cfg.lost_marker_penalty_mm,
@@ -382,7 +495,8 @@ fn train_tabular(
     progress.inc(cfg.episodes as u64);
     let steps = rows.iter().map(|r| r.length as u64).sum();
     log.episodes = rows;
-    q.save_json(&dir.file("q_table.json")?, Some(&bins)).map_err(other_err(name))?;
+    q.save_json(&dir.file("q_table.json")?, Some(&bins))
+        .map_err(other_err(name))?;
     Ok(steps)
 }
 
