@@ -2,7 +2,11 @@
 # frames, the Table 1 CNN (8,515,524 parameters with the four actions), 1000 training episodes
 # ("epochs"), batch 64, dropout 0.5, ReLU.
 #
-# COST_LINE
+# Cost on 2 cores (estimate, not a full run): `fovea bench net --resolution 128 --batch 64
+# --threads 2` measured a training step at 2.57 s median (3 steps, on a machine shared with other
+# work, so an upper bound) and batch-1 inference at 19.5 ms. 1000 episodes x 100 steps = 100,000
+# environment steps -> 25,000 gradient steps (train_every 4) ~ 18 h, plus ~0.5 h of acting:
+# about 18-19 hours. pipelines/quick.yaml is the small default.
 name: paper
 seed: 2024
 threads: 2
