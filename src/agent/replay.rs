@@ -141,7 +141,7 @@ impl ReplayBuffer {
     /// Appends a transition, evicting the oldest when full. To share frames, build each
     /// observation's [`Frame`] once and pass clones (a pointer copy):
     ///
-    /// ```ignore
+    /// ```text
     /// let mut s: Frame = env.reset(ep, split).rgb.into();
     /// loop {
     ///     let step = env.step(a);
