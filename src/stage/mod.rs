@@ -31,6 +31,21 @@ impl StageContext<'_> {
             .join(stage)
     }
 
+    /// The manifest of a finished stage (file sizes are filled in at commit).
+    pub fn manifest(&self, stage: &str, kind: &str, rows: u64, wall_s: f64) -> output::Manifest {
+        output::Manifest {
+            pipeline: self.pipeline.config.name.clone(),
+            stage: stage.to_string(),
+            kind: kind.to_string(),
+            config_hash: self.pipeline.config_hash(),
+            stage_hash: self.pipeline.stage_hash(stage),
+            fovea_version: env!("CARGO_PKG_VERSION").to_string(),
+            files: vec![],
+            rows,
+            wall_s,
+        }
+    }
+
     pub fn meta(&self, stage: &str, action_names: Vec<String>) -> crate::dataset::DatasetMeta {
         crate::dataset::DatasetMeta {
             pipeline: self.pipeline.config.name.clone(),

@@ -4,7 +4,7 @@
 //! Episodes are rendered in parallel in chunks and written in episode order, so memory stays
 //! bounded (a chunk of frames at a time) and the files do not depend on the thread count.
 
-use super::output::{Manifest, StageDir};
+use super::output::StageDir;
 use super::{StageContext, StageError, StageSummary};
 use crate::dataset::{read_states, FrameRecord, FrameWriter, Split, StateRecord, WriteOptions};
 use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
@@ -172,18 +172,7 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSu
     }
     let wall_s = progress.elapsed_s();
     progress.finish();
-    let manifest = Manifest {
-        pipeline: ctx.pipeline.config.name.clone(),
-        stage: name.to_string(),
-        kind: "render".into(),
-        config_hash: ctx.pipeline.config_hash(),
-        stage_hash: ctx.pipeline.stage_hash(name),
-        fovea_version: env!("CARGO_PKG_VERSION").into(),
-        files: vec![],
-        rows,
-        wall_s,
-    };
-    let out = dir.commit(manifest)?;
+    let out = dir.commit(ctx.manifest(name, "render", rows, wall_s))?;
     Ok(StageSummary {
         stage: name.to_string(),
         kind: "render",

@@ -1,7 +1,7 @@
 //! The `simulate` stage: rolls out every episode with the behaviour policy, in parallel, and
 //! writes one trajectory file per split (`train.parquet`, `val.parquet`, `test.parquet`).
 
-use super::output::{Manifest, StageDir};
+use super::output::StageDir;
 use super::split::{split_counts, split_of};
 use super::{StageContext, StageError, StageSummary};
 use crate::dataset::{Split, StateRecord, StateWriter, WriteOptions};
@@ -69,18 +69,7 @@ pub fn run(
     }
     let wall_s = progress.elapsed_s();
     progress.finish();
-    let manifest = Manifest {
-        pipeline: ctx.pipeline.config.name.clone(),
-        stage: name.to_string(),
-        kind: "simulate".into(),
-        config_hash: ctx.pipeline.config_hash(),
-        stage_hash: ctx.pipeline.stage_hash(name),
-        fovea_version: env!("CARGO_PKG_VERSION").into(),
-        files: vec![],
-        rows,
-        wall_s,
-    };
-    let out = dir.commit(manifest)?;
+    let out = dir.commit(ctx.manifest(name, "simulate", rows, wall_s))?;
     Ok(StageSummary {
         stage: name.to_string(),
         kind: "simulate",

@@ -9,7 +9,7 @@
 //! the seed (and, through floating-point summation order in parallel kernels, on the thread
 //! count), never on thread timing.
 
-use super::output::{Manifest, StageDir};
+use super::output::StageDir;
 use super::{StageContext, StageError, StageSummary};
 use crate::agent::explore::{greedy, EpsilonSchedule};
 use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
@@ -285,18 +285,7 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
     log.write(dir.partial()).map_err(other_err(name))?;
     let wall_s = progress.elapsed_s();
     progress.finish();
-    let manifest = Manifest {
-        pipeline: ctx.pipeline.config.name.clone(),
-        stage: name.to_string(),
-        kind: "train".into(),
-        config_hash: ctx.pipeline.config_hash(),
-        stage_hash: ctx.pipeline.stage_hash(name),
-        fovea_version: env!("CARGO_PKG_VERSION").into(),
-        files: vec![],
-        rows,
-        wall_s,
-    };
-    let out = dir.commit(manifest)?;
+    let out = dir.commit(ctx.manifest(name, "train", rows, wall_s))?;
     Ok(StageSummary {
         stage: name.to_string(),
         kind: "train",
