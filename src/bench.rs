@@ -80,6 +80,9 @@ pub struct Breakdown {
     pub simulate_us_per_frame: f64,
     pub render_png_us_per_frame: f64,
     pub write_us_per_frame: f64,
+    /// Frames per second with all three parts on one thread, one after the other: the
+    /// single-core baseline (the end-to-end cases write on a thread of their own).
+    pub sequential_frames_per_s: f64,
 }
 
 /// Measures [`Breakdown`] on the calling thread.
@@ -132,5 +135,6 @@ pub fn breakdown(
         simulate_us_per_frame: t_sim / n * 1e6,
         render_png_us_per_frame: t_render / n * 1e6,
         write_us_per_frame: t_write / n * 1e6,
+        sequential_frames_per_s: n / (t_sim + t_render + t_write),
     })
 }

@@ -180,16 +180,16 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                 optics: OpticsConfig::default(),
                 row_group_rows: 4096,
             };
-            println!(
-                "{}",
-                serde_json::to_string(&fovea::bench::breakdown(&sim, &render, 1)?)?
-            );
+            let seq = fovea::bench::breakdown(&sim, &render, 1)?;
+            println!("{}", serde_json::to_string(&seq)?);
             let mut baseline = None;
             for t in threads {
                 let r = fovea::bench::frames(&sim, &render, 1, t)?;
                 let base = *baseline.get_or_insert(r.frames_per_s);
                 let mut v = serde_json::to_value(&r)?;
                 v["speedup_vs_first"] = serde_json::json!(r.frames_per_s / base);
+                v["speedup_vs_sequential"] =
+                    serde_json::json!(r.frames_per_s / seq.sequential_frames_per_s);
                 println!("{v}");
             }
         }
