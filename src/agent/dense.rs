@@ -8,6 +8,7 @@
 //! row-major; the backward's transposes are stride swaps.
 
 use super::kernels::{fill_bias, matmul, pool_parallelism, MatRef, Real};
+use super::simd;
 use super::storage::{slice, with_slice};
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
@@ -29,6 +30,9 @@ fn dims(x: &Layout, w: &Layout, b: &Layout) -> Result<(usize, usize, usize)> {
 /// Batches below this go through the latency path of [`forward`].
 const SMALL_BATCH: usize = 8;
 
+/// Row chunks of the one-sample product (see [`gemv_one`]).
+const GEMV_CHUNKS: usize = 8;
+
 fn forward<T: Real>(
     x: &[T],
     w: &[T],
@@ -39,10 +43,12 @@ fn forward<T: Real>(
     let mut y = vec![T::from_f64(0.0); n * fout];
     fill_bias(&mut y, b);
     let threads = rayon::current_num_threads();
-    if n < SMALL_BATCH && threads > 1 && fout >= 32 * threads {
-        // Latency path (greedy action selection): with a handful of rows the product is a
-        // matrix-vector product bound by reading the weights, which gemm runs on one thread;
-        // give each thread its own block of output columns (and so its share of the weights).
+    if n == 1 && gemv_one(x, w, fin, fout, &mut y) {
+        // done by the SIMD matrix-vector path
+    } else if n < SMALL_BATCH && threads > 1 && fout >= 32 * threads {
+        // Latency path: with a handful of rows the product is bound by reading the weights,
+        // which gemm does on one thread; give each thread its own block of output columns
+        // (and so its share of the weights).
         let chunk = fout.div_ceil(threads).next_multiple_of(16);
         let starts: Vec<usize> = (0..fout).step_by(chunk).collect();
         let parts: Vec<Vec<T>> = starts
@@ -58,16 +64,8 @@ fn forward<T: Real>(
                     row_stride: fout,
                     col_stride: 1,
                 };
-                matmul(
-                    n,
-                    cw,
-                    fin,
-                    &mut part,
-                    true,
-                    MatRef::rows(x, fin),
-                    wcols,
-                    Parallelism::None,
-                );
+                let xr = MatRef::rows(x, fin);
+                matmul(n, cw, fin, &mut part, true, xr, wcols, Parallelism::None);
                 part
             })
             .collect();
@@ -78,16 +76,8 @@ fn forward<T: Real>(
             }
         }
     } else {
-        matmul(
-            n,
-            fout,
-            fin,
-            &mut y,
-            true,
-            MatRef::rows(x, fin),
-            MatRef::rows(w, fout),
-            pool_parallelism(),
-        );
+        let (xr, wr) = (MatRef::rows(x, fin), MatRef::rows(w, fout));
+        matmul(n, fout, fin, &mut y, true, xr, wr, pool_parallelism());
     }
     if relu {
         let zero = T::from_f64(0.0);
@@ -98,6 +88,34 @@ fn forward<T: Real>(
         });
     }
     y
+}
+
+/// One sample (greedy action selection) in f32 on AVX-512: a matrix-vector product bound by
+/// streaming the weights (33.5 MB for the paper's first dense layer). Fixed row chunks, whose
+/// number does not depend on the thread count (so neither does the summation order), run in
+/// parallel and their partial sums are added to `y` in order. `false` when not applicable.
+fn gemv_one<T: Real>(x: &[T], w: &[T], fin: usize, fout: usize, y: &mut [T]) -> bool {
+    let (Some(x32), Some(w32), Some(y32)) = (T::as_f32(x), T::as_f32(w), T::as_f32_mut(y)) else {
+        return false;
+    };
+    if fout % 16 != 0 || !simd::available() {
+        return false;
+    }
+    let chunks = GEMV_CHUNKS.min(fin.div_ceil(1024)).max(1);
+    let per = fin.div_ceil(chunks);
+    let partials: Vec<Vec<f32>> = (0..chunks)
+        .into_par_iter()
+        .map(|c| {
+            let mut part = vec![0.0f32; fout];
+            let rows = c * per..((c + 1) * per).min(fin);
+            simd::gemv_rows(x32, w32, fout, rows, &mut part);
+            part
+        })
+        .collect();
+    for part in &partials {
+        y32.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+    }
+    true
 }
 
 impl Dense {

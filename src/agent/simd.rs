@@ -350,6 +350,53 @@ mod imp {
         );
     }
 
+    /// `y[o] += sum over j in rows of x[j] * w[j * fout + o]`: the one-sample dense forward,
+    /// streaming the weight rows once with 256 outputs (16 accumulators) in registers.
+    /// `fout % 16 == 0`.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn gemv_rows(
+        x: &[f32],
+        w: &[f32],
+        fout: usize,
+        rows: std::ops::Range<usize>,
+        y: &mut [f32],
+    ) {
+        assert!(
+            fout.is_multiple_of(16)
+                && rows.end <= x.len()
+                && w.len() >= rows.end * fout
+                && y.len() == fout
+        );
+        let (xp, wp, yp) = (x.as_ptr(), w.as_ptr(), y.as_mut_ptr());
+        let mut ob = 0;
+        while ob + 256 <= fout {
+            macro_rules! block {
+                ($($k:literal: $a:ident),+) => {{
+                    $( let mut $a = ld(yp.wrapping_add(ob + 16 * $k)); )+
+                    let mut wr = wp.wrapping_add(rows.start * fout + ob);
+                    for j in rows.clone() {
+                        let v = bc(xp.wrapping_add(j));
+                        $( $a = _mm512_fmadd_ps(v, ld(wr.wrapping_add(16 * $k)), $a); )+
+                        wr = wr.wrapping_add(fout);
+                    }
+                    $( st(yp.wrapping_add(ob + 16 * $k), $a); )+
+                }};
+            }
+            block!(0: a0, 1: a1, 2: a2, 3: a3, 4: a4, 5: a5, 6: a6, 7: a7, 8: a8, 9: a9, 10: a10, 11: a11, 12: a12, 13: a13, 14: a14, 15: a15);
+            ob += 256;
+        }
+        while ob < fout {
+            let mut a = ld(yp.wrapping_add(ob));
+            let mut wr = wp.wrapping_add(rows.start * fout + ob);
+            for j in rows.clone() {
+                a = _mm512_fmadd_ps(bc(xp.wrapping_add(j)), ld(wr), a);
+                wr = wr.wrapping_add(fout);
+            }
+            st(yp.wrapping_add(ob), a);
+            ob += 16;
+        }
+    }
+
     /// Weight and bias gradients of the first-layer block for one image, fused with the pooling
     /// backward: for each pooling window the argmax pixel's patch times the pooled gradient is
     /// added to `dw` (`[27, cout]`, accumulated) and the gradient to `db`. Nine accumulators
@@ -530,6 +577,25 @@ pub fn adam(
     false
 }
 
+/// One-sample dense forward over weight rows `rows`, accumulated into `y` (see the kernel);
+/// `false` (nothing done) unless AVX-512F and `fout % 16 == 0`.
+pub fn gemv_rows(
+    x: &[f32],
+    w: &[f32],
+    fout: usize,
+    rows: std::ops::Range<usize>,
+    y: &mut [f32],
+) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if fout % 16 == 0 && available() {
+        // SAFETY: AVX-512F is present (checked above); the kernel asserts every bound it uses.
+        unsafe { imp::gemv_rows(x, w, fout, rows, y) };
+        return true;
+    }
+    let _ = (x, w, fout, rows, y);
+    false
+}
+
 /// Zero-pads an `h x w x c` image by one pixel on every side into `out`
 /// (`(h + 2) x (w + 2) x c`).
 pub fn pad_image(img: &[f32], h: usize, w: usize, c: usize, out: &mut Vec<f32>) {
@@ -699,5 +765,31 @@ mod tests {
             assert!(adam(&mut p2, &g, &mut m2, &mut v2, 0.9, 0.999, s, b, 1e-8));
         }
         assert_eq!((p1, m1, v1), (p2, m2, v2));
+    }
+
+    #[test]
+    fn simd_gemv_matches_gemm() {
+        if !available() {
+            eprintln!("AVX-512F not available: the SIMD gemv is never used on this CPU");
+            return;
+        }
+        let (fin, fout) = (37usize, 256 + 48); // one full 256 block and three single vectors
+        let x = pseudo(fin, 9);
+        let w = pseudo(fin * fout, 10);
+        let mut want = vec![0.5; fout];
+        matmul(
+            1,
+            fout,
+            fin,
+            &mut want,
+            true,
+            MatRef::rows(&x, fin),
+            MatRef::rows(&w, fout),
+            Parallelism::None,
+        );
+        let mut got = vec![0.5; fout];
+        assert!(gemv_rows(&x, &w, fout, 0..20, &mut got));
+        assert!(gemv_rows(&x, &w, fout, 20..fin, &mut got));
+        close(&got, &want, 1e-5);
     }
 }
