@@ -3,10 +3,10 @@
 # ("epochs"), batch 64, dropout 0.5, ReLU.
 #
 # Cost on 2 cores (estimate, not a full run): `fovea bench net --resolution 128 --batch 64
-# --threads 2` measured a training step at 2.57 s median (3 steps, on a machine shared with other
-# work, so an upper bound) and batch-1 inference at 19.5 ms. 1000 episodes x 100 steps = 100,000
-# environment steps -> 25,000 gradient steps (train_every 4) ~ 18 h, plus ~0.5 h of acting:
-# about 18-19 hours. pipelines/quick.yaml is the small default.
+# --threads 2` measured a training step at 654 ms median (3 steps) and batch-1 inference at
+# 3.0 ms. 1000 episodes x 100 steps = 100,000 environment steps -> 25,000 gradient steps
+# (train_every 4) ~ 4.5 h, plus ~0.2 h of acting and rendering: about 5 hours.
+# pipelines/quick.yaml is the small default.
 name: paper
 seed: 2024
 threads: 2
