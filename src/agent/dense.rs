@@ -98,7 +98,7 @@ fn gemv_one<T: Real>(x: &[T], w: &[T], fin: usize, fout: usize, y: &mut [T]) -> 
     let (Some(x32), Some(w32), Some(y32)) = (T::as_f32(x), T::as_f32(w), T::as_f32_mut(y)) else {
         return false;
     };
-    if fout % 16 != 0 || !simd::available() {
+    if !fout.is_multiple_of(16) || !simd::available() {
         return false;
     }
     let chunks = GEMV_CHUNKS.min(fin.div_ceil(1024)).max(1);

@@ -6,9 +6,8 @@
 //! half a file. Floats are written with Rust's shortest round-trip formatting, so reading a log
 //! back gives exactly the values written; a null (`Option::None`) is an empty field.
 
-use crate::dataset::atomic::AtomicOutput;
+use crate::dataset::atomic::write_file;
 use crate::dataset::{DatasetError, Split};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// Why a log could not be written or read.
@@ -217,15 +216,7 @@ pub fn evals_from_csv(text: &str, path: &Path) -> Result<Vec<EvalRow>, LogError>
 
 /// Replaces `path` with `text` atomically (temp name, sync, rename), creating its folder.
 fn write_atomic(path: &Path, text: &str) -> Result<(), LogError> {
-    let (out, mut file) = AtomicOutput::create(path, true)?;
-    file.write_all(text.as_bytes())
-        .map_err(|source| LogError::Io {
-            path: out.temp().to_path_buf(),
-            op: "write",
-            source,
-        })?;
-    out.commit(file)?;
-    Ok(())
+    Ok(write_file(path, text.as_bytes())?)
 }
 
 fn read_text(path: &Path) -> Result<String, LogError> {

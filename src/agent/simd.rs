@@ -474,7 +474,7 @@ mod imp {
 /// when the CPU or the shape does not allow it.
 pub fn relu_pool(y: &[f32], w: usize, c: usize, out: &mut [f32], codes: Option<&mut [u8]>) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if c % 16 == 0 && available() {
+    if c.is_multiple_of(16) && available() {
         // SAFETY: AVX-512F is present (checked above); the kernel asserts every bound it uses.
         unsafe { imp::relu_pool(y, w, c, out, codes) };
         return true;
@@ -494,7 +494,7 @@ pub fn relu_pool_bwd(
     db: &mut [f32],
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if c % 16 == 0 && available() {
+    if c.is_multiple_of(16) && available() {
         // SAFETY: as in `relu_pool`.
         unsafe { imp::relu_pool_bwd(dp, codes, w, c, dy, db) };
         return true;
@@ -507,7 +507,7 @@ pub fn relu_pool_bwd(
 /// `cout % 32 == 0`, AVX-512F. Wider layers go through im2col + gemm, which is faster for them
 /// (k = 9 * c_in is large enough for gemm's packed kernels; with k = 27 it is not).
 pub fn first_layer_applies(cin: usize, cout: usize) -> bool {
-    cin == 3 && cout % 32 == 0 && available()
+    cin == 3 && cout.is_multiple_of(32) && available()
 }
 
 /// Direct conv + bias + ReLU + max-pool of pooled rows `rows` from the padded image (see the
@@ -587,7 +587,7 @@ pub fn gemv_rows(
     y: &mut [f32],
 ) -> bool {
     #[cfg(target_arch = "x86_64")]
-    if fout % 16 == 0 && available() {
+    if fout.is_multiple_of(16) && available() {
         // SAFETY: AVX-512F is present (checked above); the kernel asserts every bound it uses.
         unsafe { imp::gemv_rows(x, w, fout, rows, y) };
         return true;

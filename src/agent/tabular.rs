@@ -13,7 +13,7 @@
 
 use super::explore::{choose, greedy, EpsilonSchedule, ExploreError};
 use super::log::EpisodeRow;
-use crate::dataset::atomic::AtomicOutput;
+use crate::dataset::atomic::write_file;
 use crate::dataset::{DatasetError, PixelLabels, Split, StateRecord};
 use crate::env::Environment;
 use crate::pipeline::config::{RenderConfig, SimulateConfig};
@@ -21,7 +21,6 @@ use crate::render::{pinhole, pixel_labels};
 use crate::rng::{episode_rng, FoveaRng};
 use crate::scene::episode::Simulation;
 use serde::{Deserialize, Serialize};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// Why a table, its bins or its file are unusable.
@@ -308,15 +307,7 @@ impl TabularQ {
             path: path.to_path_buf(),
             source,
         })?;
-        let (out, mut f) = AtomicOutput::create(path, true)?;
-        f.write_all(text.as_bytes())
-            .map_err(|source| TabularError::Io {
-                path: out.temp().to_path_buf(),
-                op: "write",
-                source,
-            })?;
-        out.commit(f)?;
-        Ok(())
+        Ok(write_file(path, text.as_bytes())?)
     }
 
     /// Reads what [`TabularQ::save_json`] wrote, checking its shape and values.

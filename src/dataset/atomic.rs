@@ -122,6 +122,15 @@ impl Drop for AtomicOutput {
     }
 }
 
+/// Replaces `path` with `bytes` atomically: written under the temporary name, synced, renamed.
+pub fn write_file(path: &Path, bytes: &[u8]) -> Result<(), DatasetError> {
+    use std::io::Write;
+    let (out, mut file) = AtomicOutput::create(path, true)?;
+    file.write_all(bytes)
+        .map_err(|e| DatasetError::io(out.temp(), "write", e))?;
+    out.commit(file)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

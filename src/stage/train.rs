@@ -372,7 +372,7 @@ fn train_dqn(
                 }
                 replay.push(t).map_err(other_err(name))?;
                 steps += 1;
-                if steps >= cfg.learning_starts && steps % cfg.train_every == 0 {
+                if steps >= cfg.learning_starts && steps.is_multiple_of(cfg.train_every) {
                     let mut rng = episode_rng(seed, "learner", grad_steps);
                     let sample = replay
                         .sample(cfg.batch_size, &mut rng)
@@ -393,7 +393,7 @@ fn train_dqn(
                     losses.push(stats.loss as f64);
                     qs.push(stats.mean_max_q as f64);
                     grad_steps += 1;
-                    if grad_steps % cfg.target_update_every == 0 {
+                    if grad_steps.is_multiple_of(cfg.target_update_every) {
                         if cfg.tau >= 1.0 {
                             target.copy_from(&online).map_err(&ae)?;
                         } else {
