@@ -36,6 +36,15 @@ pub struct Step {
     pub info: StepInfo,
 }
 
+/// The exact state behind the latest observation (for logs and evaluation, not the agent).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observed {
+    pub state: StateRecord,
+    pub pixels: PixelLabels,
+    /// Marker centre minus field-of-view centre in the retina plane, mm.
+    pub marker_offset_mm: [f64; 2],
+}
+
 /// A scene environment for one pipeline seed.
 pub struct Environment {
     sim_cfg: SimulateConfig,
@@ -44,6 +53,7 @@ pub struct Environment {
     episode: u32,
     split: Split,
     running: Option<(Simulation, Renderer)>,
+    observed: Option<Observed>,
 }
 
 impl Environment {
@@ -55,7 +65,13 @@ impl Environment {
             episode: 0,
             split: Split::Train,
             running: None,
+            observed: None,
         }
+    }
+
+    /// The state and labels behind the latest observation (`None` before the first reset).
+    pub fn observed(&self) -> Option<&Observed> {
+        self.observed.as_ref()
     }
 
     pub fn actions(&self) -> ActionSet {
@@ -80,7 +96,13 @@ impl Environment {
     fn observe(&mut self) -> (Observation, StateRecord, PixelLabels) {
         let (sim, renderer) = self.running.as_mut().expect("reset() before observing");
         let state = sim.state_record(self.episode, self.split);
-        let frame = renderer.render(&sim.snapshot());
+        let snap = sim.snapshot();
+        let frame = renderer.render(&snap);
+        self.observed = Some(Observed {
+            state: state.clone(),
+            pixels: frame.pixels.clone(),
+            marker_offset_mm: sim.marker_offset_mm(&snap),
+        });
         (
             Observation {
                 rgb: frame.rgb,

@@ -88,6 +88,16 @@ impl Progress {
         )
     }
 
+    /// Prints a line about the work (e.g. an intermediate result) above the bar, or as a plain
+    /// line; nothing when quiet.
+    pub fn note(&self, message: &str) {
+        if let Some(b) = &self.bar {
+            b.println(format!("{}: {message}", self.label));
+        } else if self.lines.is_some() {
+            eprintln!("{}: {message}", self.label);
+        }
+    }
+
     /// Items done so far.
     pub fn done(&self) -> u64 {
         self.done.load(Ordering::Relaxed)

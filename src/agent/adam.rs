@@ -109,9 +109,17 @@ impl Adam {
         (&self.m, &self.v)
     }
 
-    /// One update of `params` (f32 `Var`s, in the order the state was built for) from `grads`.
-    /// A parameter without a gradient is left alone, as PyTorch does.
-    pub(crate) fn step(&mut self, params: &[Var], grads: &GradStore) -> Result<()> {
+    /// One update of `params` (f32 `Var`s, in the order the state was built for) from `grads`,
+    /// first rescaled to a global L2 norm of at most `max_grad_norm` when given (as
+    /// `torch.nn.utils.clip_grad_norm_`: scale `max / (norm + 1e-6)` when it is below one).
+    /// A parameter without a gradient is left alone, as PyTorch does. Returns the gradient's
+    /// global norm before clipping.
+    pub(crate) fn step(
+        &mut self,
+        params: &[Var],
+        grads: &GradStore,
+        max_grad_norm: Option<f64>,
+    ) -> Result<f64> {
         if params.len() != self.m.len() {
             return Err(AgentError::Config(format!(
                 "Adam state has {} parameters, the network {}",
@@ -119,6 +127,8 @@ impl Adam {
                 params.len()
             )));
         }
+        let norm = global_norm(params, grads)?;
+        let scale = clip_scale(norm, max_grad_norm);
         self.step += 1;
         let c = self.config;
         let t = self.step as f64;
@@ -137,7 +147,10 @@ impl Adam {
                     m.len()
                 )));
             }
-            let g = g.contiguous()?;
+            let g = match scale {
+                Some(s) => g.affine(s, 0.0)?,
+                None => g.contiguous()?,
+            };
             let op = AdamUpdate {
                 moments: Mutex::new((m.as_mut_slice(), v.as_mut_slice())),
                 beta1: c.beta1 as f32,
@@ -148,8 +161,28 @@ impl Adam {
             };
             p.as_tensor().inplace_op2(&g, &op)?;
         }
-        Ok(())
+        Ok(norm)
     }
+}
+
+/// The L2 norm of all gradients of `params` together, accumulated in f64.
+fn global_norm(params: &[Var], grads: &GradStore) -> Result<f64> {
+    let mut sum = 0.0f64;
+    for p in params {
+        if let Some(g) = grads.get(p.as_tensor()) {
+            let s = g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
+            sum += s;
+        }
+    }
+    Ok(sum.sqrt())
+}
+
+/// The factor that brings a gradient of norm `norm` down to `max` (PyTorch's rule, with its
+/// 1e-6 guard), or `None` when no clipping is asked for or needed.
+pub fn clip_scale(norm: f64, max: Option<f64>) -> Option<f64> {
+    let max = max?;
+    let s = max / (norm + 1e-6);
+    (s < 1.0).then_some(s)
 }
 
 /// The in-place update of one parameter; the moments are borrowed for the duration.
@@ -325,6 +358,14 @@ mod tests {
             1e-8,
         );
         assert!((q[0] + 0.1).abs() < 1e-4, "{}", q[0]);
+    }
+
+    #[test]
+    fn clipping_scales_only_gradients_above_the_limit() {
+        assert_eq!(clip_scale(5.0, None), None);
+        assert_eq!(clip_scale(5.0, Some(10.0)), None);
+        let s = clip_scale(20.0, Some(10.0)).unwrap();
+        assert!((s * 20.0 - 10.0).abs() < 1e-5, "{s}");
     }
 
     #[test]

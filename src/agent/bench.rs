@@ -132,6 +132,8 @@ pub fn run(
             gamma: 0.99,
             loss: TdLoss::Huber,
             double_dqn: false,
+            // The reference step (torch_reference.py) does not clip.
+            max_grad_norm: None,
         };
         let params = online.param_count();
         let mut results = Vec::new();

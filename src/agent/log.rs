@@ -68,6 +68,83 @@ pub struct EvalRow {
     pub loss: Option<f64>,
 }
 
+/// One training step: the state the agent acted from and what it did (the data of the paper's
+/// Figs 14, 16, 17 and 19 for the training run).
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepRow {
+    pub episode: u32,
+    /// Step within the episode, from 0.
+    pub step: u32,
+    /// Marker centre minus field-of-view centre in the retina plane, mm.
+    pub offset_x_mm: f64,
+    pub offset_y_mm: f64,
+    /// Marker ellipse centre minus image centre, px (u right, v down).
+    pub offset_u_px: f64,
+    pub offset_v_px: f64,
+    /// Whether the marker centre imaged inside the field stop.
+    pub marker_visible: bool,
+    pub action: u8,
+    /// Whether the action was an exploration draw (epsilon) rather than the greedy one.
+    pub random: bool,
+    /// The oracle's action for the state.
+    pub oracle: u8,
+    /// Eq. 8 reward received after the action, mm (before any lost-marker penalty).
+    pub reward: f64,
+    /// Epsilon in force at the step.
+    pub epsilon: f64,
+}
+
+pub const STEP_HEADER: &str = "episode,step,offset_x_mm,offset_y_mm,offset_u_px,offset_v_px,marker_visible,action,random,oracle,reward,epsilon";
+
+/// The CSV text of step rows, header first.
+pub fn steps_to_csv(rows: &[StepRow]) -> String {
+    let mut s = String::with_capacity(96 * (rows.len() + 1));
+    s.push_str(STEP_HEADER);
+    s.push('\n');
+    for r in rows {
+        s.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.episode,
+            r.step,
+            r.offset_x_mm,
+            r.offset_y_mm,
+            r.offset_u_px,
+            r.offset_v_px,
+            r.marker_visible,
+            r.action,
+            r.random,
+            r.oracle,
+            r.reward,
+            r.epsilon
+        ));
+    }
+    s
+}
+
+/// Parses the text [`steps_to_csv`] writes. `path` only labels errors.
+pub fn steps_from_csv(text: &str, path: &Path) -> Result<Vec<StepRow>, LogError> {
+    records(text, STEP_HEADER, path)?
+        .into_iter()
+        .map(|(line, f)| {
+            let p = Fields { path, line };
+            Ok(StepRow {
+                episode: p.parse("episode", f[0])?,
+                step: p.parse("step", f[1])?,
+                offset_x_mm: p.parse("offset_x_mm", f[2])?,
+                offset_y_mm: p.parse("offset_y_mm", f[3])?,
+                offset_u_px: p.parse("offset_u_px", f[4])?,
+                offset_v_px: p.parse("offset_v_px", f[5])?,
+                marker_visible: p.parse("marker_visible", f[6])?,
+                action: p.parse("action", f[7])?,
+                random: p.parse("random", f[8])?,
+                oracle: p.parse("oracle", f[9])?,
+                reward: p.parse("reward", f[10])?,
+                epsilon: p.parse("epsilon", f[11])?,
+            })
+        })
+        .collect()
+}
+
 pub const EPISODE_HEADER: &str =
     "episode,reward_sum,length,mean_loss,epsilon,mean_max_q,terminated,truncated";
 pub const EVAL_HEADER: &str = "episode,split,accuracy_vs_oracle,loss";
@@ -245,29 +322,45 @@ pub fn read_evals(path: &Path) -> Result<Vec<EvalRow>, LogError> {
     evals_from_csv(&read_text(path)?, path)
 }
 
-/// A run's whole log, kept in memory and rewritten whole after each episode or evaluation
-/// (cheap: a row is ~60 bytes, so 10k episodes are under 1 MB).
+/// A run's whole log, kept in memory and written whole (a row is ~60-100 bytes, so even the
+/// paper's 1000 episodes of steps are a few MB).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct TrainingLog {
     pub episodes: Vec<EpisodeRow>,
     pub evals: Vec<EvalRow>,
+    /// Every training step; empty for agents that do not log steps (tabular), and then no
+    /// `steps.csv` is written.
+    pub steps: Vec<StepRow>,
 }
 
 impl TrainingLog {
     pub const EPISODES_FILE: &'static str = "episodes.csv";
     pub const EVALS_FILE: &'static str = "eval.csv";
+    pub const STEPS_FILE: &'static str = "steps.csv";
 
-    /// Writes `dir/episodes.csv` and `dir/eval.csv`, each atomically.
+    /// Writes `dir/episodes.csv`, `dir/eval.csv` and (when there are step rows)
+    /// `dir/steps.csv`, each atomically.
     pub fn write(&self, dir: &Path) -> Result<(), LogError> {
         write_episodes(&dir.join(Self::EPISODES_FILE), &self.episodes)?;
-        write_evals(&dir.join(Self::EVALS_FILE), &self.evals)
+        write_evals(&dir.join(Self::EVALS_FILE), &self.evals)?;
+        if !self.steps.is_empty() {
+            write_atomic(&dir.join(Self::STEPS_FILE), &steps_to_csv(&self.steps))?;
+        }
+        Ok(())
     }
 
-    /// Reads what [`TrainingLog::write`] wrote.
+    /// Reads what [`TrainingLog::write`] wrote (no `steps.csv`: no step rows).
     pub fn read(dir: &Path) -> Result<Self, LogError> {
+        let steps_path = dir.join(Self::STEPS_FILE);
+        let steps = if steps_path.exists() {
+            steps_from_csv(&read_text(&steps_path)?, &steps_path)?
+        } else {
+            Vec::new()
+        };
         Ok(TrainingLog {
             episodes: read_episodes(&dir.join(Self::EPISODES_FILE))?,
             evals: read_evals(&dir.join(Self::EVALS_FILE))?,
+            steps,
         })
     }
 }
@@ -320,6 +413,20 @@ mod tests {
                     loss: None,
                 },
             ],
+            steps: vec![StepRow {
+                episode: 1,
+                step: 3,
+                offset_x_mm: -0.125,
+                offset_y_mm: 1.0 / 3.0,
+                offset_u_px: 7.25,
+                offset_v_px: -2.0,
+                marker_visible: true,
+                action: 2,
+                random: false,
+                oracle: 3,
+                reward: -0.35,
+                epsilon: 0.05,
+            }],
         }
     }
 
@@ -354,8 +461,9 @@ mod tests {
             .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
             .collect();
         names.sort();
-        assert_eq!(names, vec!["episodes.csv", "eval.csv"]);
+        assert_eq!(names, vec!["episodes.csv", "eval.csv", "steps.csv"]);
         // An empty log is a header alone and reads back empty.
+        std::fs::remove_file(dir.join("steps.csv")).unwrap();
         TrainingLog::default().write(&dir).unwrap();
         assert_eq!(TrainingLog::read(&dir).unwrap(), TrainingLog::default());
         std::fs::remove_dir_all(&dir).unwrap();

@@ -13,6 +13,7 @@
 
 pub mod adam;
 pub mod bench;
+pub mod checkpoint;
 pub mod conv;
 pub mod dense;
 pub mod explore;

@@ -241,6 +241,9 @@ pub struct Batch<'a> {
     pub loss: TdLoss,
     /// Double DQN: the online network picks the next action, the target network values it.
     pub double_dqn: bool,
+    /// Rescale the whole gradient to at most this global L2 norm before the Adam update
+    /// (`torch.nn.utils.clip_grad_norm_`); `None` leaves it as it is.
+    pub max_grad_norm: Option<f64>,
 }
 
 impl Batch<'_> {
@@ -280,6 +283,11 @@ impl Batch<'_> {
                 self.gamma
             )));
         }
+        if let Some(c) = self.max_grad_norm.filter(|c| !(c.is_finite() && *c > 0.0)) {
+            return Err(AgentError::Batch(format!(
+                "max_grad_norm {c} must be positive and finite"
+            )));
+        }
         if let Some(r) = self.rewards.iter().find(|r| !r.is_finite()) {
             return Err(AgentError::Batch(format!("non-finite reward {r}")));
         }
@@ -294,6 +302,8 @@ pub struct StepStats {
     pub loss: f32,
     /// Mean over the batch of max_a Q(s, a) from the online network's training forward.
     pub mean_max_q: f32,
+    /// Global L2 norm of the gradient before clipping.
+    pub grad_norm: f32,
 }
 
 /// The Q-network: parameters as candle `Var`s, in [`NetConfig::param_specs`] order.
@@ -525,12 +535,13 @@ impl QNet {
         let masks = self.dropout_masks(n, rng)?;
         let (loss, q) = self.loss_graph(&x, &batch.actions, &y, &masks, batch.loss)?;
         let grads = loss.backward()?;
-        opt.step(&self.params, &grads)?;
+        let grad_norm = opt.step(&self.params, &grads, batch.max_grad_norm)?;
         let q = q.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         let mean_max_q = q.chunks(a).map(|r| r[argmax(r)]).sum::<f32>() / n as f32;
         Ok(StepStats {
             loss: loss.to_dtype(DType::F32)?.to_scalar::<f32>()?,
             mean_max_q,
+            grad_norm: grad_norm as f32,
         })
     }
 

@@ -321,6 +321,122 @@ fn decode_rgb_png(bytes: &[u8]) -> Result<Vec<u8>, DecodeFailure> {
     Ok(buf)
 }
 
+/// The index of `f` among `frames`, appending it the first time it is seen.
+fn intern<'a>(
+    f: &'a Frame,
+    index: &mut std::collections::HashMap<*const u8, u32>,
+    frames: &mut Vec<&'a [u8]>,
+) -> u32 {
+    *index.entry(f.as_ptr()).or_insert_with(|| {
+        frames.push(&f[..]);
+        (frames.len() - 1) as u32
+    })
+}
+
+/// Magic bytes of a saved replay buffer (format version 1).
+const FILE_MAGIC: &[u8; 8] = b"FVREPLY1";
+
+impl ReplayBuffer {
+    /// Writes the buffer for a training checkpoint: its frames once each (shared frames stay
+    /// shared), then the transitions oldest first, so [`ReplayBuffer::read_from`] rebuilds an
+    /// identical buffer (same order, same sampling). Little-endian binary: magic, resolution
+    /// (u32), capacity (u64), frame count (u64), transition count (u64), the frames, then per
+    /// transition `state (u32), action (u32), reward (f64), next_state (u32), terminated (u8)`.
+    pub fn write_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
+        let mut index: std::collections::HashMap<*const u8, u32> = Default::default();
+        let mut frames: Vec<&[u8]> = Vec::new();
+        let mut rows = Vec::with_capacity(self.items.len());
+        for t in &self.items {
+            let s = intern(&t.state, &mut index, &mut frames);
+            let n = intern(&t.next_state, &mut index, &mut frames);
+            rows.push((s, n));
+        }
+        w.write_all(FILE_MAGIC)?;
+        w.write_all(&self.resolution.to_le_bytes())?;
+        w.write_all(&(self.capacity as u64).to_le_bytes())?;
+        w.write_all(&(frames.len() as u64).to_le_bytes())?;
+        w.write_all(&(self.items.len() as u64).to_le_bytes())?;
+        for f in &frames {
+            w.write_all(f)?;
+        }
+        for (t, (s, n)) in self.items.iter().zip(rows) {
+            w.write_all(&s.to_le_bytes())?;
+            w.write_all(&(t.action as u32).to_le_bytes())?;
+            w.write_all(&t.reward.to_le_bytes())?;
+            w.write_all(&n.to_le_bytes())?;
+            w.write_all(&[t.terminated as u8])?;
+        }
+        Ok(())
+    }
+
+    /// Reads what [`ReplayBuffer::write_to`] wrote. The stored resolution and capacity must equal
+    /// the expected ones (a buffer of another configuration is refused).
+    pub fn read_from(
+        r: &mut impl std::io::Read,
+        capacity: usize,
+        resolution: u32,
+    ) -> Result<Self, String> {
+        let mut b8 = [0u8; 8];
+        let mut b4 = [0u8; 4];
+        let io = |e: std::io::Error| format!("truncated or unreadable replay file: {e}");
+        r.read_exact(&mut b8).map_err(io)?;
+        if &b8 != FILE_MAGIC {
+            return Err("not a fovea replay file".into());
+        }
+        r.read_exact(&mut b4).map_err(io)?;
+        let res = u32::from_le_bytes(b4);
+        r.read_exact(&mut b8).map_err(io)?;
+        let cap = u64::from_le_bytes(b8) as usize;
+        if res != resolution || cap != capacity {
+            return Err(format!(
+                "replay file holds {res} px frames with capacity {cap}, the configuration asks for {resolution} px and {capacity}"
+            ));
+        }
+        r.read_exact(&mut b8).map_err(io)?;
+        let n_frames = u64::from_le_bytes(b8) as usize;
+        r.read_exact(&mut b8).map_err(io)?;
+        let n_items = u64::from_le_bytes(b8) as usize;
+        if n_items > capacity || n_frames > 2 * n_items {
+            return Err(format!(
+                "replay file claims {n_items} transitions and {n_frames} frames for capacity {capacity}"
+            ));
+        }
+        let mut buf = ReplayBuffer::new(capacity, resolution).map_err(|e| e.to_string())?;
+        let mut frames: Vec<Frame> = Vec::with_capacity(n_frames);
+        for _ in 0..n_frames {
+            let mut f = vec![0u8; buf.frame_len];
+            r.read_exact(&mut f).map_err(io)?;
+            frames.push(Arc::from(f));
+        }
+        let frame = |i: u32| {
+            frames
+                .get(i as usize)
+                .cloned()
+                .ok_or_else(|| format!("transition names frame {i} of {n_frames}"))
+        };
+        for _ in 0..n_items {
+            r.read_exact(&mut b4).map_err(io)?;
+            let state = frame(u32::from_le_bytes(b4))?;
+            r.read_exact(&mut b4).map_err(io)?;
+            let action = u32::from_le_bytes(b4) as usize;
+            r.read_exact(&mut b8).map_err(io)?;
+            let reward = f64::from_le_bytes(b8);
+            r.read_exact(&mut b4).map_err(io)?;
+            let next_state = frame(u32::from_le_bytes(b4))?;
+            let mut t = [0u8; 1];
+            r.read_exact(&mut t).map_err(io)?;
+            buf.items.push_back(Transition {
+                state,
+                action,
+                reward,
+                next_state,
+                terminated: t[0] != 0,
+            });
+        }
+        Ok(buf)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -625,5 +741,23 @@ mod tests {
         w.write_image_data(&[9u8; (RES * RES) as usize]).unwrap();
         w.finish().unwrap();
         out
+    }
+
+    #[test]
+    fn a_saved_buffer_reads_back_identical_with_frames_still_shared() {
+        let mut b = ReplayBuffer::new(5, RES).unwrap();
+        chain(&mut b, 7); // wraps: the oldest two are evicted
+        let mut bytes = Vec::new();
+        b.write_to(&mut bytes).unwrap();
+        let back = ReplayBuffer::read_from(&mut bytes.as_slice(), 5, RES).unwrap();
+        assert_eq!(back.iter().collect::<Vec<_>>(), b.iter().collect::<Vec<_>>());
+        assert_eq!(back.distinct_frames(), b.distinct_frames());
+        let mut r1 = crate::rng::episode_rng(1, "replay-io", 0);
+        let mut r2 = crate::rng::episode_rng(1, "replay-io", 0);
+        assert_eq!(b.sample(9, &mut r1).unwrap(), back.sample(9, &mut r2).unwrap());
+        // Another configuration, a truncated file or foreign bytes are refused.
+        assert!(ReplayBuffer::read_from(&mut bytes.as_slice(), 6, RES).is_err());
+        assert!(ReplayBuffer::read_from(&mut &bytes[..bytes.len() - 3], 5, RES).is_err());
+        assert!(ReplayBuffer::read_from(&mut &b"not a replay"[..], 5, RES).is_err());
     }
 }

@@ -370,6 +370,7 @@ fn batch<'a>(states: &'a [Vec<u8>], next: &'a [Vec<u8>], actions: usize) -> Batc
         gamma: 0.9,
         loss: TdLoss::Huber,
         double_dqn: false,
+        max_grad_norm: None,
     }
 }
 
@@ -420,6 +421,53 @@ fn training_step_is_deterministic_and_learns() {
     assert!(s1
         .iter()
         .all(|s| s.loss.is_finite() && s.mean_max_q.is_finite()));
+}
+
+#[test]
+fn gradient_clipping_rescales_the_first_moment_to_the_limit() {
+    let cfg = NetConfig {
+        dropout: 0.0,
+        ..tiny(8)
+    };
+    let s = frames(&cfg, 4, 40);
+    let ns = frames(&cfg, 4, 41);
+    let step = |clip: Option<f64>| {
+        let mut b = batch(&s, &ns, cfg.actions);
+        b.max_grad_norm = clip;
+        let mut online = QNet::new(cfg.clone(), 5).unwrap();
+        let target = QNet::new(cfg.clone(), 5).unwrap();
+        let mut opt = online.adam(AdamConfig::default()).unwrap();
+        let mut rng = crate::rng::episode_rng(1, "agent-test-clip", 0);
+        let st = online.train_step(&target, &b, &mut opt, &mut rng).unwrap();
+        // After one step m = (1 - beta1) g: the moments hold the (clipped) gradient.
+        let g: Vec<f64> = opt
+            .moments()
+            .0
+            .iter()
+            .flatten()
+            .map(|&m| m as f64 / 0.1)
+            .collect();
+        (st.grad_norm as f64, g)
+    };
+    let (norm, g) = step(None);
+    let l2 = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    assert!(norm > 0.0);
+    assert!((l2(&g) - norm).abs() < 1e-3 * norm, "{} vs {norm}", l2(&g));
+    // A generous limit changes nothing; a tight one brings the norm down to it.
+    let (_, loose) = step(Some(norm * 2.0));
+    assert_eq!(loose, g);
+    let limit = norm / 4.0;
+    let (before, tight) = step(Some(limit));
+    assert_eq!(before, norm, "the reported norm is the one before clipping");
+    assert!((l2(&tight) - limit).abs() < 1e-3 * limit, "{}", l2(&tight));
+    // Invalid limits are refused.
+    let mut b = batch(&s, &ns, cfg.actions);
+    b.max_grad_norm = Some(0.0);
+    let mut online = QNet::new(cfg.clone(), 5).unwrap();
+    let target = QNet::new(cfg.clone(), 5).unwrap();
+    let mut opt = online.adam(AdamConfig::default()).unwrap();
+    let mut rng = crate::rng::episode_rng(1, "agent-test-clip", 0);
+    assert!(online.train_step(&target, &b, &mut opt, &mut rng).is_err());
 }
 
 #[test]

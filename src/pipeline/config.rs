@@ -539,6 +539,10 @@ pub struct TrainConfig {
     pub double_dqn: bool,
     #[serde(default)]
     pub loss: LossKind,
+    /// Gradient-norm clipping: each update's gradient is rescaled to at most this global L2
+    /// norm (Stable-Baselines3's DQN default: 10). A large value turns it off in effect.
+    #[serde(default = "d_max_grad_norm")]
+    pub max_grad_norm: f64,
     /// Subtracted from the reward of the step that loses the marker (terminates), mm. Eq. 8
     /// alone pays minus the distance on every step and nothing after the end, so a far-sighted
     /// agent would rather lose the marker than centre it; this makes losing it cost more than
@@ -590,6 +594,9 @@ fn d_target_every() -> u64 {
 }
 fn d_tau() -> f64 {
     1.0
+}
+fn d_max_grad_norm() -> f64 {
+    10.0
 }
 fn d_lost_penalty() -> f64 {
     10.0

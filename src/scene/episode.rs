@@ -187,6 +187,14 @@ impl Simulation {
             .unwrap_or([cam.position().x, cam.position().y])
     }
 
+    /// The marker centre relative to the field-of-view centre in the retina plane (Eq. 8's
+    /// `p_instrument - p_arm` as a vector), mm.
+    pub fn marker_offset_mm(&self, snap: &SceneSnapshot) -> [f64; 2] {
+        let m = snap.retina_plane().project(&snap.marker_centre_mm);
+        let c = self.fov_centre(snap);
+        [m[0] - c[0], m[1] - c[1]]
+    }
+
     /// Eq. 8's distance for a snapshot, mm.
     pub fn centring_error_mm(&self, snap: &SceneSnapshot) -> f64 {
         plane_distance_mm(

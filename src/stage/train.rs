@@ -12,7 +12,8 @@
 use super::output::StageDir;
 use super::{StageContext, StageError, StageSummary};
 use crate::agent::explore::{greedy, EpsilonSchedule};
-use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
+use crate::agent::checkpoint::{CheckpointError, Checkpoints, Counters, Found};
+use crate::agent::log::{EpisodeRow, EvalRow, StepRow, TrainingLog};
 use crate::agent::replay::{Frame, ReplayBuffer, Transition};
 use crate::agent::tabular::{
     self, DiscreteEnv, DiscreteStep, SceneStates, StateBins, TabularQ, TabularTrainConfig,
@@ -177,9 +178,28 @@ pub fn evaluate(
     Ok((accuracy, Some(total / set.transitions.len() as f64)))
 }
 
+/// Fault injection for tests: when this environment variable is set, a DQN train stage aborts
+/// the process right after writing its first checkpoint, as a crash or a kill would.
+pub const FAULT_ABORT_AFTER_CHECKPOINT: &str = "FOVEA_FAULT_ABORT_AFTER_CHECKPOINT";
+
+/// What a checkpoint must match to be resumed from: the seed, the fovea version and the
+/// resolved configurations of this stage and its two inputs. Not the thread count (it changes
+/// only floating-point summation order) and not unrelated stages.
+fn resume_key(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> String {
+    let p = ctx.pipeline;
+    let parts = serde_json::json!({
+        "seed": p.config.seed,
+        "version": env!("CARGO_PKG_VERSION"),
+        "stage": p.stage_hash(name),
+        "inputs": cfg.inputs.iter().map(|i| p.stage_hash(i)).collect::<Vec<_>>(),
+    });
+    blake3::hash(parts.to_string().as_bytes()).to_hex().to_string()
+}
+
 /// What one played episode produced.
 struct Played {
     transitions: Vec<Transition>,
+    steps: Vec<StepRow>,
     reward_sum: f64,
     max_q: Vec<f64>,
     terminated: bool,
@@ -204,8 +224,10 @@ fn play(
     let n_actions = env.actions().len();
     let mut rng = episode_rng(explore_seed, "train-explore", episode as u64);
     let mut frame: Frame = Arc::from(env.reset(episode, Split::Train).rgb);
+    let half = ren.resolution as f64 / 2.0;
     let mut out = Played {
         transitions: Vec::new(),
+        steps: Vec::new(),
         reward_sum: 0.0,
         max_q: Vec::new(),
         terminated: false,
@@ -214,7 +236,8 @@ fn play(
     let mut t = 0u64;
     loop {
         let eps = schedule.epsilon(step0 + t, index_in_run);
-        let action = if unit(&mut rng) < eps {
+        let random = unit(&mut rng) < eps;
+        let action = if random {
             rng.random_range(0..n_actions as u64) as usize
         } else {
             let q = net.q_values(&[&frame[..]])?.remove(0);
@@ -222,7 +245,24 @@ fn play(
                 .push(q.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64);
             greedy(&q)
         };
+        let seen = env.observed().cloned();
         let s = env.step(action);
+        if let Some(o) = seen {
+            out.steps.push(StepRow {
+                episode,
+                step: t as u32,
+                offset_x_mm: o.marker_offset_mm[0],
+                offset_y_mm: o.marker_offset_mm[1],
+                offset_u_px: o.pixels.ellipse_u_px - half,
+                offset_v_px: o.pixels.ellipse_v_px - half,
+                marker_visible: o.state.marker_visible,
+                action: action as u8,
+                random,
+                oracle: o.state.oracle_action,
+                reward: s.reward,
+                epsilon: eps,
+            });
+        }
         let next: Frame = Arc::from(s.observation.rgb);
         out.reward_sum += s.reward;
         out.transitions.push(Transition {
@@ -270,10 +310,7 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
         total_steps,
     };
     let progress = Progress::new(name, cfg.episodes as u64, "episodes", ctx.quiet);
-    let mut log = TrainingLog {
-        episodes: Vec::new(),
-        evals: Vec::new(),
-    };
+    let mut log = TrainingLog::default();
     let rows = match cfg.agent {
         AgentKind::Dqn => train_dqn(
             ctx, name, cfg, sim, ren, scene_seed, &schedule, &eval_sets, &progress, &dir, &mut log,
@@ -286,6 +323,13 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
     let wall_s = progress.elapsed_s();
     progress.finish();
     let out = dir.commit(ctx.manifest(name, "train", rows, wall_s))?;
+    // The finished output supersedes any checkpoint.
+    Checkpoints::new(&ctx.root.join("datasets").join(&ctx.pipeline.config.name), name)
+        .clear()
+        .map_err(|e| StageError::Input {
+            stage: name.to_string(),
+            message: e.to_string(),
+        })?;
     Ok(StageSummary {
         stage: name.to_string(),
         kind: "train",
@@ -319,28 +363,71 @@ fn train_dqn(
         dropout: cfg.network.dropout,
     };
     let ae = agent_err(name);
-    let mut online = QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
-    let mut target = QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
-    target.copy_from(&online).map_err(&ae)?;
-    let mut opt = online
-        .adam(AdamConfig {
-            lr: cfg.learning_rate,
-            ..AdamConfig::default()
-        })
-        .map_err(&ae)?;
-    let mut replay = ReplayBuffer::new(cfg.buffer_size, ren.resolution).map_err(other_err(name))?;
-    if cfg.offline_pretrain {
-        let path = ctx.dataset_dir(&cfg.inputs[1]).join("train.parquet");
-        let (rows, _) = read_frames(&path)?;
-        replay.extend_from_frames(&rows).map_err(other_err(name))?;
-    }
+    let ce = |e: CheckpointError| StageError::Input {
+        stage: name.to_string(),
+        message: e.to_string(),
+    };
+    let parent = ctx.root.join("datasets").join(&ctx.pipeline.config.name);
+    let checkpoints = Checkpoints::new(&parent, name);
+    let key = resume_key(ctx, name, cfg);
+    let found = checkpoints
+        .find(&key, &net_cfg, cfg.buffer_size, ren.resolution)
+        .map_err(ce)?;
+    let mut counters = Counters {
+        episodes_done: 0,
+        env_steps: 0,
+        grad_steps: 0,
+    };
+    let (mut online, mut target, mut opt, mut replay) = match found {
+        Found::Resumable(r) => {
+            progress.note(&format!(
+                "resuming from {} ({} of {} episodes done)",
+                r.folder.display(),
+                r.counters.episodes_done,
+                cfg.episodes
+            ));
+            progress.inc(r.counters.episodes_done as u64);
+            counters = r.counters;
+            *log = r.log;
+            (r.online, r.target, r.opt, r.replay)
+        }
+        found => {
+            if let Found::Stale { folder } = found {
+                progress.note(&format!(
+                    "not resuming from {}: it was made for another configuration",
+                    folder.display()
+                ));
+                checkpoints.clear().map_err(ce)?;
+            }
+            let online = QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
+            let mut target =
+                QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
+            target.copy_from(&online).map_err(&ae)?;
+            let opt = online
+                .adam(AdamConfig {
+                    lr: cfg.learning_rate,
+                    ..AdamConfig::default()
+                })
+                .map_err(&ae)?;
+            let mut replay =
+                ReplayBuffer::new(cfg.buffer_size, ren.resolution).map_err(other_err(name))?;
+            if cfg.offline_pretrain {
+                let path = ctx.dataset_dir(&cfg.inputs[1]).join("train.parquet");
+                let (rows, _) = read_frames(&path)?;
+                replay.extend_from_frames(&rows).map_err(other_err(name))?;
+            }
+            (online, target, opt, replay)
+        }
+    };
     let loss = match cfg.loss {
         LossKind::Huber => TdLoss::Huber,
         LossKind::Mse => TdLoss::Mse,
     };
-    let mut steps = 0u64;
-    let mut grad_steps = 0u64;
-    let mut episode = 0u32;
+    let Counters {
+        episodes_done: mut episode,
+        env_steps: mut steps,
+        mut grad_steps,
+    } = counters;
     while episode < cfg.episodes {
         let round: Vec<u32> =
             (episode..(episode + cfg.episodes_per_round).min(cfg.episodes)).collect();
@@ -357,7 +444,8 @@ fn train_dqn(
                 .collect()
         });
         for (e, p) in round.iter().zip(played) {
-            let p = p.map_err(&ae)?;
+            let mut p = p.map_err(&ae)?;
+            log.steps.append(&mut p.steps);
             let mut losses = Vec::new();
             let mut qs = p.max_q.clone();
             let (length, terminated, truncated, reward_sum) = (
@@ -386,6 +474,7 @@ fn train_dqn(
                         gamma: cfg.gamma as f32,
                         loss,
                         double_dqn: cfg.double_dqn,
+                        max_grad_norm: Some(cfg.max_grad_norm),
                     };
                     let stats = online
                         .train_step(&target, &batch, &mut opt, &mut rng)
@@ -418,6 +507,12 @@ fn train_dqn(
                 for set in eval_sets {
                     let (accuracy, l) =
                         evaluate(&online, &target, set, cfg.gamma, cfg.loss).map_err(&ae)?;
+                    progress.note(&format!(
+                        "after {done} episodes: greedy agreement with the oracle on {} frames {:.1}%{}",
+                        set.split.name(),
+                        100.0 * accuracy,
+                        l.map_or_else(String::new, |l| format!(", TD loss {l:.4}"))
+                    ));
                     log.evals.push(EvalRow {
                         episode: *e,
                         split: set.split,
@@ -426,17 +521,31 @@ fn train_dqn(
                     });
                 }
             }
-            if done % cfg.checkpoint_every == 0 || done == cfg.episodes {
-                online
-                    .save(&dir.file("model.safetensors")?, Some(&opt))
-                    .map_err(&ae)?;
-                target
-                    .save(&dir.file("target.safetensors")?, None)
-                    .map_err(&ae)?;
+        }
+        let before = episode;
+        episode += round.len() as u32;
+        if episode < cfg.episodes && episode / cfg.checkpoint_every > before / cfg.checkpoint_every
+        {
+            let counters = Counters {
+                episodes_done: episode,
+                env_steps: steps,
+                grad_steps,
+            };
+            checkpoints
+                .save(&key, counters, &online, &target, &opt, &replay, log)
+                .map_err(ce)?;
+            if std::env::var_os(FAULT_ABORT_AFTER_CHECKPOINT).is_some() {
+                eprintln!("{name}: {FAULT_ABORT_AFTER_CHECKPOINT} is set: aborting after the checkpoint");
+                std::process::abort();
             }
         }
-        episode += round.len() as u32;
     }
+    online
+        .save(&dir.file("model.safetensors")?, Some(&opt))
+        .map_err(&ae)?;
+    target
+        .save(&dir.file("target.safetensors")?, None)
+        .map_err(&ae)?;
     Ok(steps)
 }
 
