@@ -53,6 +53,14 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     }
 }
 
+/// Size (bytes) and BLAKE3 hash (hex) of a file, streamed.
+fn hash_file(path: &Path) -> Result<(u64, String), CheckpointError> {
+    let mut f = std::fs::File::open(path).map_err(io(path))?;
+    let mut h = blake3::Hasher::new();
+    let size = std::io::copy(&mut f, &mut h).map_err(io(path))?;
+    Ok((size, h.finalize().to_hex().to_string()))
+}
+
 /// Where the training loop stands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -159,9 +167,15 @@ impl Checkpoints {
         std::fs::create_dir_all(&folder).map_err(io(&folder))?;
         online.save(&folder.join(ONLINE), Some(opt))?;
         target.save(&folder.join(TARGET), None)?;
-        let mut bytes = Vec::with_capacity(replay.frame_bytes() + 64);
-        replay.write_to(&mut bytes).map_err(io(&folder))?;
-        write_file(&folder.join(REPLAY), &bytes)?;
+        // Streamed, not built in memory: the paper preset's buffer is ~2.5 GB of frames.
+        let replay_path = folder.join(REPLAY);
+        let file = std::fs::File::create(&replay_path).map_err(io(&replay_path))?;
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+        replay.write_to(&mut w).map_err(io(&replay_path))?;
+        let file = w
+            .into_inner()
+            .map_err(|e| io(&replay_path)(e.into_error()))?;
+        file.sync_all().map_err(io(&replay_path))?;
         log.write(&folder)?;
         let mut files = Vec::new();
         let mut names: Vec<String> = std::fs::read_dir(&folder)
@@ -172,8 +186,8 @@ impl Checkpoints {
         names.sort();
         for n in names {
             let p = folder.join(&n);
-            let data = std::fs::read(&p).map_err(io(&p))?;
-            files.push((n, data.len() as u64, blake3::hash(&data).to_hex().to_string()));
+            let (size, hash) = hash_file(&p)?;
+            files.push((n, size, hash));
         }
         let state = State {
             format: FORMAT,
@@ -220,8 +234,7 @@ impl Checkpoints {
             }
             for (name, size, hash) in &state.files {
                 let p = folder.join(name);
-                let data = std::fs::read(&p).map_err(io(&p))?;
-                if data.len() as u64 != *size || blake3::hash(&data).to_hex().as_str() != hash {
+                if hash_file(&p)? != (*size, hash.clone()) {
                     return Err(invalid(format!("{name} does not match {STATE_FILE}")));
                 }
             }
@@ -229,8 +242,9 @@ impl Checkpoints {
             let opt = opt.ok_or_else(|| invalid(format!("{ONLINE} has no optimiser state")))?;
             let (target, _) = QNet::load(net.clone(), &folder.join(TARGET))?;
             let replay_path = folder.join(REPLAY);
-            let bytes = std::fs::read(&replay_path).map_err(io(&replay_path))?;
-            let replay = ReplayBuffer::read_from(&mut bytes.as_slice(), capacity, resolution)
+            let file = std::fs::File::open(&replay_path).map_err(io(&replay_path))?;
+            let mut r = std::io::BufReader::with_capacity(1 << 20, file);
+            let replay = ReplayBuffer::read_from(&mut r, capacity, resolution)
                 .map_err(|m| invalid(format!("{REPLAY}: {m}")))?;
             let log = TrainingLog::read(&folder)?;
             return Ok(Found::Resumable(Box::new(Resumed {
