@@ -516,6 +516,11 @@ pub struct TrainConfig {
     /// Adam's learning rate.
     #[serde(default = "d_lr")]
     pub learning_rate: f64,
+    /// The learning rate at the last episode as a fraction of `learning_rate`, reached linearly
+    /// over the episodes (1: constant). A decaying rate lets the last weights settle instead of
+    /// jittering with the TD targets' noise.
+    #[serde(default = "d_lr_final_fraction")]
+    pub learning_rate_final_fraction: f64,
     /// Mini-batch size (paper Table 2: 64).
     #[serde(default = "d_batch")]
     pub batch_size: usize,
@@ -576,6 +581,9 @@ fn d_gamma() -> f64 {
 }
 fn d_lr() -> f64 {
     1e-4
+}
+fn d_lr_final_fraction() -> f64 {
+    1.0
 }
 fn d_batch() -> usize {
     64

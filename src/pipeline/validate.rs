@@ -191,6 +191,7 @@ pub const RULES: &[FieldRule] = &[
     int(Train, "episodes_per_round", 1, Some(256)),
     num(Train, "gamma", Incl(0.0), Excl(1.0)),
     num(Train, "learning_rate", Excl(0.0), Incl(1.0)),
+    num(Train, "learning_rate_final_fraction", Excl(0.0), Incl(1.0)),
     int(Train, "batch_size", 1, Some(4096)),
     int(Train, "buffer_size", 1, None),
     int(Train, "train_every", 1, None),

@@ -196,6 +196,17 @@ fn resume_key(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> String {
     blake3::hash(parts.to_string().as_bytes()).to_hex().to_string()
 }
 
+/// Adam's learning rate for the round starting at `episode`: linear from `learning_rate` at
+/// episode 0 to `learning_rate * learning_rate_final_fraction` at the last episode.
+pub fn learning_rate(cfg: &TrainConfig, episode: u32) -> f64 {
+    let t = if cfg.episodes > 1 {
+        (episode as f64 / (cfg.episodes - 1) as f64).min(1.0)
+    } else {
+        0.0
+    };
+    cfg.learning_rate * (1.0 + t * (cfg.learning_rate_final_fraction - 1.0))
+}
+
 /// What one played episode produced.
 struct Played {
     transitions: Vec<Transition>,
@@ -431,6 +442,7 @@ fn train_dqn(
     while episode < cfg.episodes {
         let round: Vec<u32> =
             (episode..(episode + cfg.episodes_per_round).min(cfg.episodes)).collect();
+        opt.set_lr(learning_rate(cfg, episode)).map_err(&ae)?;
         let step0 = steps;
         let played: Vec<crate::agent::Result<Played>> = ctx.pool.install(|| {
             round
