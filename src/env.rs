@@ -91,6 +91,14 @@ impl Environment {
         )
     }
 
+    /// Start time of the instrument's latest quick move in the running episode, s (None before
+    /// the first, or before `reset`). Side information, like [`StepInfo`].
+    pub fn last_quick_move_s(&self) -> Option<f64> {
+        self.running
+            .as_ref()
+            .and_then(|(sim, _)| sim.last_quick_move_s())
+    }
+
     /// Applies `action` (an index into `actions()`). Panics if no episode is running or it has
     /// ended (a programming error in the caller's loop).
     pub fn step(&mut self, action: usize) -> Step {

@@ -5,6 +5,7 @@ pub mod agent;
 pub mod bench;
 pub mod dataset;
 pub mod env;
+pub mod evaluation;
 pub mod geometry;
 pub mod pipeline;
 pub mod progress;

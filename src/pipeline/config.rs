@@ -37,6 +37,8 @@ pub enum StageConfig {
     Render(RenderConfig),
     /// Trains an agent online against the simulated scene (paper Algorithm 1).
     Train(TrainConfig),
+    /// Runs trained agents and baselines on held-out test scenes and measures them.
+    Evaluate(EvaluateConfig),
 }
 
 impl StageConfig {
@@ -46,6 +48,7 @@ impl StageConfig {
             StageConfig::Simulate(_) => "simulate",
             StageConfig::Render(_) => "render",
             StageConfig::Train(_) => "train",
+            StageConfig::Evaluate(_) => "evaluate",
         }
     }
 
@@ -55,6 +58,7 @@ impl StageConfig {
             StageConfig::Simulate(_) => &[],
             StageConfig::Render(r) => &r.inputs,
             StageConfig::Train(t) => &t.inputs,
+            StageConfig::Evaluate(e) => &e.inputs,
         }
     }
 }
@@ -725,6 +729,87 @@ impl Default for TabularConfig {
             bins_per_axis: d_bins(),
             range_fraction: d_bin_range(),
             learning_rate: d_alpha(),
+        }
+    }
+}
+
+/// Parameters of an `evaluate` stage: every named policy plays the same held-out test scenes
+/// in closed loop, and (optionally) labels the render stage's test frames open loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluateConfig {
+    /// The simulate stage (the scene), the render stage that reads it (look and resolution of
+    /// the frames; its test split for open loop), then the train stages whose agents are
+    /// evaluated, in that order.
+    pub inputs: Vec<String>,
+    /// Closed-loop test scenes each policy plays (from their own seed stream, `evaluate-scenes`,
+    /// never a training or dataset scene).
+    pub episodes: u32,
+    /// Step limit of a test episode, control steps.
+    pub steps_per_episode: u32,
+    /// The marker counts as centred within this distance of the field-of-view centre, mm.
+    #[serde(default = "d_tolerance")]
+    pub tolerance_mm: f64,
+    /// Bootstrap resamples of the test episodes for the 95% intervals.
+    #[serde(default = "d_resamples")]
+    pub bootstrap_resamples: u32,
+    /// Also label every frame of the render stage's test split (open loop).
+    #[serde(default = "d_open_loop")]
+    pub open_loop: bool,
+    /// The policies, by name (names appear in `metrics.json` and `predictions.parquet`).
+    pub policies: BTreeMap<String, PolicyConfig>,
+}
+
+fn d_tolerance() -> f64 {
+    0.5
+}
+fn d_resamples() -> u32 {
+    1000
+}
+fn d_open_loop() -> bool {
+    true
+}
+
+/// One evaluated policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    pub kind: PolicyKind,
+    /// The train stage whose agent this is (`dqn` and `tabular` only; it must be one of the
+    /// evaluate stage's inputs and have trained that agent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<String>,
+    /// `visual_servo` only: proportional gain of the image-based law, the share of the measured
+    /// offset the field of view is commanded to move per control step (default 1).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gain: Option<f64>,
+}
+
+/// Policies an evaluate stage can run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PolicyKind {
+    /// A train stage's CNN-DQN, greedy on its Q-values.
+    Dqn,
+    /// A train stage's tabular Q-learning agent, greedy.
+    Tabular,
+    /// Classical image-based visual servoing on the marker detected in the frame's pixels.
+    VisualServo,
+    /// Uniformly random actions.
+    Random,
+    /// The oracle's label (`scene::oracle`).
+    Oracle,
+}
+
+impl PolicyKind {
+    /// The kind as written in YAML.
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyKind::Dqn => "dqn",
+            PolicyKind::Tabular => "tabular",
+            PolicyKind::VisualServo => "visual_servo",
+            PolicyKind::Random => "random",
+            PolicyKind::Oracle => "oracle",
         }
     }
 }

@@ -14,7 +14,9 @@
 //! Positions always come from the position map, looked up by field path, so every error is
 //! located the same way.
 
-use super::config::{PipelineConfig, RenderConfig, SimulateConfig, StageConfig, TrainConfig};
+use super::config::{
+    EvaluateConfig, PipelineConfig, RenderConfig, SimulateConfig, StageConfig, TrainConfig,
+};
 use super::error::{ConfigError, ErrorKind};
 use super::graph;
 use super::path::{FieldPath, Seg};
@@ -36,7 +38,7 @@ pub struct Pipeline {
 }
 
 /// Stage kinds as written in YAML, in the order error messages list them.
-const STAGE_KINDS: [&str; 3] = ["simulate", "render", "train"];
+const STAGE_KINDS: [&str; 4] = ["simulate", "render", "train", "evaluate"];
 
 /// Version tags of the hashed serialisations: bump when the canonical form changes, so that
 /// old hashes stop matching instead of matching something else.
@@ -529,6 +531,9 @@ fn check_stage(
         "train" => serde_path_to_error::deserialize::<_, TrainConfig>(body)
             .map(StageConfig::Train)
             .map_err(to_error(Scope::Train)),
+        "evaluate" => serde_path_to_error::deserialize::<_, EvaluateConfig>(body)
+            .map(StageConfig::Evaluate)
+            .map_err(to_error(Scope::Evaluate)),
         unknown => {
             let message = format!(
                 "unknown stage kind {}, expected {}",
@@ -566,10 +571,10 @@ stages:
     #[test]
     fn stage_kinds_match_the_schema() {
         let with_train = format!(
-            "{QUICK}  train:\n    kind: train\n    inputs: [simulate, render]\n    episodes: 4\n"
+            "{QUICK}  train:\n    kind: train\n    inputs: [simulate, render]\n    episodes: 4\n  evaluate:\n    kind: evaluate\n    inputs: [simulate, render, train]\n    episodes: 2\n    steps_per_episode: 5\n    policies: {{dqn: {{kind: dqn, model: train}}}}\n"
         );
         let p = parse(&with_train, "q.yaml").unwrap();
-        let kinds: Vec<&str> = ["simulate", "render", "train"]
+        let kinds: Vec<&str> = ["simulate", "render", "train", "evaluate"]
             .iter()
             .map(|n| p.config.stages[*n].kind())
             .collect();

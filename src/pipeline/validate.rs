@@ -8,7 +8,7 @@
 //! of error never describe one field differently. Limits that involve two fields, the split
 //! arithmetic and the stage graph are checked by hand below.
 
-use super::config::{PipelineConfig, SimulateConfig, StageConfig};
+use super::config::{AgentKind, EvaluateConfig, PipelineConfig, PolicyKind, SimulateConfig, StageConfig};
 use super::error::ErrorKind;
 use super::graph;
 use super::path::{FieldPath, Seg};
@@ -49,6 +49,8 @@ pub enum Scope {
     Render,
     /// A stage of kind `train`.
     Train,
+    /// A stage of kind `evaluate`.
+    Evaluate,
 }
 
 impl Scope {
@@ -57,6 +59,7 @@ impl Scope {
             StageConfig::Simulate(_) => Scope::Simulate,
             StageConfig::Render(_) => Scope::Render,
             StageConfig::Train(_) => Scope::Train,
+            StageConfig::Evaluate(_) => Scope::Evaluate,
         }
     }
 }
@@ -70,7 +73,7 @@ pub struct FieldRule {
 }
 
 use Bound::{Excl, Free, Incl};
-use Scope::{Render, Simulate, Top, Train};
+use Scope::{Evaluate, Render, Simulate, Top, Train};
 
 const fn int(scope: Scope, field: &'static str, min: u64, max: Option<u64>) -> FieldRule {
     FieldRule {
@@ -212,6 +215,10 @@ pub const RULES: &[FieldRule] = &[
     int(Train, "tabular.bins_per_axis", 1, Some(101)),
     num(Train, "tabular.range_fraction", Excl(0.0), Incl(1.0)),
     num(Train, "tabular.learning_rate", Excl(0.0), Incl(1.0)),
+    int(Evaluate, "episodes", 1, None),
+    int(Evaluate, "steps_per_episode", 1, None),
+    num(Evaluate, "tolerance_mm", Excl(0.0), Free),
+    int(Evaluate, "bootstrap_resamples", 1, Some(1_000_000)),
 ];
 
 fn lower_text(b: Bound) -> Option<String> {
@@ -346,9 +353,13 @@ pub fn expectation(path: &FieldPath, stage_scope: Option<Scope>) -> Option<Strin
         (Scope::Train, "inputs") => {
             Some("a list of a simulate stage and a render stage that reads it".to_string())
         }
+        (Scope::Evaluate, "inputs") => Some(EVALUATE_INPUTS.to_string()),
         _ => None,
     }
 }
+
+const EVALUATE_INPUTS: &str =
+    "a list of a simulate stage, a render stage that reads it, then the train stages evaluated";
 
 const NAME_EXPECTATION: &str =
     "a non-empty name of letters, digits, \"_\" and \"-\" (it names output folders)";
@@ -490,6 +501,9 @@ pub fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue> {
         if let StageConfig::Simulate(s) = stage {
             check_simulate(s, &base, written, &mut out);
         }
+        if let StageConfig::Evaluate(e) = stage {
+            check_policies(e, &base, &mut out);
+        }
     }
     check_graph(config, &stages_path, &mut out);
     out
@@ -602,6 +616,164 @@ fn check_simulate(
     }
 }
 
+/// The policies of an evaluate stage, one by one: a safe name, a model exactly where one is
+/// needed, a gain only for the visual servo. Whether the model is the right kind of train stage
+/// is a graph check.
+fn check_policies(e: &EvaluateConfig, base: &FieldPath, out: &mut Vec<Issue>) {
+    let policies_path = base.key("policies");
+    if e.policies.is_empty() {
+        out.push(Issue::value(
+            policies_path.clone(),
+            "expected at least one policy, got none".to_string(),
+        ));
+    }
+    for (name, p) in &e.policies {
+        let path = policies_path.key(name);
+        if !is_safe_name(name) {
+            out.push(Issue {
+                path: path.clone(),
+                at: At::Key,
+                kind: ErrorKind::Value,
+                message: format!(
+                    "policy name {} is not a safe name: use only letters, digits, \"_\" and \"-\"",
+                    show_json(&Json::String(name.clone()))
+                ),
+            });
+        }
+        let needs_model = matches!(p.kind, PolicyKind::Dqn | PolicyKind::Tabular);
+        match (&p.model, needs_model) {
+            (None, true) => out.push(Issue::value(
+                path.key("kind"),
+                format!(
+                    "a {} policy needs \"model\": the train stage whose agent it runs",
+                    p.kind.name()
+                ),
+            )),
+            (Some(_), false) => out.push(Issue::value(
+                path.key("model"),
+                format!(
+                    "a {} policy has no model; \"model\" is for dqn and tabular policies",
+                    p.kind.name()
+                ),
+            )),
+            _ => {}
+        }
+        if let Some(g) = p.gain {
+            if p.kind != PolicyKind::VisualServo {
+                out.push(Issue::value(
+                    path.key("gain"),
+                    format!(
+                        "a {} policy has no gain; \"gain\" is for visual_servo policies",
+                        p.kind.name()
+                    ),
+                ));
+            } else if !(g.is_finite() && g > 0.0) {
+                out.push(Issue::value(
+                    path.key("gain"),
+                    format!("expected a number > 0, got {}", show_json(&serde_json::json!(g))),
+                ));
+            }
+        }
+    }
+}
+
+/// An evaluate stage's inputs: `[simulate, render that reads it, train stages of that pair...]`,
+/// and every policy's model one of those train stages, with the agent its kind runs.
+fn check_evaluate_graph(
+    config: &PipelineConfig,
+    name: &str,
+    e: &EvaluateConfig,
+    stages_path: &FieldPath,
+    out: &mut Vec<Issue>,
+) {
+    let stages = &config.stages;
+    let base = stages_path.key(name);
+    let inputs_path = base.key("inputs");
+    let known = |n: &String| stages.contains_key(n);
+    let (sim, ren) = match e.inputs.as_slice() {
+        [sim, ren, ..] => (sim, ren),
+        _ => {
+            out.push(Issue::graph(
+                inputs_path,
+                format!("expected {EVALUATE_INPUTS}, got {} inputs", e.inputs.len()),
+            ));
+            return;
+        }
+    };
+    if !known(sim) || !known(ren) {
+        return; // reported as unknown inputs
+    }
+    let pair_ok = match (&stages[sim], &stages[ren]) {
+        (StageConfig::Simulate(_), StageConfig::Render(r)) => r.inputs.first() == Some(sim),
+        _ => false,
+    };
+    if !pair_ok {
+        out.push(Issue::graph(
+            inputs_path.clone(),
+            format!("expected {EVALUATE_INPUTS}"),
+        ));
+        return;
+    }
+    for (i, input) in e.inputs.iter().enumerate().skip(2) {
+        match stages.get(input) {
+            None => {}
+            Some(StageConfig::Train(t)) if t.inputs == [sim.clone(), ren.clone()] => {}
+            Some(other) => out.push(Issue::graph(
+                inputs_path.index(i),
+                format!(
+                    "expected a train stage that reads [{sim}, {ren}], but {} is a {} stage{}",
+                    show_json(&Json::String(input.clone())),
+                    other.kind(),
+                    if other.kind() == "train" {
+                        " reading other inputs"
+                    } else {
+                        ""
+                    }
+                ),
+            )),
+        }
+    }
+    for (policy, p) in &e.policies {
+        let Some(model) = &p.model else {
+            continue;
+        };
+        let path = base.key("policies").key(policy).key("model");
+        if !e.inputs[2..].contains(model) {
+            out.push(Issue::graph(
+                path,
+                format!(
+                    "model {} is not one of this stage's train inputs ({})",
+                    show_json(&Json::String(model.clone())),
+                    e.inputs[2..].join(", ")
+                ),
+            ));
+            continue;
+        }
+        let want = match p.kind {
+            PolicyKind::Dqn => AgentKind::Dqn,
+            PolicyKind::Tabular => AgentKind::Tabular,
+            _ => continue,
+        };
+        if let Some(StageConfig::Train(t)) = stages.get(model) {
+            if t.agent != want {
+                let agent = match t.agent {
+                    AgentKind::Dqn => "dqn",
+                    AgentKind::Tabular => "tabular",
+                };
+                out.push(Issue::graph(
+                    path,
+                    format!(
+                        "a {} policy needs a train stage with agent {}, but {} trains agent {agent}",
+                        p.kind.name(),
+                        p.kind.name(),
+                        show_json(&Json::String(model.clone()))
+                    ),
+                ));
+            }
+        }
+    }
+}
+
 /// The stage graph: inputs name existing stages, no cycles, and a render stage reads exactly
 /// one simulate stage. A cycle hides the kind check on its stages (one mistake, one message).
 fn check_graph(config: &PipelineConfig, stages_path: &FieldPath, out: &mut Vec<Issue>) {
@@ -663,6 +835,11 @@ fn check_graph(config: &PipelineConfig, stages_path: &FieldPath, out: &mut Vec<I
         }
     }
     for (name, stage) in &config.stages {
+        if let StageConfig::Evaluate(e) = stage {
+            check_evaluate_graph(config, name, e, stages_path, out);
+        }
+    }
+    for (name, stage) in &config.stages {
         let StageConfig::Render(r) = stage else {
             continue;
         };
@@ -695,7 +872,7 @@ mod tests {
     use super::*;
     use crate::pipeline::positions::walk;
 
-    const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n";
+    const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n  ev:\n    kind: evaluate\n    inputs: [sim, ren, tr]\n    episodes: 2\n    steps_per_episode: 5\n    policies:\n      dqn: {kind: dqn, model: tr}\n      servo: {kind: visual_servo}\n";
 
     fn parse(text: &str) -> (PipelineConfig, PositionMap) {
         (serde_yaml::from_str(text).unwrap(), walk(text).map)
@@ -711,6 +888,7 @@ mod tests {
                 Scope::Simulate => &json["stages"]["sim"],
                 Scope::Render => &json["stages"]["ren"],
                 Scope::Train => &json["stages"]["tr"],
+                Scope::Evaluate => &json["stages"]["ev"],
             };
             let v = json_at(root, &FieldPath::from_dotted(r.field));
             assert!(v.is_some(), "rule for {} names no field", r.field);
@@ -850,5 +1028,45 @@ mod tests {
         assert!(!is_safe_name("a b"));
         assert!(!is_safe_name("../x"));
         assert!(!is_safe_name("é"));
+    }
+
+    #[test]
+    fn evaluate_policies_are_checked_where_they_are_written() {
+        let text = MINIMAL
+            .replace("dqn: {kind: dqn, model: tr}", "dqn: {kind: tabular, model: tr}")
+            .replace("servo: {kind: visual_servo}", "servo: {kind: visual_servo, model: tr}\n      bad: {kind: dqn, model: nope}\n      g: {kind: random, gain: 2}");
+        let (config, map) = parse(&text);
+        let issues = check(&config, &map);
+        let got: Vec<(String, &str)> = issues
+            .iter()
+            .map(|i| (i.path.to_string(), i.message.as_str()))
+            .collect();
+        let paths: Vec<&str> = got.iter().map(|(p, _)| p.as_str()).collect();
+        assert_eq!(
+            paths,
+            [
+                "stages.ev.policies.g.gain",
+                "stages.ev.policies.servo.model",
+                "stages.ev.policies.bad.model",
+                "stages.ev.policies.dqn.model",
+            ],
+            "{got:?}"
+        );
+        assert!(got[3].1.contains("trains agent dqn"), "{}", got[3].1);
+        assert!(got[2].1.contains("not one of this stage's train inputs"), "{}", got[2].1);
+    }
+
+    #[test]
+    fn evaluate_inputs_must_start_with_simulate_and_render() {
+        let text = MINIMAL.replace("inputs: [sim, ren, tr]", "inputs: [ren, sim, tr]");
+        let (config, map) = parse(&text);
+        let issues = check(&config, &map);
+        assert_eq!(issues.len(), 1, "{issues:?}");
+        assert_eq!(issues[0].path.to_string(), "stages.ev.inputs");
+        let text = MINIMAL.replace("inputs: [sim, ren, tr]", "inputs: [sim, ren, ren]");
+        let (config, map) = parse(&text);
+        let issues = check(&config, &map);
+        assert_eq!(issues.len(), 2, "{issues:?}"); // ren is no train stage; tr is no input
+        assert_eq!(issues[0].path.to_string(), "stages.ev.inputs.2");
     }
 }

@@ -214,6 +214,12 @@ impl Simulation {
         )
     }
 
+    /// Start time of the instrument's latest quick move, s (None before the first): lets an
+    /// evaluation time the re-centring after one.
+    pub fn last_quick_move_s(&self) -> Option<f64> {
+        self.motion.last_quick_move_s
+    }
+
     pub fn step_index(&self) -> u32 {
         self.step
     }

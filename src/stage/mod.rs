@@ -1,6 +1,7 @@
 //! Running a pipeline's stages: each stage kind reads its inputs' outputs, does its work on the
 //! shared thread pool, and commits its outputs atomically (see [`output`]).
 
+pub mod evaluate;
 pub mod output;
 pub mod render;
 pub mod simulate;
@@ -114,6 +115,7 @@ pub fn run_pipeline(
             StageConfig::Simulate(c) => simulate::run(&ctx, name, c)?,
             StageConfig::Render(c) => render::run(&ctx, name, c)?,
             StageConfig::Train(c) => train::run(&ctx, name, c)?,
+            StageConfig::Evaluate(c) => evaluate::run(&ctx, name, c)?,
         };
         out.push(summary);
     }

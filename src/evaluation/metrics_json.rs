@@ -1,0 +1,160 @@
+//! The JSON form of the metrics (`metrics.json`), and the one-sentence definition of every key,
+//! which the file carries under `definitions` so that a report can quote them. The key names
+//! are a contract with the report stage and other tools: do not rename them.
+
+use super::classification::Classification;
+use super::control::ControlMetrics;
+use serde_json::{json, Map, Value};
+
+/// The sentence defining the label every classification metric compares against.
+pub const LABEL: &str = "The oracle action: the move whose commanded one-step displacement of \
+the field of view brings its centre closest to the marker in the retina plane (Eq. 8), the \
+marker assumed to stay put; ties go to the lowest action index.";
+
+/// `(key, definition)` for every metric key.
+pub const DEFINITIONS: &[(&str, &str)] = &[
+    ("frames", "Frames the policy chose an action on (closed loop: one per step played; open loop: every frame of the render stage's test split)."),
+    ("accuracy", "Share of frames on which the chosen action equals the oracle's label."),
+    ("per_action", "precision, recall, f1, support and auc of each action, keyed by action name."),
+    ("precision", "For one action: of the frames on which the policy chose it, the share whose label it was (0 if never chosen)."),
+    ("recall", "For one action: of the frames labelled with it, the share on which the policy chose it (0 if never the label)."),
+    ("f1", "For one action: the harmonic mean of its precision and recall (0 if both are 0)."),
+    ("support", "For one action: the number of frames labelled with it."),
+    ("precision_macro", "Unweighted mean of the per-action precisions over the actions that occur as a label or a choice."),
+    ("recall_macro", "Unweighted mean of the per-action recalls over the actions that occur as a label or a choice."),
+    ("f1_macro", "Unweighted mean of the per-action F1 scores over the actions that occur as a label or a choice."),
+    ("precision_weighted", "Mean of the per-action precisions weighted by each action's support."),
+    ("recall_weighted", "Mean of the per-action recalls weighted by each action's support (equals accuracy)."),
+    ("f1_weighted", "Mean of the per-action F1 scores weighted by each action's support."),
+    ("auc", "For one action, one-vs-rest: the probability that a frame labelled with it scores it higher than a frame that is not (ties count half), the scores being the policy's (softmax of the Q-values for dqn and tabular, one-hot for visual_servo and oracle, uniform for random); null if the action is always or never the label."),
+    ("auc_macro", "Unweighted mean of the defined per-action AUCs; null if none is defined."),
+    ("confusion", "Counts of frames by oracle label (rows) and chosen action (columns), in action order."),
+    ("roc", "Per action, one-vs-rest: false- and true-positive rates as the score threshold falls, from (0, 0) to (1, 1), collinear points dropped."),
+    ("episodes", "Closed-loop test episodes the policy played (the same scenes for every policy)."),
+    ("steps", "The step budget: episodes times steps_per_episode; the denominator of the fractions."),
+    ("steps_played", "Actions actually taken (fewer than steps when episodes ended by losing the marker)."),
+    ("in_view_fraction", "Share of the step budget after whose action the marker centre imaged inside the field stop (steps never played after the marker was lost count as out of view)."),
+    ("within_tolerance_fraction", "Share of the step budget after whose action the marker was in view and within tolerance_mm of the field-of-view centre in the retina plane."),
+    ("tolerance_mm", "The centring tolerance, mm (from the pipeline)."),
+    ("centring_error_mm_mean", "Mean over the states reached after each action of the Eq. 8 distance between the marker and the field-of-view centre in the retina plane, mm."),
+    ("centring_error_mm_p95", "95th percentile (linear interpolation) of that distance, mm."),
+    ("centring_error_px_mean", "Mean over the states reached after each action of the distance between the marker's projected centre and the image centre, pixels (from the exact pixel labels)."),
+    ("centring_error_px_p95", "95th percentile (linear interpolation) of that image distance, pixels."),
+    ("episodes_lost", "Episodes that ended because the marker left the field stop."),
+    ("quick_moves", "Quick instrument repositioning moves that began during the episodes played."),
+    ("quick_moves_recentred", "Quick moves after which the marker was re-centred before its episode ended."),
+    ("recentre_steps_mean", "Mean over the re-centred quick moves of the control steps from the step in which the move began to the first state, at or after the move's end, with the marker within tolerance_mm of the centre; null if no move was re-centred."),
+    ("retina_contacts", "Steps during which the instrument tip came within the contact distance of the retina."),
+    ("ci95", "95% percentile-bootstrap interval [low, high] of a control metric, resampling whole test episodes with replacement (bootstrap_resamples times, seeded, the same resamples for every policy); null where the metric is undefined on every resample."),
+];
+
+/// The definitions as a JSON object.
+pub fn definitions() -> Value {
+    let map: Map<String, Value> = DEFINITIONS
+        .iter()
+        .map(|(k, v)| (k.to_string(), Value::String(v.to_string())))
+        .collect();
+    Value::Object(map)
+}
+
+/// A classification block, per-action entries keyed by action name.
+pub fn classification_json(c: &Classification, action_names: &[String]) -> Value {
+    let mut per_action = Map::new();
+    let mut roc = Map::new();
+    for (k, name) in action_names.iter().enumerate() {
+        let p = &c.per_action[k];
+        per_action.insert(
+            name.clone(),
+            json!({
+                "precision": p.precision,
+                "recall": p.recall,
+                "f1": p.f1,
+                "support": p.support,
+                "auc": p.auc,
+            }),
+        );
+        roc.insert(
+            name.clone(),
+            match &c.roc[k] {
+                Some(r) => json!({"fpr": r.fpr, "tpr": r.tpr}),
+                None => Value::Null,
+            },
+        );
+    }
+    json!({
+        "frames": c.frames,
+        "accuracy": c.accuracy,
+        "precision_macro": c.precision_macro,
+        "recall_macro": c.recall_macro,
+        "f1_macro": c.f1_macro,
+        "precision_weighted": c.precision_weighted,
+        "recall_weighted": c.recall_weighted,
+        "f1_weighted": c.f1_weighted,
+        "auc_macro": c.auc_macro,
+        "per_action": per_action,
+        "confusion": c.confusion,
+        "roc": roc,
+    })
+}
+
+/// A control block with its bootstrap intervals (`ci95`, by metric key).
+pub fn control_json(
+    m: &ControlMetrics,
+    tolerance_mm: f64,
+    ci95: &[(&'static str, Option<[f64; 2]>)],
+) -> Value {
+    let ci: Map<String, Value> = ci95
+        .iter()
+        .map(|(k, v)| (k.to_string(), json!(v)))
+        .collect();
+    json!({
+        "episodes": m.episodes,
+        "steps": m.steps,
+        "steps_played": m.steps_played,
+        "in_view_fraction": m.in_view_fraction,
+        "within_tolerance_fraction": m.within_tolerance_fraction,
+        "tolerance_mm": tolerance_mm,
+        "centring_error_mm_mean": m.centring_error_mm_mean,
+        "centring_error_mm_p95": m.centring_error_mm_p95,
+        "centring_error_px_mean": m.centring_error_px_mean,
+        "centring_error_px_p95": m.centring_error_px_p95,
+        "episodes_lost": m.episodes_lost,
+        "quick_moves": m.quick_moves,
+        "quick_moves_recentred": m.quick_moves_recentred,
+        "recentre_steps_mean": m.recentre_steps_mean,
+        "retina_contacts": m.retina_contacts,
+        "ci95": ci,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::evaluation::classification::classify;
+    use crate::evaluation::control::{control_metrics, EpisodeTrace};
+
+    #[test]
+    fn every_emitted_key_is_defined() {
+        let names: Vec<String> = ["a", "b"].iter().map(|s| s.to_string()).collect();
+        let c = classify(&[0, 1], &[0, 0], &[vec![0.6, 0.4], vec![0.7, 0.3]], 2).unwrap();
+        let e = EpisodeTrace {
+            budget_steps: 1,
+            states: vec![],
+            lost: false,
+            recentres: vec![],
+        };
+        let m = control_metrics(&[&e], 0.5);
+        let defs = definitions();
+        let cj = classification_json(&c, &names);
+        let kj = control_json(&m, 0.5, &[]);
+        let mut keys: Vec<&String> = cj.as_object().unwrap().keys().collect();
+        keys.extend(kj.as_object().unwrap().keys());
+        keys.extend(cj["per_action"]["a"].as_object().unwrap().keys());
+        for k in keys {
+            assert!(defs.get(k).is_some(), "{k} has no definition");
+        }
+        // Undefined values are JSON null, never a made-up number.
+        assert_eq!(kj["centring_error_mm_mean"], Value::Null);
+        assert_eq!(cj["accuracy"], json!(0.5));
+    }
+}

@@ -1,0 +1,70 @@
+//! Measuring policies: pure metric functions for the evaluate stage (`stage::evaluate`).
+//!
+//! - [`classification`]: the paper's per-frame metrics of chosen actions against the oracle's
+//!   labels (confusion, accuracy, precision / recall / F1, one-vs-rest ROC and AUC).
+//! - [`control`]: closed-loop control metrics over episodes (centring error, time in view and
+//!   within tolerance, lost episodes, re-centring after quick moves, retina contacts).
+//! - [`stats`]: means, percentiles and the seeded episode bootstrap for 95% intervals.
+//! - [`policy`]: the evaluated policies behind one interface (action, scores, Q-values).
+//! - [`predictions`]: the `predictions.parquet` rows and writer; [`metrics_json`]: the
+//!   `metrics.json` blocks and the definition of every key.
+//! - [`servo`]: the classical image-based visual-servoing baseline (marker detection from the
+//!   frame's pixels and the discretised proportional law).
+//!
+//! Everything here is deterministic given its inputs (the bootstrap given its RNG).
+
+pub mod classification;
+pub mod control;
+pub mod metrics_json;
+pub mod policy;
+pub mod predictions;
+pub mod servo;
+pub mod stats;
+
+/// Softmax of `values` as f32 scores that sum to 1 (computed in f64 after subtracting the
+/// maximum, so large Q-values cannot overflow). Non-finite inputs give uniform scores.
+pub fn softmax(values: &[f64]) -> Vec<f32> {
+    let n = values.len();
+    if n == 0 {
+        return Vec::new();
+    }
+    let max = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() || values.iter().any(|v| !v.is_finite()) {
+        return vec![1.0 / n as f32; n];
+    }
+    let exps: Vec<f64> = values.iter().map(|v| (v - max).exp()).collect();
+    let sum: f64 = exps.iter().sum();
+    exps.iter().map(|e| (e / sum) as f32).collect()
+}
+
+/// Scores that put all the weight on `action` (policies that commit to one action).
+pub fn one_hot(action: usize, n_actions: usize) -> Vec<f32> {
+    (0..n_actions)
+        .map(|k| if k == action { 1.0 } else { 0.0 })
+        .collect()
+}
+
+/// Equal scores for every action (a policy with no preference).
+pub fn uniform(n_actions: usize) -> Vec<f32> {
+    vec![1.0 / n_actions as f32; n_actions]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn softmax_sums_to_one_and_keeps_the_order() {
+        let s = softmax(&[1.0, 2.0, 3.0, 0.0]);
+        let sum: f32 = s.iter().sum();
+        assert!((sum - 1.0).abs() < 1e-6);
+        // exp(3) / (e^0 + e^1 + e^2 + e^3) = 0.6439142598879722
+        assert!((s[2] - 0.643_914_26).abs() < 1e-6);
+        assert!(s[2] > s[1] && s[1] > s[0] && s[0] > s[3]);
+        let big = softmax(&[1000.0, 1000.0]);
+        assert_eq!(big, [0.5, 0.5]);
+        assert_eq!(softmax(&[f64::NAN, 1.0]), [0.5, 0.5]);
+        assert_eq!(one_hot(1, 3), [0.0, 1.0, 0.0]);
+        assert_eq!(uniform(4), [0.25; 4]);
+    }
+}

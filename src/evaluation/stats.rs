@@ -1,0 +1,107 @@
+//! Summary statistics and the bootstrap: means, percentiles (numpy's default, linear
+//! interpolation between order statistics) and 95% percentile-bootstrap intervals over
+//! episodes, drawn from a seeded RNG.
+//!
+//! The resamples are drawn once ([`resamples`]) and shared by every policy and metric, so the
+//! intervals of two policies come from the same resampled episode sets (a paired bootstrap,
+//! which the test scenes being shared by all policies makes meaningful).
+
+use crate::rng::FoveaRng;
+use rand::RngExt;
+
+/// Arithmetic mean; None for no values.
+pub fn mean(values: &[f64]) -> Option<f64> {
+    (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
+}
+
+/// The `q`-th percentile (`q` in [0, 100]) with linear interpolation between the closest
+/// ranks, as `numpy.percentile(values, q)`; None for no values. NaNs are a caller bug (they sort
+/// last and so bias the result): filter them first.
+pub fn percentile(values: &[f64], q: f64) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    Some(percentile_sorted(&v, q))
+}
+
+fn percentile_sorted(v: &[f64], q: f64) -> f64 {
+    let pos = (q / 100.0).clamp(0.0, 1.0) * (v.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = pos.ceil() as usize;
+    v[lo] + (v[hi] - v[lo]) * (pos - lo as f64)
+}
+
+/// `count` resamples of `n` items drawn uniformly with replacement (item indices).
+pub fn resamples(n: usize, count: usize, rng: &mut FoveaRng) -> Vec<Vec<usize>> {
+    (0..count)
+        .map(|_| (0..n).map(|_| rng.random_range(0..n as u64) as usize).collect())
+        .collect()
+}
+
+/// The 95% percentile-bootstrap interval `[2.5th, 97.5th percentile]` of `stat` over the
+/// resamples. Resamples on which the statistic is undefined (None) are left out; None when it
+/// is undefined on all of them.
+pub fn bootstrap_ci(
+    resamples: &[Vec<usize>],
+    stat: impl Fn(&[usize]) -> Option<f64>,
+) -> Option<[f64; 2]> {
+    interval95(resamples.iter().map(|r| stat(r)))
+}
+
+/// `[2.5th, 97.5th percentile]` of the defined, finite values of a statistic over bootstrap
+/// resamples; None when there is none.
+pub fn interval95(values: impl IntoIterator<Item = Option<f64>>) -> Option<[f64; 2]> {
+    let mut values: Vec<f64> = values
+        .into_iter()
+        .flatten()
+        .filter(|x| x.is_finite())
+        .collect();
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    Some([
+        percentile_sorted(&values, 2.5),
+        percentile_sorted(&values, 97.5),
+    ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::episode_rng;
+
+    #[test]
+    fn percentiles_match_numpy() {
+        // numpy.percentile([1, 2, 3, 4], [0, 25, 50, 95, 100]) = [1, 1.75, 2.5, 3.85, 4].
+        let v = [4.0, 1.0, 3.0, 2.0];
+        assert_eq!(percentile(&v, 0.0), Some(1.0));
+        assert_eq!(percentile(&v, 25.0), Some(1.75));
+        assert_eq!(percentile(&v, 50.0), Some(2.5));
+        assert!((percentile(&v, 95.0).unwrap() - 3.85).abs() < 1e-12);
+        assert_eq!(percentile(&v, 100.0), Some(4.0));
+        assert_eq!(percentile(&[7.0], 95.0), Some(7.0));
+        assert_eq!(percentile(&[], 50.0), None);
+        assert_eq!(mean(&[1.0, 2.0, 6.0]), Some(3.0));
+        assert_eq!(mean(&[]), None);
+    }
+
+    #[test]
+    fn bootstrap_is_seeded_and_brackets_the_mean() {
+        let data: Vec<f64> = (0..40).map(|i| (i % 7) as f64).collect();
+        let stat = |idx: &[usize]| mean(&idx.iter().map(|&i| data[i]).collect::<Vec<_>>());
+        let r1 = resamples(data.len(), 500, &mut episode_rng(1, "boot", 0));
+        let r2 = resamples(data.len(), 500, &mut episode_rng(1, "boot", 0));
+        assert_eq!(r1, r2, "same seed, same resamples");
+        let [lo, hi] = bootstrap_ci(&r1, stat).unwrap();
+        let m = mean(&data).unwrap();
+        assert!(lo < m && m < hi, "{lo} < {m} < {hi}");
+        // Standard error of the mean is about 2 / sqrt(40) = 0.32: the interval is ~ +-0.6.
+        assert!(hi - lo > 0.6 && hi - lo < 1.8, "width {}", hi - lo);
+        // A constant statistic gives a point interval; an undefined one none.
+        assert_eq!(bootstrap_ci(&r1, |_| Some(2.0)), Some([2.0, 2.0]));
+        assert_eq!(bootstrap_ci(&r1, |_| None), None);
+    }
+}

@@ -1,0 +1,524 @@
+//! The `evaluate` stage: every named policy (trained agents and baselines, see
+//! `evaluation::policy`) plays the same held-out test scenes in closed loop, then labels the
+//! render stage's test frames open loop; the stage writes `metrics.json` and
+//! `predictions.parquet` (both documented in `datasets/README.md`).
+//!
+//! Test scenes: episodes `0..episodes` of the online environment seeded from their own stream,
+//! `derive_seed(seed, "evaluate-scenes", 0)`: never a training scene (`train-scenes`) nor a
+//! dataset episode. Every policy sees the same scenes: the instrument's and the eye's motion
+//! come from the scene's own random stream, which the microscope's actions never draw from, so
+//! two policies face identical instrument motion until one of them loses the marker.
+//!
+//! Determinism: (policy, episode) pairs run in parallel on the stage pool and are collected in
+//! order; the random policy draws from `evaluate-random-<name>` per episode, the bootstrap from
+//! `evaluate-bootstrap`. So the same pipeline gives the same files for the same thread count
+//! (the Q-network's parallel kernels may sum in another order under another thread count).
+
+use super::output::StageDir;
+use super::{StageContext, StageError, StageSummary};
+use crate::agent::tabular::TabularQ;
+use crate::agent::{NetConfig, QNet};
+use crate::dataset::{atomic::write_file, read_frames, PixelLabels, Split, StateRecord};
+use crate::env::Environment;
+use crate::evaluation::classification::classify;
+use crate::evaluation::control::{control_metrics, recentre_steps, EpisodeTrace, StateAfter};
+use crate::evaluation::metrics_json::{
+    classification_json, control_json, definitions, LABEL,
+};
+use crate::evaluation::policy::{Agent, Decision, Memory, View};
+use crate::evaluation::predictions::{write_predictions, Mode, PredictionRow};
+use crate::evaluation::servo::ServoLaw;
+use crate::evaluation::stats::{interval95, resamples};
+use crate::pipeline::config::{
+    EvaluateConfig, PolicyKind, RenderConfig, SimulateConfig, StageConfig,
+};
+use crate::progress::Progress;
+use crate::render::{pinhole, pixel_labels};
+use crate::rng::{derive_seed, episode_rng};
+use crate::scene::episode::Simulation;
+use crate::scene::ActionSet;
+use rayon::prelude::*;
+use serde_json::{json, Map, Value};
+
+/// The seed stream of the closed-loop test scenes.
+pub const SCENE_STREAM: &str = "evaluate-scenes";
+
+fn input_err(stage: &str, message: impl std::fmt::Display) -> StageError {
+    StageError::Input {
+        stage: stage.to_string(),
+        message: message.to_string(),
+    }
+}
+
+/// A named, loaded policy.
+struct Policy {
+    name: String,
+    agent: Agent,
+}
+
+/// The scene and render configurations, and the render stage's name.
+fn scene_inputs<'a>(
+    ctx: &'a StageContext,
+    name: &str,
+    cfg: &EvaluateConfig,
+) -> Result<(&'a SimulateConfig, &'a RenderConfig, String), StageError> {
+    let stages = &ctx.pipeline.config.stages;
+    match cfg.inputs.as_slice() {
+        [s, r, ..] => match (stages.get(s), stages.get(r)) {
+            (Some(StageConfig::Simulate(sim)), Some(StageConfig::Render(ren))) => {
+                Ok((sim, ren, r.clone()))
+            }
+            _ => Err(input_err(name, "inputs must start with [simulate, render]")),
+        },
+        _ => Err(input_err(name, "inputs must start with [simulate, render]")),
+    }
+}
+
+/// Loads every policy: trained agents from their train stage's folder.
+fn load_policies(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &EvaluateConfig,
+    sim: &SimulateConfig,
+    ren: &RenderConfig,
+) -> Result<Vec<Policy>, StageError> {
+    let actions = ActionSet::from_config(&sim.microscope).len();
+    let stages = &ctx.pipeline.config.stages;
+    let mut out = Vec::new();
+    for (policy, p) in &cfg.policies {
+        let model = || {
+            let m = p.model.as_deref().unwrap_or_default();
+            match stages.get(m) {
+                Some(StageConfig::Train(t)) => Ok((m, t, ctx.dataset_dir(m))),
+                _ => Err(input_err(
+                    name,
+                    format!("policy {policy}: model {m:?} is not a train stage"),
+                )),
+            }
+        };
+        let agent = match p.kind {
+            PolicyKind::Dqn => {
+                let (m, t, dir) = model()?;
+                let net_cfg = NetConfig {
+                    resolution: ren.resolution as usize,
+                    channels: t.network.channels,
+                    dense: t.network.dense,
+                    actions,
+                    dropout: t.network.dropout,
+                };
+                let path = dir.join("model.safetensors");
+                let (net, _) = QNet::load(net_cfg, &path).map_err(|e| {
+                    input_err(
+                        name,
+                        format!("policy {policy}: the model of train stage {m}: {e}"),
+                    )
+                })?;
+                Agent::Dqn(net)
+            }
+            PolicyKind::Tabular => {
+                let (m, _, dir) = model()?;
+                let (q, bins) = TabularQ::load_json(&dir.join("q_table.json")).map_err(|e| {
+                    input_err(
+                        name,
+                        format!("policy {policy}: the Q-table of train stage {m}: {e}"),
+                    )
+                })?;
+                let bins = bins.ok_or_else(|| {
+                    input_err(name, format!("policy {policy}: {m}'s Q-table has no bins"))
+                })?;
+                if q.n_actions() != actions {
+                    return Err(input_err(
+                        name,
+                        format!(
+                            "policy {policy}: {m}'s Q-table has {} actions, the scene {actions}",
+                            q.n_actions()
+                        ),
+                    ));
+                }
+                Agent::Tabular(q, bins)
+            }
+            PolicyKind::VisualServo => Agent::VisualServo(ServoLaw::new(
+                p.gain.unwrap_or(1.0),
+                pinhole(ren, &sim.microscope).focal_px,
+                sim.microscope.working_distance_mm,
+            )),
+            PolicyKind::Random => Agent::Random,
+            PolicyKind::Oracle => Agent::Oracle,
+        };
+        out.push(Policy {
+            name: policy.clone(),
+            agent,
+        });
+    }
+    Ok(out)
+}
+
+/// Distance of the marker's projected centre from the image centre, px.
+fn error_px(pixels: &PixelLabels, resolution: u32) -> f64 {
+    let c = resolution as f64 / 2.0;
+    ((pixels.marker_u_px - c).powi(2) + (pixels.marker_v_px - c).powi(2)).sqrt()
+}
+
+/// The row of one decision on one frame.
+fn row(
+    mode: Mode,
+    policy: &str,
+    state: &StateRecord,
+    pixels: &PixelLabels,
+    resolution: u32,
+    d: Decision,
+) -> PredictionRow {
+    let c = resolution as f64 / 2.0;
+    PredictionRow {
+        mode,
+        policy: policy.to_string(),
+        episode: state.episode,
+        step: state.step,
+        label: state.oracle_action,
+        action: d.action as u8,
+        scores: d.scores,
+        q_values: d.q_values,
+        offset_mm: [
+            state.marker_mm[0] - state.fov_centre_mm[0],
+            state.marker_mm[1] - state.fov_centre_mm[1],
+        ],
+        offset_px: [pixels.marker_u_px - c, pixels.marker_v_px - c],
+        centring_error_mm: state.centring_error_mm,
+        centring_error_px: error_px(pixels, resolution),
+        in_view: state.marker_visible,
+        reward: None,
+        terminated: None,
+    }
+}
+
+/// The test scene: the simulate stage's scene with the evaluation's step limit.
+struct Scene<'a> {
+    sim: SimulateConfig,
+    ren: &'a RenderConfig,
+    actions: ActionSet,
+    seed: u64,
+    tolerance_mm: f64,
+}
+
+/// Plays test episode `episode` with `policy` from its first frame to its end.
+fn play(
+    scene: &Scene,
+    policy: &Policy,
+    episode: u32,
+    pipeline_seed: u64,
+) -> crate::agent::Result<(Vec<PredictionRow>, EpisodeTrace)> {
+    let res = scene.ren.resolution;
+    let mut env = Environment::new(&scene.sim, scene.ren, scene.seed);
+    let mut rgb = env.reset(episode, Split::Test).rgb;
+    // `reset` returns only the frame; the episode's start is a pure function of (config, seed,
+    // episode), so an identical simulation gives its exact state and labels.
+    let start = Simulation::new(&scene.sim, scene.seed, episode as u64);
+    let mut state = start.state_record(episode, Split::Test);
+    let mut pixels = pixel_labels(&pinhole(scene.ren, &scene.sim.microscope), &start.snapshot());
+    let stream = format!("evaluate-random-{}", policy.name);
+    let mut memory = Memory::new(episode_rng(pipeline_seed, &stream, episode as u64));
+    let mut rows = Vec::new();
+    let mut states = Vec::new();
+    let mut moves = Vec::new();
+    let mut last_move = env.last_quick_move_s();
+    let duration = scene.sim.instrument.quick_move_duration_s;
+    let lost = loop {
+        let view = View {
+            rgb: &rgb,
+            resolution: res,
+            state: &state,
+            pixels: &pixels,
+        };
+        let d = policy.agent.decide(&scene.actions, &view, &mut memory)?;
+        let s = env.step(d.action);
+        let mut r = row(Mode::ClosedLoop, &policy.name, &state, &pixels, res, d);
+        r.reward = Some(s.reward);
+        r.terminated = Some(s.terminated);
+        rows.push(r);
+        states.push(StateAfter {
+            time_s: s.info.state.time_s,
+            error_mm: s.info.state.centring_error_mm,
+            error_px: error_px(&s.info.pixels, res),
+            in_view: s.info.state.marker_visible,
+            retina_contact: s.info.retina_contact,
+        });
+        let now = env.last_quick_move_s();
+        if now != last_move {
+            if let Some(t0) = now {
+                moves.push((states.len() - 1, t0 + duration));
+            }
+            last_move = now;
+        }
+        if s.terminated || s.truncated {
+            break s.terminated;
+        }
+        state = s.info.state;
+        pixels = s.info.pixels;
+        rgb = s.observation.rgb;
+    };
+    let recentres = moves
+        .iter()
+        .map(|&(i, end)| recentre_steps(&states, i, end, scene.tolerance_mm))
+        .collect();
+    let trace = EpisodeTrace {
+        budget_steps: scene.sim.steps_per_episode,
+        states,
+        lost,
+        recentres,
+    };
+    Ok((rows, trace))
+}
+
+fn decode_png(png_bytes: &[u8]) -> Result<Vec<u8>, String> {
+    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes))
+        .read_info()
+        .map_err(|e| e.to_string())?;
+    let mut buf = vec![0; reader.output_buffer_size().ok_or("PNG too large")?];
+    let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
+    buf.truncate(info.buffer_size());
+    Ok(buf)
+}
+
+/// Frames of the render stage's test split, decoded, grouped by episode in step order.
+struct OpenLoopFrames {
+    records: Vec<crate::dataset::FrameRecord>,
+    rgb: Vec<Vec<u8>>,
+}
+
+fn open_loop_frames(
+    ctx: &StageContext,
+    name: &str,
+    render_stage: &str,
+) -> Result<Option<OpenLoopFrames>, StageError> {
+    let path = ctx.dataset_dir(render_stage).join("test.parquet");
+    if !path.exists() {
+        return Err(input_err(
+            name,
+            format!(
+                "{} is missing: run the render stage {render_stage} first",
+                path.display()
+            ),
+        ));
+    }
+    let (records, _) = read_frames(&path)?;
+    if records.is_empty() {
+        return Ok(None);
+    }
+    let rgb = ctx
+        .pool
+        .install(|| {
+            records
+                .par_iter()
+                .map(|r| decode_png(&r.png))
+                .collect::<Result<Vec<_>, _>>()
+        })
+        .map_err(|e| input_err(name, format!("{}: {e}", path.display())))?;
+    Ok(Some(OpenLoopFrames { records, rgb }))
+}
+
+/// Every policy's decisions on the open-loop frames, episode by episode.
+fn label_frames(
+    frames: &OpenLoopFrames,
+    policy: &Policy,
+    actions: &ActionSet,
+    pipeline_seed: u64,
+) -> crate::agent::Result<Vec<PredictionRow>> {
+    let mut rows = Vec::with_capacity(frames.records.len());
+    let mut start = 0;
+    let recs = &frames.records;
+    while start < recs.len() {
+        let ep = recs[start].state.episode;
+        let len = recs[start..]
+            .iter()
+            .take_while(|r| r.state.episode == ep)
+            .count();
+        let views: Vec<View> = (start..start + len)
+            .map(|i| View {
+                rgb: &frames.rgb[i],
+                resolution: recs[i].resolution,
+                state: &recs[i].state,
+                pixels: &recs[i].pixels,
+            })
+            .collect();
+        let stream = format!("evaluate-random-open-loop-{}", policy.name);
+        let mut memory = Memory::new(episode_rng(pipeline_seed, &stream, ep as u64));
+        let decisions = policy.agent.decide_all(actions, &views, &mut memory)?;
+        for (v, d) in views.iter().zip(decisions) {
+            rows.push(row(
+                Mode::OpenLoop,
+                &policy.name,
+                v.state,
+                v.pixels,
+                v.resolution,
+                d,
+            ));
+        }
+        start += len;
+    }
+    Ok(rows)
+}
+
+/// The classification block of some rows, or null when there are none.
+fn classification_of(rows: &[&PredictionRow], names: &[String]) -> Value {
+    let labels: Vec<usize> = rows.iter().map(|r| r.label as usize).collect();
+    let chosen: Vec<usize> = rows.iter().map(|r| r.action as usize).collect();
+    let scores: Vec<Vec<f32>> = rows.iter().map(|r| r.scores.clone()).collect();
+    match classify(&labels, &chosen, &scores, names.len()) {
+        Some(c) => classification_json(&c, names),
+        None => Value::Null,
+    }
+}
+
+pub fn run(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &EvaluateConfig,
+) -> Result<StageSummary, StageError> {
+    let (sim, ren, render_stage) = scene_inputs(ctx, name, cfg)?;
+    let seed = ctx.pipeline.config.seed;
+    let policies = load_policies(ctx, name, cfg, sim, ren)?;
+    let dir = StageDir::begin(
+        &ctx.root,
+        "datasets",
+        &ctx.pipeline.config.name,
+        name,
+        ctx.force,
+    )?;
+    let scene = Scene {
+        sim: SimulateConfig {
+            steps_per_episode: cfg.steps_per_episode,
+            ..sim.clone()
+        },
+        ren,
+        actions: ActionSet::from_config(&sim.microscope),
+        seed: derive_seed(seed, SCENE_STREAM, 0),
+        tolerance_mm: cfg.tolerance_mm,
+    };
+    let names = scene.actions.names();
+    let progress = Progress::new(
+        name,
+        policies.len() as u64 * cfg.episodes as u64,
+        "episodes",
+        ctx.quiet,
+    );
+
+    // Closed loop: every (policy, episode) pair, in parallel, collected in order.
+    let pairs: Vec<(usize, u32)> = (0..policies.len())
+        .flat_map(|p| (0..cfg.episodes).map(move |e| (p, e)))
+        .collect();
+    let played = ctx.pool.install(|| {
+        pairs
+            .par_iter()
+            .map(|&(p, e)| {
+                let out = play(&scene, &policies[p], e, seed);
+                progress.inc(1);
+                out
+            })
+            .collect::<Vec<_>>()
+    });
+    let mut closed_rows: Vec<Vec<PredictionRow>> = vec![Vec::new(); policies.len()];
+    let mut traces: Vec<Vec<EpisodeTrace>> = vec![Vec::new(); policies.len()];
+    for (&(p, _), out) in pairs.iter().zip(played) {
+        let (rows, trace) = out.map_err(|e| input_err(name, e))?;
+        closed_rows[p].extend(rows);
+        traces[p].push(trace);
+    }
+
+    // Open loop on the render stage's test frames.
+    let mut open_rows: Vec<Vec<PredictionRow>> = vec![Vec::new(); policies.len()];
+    if cfg.open_loop {
+        if let Some(frames) = open_loop_frames(ctx, name, &render_stage)? {
+            for (p, policy) in policies.iter().enumerate() {
+                open_rows[p] = ctx
+                    .pool
+                    .install(|| label_frames(&frames, policy, &scene.actions, seed))
+                    .map_err(|e| input_err(name, e))?;
+            }
+        }
+    }
+
+    // Metrics.
+    let boot = resamples(
+        cfg.episodes as usize,
+        cfg.bootstrap_resamples as usize,
+        &mut episode_rng(seed, "evaluate-bootstrap", 0),
+    );
+    let mut policies_json = Map::new();
+    let mut open_json = Map::new();
+    for (p, policy) in policies.iter().enumerate() {
+        let all: Vec<&EpisodeTrace> = traces[p].iter().collect();
+        let control = control_metrics(&all, cfg.tolerance_mm);
+        let per_resample: Vec<_> = boot
+            .iter()
+            .map(|idx| {
+                let eps: Vec<&EpisodeTrace> = idx.iter().map(|&i| &traces[p][i]).collect();
+                control_metrics(&eps, cfg.tolerance_mm).interval_metrics()
+            })
+            .collect();
+        let ci: Vec<(&'static str, Option<[f64; 2]>)> = control
+            .interval_metrics()
+            .iter()
+            .enumerate()
+            .map(|(k, (key, _))| (*key, interval95(per_resample.iter().map(|m| m[k].1))))
+            .collect();
+        let closed: Vec<&PredictionRow> = closed_rows[p].iter().collect();
+        policies_json.insert(
+            policy.name.clone(),
+            json!({
+                "kind": policy.agent.kind().name(),
+                "classification": classification_of(&closed, &names),
+                "control": control_json(&control, cfg.tolerance_mm, &ci),
+            }),
+        );
+        if !open_rows[p].is_empty() {
+            let open: Vec<&PredictionRow> = open_rows[p].iter().collect();
+            open_json.insert(
+                policy.name.clone(),
+                json!({"classification": classification_of(&open, &names)}),
+            );
+        }
+    }
+    let metrics = json!({
+        "fovea_version": env!("CARGO_PKG_VERSION"),
+        "pipeline": ctx.pipeline.config.name,
+        "stage": name,
+        "config_hash": ctx.pipeline.config_hash(),
+        "stage_hash": ctx.pipeline.stage_hash(name),
+        "seed": seed,
+        "actions": names,
+        "label": LABEL,
+        "definitions": definitions(),
+        "test_scenes": {
+            "episodes": cfg.episodes,
+            "steps_per_episode": cfg.steps_per_episode,
+            "seed_stream": SCENE_STREAM,
+            "open_loop_split": format!("{render_stage}/test.parquet"),
+        },
+        "bootstrap_resamples": cfg.bootstrap_resamples,
+        "policies": policies_json,
+        "open_loop": open_json,
+    });
+    let text = serde_json::to_string_pretty(&metrics).map_err(|e| input_err(name, e))?;
+    write_file(&dir.file("metrics.json")?, format!("{text}\n").as_bytes())?;
+
+    let rows: Vec<PredictionRow> = closed_rows
+        .into_iter()
+        .flatten()
+        .chain(open_rows.into_iter().flatten())
+        .collect();
+    let written = write_predictions(
+        &dir.file("predictions.parquet")?,
+        &ctx.meta(name, names.clone()),
+        &rows,
+    )?;
+    let wall_s = progress.elapsed_s();
+    progress.finish();
+    let out = dir.commit(ctx.manifest(name, "evaluate", written, wall_s))?;
+    Ok(StageSummary {
+        stage: name.to_string(),
+        kind: "evaluate",
+        dir: out,
+        rows: written,
+        wall_s,
+    })
+}
