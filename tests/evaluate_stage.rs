@@ -21,6 +21,7 @@ stages:
     episodes: 6
     steps_per_episode: 10
     splits: {train: 0.5, val: 0.17, test: 0.33}
+    instrument: {quick_move_rate_hz: 1.5}
   render:
     kind: render
     inputs: [simulate]
@@ -163,6 +164,15 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
             .sum();
         assert_eq!(Some(confusion), c["frames"].as_u64());
     }
+    // The same scenes for every policy: the instrument's quick moves come from the scene's own
+    // stream, so policies that kept the marker saw the same ones.
+    let kept: Vec<u64> = policies
+        .values()
+        .filter(|p| p["control"]["episodes_lost"] == 0)
+        .map(|p| p["control"]["quick_moves"].as_u64().unwrap())
+        .collect();
+    assert!(kept.len() >= 2 && kept[0] > 0, "{kept:?}");
+    assert!(kept.iter().all(|&n| n == kept[0]), "{kept:?}");
     // By construction: the oracle is its own label; uniform scores rank nothing (AUC 0.5).
     let oracle = &policies["oracle"]["classification"];
     assert_eq!(oracle["accuracy"], 1.0);
@@ -261,7 +271,7 @@ fn a_policy_mistake_is_reported_at_its_line() {
     let bad = PIPELINE.replace("random: {kind: random}", "random: {kind: random, gain: 2}");
     let e = parse(&bad, "evtiny.yaml").unwrap_err().to_string();
     assert!(
-        e.starts_with("evtiny.yaml:40:36: stages.evaluate.policies.random.gain: "),
+        e.starts_with("evtiny.yaml:41:36: stages.evaluate.policies.random.gain: "),
         "{e}"
     );
     let bad = PIPELINE.replace("model: tab}", "model: tabb}");
@@ -274,7 +284,7 @@ fn a_policy_mistake_is_reported_at_its_line() {
     let bad = PIPELINE.replace("tolerance_mm: 0.5", "tolerance_mm: -1");
     let e = parse(&bad, "evtiny.yaml").unwrap_err().to_string();
     assert!(
-        e.starts_with("evtiny.yaml:34:19: stages.evaluate.tolerance_mm: expected a number > 0"),
+        e.starts_with("evtiny.yaml:35:19: stages.evaluate.tolerance_mm: expected a number > 0"),
         "{e}"
     );
     let bad = PIPELINE.replace("servo: {kind: visual_servo}", "servo: {kind: servo}");
