@@ -152,7 +152,10 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
         let ci = k["ci95"]["centring_error_mm_mean"].as_array().unwrap();
         let mean = k["centring_error_mm_mean"].as_f64().unwrap();
         let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
-        assert!(lo <= hi && lo.is_finite() && hi.is_finite(), "{name}: {ci:?}");
+        assert!(
+            lo <= hi && lo.is_finite() && hi.is_finite(),
+            "{name}: {ci:?}"
+        );
         assert!(mean.is_finite());
         // Frames = actions taken.
         assert_eq!(c["frames"], k["steps_played"], "{name}");

@@ -134,7 +134,10 @@ impl ControlMetrics {
     pub fn interval_metrics(&self) -> Vec<(&'static str, Option<f64>)> {
         vec![
             ("in_view_fraction", Some(self.in_view_fraction)),
-            ("within_tolerance_fraction", Some(self.within_tolerance_fraction)),
+            (
+                "within_tolerance_fraction",
+                Some(self.within_tolerance_fraction),
+            ),
             ("centring_error_mm_mean", self.centring_error_mm_mean),
             ("centring_error_mm_p95", self.centring_error_mm_p95),
             ("centring_error_px_mean", self.centring_error_px_mean),

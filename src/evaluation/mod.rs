@@ -59,7 +59,7 @@ mod tests {
         let sum: f32 = s.iter().sum();
         assert!((sum - 1.0).abs() < 1e-6);
         // exp(3) / (e^0 + e^1 + e^2 + e^3) = 0.6439142598879722
-        assert!((s[2] - 0.643_914_26).abs() < 1e-6);
+        assert!((s[2] - 0.643_914_3).abs() < 1e-6);
         assert!(s[2] > s[1] && s[1] > s[0] && s[0] > s[3]);
         let big = softmax(&[1000.0, 1000.0]);
         assert_eq!(big, [0.5, 0.5]);

@@ -97,7 +97,9 @@ pub fn write_predictions(
         ),
         (
             "episode",
-            Arc::new(UInt32Array::from_iter_values(rows.iter().map(|r| r.episode))),
+            Arc::new(UInt32Array::from_iter_values(
+                rows.iter().map(|r| r.episode),
+            )),
         ),
         (
             "step",
@@ -127,7 +129,11 @@ pub fn write_predictions(
         ("centring_error_px", f64s(|r| r.centring_error_px)),
         (
             "in_view",
-            Arc::new(rows.iter().map(|r| Some(r.in_view)).collect::<BooleanArray>()),
+            Arc::new(
+                rows.iter()
+                    .map(|r| Some(r.in_view))
+                    .collect::<BooleanArray>(),
+            ),
         ),
         (
             "reward",

@@ -123,8 +123,11 @@ mod tests {
             }
         }
         let [u, v] = detect_marker(&rgb, n).unwrap();
-        assert!((u - 3.0).abs() < 1e-12 && (v - 5.5).abs() < 1e-12, "({u}, {v})");
-        assert_eq!(detect_marker(&vec![0; 8 * 8 * 3], 8), None);
+        assert!(
+            (u - 3.0).abs() < 1e-12 && (v - 5.5).abs() < 1e-12,
+            "({u}, {v})"
+        );
+        assert_eq!(detect_marker(&[0; 8 * 8 * 3], 8), None);
     }
 
     #[test]

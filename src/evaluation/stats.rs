@@ -36,7 +36,11 @@ fn percentile_sorted(v: &[f64], q: f64) -> f64 {
 /// `count` resamples of `n` items drawn uniformly with replacement (item indices).
 pub fn resamples(n: usize, count: usize, rng: &mut FoveaRng) -> Vec<Vec<usize>> {
     (0..count)
-        .map(|_| (0..n).map(|_| rng.random_range(0..n as u64) as usize).collect())
+        .map(|_| {
+            (0..n)
+                .map(|_| rng.random_range(0..n as u64) as usize)
+                .collect()
+        })
         .collect()
 }
 

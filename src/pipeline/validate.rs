@@ -8,7 +8,9 @@
 //! of error never describe one field differently. Limits that involve two fields, the split
 //! arithmetic and the stage graph are checked by hand below.
 
-use super::config::{AgentKind, EvaluateConfig, PipelineConfig, PolicyKind, SimulateConfig, StageConfig};
+use super::config::{
+    AgentKind, EvaluateConfig, PipelineConfig, PolicyKind, SimulateConfig, StageConfig,
+};
 use super::error::ErrorKind;
 use super::graph;
 use super::path::{FieldPath, Seg};
@@ -670,7 +672,10 @@ fn check_policies(e: &EvaluateConfig, base: &FieldPath, out: &mut Vec<Issue>) {
             } else if !(g.is_finite() && g > 0.0) {
                 out.push(Issue::value(
                     path.key("gain"),
-                    format!("expected a number > 0, got {}", show_json(&serde_json::json!(g))),
+                    format!(
+                        "expected a number > 0, got {}",
+                        show_json(&serde_json::json!(g))
+                    ),
                 ));
             }
         }
@@ -1053,7 +1058,11 @@ mod tests {
             "{got:?}"
         );
         assert!(got[3].1.contains("trains agent dqn"), "{}", got[3].1);
-        assert!(got[2].1.contains("not one of this stage's train inputs"), "{}", got[2].1);
+        assert!(
+            got[2].1.contains("not one of this stage's train inputs"),
+            "{}",
+            got[2].1
+        );
     }
 
     #[test]

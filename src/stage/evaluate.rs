@@ -22,9 +22,7 @@ use crate::dataset::{atomic::write_file, read_frames, PixelLabels, Split, StateR
 use crate::env::Environment;
 use crate::evaluation::classification::classify;
 use crate::evaluation::control::{control_metrics, recentre_steps, EpisodeTrace, StateAfter};
-use crate::evaluation::metrics_json::{
-    classification_json, control_json, definitions, LABEL,
-};
+use crate::evaluation::metrics_json::{classification_json, control_json, definitions, LABEL};
 use crate::evaluation::policy::{Agent, Decision, Memory, View};
 use crate::evaluation::predictions::{write_predictions, Mode, PredictionRow};
 use crate::evaluation::servo::ServoLaw;
@@ -214,7 +212,10 @@ fn play(
     // episode), so an identical simulation gives its exact state and labels.
     let start = Simulation::new(&scene.sim, scene.seed, episode as u64);
     let mut state = start.state_record(episode, Split::Test);
-    let mut pixels = pixel_labels(&pinhole(scene.ren, &scene.sim.microscope), &start.snapshot());
+    let mut pixels = pixel_labels(
+        &pinhole(scene.ren, &scene.sim.microscope),
+        &start.snapshot(),
+    );
     let stream = format!("evaluate-random-{}", policy.name);
     let mut memory = Memory::new(episode_rng(pipeline_seed, &stream, episode as u64));
     let mut rows = Vec::new();
