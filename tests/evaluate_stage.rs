@@ -180,6 +180,20 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
     let oracle = &policies["oracle"]["classification"];
     assert_eq!(oracle["accuracy"], 1.0);
     assert_eq!(oracle["f1_macro"], 1.0);
+    // Frames with an unambiguous label are a subset, measured the same way.
+    for (name, pm) in policies {
+        let u = &pm["classification_unambiguous"];
+        if u.is_null() {
+            continue;
+        }
+        assert!(
+            u["frames"].as_u64() <= pm["classification"]["frames"].as_u64(),
+            "{name}"
+        );
+    }
+    let clear = &policies["oracle"]["classification_unambiguous"];
+    assert!(clear["frames"].as_u64().unwrap() > 0);
+    assert_eq!(clear["accuracy"], 1.0);
     assert_eq!(policies["random"]["classification"]["auc_macro"], 0.5);
     assert_eq!(policies["oracle"]["kind"], "oracle");
     assert_eq!(policies["servo"]["kind"], "visual_servo");

@@ -28,6 +28,7 @@ pub const DEFINITIONS: &[(&str, &str)] = &[
     ("f1_weighted", "Mean of the per-action F1 scores weighted by each action's support."),
     ("auc", "For one action, one-vs-rest: the probability that a frame labelled with it scores it higher than a frame that is not (ties count half), the scores being the policy's (softmax of the Q-values for dqn and tabular, one-hot for visual_servo and oracle, uniform for random); null if the action is always or never the label."),
     ("auc_macro", "Unweighted mean of the defined per-action AUCs; null if none is defined."),
+    ("classification_unambiguous", "The classification block restricted to the frames whose oracle label is unambiguous: the marker in view, at least unambiguous_min_error_mm from the field-of-view centre, its offset along one axis at least unambiguous_axis_ratio times the other (near the centre or a diagonal every move is about as good); null if there is no such frame."),
     ("confusion", "Counts of frames by oracle label (rows) and chosen action (columns), in action order."),
     ("roc", "Per action, one-vs-rest: false- and true-positive rates as the score threshold falls, from (0, 0) to (1, 1), collinear points dropped."),
     ("episodes", "Closed-loop test episodes the policy played (the same scenes for every policy)."),

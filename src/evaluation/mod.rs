@@ -37,6 +37,15 @@ pub fn softmax(values: &[f64]) -> Vec<f32> {
     exps.iter().map(|e| (e / sum) as f32).collect()
 }
 
+/// Whether a frame's oracle label is unambiguous: the marker (at `offset_mm` from the
+/// field-of-view centre in the retina plane) is at least `min_error_mm` off and its offset along
+/// one axis is at least `axis_ratio` times the other, so that one move is clearly the best (the
+/// rule of `agent::tabular::clearly_off_centre`).
+pub fn unambiguous(offset_mm: [f64; 2], min_error_mm: f64, axis_ratio: f64) -> bool {
+    let (dx, dy) = (offset_mm[0].abs(), offset_mm[1].abs());
+    dx.hypot(dy) >= min_error_mm && dx.max(dy) >= axis_ratio * dx.min(dy)
+}
+
 /// Scores that put all the weight on `action` (policies that commit to one action).
 pub fn one_hot(action: usize, n_actions: usize) -> Vec<f32> {
     (0..n_actions)
@@ -66,5 +75,16 @@ mod tests {
         assert_eq!(softmax(&[f64::NAN, 1.0]), [0.5, 0.5]);
         assert_eq!(one_hot(1, 3), [0.0, 1.0, 0.0]);
         assert_eq!(uniform(4), [0.25; 4]);
+    }
+
+    #[test]
+    fn unambiguous_labels_are_off_centre_and_off_diagonal() {
+        assert!(unambiguous([1.0, 0.2], 0.3, 1.5));
+        assert!(
+            !unambiguous([0.1, 0.0], 0.3, 1.5),
+            "too close to the centre"
+        );
+        assert!(!unambiguous([1.0, -0.9], 0.3, 1.5), "near the diagonal");
+        assert!(unambiguous([0.0, -0.4], 0.3, 1.5));
     }
 }

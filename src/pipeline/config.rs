@@ -756,6 +756,15 @@ pub struct EvaluateConfig {
     /// Also label every frame of the render stage's test split (open loop).
     #[serde(default = "d_open_loop")]
     pub open_loop: bool,
+    /// Near the centre or on a diagonal the oracle's label is nearly arbitrary (every move
+    /// leaves the marker about as far off), so the frames with an unambiguous label also get a
+    /// classification block of their own: the marker at least this far from the field-of-view
+    /// centre, mm ...
+    #[serde(default = "d_unambiguous_mm")]
+    pub unambiguous_min_error_mm: f64,
+    /// ... and its offset along one axis at least this many times the other.
+    #[serde(default = "d_unambiguous_ratio")]
+    pub unambiguous_axis_ratio: f64,
     /// The policies, by name (names appear in `metrics.json` and `predictions.parquet`).
     pub policies: BTreeMap<String, PolicyConfig>,
 }
@@ -768,6 +777,12 @@ fn d_resamples() -> u32 {
 }
 fn d_open_loop() -> bool {
     true
+}
+fn d_unambiguous_mm() -> f64 {
+    0.3
+}
+fn d_unambiguous_ratio() -> f64 {
+    1.5
 }
 
 /// One evaluated policy.

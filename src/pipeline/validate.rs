@@ -221,6 +221,8 @@ pub const RULES: &[FieldRule] = &[
     int(Evaluate, "steps_per_episode", 1, None),
     num(Evaluate, "tolerance_mm", Excl(0.0), Free),
     int(Evaluate, "bootstrap_resamples", 1, Some(1_000_000)),
+    num(Evaluate, "unambiguous_min_error_mm", Incl(0.0), Free),
+    num(Evaluate, "unambiguous_axis_ratio", Incl(1.0), Free),
 ];
 
 fn lower_text(b: Bound) -> Option<String> {
@@ -877,7 +879,7 @@ mod tests {
     use super::*;
     use crate::pipeline::positions::walk;
 
-    const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n  ev:\n    kind: evaluate\n    inputs: [sim, ren, tr]\n    episodes: 2\n    steps_per_episode: 5\n    policies:\n      dqn: {kind: dqn, model: tr}\n      servo: {kind: visual_servo}\n";
+    const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n  ev:\n    kind: evaluate\n    inputs: [sim, ren, tr]\n    episodes: 2\n    steps_per_episode: 4\n    policies:\n      dqn: {kind: dqn, model: tr}\n      servo: {kind: visual_servo}\n";
 
     fn parse(text: &str) -> (PipelineConfig, PositionMap) {
         (serde_yaml::from_str(text).unwrap(), walk(text).map)
@@ -1076,6 +1078,6 @@ mod tests {
         let (config, map) = parse(&text);
         let issues = check(&config, &map);
         assert_eq!(issues.len(), 2, "{issues:?}"); // ren is no train stage; tr is no input
-        assert_eq!(issues[0].path.to_string(), "stages.ev.inputs.2");
+        assert_eq!(issues[0].path.to_string(), "stages.ev.inputs[2]");
     }
 }

@@ -27,6 +27,7 @@ use crate::evaluation::policy::{Agent, Decision, Memory, View};
 use crate::evaluation::predictions::{write_predictions, Mode, PredictionRow};
 use crate::evaluation::servo::ServoLaw;
 use crate::evaluation::stats::{interval95, resamples};
+use crate::evaluation::unambiguous;
 use crate::pipeline::config::{
     EvaluateConfig, PolicyKind, RenderConfig, SimulateConfig, StageConfig,
 };
@@ -462,20 +463,34 @@ pub fn run(
             .enumerate()
             .map(|(k, (key, _))| (*key, interval95(per_resample.iter().map(|m| m[k].1))))
             .collect();
+        let clear = |r: &&PredictionRow| {
+            r.in_view
+                && unambiguous(
+                    r.offset_mm,
+                    cfg.unambiguous_min_error_mm,
+                    cfg.unambiguous_axis_ratio,
+                )
+        };
         let closed: Vec<&PredictionRow> = closed_rows[p].iter().collect();
+        let closed_clear: Vec<&PredictionRow> = closed.iter().copied().filter(clear).collect();
         policies_json.insert(
             policy.name.clone(),
             json!({
                 "kind": policy.agent.kind().name(),
                 "classification": classification_of(&closed, &names),
+                "classification_unambiguous": classification_of(&closed_clear, &names),
                 "control": control_json(&control, cfg.tolerance_mm, &ci),
             }),
         );
         if !open_rows[p].is_empty() {
             let open: Vec<&PredictionRow> = open_rows[p].iter().collect();
+            let open_clear: Vec<&PredictionRow> = open.iter().copied().filter(clear).collect();
             open_json.insert(
                 policy.name.clone(),
-                json!({"classification": classification_of(&open, &names)}),
+                json!({
+                    "classification": classification_of(&open, &names),
+                    "classification_unambiguous": classification_of(&open_clear, &names),
+                }),
             );
         }
     }
@@ -494,6 +509,10 @@ pub fn run(
             "steps_per_episode": cfg.steps_per_episode,
             "seed_stream": SCENE_STREAM,
             "open_loop_split": format!("{render_stage}/test.parquet"),
+        },
+        "unambiguous": {
+            "min_error_mm": cfg.unambiguous_min_error_mm,
+            "axis_ratio": cfg.unambiguous_axis_ratio,
         },
         "bootstrap_resamples": cfg.bootstrap_resamples,
         "policies": policies_json,
