@@ -45,7 +45,7 @@ pub const DEFINITIONS: &[(&str, &str)] = &[
     ("quick_moves", "Quick instrument repositioning moves that began during the episodes played."),
     ("quick_moves_recentred", "Quick moves after which the marker was re-centred before its episode ended."),
     ("recentre_steps_mean", "Mean over the re-centred quick moves of the control steps from the step in which the move began to the first state, at or after the move's end, with the marker within tolerance_mm of the centre; null if no move was re-centred."),
-    ("retina_contacts", "Steps during which the instrument tip came within the contact distance of the retina."),
+    ("retina_contacts", "Steps played during which the instrument tip came within the contact distance of the retina (the instrument moves with the scene, not the microscope, so policies differ here only by the steps they played)."),
     ("ci95", "95% percentile-bootstrap interval [low, high] of a control metric, resampling whole test episodes with replacement (bootstrap_resamples times, seeded, the same resamples for every policy); null where the metric is undefined on every resample."),
 ];
 
