@@ -39,3 +39,56 @@ stages:
     optics:
       noise_sigma: [1.0, 4.0]
       defocus_px_per_mm: 0.6
+  # The paper's CNN-DQN (Algorithm 1) with Table 1's shape at a quarter of its widths, trained
+  # online on fresh scenes (never a val or test one). Choices, against Stable-Baselines3's and
+  # CleanRL's DQN defaults:
+  dqn:
+    kind: train
+    inputs: [simulate, render]
+    agent: dqn
+    episodes: 160             # 9,600 environment steps: the budget of `make pipeline`
+    episodes_per_round: 2     # two episodes played in parallel per learner round
+    network:
+      channels: [16, 32, 64]  # Table 1's 32/64/128 halved: ~4x fewer conv FLOPs
+      dense: [128, 64]        # Table 1's 256/128 halved
+      dropout: 0.1            # Table 2's 0.5 slows a short run; dropout adds noise to Q targets
+    gamma: 0.5                # short horizon: greedy distance reduction is near-optimal here,
+                              # and a small gamma keeps the TD targets' noise low
+    learning_rate: 5.0e-4     # SB3: 1e-4; a small network and a short run take a larger step
+    learning_rate_final_fraction: 0.1   # linear decay to 5e-5 so the last weights settle
+    batch_size: 64            # Table 2
+    buffer_size: 20000        # every transition of the run fits (~250 MB of 64 px frames)
+    learning_starts: 1000     # SB3/CleanRL warm up on random play first
+    train_every: 2            # SB3: 4; env steps are cheap next to gradient steps
+    target_update_every: 100  # gradient steps between hard target copies
+    max_grad_norm: 10.0       # SB3's default
+    loss: huber               # SB3's default; Eq. 12's MSE is `loss: mse`
+    exploration: {initial: 1.0, final: 0.05, fraction: 0.3}   # Eq. 9, SB3-like
+    lost_marker_penalty_mm: 10.0
+    eval_every: 20
+    eval_frames: 512
+    checkpoint_every: 40
+  # The paper's simpler variant: tabular Q-learning (Eq. 10) on the marker's binned image
+  # offset. Coarse bins learn fast; gamma 0.5 and alpha 0.1 were the best of a small sweep.
+  tabular:
+    kind: train
+    inputs: [simulate, render]
+    agent: tabular
+    episodes: 400
+    gamma: 0.5
+    tabular: {bins_per_axis: 5, range_fraction: 0.5, learning_rate: 0.1}
+  # Every policy on the same 12 held-out test scenes, closed loop; the agents also label the
+  # render stage's test frames (open loop).
+  evaluate:
+    kind: evaluate
+    inputs: [simulate, render, dqn, tabular]
+    episodes: 12
+    steps_per_episode: 60
+    tolerance_mm: 0.5
+    bootstrap_resamples: 1000
+    policies:
+      dqn: {kind: dqn, model: dqn}
+      tabular: {kind: tabular, model: tabular}
+      servo: {kind: visual_servo}
+      random: {kind: random}
+      oracle: {kind: oracle}
