@@ -4,6 +4,7 @@
 pub mod agent;
 pub mod bench;
 pub mod dataset;
+pub mod engine;
 pub mod env;
 pub mod geometry;
 pub mod pipeline;

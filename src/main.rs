@@ -22,15 +22,57 @@ struct Cli {
 enum Command {
     /// Check a pipeline file without running it.
     Validate { file: PathBuf },
-    /// Run a pipeline's stages in dependency order.
+    /// Run a pipeline's stages in dependency order, skipping those that are up to date
+    /// (recorded in FILE's lock file, x.yaml -> x.lock.yaml).
     Run {
         file: PathBuf,
         /// Output root (outputs go to DIR/datasets/<name>/ and DIR/reports/<name>/).
         #[arg(long, default_value = ".")]
         out: PathBuf,
-        /// Replace stage folders even if they hold files fovea did not write.
+        /// Rerun every selected stage (or only STAGE, as --force=STAGE) even if up to date; a
+        /// forced stage may replace a folder holding files fovea did not write.
+        #[arg(long, num_args = 0..=1, require_equals = true, default_missing_value = "", value_name = "STAGE")]
+        force: Option<String>,
+        /// Run only this stage (repeatable); the others' outputs are used as they are.
+        #[arg(long, value_name = "STAGE")]
+        only: Vec<String>,
+        /// Run this stage and the stages that depend on it.
+        #[arg(long, value_name = "STAGE")]
+        from: Option<String>,
+        /// Run this stage and the stages it depends on.
+        #[arg(long, value_name = "STAGE")]
+        until: Option<String>,
+        #[command(flatten)]
+        settings: Settings,
+        /// Make the K-th (from 0) of N equal slices of the simulate and render stages, in
+        /// <stage>/shard=K/; `fovea merge` joins them.
+        #[arg(long, value_name = "K/N")]
+        shard: Option<fovea::engine::shard::Shard>,
+        /// If another run of this pipeline is going on, wait for it instead of refusing.
         #[arg(long)]
-        force: bool,
+        wait: bool,
+    },
+    /// List each stage as up to date or stale, with the reason (runs nothing).
+    Status {
+        file: PathBuf,
+        #[arg(long, default_value = ".")]
+        out: PathBuf,
+        #[command(flatten)]
+        settings: Settings,
+    },
+    /// Check that all shards of a sharded run are present and consistent, and record the
+    /// merged stages in the lock file.
+    Merge {
+        file: PathBuf,
+        #[arg(long, default_value = ".")]
+        out: PathBuf,
+        #[command(flatten)]
+        settings: Settings,
+        /// The number of shards expected (default: as the shards record).
+        #[arg(long, value_name = "N")]
+        shards: Option<u32>,
+        #[arg(long)]
+        wait: bool,
     },
     /// Describe a Parquet dataset (a file or a folder of files).
     Inspect { path: PathBuf },
@@ -39,6 +81,37 @@ enum Command {
         #[command(subcommand)]
         what: BenchCommand,
     },
+}
+
+/// `-S PATH=VALUE` overrides.
+#[derive(clap::Args)]
+struct Settings {
+    /// Override a value of the pipeline, type-checked like the file (repeatable), e.g.
+    /// -S stages.train.learning_rate=3e-4.
+    #[arg(short = 'S', long = "set", value_name = "PATH=VALUE")]
+    set: Vec<String>,
+}
+
+impl Settings {
+    /// The pipeline file with the overrides applied, expanded into its matrix variants.
+    fn load(
+        &self,
+        file: &std::path::Path,
+    ) -> Result<Vec<fovea::pipeline::overrides::Variant>, Box<dyn std::error::Error>> {
+        use fovea::pipeline::overrides;
+        let p = fovea::pipeline::load(file)?;
+        let settings = self
+            .set
+            .iter()
+            .map(|s| overrides::Setting::parse(s))
+            .collect::<Result<Vec<_>, _>>()?;
+        let p = if settings.is_empty() {
+            p
+        } else {
+            overrides::apply(&p, &settings)?
+        };
+        Ok(overrides::variants(&p)?)
+    }
 }
 
 #[derive(Subcommand)]
@@ -103,17 +176,101 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                 p.order.join(" -> ")
             );
         }
-        Command::Run { file, out, force } => {
-            let p = fovea::pipeline::load(&file)?;
-            let summaries = fovea::stage::run_pipeline(&p, &out, cli.quiet, force)?;
-            for s in summaries {
+        Command::Run {
+            file,
+            out,
+            force,
+            only,
+            from,
+            until,
+            settings,
+            shard,
+            wait,
+        } => {
+            use fovea::engine::{Force, RunOptions, Selection};
+            let variants = settings.load(&file)?;
+            let pipelines: Vec<_> = variants.iter().map(|v| v.pipeline.clone()).collect();
+            let opts = RunOptions {
+                root: out.clone(),
+                quiet: cli.quiet,
+                verbose: true,
+                replace_foreign: false,
+                lock_path: Some(fovea::engine::lock::lock_path_for(&file)),
+                selection: Selection { only, from, until },
+                force: match force {
+                    None => Force::None,
+                    Some(s) if s.is_empty() => Force::All,
+                    Some(s) => Force::Stage(s),
+                },
+                shard,
+                wait,
+            };
+            let report = fovea::engine::run(&pipelines, &opts)?;
+            let qualified = pipelines.len() > 1;
+            for (pipeline, s) in &report.summaries {
+                let name = if qualified {
+                    format!("{pipeline}/{}", s.stage)
+                } else {
+                    s.stage.clone()
+                };
                 println!(
-                    "{} ({}): {} rows in {:.1} s -> {}",
-                    s.stage,
+                    "{name} ({}): {} rows in {:.1} s -> {}",
                     s.kind,
                     s.rows,
                     s.wall_s,
                     s.dir.display()
+                );
+            }
+            if qualified {
+                let table = fovea::engine::table::compare(&variants, &out);
+                let base = fovea::pipeline::load(&file)?.config.name;
+                let path = out.join("reports").join(base).join("matrix.csv");
+                fovea::dataset::atomic::write_file(&path, table.to_csv().as_bytes())?;
+                println!("\n{}-> {}", table.to_text(), path.display());
+            }
+        }
+        Command::Status {
+            file,
+            out,
+            settings,
+        } => {
+            let variants = settings.load(&file)?;
+            let pipelines: Vec<_> = variants.into_iter().map(|v| v.pipeline).collect();
+            let opts = fovea::engine::RunOptions {
+                root: out,
+                lock_path: Some(fovea::engine::lock::lock_path_for(&file)),
+                ..Default::default()
+            };
+            for d in fovea::engine::status(&pipelines, &opts)? {
+                let line = d.to_string();
+                match d.action {
+                    fovea::engine::Action::Run(_) => {
+                        let (stage, why) = line.split_once(": ").unwrap_or((&line, ""));
+                        println!("{stage}: stale, {why}");
+                    }
+                    _ => println!("{line}"),
+                }
+            }
+        }
+        Command::Merge {
+            file,
+            out,
+            settings,
+            shards,
+            wait,
+        } => {
+            let variants = settings.load(&file)?;
+            let pipelines: Vec<_> = variants.into_iter().map(|v| v.pipeline).collect();
+            let opts = fovea::engine::merge::MergeOptions {
+                root: out,
+                lock_path: fovea::engine::lock::lock_path_for(&file),
+                shards,
+                wait,
+            };
+            for m in fovea::engine::merge::merge(&pipelines, &opts)? {
+                println!(
+                    "{}/{}: {} shards, {} rows merged",
+                    m.pipeline, m.stage, m.shards, m.rows
                 );
             }
         }

@@ -13,7 +13,7 @@ pub mod writer;
 
 pub use error::DatasetError;
 pub use inspect::inspect;
-pub use reader::{read_frames, read_meta, read_states};
+pub use reader::{read_frames, read_meta, read_states, shard_files, split_file_exists};
 pub use record::*;
 pub use writer::{FrameWriter, StateWriter, WriteOptions, WriteSummary};
 

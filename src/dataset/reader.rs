@@ -21,19 +21,83 @@ use std::fs::File;
 use std::path::Path;
 
 /// Reads every row of a states file (or the state part of a frames file) and its metadata.
+/// `path` may also name a split of a sharded stage (see [`shard_files`]).
 pub fn read_states(path: &Path) -> Result<(Vec<StateRecord>, DatasetMeta), DatasetError> {
-    read_table(path, &schema::state_columns::<StateRecord>(), blank_state)
+    read_split(path, |p| {
+        read_table(p, &schema::state_columns::<StateRecord>(), blank_state)
+    })
 }
 
-/// Reads every row of a frames file, images included, and its metadata.
+/// Reads every row of a frames file, images included, and its metadata. `path` may also name a
+/// split of a sharded stage (see [`shard_files`]).
 pub fn read_frames(path: &Path) -> Result<(Vec<FrameRecord>, DatasetMeta), DatasetError> {
-    read_table(path, &schema::frame_columns(), || FrameRecord {
-        state: blank_state(),
-        png: Vec::new(),
-        resolution: 0,
-        pixels: PixelLabels::default(),
-        look: LookParams::default(),
+    read_split(path, |p| {
+        read_table(p, &schema::frame_columns(), || FrameRecord {
+            state: blank_state(),
+            png: Vec::new(),
+            resolution: 0,
+            pixels: PixelLabels::default(),
+            look: LookParams::default(),
+        })
     })
+}
+
+/// The files of a sharded stage (`fovea run --shard K/N`, then `fovea merge`) that stand in for
+/// `<stage>/<split>.parquet` when it does not exist: `<stage>/shard=K/<split>.parquet`, in
+/// shard order (so rows stay in episode order, shards being consecutive episode slices). Empty
+/// when `path` exists or there are no such shards. This is the Hive-style layout that Polars,
+/// DuckDB and Spark read as one dataset with a `shard` column.
+pub fn shard_files(path: &Path) -> Vec<std::path::PathBuf> {
+    let (Some(dir), Some(file)) = (path.parent(), path.file_name()) else {
+        return Vec::new();
+    };
+    if path.exists() {
+        return Vec::new();
+    }
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let mut shards: Vec<(u32, std::path::PathBuf)> = entries
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let k: u32 = name.strip_prefix("shard=")?.parse().ok()?;
+            let f = e.path().join(file);
+            f.exists().then_some((k, f))
+        })
+        .collect();
+    shards.sort();
+    shards.into_iter().map(|(_, f)| f).collect()
+}
+
+/// Whether a split file exists, as one file or as shards (see [`shard_files`]).
+pub fn split_file_exists(path: &Path) -> bool {
+    path.exists() || !shard_files(path).is_empty()
+}
+
+/// Reads one split file, or the shards standing in for it, concatenated in shard order; the
+/// shards must agree on their metadata.
+fn read_split<R>(
+    path: &Path,
+    read: impl Fn(&Path) -> Result<(Vec<R>, DatasetMeta), DatasetError>,
+) -> Result<(Vec<R>, DatasetMeta), DatasetError> {
+    let shards = shard_files(path);
+    let Some((first, rest)) = shards.split_first() else {
+        return read(path);
+    };
+    let (mut rows, meta) = read(first)?;
+    for p in rest {
+        let (more, m) = read(p)?;
+        if m != meta {
+            return Err(DatasetError::metadata(
+                p,
+                "fovea.config_hash",
+                format!("differs from {} (shards of different runs)", first.display()),
+            ));
+        }
+        rows.extend(more);
+    }
+    Ok((rows, meta))
 }
 
 /// Reads the `fovea.*` metadata of a file without reading its rows.

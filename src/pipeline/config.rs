@@ -21,6 +21,11 @@ pub struct PipelineConfig {
     pub threads: usize,
     /// Named stages, run in dependency order.
     pub stages: BTreeMap<String, StageConfig>,
+    /// A sweep: field paths (`stages.train.learning_rate`, `seed`) to lists of values. The
+    /// pipeline runs once per combination, each variant under its own name and outputs
+    /// (`pipeline::overrides::variants`). Empty: no sweep (and left out of the config hash).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub matrix: BTreeMap<String, Vec<serde_yaml::Value>>,
 }
 
 fn default_threads() -> usize {

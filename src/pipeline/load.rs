@@ -163,11 +163,18 @@ pub fn parse_all_errors(text: &str, source_name: &str) -> Result<Pipeline, Vec<C
             message,
         )]
     })?;
-    Ok(Pipeline {
+    let pipeline = Pipeline {
         config,
         source: PathBuf::from(source_name),
         order,
-    })
+    };
+    if !pipeline.config.matrix.is_empty() {
+        let errors = super::overrides::check_matrix(&pipeline, &walk.map, source_name);
+        if !errors.is_empty() {
+            return Err(errors);
+        }
+    }
+    Ok(pipeline)
 }
 
 fn first(mut errors: Vec<ConfigError>) -> ConfigError {

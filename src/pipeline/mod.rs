@@ -5,6 +5,7 @@ pub mod config;
 pub mod error;
 pub mod graph;
 pub mod load;
+pub mod overrides;
 mod path;
 mod positions;
 mod validate;

@@ -20,15 +20,49 @@ pub struct StageContext<'a> {
     /// Replace stage folders even if they hold files fovea did not write.
     pub force: bool,
     pub pool: &'a rayon::ThreadPool,
+    /// The engine's cache key of this stage (recorded in its manifest), if the engine runs it.
+    pub key: Option<String>,
+    /// For `fovea run --shard K/N`: the slice of the episodes this run makes (simulate and
+    /// render only); their folders are then `<stage>/shard=K/`.
+    pub shard: Option<crate::engine::shard::Shard>,
 }
 
 impl StageContext<'_> {
-    /// The folder of a stage's dataset outputs.
+    /// The folder of a stage's dataset outputs (in a sharded run, this shard's folder).
     pub fn dataset_dir(&self, stage: &str) -> PathBuf {
-        self.root
+        let dir = self
+            .root
             .join("datasets")
             .join(&self.pipeline.config.name)
-            .join(stage)
+            .join(stage);
+        match self.shard {
+            Some(s) => dir.join(s.dir_name()),
+            None => dir,
+        }
+    }
+
+    /// Starts writing a stage's dataset folder (this shard's, in a sharded run).
+    pub fn begin_output(&self, stage: &str) -> Result<output::StageDir, output::OutputError> {
+        let name = &self.pipeline.config.name;
+        match self.shard {
+            None => output::StageDir::begin(&self.root, "datasets", name, stage, self.force),
+            Some(s) => output::StageDir::begin_shard(
+                &self.root,
+                name,
+                stage,
+                &s.dir_name(),
+                self.force,
+            ),
+        }
+    }
+
+    /// The episodes a simulate stage of `episodes` episodes rolls out in this run: all, or this
+    /// shard's slice.
+    pub fn episode_range(&self, episodes: u32) -> std::ops::Range<u32> {
+        match self.shard {
+            Some(s) => s.episodes(episodes),
+            None => 0..episodes,
+        }
     }
 
     /// The manifest of a finished stage (file sizes are filled in at commit).
@@ -43,7 +77,29 @@ impl StageContext<'_> {
             files: vec![],
             rows,
             wall_s,
+            key: self.key.clone(),
+            hashes: Default::default(),
+            peak_rss_bytes: crate::engine::memory::peak_rss_bytes(),
+            shard: self.shard.map(|s| s.info(self.stage_episodes(stage))),
         }
+    }
+
+    /// The episode count of the simulate stage behind `stage` (itself, or the simulate stage a
+    /// render stage reads), for the shard record of a manifest.
+    fn stage_episodes(&self, stage: &str) -> u32 {
+        let stages = &self.pipeline.config.stages;
+        let mut name = stage;
+        for _ in 0..stages.len() {
+            match stages.get(name) {
+                Some(StageConfig::Simulate(c)) => return c.episodes,
+                Some(s) => match s.inputs().first() {
+                    Some(i) => name = i,
+                    None => break,
+                },
+                None => break,
+            }
+        }
+        0
     }
 
     pub fn meta(&self, stage: &str, action_names: Vec<String>) -> crate::dataset::DatasetMeta {
@@ -69,6 +125,9 @@ pub enum StageError {
     Render(#[from] crate::render::RenderError),
     #[error("stage {stage}: {message}")]
     Input { stage: String, message: String },
+    /// The engine around the stages failed (lock file, run lock, overrides).
+    #[error("{0}")]
+    Engine(String),
     #[error("could not start {threads} worker threads: {message}")]
     Threads { threads: usize, message: String },
 }
@@ -83,39 +142,38 @@ pub struct StageSummary {
     pub wall_s: f64,
 }
 
-/// Runs every stage in dependency order.
+/// Runs one stage: the one place that maps a stage kind to its code (one arm per kind).
+pub fn run_stage(
+    ctx: &StageContext,
+    name: &str,
+    stage: &StageConfig,
+) -> Result<StageSummary, StageError> {
+    let summary = match stage {
+        StageConfig::Simulate(c) => simulate::run(ctx, name, c)?,
+        StageConfig::Render(c) => render::run(ctx, name, c)?,
+        StageConfig::Train(c) => train::run(ctx, name, c)?,
+    };
+    Ok(summary)
+}
+
+/// Runs every stage (no lock file, no caching: every stage runs), independent stages in
+/// parallel on one pool of `threads` workers. `fovea run` goes through [`crate::engine`]
+/// instead, which adds the lock file, partial runs and sweeps.
 pub fn run_pipeline(
     pipeline: &Pipeline,
     root: &Path,
     quiet: bool,
     force: bool,
 ) -> Result<Vec<StageSummary>, StageError> {
-    let threads = pipeline.config.threads;
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(threads)
-        .build()
-        .map_err(|e| StageError::Threads {
-            threads,
-            message: e.to_string(),
-        })?;
-    let ctx = StageContext {
-        pipeline,
+    let opts = crate::engine::RunOptions {
         root: root.to_path_buf(),
         quiet,
-        force,
-        pool: &pool,
+        replace_foreign: force,
+        ..crate::engine::RunOptions::default()
     };
-    let mut out = Vec::new();
-    for name in &pipeline.order {
-        let Some(stage) = pipeline.config.stages.get(name) else {
-            continue;
-        };
-        let summary = match stage {
-            StageConfig::Simulate(c) => simulate::run(&ctx, name, c)?,
-            StageConfig::Render(c) => render::run(&ctx, name, c)?,
-            StageConfig::Train(c) => train::run(&ctx, name, c)?,
-        };
-        out.push(summary);
-    }
-    Ok(out)
+    let report = crate::engine::run(std::slice::from_ref(pipeline), &opts).map_err(|e| match e {
+        crate::engine::EngineError::Stage(e) => e,
+        other => StageError::Engine(other.to_string()),
+    })?;
+    Ok(report.summaries.into_iter().map(|(_, s)| s).collect())
 }

@@ -8,6 +8,7 @@
 //! and the stage refuses to touch it unless asked to with `--force`.
 
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 use std::path::{Component, Path, PathBuf};
 
 /// Name of the manifest every finished stage folder holds.
@@ -62,6 +63,31 @@ pub struct Manifest {
     pub rows: u64,
     /// Wall time of the stage, s.
     pub wall_s: f64,
+    /// The engine's cache key of the run that wrote this folder (`engine::key`): lets a run that
+    /// was killed between committing this folder and updating the lock file recognise the
+    /// folder as finished.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key: Option<String>,
+    /// Hex BLAKE3 of each file in `files`, by name (filled in at commit).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub hashes: BTreeMap<String, String>,
+    /// Peak resident memory of the fovea process while this stage ran, bytes (Linux `VmHWM`,
+    /// reset when the stage started). With stages running in parallel it is the whole
+    /// process's peak over that time, shared with the stages running alongside.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub peak_rss_bytes: Option<u64>,
+    /// Which slice of the episodes this folder holds, for a sharded run (`--shard K/N`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<ShardInfo>,
+}
+
+/// One shard of a stage: the `index`-th of `count` equal slices of the episodes, which are
+/// `episodes[0]..episodes[1]` (half-open).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ShardInfo {
+    pub index: u32,
+    pub count: u32,
+    pub episodes: [u32; 2],
 }
 
 impl Manifest {
@@ -73,6 +99,29 @@ impl Manifest {
             message: e.to_string(),
         })
     }
+
+    /// Writes the manifest into `dir` atomically (temporary name, then rename).
+    pub fn write(&self, dir: &Path) -> Result<(), OutputError> {
+        let path = dir.join(MANIFEST);
+        let text = serde_json::to_string_pretty(self).map_err(|e| OutputError::BadManifest {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        crate::dataset::atomic::write_file(&path, text.as_bytes()).map_err(|e| {
+            OutputError::Io {
+                path: path.clone(),
+                source: std::io::Error::other(e.to_string()),
+            }
+        })
+    }
+}
+
+/// Hex BLAKE3 of a file's bytes, read in large blocks (memory stays bounded).
+pub fn hash_file(path: &Path) -> Result<String, OutputError> {
+    let mut hasher = blake3::Hasher::new();
+    hasher.update_reader(std::fs::File::open(path).map_err(io(path))?)
+        .map_err(io(path))?;
+    Ok(hasher.finalize().to_hex().to_string())
 }
 
 /// The folder of one stage's outputs while it is being written.
@@ -92,14 +141,54 @@ impl StageDir {
         force: bool,
     ) -> Result<StageDir, OutputError> {
         let parent = root.join(area).join(plain_name(pipeline)?);
-        let final_dir = parent.join(plain_name(stage)?);
+        StageDir::begin_in(&parent, plain_name(stage)?, force)
+    }
+
+    /// Prepares one shard's folder `<root>/datasets/<pipeline>/<stage>/<shard>/` (`shard=K`),
+    /// a Hive-style partition of the stage. The stage folder may hold other shards (and the
+    /// manifest `fovea merge` writes) but not an unsharded run's files, unless `force`.
+    pub fn begin_shard(
+        root: &Path,
+        pipeline: &str,
+        stage: &str,
+        shard: &str,
+        force: bool,
+    ) -> Result<StageDir, OutputError> {
+        let stage_dir = root
+            .join("datasets")
+            .join(plain_name(pipeline)?)
+            .join(plain_name(stage)?);
+        if stage_dir.exists() && !force {
+            let mut loose = Vec::new();
+            for e in std::fs::read_dir(&stage_dir).map_err(io(&stage_dir))?.flatten() {
+                let n = e.file_name().to_string_lossy().into_owned();
+                let is_shard = n.starts_with("shard=") && e.path().is_dir();
+                let partial = n.starts_with('.') && n.contains(".partial-");
+                if !is_shard && !partial && n != MANIFEST {
+                    loose.push(n);
+                }
+            }
+            if !loose.is_empty() {
+                loose.sort();
+                return Err(OutputError::Foreign {
+                    path: stage_dir,
+                    files: format!("{} (not shard folders)", loose.join(", ")),
+                });
+            }
+        }
+        StageDir::begin_in(&stage_dir, plain_name(shard)?, force)
+    }
+
+    /// Prepares `<parent>/<leaf>/`, written through the hidden `<parent>/.<leaf>.partial-<pid>`.
+    fn begin_in(parent: &Path, leaf: &str, force: bool) -> Result<StageDir, OutputError> {
+        let final_dir = parent.join(leaf);
         if final_dir.exists() && !force {
             check_owned(&final_dir)?;
         }
-        std::fs::create_dir_all(&parent).map_err(io(&parent))?;
+        std::fs::create_dir_all(parent).map_err(io(parent))?;
         // Remove partial folders that crashed runs of this stage left behind.
-        let prefix = format!(".{stage}.partial-");
-        if let Ok(entries) = std::fs::read_dir(&parent) {
+        let prefix = format!(".{leaf}.partial-");
+        if let Ok(entries) = std::fs::read_dir(parent) {
             for e in entries.flatten() {
                 if e.file_name().to_string_lossy().starts_with(&prefix) {
                     let _ = std::fs::remove_dir_all(e.path());
@@ -139,9 +228,11 @@ impl StageDir {
             .map(|e| e.file_name().to_string_lossy().into_owned())
             .collect();
         names.sort();
+        manifest.hashes.clear();
         for n in names {
             let p = self.partial_dir.join(&n);
             let len = std::fs::metadata(&p).map_err(io(&p))?.len();
+            manifest.hashes.insert(n.clone(), hash_file(&p)?);
             manifest.files.push((n, len));
         }
         let mpath = self.partial_dir.join(MANIFEST);
@@ -175,13 +266,20 @@ impl Drop for StageDir {
 /// Refuses a folder unless fovea's manifest accounts for every file in it.
 fn check_owned(dir: &Path) -> Result<(), OutputError> {
     let listed: Vec<String> = match Manifest::read(dir) {
-        Ok(m) => m.files.into_iter().map(|(n, _)| n).collect(),
+        // A merged sharded stage lists `shard=K/<file>`: its top-level entry is the shard folder.
+        Ok(m) => m
+            .files
+            .into_iter()
+            .map(|(n, _)| n.split('/').next().unwrap_or_default().to_string())
+            .collect(),
         Err(_) => Vec::new(),
     };
     let mut foreign = Vec::new();
     for e in std::fs::read_dir(dir).map_err(io(dir))?.flatten() {
         let n = e.file_name().to_string_lossy().into_owned();
-        if n != MANIFEST && !listed.contains(&n) {
+        // Hidden partial folders of shards being written (removed by their next run).
+        let partial = n.starts_with('.') && n.contains(".partial-");
+        if n != MANIFEST && !partial && !listed.contains(&n) {
             foreign.push(n);
         }
     }
@@ -211,6 +309,10 @@ mod tests {
             files: vec![],
             rows: 0,
             wall_s: 0.0,
+            key: None,
+            hashes: BTreeMap::new(),
+            peak_rss_bytes: None,
+            shard: None,
         }
     }
 

@@ -4,7 +4,6 @@
 //! Episodes are rendered in parallel in chunks and written in episode order, so memory stays
 //! bounded (a chunk of frames at a time) and the files do not depend on the thread count.
 
-use super::output::StageDir;
 use super::{StageContext, StageError, StageSummary};
 use crate::dataset::{read_states, FrameRecord, FrameWriter, Split, StateRecord, WriteOptions};
 use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
@@ -126,7 +125,7 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSu
     let mut splits = Vec::new();
     for split in Split::ALL {
         let path = in_dir.join(format!("{}.parquet", split.name()));
-        if path.exists() {
+        if crate::dataset::split_file_exists(&path) {
             let (rows, _) = read_states(&path)?;
             splits.push((split, episodes(rows)));
         }
@@ -145,13 +144,7 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSu
         .flat_map(|(_, eps)| eps.iter())
         .map(|e| e.len() as u64)
         .sum();
-    let dir = StageDir::begin(
-        &ctx.root,
-        "datasets",
-        &ctx.pipeline.config.name,
-        name,
-        ctx.force,
-    )?;
+    let dir = ctx.begin_output(name)?;
     let progress = Progress::new(name, total, "frames", ctx.quiet);
     let meta = ctx.meta(name, ActionSet::from_config(&sim.microscope).names());
     let seed = ctx.pipeline.config.seed;

@@ -1,7 +1,6 @@
 //! The `simulate` stage: rolls out every episode with the behaviour policy, in parallel, and
 //! writes one trajectory file per split (`train.parquet`, `val.parquet`, `test.parquet`).
 
-use super::output::StageDir;
 use super::split::{split_counts, split_of};
 use super::{StageContext, StageError, StageSummary};
 use crate::dataset::{Split, StateRecord, StateWriter, WriteOptions};
@@ -21,7 +20,7 @@ pub fn rollouts(
     let seed = ctx.pipeline.config.seed;
     let counts = split_counts(cfg.episodes, &cfg.splits);
     ctx.pool.install(|| {
-        (0..cfg.episodes)
+        ctx.episode_range(cfg.episodes)
             .into_par_iter()
             .map(|e| {
                 let rows = record_episode(cfg, seed, e, split_of(e, counts));
@@ -37,14 +36,8 @@ pub fn run(
     name: &str,
     cfg: &SimulateConfig,
 ) -> Result<StageSummary, StageError> {
-    let dir = StageDir::begin(
-        &ctx.root,
-        "datasets",
-        &ctx.pipeline.config.name,
-        name,
-        ctx.force,
-    )?;
-    let expected = cfg.episodes as u64 * (cfg.steps_per_episode as u64 + 1);
+    let dir = ctx.begin_output(name)?;
+    let expected = ctx.episode_range(cfg.episodes).len() as u64 * (cfg.steps_per_episode as u64 + 1);
     let progress = Progress::new(name, expected, "steps", ctx.quiet);
     let episodes = rollouts(ctx, cfg, &progress);
     let meta = ctx.meta(name, ActionSet::from_config(&cfg.microscope).names());

@@ -257,7 +257,7 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
     let mut eval_sets = Vec::new();
     for split in [Split::Train, Split::Val] {
         let path = ren_dir.join(format!("{}.parquet", split.name()));
-        if path.exists() {
+        if crate::dataset::split_file_exists(&path) {
             let (rows, _) = read_frames(&path)?;
             eval_sets.push(eval_set(split, &rows, cfg.eval_frames).map_err(other_err(name))?);
         }

@@ -1,0 +1,191 @@
+//! A stage's cache key, and why a stage is stale.
+//!
+//! The key hashes what a stage's outputs are a function of: its kind, its resolved parameters
+//! (defaults filled in, formatting ignored; see `Pipeline::stage_hash`), the pipeline seed,
+//! fovea's version and the content digests of its inputs' outputs. It leaves out `threads`
+//! (it changes how fast, not what) and the stage's name. A stage whose key matches the lock
+//! file's, and whose recorded outputs are present and unchanged, is up to date.
+
+use super::hash::HashCache;
+use super::lock::{LockEntry, Outputs};
+use crate::pipeline::Pipeline;
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+const KEY_DOMAIN: &[u8] = b"fovea.stage-key.v1\n";
+
+/// What a stage would be made from now.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Expected {
+    pub kind: String,
+    pub key: String,
+    pub seed: u64,
+    pub fovea_version: String,
+    pub params: Value,
+    pub inputs: BTreeMap<String, String>,
+}
+
+/// The key and its parts for `stage` of `pipeline`, given its inputs' output digests.
+pub fn expected(pipeline: &Pipeline, stage: &str, inputs: BTreeMap<String, String>) -> Expected {
+    let config = pipeline.stage(stage);
+    let kind = config.map(|c| c.kind()).unwrap_or("").to_string();
+    let params = serde_json::to_value(config).unwrap_or(Value::Null);
+    let seed = pipeline.config.seed;
+    let fovea_version = env!("CARGO_PKG_VERSION").to_string();
+    let mut h = blake3::Hasher::new();
+    h.update(KEY_DOMAIN);
+    let parts = serde_json::json!({
+        "kind": kind,
+        "params": params,
+        "seed": seed,
+        "fovea_version": fovea_version,
+        "inputs": inputs,
+    });
+    // serde_json::Value maps are sorted, so this is canonical.
+    h.update(parts.to_string().as_bytes());
+    Expected {
+        kind,
+        key: h.finalize().to_hex().to_string(),
+        seed,
+        fovea_version,
+        params,
+        inputs,
+    }
+}
+
+/// Why a stage made as `old` is not what `new` asks for; None when the keys agree.
+pub fn key_change(old: &LockEntry, new: &Expected, stage: &str) -> Option<String> {
+    if old.key == new.key {
+        return None;
+    }
+    if old.kind != new.kind {
+        return Some(format!("kind changed ({} -> {})", old.kind, new.kind));
+    }
+    let mut changed = Vec::new();
+    diff(
+        &old.params,
+        &new.params,
+        &format!("stages.{stage}"),
+        &mut changed,
+    );
+    if !changed.is_empty() {
+        let n = changed.len();
+        let mut shown: Vec<String> = changed.into_iter().take(3).collect();
+        if n > 3 {
+            shown.push(format!("and {} more", n - 3));
+        }
+        return Some(shown.join(", "));
+    }
+    if old.seed != new.seed {
+        return Some(format!("seed changed ({} -> {})", old.seed, new.seed));
+    }
+    if old.fovea_version != new.fovea_version {
+        return Some(format!(
+            "fovea version changed ({} -> {})",
+            old.fovea_version, new.fovea_version
+        ));
+    }
+    for (name, digest) in &new.inputs {
+        if old.inputs.get(name) != Some(digest) {
+            return Some(format!("input {name} changed"));
+        }
+    }
+    Some("its key changed".into())
+}
+
+/// Field paths (with old -> new for scalars) where two parameter trees differ.
+fn diff(old: &Value, new: &Value, path: &str, out: &mut Vec<String>) {
+    match (old, new) {
+        (Value::Object(a), Value::Object(b)) => {
+            let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+            for k in keys {
+                let null = Value::Null;
+                diff(
+                    a.get(k).unwrap_or(&null),
+                    b.get(k).unwrap_or(&null),
+                    &format!("{path}.{k}"),
+                    out,
+                );
+            }
+        }
+        (a, b) if a == b => {}
+        (Value::Array(_) | Value::Object(_), _) | (_, Value::Array(_) | Value::Object(_)) => {
+            out.push(format!("{path} changed"))
+        }
+        (a, b) => out.push(format!("{path} changed ({a} -> {b})")),
+    }
+}
+
+/// Checks that the recorded outputs are all present with the recorded content; the reason
+/// otherwise.
+pub fn verify(outputs: &Outputs, root: &Path, cache: &HashCache) -> Result<(), String> {
+    let dir = root.join(&outputs.dir);
+    if outputs.files.is_empty() {
+        return Err(format!("{} records no files", outputs.dir));
+    }
+    for (name, f) in &outputs.files {
+        let path = dir.join(name);
+        match cache.hash(&path) {
+            None => return Err(format!("{}/{name} is missing", outputs.dir)),
+            Some((bytes, blake3)) if bytes != f.bytes || blake3 != f.blake3 => {
+                return Err(format!("{}/{name} was modified", outputs.dir))
+            }
+            Some(_) => {}
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pipeline(lr: &str) -> Pipeline {
+        crate::pipeline::parse(
+            &format!(
+                "name: k\nseed: 1\nstages:\n  simulate: {{kind: simulate, episodes: 3, steps_per_episode: 3, splits: {{train: 0.34, val: 0.33, test: 0.33}}, eye: {{motion_mm: {lr}}}}}\n"
+            ),
+            "k.yaml",
+        )
+        .unwrap()
+    }
+
+    fn entry(e: &Expected) -> LockEntry {
+        LockEntry {
+            kind: e.kind.clone(),
+            key: e.key.clone(),
+            seed: e.seed,
+            fovea_version: e.fovea_version.clone(),
+            params: e.params.clone(),
+            inputs: e.inputs.clone(),
+            outputs: Outputs {
+                dir: "d".into(),
+                files: BTreeMap::new(),
+            },
+        }
+    }
+
+    #[test]
+    fn the_key_follows_params_seed_and_inputs_but_not_threads() {
+        let a = expected(&pipeline("0.0"), "simulate", BTreeMap::new());
+        let mut threads = pipeline("0.0");
+        threads.config.threads = 7;
+        assert_eq!(expected(&threads, "simulate", BTreeMap::new()).key, a.key);
+        let b = expected(&pipeline("0.05"), "simulate", BTreeMap::new());
+        assert_ne!(a.key, b.key);
+        let why = key_change(&entry(&a), &b, "simulate").unwrap();
+        assert_eq!(why, "stages.simulate.eye.motion_mm changed (0.0 -> 0.05)");
+        let mut seeded = pipeline("0.0");
+        seeded.config.seed = 2;
+        let c = expected(&seeded, "simulate", BTreeMap::new());
+        assert_eq!(key_change(&entry(&a), &c, "simulate").unwrap(), "seed changed (1 -> 2)");
+        let with_input = expected(
+            &pipeline("0.0"),
+            "simulate",
+            BTreeMap::from([("x".to_string(), "1".to_string())]),
+        );
+        assert_eq!(key_change(&entry(&a), &with_input, "simulate").unwrap(), "input x changed");
+        assert_eq!(key_change(&entry(&a), &a, "simulate"), None);
+    }
+}

@@ -1,0 +1,734 @@
+//! The pipeline engine around the stages: which stages need to run, running them, and what is
+//! recorded afterwards.
+//!
+//! - **Caching by content** ([`key`], [`lock`], [`hash`]): a stage is skipped when its key (kind,
+//!   resolved parameters, seed, fovea version, its inputs' output digests) matches the lock file
+//!   and its recorded outputs are present and unchanged; otherwise the run says why it runs.
+//! - **Partial runs** ([`Selection`], [`Force`]): `--only`, `--from`, `--until`, `--force`.
+//! - **Sweeps**: a `matrix:` block's variants (`pipeline::overrides::variants`) run as one
+//!   graph, each variant with its own outputs; [`table`] compares them afterwards.
+//! - **Parallel stages**: every stage whose inputs are ready runs at once, all on the one
+//!   rayon pool of `threads` workers (stages put their work on that pool, so it is never
+//!   oversubscribed); a stage reads only finished inputs, so results do not depend on timing.
+//! - **Shards** ([`shard`], [`merge`]): `--shard K/N` makes a slice of the dataset stages.
+//! - **Safety** ([`runlock`]): one run per pipeline at a time. Outputs are swapped in whole
+//!   (`stage::output`), the lock file is rewritten atomically after each stage, and a stage
+//!   folder whose manifest carries the expected key counts as finished even if a kill came
+//!   before the lock file was updated; so a killed run is resumed by running again.
+
+pub mod hash;
+pub mod key;
+pub mod lock;
+pub mod memory;
+pub mod merge;
+pub mod runlock;
+pub mod shard;
+pub mod table;
+
+use crate::pipeline::overrides::OverrideError;
+use crate::pipeline::Pipeline;
+use crate::stage::output::{Manifest, MANIFEST};
+use crate::stage::{StageContext, StageError, StageSummary};
+use hash::HashCache;
+use key::Expected;
+use lock::{FileRecord, LockEntry, LockError, LockFile, Outputs};
+use runlock::RunLockError;
+use shard::Shard;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// Which stages a run considers (the others keep their outputs as they are).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Selection {
+    /// Only these stages (`--only`, repeatable).
+    pub only: Vec<String>,
+    /// This stage and every stage that depends on it (`--from`).
+    pub from: Option<String>,
+    /// This stage and every stage it depends on (`--until`).
+    pub until: Option<String>,
+}
+
+/// Stages to run whether or not they are up to date (`--force`, `--force=STAGE`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub enum Force {
+    #[default]
+    None,
+    /// Every selected stage.
+    All,
+    /// This stage only.
+    Stage(String),
+}
+
+/// How to run.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Output root: `<root>/datasets/<pipeline>/<stage>/`.
+    pub root: PathBuf,
+    pub quiet: bool,
+    /// Print each stage's decision (`render: up to date`, `train: ... changed`).
+    pub verbose: bool,
+    /// Let every stage replace folders holding files fovea did not write (forced stages may
+    /// always).
+    pub replace_foreign: bool,
+    /// The lock file; None: no caching, every selected stage runs and nothing is recorded.
+    pub lock_path: Option<PathBuf>,
+    pub selection: Selection,
+    pub force: Force,
+    pub shard: Option<Shard>,
+    /// Wait for another run of the same pipeline to finish instead of refusing.
+    pub wait: bool,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            root: PathBuf::from("."),
+            quiet: true,
+            verbose: false,
+            replace_foreign: false,
+            lock_path: None,
+            selection: Selection::default(),
+            force: Force::None,
+            shard: None,
+            wait: false,
+        }
+    }
+}
+
+/// What the engine decided for one stage.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    UpToDate,
+    /// Runs (or, for `status`, would run), and why.
+    Run(String),
+    /// Outside the selection (`--only`/`--from`/`--until`); its outputs are used as they are.
+    NotSelected,
+    /// Not part of this kind of run (a stage that does not shard, in a `--shard` run).
+    Skipped(String),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub pipeline: String,
+    pub stage: String,
+    pub action: Action,
+    /// Whether a pipeline name prefixes the stage in messages (sweeps).
+    pub qualified: bool,
+}
+
+impl std::fmt::Display for Decision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.qualified {
+            write!(f, "{}/", self.pipeline)?;
+        }
+        write!(f, "{}: ", self.stage)?;
+        match &self.action {
+            Action::UpToDate => write!(f, "up to date"),
+            Action::Run(why) => write!(f, "{why}"),
+            Action::NotSelected => write!(f, "not selected"),
+            Action::Skipped(why) => write!(f, "skipped ({why})"),
+        }
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Default)]
+pub struct RunReport {
+    /// One per stage and pipeline, in the order they were decided.
+    pub decisions: Vec<Decision>,
+    /// The stages that ran, by pipeline name, in the order they were decided.
+    pub summaries: Vec<(String, StageSummary)>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error(transparent)]
+    Stage(#[from] StageError),
+    #[error(transparent)]
+    Lock(#[from] LockError),
+    #[error(transparent)]
+    RunLock(#[from] RunLockError),
+    #[error(transparent)]
+    Override(#[from] OverrideError),
+    #[error("{option} {stage}: no such stage in {pipeline} (stages: {known})")]
+    UnknownStage {
+        option: &'static str,
+        stage: String,
+        pipeline: String,
+        known: String,
+    },
+    #[error("{stage}: needs the outputs of {input}, which are missing; run {input} first (it is not selected)")]
+    MissingInput { stage: String, input: String },
+    #[error("merge: {0}")]
+    Merge(String),
+    #[error("{0}")]
+    Io(String),
+}
+
+/// The state of a stage's outputs once decided.
+#[derive(Debug, Clone, PartialEq)]
+enum Done {
+    /// Present, with this digest.
+    Digest(String),
+    /// Will change (status only: the stage is stale).
+    Stale,
+    /// None to read.
+    Missing,
+}
+
+/// One stage of one pipeline.
+#[derive(Debug, Clone)]
+struct Node {
+    p: usize,
+    name: String,
+}
+
+/// A stage that runs in this wave.
+struct Job {
+    node: Node,
+    expected: Expected,
+    forced: bool,
+}
+
+/// Checks a selection against a pipeline and returns the selected stage names.
+pub fn selected(
+    pipeline: &Pipeline,
+    sel: &Selection,
+    force: &Force,
+) -> Result<BTreeSet<String>, EngineError> {
+    let names: BTreeSet<String> = pipeline.order.iter().cloned().collect();
+    let check = |option: &'static str, s: &str| {
+        if names.contains(s) {
+            Ok(())
+        } else {
+            Err(EngineError::UnknownStage {
+                option,
+                stage: s.to_string(),
+                pipeline: pipeline.config.name.clone(),
+                known: pipeline.order.join(", "),
+            })
+        }
+    };
+    for s in &sel.only {
+        check("--only", s)?;
+    }
+    if let Some(s) = &sel.from {
+        check("--from", s)?;
+    }
+    if let Some(s) = &sel.until {
+        check("--until", s)?;
+    }
+    if let Force::Stage(s) = force {
+        check("--force", s)?;
+    }
+    let inputs = |n: &str| -> Vec<String> {
+        pipeline
+            .stage(n)
+            .map(|s| s.inputs().to_vec())
+            .unwrap_or_default()
+    };
+    let mut out = names.clone();
+    if !sel.only.is_empty() {
+        out = sel.only.iter().cloned().collect();
+    }
+    if let Some(from) = &sel.from {
+        // `from` and everything downstream of it (order lists inputs first).
+        let mut down: BTreeSet<String> = BTreeSet::from([from.clone()]);
+        for n in &pipeline.order {
+            if inputs(n).iter().any(|i| down.contains(i)) {
+                down.insert(n.clone());
+            }
+        }
+        out = out.intersection(&down).cloned().collect();
+    }
+    if let Some(until) = &sel.until {
+        let mut up: BTreeSet<String> = BTreeSet::from([until.clone()]);
+        for n in pipeline.order.iter().rev() {
+            if up.contains(n) {
+                up.extend(inputs(n));
+            }
+        }
+        out = out.intersection(&up).cloned().collect();
+    }
+    Ok(out)
+}
+
+/// Shared state of one engine call.
+struct Engine<'a> {
+    pipelines: &'a [Pipeline],
+    opts: &'a RunOptions,
+    cache: HashCache,
+    lock: Mutex<LockFile>,
+    selected: Vec<BTreeSet<String>>,
+    dry: bool,
+}
+
+impl Engine<'_> {
+    fn qualified(&self) -> bool {
+        self.pipelines.len() > 1
+    }
+
+    /// Where a stage's outputs would be (this shard's folder in a sharded run).
+    fn stage_dirs(&self, p: &Pipeline, stage: &str) -> Vec<PathBuf> {
+        let root = &self.opts.root;
+        let name = &p.config.name;
+        let data = root.join("datasets").join(name).join(stage);
+        match self.opts.shard {
+            Some(s) => vec![data.join(s.dir_name())],
+            None => vec![data, root.join("reports").join(name).join(stage)],
+        }
+    }
+
+    fn rel(&self, dir: &Path) -> String {
+        dir.strip_prefix(&self.opts.root)
+            .unwrap_or(dir)
+            .to_string_lossy()
+            .into_owned()
+    }
+
+    /// The outputs a finished stage folder's manifest lists, if every file is there unchanged.
+    fn manifest_outputs(&self, dir: &Path) -> Option<(Manifest, Outputs)> {
+        let m = Manifest::read(dir).ok()?;
+        let mut files = BTreeMap::new();
+        for (name, bytes) in &m.files {
+            let blake3 = m.hashes.get(name)?.clone();
+            files.insert(
+                name.clone(),
+                FileRecord {
+                    bytes: *bytes,
+                    blake3,
+                },
+            );
+        }
+        let outputs = Outputs {
+            dir: self.rel(dir),
+            files,
+        };
+        key::verify(&outputs, &self.opts.root, &self.cache).ok()?;
+        Some((m, outputs))
+    }
+
+    fn entry(&self, expected: &Expected, outputs: Outputs) -> LockEntry {
+        LockEntry {
+            kind: expected.kind.clone(),
+            key: expected.key.clone(),
+            seed: expected.seed,
+            fovea_version: expected.fovea_version.clone(),
+            params: expected.params.clone(),
+            inputs: expected.inputs.clone(),
+            outputs,
+        }
+    }
+
+    /// Whether the stage's outputs are what `expected` asks for: Ok with the entry to record
+    /// (and whether it was recovered from a manifest), or the reason it is stale.
+    fn current(
+        &self,
+        p: &Pipeline,
+        stage: &str,
+        expected: &Expected,
+    ) -> Result<(LockEntry, bool), String> {
+        let recorded = if self.opts.shard.is_some() {
+            None
+        } else {
+            self.lock
+                .lock()
+                .ok()
+                .and_then(|l| l.entry(&p.config.name, stage).cloned())
+        };
+        let reason = match &recorded {
+            Some(e) => match key::key_change(e, expected, stage) {
+                None => match key::verify(&e.outputs, &self.opts.root, &self.cache) {
+                    Ok(()) => return Ok((e.clone(), false)),
+                    Err(why) => why,
+                },
+                Some(why) => why,
+            },
+            None => String::new(),
+        };
+        // A folder finished with the expected key (a run killed before it updated the lock
+        // file, a shard, a merge) is as good as a lock entry.
+        let dirs = self.stage_dirs(p, stage);
+        for dir in &dirs {
+            if let Some((m, outputs)) = self.manifest_outputs(dir) {
+                if m.key.as_deref() == Some(expected.key.as_str()) {
+                    return Ok((self.entry(expected, outputs), true));
+                }
+            }
+        }
+        if !reason.is_empty() {
+            return Err(reason);
+        }
+        if dirs.iter().any(|d| d.join(MANIFEST).exists()) {
+            Err("made from other settings or inputs than these".into())
+        } else {
+            Err("not run before".into())
+        }
+    }
+
+    /// Outputs a stage outside the selection has, whether current or not.
+    fn existing_digest(&self, p: &Pipeline, stage: &str) -> Done {
+        if self.opts.shard.is_none() {
+            let recorded = self
+                .lock
+                .lock()
+                .ok()
+                .and_then(|l| l.entry(&p.config.name, stage).cloned());
+            if let Some(e) = recorded {
+                if key::verify(&e.outputs, &self.opts.root, &self.cache).is_ok() {
+                    return Done::Digest(e.outputs.digest());
+                }
+            }
+        }
+        for dir in self.stage_dirs(p, stage) {
+            if let Some((_, outputs)) = self.manifest_outputs(&dir) {
+                return Done::Digest(outputs.digest());
+            }
+            // Changed since it was made: its files as they are now.
+            if let Ok(m) = Manifest::read(&dir) {
+                let mut files = BTreeMap::new();
+                for (name, _) in &m.files {
+                    match self.cache.hash(&dir.join(name)) {
+                        Some((bytes, blake3)) => {
+                            files.insert(name.clone(), FileRecord { bytes, blake3 });
+                        }
+                        None => return Done::Missing,
+                    }
+                }
+                let outputs = Outputs {
+                    dir: self.rel(&dir),
+                    files,
+                };
+                return Done::Digest(outputs.digest());
+            }
+        }
+        Done::Missing
+    }
+
+    fn record(&self, p: &Pipeline, stage: &str, entry: LockEntry) -> Result<(), EngineError> {
+        if self.dry || self.opts.shard.is_some() {
+            return Ok(());
+        }
+        let Some(path) = &self.opts.lock_path else {
+            return Ok(());
+        };
+        let mut lock = self
+            .lock
+            .lock()
+            .map_err(|_| EngineError::Io("lock file state poisoned".into()))?;
+        lock.set(&p.config.name, stage, entry);
+        lock.write(path)?;
+        Ok(())
+    }
+
+    /// Decides one stage: Ok(None) when settled without running, Ok(Some(job)) to run it.
+    fn decide(
+        &self,
+        node: &Node,
+        done: &mut BTreeMap<(usize, String), Done>,
+        report: &mut RunReport,
+    ) -> Result<Option<Job>, EngineError> {
+        let p = &self.pipelines[node.p];
+        let name = &node.name;
+        let Some(stage) = p.stage(name) else {
+            return Ok(None);
+        };
+        let mut say = |action: Action| {
+            let d = Decision {
+                pipeline: p.config.name.clone(),
+                stage: name.clone(),
+                action,
+                qualified: self.qualified(),
+            };
+            if self.opts.verbose {
+                println!("{d}");
+            }
+            report.decisions.push(d);
+        };
+        let key_of = (node.p, name.clone());
+        if self.opts.shard.is_some() && !shard::shards_kind(stage.kind()) {
+            say(Action::Skipped(
+                "does not shard: run it after fovea merge".into(),
+            ));
+            done.insert(key_of, Done::Missing);
+            return Ok(None);
+        }
+        let selected = self.selected[node.p].contains(name);
+        let mut inputs = BTreeMap::new();
+        for i in stage.inputs() {
+            match done.get(&(node.p, i.clone())) {
+                Some(Done::Digest(d)) => {
+                    inputs.insert(i.clone(), d.clone());
+                }
+                Some(Done::Stale) => {
+                    say(Action::Run(format!("input {i} is stale")));
+                    done.insert(key_of, Done::Stale);
+                    return Ok(None);
+                }
+                _ if !selected => {
+                    say(Action::NotSelected);
+                    done.insert(key_of, Done::Missing);
+                    return Ok(None);
+                }
+                _ if self.dry => {
+                    say(Action::Run(format!("input {i} has no outputs")));
+                    done.insert(key_of, Done::Stale);
+                    return Ok(None);
+                }
+                _ => {
+                    return Err(EngineError::MissingInput {
+                        stage: name.clone(),
+                        input: i.clone(),
+                    })
+                }
+            }
+        }
+        if !selected {
+            say(Action::NotSelected);
+            done.insert(key_of, self.existing_digest(p, name));
+            return Ok(None);
+        }
+        let expected = key::expected(p, name, inputs);
+        let forced = match &self.opts.force {
+            Force::All => true,
+            Force::Stage(s) => s == name,
+            Force::None => false,
+        };
+        let current = if self.opts.lock_path.is_some() || self.opts.shard.is_some() {
+            self.current(p, name, &expected)
+        } else {
+            Err("runs every stage (no lock file)".into())
+        };
+        match current {
+            Ok((entry, recovered)) if !forced => {
+                say(Action::UpToDate);
+                done.insert(key_of, Done::Digest(entry.outputs.digest()));
+                if recovered {
+                    self.record(p, name, entry)?;
+                }
+                Ok(None)
+            }
+            other => {
+                let why = match other {
+                    _ if forced => "forced".to_string(),
+                    Err(why) => why,
+                    Ok(_) => "forced".to_string(),
+                };
+                say(Action::Run(why));
+                if self.dry {
+                    done.insert(key_of, Done::Stale);
+                    return Ok(None);
+                }
+                Ok(Some(Job {
+                    node: node.clone(),
+                    expected,
+                    forced,
+                }))
+            }
+        }
+    }
+
+    /// Runs one stage on the current (pool) thread and records it.
+    fn execute(&self, job: &Job, pool: &rayon::ThreadPool) -> Result<(String, StageSummary), EngineError> {
+        let p = &self.pipelines[job.node.p];
+        let name = &job.node.name;
+        let stage = p
+            .stage(name)
+            .ok_or_else(|| EngineError::Io(format!("{name}: no such stage")))?;
+        let ctx = StageContext {
+            pipeline: p,
+            root: self.opts.root.clone(),
+            quiet: self.opts.quiet,
+            force: self.opts.replace_foreign || job.forced,
+            pool,
+            key: Some(job.expected.key.clone()),
+            shard: self.opts.shard,
+        };
+        memory::reset_peak_rss();
+        let summary = crate::stage::run_stage(&ctx, name, stage)?;
+        let m = Manifest::read(&summary.dir).map_err(StageError::from)?;
+        let mut files = BTreeMap::new();
+        for (file, bytes) in &m.files {
+            let blake3 = match m.hashes.get(file) {
+                Some(h) => h.clone(),
+                None => crate::stage::output::hash_file(&summary.dir.join(file))
+                    .map_err(StageError::from)?,
+            };
+            self.cache.remember(&summary.dir.join(file), &blake3);
+            files.insert(file.clone(), FileRecord { bytes: *bytes, blake3 });
+        }
+        let outputs = Outputs {
+            dir: self.rel(&summary.dir),
+            files,
+        };
+        self.record(p, name, self.entry(&job.expected, outputs))?;
+        Ok((p.config.name.clone(), summary))
+    }
+}
+
+/// Runs `pipelines` (one pipeline, or a sweep's variants) as one graph.
+pub fn run(pipelines: &[Pipeline], opts: &RunOptions) -> Result<RunReport, EngineError> {
+    drive(pipelines, opts, false)
+}
+
+/// What [`run`] would do, without running or writing anything: each stage up to date or
+/// stale with its reason (`fovea status`). Stages downstream of a stale stage are stale.
+pub fn status(pipelines: &[Pipeline], opts: &RunOptions) -> Result<Vec<Decision>, EngineError> {
+    drive(pipelines, opts, true).map(|r| r.decisions)
+}
+
+fn guards(pipelines: &[Pipeline], opts: &RunOptions) -> Vec<PathBuf> {
+    let mut what: Vec<PathBuf> = pipelines
+        .iter()
+        .map(|p| {
+            let d = opts.root.join("datasets").join(&p.config.name);
+            match opts.shard {
+                Some(s) => d.join(s.dir_name()),
+                None => d,
+            }
+        })
+        .collect();
+    if opts.shard.is_none() {
+        what.extend(opts.lock_path.clone());
+    }
+    what
+}
+
+fn drive(pipelines: &[Pipeline], opts: &RunOptions, dry: bool) -> Result<RunReport, EngineError> {
+    let mut selected = Vec::new();
+    for p in pipelines {
+        selected.push(selected_for(p, opts)?);
+    }
+    let _guard = if dry {
+        None
+    } else {
+        Some(runlock::acquire(&guards(pipelines, opts), opts.wait)?)
+    };
+    let lock = match &opts.lock_path {
+        Some(path) => LockFile::read(path)?,
+        None => LockFile::default(),
+    };
+    let engine = Engine {
+        pipelines,
+        opts,
+        cache: HashCache::open(&opts.root),
+        lock: Mutex::new(lock),
+        selected,
+        dry,
+    };
+    let threads = pipelines.first().map(|p| p.config.threads).unwrap_or(1);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| StageError::Threads {
+            threads,
+            message: e.to_string(),
+        })?;
+    let nodes: Vec<Node> = pipelines
+        .iter()
+        .enumerate()
+        .flat_map(|(p, pl)| {
+            pl.order.iter().map(move |n| Node {
+                p,
+                name: n.clone(),
+            })
+        })
+        .collect();
+    let mut done: BTreeMap<(usize, String), Done> = BTreeMap::new();
+    let mut report = RunReport::default();
+    let result = waves(&engine, &nodes, &mut done, &mut report, &pool);
+    if !dry {
+        engine.cache.save();
+    }
+    result.map(|()| report)
+}
+
+fn selected_for(p: &Pipeline, opts: &RunOptions) -> Result<BTreeSet<String>, EngineError> {
+    selected(p, &opts.selection, &opts.force)
+}
+
+/// Decides every stage whose inputs are settled, runs those that need it together, and
+/// repeats until every stage is settled.
+fn waves(
+    engine: &Engine,
+    nodes: &[Node],
+    done: &mut BTreeMap<(usize, String), Done>,
+    report: &mut RunReport,
+    pool: &rayon::ThreadPool,
+) -> Result<(), EngineError> {
+    loop {
+        let ready: Vec<&Node> = nodes
+            .iter()
+            .filter(|n| !done.contains_key(&(n.p, n.name.clone())))
+            .filter(|n| {
+                engine.pipelines[n.p]
+                    .stage(&n.name)
+                    .map(|s| s.inputs().iter().all(|i| done.contains_key(&(n.p, i.clone()))))
+                    .unwrap_or(true)
+            })
+            .collect();
+        if ready.is_empty() {
+            return Ok(());
+        }
+        let mut jobs = Vec::new();
+        for n in ready {
+            match engine.decide(n, done, report)? {
+                Some(job) => jobs.push(job),
+                None => {
+                    done.entry((n.p, n.name.clone())).or_insert(Done::Missing);
+                }
+            }
+        }
+        if jobs.is_empty() {
+            continue;
+        }
+        let results: Vec<Mutex<Option<Result<(String, StageSummary), EngineError>>>> =
+            jobs.iter().map(|_| Mutex::new(None)).collect();
+        pool.scope(|s| {
+            for (job, slot) in jobs.iter().zip(&results) {
+                s.spawn(move |_| {
+                    let r = engine.execute(job, pool);
+                    if let Ok(mut slot) = slot.lock() {
+                        *slot = Some(r);
+                    }
+                });
+            }
+        });
+        let mut first_error = None;
+        for (job, slot) in jobs.iter().zip(results) {
+            let r = slot
+                .into_inner()
+                .ok()
+                .flatten()
+                .unwrap_or_else(|| Err(EngineError::Io(format!("{}: did not finish", job.node.name))));
+            match r {
+                Ok((pipeline, summary)) => {
+                    let digest = engine
+                        .lock
+                        .lock()
+                        .ok()
+                        .and_then(|l| {
+                            l.entry(&pipeline, &job.node.name)
+                                .map(|e| e.outputs.digest())
+                        })
+                        .or_else(|| {
+                            engine
+                                .manifest_outputs(&summary.dir)
+                                .map(|(_, o)| o.digest())
+                        });
+                    let state = digest.map(Done::Digest).unwrap_or(Done::Missing);
+                    done.insert((job.node.p, job.node.name.clone()), state);
+                    report.summaries.push((pipeline, summary));
+                }
+                Err(e) => {
+                    done.insert((job.node.p, job.node.name.clone()), Done::Missing);
+                    first_error.get_or_insert(e);
+                }
+            }
+        }
+        if let Some(e) = first_error {
+            return Err(e);
+        }
+    }
+}

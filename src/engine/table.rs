@@ -1,0 +1,186 @@
+//! The comparison table at the end of a sweep: one row per variant, its matrix values, and the
+//! final figures each of its stages measured.
+//!
+//! A stage's figures are read from the summary files it wrote, whatever its kind:
+//! `metrics.json` (a flat object; its numbers are taken), `eval.csv` and `metrics.csv` (for
+//! each combination of the text columns, such as `split`, the last row's numbers, `episode`
+//! and `step` left out). Nothing is computed here: every number is one a stage wrote.
+
+use crate::pipeline::overrides::{flow, Variant};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Files of a stage folder that hold its figures.
+const SUMMARY_FILES: [&str; 3] = ["metrics.json", "eval.csv", "metrics.csv"];
+
+/// Columns that count rows rather than measure anything.
+const INDEX_COLUMNS: [&str; 3] = ["episode", "step", "round"];
+
+/// The table: header and rows of cells.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Table {
+    pub header: Vec<String>,
+    pub rows: Vec<Vec<String>>,
+}
+
+/// Figures of one stage folder, as `<stage>.<group>.<column>` -> value text.
+pub fn stage_figures(stage: &str, dir: &Path) -> BTreeMap<String, String> {
+    let mut out = BTreeMap::new();
+    for file in SUMMARY_FILES {
+        let Ok(text) = std::fs::read_to_string(dir.join(file)) else {
+            continue;
+        };
+        if file.ends_with(".json") {
+            if let Ok(serde_json::Value::Object(m)) = serde_json::from_str(&text) {
+                for (k, v) in m {
+                    if v.is_number() {
+                        out.insert(format!("{stage}.{k}"), v.to_string());
+                    }
+                }
+            }
+        } else {
+            csv_figures(stage, &text, &mut out);
+        }
+    }
+    out
+}
+
+fn csv_figures(stage: &str, text: &str, out: &mut BTreeMap<String, String>) {
+    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
+    let Some(header) = lines.next() else { return };
+    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
+    let rows: Vec<Vec<&str>> = lines
+        .map(|l| l.split(',').map(str::trim).collect::<Vec<_>>())
+        .filter(|r| r.len() == cols.len())
+        .collect();
+    let numeric: Vec<bool> = (0..cols.len())
+        .map(|c| {
+            rows.iter()
+                .all(|r| r[c].is_empty() || r[c].parse::<f64>().is_ok())
+        })
+        .collect();
+    // Last row of each group of text values.
+    let mut last: BTreeMap<Vec<&str>, &Vec<&str>> = BTreeMap::new();
+    for r in &rows {
+        let group: Vec<&str> = (0..cols.len())
+            .filter(|&c| !numeric[c])
+            .map(|c| r[c])
+            .collect();
+        last.insert(group, r);
+    }
+    for (group, r) in last {
+        for c in 0..cols.len() {
+            if !numeric[c] || INDEX_COLUMNS.contains(&cols[c]) || r[c].is_empty() {
+                continue;
+            }
+            let mut name = stage.to_string();
+            for g in &group {
+                name.push('.');
+                name.push_str(g);
+            }
+            name.push('.');
+            name.push_str(cols[c]);
+            out.insert(name, r[c].to_string());
+        }
+    }
+}
+
+/// The table of `variants`, reading their stage folders under `root`.
+pub fn compare(variants: &[Variant], root: &Path) -> Table {
+    let axes: Vec<String> = variants
+        .first()
+        .map(|v| v.settings.iter().map(|s| s.path.clone()).collect())
+        .unwrap_or_default();
+    let mut figures: Vec<BTreeMap<String, String>> = Vec::new();
+    let mut columns: Vec<String> = Vec::new();
+    for v in variants {
+        let mut f = BTreeMap::new();
+        for stage in &v.pipeline.order {
+            for area in ["datasets", "reports"] {
+                let dir = root.join(area).join(&v.name).join(stage);
+                f.extend(stage_figures(stage, &dir));
+            }
+        }
+        for k in f.keys() {
+            if !columns.contains(k) {
+                columns.push(k.clone());
+            }
+        }
+        figures.push(f);
+    }
+    let mut header = vec!["variant".to_string()];
+    header.extend(axes.iter().cloned());
+    header.extend(columns.iter().cloned());
+    let rows = variants
+        .iter()
+        .zip(&figures)
+        .map(|(v, f)| {
+            let mut row = vec![v.name.clone()];
+            row.extend(v.settings.iter().map(|s| flow(&s.value)));
+            row.extend(columns.iter().map(|c| f.get(c).cloned().unwrap_or_default()));
+            row
+        })
+        .collect();
+    Table { header, rows }
+}
+
+impl Table {
+    /// CSV text (cells holding a comma are quoted).
+    pub fn to_csv(&self) -> String {
+        let cell = |c: &String| {
+            if c.contains(',') || c.contains('"') {
+                format!("\"{}\"", c.replace('"', "\"\""))
+            } else {
+                c.clone()
+            }
+        };
+        let mut s = String::new();
+        for r in std::iter::once(&self.header).chain(&self.rows) {
+            s.push_str(&r.iter().map(cell).collect::<Vec<_>>().join(","));
+            s.push('\n');
+        }
+        s
+    }
+
+    /// Aligned columns for a terminal.
+    pub fn to_text(&self) -> String {
+        let n = self.header.len();
+        let width: Vec<usize> = (0..n)
+            .map(|c| {
+                std::iter::once(&self.header)
+                    .chain(&self.rows)
+                    .map(|r| r.get(c).map(|s| s.chars().count()).unwrap_or(0))
+                    .max()
+                    .unwrap_or(0)
+            })
+            .collect();
+        let mut s = String::new();
+        for r in std::iter::once(&self.header).chain(&self.rows) {
+            let line: Vec<String> = (0..n)
+                .map(|c| format!("{:<w$}", r.get(c).cloned().unwrap_or_default(), w = width[c]))
+                .collect();
+            s.push_str(line.join("  ").trim_end());
+            s.push('\n');
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn takes_the_last_row_per_text_group() {
+        let mut out = BTreeMap::new();
+        csv_figures(
+            "train",
+            "episode,split,accuracy_vs_oracle,loss\n2,train,0.5,0.1\n2,val,0.4,\n4,train,0.75,0.05\n4,val,0.6,0.07\n",
+            &mut out,
+        );
+        assert_eq!(out["train.train.accuracy_vs_oracle"], "0.75");
+        assert_eq!(out["train.val.accuracy_vs_oracle"], "0.6");
+        assert_eq!(out["train.val.loss"], "0.07");
+        assert!(!out.keys().any(|k| k.ends_with("episode")));
+    }
+}
