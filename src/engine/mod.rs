@@ -139,6 +139,8 @@ pub struct RunReport {
     pub decisions: Vec<Decision>,
     /// The stages that ran, by pipeline name, in the order they were decided.
     pub summaries: Vec<(String, StageSummary)>,
+    /// The stages that ran at the same time, wave by wave, as `pipeline/stage`.
+    pub waves: Vec<Vec<String>>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -683,6 +685,16 @@ fn waves(
         if jobs.is_empty() {
             continue;
         }
+        report.waves.push(
+            jobs.iter()
+                .map(|j| {
+                    format!(
+                        "{}/{}",
+                        engine.pipelines[j.node.p].config.name, j.node.name
+                    )
+                })
+                .collect(),
+        );
         let results: Vec<Mutex<Option<Result<(String, StageSummary), EngineError>>>> =
             jobs.iter().map(|_| Mutex::new(None)).collect();
         pool.scope(|s| {

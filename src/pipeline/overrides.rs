@@ -255,17 +255,18 @@ pub fn variants(pipeline: &Pipeline) -> Result<Vec<Variant>, OverrideError> {
     Ok(out)
 }
 
-/// `learning_rate_0.0003` for `stages.train.learning_rate=3e-4`: the last key and the value,
-/// with everything but letters, digits, `.` and `-` as `_` (a plain folder name).
+/// `learning_rate_0p0003` for `stages.train.learning_rate=3e-4`: the last key and the value,
+/// a decimal point as `p` and everything else but letters, digits and `-` as `_` (pipeline
+/// names are plain folder names).
 fn label_of(s: &Setting) -> String {
     let leaf = s.path.rsplit('.').next().unwrap_or(&s.path);
     let raw = format!("{leaf}_{}", flow(&s.value));
     let mut out = String::new();
     for c in raw.chars() {
-        let c = if c.is_ascii_alphanumeric() || c == '.' || c == '-' {
-            c
-        } else {
-            '_'
+        let c = match c {
+            '.' => 'p',
+            c if c.is_ascii_alphanumeric() || c == '-' => c,
+            _ => '_',
         };
         if !(c == '_' && out.ends_with('_')) {
             out.push(c);
