@@ -76,7 +76,9 @@ pub fn split_file_exists(path: &Path) -> bool {
 }
 
 /// Reads one split file, or the shards standing in for it, concatenated in shard order; the
-/// shards must agree on their metadata.
+/// shards must agree on their metadata, except `config_hash`: it records the whole pipeline a
+/// shard's run had, which may differ in stages after this one (`fovea merge` checks that the
+/// shards' own settings and inputs agree).
 fn read_split<R>(
     path: &Path,
     read: impl Fn(&Path) -> Result<(Vec<R>, DatasetMeta), DatasetError>,
@@ -87,12 +89,13 @@ fn read_split<R>(
     };
     let (mut rows, meta) = read(first)?;
     for p in rest {
-        let (more, m) = read(p)?;
+        let (more, mut m) = read(p)?;
+        m.config_hash.clone_from(&meta.config_hash);
         if m != meta {
             return Err(DatasetError::metadata(
                 p,
-                "fovea.config_hash",
-                format!("differs from {} (shards of different runs)", first.display()),
+                "fovea.*",
+                format!("differs from {} (shards of different pipelines)", first.display()),
             ));
         }
         rows.extend(more);

@@ -162,7 +162,6 @@ fn merge_stage(
     let mut rows = 0u64;
     let mut wall_s = 0.0;
     let mut peak = None;
-    let mut config_hash = None;
     for (k, (dir, m)) in &found {
         let shard = Shard {
             index: *k,
@@ -222,11 +221,6 @@ fn merge_stage(
         rows += m.rows;
         wall_s += m.wall_s;
         peak = peak.max(m.peak_rss_bytes);
-        if config_hash.get_or_insert_with(|| m.config_hash.clone()) != &m.config_hash {
-            return Err(err(format!(
-                "{name}: shard {k} comes from another configuration than shard 0"
-            )));
-        }
     }
     shard_digests.insert(name.to_string(), digests);
     let inputs: BTreeMap<String, String> = stage
@@ -244,7 +238,7 @@ fn merge_stage(
         pipeline: p.config.name.clone(),
         stage: name.to_string(),
         kind: stage.kind().to_string(),
-        config_hash: config_hash.unwrap_or_default(),
+        config_hash: p.config_hash(),
         stage_hash: p.stage_hash(name),
         fovea_version: env!("CARGO_PKG_VERSION").to_string(),
         files: outputs

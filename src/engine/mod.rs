@@ -532,7 +532,11 @@ impl Engine<'_> {
     }
 
     /// Runs one stage on the current (pool) thread and records it.
-    fn execute(&self, job: &Job, pool: &rayon::ThreadPool) -> Result<(String, StageSummary), EngineError> {
+    fn execute(
+        &self,
+        job: &Job,
+        pool: &rayon::ThreadPool,
+    ) -> Result<(String, StageSummary, String), EngineError> {
         let p = &self.pipelines[job.node.p];
         let name = &job.node.name;
         let stage = p
@@ -564,8 +568,9 @@ impl Engine<'_> {
             dir: self.rel(&summary.dir),
             files,
         };
+        let digest = outputs.digest();
         self.record(p, name, self.entry(&job.expected, outputs))?;
-        Ok((p.config.name.clone(), summary))
+        Ok((p.config.name.clone(), summary, digest))
     }
 }
 
@@ -607,9 +612,10 @@ fn drive(pipelines: &[Pipeline], opts: &RunOptions, dry: bool) -> Result<RunRepo
     } else {
         Some(runlock::acquire(&guards(pipelines, opts), opts.wait)?)
     };
-    let lock = match &opts.lock_path {
-        Some(path) => LockFile::read(path)?,
-        None => LockFile::default(),
+    // A shard knows only its own folders; the lock file is `fovea merge`'s to write.
+    let lock = match (&opts.lock_path, opts.shard) {
+        (Some(path), None) => LockFile::read(path)?,
+        _ => LockFile::default(),
     };
     let engine = Engine {
         pipelines,
@@ -695,7 +701,8 @@ fn waves(
                 })
                 .collect(),
         );
-        let results: Vec<Mutex<Option<Result<(String, StageSummary), EngineError>>>> =
+        type Outcome = Result<(String, StageSummary, String), EngineError>;
+        let results: Vec<Mutex<Option<Outcome>>> =
             jobs.iter().map(|_| Mutex::new(None)).collect();
         pool.scope(|s| {
             for (job, slot) in jobs.iter().zip(&results) {
@@ -715,22 +722,8 @@ fn waves(
                 .flatten()
                 .unwrap_or_else(|| Err(EngineError::Io(format!("{}: did not finish", job.node.name))));
             match r {
-                Ok((pipeline, summary)) => {
-                    let digest = engine
-                        .lock
-                        .lock()
-                        .ok()
-                        .and_then(|l| {
-                            l.entry(&pipeline, &job.node.name)
-                                .map(|e| e.outputs.digest())
-                        })
-                        .or_else(|| {
-                            engine
-                                .manifest_outputs(&summary.dir)
-                                .map(|(_, o)| o.digest())
-                        });
-                    let state = digest.map(Done::Digest).unwrap_or(Done::Missing);
-                    done.insert((job.node.p, job.node.name.clone()), state);
+                Ok((pipeline, summary, digest)) => {
+                    done.insert((job.node.p, job.node.name.clone()), Done::Digest(digest));
                     report.summaries.push((pipeline, summary));
                 }
                 Err(e) => {
