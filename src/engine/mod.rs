@@ -420,6 +420,10 @@ impl Engine<'_> {
             .lock()
             .map_err(|_| EngineError::Io("lock file state poisoned".into()))?;
         lock.set(&p.config.name, stage, entry);
+        // Stages no longer in the pipeline have nothing to compare against.
+        if let Some(stages) = lock.pipelines.get_mut(&p.config.name) {
+            stages.retain(|name, _| p.config.stages.contains_key(name));
+        }
         lock.write(path)?;
         Ok(())
     }
