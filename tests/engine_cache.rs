@@ -81,7 +81,10 @@ fn a_second_run_skips_everything_and_a_change_reruns_only_what_it_touches() {
     assert!(first.contains("simulate: not run before"), "{first}");
     assert!(first.contains("render (render): 18 rows"), "{first}");
     let lock = std::fs::read_to_string(c.dir.join("p.lock.yaml")).unwrap();
-    assert!(lock.contains("key:") && lock.contains("train.parquet"), "{lock}");
+    assert!(
+        lock.contains("key:") && lock.contains("train.parquet"),
+        "{lock}"
+    );
     let render_file = c.data("render/train.parquet");
     let before = mtime(&render_file);
 
@@ -108,7 +111,11 @@ fn a_second_run_skips_everything_and_a_change_reruns_only_what_it_touches() {
     assert!(c.ok("run", &[]).contains("render: up to date"));
 
     // A render parameter: render reruns with the reason, simulate stays.
-    std::fs::write(&c.file, PIPELINE.replace("resolution: 24", "resolution: 16")).unwrap();
+    std::fs::write(
+        &c.file,
+        PIPELINE.replace("resolution: 24", "resolution: 16"),
+    )
+    .unwrap();
     let status = c.ok("status", &[]);
     assert!(status.contains("simulate: up to date"), "{status}");
     assert!(
@@ -132,10 +139,16 @@ fn a_second_run_skips_everything_and_a_change_reruns_only_what_it_touches() {
     )
     .unwrap();
     let status = c.ok("status", &[]);
-    assert!(status.contains("render: stale, input simulate is stale"), "{status}");
+    assert!(
+        status.contains("render: stale, input simulate is stale"),
+        "{status}"
+    );
     let fourth = c.ok("run", &[]);
     assert!(fourth.contains("stages.simulate.steps_per_episode changed (5 -> 6)"));
-    assert!(fourth.contains("render: input simulate changed"), "{fourth}");
+    assert!(
+        fourth.contains("render: input simulate changed"),
+        "{fourth}"
+    );
 }
 
 #[test]
@@ -152,7 +165,10 @@ fn a_modified_or_missing_output_is_noticed_by_content() {
         status.contains("simulate: stale, datasets/cache/simulate/val.parquet was modified"),
         "{status}"
     );
-    assert!(status.contains("render: stale, input simulate is stale"), "{status}");
+    assert!(
+        status.contains("render: stale, input simulate is stale"),
+        "{status}"
+    );
     let run = c.ok("run", &[]);
     assert!(run.contains("simulate (simulate)"), "{run}");
     // Rebuilt simulate is byte-identical to what render was made from: render stays.
@@ -176,7 +192,10 @@ fn partial_runs_select_and_force_stages() {
     assert!(!c.data("render").exists());
 
     let (ok, _, err) = c.fovea("run", &["--only", "render", "--only", "nope"]);
-    assert!(!ok && err.contains("--only nope: no such stage in cache (stages: simulate, render)"), "{err}");
+    assert!(
+        !ok && err.contains("--only nope: no such stage in cache (stages: simulate, render)"),
+        "{err}"
+    );
 
     let only = c.ok("run", &["--only", "render"]);
     assert!(only.contains("simulate: not selected"), "{only}");
@@ -187,7 +206,10 @@ fn partial_runs_select_and_force_stages() {
     assert!(forced.contains("render: forced"), "{forced}");
 
     let all = c.ok("run", &["--force"]);
-    assert!(all.contains("simulate: forced") && all.contains("render: forced"), "{all}");
+    assert!(
+        all.contains("simulate: forced") && all.contains("render: forced"),
+        "{all}"
+    );
 
     let from = c.ok("run", &["--from", "render", "--force"]);
     assert!(from.contains("simulate: not selected"), "{from}");
@@ -197,7 +219,10 @@ fn partial_runs_select_and_force_stages() {
     let fresh = Case::new("partial-fresh", PIPELINE);
     let (ok, _, err) = fresh.fovea("run", &["--only", "render"]);
     assert!(!ok, "must refuse");
-    assert!(err.contains("render: needs the outputs of simulate"), "{err}");
+    assert!(
+        err.contains("render: needs the outputs of simulate"),
+        "{err}"
+    );
     assert!(!fresh.data("render").exists());
 }
 
@@ -207,24 +232,38 @@ fn overrides_are_type_checked_and_recorded() {
     let (ok, _, err) = c.fovea("run", &["-S", "stages.render.resolution=big"]);
     assert!(!ok);
     assert!(
-        err.contains("-S stages.render.resolution=big: stages.render.resolution: expected an integer"),
+        err.contains(
+            "-S stages.render.resolution=big: stages.render.resolution: expected an integer"
+        ),
         "{err}"
     );
     let (ok, _, err) = c.fovea("run", &["-S", "stages.render.resolutoin=16"]);
     assert!(!ok && err.contains("no such field"), "{err}");
     let (ok, _, err) = c.fovea("run", &["-S", "stages.render.resolution"]);
     assert!(!ok && err.contains("expected PATH=VALUE"), "{err}");
-    assert!(!c.out().join("datasets").exists(), "no work on a bad override");
+    assert!(
+        !c.out().join("datasets").exists(),
+        "no work on a bad override"
+    );
 
     c.ok("run", &["-S", "stages.render.resolution=16"]);
     let (frames, _) = fovea::dataset::read_frames(&c.data("render/train.parquet")).unwrap();
     assert_eq!(frames[0].resolution, 16);
     // The file says 24: without the override render is stale.
     let status = c.ok("status", &[]);
-    assert!(status.contains("stages.render.resolution changed (16 -> 24)"), "{status}");
+    assert!(
+        status.contains("stages.render.resolution changed (16 -> 24)"),
+        "{status}"
+    );
     let again = c.ok("status", &["-S", "stages.render.resolution=16"]);
     assert!(again.contains("render: up to date"), "{again}");
     // Top-level values and values left at their default can be set too.
-    let seeded = c.ok("status", &["-S", "seed=6", "-S", "stages.simulate.eye.motion_mm=0.05"]);
-    assert!(seeded.contains("simulate: stale, stages.simulate.eye.motion_mm changed (0.0 -> 0.05)"), "{seeded}");
+    let seeded = c.ok(
+        "status",
+        &["-S", "seed=6", "-S", "stages.simulate.eye.motion_mm=0.05"],
+    );
+    assert!(
+        seeded.contains("simulate: stale, stages.simulate.eye.motion_mm changed (0.0 -> 0.05)"),
+        "{seeded}"
+    );
 }

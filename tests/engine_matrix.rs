@@ -56,7 +56,10 @@ fn variants_have_their_own_outputs_and_a_comparison_table() {
         "sweep-seed_4-learning_rate_0p01",
     ];
     for n in names {
-        assert!(first.contains(&format!("{n}/dqn: not run before")), "{first}");
+        assert!(
+            first.contains(&format!("{n}/dqn: not run before")),
+            "{first}"
+        );
         let (_, meta) =
             fovea::dataset::read_states(&out.join(format!("datasets/{n}/simulate/train.parquet")))
                 .unwrap();
@@ -64,9 +67,16 @@ fn variants_have_their_own_outputs_and_a_comparison_table() {
         assert!(out.join(format!("datasets/{n}/dqn/eval.csv")).exists());
     }
     // Seeds differ, so the simulated episodes differ; learning rates do not touch simulate.
-    let sim = |n: &str| std::fs::read(out.join(format!("datasets/{n}/simulate/train.parquet"))).unwrap();
-    let (_, a) = fovea::dataset::read_states(&out.join(format!("datasets/{}/simulate/train.parquet", names[0]))).unwrap();
-    let (_, c) = fovea::dataset::read_states(&out.join(format!("datasets/{}/simulate/train.parquet", names[2]))).unwrap();
+    let sim =
+        |n: &str| std::fs::read(out.join(format!("datasets/{n}/simulate/train.parquet"))).unwrap();
+    let (_, a) = fovea::dataset::read_states(
+        &out.join(format!("datasets/{}/simulate/train.parquet", names[0])),
+    )
+    .unwrap();
+    let (_, c) = fovea::dataset::read_states(
+        &out.join(format!("datasets/{}/simulate/train.parquet", names[2])),
+    )
+    .unwrap();
     assert_ne!(a.seed, c.seed);
     assert_ne!(sim(names[0]), sim(names[2]));
 
@@ -74,7 +84,10 @@ fn variants_have_their_own_outputs_and_a_comparison_table() {
     let csv = std::fs::read_to_string(out.join("reports/sweep/matrix.csv")).unwrap();
     let mut lines = csv.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    assert_eq!(&header[..3], ["variant", "seed", "stages.dqn.learning_rate"]);
+    assert_eq!(
+        &header[..3],
+        ["variant", "seed", "stages.dqn.learning_rate"]
+    );
     let acc = header
         .iter()
         .position(|h| *h == "dqn.val.accuracy_vs_oracle")
@@ -85,7 +98,7 @@ fn variants_have_their_own_outputs_and_a_comparison_table() {
         assert_eq!(row[0], n);
         // The figure is the last val row of that variant's own eval.csv.
         let eval = std::fs::read_to_string(out.join(format!("datasets/{n}/dqn/eval.csv"))).unwrap();
-        let last_val = eval.lines().filter(|l| l.contains(",val,")).last().unwrap();
+        let last_val = eval.lines().rfind(|l| l.contains(",val,")).unwrap();
         assert_eq!(row[acc], last_val.split(',').nth(2).unwrap());
     }
     assert!(first.contains("variant"), "table printed: {first}");
@@ -103,11 +116,7 @@ fn variants_have_their_own_outputs_and_a_comparison_table() {
 fn a_bad_matrix_is_reported_before_any_work() {
     let dir = common::scratch("engine-matrix-bad");
     let file = dir.join("bad.yaml");
-    std::fs::write(
-        &file,
-        PIPELINE.replace("[0.001, 0.01]", "[0.001, fast]"),
-    )
-    .unwrap();
+    std::fs::write(&file, PIPELINE.replace("[0.001, 0.01]", "[0.001, fast]")).unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
         .args(["--quiet", "run"])
         .arg(&file)

@@ -45,7 +45,7 @@ fn independent_stages_run_together_and_the_files_do_not_depend_on_it() {
             lock_path: Some(root.join("b.lock.yaml")),
             ..RunOptions::default()
         };
-        let report = run(&[p.clone()], &opts).unwrap();
+        let report = run(std::slice::from_ref(&p), &opts).unwrap();
         assert_eq!(
             report.waves,
             [

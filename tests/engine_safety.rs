@@ -28,7 +28,11 @@ stages:
 
 fn fovea(file: &Path, out: &Path, args: &[&str]) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_fovea"));
-    c.args(["--quiet", "run"]).arg(file).arg("--out").arg(out).args(args);
+    c.args(["--quiet", "run"])
+        .arg(file)
+        .arg("--out")
+        .arg(out)
+        .args(args);
     c
 }
 
@@ -42,11 +46,7 @@ fn setup(tag: &str, episodes: u32, steps: u32) -> (common::Scratch, PathBuf, Pat
 
 fn run_ok(file: &Path, out: &Path) -> String {
     let o = fovea(file, out, &[]).output().unwrap();
-    assert!(
-        o.status.success(),
-        "{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
@@ -63,14 +63,20 @@ fn a_second_run_refuses_or_waits_while_one_holds_the_pipeline() {
         "{err}"
     );
     assert!(err.contains("--wait"), "{err}");
-    assert!(!out.join("datasets/safe/simulate").exists(), "nothing written");
+    assert!(
+        !out.join("datasets/safe/simulate").exists(),
+        "nothing written"
+    );
 
     let mut waiting = fovea(&file, &out, &["--wait"])
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
     std::thread::sleep(Duration::from_millis(400));
-    assert!(waiting.try_wait().unwrap().is_none(), "it waits for the holder");
+    assert!(
+        waiting.try_wait().unwrap().is_none(),
+        "it waits for the holder"
+    );
     assert!(!out.join("datasets/safe/simulate").exists());
     drop(held);
     let o = waiting.wait_with_output().unwrap();
@@ -99,7 +105,10 @@ fn assert_consistent(dir: &Path, out: &Path) {
 #[test]
 fn a_killed_run_resumes_where_it_stopped() {
     let (dir, file, out) = setup("kill", 10, 20);
-    let mut child = fovea(&file, &out, &[]).stdout(Stdio::null()).spawn().unwrap();
+    let mut child = fovea(&file, &out, &[])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
     let sim_manifest = out.join("datasets/safe/simulate/fovea-stage.json");
     let start = Instant::now();
     while !sim_manifest.exists() && start.elapsed() < Duration::from_secs(120) {
@@ -149,5 +158,9 @@ fn finished_stages_are_recognised_when_the_lock_file_was_not_updated() {
         again.contains("simulate: up to date") && again.contains("render: up to date"),
         "{again}"
     );
-    assert_eq!(std::fs::read_to_string(&lock).unwrap(), recorded, "lock rebuilt");
+    assert_eq!(
+        std::fs::read_to_string(&lock).unwrap(),
+        recorded,
+        "lock rebuilt"
+    );
 }

@@ -78,11 +78,19 @@ fn the_union_of_the_shards_is_the_unsharded_run_and_later_stages_read_it() {
     }
     assert!(!parts.join("datasets/sharded/dqn").exists());
     let merged = ok("merge", &s.file, &parts, &[]);
-    assert!(merged.contains("sharded/render: 3 shards, 49 rows merged"), "{merged}");
+    assert!(
+        merged.contains("sharded/render: 3 shards, 49 rows merged"),
+        "{merged}"
+    );
 
     for split in ["train", "val", "test"] {
-        let f = |root: &Path, stage: &str| root.join(format!("datasets/sharded/{stage}/{split}.parquet"));
-        assert!(!f(&parts, "simulate").exists(), "merged in place, as partitions");
+        let f = |root: &Path, stage: &str| {
+            root.join(format!("datasets/sharded/{stage}/{split}.parquet"))
+        };
+        assert!(
+            !f(&parts, "simulate").exists(),
+            "merged in place, as partitions"
+        );
         let (a, ma) = read_states(&f(&whole, "simulate")).unwrap();
         let (b, mb) = read_states(&f(&parts, "simulate")).unwrap();
         assert_eq!(a, b, "simulate {split}");
@@ -97,8 +105,12 @@ fn the_union_of_the_shards_is_the_unsharded_run_and_later_stages_read_it() {
     assert!(after.contains("simulate: up to date"), "{after}");
     assert!(after.contains("render: up to date"), "{after}");
     assert!(after.contains("dqn (train)"), "{after}");
-    let eval = |root: &Path| std::fs::read_to_string(root.join("datasets/sharded/dqn/eval.csv")).unwrap();
-    assert!(eval(&whole).contains(",val,"), "evaluated on render's frames");
+    let eval =
+        |root: &Path| std::fs::read_to_string(root.join("datasets/sharded/dqn/eval.csv")).unwrap();
+    assert!(
+        eval(&whole).contains(",val,"),
+        "evaluated on render's frames"
+    );
     assert_eq!(eval(&whole), eval(&parts), "train read the same frames");
     assert!(ok("status", &s.file, &parts, &[]).contains("dqn: up to date"));
 
@@ -133,7 +145,10 @@ fn merge_refuses_missing_or_inconsistent_shards() {
     );
     ok("run", &s.file, &out, &["--shard", "1/3"]);
     let (success, _, err) = fovea("merge", &s.file, &out, &["--shards", "4"]);
-    assert!(!success && err.contains("shards 3 of 4 are missing"), "{err}");
+    assert!(
+        !success && err.contains("shards 3 of 4 are missing"),
+        "{err}"
+    );
     ok("merge", &s.file, &out, &[]);
 
     // A modified shard file is caught.
@@ -143,7 +158,12 @@ fn merge_refuses_missing_or_inconsistent_shards() {
     bytes[mid] ^= 1;
     std::fs::write(&f, bytes).unwrap();
     let (success, _, err) = fovea("merge", &s.file, &out, &[]);
-    assert!(!success && err.contains("shard 0: datasets/sharded/simulate/shard=0/train.parquet was modified"), "{err}");
+    assert!(
+        !success
+            && err
+                .contains("shard 0: datasets/sharded/simulate/shard=0/train.parquet was modified"),
+        "{err}"
+    );
 }
 
 const HIVE_SCRIPT: &str = r#"
@@ -168,7 +188,12 @@ fn polars_and_duckdb_read_the_shards_as_one_dataset() {
     let s = setup("hive");
     let out = s.dir.join("out");
     for k in 0..3 {
-        ok("run", &s.file, &out, &["--shard", &format!("{k}/3"), "--until", "render"]);
+        ok(
+            "run",
+            &s.file,
+            &out,
+            &["--shard", &format!("{k}/3"), "--until", "render"],
+        );
     }
     ok("merge", &s.file, &out, &[]);
     let script = s.dir.join("hive.py");

@@ -95,7 +95,10 @@ fn read_split<R>(
             return Err(DatasetError::metadata(
                 p,
                 "fovea.*",
-                format!("differs from {} (shards of different pipelines)", first.display()),
+                format!(
+                    "differs from {} (shards of different pipelines)",
+                    first.display()
+                ),
             ));
         }
         rows.extend(more);

@@ -30,7 +30,12 @@ pub struct HashCache {
 /// Size and mtime of a file, or None if it is not there.
 fn stat(path: &Path) -> Option<(u64, u128)> {
     let m = std::fs::metadata(path).ok()?;
-    let mtime = m.modified().ok()?.duration_since(UNIX_EPOCH).ok()?.as_nanos();
+    let mtime = m
+        .modified()
+        .ok()?
+        .duration_since(UNIX_EPOCH)
+        .ok()?
+        .as_nanos();
     m.is_file().then_some((m.len(), mtime))
 }
 

@@ -179,13 +179,19 @@ mod tests {
         let mut seeded = pipeline("0.0");
         seeded.config.seed = 2;
         let c = expected(&seeded, "simulate", BTreeMap::new());
-        assert_eq!(key_change(&entry(&a), &c, "simulate").unwrap(), "seed changed (1 -> 2)");
+        assert_eq!(
+            key_change(&entry(&a), &c, "simulate").unwrap(),
+            "seed changed (1 -> 2)"
+        );
         let with_input = expected(
             &pipeline("0.0"),
             "simulate",
             BTreeMap::from([("x".to_string(), "1".to_string())]),
         );
-        assert_eq!(key_change(&entry(&a), &with_input, "simulate").unwrap(), "input x changed");
+        assert_eq!(
+            key_change(&entry(&a), &with_input, "simulate").unwrap(),
+            "input x changed"
+        );
         assert_eq!(key_change(&entry(&a), &a, "simulate"), None);
     }
 }

@@ -125,7 +125,9 @@ fn merge_stage(
                 continue;
             };
             let m = Manifest::read(&e.path()).map_err(|e| {
-                err(format!("{name}: shard {k} is unfinished or not fovea's ({e})"))
+                err(format!(
+                    "{name}: shard {k} is unfinished or not fovea's ({e})"
+                ))
             })?;
             found.insert(k, (e.path(), m));
         }
@@ -163,10 +165,7 @@ fn merge_stage(
     let mut wall_s = 0.0;
     let mut peak = None;
     for (k, (dir, m)) in &found {
-        let shard = Shard {
-            index: *k,
-            count,
-        };
+        let shard = Shard { index: *k, count };
         if m.shard != Some(shard.info(episodes)) {
             return Err(err(format!(
                 "{name}: shard {k} holds {:?}, expected episodes {:?} of a run in {count} shards",
@@ -226,7 +225,12 @@ fn merge_stage(
     let inputs: BTreeMap<String, String> = stage
         .inputs()
         .iter()
-        .map(|i| (i.clone(), merged_digests.get(i).cloned().unwrap_or_default()))
+        .map(|i| {
+            (
+                i.clone(),
+                merged_digests.get(i).cloned().unwrap_or_default(),
+            )
+        })
         .collect();
     let expected = key::expected(p, name, inputs);
     let outputs = Outputs {

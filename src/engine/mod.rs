@@ -566,7 +566,13 @@ impl Engine<'_> {
                     .map_err(StageError::from)?,
             };
             self.cache.remember(&summary.dir.join(file), &blake3);
-            files.insert(file.clone(), FileRecord { bytes: *bytes, blake3 });
+            files.insert(
+                file.clone(),
+                FileRecord {
+                    bytes: *bytes,
+                    blake3,
+                },
+            );
         }
         let outputs = Outputs {
             dir: self.rel(&summary.dir),
@@ -640,12 +646,7 @@ fn drive(pipelines: &[Pipeline], opts: &RunOptions, dry: bool) -> Result<RunRepo
     let nodes: Vec<Node> = pipelines
         .iter()
         .enumerate()
-        .flat_map(|(p, pl)| {
-            pl.order.iter().map(move |n| Node {
-                p,
-                name: n.clone(),
-            })
-        })
+        .flat_map(|(p, pl)| pl.order.iter().map(move |n| Node { p, name: n.clone() }))
         .collect();
     let mut done: BTreeMap<(usize, String), Done> = BTreeMap::new();
     let mut report = RunReport::default();
@@ -676,7 +677,11 @@ fn waves(
             .filter(|n| {
                 engine.pipelines[n.p]
                     .stage(&n.name)
-                    .map(|s| s.inputs().iter().all(|i| done.contains_key(&(n.p, i.clone()))))
+                    .map(|s| {
+                        s.inputs()
+                            .iter()
+                            .all(|i| done.contains_key(&(n.p, i.clone())))
+                    })
                     .unwrap_or(true)
             })
             .collect();
@@ -697,17 +702,11 @@ fn waves(
         }
         report.waves.push(
             jobs.iter()
-                .map(|j| {
-                    format!(
-                        "{}/{}",
-                        engine.pipelines[j.node.p].config.name, j.node.name
-                    )
-                })
+                .map(|j| format!("{}/{}", engine.pipelines[j.node.p].config.name, j.node.name))
                 .collect(),
         );
         type Outcome = Result<(String, StageSummary, String), EngineError>;
-        let results: Vec<Mutex<Option<Outcome>>> =
-            jobs.iter().map(|_| Mutex::new(None)).collect();
+        let results: Vec<Mutex<Option<Outcome>>> = jobs.iter().map(|_| Mutex::new(None)).collect();
         pool.scope(|s| {
             for (job, slot) in jobs.iter().zip(&results) {
                 s.spawn(move |_| {
@@ -720,11 +719,12 @@ fn waves(
         });
         let mut first_error = None;
         for (job, slot) in jobs.iter().zip(results) {
-            let r = slot
-                .into_inner()
-                .ok()
-                .flatten()
-                .unwrap_or_else(|| Err(EngineError::Io(format!("{}: did not finish", job.node.name))));
+            let r = slot.into_inner().ok().flatten().unwrap_or_else(|| {
+                Err(EngineError::Io(format!(
+                    "{}: did not finish",
+                    job.node.name
+                )))
+            });
             match r {
                 Ok((pipeline, summary, digest)) => {
                     done.insert((job.node.p, job.node.name.clone()), Done::Digest(digest));

@@ -84,11 +84,15 @@ mod tests {
 
     #[test]
     fn a_second_guard_is_refused_until_the_first_is_dropped() {
-        let what = vec![std::env::temp_dir().join(format!("fovea-guard-test-{}", std::process::id()))];
+        let what =
+            vec![std::env::temp_dir().join(format!("fovea-guard-test-{}", std::process::id()))];
         let first = acquire(&what, false).unwrap();
         let err = acquire(&what, false).err().unwrap().to_string();
         assert!(err.contains("another fovea run"), "{err}");
-        assert!(err.contains(&format!("pid {}", std::process::id())), "{err}");
+        assert!(
+            err.contains(&format!("pid {}", std::process::id())),
+            "{err}"
+        );
         drop(first);
         let _again = acquire(&what, false).unwrap();
     }

@@ -117,7 +117,11 @@ pub fn compare(variants: &[Variant], root: &Path) -> Table {
         .map(|(v, f)| {
             let mut row = vec![v.name.clone()];
             row.extend(v.settings.iter().map(|s| flow(&s.value)));
-            row.extend(columns.iter().map(|c| f.get(c).cloned().unwrap_or_default()));
+            row.extend(
+                columns
+                    .iter()
+                    .map(|c| f.get(c).cloned().unwrap_or_default()),
+            );
             row
         })
         .collect();
@@ -157,7 +161,13 @@ impl Table {
         let mut s = String::new();
         for r in std::iter::once(&self.header).chain(&self.rows) {
             let line: Vec<String> = (0..n)
-                .map(|c| format!("{:<w$}", r.get(c).cloned().unwrap_or_default(), w = width[c]))
+                .map(|c| {
+                    format!(
+                        "{:<w$}",
+                        r.get(c).cloned().unwrap_or_default(),
+                        w = width[c]
+                    )
+                })
                 .collect();
             s.push_str(line.join("  ").trim_end());
             s.push('\n');

@@ -73,7 +73,10 @@ impl Setting {
 pub fn flow(v: &Value) -> String {
     match v {
         Value::Sequence(items) => {
-            format!("[{}]", items.iter().map(flow).collect::<Vec<_>>().join(", "))
+            format!(
+                "[{}]",
+                items.iter().map(flow).collect::<Vec<_>>().join(", ")
+            )
         }
         Value::Mapping(m) => format!(
             "{{{}}}",
@@ -381,25 +384,44 @@ stages:
 
     #[test]
     fn a_setting_changes_one_value_and_is_type_checked() {
-        let p = apply(&base(), &[Setting::parse("stages.render.resolution=32").unwrap()]).unwrap();
+        let p = apply(
+            &base(),
+            &[Setting::parse("stages.render.resolution=32").unwrap()],
+        )
+        .unwrap();
         match p.stage("render") {
             Some(crate::pipeline::config::StageConfig::Render(r)) => assert_eq!(r.resolution, 32),
             other => panic!("{other:?}"),
         }
         let default_field = Setting::parse("stages.simulate.eye.motion_mm=0.1").unwrap();
-        assert!(apply(&base(), &[default_field]).is_ok(), "defaults can be set");
+        assert!(
+            apply(&base(), &[default_field]).is_ok(),
+            "defaults can be set"
+        );
 
-        let bad = apply(&base(), &[Setting::parse("stages.render.resolution=big").unwrap()]);
+        let bad = apply(
+            &base(),
+            &[Setting::parse("stages.render.resolution=big").unwrap()],
+        );
         let msg = bad.unwrap_err().to_string();
         assert!(
             msg.starts_with("-S stages.render.resolution=big: stages.render.resolution: expected"),
             "{msg}"
         );
-        let out_of_range = apply(&base(), &[Setting::parse("stages.render.resolution=2").unwrap()]);
+        let out_of_range = apply(
+            &base(),
+            &[Setting::parse("stages.render.resolution=2").unwrap()],
+        );
         assert!(out_of_range.unwrap_err().to_string().contains("got 2"));
-        let typo = apply(&base(), &[Setting::parse("stages.render.resolutoin=32").unwrap()]);
+        let typo = apply(
+            &base(),
+            &[Setting::parse("stages.render.resolutoin=32").unwrap()],
+        );
         let msg = typo.unwrap_err().to_string();
-        assert!(msg.contains("stages.render.resolutoin: no such field"), "{msg}");
+        assert!(
+            msg.contains("stages.render.resolutoin: no such field"),
+            "{msg}"
+        );
         assert!(msg.contains("resolution"), "lists the fields: {msg}");
         assert!(Setting::parse("stages.render.resolution").is_err());
         assert!(Setting::parse("=3").is_err());
@@ -431,7 +453,10 @@ stages:
         let e = crate::pipeline::parse(&text, "t.yaml").unwrap_err();
         assert_eq!((e.line, e.column), (14, 34), "{e}");
         assert_eq!(e.path, "matrix.stages.render.resolution[1]");
-        assert!(e.message.contains("stages.render.resolution: expected"), "{e}");
+        assert!(
+            e.message.contains("stages.render.resolution: expected"),
+            "{e}"
+        );
         let text = format!("{BASE}matrix:\n  stages.render.nope: [1]\n");
         let e = crate::pipeline::parse(&text, "t.yaml").unwrap_err();
         assert!(e.message.contains("no such field"), "{e}");

@@ -46,13 +46,9 @@ impl StageContext<'_> {
         let name = &self.pipeline.config.name;
         match self.shard {
             None => output::StageDir::begin(&self.root, "datasets", name, stage, self.force),
-            Some(s) => output::StageDir::begin_shard(
-                &self.root,
-                name,
-                stage,
-                &s.dir_name(),
-                self.force,
-            ),
+            Some(s) => {
+                output::StageDir::begin_shard(&self.root, name, stage, &s.dir_name(), self.force)
+            }
         }
     }
 
@@ -171,9 +167,10 @@ pub fn run_pipeline(
         replace_foreign: force,
         ..crate::engine::RunOptions::default()
     };
-    let report = crate::engine::run(std::slice::from_ref(pipeline), &opts).map_err(|e| match e {
-        crate::engine::EngineError::Stage(e) => e,
-        other => StageError::Engine(other.to_string()),
-    })?;
+    let report =
+        crate::engine::run(std::slice::from_ref(pipeline), &opts).map_err(|e| match e {
+            crate::engine::EngineError::Stage(e) => e,
+            other => StageError::Engine(other.to_string()),
+        })?;
     Ok(report.summaries.into_iter().map(|(_, s)| s).collect())
 }

@@ -107,11 +107,9 @@ impl Manifest {
             path: path.clone(),
             message: e.to_string(),
         })?;
-        crate::dataset::atomic::write_file(&path, text.as_bytes()).map_err(|e| {
-            OutputError::Io {
-                path: path.clone(),
-                source: std::io::Error::other(e.to_string()),
-            }
+        crate::dataset::atomic::write_file(&path, text.as_bytes()).map_err(|e| OutputError::Io {
+            path: path.clone(),
+            source: std::io::Error::other(e.to_string()),
         })
     }
 }
@@ -119,7 +117,8 @@ impl Manifest {
 /// Hex BLAKE3 of a file's bytes, read in large blocks (memory stays bounded).
 pub fn hash_file(path: &Path) -> Result<String, OutputError> {
     let mut hasher = blake3::Hasher::new();
-    hasher.update_reader(std::fs::File::open(path).map_err(io(path))?)
+    hasher
+        .update_reader(std::fs::File::open(path).map_err(io(path))?)
         .map_err(io(path))?;
     Ok(hasher.finalize().to_hex().to_string())
 }
@@ -160,7 +159,10 @@ impl StageDir {
             .join(plain_name(stage)?);
         if stage_dir.exists() && !force {
             let mut loose = Vec::new();
-            for e in std::fs::read_dir(&stage_dir).map_err(io(&stage_dir))?.flatten() {
+            for e in std::fs::read_dir(&stage_dir)
+                .map_err(io(&stage_dir))?
+                .flatten()
+            {
                 let n = e.file_name().to_string_lossy().into_owned();
                 let is_shard = n.starts_with("shard=") && e.path().is_dir();
                 let partial = n.starts_with('.') && n.contains(".partial-");

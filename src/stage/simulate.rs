@@ -37,7 +37,8 @@ pub fn run(
     cfg: &SimulateConfig,
 ) -> Result<StageSummary, StageError> {
     let dir = ctx.begin_output(name)?;
-    let expected = ctx.episode_range(cfg.episodes).len() as u64 * (cfg.steps_per_episode as u64 + 1);
+    let expected =
+        ctx.episode_range(cfg.episodes).len() as u64 * (cfg.steps_per_episode as u64 + 1);
     let progress = Progress::new(name, expected, "steps", ctx.quiet);
     let episodes = rollouts(ctx, cfg, &progress);
     let meta = ctx.meta(name, ActionSet::from_config(&cfg.microscope).names());
