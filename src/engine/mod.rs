@@ -27,7 +27,7 @@ pub mod table;
 
 use crate::pipeline::overrides::OverrideError;
 use crate::pipeline::Pipeline;
-use crate::stage::output::{Manifest, MANIFEST};
+use crate::stage::output::Manifest;
 use crate::stage::{StageContext, StageError, StageSummary};
 use hash::HashCache;
 use key::Expected;
@@ -362,8 +362,11 @@ impl Engine<'_> {
         if !reason.is_empty() {
             return Err(reason);
         }
-        if dirs.iter().any(|d| d.join(MANIFEST).exists()) {
+        let manifests: Vec<Manifest> = dirs.iter().filter_map(|d| Manifest::read(d).ok()).collect();
+        if manifests.iter().any(|m| m.key.is_some()) {
             Err("made from other settings or inputs than these".into())
+        } else if !manifests.is_empty() || dirs.iter().any(|d| d.exists()) {
+            Err("not in the lock file".into())
         } else {
             Err("not run before".into())
         }
@@ -739,5 +742,54 @@ fn waves(
         if let Some(e) = first_error {
             return Err(e);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn diamond() -> Pipeline {
+        crate::pipeline::parse(
+            "name: d
+seed: 1
+stages:
+  sim: {kind: simulate, episodes: 3, steps_per_episode: 3, splits: {train: 0.34, val: 0.33, test: 0.33}}
+  other: {kind: simulate, episodes: 3, steps_per_episode: 3, splits: {train: 0.34, val: 0.33, test: 0.33}}
+  ren: {kind: render, inputs: [sim], resolution: 16}
+  tr: {kind: train, inputs: [sim, ren], episodes: 1}
+",
+            "d.yaml",
+        )
+        .unwrap()
+    }
+
+    fn names(s: BTreeSet<String>) -> Vec<String> {
+        s.into_iter().collect()
+    }
+
+    #[test]
+    fn selections_follow_the_stage_graph() {
+        let p = diamond();
+        let sel = |only: &[&str], from: Option<&str>, until: Option<&str>| {
+            let s = Selection {
+                only: only.iter().map(|s| s.to_string()).collect(),
+                from: from.map(str::to_string),
+                until: until.map(str::to_string),
+            };
+            names(selected(&p, &s, &Force::None).unwrap())
+        };
+        assert_eq!(sel(&[], None, None), ["other", "ren", "sim", "tr"]);
+        assert_eq!(sel(&["ren"], None, None), ["ren"]);
+        assert_eq!(sel(&[], Some("ren"), None), ["ren", "tr"]);
+        assert_eq!(sel(&[], Some("sim"), None), ["ren", "sim", "tr"]);
+        assert_eq!(sel(&[], None, Some("ren")), ["ren", "sim"]);
+        assert_eq!(sel(&[], Some("sim"), Some("ren")), ["ren", "sim"]);
+        let bad = selected(&p, &Selection::default(), &Force::Stage("nope".into()));
+        let msg = bad.unwrap_err().to_string();
+        assert_eq!(
+            msg,
+            "--force nope: no such stage in d (stages: other, sim, ren, tr)"
+        );
     }
 }
