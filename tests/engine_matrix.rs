@@ -55,7 +55,7 @@ fn variants_have_their_own_outputs_and_a_comparison_table() {
         "sweep-seed_4-learning_rate_0p001",
         "sweep-seed_4-learning_rate_0p01",
     ];
-    for n in names {
+    for (i, n) in names.into_iter().enumerate() {
         assert!(
             first.contains(&format!("{n}/dqn: not run before")),
             "{first}"
@@ -63,9 +63,40 @@ fn variants_have_their_own_outputs_and_a_comparison_table() {
         let (_, meta) =
             fovea::dataset::read_states(&out.join(format!("datasets/{n}/simulate/train.parquet")))
                 .unwrap();
-        assert_eq!(meta.pipeline, n);
+        // Linked files name the variant that made them.
+        assert_eq!(meta.pipeline, names[i - i % 2]);
         assert!(out.join(format!("datasets/{n}/dqn/eval.csv")).exists());
     }
+    // Variants that differ only in the learning rate share their dataset stages: made once,
+    // then linked (the same files, not a second rendering).
+    for stage in ["simulate", "render"] {
+        let line = format!(
+            "{}/{stage}: not run before; identical to {}/{stage}: linked",
+            names[1], names[0]
+        );
+        assert!(first.contains(&line), "{line}\n{first}");
+        use std::os::unix::fs::MetadataExt;
+        let ino = |n: &str| {
+            std::fs::metadata(out.join(format!("datasets/{n}/{stage}/train.parquet")))
+                .unwrap()
+                .ino()
+        };
+        assert_eq!(ino(names[0]), ino(names[1]), "{stage}: hard link");
+        assert_ne!(
+            ino(names[0]),
+            ino(names[2]),
+            "{stage}: another seed is made anew"
+        );
+        let m = fovea::stage::output::Manifest::read(
+            &out.join(format!("datasets/{}/{stage}", names[1])),
+        )
+        .unwrap();
+        assert_eq!(
+            m.linked_from.as_deref(),
+            Some(format!("datasets/{}/{stage}", names[0]).as_str())
+        );
+    }
+    assert!(!first.contains("dqn: not run before; identical"), "{first}");
     // Seeds differ, so the simulated episodes differ; learning rates do not touch simulate.
     let sim =
         |n: &str| std::fs::read(out.join(format!("datasets/{n}/simulate/train.parquet"))).unwrap();

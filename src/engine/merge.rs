@@ -260,6 +260,7 @@ fn merge_stage(
             .collect(),
         peak_rss_bytes: peak,
         shard: None,
+        linked_from: None,
     };
     manifest
         .write(&stage_dir)

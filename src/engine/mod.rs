@@ -191,6 +191,17 @@ struct Job {
     node: Node,
     expected: Expected,
     forced: bool,
+    /// Another variant makes (or made) this very stage: link its files instead.
+    link: Option<Made>,
+}
+
+/// A stage made in this call, by stage name and key (sweeps link identical stages).
+#[derive(Debug, Clone, PartialEq)]
+enum Made {
+    /// Finished, in this folder.
+    Dir(PathBuf),
+    /// Running in the current wave, as `pipeline/stage`.
+    Pending(String),
 }
 
 /// Checks a selection against a pipeline and returns the selected stage names.
@@ -264,6 +275,7 @@ struct Engine<'a> {
     lock: Mutex<LockFile>,
     selected: Vec<BTreeSet<String>>,
     dry: bool,
+    made: Mutex<BTreeMap<(String, String), Made>>,
 }
 
 impl Engine<'_> {
@@ -513,17 +525,43 @@ impl Engine<'_> {
             Ok((entry, recovered)) if !forced => {
                 say(Action::UpToDate);
                 done.insert(key_of, Done::Digest(entry.outputs.digest()));
+                if let Ok(mut made) = self.made.lock() {
+                    made.entry((name.clone(), expected.key.clone()))
+                        .or_insert_with(|| Made::Dir(self.opts.root.join(&entry.outputs.dir)));
+                }
                 if recovered {
                     self.record(p, name, entry)?;
                 }
                 Ok(None)
             }
             other => {
-                let why = match other {
+                let mut why = match other {
                     _ if forced => "forced".to_string(),
                     Err(why) => why,
                     Ok(_) => "forced".to_string(),
                 };
+                let mut link = None;
+                if !self.dry && !forced && self.opts.shard.is_none() {
+                    if let Ok(mut made) = self.made.lock() {
+                        let label = format!("{}/{name}", p.config.name);
+                        match made.get(&(name.clone(), expected.key.clone())) {
+                            Some(m) => {
+                                let from = match m {
+                                    Made::Dir(d) => self.rel(d),
+                                    Made::Pending(l) => l.clone(),
+                                };
+                                why = format!("{why}; identical to {from}: linked");
+                                link = Some(m.clone());
+                            }
+                            None => {
+                                made.insert(
+                                    (name.clone(), expected.key.clone()),
+                                    Made::Pending(label),
+                                );
+                            }
+                        }
+                    }
+                }
                 say(Action::Run(why));
                 if self.dry {
                     done.insert(key_of, Done::Stale);
@@ -533,6 +571,7 @@ impl Engine<'_> {
                     node: node.clone(),
                     expected,
                     forced,
+                    link,
                 }))
             }
         }
@@ -560,6 +599,66 @@ impl Engine<'_> {
         };
         memory::reset_peak_rss();
         let summary = crate::stage::run_stage(&ctx, name, stage)?;
+        self.finish(job, summary)
+    }
+
+    /// Makes a stage by linking the files of the identical stage in `from` (hard links, or
+    /// copies where the file system has none), through the same atomic stage folder.
+    fn link(&self, job: &Job, from: &Path) -> Result<(String, StageSummary, String), EngineError> {
+        let p = &self.pipelines[job.node.p];
+        let name = &job.node.name;
+        let kind = p.stage(name).map(|s| s.kind()).unwrap_or("");
+        let start = std::time::Instant::now();
+        let source = Manifest::read(from).map_err(StageError::from)?;
+        let rel = self.rel(from);
+        let area = if rel.starts_with("reports") {
+            "reports"
+        } else {
+            "datasets"
+        };
+        let force = self.opts.replace_foreign || job.forced;
+        let dir = crate::stage::output::StageDir::begin(
+            &self.opts.root,
+            area,
+            &p.config.name,
+            name,
+            force,
+        )
+        .map_err(StageError::from)?;
+        for (file, _) in &source.files {
+            let to = dir.file(file).map_err(StageError::from)?;
+            let src = from.join(file);
+            if std::fs::hard_link(&src, &to).is_err() {
+                std::fs::copy(&src, &to)
+                    .map_err(|e| EngineError::Io(format!("{}: {e}", src.display())))?;
+            }
+        }
+        let manifest = Manifest {
+            pipeline: p.config.name.clone(),
+            stage: name.clone(),
+            key: Some(job.expected.key.clone()),
+            linked_from: Some(rel),
+            ..source.clone()
+        };
+        let out = dir.commit(manifest).map_err(StageError::from)?;
+        let summary = StageSummary {
+            stage: name.clone(),
+            kind,
+            dir: out,
+            rows: source.rows,
+            wall_s: start.elapsed().as_secs_f64(),
+        };
+        self.finish(job, summary)
+    }
+
+    /// Records a made stage: its files' hashes in the cache, its entry in the lock file.
+    fn finish(
+        &self,
+        job: &Job,
+        summary: StageSummary,
+    ) -> Result<(String, StageSummary, String), EngineError> {
+        let p = &self.pipelines[job.node.p];
+        let name = &job.node.name;
         let m = Manifest::read(&summary.dir).map_err(StageError::from)?;
         let mut files = BTreeMap::new();
         for (file, bytes) in &m.files {
@@ -637,6 +736,7 @@ fn drive(pipelines: &[Pipeline], opts: &RunOptions, dry: bool) -> Result<RunRepo
         lock: Mutex::new(lock),
         selected,
         dry,
+        made: Mutex::new(BTreeMap::new()),
     };
     let threads = pipelines.first().map(|p| p.config.threads).unwrap_or(1);
     let pool = rayon::ThreadPoolBuilder::new()
@@ -712,14 +812,48 @@ fn waves(
         let results: Vec<Mutex<Option<Outcome>>> = jobs.iter().map(|_| Mutex::new(None)).collect();
         pool.scope(|s| {
             for (job, slot) in jobs.iter().zip(&results) {
+                if job.link.is_some() {
+                    continue;
+                }
                 s.spawn(move |_| {
                     let r = engine.execute(job, pool);
+                    if let Ok(mut made) = engine.made.lock() {
+                        let k = (job.node.name.clone(), job.expected.key.clone());
+                        match &r {
+                            Ok((_, summary, _)) => made.insert(k, Made::Dir(summary.dir.clone())),
+                            Err(_) => made.remove(&k),
+                        };
+                    }
                     if let Ok(mut slot) = slot.lock() {
                         *slot = Some(r);
                     }
                 });
             }
         });
+        // Then the stages identical to one just made (or made before): linked, in order.
+        for (job, slot) in jobs.iter().zip(&results) {
+            let Some(link) = &job.link else { continue };
+            let k = (job.node.name.clone(), job.expected.key.clone());
+            let from = match link {
+                Made::Dir(d) => Some(d.clone()),
+                Made::Pending(_) => {
+                    match engine.made.lock().ok().and_then(|m| m.get(&k).cloned()) {
+                        Some(Made::Dir(d)) => Some(d),
+                        _ => None,
+                    }
+                }
+            };
+            let r = match from {
+                Some(d) => engine.link(job, &d),
+                None => Err(EngineError::Io(format!(
+                    "{}: the identical stage it links to failed",
+                    job.node.name
+                ))),
+            };
+            if let Ok(mut slot) = slot.lock() {
+                *slot = Some(r);
+            }
+        }
         let mut first_error = None;
         for (job, slot) in jobs.iter().zip(results) {
             let r = slot.into_inner().ok().flatten().unwrap_or_else(|| {

@@ -77,6 +77,7 @@ impl StageContext<'_> {
             hashes: Default::default(),
             peak_rss_bytes: crate::engine::memory::peak_rss_bytes(),
             shard: self.shard.map(|s| s.info(self.stage_episodes(stage))),
+            linked_from: None,
         }
     }
 

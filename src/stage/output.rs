@@ -79,6 +79,11 @@ pub struct Manifest {
     /// Which slice of the episodes this folder holds, for a sharded run (`--shard K/N`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub shard: Option<ShardInfo>,
+    /// In a sweep, a stage whose key equals another variant's is not made again: its files are
+    /// hard links to (or copies of) that stage's, named here relative to the output root. Its
+    /// files' metadata then names the variant that made them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub linked_from: Option<String>,
 }
 
 /// One shard of a stage: the `index`-th of `count` equal slices of the episodes, which are
@@ -315,6 +320,7 @@ mod tests {
             hashes: BTreeMap::new(),
             peak_rss_bytes: None,
             shard: None,
+            linked_from: None,
         }
     }
 
