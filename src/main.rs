@@ -190,6 +190,14 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             use fovea::engine::{Force, RunOptions, Selection};
             let variants = settings.load(&file)?;
             let pipelines: Vec<_> = variants.iter().map(|v| v.pipeline.clone()).collect();
+            // candle's element-wise pool and gemm size themselves from these on first use: set
+            // them while this is the only thread, so `threads` bounds those pools too.
+            if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+                let threads = pipelines[0].config.threads;
+                for (key, value) in fovea::agent::bench::thread_env(threads) {
+                    std::env::set_var(key, value);
+                }
+            }
             let opts = RunOptions {
                 root: out.clone(),
                 quiet: cli.quiet,
