@@ -1,0 +1,320 @@
+//! Deciding each stage: up to date (its key matches the lock file or its folder's manifest, and
+//! its files are unchanged), or why it must run; for `status`, without running anything.
+
+use super::*;
+
+/// Shared state of one engine call.
+pub(super) struct Engine<'a> {
+    pub(super) pipelines: &'a [Pipeline],
+    pub(super) opts: &'a RunOptions,
+    pub(super) cache: HashCache,
+    pub(super) lock: Mutex<LockFile>,
+    pub(super) selected: Vec<BTreeSet<String>>,
+    pub(super) dry: bool,
+    pub(super) made: Mutex<BTreeMap<(String, String), Made>>,
+}
+
+impl Engine<'_> {
+    pub(super) fn qualified(&self) -> bool {
+        self.pipelines.len() > 1
+    }
+
+    /// Where a stage's outputs would be (this shard's folder in a sharded run).
+    pub(super) fn stage_dirs(&self, p: &Pipeline, stage: &str) -> Vec<PathBuf> {
+        let root = &self.opts.root;
+        let name = &p.config.name;
+        let data = root.join("datasets").join(name).join(stage);
+        match self.opts.shard {
+            Some(s) => vec![data.join(s.dir_name())],
+            None => vec![data, root.join("reports").join(name).join(stage)],
+        }
+    }
+
+    pub(super) fn rel(&self, dir: &Path) -> String {
+        dir.strip_prefix(&self.opts.root)
+            .unwrap_or(dir)
+            .to_string_lossy()
+            .into_owned()
+    }
+
+    /// The outputs a finished stage folder's manifest lists, if every file is there unchanged.
+    pub(super) fn manifest_outputs(&self, dir: &Path) -> Option<(Manifest, Outputs)> {
+        let m = Manifest::read(dir).ok()?;
+        let mut files = BTreeMap::new();
+        for (name, bytes) in &m.files {
+            let blake3 = m.hashes.get(name)?.clone();
+            files.insert(
+                name.clone(),
+                FileRecord {
+                    bytes: *bytes,
+                    blake3,
+                },
+            );
+        }
+        let outputs = Outputs {
+            dir: self.rel(dir),
+            files,
+        };
+        key::verify(&outputs, &self.opts.root, &self.cache).ok()?;
+        Some((m, outputs))
+    }
+
+    pub(super) fn entry(&self, expected: &Expected, outputs: Outputs) -> LockEntry {
+        LockEntry {
+            kind: expected.kind.clone(),
+            key: expected.key.clone(),
+            seed: expected.seed,
+            fovea_version: expected.fovea_version.clone(),
+            params: expected.params.clone(),
+            inputs: expected.inputs.clone(),
+            outputs,
+        }
+    }
+
+    /// Whether the stage's outputs are what `expected` asks for: Ok with the entry to record
+    /// (and whether it was recovered from a manifest), or the reason it is stale.
+    pub(super) fn current(
+        &self,
+        p: &Pipeline,
+        stage: &str,
+        expected: &Expected,
+    ) -> Result<(LockEntry, bool), String> {
+        let recorded = if self.opts.shard.is_some() {
+            None
+        } else {
+            self.lock
+                .lock()
+                .ok()
+                .and_then(|l| l.entry(&p.config.name, stage).cloned())
+        };
+        let reason = match &recorded {
+            Some(e) => match key::key_change(e, expected, stage) {
+                None => match key::verify(&e.outputs, &self.opts.root, &self.cache) {
+                    Ok(()) => return Ok((e.clone(), false)),
+                    Err(why) => why,
+                },
+                Some(why) => why,
+            },
+            None => String::new(),
+        };
+        // A folder finished with the expected key (a run killed before it updated the lock
+        // file, a shard, a merge) is as good as a lock entry.
+        let dirs = self.stage_dirs(p, stage);
+        for dir in &dirs {
+            if let Some((m, outputs)) = self.manifest_outputs(dir) {
+                if m.key.as_deref() == Some(expected.key.as_str()) {
+                    return Ok((self.entry(expected, outputs), true));
+                }
+            }
+        }
+        if !reason.is_empty() {
+            return Err(reason);
+        }
+        let manifests: Vec<Manifest> = dirs.iter().filter_map(|d| Manifest::read(d).ok()).collect();
+        if manifests.iter().any(|m| m.key.is_some()) {
+            Err("made from other settings or inputs than these".into())
+        } else if !manifests.is_empty() || dirs.iter().any(|d| d.exists()) {
+            Err("not in the lock file".into())
+        } else {
+            Err("not run before".into())
+        }
+    }
+
+    /// Outputs a stage outside the selection has, whether current or not.
+    pub(super) fn existing_digest(&self, p: &Pipeline, stage: &str) -> Done {
+        if self.opts.shard.is_none() {
+            let recorded = self
+                .lock
+                .lock()
+                .ok()
+                .and_then(|l| l.entry(&p.config.name, stage).cloned());
+            if let Some(e) = recorded {
+                if key::verify(&e.outputs, &self.opts.root, &self.cache).is_ok() {
+                    return Done::Digest(e.outputs.digest());
+                }
+            }
+        }
+        for dir in self.stage_dirs(p, stage) {
+            if let Some((_, outputs)) = self.manifest_outputs(&dir) {
+                return Done::Digest(outputs.digest());
+            }
+            // Changed since it was made: its files as they are now.
+            if let Ok(m) = Manifest::read(&dir) {
+                let mut files = BTreeMap::new();
+                for (name, _) in &m.files {
+                    match self.cache.hash(&dir.join(name)) {
+                        Some((bytes, blake3)) => {
+                            files.insert(name.clone(), FileRecord { bytes, blake3 });
+                        }
+                        None => return Done::Missing,
+                    }
+                }
+                let outputs = Outputs {
+                    dir: self.rel(&dir),
+                    files,
+                };
+                return Done::Digest(outputs.digest());
+            }
+        }
+        Done::Missing
+    }
+
+    pub(super) fn record(
+        &self,
+        p: &Pipeline,
+        stage: &str,
+        entry: LockEntry,
+    ) -> Result<(), EngineError> {
+        if self.dry || self.opts.shard.is_some() {
+            return Ok(());
+        }
+        let Some(path) = &self.opts.lock_path else {
+            return Ok(());
+        };
+        let mut lock = self
+            .lock
+            .lock()
+            .map_err(|_| EngineError::Io("lock file state poisoned".into()))?;
+        lock.set(&p.config.name, stage, entry);
+        // Stages no longer in the pipeline have nothing to compare against.
+        if let Some(stages) = lock.pipelines.get_mut(&p.config.name) {
+            stages.retain(|name, _| p.config.stages.contains_key(name));
+        }
+        lock.write(path)?;
+        Ok(())
+    }
+
+    /// Decides one stage: Ok(None) when settled without running, Ok(Some(job)) to run it.
+    pub(super) fn decide(
+        &self,
+        node: &Node,
+        done: &mut BTreeMap<(usize, String), Done>,
+        report: &mut RunReport,
+    ) -> Result<Option<Job>, EngineError> {
+        let p = &self.pipelines[node.p];
+        let name = &node.name;
+        let Some(stage) = p.stage(name) else {
+            return Ok(None);
+        };
+        let mut say = |action: Action| {
+            let d = Decision {
+                pipeline: p.config.name.clone(),
+                stage: name.clone(),
+                action,
+                qualified: self.qualified(),
+            };
+            if self.opts.verbose {
+                println!("{d}");
+            }
+            report.decisions.push(d);
+        };
+        let key_of = (node.p, name.clone());
+        if self.opts.shard.is_some() && !shard::shards_kind(stage.kind()) {
+            say(Action::Skipped(
+                "does not shard: run it after fovea merge".into(),
+            ));
+            done.insert(key_of, Done::Missing);
+            return Ok(None);
+        }
+        let selected = self.selected[node.p].contains(name);
+        let mut inputs = BTreeMap::new();
+        for i in stage.inputs() {
+            match done.get(&(node.p, i.clone())) {
+                Some(Done::Digest(d)) => {
+                    inputs.insert(i.clone(), d.clone());
+                }
+                Some(Done::Stale) => {
+                    say(Action::Run(format!("input {i} is stale")));
+                    done.insert(key_of, Done::Stale);
+                    return Ok(None);
+                }
+                _ if !selected => {
+                    say(Action::NotSelected);
+                    done.insert(key_of, Done::Missing);
+                    return Ok(None);
+                }
+                _ if self.dry => {
+                    say(Action::Run(format!("input {i} has no outputs")));
+                    done.insert(key_of, Done::Stale);
+                    return Ok(None);
+                }
+                _ => {
+                    return Err(EngineError::MissingInput {
+                        stage: name.clone(),
+                        input: i.clone(),
+                    })
+                }
+            }
+        }
+        if !selected {
+            say(Action::NotSelected);
+            done.insert(key_of, self.existing_digest(p, name));
+            return Ok(None);
+        }
+        let expected = key::expected(p, name, inputs);
+        let forced = match &self.opts.force {
+            Force::All => true,
+            Force::Stage(s) => s == name,
+            Force::None => false,
+        };
+        let current = if self.opts.lock_path.is_some() || self.opts.shard.is_some() {
+            self.current(p, name, &expected)
+        } else {
+            Err("runs every stage (no lock file)".into())
+        };
+        match current {
+            Ok((entry, recovered)) if !forced => {
+                say(Action::UpToDate);
+                done.insert(key_of, Done::Digest(entry.outputs.digest()));
+                if let Ok(mut made) = self.made.lock() {
+                    made.entry((name.clone(), expected.key.clone()))
+                        .or_insert_with(|| Made::Dir(self.opts.root.join(&entry.outputs.dir)));
+                }
+                if recovered {
+                    self.record(p, name, entry)?;
+                }
+                Ok(None)
+            }
+            other => {
+                let mut why = match other {
+                    _ if forced => "forced".to_string(),
+                    Err(why) => why,
+                    Ok(_) => "forced".to_string(),
+                };
+                let mut link = None;
+                if !self.dry && !forced && self.opts.shard.is_none() {
+                    if let Ok(mut made) = self.made.lock() {
+                        let label = format!("{}/{name}", p.config.name);
+                        match made.get(&(name.clone(), expected.key.clone())) {
+                            Some(m) => {
+                                let from = match m {
+                                    Made::Dir(d) => self.rel(d),
+                                    Made::Pending(l) => l.clone(),
+                                };
+                                why = format!("{why}; identical to {from}: linked");
+                                link = Some(m.clone());
+                            }
+                            None => {
+                                made.insert(
+                                    (name.clone(), expected.key.clone()),
+                                    Made::Pending(label),
+                                );
+                            }
+                        }
+                    }
+                }
+                say(Action::Run(why));
+                if self.dry {
+                    done.insert(key_of, Done::Stale);
+                    return Ok(None);
+                }
+                Ok(Some(Job {
+                    node: node.clone(),
+                    expected,
+                    forced,
+                    link,
+                }))
+            }
+        }
+    }
+}
