@@ -3,6 +3,11 @@
 
 use super::*;
 
+/// Stage kinds whose files are a function of their key alone (the pipeline's name appears only
+/// in their Parquet metadata), so that a sweep may link one variant's stage into another's.
+/// A kind whose outputs name the pipeline (a report) is made for each variant.
+const LINKABLE_KINDS: [&str; 3] = ["simulate", "render", "train"];
+
 /// Shared state of one engine call.
 pub(super) struct Engine<'a> {
     pub(super) pipelines: &'a [Pipeline],
@@ -282,7 +287,11 @@ impl Engine<'_> {
                     Ok(_) => "forced".to_string(),
                 };
                 let mut link = None;
-                if !self.dry && !forced && self.opts.shard.is_none() {
+                if !self.dry
+                    && !forced
+                    && self.opts.shard.is_none()
+                    && LINKABLE_KINDS.contains(&stage.kind())
+                {
                     if let Ok(mut made) = self.made.lock() {
                         let label = format!("{}/{name}", p.config.name);
                         match made.get(&(name.clone(), expected.key.clone())) {
