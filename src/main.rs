@@ -169,8 +169,12 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
     match cli.command {
         Command::Validate { file } => {
             let p = fovea::pipeline::load(&file)?;
+            let sweep = match fovea::pipeline::overrides::variants(&p)?.len() {
+                1 => String::new(),
+                n => format!(", a matrix of {n} variants"),
+            };
             println!(
-                "{}: ok ({} stages: {})",
+                "{}: ok ({} stages: {}{sweep})",
                 file.display(),
                 p.order.len(),
                 p.order.join(" -> ")
