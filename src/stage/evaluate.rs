@@ -293,7 +293,7 @@ fn open_loop_frames(
     render_stage: &str,
 ) -> Result<Option<OpenLoopFrames>, StageError> {
     let path = ctx.dataset_dir(render_stage).join("test.parquet");
-    if !path.exists() {
+    if !crate::dataset::split_file_exists(&path) {
         return Err(input_err(
             name,
             format!(

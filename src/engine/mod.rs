@@ -1,0 +1,401 @@
+//! The pipeline engine around the stages: which stages need to run, running them, and what is
+//! recorded afterwards.
+//!
+//! - **Caching by content** ([`key`], [`lock`], [`hash`]): a stage is skipped when its key (kind,
+//!   resolved parameters, seed, fovea version, its inputs' output digests) matches the lock file
+//!   and its recorded outputs are present and unchanged; otherwise the run says why it runs.
+//! - **Partial runs** ([`Selection`], [`Force`]): `--only`, `--from`, `--until`, `--force`.
+//! - **Sweeps**: a `matrix:` block's variants (`pipeline::overrides::variants`) run as one
+//!   graph, each variant with its own outputs; [`table`] compares them afterwards.
+//! - **Parallel stages**: every stage whose inputs are ready runs at once, all on the one
+//!   rayon pool of `threads` workers (stages put their work on that pool, so it is never
+//!   oversubscribed); a stage reads only finished inputs, so results do not depend on timing.
+//! - **Shards** ([`shard`], [`merge`]): `--shard K/N` makes a slice of the dataset stages.
+//! - **Safety** ([`runlock`]): one run per pipeline at a time. Outputs are swapped in whole
+//!   (`stage::output`), the lock file is rewritten atomically after each stage, and a stage
+//!   folder whose manifest carries the expected key counts as finished even if a kill came
+//!   before the lock file was updated; so a killed run is resumed by running again.
+
+pub mod hash;
+pub mod key;
+pub mod lock;
+pub mod memory;
+pub mod merge;
+pub mod runlock;
+pub mod shard;
+pub mod table;
+
+mod exec;
+mod plan;
+
+use exec::waves;
+use plan::Engine;
+
+use crate::pipeline::overrides::OverrideError;
+use crate::pipeline::Pipeline;
+use crate::stage::output::Manifest;
+use crate::stage::{StageContext, StageError, StageSummary};
+use hash::HashCache;
+use key::Expected;
+use lock::{FileRecord, LockEntry, LockError, LockFile, Outputs};
+use runlock::RunLockError;
+use shard::Shard;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// Which stages a run considers (the others keep their outputs as they are).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Selection {
+    /// Only these stages (`--only`, repeatable).
+    pub only: Vec<String>,
+    /// This stage and every stage that depends on it (`--from`).
+    pub from: Option<String>,
+    /// This stage and every stage it depends on (`--until`).
+    pub until: Option<String>,
+}
+
+/// Stages to run whether or not they are up to date (`--force`, `--force=STAGE`).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub enum Force {
+    #[default]
+    None,
+    /// Every selected stage.
+    All,
+    /// This stage only.
+    Stage(String),
+}
+
+/// How to run.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Output root: `<root>/datasets/<pipeline>/<stage>/`.
+    pub root: PathBuf,
+    pub quiet: bool,
+    /// Print each stage's decision (`render: up to date`, `train: ... changed`).
+    pub verbose: bool,
+    /// Let every stage replace folders holding files fovea did not write (forced stages may
+    /// always).
+    pub replace_foreign: bool,
+    /// The lock file; None: no caching, every selected stage runs and nothing is recorded.
+    pub lock_path: Option<PathBuf>,
+    pub selection: Selection,
+    pub force: Force,
+    pub shard: Option<Shard>,
+    /// Wait for another run of the same pipeline to finish instead of refusing.
+    pub wait: bool,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            root: PathBuf::from("."),
+            quiet: true,
+            verbose: false,
+            replace_foreign: false,
+            lock_path: None,
+            selection: Selection::default(),
+            force: Force::None,
+            shard: None,
+            wait: false,
+        }
+    }
+}
+
+/// What the engine decided for one stage.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    UpToDate,
+    /// Runs (or, for `status`, would run), and why.
+    Run(String),
+    /// Outside the selection (`--only`/`--from`/`--until`); its outputs are used as they are.
+    NotSelected,
+    /// Not part of this kind of run (a stage that does not shard, in a `--shard` run).
+    Skipped(String),
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    pub pipeline: String,
+    pub stage: String,
+    pub action: Action,
+    /// Whether a pipeline name prefixes the stage in messages (sweeps).
+    pub qualified: bool,
+}
+
+impl std::fmt::Display for Decision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.qualified {
+            write!(f, "{}/", self.pipeline)?;
+        }
+        write!(f, "{}: ", self.stage)?;
+        match &self.action {
+            Action::UpToDate => write!(f, "up to date"),
+            Action::Run(why) => write!(f, "{why}"),
+            Action::NotSelected => write!(f, "not selected"),
+            Action::Skipped(why) => write!(f, "skipped ({why})"),
+        }
+    }
+}
+
+/// What a run did.
+#[derive(Debug, Default)]
+pub struct RunReport {
+    /// One per stage and pipeline, in the order they were decided.
+    pub decisions: Vec<Decision>,
+    /// The stages that ran, by pipeline name, in the order they were decided.
+    pub summaries: Vec<(String, StageSummary)>,
+    /// The stages that ran at the same time, wave by wave, as `pipeline/stage`.
+    pub waves: Vec<Vec<String>>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error(transparent)]
+    Stage(#[from] StageError),
+    #[error(transparent)]
+    Lock(#[from] LockError),
+    #[error(transparent)]
+    RunLock(#[from] RunLockError),
+    #[error(transparent)]
+    Override(#[from] OverrideError),
+    #[error("{option} {stage}: no such stage in {pipeline} (stages: {known})")]
+    UnknownStage {
+        option: &'static str,
+        stage: String,
+        pipeline: String,
+        known: String,
+    },
+    #[error("{stage}: needs the outputs of {input}, which are missing; run {input} first (it is not selected)")]
+    MissingInput { stage: String, input: String },
+    #[error("merge: {0}")]
+    Merge(String),
+    #[error("{0}")]
+    Io(String),
+}
+
+/// The state of a stage's outputs once decided.
+#[derive(Debug, Clone, PartialEq)]
+enum Done {
+    /// Present, with this digest.
+    Digest(String),
+    /// Will change (status only: the stage is stale).
+    Stale,
+    /// None to read.
+    Missing,
+}
+
+/// One stage of one pipeline.
+#[derive(Debug, Clone)]
+struct Node {
+    p: usize,
+    name: String,
+}
+
+/// A stage that runs in this wave.
+struct Job {
+    node: Node,
+    expected: Expected,
+    forced: bool,
+    /// Another variant makes (or made) this very stage: link its files instead.
+    link: Option<Made>,
+}
+
+/// A stage made in this call, by stage name and key (sweeps link identical stages).
+#[derive(Debug, Clone, PartialEq)]
+enum Made {
+    /// Finished, in this folder.
+    Dir(PathBuf),
+    /// Running in the current wave, as `pipeline/stage`.
+    Pending(String),
+}
+
+/// Checks a selection against a pipeline and returns the selected stage names.
+pub fn selected(
+    pipeline: &Pipeline,
+    sel: &Selection,
+    force: &Force,
+) -> Result<BTreeSet<String>, EngineError> {
+    let names: BTreeSet<String> = pipeline.order.iter().cloned().collect();
+    let check = |option: &'static str, s: &str| {
+        if names.contains(s) {
+            Ok(())
+        } else {
+            Err(EngineError::UnknownStage {
+                option,
+                stage: s.to_string(),
+                pipeline: pipeline.config.name.clone(),
+                known: pipeline.order.join(", "),
+            })
+        }
+    };
+    for s in &sel.only {
+        check("--only", s)?;
+    }
+    if let Some(s) = &sel.from {
+        check("--from", s)?;
+    }
+    if let Some(s) = &sel.until {
+        check("--until", s)?;
+    }
+    if let Force::Stage(s) = force {
+        check("--force", s)?;
+    }
+    let inputs = |n: &str| -> Vec<String> {
+        pipeline
+            .stage(n)
+            .map(|s| s.inputs().to_vec())
+            .unwrap_or_default()
+    };
+    let mut out = names.clone();
+    if !sel.only.is_empty() {
+        out = sel.only.iter().cloned().collect();
+    }
+    if let Some(from) = &sel.from {
+        // `from` and everything downstream of it (order lists inputs first).
+        let mut down: BTreeSet<String> = BTreeSet::from([from.clone()]);
+        for n in &pipeline.order {
+            if inputs(n).iter().any(|i| down.contains(i)) {
+                down.insert(n.clone());
+            }
+        }
+        out = out.intersection(&down).cloned().collect();
+    }
+    if let Some(until) = &sel.until {
+        let mut up: BTreeSet<String> = BTreeSet::from([until.clone()]);
+        for n in pipeline.order.iter().rev() {
+            if up.contains(n) {
+                up.extend(inputs(n));
+            }
+        }
+        out = out.intersection(&up).cloned().collect();
+    }
+    Ok(out)
+}
+
+/// Runs `pipelines` (one pipeline, or a sweep's variants) as one graph.
+pub fn run(pipelines: &[Pipeline], opts: &RunOptions) -> Result<RunReport, EngineError> {
+    drive(pipelines, opts, false)
+}
+
+/// What [`run`] would do, without running or writing anything: each stage up to date or
+/// stale with its reason (`fovea status`). Stages downstream of a stale stage are stale.
+pub fn status(pipelines: &[Pipeline], opts: &RunOptions) -> Result<Vec<Decision>, EngineError> {
+    drive(pipelines, opts, true).map(|r| r.decisions)
+}
+
+fn guards(pipelines: &[Pipeline], opts: &RunOptions) -> Vec<PathBuf> {
+    let mut what: Vec<PathBuf> = pipelines
+        .iter()
+        .map(|p| {
+            let d = opts.root.join("datasets").join(&p.config.name);
+            match opts.shard {
+                Some(s) => d.join(s.dir_name()),
+                None => d,
+            }
+        })
+        .collect();
+    if opts.shard.is_none() {
+        what.extend(opts.lock_path.clone());
+    }
+    what
+}
+
+fn drive(pipelines: &[Pipeline], opts: &RunOptions, dry: bool) -> Result<RunReport, EngineError> {
+    let mut selected = Vec::new();
+    for p in pipelines {
+        selected.push(selected_for(p, opts)?);
+    }
+    let _guard = if dry {
+        None
+    } else {
+        Some(runlock::acquire(&guards(pipelines, opts), opts.wait)?)
+    };
+    // A shard knows only its own folders; the lock file is `fovea merge`'s to write.
+    let lock = match (&opts.lock_path, opts.shard) {
+        (Some(path), None) => LockFile::read(path)?,
+        _ => LockFile::default(),
+    };
+    let engine = Engine {
+        pipelines,
+        opts,
+        cache: HashCache::open(&opts.root),
+        lock: Mutex::new(lock),
+        selected,
+        dry,
+        made: Mutex::new(BTreeMap::new()),
+    };
+    let threads = pipelines.first().map(|p| p.config.threads).unwrap_or(1);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| StageError::Threads {
+            threads,
+            message: e.to_string(),
+        })?;
+    let nodes: Vec<Node> = pipelines
+        .iter()
+        .enumerate()
+        .flat_map(|(p, pl)| pl.order.iter().map(move |n| Node { p, name: n.clone() }))
+        .collect();
+    let mut done: BTreeMap<(usize, String), Done> = BTreeMap::new();
+    let mut report = RunReport::default();
+    let result = waves(&engine, &nodes, &mut done, &mut report, &pool);
+    if !dry {
+        engine.cache.save();
+    }
+    result.map(|()| report)
+}
+
+fn selected_for(p: &Pipeline, opts: &RunOptions) -> Result<BTreeSet<String>, EngineError> {
+    selected(p, &opts.selection, &opts.force)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn diamond() -> Pipeline {
+        crate::pipeline::parse(
+            "name: d
+seed: 1
+stages:
+  sim: {kind: simulate, episodes: 3, steps_per_episode: 3, splits: {train: 0.34, val: 0.33, test: 0.33}}
+  other: {kind: simulate, episodes: 3, steps_per_episode: 3, splits: {train: 0.34, val: 0.33, test: 0.33}}
+  ren: {kind: render, inputs: [sim], resolution: 16}
+  tr: {kind: train, inputs: [sim, ren], episodes: 1}
+",
+            "d.yaml",
+        )
+        .unwrap()
+    }
+
+    fn names(s: BTreeSet<String>) -> Vec<String> {
+        s.into_iter().collect()
+    }
+
+    #[test]
+    fn selections_follow_the_stage_graph() {
+        let p = diamond();
+        let sel = |only: &[&str], from: Option<&str>, until: Option<&str>| {
+            let s = Selection {
+                only: only.iter().map(|s| s.to_string()).collect(),
+                from: from.map(str::to_string),
+                until: until.map(str::to_string),
+            };
+            names(selected(&p, &s, &Force::None).unwrap())
+        };
+        assert_eq!(sel(&[], None, None), ["other", "ren", "sim", "tr"]);
+        assert_eq!(sel(&["ren"], None, None), ["ren"]);
+        assert_eq!(sel(&[], Some("ren"), None), ["ren", "tr"]);
+        assert_eq!(sel(&[], Some("sim"), None), ["ren", "sim", "tr"]);
+        assert_eq!(sel(&[], None, Some("ren")), ["ren", "sim"]);
+        assert_eq!(sel(&[], Some("sim"), Some("ren")), ["ren", "sim"]);
+        let bad = selected(&p, &Selection::default(), &Force::Stage("nope".into()));
+        let msg = bad.unwrap_err().to_string();
+        assert_eq!(
+            msg,
+            "--force nope: no such stage in d (stages: other, sim, ren, tr)"
+        );
+    }
+}
