@@ -100,7 +100,7 @@ impl Environment {
         let frame = renderer.render(&snap);
         self.observed = Some(Observed {
             state: state.clone(),
-            pixels: frame.pixels.clone(),
+            pixels: frame.pixels,
             marker_offset_mm: sim.marker_offset_mm(&snap),
         });
         (

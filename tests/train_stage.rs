@@ -149,14 +149,20 @@ fn files_of(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
 fn an_interrupted_train_stage_resumes_from_its_checkpoint_to_the_same_model() {
     let full = common::scratch("resume-full");
     let out = run_cli(&full, false);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 
     let crash = common::scratch("resume-crash");
     let out = run_cli(&crash, true);
     assert!(!out.status.success(), "the fault hook should abort the run");
     let parent = crash.join("datasets/trresume");
     assert!(
-        parent.join(".dqn.checkpoint-00000004/checkpoint.json").exists(),
+        parent
+            .join(".dqn.checkpoint-00000004/checkpoint.json")
+            .exists(),
         "a complete checkpoint after 4 episodes"
     );
     assert!(!parent.join("dqn").exists(), "no finished-looking output");
@@ -178,7 +184,11 @@ fn an_interrupted_train_stage_resumes_from_its_checkpoint_to_the_same_model() {
     }
     let log = TrainingLog::read(&parent.join("dqn")).unwrap();
     let played: u32 = log.episodes.iter().map(|e| e.length).sum();
-    assert_eq!(log.steps.len(), played as usize, "one step row per step played");
+    assert_eq!(
+        log.steps.len(),
+        played as usize,
+        "one step row per step played"
+    );
     // The checkpoint is gone once the output is committed.
     let left: Vec<String> = std::fs::read_dir(&parent)
         .unwrap()

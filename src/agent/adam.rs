@@ -170,7 +170,11 @@ fn global_norm(params: &[Var], grads: &GradStore) -> Result<f64> {
     let mut sum = 0.0f64;
     for p in params {
         if let Some(g) = grads.get(p.as_tensor()) {
-            let s = g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
+            let s = g
+                .to_dtype(DType::F64)?
+                .sqr()?
+                .sum_all()?
+                .to_scalar::<f64>()?;
             sum += s;
         }
     }

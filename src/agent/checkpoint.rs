@@ -101,7 +101,9 @@ pub enum Found {
     None,
     /// A complete checkpoint for another configuration (not resumed; removed by the caller's
     /// next save or by [`Checkpoints::clear`]).
-    Stale { folder: PathBuf },
+    Stale {
+        folder: PathBuf,
+    },
     Resumable(Box<Resumed>),
 }
 
@@ -141,7 +143,7 @@ impl Checkpoints {
                 out.push((n, e.path()));
             }
         }
-        out.sort_by(|a, b| b.0.cmp(&a.0));
+        out.sort_by_key(|f| std::cmp::Reverse(f.0));
         Ok(out)
     }
 
@@ -333,7 +335,13 @@ mod tests {
     fn params(n: &QNet) -> Vec<Vec<f32>> {
         n.params()
             .iter()
-            .map(|p| p.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .map(|p| {
+                p.as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
             .collect()
     }
 

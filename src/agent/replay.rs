@@ -750,11 +750,17 @@ mod tests {
         let mut bytes = Vec::new();
         b.write_to(&mut bytes).unwrap();
         let back = ReplayBuffer::read_from(&mut bytes.as_slice(), 5, RES).unwrap();
-        assert_eq!(back.iter().collect::<Vec<_>>(), b.iter().collect::<Vec<_>>());
+        assert_eq!(
+            back.iter().collect::<Vec<_>>(),
+            b.iter().collect::<Vec<_>>()
+        );
         assert_eq!(back.distinct_frames(), b.distinct_frames());
         let mut r1 = crate::rng::episode_rng(1, "replay-io", 0);
         let mut r2 = crate::rng::episode_rng(1, "replay-io", 0);
-        assert_eq!(b.sample(9, &mut r1).unwrap(), back.sample(9, &mut r2).unwrap());
+        assert_eq!(
+            b.sample(9, &mut r1).unwrap(),
+            back.sample(9, &mut r2).unwrap()
+        );
         // Another configuration, a truncated file or foreign bytes are refused.
         assert!(ReplayBuffer::read_from(&mut bytes.as_slice(), 6, RES).is_err());
         assert!(ReplayBuffer::read_from(&mut &bytes[..bytes.len() - 3], 5, RES).is_err());

@@ -11,8 +11,8 @@
 
 use super::output::StageDir;
 use super::{StageContext, StageError, StageSummary};
-use crate::agent::explore::{greedy, EpsilonSchedule};
 use crate::agent::checkpoint::{CheckpointError, Checkpoints, Counters, Found};
+use crate::agent::explore::{greedy, EpsilonSchedule};
 use crate::agent::log::{EpisodeRow, EvalRow, StepRow, TrainingLog};
 use crate::agent::replay::{Frame, ReplayBuffer, Transition};
 use crate::agent::tabular::{
@@ -193,7 +193,9 @@ fn resume_key(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> String {
         "stage": p.stage_hash(name),
         "inputs": cfg.inputs.iter().map(|i| p.stage_hash(i)).collect::<Vec<_>>(),
     });
-    blake3::hash(parts.to_string().as_bytes()).to_hex().to_string()
+    blake3::hash(parts.to_string().as_bytes())
+        .to_hex()
+        .to_string()
 }
 
 /// Adam's learning rate for the round starting at `episode`: linear from `learning_rate` at
@@ -335,12 +337,15 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
     progress.finish();
     let out = dir.commit(ctx.manifest(name, "train", rows, wall_s))?;
     // The finished output supersedes any checkpoint.
-    Checkpoints::new(&ctx.root.join("datasets").join(&ctx.pipeline.config.name), name)
-        .clear()
-        .map_err(|e| StageError::Input {
-            stage: name.to_string(),
-            message: e.to_string(),
-        })?;
+    Checkpoints::new(
+        &ctx.root.join("datasets").join(&ctx.pipeline.config.name),
+        name,
+    )
+    .clear()
+    .map_err(|e| StageError::Input {
+        stage: name.to_string(),
+        message: e.to_string(),
+    })?;
     Ok(StageSummary {
         stage: name.to_string(),
         kind: "train",
@@ -410,7 +415,8 @@ fn train_dqn(
                 ));
                 checkpoints.clear().map_err(ce)?;
             }
-            let online = QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
+            let online =
+                QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
             let mut target =
                 QNet::new(net_cfg.clone(), derive_seed(seed, "net-init", 0)).map_err(&ae)?;
             target.copy_from(&online).map_err(&ae)?;
@@ -547,7 +553,9 @@ fn train_dqn(
                 .save(&key, counters, &online, &target, &opt, &replay, log)
                 .map_err(ce)?;
             if std::env::var_os(FAULT_ABORT_AFTER_CHECKPOINT).is_some() {
-                eprintln!("{name}: {FAULT_ABORT_AFTER_CHECKPOINT} is set: aborting after the checkpoint");
+                eprintln!(
+                    "{name}: {FAULT_ABORT_AFTER_CHECKPOINT} is set: aborting after the checkpoint"
+                );
                 std::process::abort();
             }
         }
