@@ -4,7 +4,7 @@ export CARGO_TARGET_DIR ?= $(HOME)/.cache/fovea/target
 CARGO ?= cargo
 FOVEA = $(CARGO_TARGET_DIR)/debug/fovea
 
-.PHONY: pipeline test bench fmt lint build
+.PHONY: pipeline test bench bench-net fmt lint build
 
 build:
 	$(CARGO) build --bin fovea
@@ -17,8 +17,22 @@ pipeline: build
 test:
 	$(CARGO) test
 
-bench: build
+bench: build bench-net
 	$(FOVEA) bench frames --resolution 128 --threads 1,2
+
+# The Q-network's training step, batch forward and batch-1 inference for the paper's network at
+# 128 px and quick.yaml's at 64 px, each beside the same cases in PyTorch when a Python with
+# torch is at $(TORCH_PYTHON) (python3 -m venv .venv-bench && .venv-bench/bin/pip install torch
+# --index-url https://download.pytorch.org/whl/cpu). Interleaved so both see the same load.
+TORCH_PYTHON ?= .venv-bench/bin/python
+NET_PAPER = --resolution 128 --channels 32,64,128 --dense 256,128 --batch 64 --threads 2
+NET_QUICK = --resolution 64 --channels 16,32,64 --dense 128,64 --batch 64 --threads 2
+bench-net: build
+	@for net in "$(NET_PAPER)" "$(NET_QUICK)"; do \
+	  $(FOVEA) bench net --quiet $$net; \
+	  if [ -x "$(TORCH_PYTHON)" ]; then $(TORCH_PYTHON) bench/torch_net.py $$net; \
+	  else echo "(no PyTorch at $(TORCH_PYTHON): fovea's figures only)"; fi; \
+	done
 
 fmt:
 	$(CARGO) fmt

@@ -137,6 +137,12 @@ enum BenchCommand {
         batch: usize,
         #[arg(long, default_value_t = 4)]
         actions: usize,
+        /// Filters of the three convolutions (Table 1: 32,64,128; quick.yaml: 16,32,64).
+        #[arg(long, default_value = "32,64,128", value_delimiter = ',')]
+        channels: Vec<usize>,
+        /// Widths of the two dense layers (Table 1: 256,128; quick.yaml: 128,64).
+        #[arg(long, default_value = "256,128", value_delimiter = ',')]
+        dense: Vec<usize>,
         /// Threads for every compute pool (rayon, gemm, candle's element-wise pool).
         #[arg(long, default_value_t = 2)]
         threads: usize,
@@ -295,6 +301,8 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                     resolution,
                     batch,
                     actions,
+                    channels,
+                    dense,
                     threads,
                     warmup,
                     iters,
@@ -306,10 +314,20 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             for (key, value) in fovea::agent::bench::thread_env(threads) {
                 std::env::set_var(key, value);
             }
+            let (Ok(channels), Ok(dense)) = (
+                <[usize; 3]>::try_from(channels.as_slice()),
+                <[usize; 2]>::try_from(dense.as_slice()),
+            ) else {
+                return Err(
+                    "--channels takes three widths and --dense two, comma-separated".into(),
+                );
+            };
             let opts = fovea::agent::bench::NetBenchOptions {
                 resolution,
                 batch,
                 actions,
+                channels,
+                dense,
                 threads,
                 warmup,
                 iters,

@@ -21,6 +21,9 @@ pub struct NetBenchOptions {
     pub resolution: usize,
     pub batch: usize,
     pub actions: usize,
+    /// Filters of the three convolutions and widths of the two dense layers.
+    pub channels: [usize; 3],
+    pub dense: [usize; 2],
     pub threads: usize,
     pub warmup: usize,
     pub iters: usize,
@@ -98,6 +101,8 @@ pub fn run(
     let cfg = NetConfig {
         resolution: opts.resolution,
         actions: opts.actions,
+        channels: opts.channels,
+        dense: opts.dense,
         ..NetConfig::paper(opts.actions)
     };
     let pool = rayon::ThreadPoolBuilder::new()
@@ -253,6 +258,8 @@ mod tests {
             resolution: 8,
             batch: 2,
             actions: 3,
+            channels: [4, 8, 8],
+            dense: [16, 8],
             threads: 1,
             warmup: 0,
             iters: 1,
@@ -267,6 +274,8 @@ mod tests {
             out[1].params,
             NetConfig {
                 resolution: 8,
+                channels: [4, 8, 8],
+                dense: [16, 8],
                 ..NetConfig::paper(3)
             }
             .param_count()
