@@ -9,6 +9,7 @@ pub mod geometry;
 pub mod pipeline;
 pub mod progress;
 pub mod render;
+pub mod report;
 pub mod rng;
 pub mod scene;
 pub mod stage;

@@ -34,11 +34,26 @@ enum Command {
     },
     /// Describe a Parquet dataset (a file or a folder of files).
     Inspect { path: PathBuf },
+    /// Compare two reports' metrics: every metric side by side with its change (B - A).
+    Diff {
+        /// A report folder (reports/<pipeline>/), an evaluate stage folder or a metrics.json.
+        report_a: PathBuf,
+        report_b: PathBuf,
+        #[arg(long, value_enum, default_value = "table")]
+        format: DiffFormat,
+    },
     /// Throughput benchmarks.
     Bench {
         #[command(subcommand)]
         what: BenchCommand,
     },
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum DiffFormat {
+    Table,
+    Markdown,
+    Json,
 }
 
 #[derive(Subcommand)]
@@ -119,6 +134,24 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
         }
         Command::Inspect { path } => {
             print!("{}", fovea::dataset::inspect(&path)?);
+        }
+        Command::Diff {
+            report_a,
+            report_b,
+            format,
+        } => {
+            use fovea::report::diff;
+            let rows = diff::rows(&diff::load(&report_a)?, &diff::load(&report_b)?);
+            let format = match format {
+                DiffFormat::Table => diff::Format::Table,
+                DiffFormat::Markdown => diff::Format::Markdown,
+                DiffFormat::Json => diff::Format::Json,
+            };
+            let (a, b) = (
+                report_a.display().to_string(),
+                report_b.display().to_string(),
+            );
+            print!("{}", diff::render(&rows, format, (&a, &b)));
         }
         Command::Bench {
             what:

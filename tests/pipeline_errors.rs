@@ -187,7 +187,7 @@ fn missing_kind() {
     assert_error(
         &edit("    kind: simulate\n", ""),
         "pipelines/x.yaml:5:3: stages.simulate.kind: ",
-        r#"missing required field "kind" ("simulate" or "render" or "train")"#,
+        r#"missing required field "kind" ("simulate" or "render" or "train" or "report")"#,
         ErrorKind::Schema,
     );
 }
@@ -197,7 +197,7 @@ fn unknown_kind() {
     assert_error(
         &edit("kind: render", "kind: rendr"),
         "pipelines/x.yaml:13:11: stages.render.kind: ",
-        r#"unknown stage kind "rendr", expected "simulate" or "render" or "train""#,
+        r#"unknown stage kind "rendr", expected "simulate" or "render" or "train" or "report""#,
         ErrorKind::Schema,
     );
 }

@@ -14,7 +14,9 @@
 //! Positions always come from the position map, looked up by field path, so every error is
 //! located the same way.
 
-use super::config::{PipelineConfig, RenderConfig, SimulateConfig, StageConfig, TrainConfig};
+use super::config::{
+    PipelineConfig, RenderConfig, ReportConfig, SimulateConfig, StageConfig, TrainConfig,
+};
 use super::error::{ConfigError, ErrorKind};
 use super::graph;
 use super::path::{FieldPath, Seg};
@@ -36,7 +38,7 @@ pub struct Pipeline {
 }
 
 /// Stage kinds as written in YAML, in the order error messages list them.
-const STAGE_KINDS: [&str; 3] = ["simulate", "render", "train"];
+const STAGE_KINDS: [&str; 4] = ["simulate", "render", "train", "report"];
 
 /// Version tags of the hashed serialisations: bump when the canonical form changes, so that
 /// old hashes stop matching instead of matching something else.
@@ -529,6 +531,9 @@ fn check_stage(
         "train" => serde_path_to_error::deserialize::<_, TrainConfig>(body)
             .map(StageConfig::Train)
             .map_err(to_error(Scope::Train)),
+        "report" => serde_path_to_error::deserialize::<_, ReportConfig>(body)
+            .map(StageConfig::Report)
+            .map_err(to_error(Scope::Report)),
         unknown => {
             let message = format!(
                 "unknown stage kind {}, expected {}",
@@ -569,10 +574,13 @@ stages:
             "{QUICK}  train:\n    kind: train\n    inputs: [simulate, render]\n    episodes: 4\n"
         );
         let p = parse(&with_train, "q.yaml").unwrap();
-        let kinds: Vec<&str> = ["simulate", "render", "train"]
+        let mut kinds: Vec<&str> = ["simulate", "render", "train"]
             .iter()
             .map(|n| p.config.stages[*n].kind())
             .collect();
+        // A report needs an evaluate stage upstream to validate: checked on its own.
+        let report: StageConfig = serde_yaml::from_str("{kind: report, inputs: [e]}").unwrap();
+        kinds.push(report.kind());
         assert_eq!(kinds, STAGE_KINDS);
     }
 

@@ -49,6 +49,8 @@ pub enum Scope {
     Render,
     /// A stage of kind `train`.
     Train,
+    /// A stage of kind `report`.
+    Report,
 }
 
 impl Scope {
@@ -57,6 +59,7 @@ impl Scope {
             StageConfig::Simulate(_) => Scope::Simulate,
             StageConfig::Render(_) => Scope::Render,
             StageConfig::Train(_) => Scope::Train,
+            StageConfig::Report(_) => Scope::Report,
         }
     }
 }
@@ -70,7 +73,7 @@ pub struct FieldRule {
 }
 
 use Bound::{Excl, Free, Incl};
-use Scope::{Render, Simulate, Top, Train};
+use Scope::{Render, Report, Simulate, Top, Train};
 
 const fn int(scope: Scope, field: &'static str, min: u64, max: Option<u64>) -> FieldRule {
     FieldRule {
@@ -212,6 +215,7 @@ pub const RULES: &[FieldRule] = &[
     int(Train, "tabular.bins_per_axis", 1, Some(101)),
     num(Train, "tabular.range_fraction", Excl(0.0), Incl(1.0)),
     num(Train, "tabular.learning_rate", Excl(0.0), Incl(1.0)),
+    int(Report, "sample_frames", 0, Some(64)),
 ];
 
 fn lower_text(b: Bound) -> Option<String> {
@@ -346,9 +350,12 @@ pub fn expectation(path: &FieldPath, stage_scope: Option<Scope>) -> Option<Strin
         (Scope::Train, "inputs") => {
             Some("a list of a simulate stage and a render stage that reads it".to_string())
         }
+        (Scope::Report, "inputs") => Some(REPORT_INPUTS.to_string()),
         _ => None,
     }
 }
+
+const REPORT_INPUTS: &str = "a list holding the name of one evaluate stage";
 
 const NAME_EXPECTATION: &str =
     "a non-empty name of letters, digits, \"_\" and \"-\" (it names output folders)";
@@ -662,6 +669,7 @@ fn check_graph(config: &PipelineConfig, stages_path: &FieldPath, out: &mut Vec<I
             out.push(Issue::graph(inputs_path, message));
         }
     }
+    check_reports(config, stages_path, out);
     for (name, stage) in &config.stages {
         let StageConfig::Render(r) = stage else {
             continue;
@@ -690,6 +698,50 @@ fn check_graph(config: &PipelineConfig, stages_path: &FieldPath, out: &mut Vec<I
     }
 }
 
+/// A report stage reads exactly one evaluate stage (the kind is compared by name, so the rule
+/// holds whatever kinds the schema has), and a pipeline has at most one report stage, since the
+/// report is written to `reports/<pipeline>/` itself.
+fn check_reports(config: &PipelineConfig, stages_path: &FieldPath, out: &mut Vec<Issue>) {
+    let reports: Vec<&String> = config
+        .stages
+        .iter()
+        .filter(|(_, s)| matches!(s, StageConfig::Report(_)))
+        .map(|(n, _)| n)
+        .collect();
+    if let [first, second, ..] = reports.as_slice() {
+        let message = format!(
+            "a pipeline has at most one report stage (it writes reports/{}/), but {} is one too",
+            config.name,
+            show_json(&Json::String(first.to_string()))
+        );
+        out.push(Issue::graph(stages_path.key(second), message));
+    }
+    for name in reports {
+        let Some(StageConfig::Report(r)) = config.stages.get(name) else {
+            continue;
+        };
+        let inputs_path = stages_path.key(name).key("inputs");
+        match r.inputs.as_slice() {
+            [input] => match config.stages.get(input) {
+                None => {} // reported as an unknown input
+                Some(s) if s.kind() == "evaluate" => {}
+                Some(other) => {
+                    let message = format!(
+                        "a report stage reads exactly one evaluate stage, but {} is a {} stage",
+                        show_json(&Json::String(input.clone())),
+                        other.kind()
+                    );
+                    out.push(Issue::graph(inputs_path.index(0), message));
+                }
+            },
+            inputs => {
+                let message = format!("expected {REPORT_INPUTS}, got {} inputs", inputs.len());
+                out.push(Issue::graph(inputs_path, message));
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -705,12 +757,17 @@ mod tests {
     fn every_rule_names_a_field_of_its_scope() {
         let (config, _) = parse(MINIMAL);
         let json = serde_json::to_value(&config).unwrap();
+        // A report stage needs an evaluate stage to pass the graph check; its rules are checked
+        // on a report stage alone.
+        let report: StageConfig = serde_yaml::from_str("{kind: report, inputs: [e]}").unwrap();
+        let report = serde_json::to_value(&report).unwrap();
         for r in RULES {
             let root = match r.scope {
                 Scope::Top => &json,
                 Scope::Simulate => &json["stages"]["sim"],
                 Scope::Render => &json["stages"]["ren"],
                 Scope::Train => &json["stages"]["tr"],
+                Scope::Report => &report,
             };
             let v = json_at(root, &FieldPath::from_dotted(r.field));
             assert!(v.is_some(), "rule for {} names no field", r.field);
@@ -841,6 +898,30 @@ mod tests {
             "{}",
             issues[0].message
         );
+    }
+
+    #[test]
+    fn a_report_reads_one_evaluate_stage_and_is_the_only_one() {
+        let text = format!(
+            "{MINIMAL}  rep:\n    kind: report\n    inputs: [tr]\n  rep2:\n    kind: report\n    inputs: [tr, ren]\n    sample_frames: 65\n"
+        );
+        let (config, map) = parse(&text);
+        let issues = check(&config, &map);
+        let shown: Vec<(String, &str)> = issues
+            .iter()
+            .map(|i| (i.path.to_string(), i.message.as_str()))
+            .collect();
+        assert_eq!(issues.len(), 4, "{shown:?}");
+        assert!(shown.iter().any(|(p, m)| p == "stages.rep2.sample_frames"
+            && m.starts_with("expected an integer >= 0 and <= 64")));
+        assert!(shown
+            .iter()
+            .any(|(p, m)| p == "stages.rep2" && m.contains("at most one report stage")));
+        assert!(shown.iter().any(|(p, m)| p == "stages.rep.inputs.0"
+            && m.contains("reads exactly one evaluate stage, but \"tr\" is a train stage")));
+        assert!(shown
+            .iter()
+            .any(|(p, m)| p == "stages.rep2.inputs" && m.ends_with("got 2 inputs")));
     }
 
     #[test]

@@ -3,6 +3,7 @@
 
 pub mod output;
 pub mod render;
+pub mod report;
 pub mod simulate;
 pub mod split;
 pub mod train;
@@ -67,6 +68,8 @@ pub enum StageError {
     Dataset(#[from] crate::dataset::DatasetError),
     #[error(transparent)]
     Render(#[from] crate::render::RenderError),
+    #[error(transparent)]
+    Report(#[from] crate::report::ReportError),
     #[error("stage {stage}: {message}")]
     Input { stage: String, message: String },
     #[error("could not start {threads} worker threads: {message}")]
@@ -114,6 +117,7 @@ pub fn run_pipeline(
             StageConfig::Simulate(c) => simulate::run(&ctx, name, c)?,
             StageConfig::Render(c) => render::run(&ctx, name, c)?,
             StageConfig::Train(c) => train::run(&ctx, name, c)?,
+            StageConfig::Report(c) => report::run(&ctx, name, c)?,
         };
         out.push(summary);
     }

@@ -92,14 +92,20 @@ impl StageDir {
         force: bool,
     ) -> Result<StageDir, OutputError> {
         let parent = root.join(area).join(plain_name(pipeline)?);
-        let final_dir = parent.join(plain_name(stage)?);
+        StageDir::begin_in(&parent, stage, force)
+    }
+
+    /// Prepares the folder `<parent>/<name>/` the same way (the report stage writes the whole
+    /// `reports/<pipeline>/` folder as one unit).
+    pub fn begin_in(parent: &Path, name: &str, force: bool) -> Result<StageDir, OutputError> {
+        let final_dir = parent.join(plain_name(name)?);
         if final_dir.exists() && !force {
             check_owned(&final_dir)?;
         }
-        std::fs::create_dir_all(&parent).map_err(io(&parent))?;
+        std::fs::create_dir_all(parent).map_err(io(parent))?;
         // Remove partial folders that crashed runs of this stage left behind.
-        let prefix = format!(".{stage}.partial-");
-        if let Ok(entries) = std::fs::read_dir(&parent) {
+        let prefix = format!(".{name}.partial-");
+        if let Ok(entries) = std::fs::read_dir(parent) {
             for e in entries.flatten() {
                 if e.file_name().to_string_lossy().starts_with(&prefix) {
                     let _ = std::fs::remove_dir_all(e.path());
@@ -132,18 +138,7 @@ impl StageDir {
 
     /// Writes the manifest (file sizes filled in here) and moves the outputs into place.
     pub fn commit(mut self, mut manifest: Manifest) -> Result<PathBuf, OutputError> {
-        manifest.files.clear();
-        let mut names: Vec<String> = std::fs::read_dir(&self.partial_dir)
-            .map_err(io(&self.partial_dir))?
-            .flatten()
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .collect();
-        names.sort();
-        for n in names {
-            let p = self.partial_dir.join(&n);
-            let len = std::fs::metadata(&p).map_err(io(&p))?.len();
-            manifest.files.push((n, len));
-        }
+        manifest.files = files_under(&self.partial_dir)?;
         let mpath = self.partial_dir.join(MANIFEST);
         let text =
             serde_json::to_string_pretty(&manifest).map_err(|e| OutputError::BadManifest {
@@ -172,15 +167,37 @@ impl Drop for StageDir {
     }
 }
 
-/// Refuses a folder unless fovea's manifest accounts for every file in it.
+/// Every file under `dir` (sub-folders included, e.g. a report's `figures/`), as its path
+/// relative to `dir` with `/` separators and its size in bytes, sorted by path.
+fn files_under(dir: &Path) -> Result<Vec<(String, u64)>, OutputError> {
+    fn walk(dir: &Path, prefix: &str, out: &mut Vec<(String, u64)>) -> Result<(), OutputError> {
+        for e in std::fs::read_dir(dir).map_err(io(dir))?.flatten() {
+            let name = format!("{prefix}{}", e.file_name().to_string_lossy());
+            let p = e.path();
+            let meta = std::fs::metadata(&p).map_err(io(&p))?;
+            if meta.is_dir() {
+                walk(&p, &format!("{name}/"), out)?;
+            } else {
+                out.push((name, meta.len()));
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    walk(dir, "", &mut out)?;
+    out.sort();
+    Ok(out)
+}
+
+/// Refuses a folder unless fovea's manifest accounts for every file in it (and in its
+/// sub-folders).
 fn check_owned(dir: &Path) -> Result<(), OutputError> {
     let listed: Vec<String> = match Manifest::read(dir) {
         Ok(m) => m.files.into_iter().map(|(n, _)| n).collect(),
         Err(_) => Vec::new(),
     };
     let mut foreign = Vec::new();
-    for e in std::fs::read_dir(dir).map_err(io(dir))?.flatten() {
-        let n = e.file_name().to_string_lossy().into_owned();
+    for (n, _) in files_under(dir)? {
         if n != MANIFEST && !listed.contains(&n) {
             foreign.push(n);
         }
@@ -253,6 +270,31 @@ mod tests {
         std::fs::write(d.file("b.parquet").unwrap(), b"two").unwrap();
         d.commit(manifest()).unwrap();
         assert!(!out.join("a.parquet").exists() && out.join("b.parquet").exists());
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn sub_folders_are_listed_and_guarded_file_by_file() {
+        let root = tmp("nested");
+        let parent = root.join("reports");
+        let d = StageDir::begin_in(&parent, "p", false).unwrap();
+        std::fs::create_dir_all(d.partial().join("figures")).unwrap();
+        std::fs::write(d.partial().join("figures/a.png"), b"png").unwrap();
+        std::fs::write(d.file("report.md").unwrap(), b"md").unwrap();
+        let out = d.commit(manifest()).unwrap();
+        assert_eq!(out, parent.join("p"));
+        assert_eq!(
+            Manifest::read(&out).unwrap().files,
+            vec![
+                ("figures/a.png".to_string(), 3),
+                ("report.md".to_string(), 2)
+            ]
+        );
+        // fovea's own folder is replaced; a user's file inside figures/ is not clobbered.
+        StageDir::begin_in(&parent, "p", false).unwrap();
+        std::fs::write(out.join("figures/mine.png"), b"user").unwrap();
+        let err = StageDir::begin_in(&parent, "p", false).err().unwrap();
+        assert!(err.to_string().contains("figures/mine.png"), "{err}");
         let _ = std::fs::remove_dir_all(&root);
     }
 

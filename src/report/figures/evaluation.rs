@@ -1,0 +1,270 @@
+//! Test-set classification from the evaluate stage's `metrics.json`: the confusion matrix
+//! (paper Fig. 10), the metric bars of every policy beside the paper's reported values (11),
+//! the ROC curves (15), and the tables: every policy and metric with its interval, and the
+//! paper's figures beside ours.
+
+use super::super::doc::Block;
+use super::super::metrics::{self, Classification, Metrics};
+use super::super::plot::{self, Axes, HeatPanel, Series};
+use super::super::ReportError;
+use super::{figure, missing};
+use serde_json::Value as Json;
+
+/// The paper's reported test figures (Rajan & Vennila 2024, section 4 and Fig. 11; AUC from
+/// Fig. 15): metric key, name, value.
+pub const PAPER: [(&str, &str, f64); 5] = [
+    ("accuracy", "accuracy", 0.95),
+    ("precision_macro", "precision", 0.97),
+    ("recall_macro", "recall", 0.96),
+    ("f1_macro", "F1", 0.96),
+    ("auc_macro", "AUC", 0.95),
+];
+
+fn value(c: &Classification, key: &str) -> Option<f64> {
+    match key {
+        "accuracy" => c.accuracy,
+        "precision_macro" => c.precision_macro,
+        "recall_macro" => c.recall_macro,
+        "f1_macro" => c.f1_macro,
+        "auc_macro" => c.auc_macro,
+        _ => None,
+    }
+}
+
+/// Figs 10, 11 and 15 for the `primary` policy.
+pub fn figures(m: &Metrics, primary: Option<&str>) -> Result<Vec<Block>, ReportError> {
+    let mut out = Vec::new();
+    const F10: &str = "Fig. 10: confusion matrix";
+    const F15: &str = "Fig. 15: ROC curves";
+    let closed = primary.and_then(|p| Some((p, m.policies.get(p)?.classification.as_ref()?)));
+    match closed {
+        Some((p, c)) if !c.confusion.is_empty() => {
+            let mut panels = vec![confusion_panel(&format!("{p}, closed loop"), c, &m.actions)];
+            if let Some(o) = m.open_loop.get(p).and_then(|o| o.classification.as_ref()) {
+                if !o.confusion.is_empty() {
+                    panels.push(confusion_panel(
+                        &format!("{p}, open loop (test frames)"),
+                        o,
+                        &m.actions,
+                    ));
+                }
+            }
+            let w = 420 * panels.len() as u32;
+            out.push(figure(
+                "fig10_confusion.png",
+                F10,
+                format!("Counts of test steps by oracle label (rows) and the action {p} chose (columns); the diagonal is agreement."),
+                plot::heatmaps("Confusion matrix", &panels, w.max(460), 440),
+            )?);
+        }
+        _ => out.push(missing(
+            F10,
+            "metrics.json has no confusion matrix for the policy shown",
+        )),
+    }
+    out.push(bars(m)?);
+    match closed {
+        Some((p, c)) if !c.roc.is_empty() => {
+            let mut series: Vec<Series> = m
+                .actions
+                .iter()
+                .filter_map(|a| {
+                    let r = c.roc.get(a)?;
+                    let auc = c.per_action.get(a).and_then(|x| x.auc);
+                    Some(Series {
+                        name: format!("{a} (AUC {})", metrics::show(auc)),
+                        points: r.fpr.iter().copied().zip(r.tpr.iter().copied()).collect(),
+                    })
+                })
+                .collect();
+            series.push(Series {
+                name: "chance".into(),
+                points: vec![(0.0, 0.0), (1.0, 1.0)],
+            });
+            let axes = Axes {
+                title: format!("ROC, one action against the rest, {p} (macro AUC {})", metrics::show(c.auc_macro)),
+                x: "false positive rate".into(),
+                y: "true positive rate".into(),
+                y_range: Some((0.0, 1.02)),
+            };
+            out.push(figure(
+                "fig15_roc.png",
+                F15,
+                format!("For each action, true against false positive rate as the threshold on {p}'s score for that action (softmax of the Q-values) sweeps, on the closed-loop test steps."),
+                plot::line_chart(&axes, &series, false),
+            )?);
+        }
+        _ => out.push(missing(F15, "metrics.json has no ROC curves for the policy shown (a policy without scores, or AUC undefined)")),
+    }
+    Ok(out)
+}
+
+fn confusion_panel(title: &str, c: &Classification, actions: &[String]) -> HeatPanel {
+    HeatPanel {
+        title: title.to_string(),
+        x: "chosen action".into(),
+        y: "oracle label".into(),
+        columns: actions.to_vec(),
+        rows: actions.to_vec(),
+        values: c
+            .confusion
+            .iter()
+            .map(|r| r.iter().map(|v| Some(*v)).collect())
+            .collect(),
+        annotate: true,
+    }
+}
+
+/// Fig. 11: the paper's metrics for every policy (closed loop) and the paper's values.
+fn bars(m: &Metrics) -> Result<Block, ReportError> {
+    let cats: Vec<String> = PAPER.iter().map(|p| p.1.to_string()).collect();
+    let mut series: Vec<(String, Vec<Option<f64>>)> = m
+        .policies
+        .iter()
+        .filter_map(|(name, p)| {
+            let c = p.classification.as_ref()?;
+            Some((name.clone(), PAPER.iter().map(|k| value(c, k.0)).collect()))
+        })
+        .collect();
+    series.push((
+        "paper (reported)".into(),
+        PAPER.iter().map(|k| Some(k.2)).collect(),
+    ));
+    let axes = Axes {
+        title: "Classification metrics on the test scenes".into(),
+        x: String::new(),
+        y: "value".into(),
+        y_range: Some((0.0, 1.12)),
+    };
+    figure(
+        "fig11_metrics.png",
+        "Fig. 11: performance metrics",
+        "Accuracy and macro precision, recall, F1 and AUC of each policy's actions against the oracle label over the closed-loop test steps, beside the values the paper reports.".into(),
+        plot::bars(&axes, &cats, &series),
+    )
+}
+
+/// The baseline table (closed loop) and the open-loop table: every policy, every metric, with
+/// the 95% interval where the evaluate stage gave one, and the metric's definition.
+pub fn tables(m: &Metrics, raw: &Json) -> Vec<Block> {
+    let flat = metrics::flatten(raw);
+    let mut out = vec![Block::Heading(
+        2,
+        "Baselines on the held-out test scenes".into(),
+    )];
+    if let Some(l) = &m.label {
+        out.push(Block::Para(format!("Label: {l}")));
+    }
+    let policies: Vec<&String> = m.policies.keys().collect();
+    // Metric rows: `section.key` for every scalar any policy has (per-action detail left out).
+    let mut keys: Vec<String> = Vec::new();
+    for k in flat.keys() {
+        let parts: Vec<&str> = k.splitn(4, '.').collect();
+        if let ["policies", _, section, key] = parts.as_slice() {
+            if key.contains('.') {
+                continue;
+            }
+            let row = format!("{section}.{key}");
+            if !keys.contains(&row) {
+                keys.push(row);
+            }
+        }
+    }
+    keys.sort_by_key(|k| (!k.starts_with("classification"), k.clone()));
+    let mut header = vec!["metric".to_string()];
+    header.extend(
+        policies
+            .iter()
+            .map(|p| format!("{p} ({})", m.policies[*p].kind)),
+    );
+    header.push("definition".into());
+    let rows: Vec<Vec<String>> = keys
+        .iter()
+        .map(|k| {
+            let (section, key) = k.split_once('.').unwrap_or(("", k));
+            let mut row = vec![k.clone()];
+            for p in &policies {
+                let v = flat.get(&format!("policies.{p}.{k}")).copied();
+                let mut cell = match v {
+                    Some(v) => metrics::show(v),
+                    None => "-".to_string(),
+                };
+                if let Some((lo, hi)) = metrics::interval(raw, p, section, key) {
+                    cell.push_str(&format!(
+                        " [{}, {}]",
+                        metrics::show(Some(lo)),
+                        metrics::show(Some(hi))
+                    ));
+                }
+                row.push(cell);
+            }
+            row.push(m.definition(k).unwrap_or("").to_string());
+            row
+        })
+        .collect();
+    out.push(Block::Para("Closed loop: each policy drives the microscope on the same test scenes (episode seeds never used in training). Brackets: 95% bootstrap interval over episodes, where computed.".into()));
+    out.push(Block::Table { header, rows });
+    if !m.open_loop.is_empty() {
+        let mut header = vec!["metric".to_string()];
+        header.extend(m.open_loop.keys().cloned());
+        let mut okeys: Vec<String> = flat
+            .keys()
+            .filter_map(|k| {
+                let parts: Vec<&str> = k.splitn(4, '.').collect();
+                match parts.as_slice() {
+                    ["open_loop", _, "classification", key] if !key.contains('.') => {
+                        Some(key.to_string())
+                    }
+                    _ => None,
+                }
+            })
+            .collect();
+        okeys.sort();
+        okeys.dedup();
+        let rows = okeys
+            .iter()
+            .map(|k| {
+                let mut row = vec![format!("classification.{k}")];
+                for p in m.open_loop.keys() {
+                    row.push(
+                        flat.get(&format!("open_loop.{p}.classification.{k}"))
+                            .map(|v| metrics::show(*v))
+                            .unwrap_or_else(|| "-".into()),
+                    );
+                }
+                row
+            })
+            .collect();
+        out.push(Block::Para("Open loop: the policy's action on each frame of the render stage's test split against its oracle label.".into()));
+        out.push(Block::Table { header, rows });
+    }
+    out
+}
+
+/// The paper's reported figures beside ours for the `primary` policy.
+pub fn paper_table(m: &Metrics, primary: Option<&str>) -> Vec<Block> {
+    let Some(p) = primary else {
+        return vec![missing("Paper comparison", "metrics.json has no policies")];
+    };
+    let closed = m.policies.get(p).and_then(|x| x.classification.as_ref());
+    let open = m.open_loop.get(p).and_then(|x| x.classification.as_ref());
+    let rows = PAPER
+        .iter()
+        .map(|(key, name, paper)| {
+            vec![
+                name.to_string(),
+                metrics::show(Some(*paper)),
+                metrics::show(closed.and_then(|c| value(c, key))),
+                metrics::show(open.and_then(|c| value(c, key))),
+            ]
+        })
+        .collect();
+    vec![
+        Block::Heading(2, "The paper's reported figures beside ours".into()),
+        Block::Para(format!("Ours: policy {p}; precision, recall, F1 and AUC are macro averages over the actions. The paper does not say how it averaged them, nor on what test set.")),
+        Block::Table {
+            header: vec!["metric".into(), "paper".into(), format!("{p}, closed loop"), format!("{p}, open loop")],
+            rows,
+        },
+    ]
+}

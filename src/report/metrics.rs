@@ -1,0 +1,238 @@
+//! The evaluate stage's `metrics.json`, read side (keys as in the evaluate contract): a typed
+//! view of the parts the figures draw (actions, confusion matrices, ROC curves), and every
+//! numeric metric flattened to a dotted key for the tables and `fovea diff`, so that a metric
+//! the evaluate stage adds shows up without a change here.
+
+use serde::Deserialize;
+use serde_json::Value as Json;
+use std::collections::BTreeMap;
+
+/// The parts of `metrics.json` the report reads by name. Unknown keys are allowed: other
+/// tools and later versions may add to the file.
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct Metrics {
+    #[serde(default)]
+    pub actions: Vec<String>,
+    /// One sentence saying what the label (the oracle action) is.
+    #[serde(default)]
+    pub label: Option<String>,
+    /// One-sentence definitions by metric key.
+    #[serde(default)]
+    pub definitions: BTreeMap<String, String>,
+    #[serde(default)]
+    pub policies: BTreeMap<String, Policy>,
+    #[serde(default)]
+    pub open_loop: BTreeMap<String, OpenLoop>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct Policy {
+    #[serde(default)]
+    pub kind: String,
+    #[serde(default)]
+    pub classification: Option<Classification>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct OpenLoop {
+    #[serde(default)]
+    pub classification: Option<Classification>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct Classification {
+    #[serde(default)]
+    pub frames: Option<f64>,
+    #[serde(default)]
+    pub accuracy: Option<f64>,
+    #[serde(default)]
+    pub precision_macro: Option<f64>,
+    #[serde(default)]
+    pub recall_macro: Option<f64>,
+    #[serde(default)]
+    pub f1_macro: Option<f64>,
+    #[serde(default)]
+    pub auc_macro: Option<f64>,
+    #[serde(default)]
+    pub per_action: BTreeMap<String, PerAction>,
+    /// Rows: oracle label; columns: chosen action; counts.
+    #[serde(default)]
+    pub confusion: Vec<Vec<f64>>,
+    #[serde(default)]
+    pub roc: BTreeMap<String, Roc>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct PerAction {
+    #[serde(default)]
+    pub auc: Option<f64>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct Roc {
+    pub fpr: Vec<f64>,
+    pub tpr: Vec<f64>,
+}
+
+impl Metrics {
+    pub fn parse(raw: &Json) -> Result<Metrics, serde_json::Error> {
+        Metrics::deserialize(raw)
+    }
+
+    /// The policy the per-policy figures show: `wanted` if given, else the first `dqn` policy
+    /// by name, else the first policy by name.
+    pub fn primary<'a>(&'a self, wanted: Option<&'a str>) -> Option<&'a str> {
+        if let Some(w) = wanted {
+            return self.policies.contains_key(w).then_some(w);
+        }
+        self.policies
+            .iter()
+            .find(|(_, p)| p.kind == "dqn")
+            .or_else(|| self.policies.iter().next())
+            .map(|(n, _)| n.as_str())
+    }
+
+    /// The definition of a metric, looked up by its full key within a policy
+    /// (`classification.accuracy`) and then by its last part (`accuracy`).
+    pub fn definition(&self, key: &str) -> Option<&str> {
+        let last = key.rsplit('.').next().unwrap_or(key);
+        self.definitions
+            .get(key)
+            .or_else(|| self.definitions.get(last))
+            .map(String::as_str)
+    }
+}
+
+/// Sub-trees of `metrics.json` that hold metrics (the rest is provenance).
+const METRIC_ROOTS: [&str; 3] = ["policies", "open_loop", "test_scenes"];
+
+/// Keys whose values are not single metrics: curves, matrices, intervals (shown beside their
+/// metric), and text.
+const NOT_METRICS: [&str; 4] = ["confusion", "roc", "ci95", "definitions"];
+
+/// Every numeric metric as `dotted.key -> value` (None where the file has null, e.g. an AUC
+/// that is undefined), in key order.
+pub fn flatten(raw: &Json) -> BTreeMap<String, Option<f64>> {
+    fn walk(v: &Json, key: &str, out: &mut BTreeMap<String, Option<f64>>) {
+        match v {
+            Json::Object(map) => {
+                for (k, v) in map {
+                    if NOT_METRICS.contains(&k.as_str()) {
+                        continue;
+                    }
+                    walk(v, &format!("{key}.{k}"), out);
+                }
+            }
+            Json::Number(n) => {
+                out.insert(key.to_string(), n.as_f64());
+            }
+            Json::Null => {
+                out.insert(key.to_string(), None);
+            }
+            _ => {}
+        }
+    }
+    let mut out = BTreeMap::new();
+    for root in METRIC_ROOTS {
+        if let Some(v) = raw.get(root) {
+            walk(v, root, &mut out);
+        }
+    }
+    out
+}
+
+/// The 95% interval of the metric at `policies.<p>.<section>.<key>`, from the section's
+/// `ci95` map, when the file has one.
+pub fn interval(raw: &Json, policy: &str, section: &str, key: &str) -> Option<(f64, f64)> {
+    let pair = raw
+        .get("policies")?
+        .get(policy)?
+        .get(section)?
+        .get("ci95")?
+        .get(key)?
+        .as_array()?;
+    match pair.as_slice() {
+        [lo, hi] => Some((lo.as_f64()?, hi.as_f64()?)),
+        _ => None,
+    }
+}
+
+/// A metric value as the tables print it: integers whole, others to 3 significant decimals.
+pub fn show(v: Option<f64>) -> String {
+    match v {
+        None => "n/a".to_string(),
+        Some(x) if !x.is_finite() => x.to_string(),
+        Some(x) if x.fract() == 0.0 && x.abs() < 1e12 => format!("{x:.0}"),
+        Some(x) if x.abs() >= 100.0 => format!("{x:.1}"),
+        Some(x) => format!("{x:.3}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn sample() -> Json {
+        json!({
+            "seed": 7,
+            "actions": ["a", "b"],
+            "definitions": {"accuracy": "share of frames where the chosen action is the label"},
+            "policies": {
+                "random": {"kind": "random", "classification": {"accuracy": 0.5, "auc_macro": null,
+                    "confusion": [[1, 1], [1, 1]]}},
+                "dqn": {"kind": "dqn", "classification": {"accuracy": 0.9, "frames": 10,
+                    "roc": {"a": {"fpr": [0, 1], "tpr": [0, 1]}}},
+                    "control": {"in_view_fraction": 0.99, "ci95": {"in_view_fraction": [0.97, 1.0]}}}
+            }
+        })
+    }
+
+    #[test]
+    fn flattens_numeric_metrics_only() {
+        let flat = flatten(&sample());
+        let keys: Vec<&str> = flat.keys().map(String::as_str).collect();
+        assert_eq!(
+            keys,
+            vec![
+                "policies.dqn.classification.accuracy",
+                "policies.dqn.classification.frames",
+                "policies.dqn.control.in_view_fraction",
+                "policies.random.classification.accuracy",
+                "policies.random.classification.auc_macro",
+            ]
+        );
+        assert_eq!(flat["policies.random.classification.auc_macro"], None);
+        assert_eq!(
+            interval(&sample(), "dqn", "control", "in_view_fraction"),
+            Some((0.97, 1.0))
+        );
+        assert_eq!(interval(&sample(), "dqn", "control", "nope"), None);
+    }
+
+    #[test]
+    fn picks_the_primary_policy_and_definitions() {
+        let m = Metrics::parse(&sample()).unwrap();
+        assert_eq!(m.primary(None), Some("dqn"));
+        assert_eq!(m.primary(Some("random")), Some("random"));
+        assert_eq!(m.primary(Some("nope")), None);
+        assert!(m.definition("classification.accuracy").is_some());
+        assert_eq!(
+            m.policies["random"]
+                .classification
+                .as_ref()
+                .unwrap()
+                .confusion
+                .len(),
+            2
+        );
+    }
+
+    #[test]
+    fn shows_numbers() {
+        assert_eq!(show(Some(720.0)), "720");
+        assert_eq!(show(Some(0.96543)), "0.965");
+        assert_eq!(show(Some(123.456)), "123.5");
+        assert_eq!(show(None), "n/a");
+    }
+}

@@ -1,0 +1,269 @@
+//! The report stage's content: `report.md`, a self-contained `report.html`, a copy of the
+//! evaluate stage's `metrics.json` and the figures as PNG, built from one run's outputs.
+//!
+//! - [`sources`]: which stage folders a report reads (through the stage graph);
+//! - [`metrics`], [`tables`]: its inputs (metrics.json; predictions.parquet and steps.csv as
+//!   polars DataFrames), [`aggregate`]: the polars aggregations over them;
+//! - [`figures`]: the paper's figures (Figs 8-19) from our run, by family, drawn with
+//!   [`plot`]; [`provenance`]: how the run was made;
+//! - [`doc`]: the document model, rendered by [`markdown`] and [`html`];
+//! - [`diff`]: `fovea diff`, two reports' metrics side by side.
+//!
+//! Everything in a report except the timing block (wall time and peak memory) is a function of
+//! the run's outputs, so two runs of the same pipeline give identical figures, metrics.json and,
+//! timing aside, identical text.
+
+pub mod aggregate;
+pub mod diff;
+pub mod doc;
+pub mod figures;
+pub mod html;
+pub mod markdown;
+pub mod metrics;
+pub mod plot;
+pub mod provenance;
+pub mod sources;
+pub mod tables;
+
+use crate::agent::log::TrainingLog;
+use crate::pipeline::config::ReportConfig;
+use crate::pipeline::Pipeline;
+use doc::{Block, Document};
+use figures::training::TrainLogs;
+use metrics::Metrics;
+use serde_json::Value as Json;
+use sources::Sources;
+use std::path::{Path, PathBuf};
+
+pub use sources::StageRef;
+
+/// File names inside the report folder.
+pub const MARKDOWN: &str = "report.md";
+pub const HTML: &str = "report.html";
+pub const METRICS: &str = "metrics.json";
+pub const PREDICTIONS: &str = "predictions.parquet";
+pub const STEPS: &str = "steps.csv";
+
+/// Why a report could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Input { path: PathBuf, message: String },
+    #[error(transparent)]
+    Table(#[from] tables::TableError),
+    #[error(transparent)]
+    Log(#[from] crate::agent::log::LogError),
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
+    #[error("figure {figure}: {source}")]
+    Plot {
+        figure: String,
+        #[source]
+        source: plot::PlotError,
+    },
+    #[error("aggregating the report's tables: {0}")]
+    Polars(#[from] polars::prelude::PolarsError),
+}
+
+impl ReportError {
+    pub fn io(path: &Path, source: std::io::Error) -> ReportError {
+        ReportError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
+}
+
+/// A finished report, in memory: the files to write, by path relative to the report folder.
+#[derive(Debug, Clone)]
+pub struct Built {
+    pub files: Vec<(String, Vec<u8>)>,
+    pub figures: usize,
+}
+
+/// The headline numbers of the shown policy.
+fn at_a_glance(raw: &Json, policy: &str) -> Vec<String> {
+    let flat = metrics::flatten(raw);
+    let get = |k: &str| {
+        flat.get(&format!("policies.{policy}.{k}"))
+            .copied()
+            .flatten()
+    };
+    let mut out = Vec::new();
+    for (key, what) in [
+        (
+            "classification.accuracy",
+            "accuracy against the oracle label",
+        ),
+        ("classification.f1_macro", "macro F1"),
+        ("classification.auc_macro", "macro AUC"),
+        (
+            "control.in_view_fraction",
+            "share of steps with the marker in view",
+        ),
+        ("control.centring_error_mm_mean", "mean centring error, mm"),
+        (
+            "control.episodes_lost",
+            "test episodes in which the marker was lost",
+        ),
+    ] {
+        if let Some(v) = get(key) {
+            out.push(format!("{what}: {}", metrics::show(Some(v))));
+        }
+    }
+    out
+}
+
+/// Builds the report for the stages in `sources` (see the module doc for what it holds).
+pub fn build(
+    pipeline: &Pipeline,
+    sources: &Sources,
+    cfg: &ReportConfig,
+) -> Result<Built, ReportError> {
+    let eval_dir = &sources.evaluate.dir;
+    let metrics_path = eval_dir.join(METRICS);
+    let metrics_bytes =
+        std::fs::read(&metrics_path).map_err(|e| ReportError::io(&metrics_path, e))?;
+    let bad = |message: String| ReportError::Input {
+        path: metrics_path.clone(),
+        message,
+    };
+    let raw: Json =
+        serde_json::from_slice(&metrics_bytes).map_err(|e| bad(format!("not JSON: {e}")))?;
+    let mut m = Metrics::parse(&raw)
+        .map_err(|e| bad(format!("does not follow the evaluate contract: {e}")))?;
+    let primary = match &cfg.policy {
+        Some(p) => Some(m.primary(Some(p)).ok_or_else(|| {
+            bad(format!(
+                "the report's policy {p:?} is not among the evaluated policies ({})",
+                m.policies.keys().cloned().collect::<Vec<_>>().join(", ")
+            ))
+        })?),
+        None => m.primary(None),
+    }
+    .map(str::to_string);
+
+    let frames = match &sources.render {
+        Some(r) if r.dir.join("test.parquet").exists() => {
+            Some(crate::dataset::read_frames(&r.dir.join("test.parquet"))?)
+        }
+        _ => None,
+    };
+    if m.actions.is_empty() {
+        if let Some((_, meta)) = &frames {
+            m.actions = meta.action_names.clone();
+        }
+    }
+    let pred_path = eval_dir.join(PREDICTIONS);
+    let predictions = if pred_path.exists() {
+        Some(tables::read_predictions(&pred_path, m.actions.len())?)
+    } else {
+        None
+    };
+    let mut logs = Vec::new();
+    for t in &sources.trains {
+        let steps_path = t.dir.join(STEPS);
+        logs.push(TrainLogs {
+            stage: t.name.clone(),
+            log: TrainingLog::read(&t.dir)?,
+            steps: if steps_path.exists() {
+                Some(tables::read_steps(&steps_path)?)
+            } else {
+                None
+            },
+        });
+    }
+
+    let mut blocks = Vec::new();
+    let c = &pipeline.config;
+    blocks.push(Block::Para(format!(
+        "What this run of pipeline {} measured: how well each policy keeps the instrument's marker centred in the microscope's field of view on held-out test scenes, against which baselines, and how the run was made. Every number and figure below comes from this run's outputs.",
+        c.name
+    )));
+    if let Some(p) = &primary {
+        let glance = at_a_glance(&raw, p);
+        if !glance.is_empty() {
+            blocks.push(Block::Heading(
+                2,
+                format!("At a glance: {p} ({})", m.policies[p].kind),
+            ));
+            blocks.push(Block::List(glance));
+        }
+    }
+    blocks.extend(figures::evaluation::tables(&m, &raw));
+    blocks.extend(figures::evaluation::paper_table(&m, primary.as_deref()));
+    if !m.definitions.is_empty() {
+        blocks.push(Block::Heading(2, "Metric definitions".into()));
+        blocks.push(Block::List(
+            m.definitions
+                .iter()
+                .map(|(k, d)| format!("{k}: {d}"))
+                .collect(),
+        ));
+    }
+    blocks.push(Block::Heading(2, "Test-set classification".into()));
+    blocks.extend(figures::evaluation::figures(&m, primary.as_deref())?);
+    blocks.push(Block::Heading(2, "Behaviour on the test scenes".into()));
+    match (&predictions, &primary) {
+        (Some(df), Some(p)) => blocks.extend(figures::behaviour::figures(df, p, &m.actions)?),
+        _ => blocks.push(figures::missing(
+            "Figs 14, 16, 17, 18",
+            format!("the evaluate stage wrote no {PREDICTIONS} (or evaluated no policy)"),
+        )),
+    }
+    if cfg.sample_frames > 0 {
+        blocks.push(Block::Heading(2, "Sample test frames".into()));
+        match &frames {
+            Some((f, _)) => blocks.extend(figures::frames::strip(
+                f,
+                cfg.sample_frames,
+                predictions.as_ref(),
+                primary.as_deref(),
+                &m.actions,
+            )?),
+            None => blocks.push(figures::missing(
+                "Sample test frames",
+                "no render stage upstream wrote a test split",
+            )),
+        }
+    }
+    blocks.push(Block::Heading(2, "Training".into()));
+    blocks.extend(figures::training::curves(&logs)?);
+    blocks.extend(figures::training::early_late(&logs, &m.actions)?);
+    blocks.extend(provenance::blocks(pipeline, sources, &raw)?);
+
+    let doc = Document {
+        title: format!("fovea report: {}", c.name),
+        blocks,
+    };
+    let mut files: Vec<(String, Vec<u8>)> = vec![
+        (MARKDOWN.to_string(), markdown::render(&doc).into_bytes()),
+        (HTML.to_string(), html::render(&doc).into_bytes()),
+        (METRICS.to_string(), metrics_bytes),
+    ];
+    let figs = doc.figures();
+    let count = figs.len();
+    files.extend(figs.into_iter().map(|f| (f.file.clone(), f.png.clone())));
+    Ok(Built {
+        files,
+        figures: count,
+    })
+}
+
+/// Writes a built report's files under `dir` (creating `figures/`).
+pub fn write_files(built: &Built, dir: &Path) -> Result<(), ReportError> {
+    for (name, bytes) in &built.files {
+        let path = dir.join(name);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| ReportError::io(parent, e))?;
+        }
+        std::fs::write(&path, bytes).map_err(|e| ReportError::io(&path, e))?;
+    }
+    Ok(())
+}

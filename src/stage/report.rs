@@ -1,0 +1,48 @@
+//! The `report` stage: finds its evaluate stage and everything upstream of it through the stage
+//! graph ([`crate::report::sources`]), builds the report and writes `reports/<pipeline>/` as
+//! one unit: files go to a hidden partial folder, swapped in with a manifest when complete, and
+//! an existing folder is replaced only if fovea wrote every file in it.
+
+use super::output::StageDir;
+use super::{StageContext, StageError, StageSummary};
+use crate::pipeline::config::ReportConfig;
+use crate::report::{self, sources::Sources};
+use std::time::Instant;
+
+pub fn run(ctx: &StageContext, name: &str, cfg: &ReportConfig) -> Result<StageSummary, StageError> {
+    let sources = Sources::resolve(ctx.pipeline, &ctx.root, &cfg.inputs).map_err(|message| {
+        StageError::Input {
+            stage: name.to_string(),
+            message,
+        }
+    })?;
+    run_with(ctx, name, cfg, &sources)
+}
+
+/// Runs the stage on already resolved `sources` (tests point it at stage folders directly).
+pub fn run_with(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &ReportConfig,
+    sources: &Sources,
+) -> Result<StageSummary, StageError> {
+    let start = Instant::now();
+    let built = report::build(ctx.pipeline, sources, cfg)?;
+    let reports = ctx.root.join("reports");
+    let out = StageDir::begin_in(&reports, &ctx.pipeline.config.name, ctx.force)?;
+    report::write_files(&built, out.partial())?;
+    let manifest = ctx.manifest(
+        name,
+        "report",
+        built.figures as u64,
+        start.elapsed().as_secs_f64(),
+    );
+    let dir = out.commit(manifest)?;
+    Ok(StageSummary {
+        stage: name.to_string(),
+        kind: "report",
+        dir,
+        rows: built.figures as u64,
+        wall_s: start.elapsed().as_secs_f64(),
+    })
+}

@@ -1,0 +1,187 @@
+//! The report stage on a tiny pipeline (with the fixture evaluate stage of
+//! `report_fixture`): every file and figure is written and decodes, the tables show what
+//! metrics.json holds, the same pipeline twice gives identical metrics.json, figures and (timing
+//! aside) text, a folder with a user's file is not replaced, and `fovea diff` compares two runs.
+
+mod common;
+mod report_fixture;
+
+use fovea::report::doc::without_timing;
+use report_fixture::{make_report, pipeline, report_only};
+use std::path::Path;
+use std::process::Command;
+
+const FIGURES: [&str; 16] = [
+    "fig08_accuracy.png",
+    "fig09_loss.png",
+    "fig10_confusion.png",
+    "fig11_metrics.png",
+    "fig12_reward.png",
+    "fig13_length.png",
+    "fig14a_states_over_time.png",
+    "fig14b_actions_over_time.png",
+    "fig15_roc.png",
+    "fig16_state_action_scatter.png",
+    "fig17a_state_histogram.png",
+    "fig17b_action_histogram.png",
+    "fig18_q_heatmap.png",
+    "frames_strip.png",
+    "../report.md",
+    "../report.html",
+];
+
+fn decode_png(bytes: &[u8]) -> (u32, u32) {
+    let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
+        .read_info()
+        .unwrap();
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    (info.width, info.height)
+}
+
+fn read(p: &Path) -> Vec<u8> {
+    std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+#[test]
+fn report_is_complete_reproducible_and_owned() {
+    let a = common::scratch("report-a");
+    let b = common::scratch("report-b");
+    let p = pipeline();
+    let summary = make_report(&a, &p).unwrap();
+    make_report(&b, &p).unwrap();
+    let ra = a.join("reports/rtiny");
+    let rb = b.join("reports/rtiny");
+    assert_eq!(summary.dir, ra);
+
+    // Every figure exists and decodes; Fig. 19 is a note, since the train stage writes no
+    // steps.csv yet.
+    for f in FIGURES.iter().filter(|f| f.ends_with(".png")) {
+        let (w, h) = decode_png(&read(&ra.join("figures").join(f)));
+        assert!(w >= 300 && h >= 200, "{f}: {w}x{h}");
+    }
+    let md = String::from_utf8(read(&ra.join("report.md"))).unwrap();
+    assert!(md.contains("**Fig. 19: state and action distributions, early versus late in training**: not drawn. no train stage upstream wrote steps.csv"), "{md}");
+    for f in FIGURES.iter().filter(|f| f.ends_with(".png")) {
+        assert!(
+            md.contains(&format!("](figures/{f})")),
+            "report.md links {f}"
+        );
+    }
+    // metrics.json is the evaluate stage's, byte for byte, and the tables show its numbers.
+    let metrics = read(&a.join("datasets/rtiny/evaluate/metrics.json"));
+    assert_eq!(read(&ra.join("metrics.json")), metrics);
+    let m: serde_json::Value = serde_json::from_slice(&metrics).unwrap();
+    let acc = m["policies"]["dqn"]["classification"]["accuracy"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        md.contains(&format!("| classification.accuracy | {acc:.3} |")),
+        "{md}"
+    );
+    assert!(
+        md.contains("| accuracy | 0.950 |"),
+        "the paper's accuracy beside ours"
+    );
+    let iv = m["policies"]["dqn"]["control"]["ci95"]["in_view_fraction"]
+        .as_array()
+        .unwrap();
+    assert!(
+        md.contains(&format!(
+            "[{:.3}, {:.3}]",
+            iv[0].as_f64().unwrap(),
+            iv[1].as_f64().unwrap()
+        )),
+        "intervals shown"
+    );
+    assert!(md.contains("git commit: "), "provenance");
+    assert!(md.contains("render/test.parquet"), "dataset file hashes");
+    assert!(
+        md.contains("kind: report") || md.contains("name: rtiny"),
+        "the pipeline as run"
+    );
+    // The manifest lists the figures inside figures/.
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&read(&ra.join("fovea-stage.json"))).unwrap();
+    let listed: Vec<&str> = manifest["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f[0].as_str().unwrap())
+        .collect();
+    assert!(
+        listed.contains(&"figures/fig10_confusion.png") && listed.contains(&"report.html"),
+        "{listed:?}"
+    );
+
+    // Same pipeline twice: identical metrics.json and figures; text identical but for timing.
+    assert_eq!(
+        read(&rb.join("metrics.json")),
+        read(&ra.join("metrics.json"))
+    );
+    for f in FIGURES.iter().filter(|f| f.ends_with(".png")) {
+        assert!(
+            read(&ra.join("figures").join(f)) == read(&rb.join("figures").join(f)),
+            "{f} differs between runs"
+        );
+    }
+    for f in ["report.md", "report.html"] {
+        let ta = String::from_utf8(read(&ra.join(f))).unwrap();
+        let tb = String::from_utf8(read(&rb.join(f))).unwrap();
+        assert_eq!(
+            without_timing(&ta),
+            without_timing(&tb),
+            "{f} differs outside its timing block"
+        );
+    }
+
+    // `fovea diff` of the two runs: every metric, no change.
+    let out = Command::new(env!("CARGO_BIN_EXE_fovea"))
+        .args([
+            "diff",
+            ra.to_str().unwrap(),
+            rb.to_str().unwrap(),
+            "--format",
+            "json",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let d: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let rows = d["metrics"].as_array().unwrap();
+    assert!(rows
+        .iter()
+        .any(|r| r["metric"] == "policies.dqn.classification.accuracy"));
+    assert!(
+        rows.iter()
+            .all(|r| r["change"].is_null() || r["change"] == 0.0),
+        "{d}"
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_fovea"))
+        .args([
+            "diff",
+            ra.to_str().unwrap(),
+            rb.join("metrics.json").to_str().unwrap(),
+            "--format",
+            "markdown",
+        ])
+        .output()
+        .unwrap();
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        text.starts_with("| metric |")
+            && text.contains("| policies.random.control.in_view_fraction | 0.500 | 0.500 | 0 |"),
+        "{text}"
+    );
+
+    // A user's file in the report folder stops the next run; fovea's own folder is replaced.
+    report_only(&a, &p, false).unwrap();
+    std::fs::write(ra.join("figures/notes.txt"), b"mine").unwrap();
+    let err = report_only(&a, &p, false).unwrap_err().to_string();
+    assert!(err.contains("figures/notes.txt"), "{err}");
+    assert!(ra.join("figures/notes.txt").exists());
+}
