@@ -2,7 +2,7 @@
 //! with its change (B minus A), as an aligned text table, Markdown or JSON. A report is named
 //! by its folder (`reports/<pipeline>/`, or an evaluate stage's folder) or its metrics file.
 
-use super::metrics::{flatten, show};
+use super::metrics::{flatten, integer_keys, show_as};
 use super::{ReportError, METRICS};
 use serde_json::{json, Value as Json};
 use std::collections::{BTreeMap, BTreeSet};
@@ -23,7 +23,12 @@ pub struct Row {
     pub metric: String,
     pub a: Option<Option<f64>>,
     pub b: Option<Option<f64>>,
+    /// Both reports write it as a whole number (a count).
+    pub integer: bool,
 }
+
+/// One report's metrics: values by dotted key, and the keys written as whole numbers.
+pub type Flat = (BTreeMap<String, Option<f64>>, BTreeSet<String>);
 
 impl Row {
     /// B minus A, where both are numbers.
@@ -42,7 +47,7 @@ pub fn metrics_path(arg: &Path) -> PathBuf {
 }
 
 /// Every metric of the report at `arg`, flattened (see [`flatten`]).
-pub fn load(arg: &Path) -> Result<BTreeMap<String, Option<f64>>, ReportError> {
+pub fn load(arg: &Path) -> Result<Flat, ReportError> {
     let path = metrics_path(arg);
     let text = std::fs::read_to_string(&path).map_err(|e| ReportError::io(&path, e))?;
     let raw: Json = serde_json::from_str(&text).map_err(|e| ReportError::Input {
@@ -55,25 +60,27 @@ pub fn load(arg: &Path) -> Result<BTreeMap<String, Option<f64>>, ReportError> {
             message: "has no \"policies\": not a fovea metrics.json".into(),
         });
     }
-    Ok(flatten(&raw))
+    Ok((flatten(&raw), integer_keys(&raw)))
 }
 
 /// The union of both reports' metrics, in key order.
-pub fn rows(a: &BTreeMap<String, Option<f64>>, b: &BTreeMap<String, Option<f64>>) -> Vec<Row> {
-    let keys: BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+pub fn rows(a: &Flat, b: &Flat) -> Vec<Row> {
+    let keys: BTreeSet<&String> = a.0.keys().chain(b.0.keys()).collect();
     keys.into_iter()
         .map(|k| Row {
             metric: k.clone(),
-            a: a.get(k).copied(),
-            b: b.get(k).copied(),
+            a: a.0.get(k).copied(),
+            b: b.0.get(k).copied(),
+            integer: (a.1.contains(k) || !a.0.contains_key(k))
+                && (b.1.contains(k) || !b.0.contains_key(k)),
         })
         .collect()
 }
 
-fn cell(v: Option<Option<f64>>) -> String {
+fn cell(v: Option<Option<f64>>, integer: bool) -> String {
     match v {
         None => "absent".into(),
-        Some(v) => show(v),
+        Some(v) => show_as(v, integer),
     }
 }
 
@@ -115,8 +122,8 @@ pub fn render(rows: &[Row], format: Format, names: (&str, &str)) -> String {
                 s.push_str(&format!(
                     "| {} | {} | {} | {} |\n",
                     r.metric,
-                    cell(r.a),
-                    cell(r.b),
+                    cell(r.a, r.integer),
+                    cell(r.b, r.integer),
                     change_cell(r)
                 ));
             }
@@ -129,10 +136,14 @@ pub fn render(rows: &[Row], format: Format, names: (&str, &str)) -> String {
                 names.1.into(),
                 "change".into(),
             ])
-            .chain(
-                rows.iter()
-                    .map(|r| [r.metric.clone(), cell(r.a), cell(r.b), change_cell(r)]),
-            )
+            .chain(rows.iter().map(|r| {
+                [
+                    r.metric.clone(),
+                    cell(r.a, r.integer),
+                    cell(r.b, r.integer),
+                    change_cell(r),
+                ]
+            }))
             .collect();
             let mut width = [0usize; 4];
             for row in &table {
@@ -165,7 +176,7 @@ pub fn render(rows: &[Row], format: Format, names: (&str, &str)) -> String {
 mod tests {
     use super::*;
 
-    fn maps() -> (BTreeMap<String, Option<f64>>, BTreeMap<String, Option<f64>>) {
+    fn maps() -> (Flat, Flat) {
         let a = BTreeMap::from([
             (
                 "policies.dqn.classification.accuracy".to_string(),
@@ -174,6 +185,10 @@ mod tests {
             ("policies.dqn.classification.auc_macro".to_string(), None),
             ("policies.old.control.steps".to_string(), Some(10.0)),
         ]);
+        let a = (
+            a,
+            BTreeSet::from(["policies.old.control.steps".to_string()]),
+        );
         let b = BTreeMap::from([
             (
                 "policies.dqn.classification.accuracy".to_string(),
@@ -203,7 +218,10 @@ mod tests {
                 && lines[1].ends_with("+0.0500"),
             "{table}"
         );
-        assert!(lines[3].contains("absent"));
+        assert!(
+            lines[3].contains("absent") && lines[3].contains(" 10 "),
+            "{table}"
+        );
         let md = render(&r, Format::Markdown, ("A", "B"));
         assert!(
             md.contains("| policies.dqn.classification.auc_macro | n/a | 0.900 | - |"),

@@ -2,8 +2,9 @@
 //! embedded as a base64 `data:` URI, no script or font from elsewhere, so the page opens
 //! offline and asks for nothing over the network.
 //!
-//! A small inline script checks the page itself once loaded: it decodes every image and counts
-//! resources fetched over http(s), and writes the results to `<body>` attributes
+//! A small inline script checks the page itself once loaded: it draws every image (which
+//! decodes it; a broken one has no size or fails to draw) and counts resources fetched over
+//! http(s), and writes the results to `<body>` attributes
 //! (`data-images`, `data-images-decoded`, `data-network-requests`, `data-check="done"`), which
 //! the browser test reads from the DOM.
 
@@ -53,14 +54,14 @@ th{background:#f2f2f2}figure{margin:1.5em 0}img{max-width:100%;border:1px solid 
 pre{background:#f7f7f7;padding:1em;overflow:auto;font-size:0.85em}.missing{border-left:4px solid #d55e00;padding:0.3em 1em;background:#fff6f0}";
 
 const CHECK_SCRIPT: &str = "window.addEventListener('load',function(){\
-var imgs=Array.prototype.slice.call(document.images);\
-Promise.all(imgs.map(function(i){return i.decode().then(function(){return i.naturalWidth>0&&i.naturalHeight>0;},function(){return false;});}))\
-.then(function(ok){var b=document.body;\
+var imgs=Array.prototype.slice.call(document.images),ok=0;\
+var c=document.createElement('canvas');c.width=1;c.height=1;var g=c.getContext('2d');\
+imgs.forEach(function(i){if(i.complete&&i.naturalWidth>0&&i.naturalHeight>0){\
+try{g.clearRect(0,0,1,1);g.drawImage(i,0,0,1,1);g.getImageData(0,0,1,1);ok++;}catch(e){}}});\
 var net=performance.getEntriesByType('resource').filter(function(e){return /^https?:/.test(e.name);}).length;\
-b.setAttribute('data-images',String(imgs.length));\
-b.setAttribute('data-images-decoded',String(ok.filter(function(x){return x;}).length));\
-b.setAttribute('data-network-requests',String(net));\
-b.setAttribute('data-check','done');});});";
+var b=document.body;b.setAttribute('data-images',String(imgs.length));\
+b.setAttribute('data-images-decoded',String(ok));\
+b.setAttribute('data-network-requests',String(net));b.setAttribute('data-check','done');});";
 
 fn block(b: &Block, out: &mut String) {
     match b {

@@ -5,7 +5,7 @@
 
 use serde::Deserialize;
 use serde_json::Value as Json;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 /// The parts of `metrics.json` the report reads by name. Unknown keys are allowed: other
 /// tools and later versions may add to the file.
@@ -113,7 +113,25 @@ const NOT_METRICS: [&str; 4] = ["confusion", "roc", "ci95", "definitions"];
 /// Every numeric metric as `dotted.key -> value` (None where the file has null, e.g. an AUC
 /// that is undefined), in key order.
 pub fn flatten(raw: &Json) -> BTreeMap<String, Option<f64>> {
-    fn walk(v: &Json, key: &str, out: &mut BTreeMap<String, Option<f64>>) {
+    leaves(raw)
+        .into_iter()
+        .map(|(k, v)| (k, v.map(|n| n.0)))
+        .collect()
+}
+
+/// The keys of [`flatten`] whose values the file writes as whole numbers (counts), which the
+/// tables print without decimals.
+pub fn integer_keys(raw: &Json) -> BTreeSet<String> {
+    leaves(raw)
+        .into_iter()
+        .filter(|(_, v)| v.is_some_and(|n| n.1))
+        .map(|(k, _)| k)
+        .collect()
+}
+
+/// Numeric leaves under the metric roots: (value, written as an integer).
+fn leaves(raw: &Json) -> BTreeMap<String, Option<(f64, bool)>> {
+    fn walk(v: &Json, key: &str, out: &mut BTreeMap<String, Option<(f64, bool)>>) {
         match v {
             Json::Object(map) => {
                 for (k, v) in map {
@@ -124,7 +142,8 @@ pub fn flatten(raw: &Json) -> BTreeMap<String, Option<f64>> {
                 }
             }
             Json::Number(n) => {
-                out.insert(key.to_string(), n.as_f64());
+                let integer = n.is_u64() || n.is_i64();
+                out.insert(key.to_string(), n.as_f64().map(|x| (x, integer)));
             }
             Json::Null => {
                 out.insert(key.to_string(), None);
@@ -157,15 +176,20 @@ pub fn interval(raw: &Json, policy: &str, section: &str, key: &str) -> Option<(f
     }
 }
 
-/// A metric value as the tables print it: integers whole, others to 3 significant decimals.
-pub fn show(v: Option<f64>) -> String {
+/// A metric value as the tables print it: counts whole, others to 3 decimals (1 above 100).
+pub fn show_as(v: Option<f64>, integer: bool) -> String {
     match v {
         None => "n/a".to_string(),
         Some(x) if !x.is_finite() => x.to_string(),
-        Some(x) if x.fract() == 0.0 && x.abs() < 1e12 => format!("{x:.0}"),
+        Some(x) if integer => format!("{x:.0}"),
         Some(x) if x.abs() >= 100.0 => format!("{x:.1}"),
         Some(x) => format!("{x:.3}"),
     }
+}
+
+/// [`show_as`] for a value that is not a count.
+pub fn show(v: Option<f64>) -> String {
+    show_as(v, false)
 }
 
 #[cfg(test)]
@@ -203,6 +227,11 @@ mod tests {
             ]
         );
         assert_eq!(flat["policies.random.classification.auc_macro"], None);
+        let ints = integer_keys(&sample());
+        assert_eq!(
+            ints.into_iter().collect::<Vec<_>>(),
+            vec!["policies.dqn.classification.frames"]
+        );
         assert_eq!(
             interval(&sample(), "dqn", "control", "in_view_fraction"),
             Some((0.97, 1.0))
@@ -230,7 +259,8 @@ mod tests {
 
     #[test]
     fn shows_numbers() {
-        assert_eq!(show(Some(720.0)), "720");
+        assert_eq!(show_as(Some(720.0), true), "720");
+        assert_eq!(show(Some(1.0)), "1.000");
         assert_eq!(show(Some(0.96543)), "0.965");
         assert_eq!(show(Some(123.456)), "123.5");
         assert_eq!(show(None), "n/a");

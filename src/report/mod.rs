@@ -90,11 +90,8 @@ pub struct Built {
 /// The headline numbers of the shown policy.
 fn at_a_glance(raw: &Json, policy: &str) -> Vec<String> {
     let flat = metrics::flatten(raw);
-    let get = |k: &str| {
-        flat.get(&format!("policies.{policy}.{k}"))
-            .copied()
-            .flatten()
-    };
+    let ints = metrics::integer_keys(raw);
+    let full = |k: &str| format!("policies.{policy}.{k}");
     let mut out = Vec::new();
     for (key, what) in [
         (
@@ -113,8 +110,9 @@ fn at_a_glance(raw: &Json, policy: &str) -> Vec<String> {
             "test episodes in which the marker was lost",
         ),
     ] {
-        if let Some(v) = get(key) {
-            out.push(format!("{what}: {}", metrics::show(Some(v))));
+        if let Some(v) = flat.get(&full(key)).copied().flatten() {
+            let shown = metrics::show_as(Some(v), ints.contains(&full(key)));
+            out.push(format!("{what}: {shown}"));
         }
     }
     out

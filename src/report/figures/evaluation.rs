@@ -148,6 +148,7 @@ fn bars(m: &Metrics) -> Result<Block, ReportError> {
 /// the 95% interval where the evaluate stage gave one, and the metric's definition.
 pub fn tables(m: &Metrics, raw: &Json) -> Vec<Block> {
     let flat = metrics::flatten(raw);
+    let ints = metrics::integer_keys(raw);
     let mut out = vec![Block::Heading(
         2,
         "Baselines on the held-out test scenes".into(),
@@ -184,9 +185,10 @@ pub fn tables(m: &Metrics, raw: &Json) -> Vec<Block> {
             let (section, key) = k.split_once('.').unwrap_or(("", k));
             let mut row = vec![k.clone()];
             for p in &policies {
-                let v = flat.get(&format!("policies.{p}.{k}")).copied();
+                let full = format!("policies.{p}.{k}");
+                let v = flat.get(&full).copied();
                 let mut cell = match v {
-                    Some(v) => metrics::show(v),
+                    Some(v) => metrics::show_as(v, ints.contains(&full)),
                     None => "-".to_string(),
                 };
                 if let Some((lo, hi)) = metrics::interval(raw, p, section, key) {
@@ -226,9 +228,10 @@ pub fn tables(m: &Metrics, raw: &Json) -> Vec<Block> {
             .map(|k| {
                 let mut row = vec![format!("classification.{k}")];
                 for p in m.open_loop.keys() {
+                    let full = format!("open_loop.{p}.classification.{k}");
                     row.push(
-                        flat.get(&format!("open_loop.{p}.classification.{k}"))
-                            .map(|v| metrics::show(*v))
+                        flat.get(&full)
+                            .map(|v| metrics::show_as(*v, ints.contains(&full)))
                             .unwrap_or_else(|| "-".into()),
                     );
                 }
