@@ -917,7 +917,7 @@ mod tests {
         assert!(shown
             .iter()
             .any(|(p, m)| p == "stages.rep2" && m.contains("at most one report stage")));
-        assert!(shown.iter().any(|(p, m)| p == "stages.rep.inputs.0"
+        assert!(shown.iter().any(|(p, m)| p == "stages.rep.inputs[0]"
             && m.contains("reads exactly one evaluate stage, but \"tr\" is a train stage")));
         assert!(shown
             .iter()

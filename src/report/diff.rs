@@ -86,7 +86,7 @@ fn cell(v: Option<Option<f64>>, integer: bool) -> String {
 
 fn change_cell(r: &Row) -> String {
     match r.change() {
-        Some(d) if d == 0.0 => "0".into(),
+        Some(0.0) => "0".into(),
         Some(d) => format!("{d:+.4}"),
         None => "-".into(),
     }
@@ -199,7 +199,7 @@ mod tests {
                 Some(0.9),
             ),
         ]);
-        (a, b)
+        (a, (b, BTreeSet::new()))
     }
 
     #[test]

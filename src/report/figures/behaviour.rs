@@ -214,7 +214,7 @@ pub fn figures(
     let q_refs: Vec<&str> = q_cols.iter().map(String::as_str).collect();
     let means = aggregate::means(&binned, &["bx", "by"], &q_refs)?;
     let w = 2.0 * reach / Q_BINS as f64;
-    let centre = |b: usize| format!("{:.1}", -reach + (b as f64 + 0.5) * w);
+    let centre = |b: usize| format!("{:.2}", -reach + (b as f64 + 0.5) * w);
     let ticks: Vec<String> = (0..Q_BINS).map(centre).collect();
     let panels: Vec<HeatPanel> = actions
         .iter()

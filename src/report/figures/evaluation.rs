@@ -134,7 +134,7 @@ fn bars(m: &Metrics) -> Result<Block, ReportError> {
         title: "Classification metrics on the test scenes".into(),
         x: String::new(),
         y: "value".into(),
-        y_range: Some((0.0, 1.12)),
+        y_range: Some((0.0, 1.35)),
     };
     figure(
         "fig11_metrics.png",

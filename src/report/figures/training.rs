@@ -229,7 +229,7 @@ pub fn early_late(logs: &[TrainLogs], actions: &[String]) -> Result<Vec<Block>, 
         title: format!("(b) Action distribution, {stage}"),
         x: "action".into(),
         y: "share of steps".into(),
-        y_range: Some((0.0, 1.05)),
+        y_range: Some((0.0, 1.35)),
     };
     let b = figure(
         "fig19b_actions_early_late.png",
