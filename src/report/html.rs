@@ -66,8 +66,7 @@ b.setAttribute('data-network-requests',String(net));b.setAttribute('data-check',
 fn block(b: &Block, out: &mut String) {
     match b {
         Block::Heading(level, text) => {
-            let l = (*level).clamp(1, 6) + 1; // the page title is the only <h1>
-            let l = l.min(6);
+            let l = (*level).clamp(2, 6); // the page title is the only <h1>
             out.push_str(&format!("<h{l}>{}</h{l}>\n", escape(text)));
         }
         Block::Para(text) => out.push_str(&format!("<p>{}</p>\n", escape(text))),

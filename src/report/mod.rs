@@ -194,6 +194,7 @@ pub fn build(
             blocks.push(Block::List(glance));
         }
     }
+    blocks.extend(figures::evaluation::bar_table(&m, &raw, primary.as_deref()));
     blocks.extend(figures::evaluation::tables(&m, &raw));
     blocks.extend(figures::evaluation::paper_table(&m, primary.as_deref()));
     if !m.definitions.is_empty() {

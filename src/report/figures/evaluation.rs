@@ -271,3 +271,78 @@ pub fn paper_table(m: &Metrics, primary: Option<&str>) -> Vec<Block> {
         },
     ]
 }
+
+/// The acceptance bar issue 4 sets for the quick preset, checked for the `primary` policy:
+/// accuracy, macro precision, recall, F1 and AUC at least 0.95, the marker in view on at least
+/// 99% of steps, and a mean centring error within 1.5 times the visual-servo controller's.
+pub fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<Block> {
+    let Some(p) = primary else {
+        return vec![];
+    };
+    let flat = metrics::flatten(raw);
+    let get = |policy: &str, key: &str| {
+        flat.get(&format!("policies.{policy}.{key}"))
+            .copied()
+            .flatten()
+    };
+    let verdict = |ok: Option<bool>| match ok {
+        Some(true) => "yes".to_string(),
+        Some(false) => "no".to_string(),
+        None => "n/a".to_string(),
+    };
+    let mut rows = Vec::new();
+    for (key, name) in [
+        ("classification.accuracy", "accuracy"),
+        ("classification.precision_macro", "macro precision"),
+        ("classification.recall_macro", "macro recall"),
+        ("classification.f1_macro", "macro F1"),
+        ("classification.auc_macro", "macro AUC"),
+    ] {
+        let v = get(p, key);
+        rows.push(vec![
+            name.to_string(),
+            ">= 0.95".into(),
+            metrics::show(v),
+            verdict(v.map(|v| v >= 0.95)),
+        ]);
+    }
+    let v = get(p, "control.in_view_fraction");
+    rows.push(vec![
+        "marker in view, share of steps".into(),
+        ">= 0.99".into(),
+        metrics::show(v),
+        verdict(v.map(|v| v >= 0.99)),
+    ]);
+    let servo = m
+        .policies
+        .iter()
+        .find(|(_, x)| x.kind == "visual_servo")
+        .map(|(n, _)| n.as_str());
+    let mine = get(p, "control.centring_error_mm_mean");
+    match servo.and_then(|s| Some((s, get(s, "control.centring_error_mm_mean")?))) {
+        Some((s, theirs)) => rows.push(vec![
+            "mean centring error, mm".into(),
+            format!(
+                "<= 1.5 x {s}'s {} = {}",
+                metrics::show(Some(theirs)),
+                metrics::show(Some(1.5 * theirs))
+            ),
+            metrics::show(mine),
+            verdict(mine.map(|v| v <= 1.5 * theirs)),
+        ]),
+        None => rows.push(vec![
+            "mean centring error, mm".into(),
+            "<= 1.5 x the visual-servo controller's".into(),
+            metrics::show(mine),
+            "n/a (no visual_servo policy evaluated)".into(),
+        ]),
+    }
+    vec![
+        Block::Heading(2, format!("Acceptance bar (issue 4), {p}")),
+        Block::Para("The bar the project set for the quick preset, on the held-out test scenes (closed loop).".into()),
+        Block::Table {
+            header: ["criterion", "required", "measured", "met"].map(String::from).to_vec(),
+            rows,
+        },
+    ]
+}
