@@ -61,7 +61,7 @@ fn report_is_complete_reproducible_and_owned() {
         assert!(w >= 300 && h >= 200, "{f}: {w}x{h}");
     }
     let md = String::from_utf8(read(&ra.join("report.md"))).unwrap();
-    assert!(md.contains("**Fig. 19: state and action distributions, early versus late in training**: not drawn. no train stage upstream wrote steps.csv"), "{md}");
+    assert!(md.contains("**Fig. 19: state and action distributions, early versus late in training**: not drawn: no train stage upstream wrote steps.csv"), "{md}");
     for f in FIGURES.iter().filter(|f| f.ends_with(".png")) {
         assert!(
             md.contains(&format!("](figures/{f})")),

@@ -103,7 +103,7 @@ fn block(b: &Block, out: &mut String) {
         }
         Block::Missing { title, reason } => {
             out.push_str(&format!(
-                "<p class=\"missing\"><b>{}</b>: not drawn. {}</p>\n",
+                "<p class=\"missing\"><b>{}</b>: not drawn: {}.</p>\n",
                 escape(title),
                 escape(reason)
             ));

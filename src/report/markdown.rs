@@ -50,7 +50,7 @@ fn block(b: &Block, out: &mut String) {
             out.push_str(&format!("*{}.* {}\n\n", f.title, f.caption));
         }
         Block::Missing { title, reason } => {
-            out.push_str(&format!("> **{title}**: not drawn. {reason}\n\n"));
+            out.push_str(&format!("> **{title}**: not drawn: {reason}.\n\n"));
         }
         Block::Code(text) => {
             out.push_str("```yaml\n");
@@ -104,6 +104,6 @@ mod tests {
         let md = render(&doc);
         assert!(md.contains("| a | b\\|c |\n|---|---|\n| 1 | 2 |\n"), "{md}");
         assert!(md.contains(&format!("{TIMING_START}\n\n3 s\n\n{TIMING_END}")));
-        assert!(md.contains("> **Fig 19**: not drawn. no steps.csv"));
+        assert!(md.contains("> **Fig 19**: not drawn: no steps.csv."));
     }
 }
