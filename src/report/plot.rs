@@ -97,6 +97,8 @@ pub struct Axes {
     pub y: String,
     /// Fixed y range; None: fitted to the data.
     pub y_range: Option<(f64, f64)>,
+    /// Names for the whole-number y values 0, 1, ... (e.g. action names); empty: numbers.
+    pub y_names: Vec<String>,
 }
 
 /// One named series of points.
@@ -161,17 +163,20 @@ pub fn line_chart(axes: &Axes, series: &[Series], steps: bool) -> Result<Vec<u8>
             .caption(&axes.title, caption_style())
             .margin(12)
             .x_label_area_size(40)
-            .y_label_area_size(60)
+            .y_label_area_size(if axes.y_names.is_empty() { 60 } else { 100 })
             .build_cartesian_2d(xs.0..xs.1, ys.0..ys.1)
             .map_err(pe)?;
-        chart
-            .configure_mesh()
-            .x_desc(&axes.x)
+        let names = &axes.y_names;
+        let y_fmt = |y: &f64| y_tick(names, *y);
+        let mut mesh = chart.configure_mesh();
+        mesh.x_desc(&axes.x)
             .y_desc(&axes.y)
             .label_style(label_style())
-            .axis_desc_style(label_style())
-            .draw()
-            .map_err(pe)?;
+            .axis_desc_style(label_style());
+        if !names.is_empty() {
+            mesh.y_labels(names.len() * 2 + 1).y_label_formatter(&y_fmt);
+        }
+        mesh.draw().map_err(pe)?;
         for (i, s) in series.iter().enumerate() {
             let c = colour(i);
             let pts: Vec<(f64, f64)> = if steps {
@@ -192,6 +197,16 @@ pub fn line_chart(axes: &Axes, series: &[Series], steps: bool) -> Result<Vec<u8>
         }
         Ok(())
     })
+}
+
+/// A y tick's text: the name of the whole-number value `y`, blank between them.
+fn y_tick(names: &[String], y: f64) -> String {
+    let i = y.round();
+    if (y - i).abs() < 1e-6 && i >= 0.0 {
+        names.get(i as usize).cloned().unwrap_or_default()
+    } else {
+        String::new()
+    }
 }
 
 fn staircase(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
@@ -469,6 +484,7 @@ mod tests {
             x: "episode".into(),
             y: "reward, mm".into(),
             y_range: None,
+            y_names: Vec::new(),
         };
         let s = vec![Series {
             name: "dqn".into(),

@@ -65,6 +65,7 @@ pub fn figures(
         x: "control step".into(),
         y: "mm (retina plane)".into(),
         y_range: None,
+        y_names: Vec::new(),
     };
     out.push(figure(
         "fig14a_states_over_time.png",
@@ -96,8 +97,9 @@ pub fn figures(
     let axes = Axes {
         title: format!("(b) Actions over test episode {first}, {policy}"),
         x: "control step".into(),
-        y: "action index".into(),
+        y: "action".into(),
         y_range: Some((-0.5, actions.len() as f64 - 0.5)),
+        y_names: actions.to_vec(),
     };
     out.push(figure(
         "fig14b_actions_over_time.png",
@@ -129,6 +131,7 @@ pub fn figures(
         x: "marker offset x, mm".into(),
         y: "marker offset y, mm".into(),
         y_range: None,
+        y_names: Vec::new(),
     };
     out.push(figure(
         "fig16_state_action_scatter.png",
@@ -162,6 +165,7 @@ pub fn figures(
         x: "marker distance from the field-of-view centre, mm".into(),
         y: "steps".into(),
         y_range: None,
+        y_names: Vec::new(),
     };
     out.push(figure(
         "fig17a_state_histogram.png",
@@ -181,6 +185,7 @@ pub fn figures(
         x: String::new(),
         y: "steps".into(),
         y_range: None,
+        y_names: Vec::new(),
     };
     out.push(figure(
         "fig17b_action_histogram.png",

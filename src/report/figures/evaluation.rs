@@ -86,6 +86,7 @@ pub fn figures(m: &Metrics, primary: Option<&str>) -> Result<Vec<Block>, ReportE
                 x: "false positive rate".into(),
                 y: "true positive rate".into(),
                 y_range: Some((0.0, 1.02)),
+                y_names: Vec::new(),
             };
             out.push(figure(
                 "fig15_roc.png",
@@ -135,6 +136,7 @@ fn bars(m: &Metrics) -> Result<Block, ReportError> {
         x: String::new(),
         y: "value".into(),
         y_range: Some((0.0, 1.35)),
+        y_names: Vec::new(),
     };
     figure(
         "fig11_metrics.png",
@@ -171,7 +173,14 @@ pub fn tables(m: &Metrics, raw: &Json) -> Vec<Block> {
             }
         }
     }
-    keys.sort_by_key(|k| (!k.starts_with("classification"), k.clone()));
+    // The paper's metrics first, in its order; then the rest, classification before control.
+    let rank = |k: &str| {
+        PAPER
+            .iter()
+            .position(|p| k == format!("classification.{}", p.0))
+            .unwrap_or(PAPER.len())
+    };
+    keys.sort_by_key(|k| (rank(k), !k.starts_with("classification"), k.clone()));
     let mut header = vec!["metric".to_string()];
     header.extend(
         policies

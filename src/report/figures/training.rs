@@ -63,6 +63,7 @@ pub fn curves(logs: &[TrainLogs]) -> Result<Vec<Block>, ReportError> {
             x: "training episodes (epochs)".into(),
             y: "accuracy".into(),
             y_range: Some((0.0, 1.05)),
+            y_names: Vec::new(),
         };
         out.push(figure(
             "fig08_accuracy.png",
@@ -80,6 +81,7 @@ pub fn curves(logs: &[TrainLogs]) -> Result<Vec<Block>, ReportError> {
             x: "training episodes (epochs)".into(),
             y: "loss".into(),
             y_range: None,
+            y_names: Vec::new(),
         };
         out.push(figure(
             "fig09_loss.png",
@@ -121,6 +123,7 @@ pub fn curves(logs: &[TrainLogs]) -> Result<Vec<Block>, ReportError> {
         x: "episode".into(),
         y: "sum of Eq. 8 rewards, mm".into(),
         y_range: None,
+        y_names: Vec::new(),
     };
     out.push(figure(
         "fig12_reward.png",
@@ -133,6 +136,7 @@ pub fn curves(logs: &[TrainLogs]) -> Result<Vec<Block>, ReportError> {
         x: "episode".into(),
         y: "steps".into(),
         y_range: None,
+        y_names: Vec::new(),
     };
     out.push(figure(
         "fig13_length.png",
@@ -218,6 +222,7 @@ pub fn early_late(logs: &[TrainLogs], actions: &[String]) -> Result<Vec<Block>, 
         x: "marker distance from the field-of-view centre, mm".into(),
         y: "share of steps".into(),
         y_range: None,
+        y_names: Vec::new(),
     };
     let a = figure(
         "fig19a_states_early_late.png",
@@ -230,6 +235,7 @@ pub fn early_late(logs: &[TrainLogs], actions: &[String]) -> Result<Vec<Block>, 
         x: "action".into(),
         y: "share of steps".into(),
         y_range: Some((0.0, 1.35)),
+        y_names: Vec::new(),
     };
     let b = figure(
         "fig19b_actions_early_late.png",
