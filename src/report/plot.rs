@@ -209,6 +209,24 @@ fn y_tick(names: &[String], y: f64) -> String {
     }
 }
 
+/// The outline of a histogram of `bins` bins of `width` from `lo`, bin `b` of height
+/// `height(b)`: up from 0 at the first edge, across each bin, down to 0 at the last edge.
+pub fn histogram_outline(
+    lo: f64,
+    width: f64,
+    bins: usize,
+    height: impl Fn(usize) -> f64,
+) -> Vec<(f64, f64)> {
+    let mut out = vec![(lo, 0.0)];
+    for b in 0..bins {
+        let h = height(b);
+        out.push((lo + b as f64 * width, h));
+        out.push((lo + (b + 1) as f64 * width, h));
+    }
+    out.push((lo + bins as f64 * width, 0.0));
+    out
+}
+
 fn staircase(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
     let mut out = Vec::with_capacity(points.len() * 2);
     for (i, &(x, y)) in points.iter().enumerate() {
@@ -320,7 +338,11 @@ pub fn bars(
                 v.map(|v| {
                     let x = i as f64 + 0.1 + (j as f64 + 0.46) * width;
                     Text::new(
-                        format!("{v:.2}"),
+                        if v.fract() == 0.0 {
+                            format!("{v:.0}")
+                        } else {
+                            format!("{v:.2}")
+                        },
                         (x, v),
                         (FONT, 10)
                             .into_font()

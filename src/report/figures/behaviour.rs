@@ -151,14 +151,9 @@ pub fn figures(
     let width = hi / ERROR_BINS as f64;
     let hist = Series {
         name: "steps".into(),
-        points: (0..ERROR_BINS as i64)
-            .map(|b| {
-                (
-                    (b as f64 + 0.5) * width,
-                    counts.get(&vec![b]).copied().unwrap_or(0) as f64,
-                )
-            })
-            .collect(),
+        points: plot::histogram_outline(0.0, width, ERROR_BINS, |b| {
+            counts.get(&vec![b as i64]).copied().unwrap_or(0) as f64
+        }),
     };
     let axes = Axes {
         title: format!("(a) Centring error histogram, {policy}"),
@@ -171,7 +166,7 @@ pub fn figures(
         "fig17a_state_histogram.png",
         "Fig. 17a: state histogram",
         format!("Test steps by the marker's distance from the field-of-view centre, {ERROR_BINS} equal bins, {policy} in control."),
-        plot::line_chart(&axes, &[hist], true),
+        plot::line_chart(&axes, &[hist], false),
     )?);
     let chosen = aggregate::counts(&rows, &["action"])?;
     let labels = aggregate::counts(&rows, &["label"])?;

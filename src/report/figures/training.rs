@@ -201,12 +201,9 @@ pub fn early_late(logs: &[TrainLogs], actions: &[String]) -> Result<Vec<Block>, 
         let total: u64 = counts.values().sum::<u64>().max(1);
         states.push(Series {
             name: name.clone(),
-            points: (0..BINS as i64)
-                .map(|b| {
-                    let n = counts.get(&vec![b]).copied().unwrap_or(0);
-                    ((b as f64 + 0.5) * width, n as f64 / total as f64)
-                })
-                .collect(),
+            points: plot::histogram_outline(0.0, width, BINS, |b| {
+                counts.get(&vec![b as i64]).copied().unwrap_or(0) as f64 / total as f64
+            }),
         });
         let a = aggregate::counts(df, &["action"])?;
         let total: u64 = a.values().sum::<u64>().max(1);
@@ -228,7 +225,7 @@ pub fn early_late(logs: &[TrainLogs], actions: &[String]) -> Result<Vec<Block>, 
         "fig19a_states_early_late.png",
         "Fig. 19a: state distribution early versus late in training",
         format!("Distribution of the marker's distance from the field-of-view centre (retina plane) over the steps of the first and last fifth of {stage}'s training episodes (steps.csv)."),
-        plot::line_chart(&axes, &states, true),
+        plot::line_chart(&axes, &states, false),
     )?;
     let axes = Axes {
         title: format!("(b) Action distribution, {stage}"),
