@@ -94,6 +94,14 @@ fn report_is_complete_reproducible_and_owned() {
         )),
         "intervals shown"
     );
+    let pa = &m["policies"]["dqn"]["classification"]["per_action"]["fov_plus_x"];
+    let row = format!(
+        "| fov_plus_x | {:.3} | {:.3} | {:.3} |",
+        pa["precision"].as_f64().unwrap(),
+        pa["recall"].as_f64().unwrap(),
+        pa["f1"].as_f64().unwrap()
+    );
+    assert!(md.contains(&row), "per-action table: {row}");
     assert!(md.contains("git commit: "), "provenance");
     assert!(md.contains("render/test.parquet"), "dataset file hashes");
     assert!(

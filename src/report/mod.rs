@@ -207,6 +207,11 @@ pub fn build(
         ));
     }
     blocks.push(Block::Heading(2, "Test-set classification".into()));
+    blocks.extend(figures::evaluation::per_action_table(
+        &m,
+        &raw,
+        primary.as_deref(),
+    ));
     blocks.extend(figures::evaluation::figures(&m, primary.as_deref())?);
     blocks.push(Block::Heading(2, "Behaviour on the test scenes".into()));
     match (&predictions, &primary) {

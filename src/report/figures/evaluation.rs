@@ -355,3 +355,44 @@ pub fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<Block> {
         },
     ]
 }
+
+/// Per-action precision, recall, F1, support and AUC of `primary`, closed loop and open loop.
+pub fn per_action_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<Block> {
+    let Some(p) = primary else {
+        return vec![];
+    };
+    let mut out = Vec::new();
+    for (mode, root) in [("closed loop", "policies"), ("open loop", "open_loop")] {
+        let Some(per) = raw
+            .get(root)
+            .and_then(|r| r.get(p))
+            .and_then(|x| x.get("classification"))
+            .and_then(|c| c.get("per_action"))
+            .and_then(Json::as_object)
+        else {
+            continue;
+        };
+        let cols = ["precision", "recall", "f1", "support", "auc"];
+        let mut header = vec!["action".to_string()];
+        header.extend(cols.iter().map(|c| c.to_string()));
+        let mut names: Vec<&String> = m.actions.iter().filter(|a| per.contains_key(*a)).collect();
+        names.extend(per.keys().filter(|k| !m.actions.contains(k)));
+        let rows = names
+            .into_iter()
+            .map(|a| {
+                let mut row = vec![a.clone()];
+                for c in cols {
+                    let v = per[a].get(c);
+                    let integer = v.is_some_and(|v| v.is_u64() || v.is_i64());
+                    row.push(metrics::show_as(v.and_then(Json::as_f64), integer));
+                }
+                row
+            })
+            .collect();
+        out.push(Block::Para(format!(
+            "Per action, {p}, {mode} (one action against the rest):"
+        )));
+        out.push(Block::Table { header, rows });
+    }
+    out
+}
