@@ -58,8 +58,9 @@ pub struct Classification {
     /// Rows: oracle label; columns: chosen action; counts.
     #[serde(default)]
     pub confusion: Vec<Vec<f64>>,
+    /// Per action; null where the curve is undefined (the action never the label, or always).
     #[serde(default)]
-    pub roc: BTreeMap<String, Roc>,
+    pub roc: BTreeMap<String, Option<Roc>>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -206,7 +207,7 @@ mod tests {
                 "random": {"kind": "random", "classification": {"accuracy": 0.5, "auc_macro": null,
                     "confusion": [[1, 1], [1, 1]]}},
                 "dqn": {"kind": "dqn", "classification": {"accuracy": 0.9, "frames": 10,
-                    "roc": {"a": {"fpr": [0, 1], "tpr": [0, 1]}}},
+                    "roc": {"a": {"fpr": [0, 1], "tpr": [0, 1]}, "b": null}},
                     "control": {"in_view_fraction": 0.99, "ci95": {"in_view_fraction": [0.97, 1.0]}}}
             }
         })

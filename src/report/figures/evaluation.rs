@@ -64,12 +64,12 @@ pub fn figures(m: &Metrics, primary: Option<&str>) -> Result<Vec<Block>, ReportE
     }
     out.push(bars(m)?);
     match closed {
-        Some((p, c)) if !c.roc.is_empty() => {
+        Some((p, c)) if c.roc.values().any(Option::is_some) => {
             let mut series: Vec<Series> = m
                 .actions
                 .iter()
                 .filter_map(|a| {
-                    let r = c.roc.get(a)?;
+                    let r = c.roc.get(a)?.as_ref()?;
                     let auc = c.per_action.get(a).and_then(|x| x.auc);
                     Some(Series {
                         name: format!("{a} (AUC {})", metrics::show(auc)),
