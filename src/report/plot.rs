@@ -140,15 +140,43 @@ fn label_style() -> TextStyle<'static> {
 
 fn legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
     chart: &mut ChartContext<'a, DB, CT>,
+    at: SeriesLabelPosition,
 ) -> Result<()> {
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
         .label_font((FONT, 12))
-        .position(SeriesLabelPosition::UpperRight)
+        .position(at)
         .draw()
         .map_err(pe)
+}
+
+/// The legend corner over the fewest data points (of the four, upper right first on ties),
+/// so the legend hides as little as possible.
+fn emptiest_corner(points: &[(f64, f64)], xs: (f64, f64), ys: (f64, f64)) -> SeriesLabelPosition {
+    let corners = [
+        (SeriesLabelPosition::UpperRight, true, true),
+        (SeriesLabelPosition::UpperLeft, false, true),
+        (SeriesLabelPosition::LowerRight, true, false),
+        (SeriesLabelPosition::LowerLeft, false, false),
+    ];
+    let share = |v: f64, (lo, hi): (f64, f64)| if hi > lo { (v - lo) / (hi - lo) } else { 0.5 };
+    let mut best = (usize::MAX, SeriesLabelPosition::UpperRight);
+    for (pos, right, upper) in corners {
+        let n = points
+            .iter()
+            .filter(|(x, y)| {
+                let (fx, fy) = (share(*x, xs), share(*y, ys));
+                (if right { fx > 0.55 } else { fx < 0.45 })
+                    && (if upper { fy > 0.6 } else { fy < 0.4 })
+            })
+            .count();
+        if n < best.0 {
+            best = (n, pos);
+        }
+    }
+    best.1
 }
 
 /// Lines through each series' points (in x order as given); `steps` draws a staircase.
@@ -191,9 +219,20 @@ pub fn line_chart(axes: &Axes, series: &[Series], steps: bool) -> Result<Vec<u8>
                 .legend(move |(x, y)| {
                     PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
                 });
+            // Few points (an evaluation every few episodes, or just one): mark each, so that
+            // a single point still shows.
+            if !steps && s.points.len() <= 40 {
+                chart
+                    .draw_series(s.points.iter().map(move |&p| Circle::new(p, 3, c.filled())))
+                    .map_err(pe)?;
+            }
         }
         if series.len() > 1 || series.iter().any(|s| !s.name.is_empty()) {
-            legend(&mut chart)?;
+            let all: Vec<(f64, f64)> = series
+                .iter()
+                .flat_map(|s| s.points.iter().copied())
+                .collect();
+            legend(&mut chart, emptiest_corner(&all, xs, ys))?;
         }
         Ok(())
     })
@@ -271,7 +310,11 @@ pub fn scatter(axes: &Axes, groups: &[Series]) -> Result<Vec<u8>> {
                 .label(g.name.clone())
                 .legend(move |(x, y)| Circle::new((x + 8, y), 4, c.filled()));
         }
-        legend(&mut chart)
+        let all: Vec<(f64, f64)> = groups
+            .iter()
+            .flat_map(|g| g.points.iter().copied())
+            .collect();
+        legend(&mut chart, emptiest_corner(&all, xs, ys))
     })
 }
 
@@ -353,7 +396,7 @@ pub fn bars(
             });
             chart.draw_series(texts).map_err(pe)?;
         }
-        legend(&mut chart)
+        legend(&mut chart, SeriesLabelPosition::UpperRight)
     })
 }
 
@@ -559,6 +602,20 @@ mod tests {
         };
         let png = heatmaps("Confusion", &[panel], 400, 400).unwrap();
         assert_eq!(decode(&png).1, 400);
+    }
+
+    #[test]
+    fn legend_goes_where_the_data_is_not() {
+        let rising: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, i as f64)).collect();
+        assert_eq!(
+            emptiest_corner(&rising, (0.0, 9.0), (0.0, 9.0)),
+            SeriesLabelPosition::UpperLeft
+        );
+        let falling: Vec<(f64, f64)> = (0..10).map(|i| (i as f64, 9.0 - i as f64)).collect();
+        assert_eq!(
+            emptiest_corner(&falling, (0.0, 9.0), (0.0, 9.0)),
+            SeriesLabelPosition::UpperRight
+        );
     }
 
     #[test]

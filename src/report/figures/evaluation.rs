@@ -135,7 +135,8 @@ fn bars(m: &Metrics) -> Result<Block, ReportError> {
         title: "Classification metrics on the test scenes".into(),
         x: String::new(),
         y: "value".into(),
-        y_range: Some((0.0, 1.35)),
+        // Headroom above 1 for the legend, one line per series.
+        y_range: Some((0.0, 1.12 + 0.07 * series.len() as f64)),
         y_names: Vec::new(),
     };
     figure(
