@@ -92,3 +92,8 @@ stages:
       servo: {kind: visual_servo}
       random: {kind: random}
       oracle: {kind: oracle}
+  # reports/quick/: report.md, a self-contained report.html, metrics.json and the figures.
+  report:
+    kind: report
+    inputs: [evaluate]
+    sample_frames: 8

@@ -28,10 +28,14 @@ impl Engine<'_> {
     pub(super) fn stage_dirs(&self, p: &Pipeline, stage: &str) -> Vec<PathBuf> {
         let root = &self.opts.root;
         let name = &p.config.name;
+        // A report stage writes the pipeline's whole `reports/<pipeline>/` folder.
+        if p.stage(stage).is_some_and(|s| s.kind() == "report") {
+            return vec![root.join("reports").join(name)];
+        }
         let data = root.join("datasets").join(name).join(stage);
         match self.opts.shard {
             Some(s) => vec![data.join(s.dir_name())],
-            None => vec![data, root.join("reports").join(name).join(stage)],
+            None => vec![data],
         }
     }
 

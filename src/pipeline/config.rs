@@ -44,6 +44,9 @@ pub enum StageConfig {
     Train(TrainConfig),
     /// Runs trained agents and baselines on held-out test scenes and measures them.
     Evaluate(EvaluateConfig),
+    /// Writes the pipeline's report (`reports/<pipeline>/`) from an evaluate stage's metrics,
+    /// the training logs and the test frames upstream of it.
+    Report(ReportConfig),
 }
 
 impl StageConfig {
@@ -54,6 +57,7 @@ impl StageConfig {
             StageConfig::Render(_) => "render",
             StageConfig::Train(_) => "train",
             StageConfig::Evaluate(_) => "evaluate",
+            StageConfig::Report(_) => "report",
         }
     }
 
@@ -64,6 +68,7 @@ impl StageConfig {
             StageConfig::Render(r) => &r.inputs,
             StageConfig::Train(t) => &t.inputs,
             StageConfig::Evaluate(e) => &e.inputs,
+            StageConfig::Report(r) => &r.inputs,
         }
     }
 }
@@ -847,4 +852,27 @@ impl PolicyKind {
             PolicyKind::Oracle => "oracle",
         }
     }
+}
+
+/// Parameters of a `report` stage. The report reads its evaluate stage's `metrics.json` and
+/// `predictions.parquet`, and, found through the stage graph upstream of it, the train stages'
+/// logs, the render stage's test frames and every stage's manifest (for provenance).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReportConfig {
+    /// The evaluate stage whose results the report shows (exactly one).
+    pub inputs: Vec<String>,
+    /// Test frames in the strip of samples (label, marker ellipse and the agent's action drawn
+    /// over each); 0 leaves the strip out.
+    #[serde(default = "d_sample_frames")]
+    pub sample_frames: usize,
+    /// The evaluated policy whose per-policy figures (confusion matrix, ROC, states and actions,
+    /// Q-values, sample frames) the report draws. Default: the first `dqn` policy by name, else
+    /// the first policy by name.
+    #[serde(default)]
+    pub policy: Option<String>,
+}
+
+fn d_sample_frames() -> usize {
+    8
 }

@@ -15,7 +15,8 @@
 //! located the same way.
 
 use super::config::{
-    EvaluateConfig, PipelineConfig, RenderConfig, SimulateConfig, StageConfig, TrainConfig,
+    EvaluateConfig, PipelineConfig, RenderConfig, ReportConfig, SimulateConfig, StageConfig,
+    TrainConfig,
 };
 use super::error::{ConfigError, ErrorKind};
 use super::graph;
@@ -38,7 +39,7 @@ pub struct Pipeline {
 }
 
 /// Stage kinds as written in YAML, in the order error messages list them.
-const STAGE_KINDS: [&str; 4] = ["simulate", "render", "train", "evaluate"];
+const STAGE_KINDS: [&str; 5] = ["simulate", "render", "train", "evaluate", "report"];
 
 /// Version tags of the hashed serialisations: bump when the canonical form changes, so that
 /// old hashes stop matching instead of matching something else.
@@ -541,6 +542,9 @@ fn check_stage(
         "evaluate" => serde_path_to_error::deserialize::<_, EvaluateConfig>(body)
             .map(StageConfig::Evaluate)
             .map_err(to_error(Scope::Evaluate)),
+        "report" => serde_path_to_error::deserialize::<_, ReportConfig>(body)
+            .map(StageConfig::Report)
+            .map_err(to_error(Scope::Report)),
         unknown => {
             let message = format!(
                 "unknown stage kind {}, expected {}",
@@ -581,10 +585,13 @@ stages:
             "{QUICK}  train:\n    kind: train\n    inputs: [simulate, render]\n    episodes: 4\n  evaluate:\n    kind: evaluate\n    inputs: [simulate, render, train]\n    episodes: 2\n    steps_per_episode: 5\n    policies: {{dqn: {{kind: dqn, model: train}}}}\n"
         );
         let p = parse(&with_train, "q.yaml").unwrap();
-        let kinds: Vec<&str> = ["simulate", "render", "train", "evaluate"]
+        let mut kinds: Vec<&str> = ["simulate", "render", "train", "evaluate"]
             .iter()
             .map(|n| p.config.stages[*n].kind())
             .collect();
+        // A report needs an evaluate stage upstream to validate: checked on its own.
+        let report: StageConfig = serde_yaml::from_str("{kind: report, inputs: [e]}").unwrap();
+        kinds.push(report.kind());
         assert_eq!(kinds, STAGE_KINDS);
     }
 

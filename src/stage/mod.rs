@@ -4,6 +4,7 @@
 pub mod evaluate;
 pub mod output;
 pub mod render;
+pub mod report;
 pub mod simulate;
 pub mod split;
 pub mod train;
@@ -121,6 +122,8 @@ pub enum StageError {
     Dataset(#[from] crate::dataset::DatasetError),
     #[error(transparent)]
     Render(#[from] crate::render::RenderError),
+    #[error(transparent)]
+    Report(#[from] crate::report::ReportError),
     #[error("stage {stage}: {message}")]
     Input { stage: String, message: String },
     /// The engine around the stages failed (lock file, run lock, overrides).
@@ -151,6 +154,7 @@ pub fn run_stage(
         StageConfig::Render(c) => render::run(ctx, name, c)?,
         StageConfig::Train(c) => train::run(ctx, name, c)?,
         StageConfig::Evaluate(c) => evaluate::run(ctx, name, c)?,
+        StageConfig::Report(c) => report::run(ctx, name, c)?,
     };
     Ok(summary)
 }

@@ -145,7 +145,7 @@ impl StageDir {
         force: bool,
     ) -> Result<StageDir, OutputError> {
         let parent = root.join(area).join(plain_name(pipeline)?);
-        StageDir::begin_in(&parent, plain_name(stage)?, force)
+        StageDir::begin_in(&parent, stage, force)
     }
 
     /// Prepares one shard's folder `<root>/datasets/<pipeline>/<stage>/<shard>/` (`shard=K`),
@@ -186,15 +186,16 @@ impl StageDir {
         StageDir::begin_in(&stage_dir, plain_name(shard)?, force)
     }
 
-    /// Prepares `<parent>/<leaf>/`, written through the hidden `<parent>/.<leaf>.partial-<pid>`.
-    fn begin_in(parent: &Path, leaf: &str, force: bool) -> Result<StageDir, OutputError> {
-        let final_dir = parent.join(leaf);
+    /// Prepares the folder `<parent>/<name>/` the same way (the report stage writes the whole
+    /// `reports/<pipeline>/` folder as one unit).
+    pub fn begin_in(parent: &Path, name: &str, force: bool) -> Result<StageDir, OutputError> {
+        let final_dir = parent.join(plain_name(name)?);
         if final_dir.exists() && !force {
             check_owned(&final_dir)?;
         }
         std::fs::create_dir_all(parent).map_err(io(parent))?;
         // Remove partial folders that crashed runs of this stage left behind.
-        let prefix = format!(".{leaf}.partial-");
+        let prefix = format!(".{name}.partial-");
         if let Ok(entries) = std::fs::read_dir(parent) {
             for e in entries.flatten() {
                 if e.file_name().to_string_lossy().starts_with(&prefix) {
@@ -228,19 +229,11 @@ impl StageDir {
 
     /// Writes the manifest (file sizes filled in here) and moves the outputs into place.
     pub fn commit(mut self, mut manifest: Manifest) -> Result<PathBuf, OutputError> {
-        manifest.files.clear();
-        let mut names: Vec<String> = std::fs::read_dir(&self.partial_dir)
-            .map_err(io(&self.partial_dir))?
-            .flatten()
-            .map(|e| e.file_name().to_string_lossy().into_owned())
-            .collect();
-        names.sort();
+        manifest.files = files_under(&self.partial_dir)?;
         manifest.hashes.clear();
-        for n in names {
-            let p = self.partial_dir.join(&n);
-            let len = std::fs::metadata(&p).map_err(io(&p))?.len();
+        for (n, _) in &manifest.files {
+            let p = self.partial_dir.join(n);
             manifest.hashes.insert(n.clone(), hash_file(&p)?);
-            manifest.files.push((n, len));
         }
         let mpath = self.partial_dir.join(MANIFEST);
         let text =
@@ -270,22 +263,42 @@ impl Drop for StageDir {
     }
 }
 
-/// Refuses a folder unless fovea's manifest accounts for every file in it.
+/// Every file under `dir` (sub-folders included, e.g. a report's `figures/`), as its path
+/// relative to `dir` with `/` separators and its size in bytes, sorted by path.
+fn files_under(dir: &Path) -> Result<Vec<(String, u64)>, OutputError> {
+    fn walk(dir: &Path, prefix: &str, out: &mut Vec<(String, u64)>) -> Result<(), OutputError> {
+        for e in std::fs::read_dir(dir).map_err(io(dir))?.flatten() {
+            let name = format!("{prefix}{}", e.file_name().to_string_lossy());
+            let p = e.path();
+            let meta = std::fs::metadata(&p).map_err(io(&p))?;
+            if meta.is_dir() {
+                walk(&p, &format!("{name}/"), out)?;
+            } else {
+                out.push((name, meta.len()));
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    walk(dir, "", &mut out)?;
+    out.sort();
+    Ok(out)
+}
+
+/// Refuses a folder unless fovea's manifest accounts for every file in it (and in its
+/// sub-folders).
 fn check_owned(dir: &Path) -> Result<(), OutputError> {
+    // Paths relative to the folder, sub-folders included (a merged sharded stage lists
+    // `shard=K/<file>`, a report `figures/<file>`).
     let listed: Vec<String> = match Manifest::read(dir) {
-        // A merged sharded stage lists `shard=K/<file>`: its top-level entry is the shard folder.
-        Ok(m) => m
-            .files
-            .into_iter()
-            .map(|(n, _)| n.split('/').next().unwrap_or_default().to_string())
-            .collect(),
+        Ok(m) => m.files.into_iter().map(|(n, _)| n).collect(),
         Err(_) => Vec::new(),
     };
     let mut foreign = Vec::new();
-    for e in std::fs::read_dir(dir).map_err(io(dir))?.flatten() {
-        let n = e.file_name().to_string_lossy().into_owned();
+    for (n, _) in files_under(dir)? {
+        let top = n.split('/').next().unwrap_or_default();
         // Hidden partial folders of shards being written (removed by their next run).
-        let partial = n.starts_with('.') && n.contains(".partial-");
+        let partial = top.starts_with('.') && top.contains(".partial-");
         if n != MANIFEST && !partial && !listed.contains(&n) {
             foreign.push(n);
         }
@@ -363,6 +376,31 @@ mod tests {
         std::fs::write(d.file("b.parquet").unwrap(), b"two").unwrap();
         d.commit(manifest()).unwrap();
         assert!(!out.join("a.parquet").exists() && out.join("b.parquet").exists());
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn sub_folders_are_listed_and_guarded_file_by_file() {
+        let root = tmp("nested");
+        let parent = root.join("reports");
+        let d = StageDir::begin_in(&parent, "p", false).unwrap();
+        std::fs::create_dir_all(d.partial().join("figures")).unwrap();
+        std::fs::write(d.partial().join("figures/a.png"), b"png").unwrap();
+        std::fs::write(d.file("report.md").unwrap(), b"md").unwrap();
+        let out = d.commit(manifest()).unwrap();
+        assert_eq!(out, parent.join("p"));
+        assert_eq!(
+            Manifest::read(&out).unwrap().files,
+            vec![
+                ("figures/a.png".to_string(), 3),
+                ("report.md".to_string(), 2)
+            ]
+        );
+        // fovea's own folder is replaced; a user's file inside figures/ is not clobbered.
+        StageDir::begin_in(&parent, "p", false).unwrap();
+        std::fs::write(out.join("figures/mine.png"), b"user").unwrap();
+        let err = StageDir::begin_in(&parent, "p", false).err().unwrap();
+        assert!(err.to_string().contains("figures/mine.png"), "{err}");
         let _ = std::fs::remove_dir_all(&root);
     }
 
