@@ -13,6 +13,7 @@ pipeline: build
 	$(FOVEA) validate pipelines/quick.yaml
 	$(FOVEA) run pipelines/quick.yaml
 	$(FOVEA) inspect datasets/quick/render
+	@echo "report: reports/quick/report.html (and report.md, metrics.json, figures/)"
 
 test:
 	$(CARGO) test
