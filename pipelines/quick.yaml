@@ -1,5 +1,8 @@
-# The small default pipeline: `make pipeline` runs it on a fresh clone in about a minute after
-# the build. 40 episodes of up to 60 control steps (6 s of surgery each at 10 Hz), 64x64 frames.
+# The small default pipeline, every stage: simulate and render 40 episodes of up to 60 control
+# steps (6 s of surgery each at 10 Hz) as 64x64 frames, train the CNN-DQN (160 episodes) and
+# tabular Q-learning, evaluate both beside visual servoing, random and the oracle on 12 held-out
+# scenes, write reports/quick/. `make pipeline` took 5 min 11 s after the build on a 2-core
+# machine (2026-12-13; the DQN's 160 episodes 301 s of it, every other stage under 7 s).
 name: quick
 seed: 7
 threads: 2
