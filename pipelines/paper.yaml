@@ -2,10 +2,14 @@
 # frames, the Table 1 CNN (8,515,524 parameters with the four actions), 1000 training episodes
 # ("epochs"), batch 64, dropout 0.5, ReLU.
 #
-# Cost on 2 cores (estimate, not a full run): `fovea bench net --resolution 128 --batch 64
-# --threads 2` measured a training step at 654 ms median (3 steps) and batch-1 inference at
-# 3.0 ms. 1000 episodes x 100 steps = 100,000 environment steps -> 25,000 gradient steps
-# (train_every 4) ~ 4.5 h, plus ~0.2 h of acting and rendering: about 5 hours.
+# Cost on 2 cores, measured over a few episodes and extrapolated: this file with 20 simulate
+# episodes, 6 train episodes and learning_starts 64 ran the train stage in 31.6 s for 226
+# environment steps (~40 gradient steps; 2026-12-13, quiet 2-core machine): 0.14 s per
+# environment step, acting, rendering, learning and the final evaluation included. 1000
+# episodes x at most 100 steps = 100,000 steps -> ~3.9 h, plus 20 checkpoints of the ~2.5 GB
+# replay buffer (seconds each): about 4 hours. `fovea bench net --resolution 128 --batch 64
+# --threads 2` in the same session: training step 628 ms median (PyTorch 1037 ms), batch-1
+# inference 3.5 ms.
 # pipelines/quick.yaml is the small default.
 name: paper
 seed: 2024
