@@ -46,3 +46,28 @@ stages:
     exploration: {initial: 1.0, final: 0.05, fraction: 0.3}
     eval_every: 50
     checkpoint_every: 50
+  # The paper's simpler variant, tabular Q-learning (Eq. 10) on the binned marker offset.
+  tabular:
+    kind: train
+    inputs: [simulate, render]
+    agent: tabular
+    episodes: 1000
+    gamma: 0.5
+    tabular: {bins_per_axis: 5, range_fraction: 0.5, learning_rate: 0.1}
+  evaluate:
+    kind: evaluate
+    inputs: [simulate, render, train, tabular]
+    episodes: 30              # held-out closed-loop test scenes
+    steps_per_episode: 100
+    tolerance_mm: 0.5
+    bootstrap_resamples: 1000
+    policies:
+      dqn: {kind: dqn, model: train}
+      tabular: {kind: tabular, model: tabular}
+      servo: {kind: visual_servo}
+      random: {kind: random}
+      oracle: {kind: oracle}
+  report:
+    kind: report
+    inputs: [evaluate]
+    sample_frames: 8
