@@ -25,6 +25,18 @@ pub fn encode_png(rgb: &[u8], size: u32) -> Result<Vec<u8>, RenderError> {
     Ok(out)
 }
 
+/// Decodes a PNG into its raw pixel bytes (for fovea's frames: RGB8, top row first). The
+/// error is the decoder's message.
+pub fn decode_png(png_bytes: &[u8]) -> Result<Vec<u8>, String> {
+    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes))
+        .read_info()
+        .map_err(|e| e.to_string())?;
+    let mut buf = vec![0; reader.output_buffer_size().ok_or("PNG too large")?];
+    let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
+    buf.truncate(info.buffer_size());
+    Ok(buf)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

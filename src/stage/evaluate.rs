@@ -32,6 +32,7 @@ use crate::pipeline::config::{
     EvaluateConfig, PolicyKind, RenderConfig, SimulateConfig, StageConfig,
 };
 use crate::progress::Progress;
+use crate::render::decode_png;
 use crate::render::{pinhole, pixel_labels};
 use crate::rng::{derive_seed, episode_rng};
 use crate::scene::episode::Simulation;
@@ -269,16 +270,6 @@ fn play(
         recentres,
     };
     Ok((rows, trace))
-}
-
-fn decode_png(png_bytes: &[u8]) -> Result<Vec<u8>, String> {
-    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes))
-        .read_info()
-        .map_err(|e| e.to_string())?;
-    let mut buf = vec![0; reader.output_buffer_size().ok_or("PNG too large")?];
-    let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
-    buf.truncate(info.buffer_size());
-    Ok(buf)
 }
 
 /// Frames of the render stage's test split, decoded, grouped by episode in step order.

@@ -25,6 +25,7 @@ use crate::pipeline::config::{
     AgentKind, LossKind, RenderConfig, SimulateConfig, StageConfig, TrainConfig,
 };
 use crate::progress::Progress;
+use crate::render::decode_png;
 use crate::rng::{derive_seed, episode_rng, unit};
 use crate::scene::ActionSet;
 use rand::RngExt;
@@ -78,16 +79,6 @@ pub struct EvalSet {
     pub transitions: Vec<Transition>,
 }
 
-fn decode(png_bytes: &[u8]) -> Result<Vec<u8>, String> {
-    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes))
-        .read_info()
-        .map_err(|e| e.to_string())?;
-    let mut buf = vec![0; reader.output_buffer_size().ok_or("PNG too large")?];
-    let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
-    buf.truncate(info.buffer_size());
-    Ok(buf)
-}
-
 /// Picks every k-th episode of `rows` so that at most `max` frames are kept.
 pub fn eval_set(split: Split, rows: &[FrameRecord], max: usize) -> Result<EvalSet, String> {
     let mut episodes: Vec<&[FrameRecord]> = Vec::new();
@@ -114,7 +105,7 @@ pub fn eval_set(split: Split, rows: &[FrameRecord], max: usize) -> Result<EvalSe
         }
         let frames: Vec<Frame> = ep
             .iter()
-            .map(|r| decode(&r.png).map(Arc::from))
+            .map(|r| decode_png(&r.png).map(Arc::from))
             .collect::<Result<_, _>>()?;
         for (i, r) in ep.iter().enumerate() {
             if let (Some(a), Some(rew), Some(next)) =
