@@ -63,7 +63,7 @@ pub fn blocks(
             c.seed
         ),
         format!(
-            "threads: {} (outputs are the same for any thread count)",
+            "threads: {} (datasets are the same for any thread count; a trained network may differ in floating-point rounding)",
             c.threads
         ),
     ];
