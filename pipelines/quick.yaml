@@ -72,14 +72,16 @@ stages:
     eval_frames: 512
     checkpoint_every: 40
   # The paper's simpler variant: tabular Q-learning (Eq. 10) on the marker's binned image
-  # offset. Coarse bins learn fast; gamma 0.5 and alpha 0.1 were the best of a small sweep.
+  # offset. 11 bins over the central 0.4 of the half-frame (~1.2 px per bin near the centre is
+  # too fine to fill; these are ~2.3 px): in a small sweep on this pipeline 5 bins over 0.5
+  # centred to 0.57 mm, 9 over 0.5 to 0.38 mm, 11 over 0.4 to 0.33 mm (closed-loop mean error).
   tabular:
     kind: train
     inputs: [simulate, render]
     agent: tabular
-    episodes: 400
+    episodes: 2000            # ~30 s: a table learns from many cheap episodes (no rendering)
     gamma: 0.5
-    tabular: {bins_per_axis: 5, range_fraction: 0.5, learning_rate: 0.1}
+    tabular: {bins_per_axis: 11, range_fraction: 0.4, learning_rate: 0.1}
   # Every policy on the same 12 held-out test scenes, closed loop; the agents also label the
   # render stage's test frames (open loop).
   evaluate:
