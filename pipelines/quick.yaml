@@ -72,9 +72,9 @@ stages:
     eval_frames: 512
     checkpoint_every: 40
   # The paper's simpler variant: tabular Q-learning (Eq. 10) on the marker's binned image
-  # offset. 11 bins over the central 0.4 of the half-frame (~1.2 px per bin near the centre is
-  # too fine to fill; these are ~2.3 px): in a small sweep on this pipeline 5 bins over 0.5
-  # centred to 0.57 mm, 9 over 0.5 to 0.38 mm, 11 over 0.4 to 0.33 mm (closed-loop mean error).
+  # offset: 11 bins per axis over +-0.4 of the half-frame (2.3 px = 0.36 mm each). In a small
+  # sweep on this pipeline 5 bins over 0.5 centred to 0.57 mm, 9 over 0.5 to 0.38 mm and 11
+  # over 0.4 to 0.33 mm (closed-loop mean error on the test scenes).
   tabular:
     kind: train
     inputs: [simulate, render]
