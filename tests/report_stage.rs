@@ -1,5 +1,5 @@
-//! The report stage on a tiny pipeline (with the fixture evaluate stage of
-//! `report_fixture`): every file and figure is written and decodes, the tables show what
+//! The report stage on a tiny pipeline (`report_fixture`: every stage kind, the real evaluate
+//! stage): every file and figure is written and decodes, the tables show what
 //! metrics.json holds, the same pipeline twice gives identical metrics.json, figures and (timing
 //! aside) text, a folder with a user's file is not replaced, and `fovea diff` compares two runs.
 
@@ -183,7 +183,8 @@ fn report_is_complete_reproducible_and_owned() {
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(
         text.starts_with("| metric |")
-            && text.contains("| policies.random.control.in_view_fraction | 0.500 | 0.500 | 0 |"),
+            && text.contains("| policies.random.control.in_view_fraction |")
+            && rows.len() > 50,
         "{text}"
     );
 
