@@ -1,8 +1,9 @@
 # The small default pipeline, every stage: simulate and render 40 episodes of up to 60 control
 # steps (6 s of surgery each at 10 Hz) as 64x64 frames, train the CNN-DQN (160 episodes) and
 # tabular Q-learning, evaluate both beside visual servoing, random and the oracle on 12 held-out
-# scenes, write reports/quick/. `make pipeline` took 5 min 11 s after the build on a 2-core
-# machine (2026-12-13; the DQN's 160 episodes 301 s of it, every other stage under 7 s).
+# scenes, write reports/quick/. `make pipeline` took 5 min 21 s after the build on a 2-core
+# machine (2026-12-13): the DQN's 160 episodes 318 s, the tabular agent 44 s alongside it,
+# every other stage under 2 s.
 name: quick
 seed: 7
 threads: 2
