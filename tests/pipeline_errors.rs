@@ -98,7 +98,9 @@ fn shipped_pipelines_are_valid() {
     let mut n = 0;
     for entry in std::fs::read_dir(&dir).unwrap() {
         let path = entry.unwrap().path();
-        if path.extension().is_some_and(|e| e == "yaml") {
+        // `make pipeline` writes lock files beside the pipelines (`x.lock.yaml`): not pipelines.
+        let is_lock = path.to_string_lossy().ends_with(".lock.yaml");
+        if path.extension().is_some_and(|e| e == "yaml") && !is_lock {
             if let Err(e) = pipeline::load(&path) {
                 panic!("{e}");
             }
