@@ -33,9 +33,8 @@ use crate::pipeline::config::{
 };
 use crate::progress::Progress;
 use crate::render::decode_png;
-use crate::render::{pinhole, pixel_labels};
+use crate::render::pinhole;
 use crate::rng::{derive_seed, episode_rng};
-use crate::scene::episode::Simulation;
 use crate::scene::ActionSet;
 use rayon::prelude::*;
 use serde_json::{json, Map, Value};
@@ -43,35 +42,10 @@ use serde_json::{json, Map, Value};
 /// The seed stream of the closed-loop test scenes.
 pub const SCENE_STREAM: &str = "evaluate-scenes";
 
-fn input_err(stage: &str, message: impl std::fmt::Display) -> StageError {
-    StageError::Input {
-        stage: stage.to_string(),
-        message: message.to_string(),
-    }
-}
-
 /// A named, loaded policy.
 struct Policy {
     name: String,
     agent: Agent,
-}
-
-/// The scene and render configurations, and the render stage's name.
-fn scene_inputs<'a>(
-    ctx: &'a StageContext,
-    name: &str,
-    cfg: &EvaluateConfig,
-) -> Result<(&'a SimulateConfig, &'a RenderConfig, String), StageError> {
-    let stages = &ctx.pipeline.config.stages;
-    match cfg.inputs.as_slice() {
-        [s, r, ..] => match (stages.get(s), stages.get(r)) {
-            (Some(StageConfig::Simulate(sim)), Some(StageConfig::Render(ren))) => {
-                Ok((sim, ren, r.clone()))
-            }
-            _ => Err(input_err(name, "inputs must start with [simulate, render]")),
-        },
-        _ => Err(input_err(name, "inputs must start with [simulate, render]")),
-    }
 }
 
 /// Loads every policy: trained agents from their train stage's folder.
@@ -90,7 +64,7 @@ fn load_policies(
             let m = p.model.as_deref().unwrap_or_default();
             match stages.get(m) {
                 Some(StageConfig::Train(t)) => Ok((m, t, ctx.dataset_dir(m))),
-                _ => Err(input_err(
+                _ => Err(StageError::input(
                     name,
                     format!("policy {policy}: model {m:?} is not a train stage"),
                 )),
@@ -108,7 +82,7 @@ fn load_policies(
                 };
                 let path = dir.join("model.safetensors");
                 let (net, _) = QNet::load(net_cfg, &path).map_err(|e| {
-                    input_err(
+                    StageError::input(
                         name,
                         format!("policy {policy}: the model of train stage {m}: {e}"),
                     )
@@ -118,16 +92,16 @@ fn load_policies(
             PolicyKind::Tabular => {
                 let (m, _, dir) = model()?;
                 let (q, bins) = TabularQ::load_json(&dir.join("q_table.json")).map_err(|e| {
-                    input_err(
+                    StageError::input(
                         name,
                         format!("policy {policy}: the Q-table of train stage {m}: {e}"),
                     )
                 })?;
                 let bins = bins.ok_or_else(|| {
-                    input_err(name, format!("policy {policy}: {m}'s Q-table has no bins"))
+                    StageError::input(name, format!("policy {policy}: {m}'s Q-table has no bins"))
                 })?;
                 if q.n_actions() != actions {
-                    return Err(input_err(
+                    return Err(StageError::input(
                         name,
                         format!(
                             "policy {policy}: {m}'s Q-table has {} actions, the scene {actions}",
@@ -210,14 +184,11 @@ fn play(
     let res = scene.ren.resolution;
     let mut env = Environment::new(&scene.sim, scene.ren, scene.seed);
     let mut rgb = env.reset(episode, Split::Test).rgb;
-    // `reset` returns only the frame; the episode's start is a pure function of (config, seed,
-    // episode), so an identical simulation gives its exact state and labels.
-    let start = Simulation::new(&scene.sim, scene.seed, episode as u64);
-    let mut state = start.state_record(episode, Split::Test);
-    let mut pixels = pixel_labels(
-        &pinhole(scene.ren, &scene.sim.microscope),
-        &start.snapshot(),
-    );
+    let first = env
+        .observed()
+        .cloned()
+        .expect("reset() observes the first frame");
+    let (mut state, mut pixels) = (first.state, first.pixels);
     let stream = format!("evaluate-random-{}", policy.name);
     let mut memory = Memory::new(episode_rng(pipeline_seed, &stream, episode as u64));
     let mut rows = Vec::new();
@@ -285,7 +256,7 @@ fn open_loop_frames(
 ) -> Result<Option<OpenLoopFrames>, StageError> {
     let path = ctx.dataset_dir(render_stage).join("test.parquet");
     if !crate::dataset::split_file_exists(&path) {
-        return Err(input_err(
+        return Err(StageError::input(
             name,
             format!(
                 "{} is missing: run the render stage {render_stage} first",
@@ -305,7 +276,7 @@ fn open_loop_frames(
                 .map(|r| decode_png(&r.png))
                 .collect::<Result<Vec<_>, _>>()
         })
-        .map_err(|e| input_err(name, format!("{}: {e}", path.display())))?;
+        .map_err(|e| StageError::input(name, format!("{}: {e}", path.display())))?;
     Ok(Some(OpenLoopFrames { records, rgb }))
 }
 
@@ -367,7 +338,7 @@ pub fn run(
     name: &str,
     cfg: &EvaluateConfig,
 ) -> Result<StageSummary, StageError> {
-    let (sim, ren, render_stage) = scene_inputs(ctx, name, cfg)?;
+    let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
     let seed = ctx.pipeline.config.seed;
     let policies = load_policies(ctx, name, cfg, sim, ren)?;
     let dir = StageDir::begin(
@@ -412,7 +383,7 @@ pub fn run(
     let mut closed_rows: Vec<Vec<PredictionRow>> = vec![Vec::new(); policies.len()];
     let mut traces: Vec<Vec<EpisodeTrace>> = vec![Vec::new(); policies.len()];
     for (&(p, _), out) in pairs.iter().zip(played) {
-        let (rows, trace) = out.map_err(|e| input_err(name, e))?;
+        let (rows, trace) = out.map_err(|e| StageError::input(name, e))?;
         closed_rows[p].extend(rows);
         traces[p].push(trace);
     }
@@ -425,7 +396,7 @@ pub fn run(
                 open_rows[p] = ctx
                     .pool
                     .install(|| label_frames(&frames, policy, &scene.actions, seed))
-                    .map_err(|e| input_err(name, e))?;
+                    .map_err(|e| StageError::input(name, e))?;
             }
         }
     }
@@ -509,7 +480,7 @@ pub fn run(
         "policies": policies_json,
         "open_loop": open_json,
     });
-    let text = serde_json::to_string_pretty(&metrics).map_err(|e| input_err(name, e))?;
+    let text = serde_json::to_string_pretty(&metrics).map_err(|e| StageError::input(name, e))?;
     write_file(&dir.file("metrics.json")?, format!("{text}\n").as_bytes())?;
 
     let rows: Vec<PredictionRow> = closed_rows

@@ -9,7 +9,7 @@ pub mod simulate;
 pub mod split;
 pub mod train;
 
-use crate::pipeline::config::StageConfig;
+use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
 use crate::pipeline::Pipeline;
 use std::path::{Path, PathBuf};
 
@@ -101,6 +101,27 @@ impl StageContext<'_> {
         0
     }
 
+    /// The scene a stage acts in: the simulate and render stages its `inputs` start with (train
+    /// and evaluate stages; the validator has checked the shape), and the render stage's name.
+    pub fn scene_inputs(
+        &self,
+        stage: &str,
+        inputs: &[String],
+    ) -> Result<(&SimulateConfig, &RenderConfig, String), StageError> {
+        let stages = &self.pipeline.config.stages;
+        if let [s, r, ..] = inputs {
+            if let (Some(StageConfig::Simulate(sim)), Some(StageConfig::Render(ren))) =
+                (stages.get(s), stages.get(r))
+            {
+                return Ok((sim, ren, r.clone()));
+            }
+        }
+        Err(StageError::input(
+            stage,
+            "inputs must start with [simulate, render]",
+        ))
+    }
+
     pub fn meta(&self, stage: &str, action_names: Vec<String>) -> crate::dataset::DatasetMeta {
         crate::dataset::DatasetMeta {
             pipeline: self.pipeline.config.name.clone(),
@@ -131,6 +152,16 @@ pub enum StageError {
     Engine(String),
     #[error("could not start {threads} worker threads: {message}")]
     Threads { threads: usize, message: String },
+}
+
+impl StageError {
+    /// A stage's own failure, with its message (any error or text).
+    pub fn input(stage: &str, message: impl std::fmt::Display) -> Self {
+        StageError::Input {
+            stage: stage.to_string(),
+            message: message.to_string(),
+        }
+    }
 }
 
 /// What a finished stage reports.

@@ -21,9 +21,7 @@ use crate::agent::tabular::{
 use crate::agent::{AdamConfig, Batch, NetConfig, QNet, TdLoss};
 use crate::dataset::{read_frames, FrameRecord, Split};
 use crate::env::Environment;
-use crate::pipeline::config::{
-    AgentKind, LossKind, RenderConfig, SimulateConfig, StageConfig, TrainConfig,
-};
+use crate::pipeline::config::{AgentKind, LossKind, RenderConfig, SimulateConfig, TrainConfig};
 use crate::progress::Progress;
 use crate::render::decode_png;
 use crate::rng::{derive_seed, episode_rng, unit};
@@ -31,44 +29,6 @@ use crate::scene::ActionSet;
 use rand::RngExt;
 use rayon::prelude::*;
 use std::sync::Arc;
-
-fn agent_err(stage: &str) -> impl Fn(crate::agent::AgentError) -> StageError + '_ {
-    move |e| StageError::Input {
-        stage: stage.to_string(),
-        message: e.to_string(),
-    }
-}
-
-fn other_err<E: std::fmt::Display>(stage: &str) -> impl Fn(E) -> StageError + '_ {
-    move |e| StageError::Input {
-        stage: stage.to_string(),
-        message: e.to_string(),
-    }
-}
-
-/// The scene and render configurations a train stage reads.
-fn inputs<'a>(
-    ctx: &'a StageContext,
-    name: &str,
-    cfg: &TrainConfig,
-) -> Result<(&'a SimulateConfig, &'a RenderConfig, String), StageError> {
-    let stages = &ctx.pipeline.config.stages;
-    match cfg.inputs.as_slice() {
-        [s, r] => match (stages.get(s), stages.get(r)) {
-            (Some(StageConfig::Simulate(sim)), Some(StageConfig::Render(ren))) => {
-                Ok((sim, ren, r.clone()))
-            }
-            _ => Err(StageError::Input {
-                stage: name.into(),
-                message: "inputs must be [simulate, render]".into(),
-            }),
-        },
-        _ => Err(StageError::Input {
-            stage: name.into(),
-            message: "inputs must be [simulate, render]".into(),
-        }),
-    }
-}
 
 /// Labelled frames for evaluation: whole episodes, spread over the split, at most `max` frames.
 pub struct EvalSet {
@@ -172,6 +132,14 @@ pub fn evaluate(
 /// Fault injection for tests: when this environment variable is set, a DQN train stage aborts
 /// the process right after writing its first checkpoint, as a crash or a kill would.
 pub const FAULT_ABORT_AFTER_CHECKPOINT: &str = "FOVEA_FAULT_ABORT_AFTER_CHECKPOINT";
+
+/// The checkpoints of train stage `name`, kept beside its output folder.
+fn checkpoints(ctx: &StageContext, name: &str) -> Checkpoints {
+    Checkpoints::new(
+        &ctx.root.join("datasets").join(&ctx.pipeline.config.name),
+        name,
+    )
+}
 
 /// What a checkpoint must match to be resumed from: the seed, the fovea version and the
 /// resolved configurations of this stage and its two inputs. Not the thread count (it changes
@@ -287,7 +255,7 @@ fn play(
 }
 
 pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSummary, StageError> {
-    let (sim, ren, render_stage) = inputs(ctx, name, cfg)?;
+    let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
     let seed = ctx.pipeline.config.seed;
     let scene_seed = derive_seed(seed, "train-scenes", 0);
     let dir = StageDir::begin(
@@ -303,7 +271,9 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
         let path = ren_dir.join(format!("{}.parquet", split.name()));
         if crate::dataset::split_file_exists(&path) {
             let (rows, _) = read_frames(&path)?;
-            eval_sets.push(eval_set(split, &rows, cfg.eval_frames).map_err(other_err(name))?);
+            eval_sets.push(
+                eval_set(split, &rows, cfg.eval_frames).map_err(|e| StageError::input(name, e))?,
+            );
         }
     }
     let total_steps = cfg.episodes as u64 * sim.steps_per_episode as u64;
@@ -323,20 +293,15 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
             name, cfg, sim, ren, scene_seed, &schedule, &progress, &dir, &mut log,
         )?,
     };
-    log.write(dir.partial()).map_err(other_err(name))?;
+    log.write(dir.partial())
+        .map_err(|e| StageError::input(name, e))?;
     let wall_s = progress.elapsed_s();
     progress.finish();
     let out = dir.commit(ctx.manifest(name, "train", rows, wall_s))?;
     // The finished output supersedes any checkpoint.
-    Checkpoints::new(
-        &ctx.root.join("datasets").join(&ctx.pipeline.config.name),
-        name,
-    )
-    .clear()
-    .map_err(|e| StageError::Input {
-        stage: name.to_string(),
-        message: e.to_string(),
-    })?;
+    checkpoints(ctx, name)
+        .clear()
+        .map_err(|e| StageError::input(name, e))?;
     Ok(StageSummary {
         stage: name.to_string(),
         kind: "train",
@@ -369,13 +334,9 @@ fn train_dqn(
         actions,
         dropout: cfg.network.dropout,
     };
-    let ae = agent_err(name);
-    let ce = |e: CheckpointError| StageError::Input {
-        stage: name.to_string(),
-        message: e.to_string(),
-    };
-    let parent = ctx.root.join("datasets").join(&ctx.pipeline.config.name);
-    let checkpoints = Checkpoints::new(&parent, name);
+    let ae = |e: crate::agent::AgentError| StageError::input(name, e);
+    let ce = |e: CheckpointError| StageError::input(name, e);
+    let checkpoints = checkpoints(ctx, name);
     let key = resume_key(ctx, name, cfg);
     let found = checkpoints
         .find(&key, &net_cfg, cfg.buffer_size, ren.resolution)
@@ -417,12 +378,14 @@ fn train_dqn(
                     ..AdamConfig::default()
                 })
                 .map_err(&ae)?;
-            let mut replay =
-                ReplayBuffer::new(cfg.buffer_size, ren.resolution).map_err(other_err(name))?;
+            let mut replay = ReplayBuffer::new(cfg.buffer_size, ren.resolution)
+                .map_err(|e| StageError::input(name, e))?;
             if cfg.offline_pretrain {
                 let path = ctx.dataset_dir(&cfg.inputs[1]).join("train.parquet");
                 let (rows, _) = read_frames(&path)?;
-                replay.extend_from_frames(&rows).map_err(other_err(name))?;
+                replay
+                    .extend_from_frames(&rows)
+                    .map_err(|e| StageError::input(name, e))?;
             }
             (online, target, opt, replay)
         }
@@ -467,13 +430,13 @@ fn train_dqn(
                 if t.terminated {
                     t.reward -= cfg.lost_marker_penalty_mm;
                 }
-                replay.push(t).map_err(other_err(name))?;
+                replay.push(t).map_err(|e| StageError::input(name, e))?;
                 steps += 1;
                 if steps >= cfg.learning_starts && steps.is_multiple_of(cfg.train_every) {
                     let mut rng = episode_rng(seed, "learner", grad_steps);
                     let sample = replay
                         .sample(cfg.batch_size, &mut rng)
-                        .map_err(other_err(name))?;
+                        .map_err(|e| StageError::input(name, e))?;
                     let batch = Batch {
                         states: sample.iter().map(|t| &t.state[..]).collect(),
                         actions: sample.iter().map(|t| t.action).collect(),
@@ -577,7 +540,7 @@ fn train_tabular(
         cfg.tabular.bins_per_axis as u32,
         cfg.tabular.range_fraction * half,
     )
-    .map_err(other_err(name))?;
+    .map_err(|e| StageError::input(name, e))?;
     let actions = ActionSet::from_config(&sim.microscope).len();
     let mut q = TabularQ::new(
         bins.n_states(),
@@ -585,7 +548,7 @@ fn train_tabular(
         cfg.tabular.learning_rate,
         cfg.gamma,
     )
-    .map_err(other_err(name))?;
+    .map_err(|e| StageError::input(name, e))?;
     let mut env = Penalised {
         inner: SceneStates::new(sim, ren, scene_seed, bins, Split::Train),
         penalty: cfg.lost_marker_penalty_mm,
@@ -605,7 +568,7 @@ fn train_tabular(
     let steps = rows.iter().map(|r| r.length as u64).sum();
     log.episodes = rows;
     q.save_json(&dir.file("q_table.json")?, Some(&bins))
-        .map_err(other_err(name))?;
+        .map_err(|e| StageError::input(name, e))?;
     Ok(steps)
 }
 
