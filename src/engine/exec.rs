@@ -113,7 +113,7 @@ impl Engine<'_> {
             files,
         };
         let digest = outputs.digest();
-        self.record(p, name, self.entry(&job.expected, outputs))?;
+        self.record(p, name, job.expected.entry(outputs))?;
         Ok((p.config.name.clone(), summary, digest))
     }
 }

@@ -26,6 +26,21 @@ pub struct Expected {
     pub inputs: BTreeMap<String, String>,
 }
 
+impl Expected {
+    /// The lock entry recording a stage made from this with `outputs`.
+    pub fn entry(&self, outputs: Outputs) -> LockEntry {
+        LockEntry {
+            kind: self.kind.clone(),
+            key: self.key.clone(),
+            seed: self.seed,
+            fovea_version: self.fovea_version.clone(),
+            params: self.params.clone(),
+            inputs: self.inputs.clone(),
+            outputs,
+        }
+    }
+}
+
 /// The key and its parts for `stage` of `pipeline`, given its inputs' output digests.
 pub fn expected(pipeline: &Pipeline, stage: &str, inputs: BTreeMap<String, String>) -> Expected {
     let config = pipeline.stage(stage);
@@ -152,18 +167,10 @@ mod tests {
     }
 
     fn entry(e: &Expected) -> LockEntry {
-        LockEntry {
-            kind: e.kind.clone(),
-            key: e.key.clone(),
-            seed: e.seed,
-            fovea_version: e.fovea_version.clone(),
-            params: e.params.clone(),
-            inputs: e.inputs.clone(),
-            outputs: Outputs {
-                dir: "d".into(),
-                files: BTreeMap::new(),
-            },
-        }
+        e.entry(Outputs {
+            dir: "d".into(),
+            files: BTreeMap::new(),
+        })
     }
 
     #[test]

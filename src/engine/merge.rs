@@ -9,7 +9,7 @@
 
 use super::hash::HashCache;
 use super::key;
-use super::lock::{FileRecord, LockEntry, LockFile, Outputs};
+use super::lock::{FileRecord, LockFile, Outputs};
 use super::shard::{shards_kind, Shard};
 use super::{runlock, EngineError};
 use crate::pipeline::config::StageConfig;
@@ -265,19 +265,7 @@ fn merge_stage(
     manifest
         .write(&stage_dir)
         .map_err(|e| err(format!("{name}: {e}")))?;
-    lock.set(
-        &p.config.name,
-        name,
-        LockEntry {
-            kind: expected.kind.clone(),
-            key: expected.key.clone(),
-            seed: expected.seed,
-            fovea_version: expected.fovea_version.clone(),
-            params: expected.params.clone(),
-            inputs: expected.inputs.clone(),
-            outputs,
-        },
-    );
+    lock.set(&p.config.name, name, expected.entry(outputs));
     Ok(Merged {
         pipeline: p.config.name.clone(),
         stage: name.to_string(),

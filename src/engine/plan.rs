@@ -68,18 +68,6 @@ impl Engine<'_> {
         Some((m, outputs))
     }
 
-    pub(super) fn entry(&self, expected: &Expected, outputs: Outputs) -> LockEntry {
-        LockEntry {
-            kind: expected.kind.clone(),
-            key: expected.key.clone(),
-            seed: expected.seed,
-            fovea_version: expected.fovea_version.clone(),
-            params: expected.params.clone(),
-            inputs: expected.inputs.clone(),
-            outputs,
-        }
-    }
-
     /// Whether the stage's outputs are what `expected` asks for: Ok with the entry to record
     /// (and whether it was recovered from a manifest), or the reason it is stale.
     pub(super) fn current(
@@ -112,7 +100,7 @@ impl Engine<'_> {
         for dir in &dirs {
             if let Some((m, outputs)) = self.manifest_outputs(dir) {
                 if m.key.as_deref() == Some(expected.key.as_str()) {
-                    return Ok((self.entry(expected, outputs), true));
+                    return Ok((expected.entry(outputs), true));
                 }
             }
         }
