@@ -222,7 +222,13 @@ impl Source<'_> {
     }
 }
 
-fn at_pos(file: &str, pos: Pos, path: &FieldPath, kind: ErrorKind, message: String) -> ConfigError {
+pub(crate) fn at_pos(
+    file: &str,
+    pos: Pos,
+    path: &FieldPath,
+    kind: ErrorKind,
+    message: String,
+) -> ConfigError {
     ConfigError {
         file: file.to_string(),
         line: pos.line,

@@ -9,7 +9,7 @@
 
 use super::config::PipelineConfig;
 use super::error::{ConfigError, ErrorKind};
-use super::load::{parse_all_errors, Pipeline};
+use super::load::{at_pos, parse_all_errors, Pipeline};
 use super::path::{FieldPath, Seg};
 use super::positions::PositionMap;
 use serde_yaml::Value;
@@ -285,15 +285,7 @@ pub(crate) fn check_matrix(pipeline: &Pipeline, map: &PositionMap, file: &str) -
     let matrix_path = FieldPath::root().key("matrix");
     let mut errors = Vec::new();
     let at = |path: &FieldPath, message: String, kind: ErrorKind| {
-        let pos = map.value_pos(path);
-        ConfigError {
-            file: file.to_string(),
-            line: pos.line,
-            column: pos.column,
-            path: path.to_string(),
-            message,
-            kind,
-        }
+        at_pos(file, map.value_pos(path), path, kind, message)
     };
     for (axis, values) in &pipeline.config.matrix {
         let axis_path = matrix_path.key(axis);
