@@ -147,23 +147,10 @@ mod tests {
     use crate::pipeline::config::*;
 
     fn configs() -> (SimulateConfig, RenderConfig) {
-        let sim = SimulateConfig {
-            episodes: 1,
-            steps_per_episode: 5,
-            splits: Splits::default(),
-            control_hz: 10.0,
-            physics_substeps: 8,
-            eye: EyeConfig::default(),
-            instrument: InstrumentConfig::default(),
-            microscope: MicroscopeConfig::default(),
-            behaviour: BehaviourConfig::default(),
-        };
+        let sim = SimulateConfig::with_defaults(1, 5);
         let render = RenderConfig {
-            inputs: vec!["simulate".into()],
-            resolution: 32,
-            lighting: LightingConfig::default(),
-            optics: OpticsConfig::default(),
             row_group_rows: 64,
+            ..RenderConfig::with_defaults(vec!["simulate".into()], 32)
         };
         (sim, render)
     }

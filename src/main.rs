@@ -381,25 +381,9 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                     steps,
                 },
         } => {
-            use fovea::pipeline::config::*;
-            let sim = SimulateConfig {
-                episodes,
-                steps_per_episode: steps,
-                splits: Splits::default(),
-                control_hz: 10.0,
-                physics_substeps: 8,
-                eye: EyeConfig::default(),
-                instrument: InstrumentConfig::default(),
-                microscope: MicroscopeConfig::default(),
-                behaviour: BehaviourConfig::default(),
-            };
-            let render = RenderConfig {
-                inputs: vec![],
-                resolution,
-                lighting: LightingConfig::default(),
-                optics: OpticsConfig::default(),
-                row_group_rows: 4096,
-            };
+            use fovea::pipeline::config::{RenderConfig, SimulateConfig};
+            let sim = SimulateConfig::with_defaults(episodes, steps);
+            let render = RenderConfig::with_defaults(vec![], resolution);
             let seq = fovea::bench::breakdown(&sim, &render, 1)?;
             println!("{}", serde_json::to_string(&seq)?);
             let mut baseline = None;

@@ -818,23 +818,10 @@ mod tests {
     }
 
     fn scene(steps: u32, resolution: u32) -> (SimulateConfig, RenderConfig) {
-        let sim = SimulateConfig {
-            episodes: 1,
-            steps_per_episode: steps,
-            splits: Splits::default(),
-            control_hz: 10.0,
-            physics_substeps: 8,
-            eye: EyeConfig::default(),
-            instrument: InstrumentConfig::default(),
-            microscope: MicroscopeConfig::default(),
-            behaviour: BehaviourConfig::default(),
-        };
+        let sim = SimulateConfig::with_defaults(1, steps);
         let render = RenderConfig {
-            inputs: vec!["simulate".into()],
-            resolution,
-            lighting: LightingConfig::default(),
-            optics: OpticsConfig::default(),
             row_group_rows: 64,
+            ..RenderConfig::with_defaults(vec!["simulate".into()], resolution)
         };
         (sim, render)
     }

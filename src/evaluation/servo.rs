@@ -149,24 +149,11 @@ mod tests {
 
     #[test]
     fn detection_finds_the_rendered_marker_and_agrees_with_the_oracle() {
-        let sim = SimulateConfig {
-            episodes: 1,
-            steps_per_episode: 30,
-            splits: Splits::default(),
-            control_hz: 10.0,
-            physics_substeps: 8,
-            eye: EyeConfig::default(),
-            instrument: InstrumentConfig::default(),
-            microscope: MicroscopeConfig::default(),
-            behaviour: BehaviourConfig::default(),
-        };
+        let sim = SimulateConfig::with_defaults(1, 30);
         for resolution in [24u32, 64] {
             let render = RenderConfig {
-                inputs: vec!["simulate".into()],
-                resolution,
-                lighting: LightingConfig::default(),
-                optics: OpticsConfig::default(),
                 row_group_rows: 64,
+                ..RenderConfig::with_defaults(vec!["simulate".into()], resolution)
             };
             let k = crate::render::pinhole(&render, &sim.microscope);
             let law = ServoLaw::new(1.0, k.focal_px, sim.microscope.working_distance_mm);

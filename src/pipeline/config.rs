@@ -125,6 +125,24 @@ fn d_substeps() -> u32 {
     8
 }
 
+impl SimulateConfig {
+    /// `episodes` episodes of at most `steps_per_episode` control steps, every other parameter
+    /// at the default a pipeline file gets when it leaves it out.
+    pub fn with_defaults(episodes: u32, steps_per_episode: u32) -> Self {
+        SimulateConfig {
+            episodes,
+            steps_per_episode,
+            splits: Splits::default(),
+            control_hz: d_control_hz(),
+            physics_substeps: d_substeps(),
+            eye: EyeConfig::default(),
+            instrument: InstrumentConfig::default(),
+            microscope: MicroscopeConfig::default(),
+            behaviour: BehaviourConfig::default(),
+        }
+    }
+}
+
 /// The eye globe and the patient's slow eye motion.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -404,6 +422,20 @@ fn d_resolution() -> u32 {
 }
 fn d_row_group() -> usize {
     4096
+}
+
+impl RenderConfig {
+    /// `resolution`-pixel frames of the stages `inputs`, every other parameter at the default a
+    /// pipeline file gets when it leaves it out.
+    pub fn with_defaults(inputs: Vec<String>, resolution: u32) -> Self {
+        RenderConfig {
+            inputs,
+            resolution,
+            lighting: LightingConfig::default(),
+            optics: OpticsConfig::default(),
+            row_group_rows: d_row_group(),
+        }
+    }
 }
 
 /// Endo-illumination and ambient light, drawn per episode and drifting within it.

@@ -5,13 +5,7 @@ use super::*;
 use crate::geometry::{CameraPose, Vec3};
 
 fn configs() -> (RenderConfig, MicroscopeConfig) {
-    let render = RenderConfig {
-        inputs: vec!["sim".into()],
-        resolution: 128,
-        lighting: Default::default(),
-        optics: Default::default(),
-        row_group_rows: 4096,
-    };
+    let render = RenderConfig::with_defaults(vec!["sim".into()], 128);
     (render, MicroscopeConfig::default())
 }
 

@@ -50,18 +50,11 @@ mod tests {
 
     fn cfg() -> SimulateConfig {
         SimulateConfig {
-            episodes: 1,
-            steps_per_episode: 40,
-            splits: Splits::default(),
-            control_hz: 10.0,
-            physics_substeps: 8,
-            eye: EyeConfig::default(),
-            instrument: InstrumentConfig::default(),
-            microscope: MicroscopeConfig::default(),
             behaviour: BehaviourConfig {
                 policy: BehaviourPolicy::Oracle,
                 random_fraction: 0.0,
             },
+            ..SimulateConfig::with_defaults(1, 40)
         }
     }
 
