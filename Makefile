@@ -15,8 +15,13 @@ pipeline: build
 	$(FOVEA) inspect datasets/quick/render
 	@echo "report: reports/quick/report.html (and report.md, metrics.json, figures/)"
 
+# The suite's own dependencies (a Python venv with the readers, Chromium) are installed by
+# scripts/test-deps, the one place that knows them; .ci/run calls this target.
+FOVEA_VENV ?= $(HOME)/.cache/fovea/venv-test
+export FOVEA_VENV
 test:
-	$(CARGO) test
+	scripts/test-deps >/dev/null
+	FOVEA_PYTHON="$(FOVEA_VENV)/bin/python" $(CARGO) test
 
 bench: build bench-net
 	$(FOVEA) bench frames --resolution 128 --threads 1,2

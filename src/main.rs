@@ -47,7 +47,7 @@ enum Command {
         /// Make the K-th (from 0) of N equal slices of the simulate and render stages, in
         /// <stage>/shard=K/; `fovea merge` joins them.
         #[arg(long, value_name = "K/N")]
-        shard: Option<fovea::engine::shard::Shard>,
+        shard: Option<fovea::store::Shard>,
         /// If another run of this pipeline is going on, wait for it instead of refusing.
         #[arg(long)]
         wait: bool,
@@ -257,7 +257,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             if qualified {
                 let table = fovea::engine::table::compare(&variants, &out);
                 let base = fovea::pipeline::load(&file)?.config.name;
-                let path = out.join("reports").join(base).join("matrix.csv");
+                let path = fovea::store::Outputs::new(&out, &base).matrix_table();
                 fovea::dataset::atomic::write_file(&path, table.to_csv().as_bytes())?;
                 println!("\n{}-> {}", table.to_text(), path.display());
             }

@@ -1,7 +1,6 @@
-//! The learning agent's Q-network: the paper's CNN (three conv/ReLU/max-pool blocks, two dense
-//! layers with dropout, one Q-value per action) built on candle, with hand-written CPU kernels
-//! for the parts where stock candle is slow or wrong (convolution backward, max-pool backward,
-//! the optimiser), so a DQN training step runs at least as fast as PyTorch's on the same cores.
+//! The learning agents: the paper's CNN Q-network (three conv/ReLU/max-pool blocks, two dense
+//! layers with dropout, one Q-value per action) built from the layers of [`crate::nn`], the
+//! replay buffer, exploration schedules, tabular Q-learning, training logs and checkpoints.
 //!
 //! * [`QNet`]: construction from a [`NetConfig`] and a seed, eval-mode [`QNet::q_values`], the
 //!   DQN [`QNet::train_step`], target-network [`QNet::copy_from`] / [`QNet::soft_update`], and
@@ -11,24 +10,18 @@
 //! All randomness (initial weights, dropout masks) comes from `crate::rng`, so a seed and a
 //! thread count fix a run bit for bit.
 
-pub mod adam;
 pub mod bench;
 pub mod checkpoint;
-pub mod conv;
-pub mod dense;
+pub mod dqn;
 pub mod explore;
-pub mod init;
-pub mod kernels;
 pub mod log;
 pub mod net;
 pub mod replay;
-pub mod simd;
-mod storage;
 pub mod tabular;
 #[cfg(test)]
 mod tests;
 
-pub use adam::{Adam, AdamConfig};
+pub use crate::nn::{Adam, AdamConfig};
 pub use net::{Batch, LayerInfo, NetConfig, QNet, StepStats, TdLoss};
 
 use std::path::PathBuf;
@@ -58,6 +51,10 @@ pub enum AgentError {
     },
     #[error("tensor computation failed: {0}")]
     Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Nn(#[from] crate::nn::NnError),
+    #[error(transparent)]
+    Replay(#[from] replay::ReplayError),
     #[error("thread pool: {0}")]
     ThreadPool(#[from] rayon::ThreadPoolBuildError),
 }

@@ -13,11 +13,11 @@
 //! first dense layer's rows. Everything runs on the CPU, in the rayon pool the caller is in
 //! (install a pool to choose the thread count).
 
-use super::adam::{Adam, AdamConfig, Lerp};
-use super::conv::ConvBlock;
-use super::dense::Dense;
-use super::init::{kaiming_uniform_bound, uniform_tensor};
 use super::{AgentError, Result};
+use crate::nn::conv::ConvBlock;
+use crate::nn::dense::Dense;
+use crate::nn::init::{kaiming_uniform_bound, uniform_tensor};
+use crate::nn::optim::{Adam, AdamConfig, Lerp};
 use candle_core::{DType, Device, Tensor, Var};
 use rand::Rng;
 use std::collections::{HashMap, HashSet};
@@ -37,6 +37,22 @@ pub struct NetConfig {
 }
 
 impl NetConfig {
+    /// The network a train stage trains (and an evaluate stage loads): its `network` block on
+    /// the render stage's `resolution`, one output per action.
+    pub fn for_stage(
+        cfg: &crate::pipeline::config::TrainConfig,
+        resolution: u32,
+        actions: usize,
+    ) -> Self {
+        Self {
+            resolution: resolution as usize,
+            channels: cfg.network.channels,
+            dense: cfg.network.dense,
+            actions,
+            dropout: cfg.network.dropout,
+        }
+    }
+
     /// The paper's network: 128x128 input, widths 32/64/128 and 256/128, dropout 0.5.
     pub fn paper(actions: usize) -> Self {
         Self {
@@ -367,7 +383,7 @@ impl QNet {
     /// Fresh Adam state for this network.
     pub fn adam(&self, config: AdamConfig) -> Result<Adam> {
         let sizes: Vec<usize> = self.params.iter().map(|p| p.elem_count()).collect();
-        Adam::with_sizes(config, &sizes)
+        Ok(Adam::with_sizes(config, &sizes)?)
     }
 
     /// Stacks frames into a `[N, H, W, 3]` u8 tensor, checking each one's size.

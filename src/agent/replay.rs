@@ -12,6 +12,7 @@
 //! stored at all.
 
 use crate::dataset::FrameRecord;
+use crate::render::{decode_rgb, DecodeError};
 use crate::rng::FoveaRng;
 use rand::RngExt;
 use std::collections::VecDeque;
@@ -215,8 +216,13 @@ impl ReplayBuffer {
     /// terminated)`; rows without an action (an episode's last observation) give none. Only the
     /// frames of transitions that survive the capacity are decoded, and consecutive transitions
     /// share their common frame. Returns the number of transitions the rows contain (more than
-    /// were kept when they exceed the capacity). On error the buffer is unchanged.
-    pub fn extend_from_frames(&mut self, rows: &[FrameRecord]) -> Result<usize, ReplayError> {
+    /// were kept when they exceed the capacity). `shape` is the learner's reward shaping, applied
+    /// to each transition before it is stored. On error the buffer is unchanged.
+    pub fn extend_from_frames(
+        &mut self,
+        rows: &[FrameRecord],
+        shape: &dyn Fn(&mut Transition),
+    ) -> Result<usize, ReplayError> {
         // Validate the whole structure before decoding anything.
         let mut starts = Vec::new();
         for (i, row) in rows.iter().enumerate() {
@@ -266,13 +272,15 @@ impl ReplayBuffer {
                 if self.items.len() == self.capacity {
                     self.items.pop_front();
                 }
-                self.items.push_back(Transition {
+                let mut t = Transition {
                     state: state.clone(),
                     action,
                     reward,
                     next_state: next_state.clone(),
                     terminated,
-                });
+                };
+                shape(&mut t);
+                self.items.push_back(t);
             }
         }
         Ok(total)
@@ -280,45 +288,23 @@ impl ReplayBuffer {
 
     fn decode_row(&self, row: &FrameRecord) -> Result<Frame, ReplayError> {
         let (episode, step) = (row.state.episode, row.state.step);
-        let rgb = decode_rgb_png(&row.png).map_err(|e| match e {
-            DecodeFailure::Png(source) => ReplayError::Png {
-                episode,
-                step,
-                source,
-            },
-            DecodeFailure::Format(found) => ReplayError::PngFormat {
-                episode,
-                step,
-                found,
-            },
-        })?;
+        let rgb = decode_rgb(&row.png)
+            .map_err(|e| match e {
+                DecodeError::Png(source) => ReplayError::Png {
+                    episode,
+                    step,
+                    source,
+                },
+                DecodeError::Format(found) => ReplayError::PngFormat {
+                    episode,
+                    step,
+                    found,
+                },
+            })?
+            .rgb;
         self.check_frame(&rgb)?;
         Ok(rgb.into())
     }
-}
-
-enum DecodeFailure {
-    Png(png::DecodingError),
-    Format(String),
-}
-
-/// Decodes an 8-bit RGB PNG into its raw bytes, rows top first.
-fn decode_rgb_png(bytes: &[u8]) -> Result<Vec<u8>, DecodeFailure> {
-    let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
-    let mut reader = decoder.read_info().map_err(DecodeFailure::Png)?;
-    let size = reader.output_buffer_size().ok_or_else(|| {
-        DecodeFailure::Format("an image too large for this platform's memory".into())
-    })?;
-    let mut buf = vec![0; size];
-    let info = reader.next_frame(&mut buf).map_err(DecodeFailure::Png)?;
-    if info.color_type != png::ColorType::Rgb || info.bit_depth != png::BitDepth::Eight {
-        return Err(DecodeFailure::Format(format!(
-            "{:?} at {:?} bits",
-            info.color_type, info.bit_depth
-        )));
-    }
-    buf.truncate(info.buffer_size());
-    Ok(buf)
 }
 
 /// The index of `f` among `frames`, appending it the first time it is seen.
@@ -634,7 +620,7 @@ mod tests {
     fn frames_dataset_rebuilds_transitions() {
         let rows = dataset();
         let mut b = ReplayBuffer::new(100, RES).unwrap();
-        assert_eq!(b.extend_from_frames(&rows).unwrap(), 5);
+        assert_eq!(b.extend_from_frames(&rows, &|_| {}).unwrap(), 5);
         assert_eq!(b.len(), 5);
         let got: Vec<(u8, u8, usize, u8, u8, bool)> = b
             .iter()
@@ -669,16 +655,16 @@ mod tests {
     fn frames_dataset_over_capacity_keeps_the_newest() {
         let rows = dataset();
         let mut full = ReplayBuffer::new(100, RES).unwrap();
-        full.extend_from_frames(&rows).unwrap();
+        full.extend_from_frames(&rows, &|_| {}).unwrap();
         let mut small = ReplayBuffer::new(2, RES).unwrap();
         chain(&mut small, 2); // old content, evicted
-        assert_eq!(small.extend_from_frames(&rows).unwrap(), 5);
+        assert_eq!(small.extend_from_frames(&rows, &|_| {}).unwrap(), 5);
         let tail: Vec<&Transition> = full.iter().skip(3).collect();
         assert_eq!(small.iter().collect::<Vec<_>>(), tail);
         // Fewer new transitions than the capacity: older content is evicted oldest first.
         let mut mixed = ReplayBuffer::new(4, RES).unwrap();
         chain(&mut mixed, 3);
-        mixed.extend_from_frames(&rows[4..]).unwrap();
+        mixed.extend_from_frames(&rows[4..], &|_| {}).unwrap();
         assert_eq!(mixed.len(), 4);
         assert_eq!(mixed.get(0).unwrap().reward, -1.0);
         assert!(mixed.get(3).unwrap().terminated);
@@ -689,7 +675,7 @@ mod tests {
         let mut b = ReplayBuffer::new(10, RES).unwrap();
         let mut rows = dataset();
         rows.remove(3); // episode 0's last row
-        let err = b.extend_from_frames(&rows).unwrap_err();
+        let err = b.extend_from_frames(&rows, &|_| {}).unwrap_err();
         assert!(
             matches!(
                 err,
@@ -703,29 +689,29 @@ mod tests {
         );
         let mut rows = dataset();
         rows.swap(0, 1);
-        assert!(b.extend_from_frames(&rows).is_err());
+        assert!(b.extend_from_frames(&rows, &|_| {}).is_err());
         let mut rows = dataset();
         rows[1].state.reward = None;
         assert!(matches!(
-            b.extend_from_frames(&rows),
+            b.extend_from_frames(&rows, &|_| {}),
             Err(ReplayError::MissingReward { .. })
         ));
         let mut rows = dataset();
         rows[2].png.truncate(20);
         assert!(matches!(
-            b.extend_from_frames(&rows),
+            b.extend_from_frames(&rows, &|_| {}),
             Err(ReplayError::Png { step: 2, .. })
         ));
         let mut rows = dataset();
         rows[2].png = encode_png(&[0u8; 75], 5).unwrap();
         assert!(matches!(
-            b.extend_from_frames(&rows),
+            b.extend_from_frames(&rows, &|_| {}),
             Err(ReplayError::FrameSize { actual: 75, .. })
         ));
         let mut rows = dataset();
         rows[2].png = grey_png();
         assert!(matches!(
-            b.extend_from_frames(&rows),
+            b.extend_from_frames(&rows, &|_| {}),
             Err(ReplayError::PngFormat { step: 2, .. })
         ));
         assert!(b.is_empty());

@@ -169,3 +169,37 @@ pub struct DatasetMeta {
 
 /// Version of the column layout; bump on any change to the columns.
 pub const SCHEMA_VERSION: u32 = 1;
+
+/// The rows of each episode, in file order: a split file holds whole episodes, each as one
+/// consecutive run of rows in step order, so an episode is a maximal run of equal `episode`.
+pub fn episode_ranges<T>(rows: &[T], episode: impl Fn(&T) -> u32) -> Vec<std::ops::Range<usize>> {
+    let mut out: Vec<std::ops::Range<usize>> = Vec::new();
+    for (i, r) in rows.iter().enumerate() {
+        match out.last_mut() {
+            Some(run) if episode(&rows[run.start]) == episode(r) => run.end = i + 1,
+            _ => out.push(i..i + 1),
+        }
+    }
+    out
+}
+
+/// [`episode_ranges`] as slices.
+pub fn episodes<T>(rows: &[T], episode: impl Fn(&T) -> u32) -> Vec<&[T]> {
+    episode_ranges(rows, episode)
+        .into_iter()
+        .map(|r| &rows[r])
+        .collect()
+}
+
+#[cfg(test)]
+mod episode_tests {
+    use super::*;
+
+    #[test]
+    fn episodes_are_maximal_runs() {
+        let rows = [3u32, 3, 5, 5, 5, 3];
+        assert_eq!(episode_ranges(&rows, |r| *r), [0..2, 2..5, 5..6]);
+        assert_eq!(episodes(&rows, |r| *r)[1], [5, 5, 5]);
+        assert!(episodes(&[] as &[u32], |r| *r).is_empty());
+    }
+}

@@ -25,7 +25,7 @@ impl Engine<'_> {
             key: Some(job.expected.key.clone()),
             shard: self.opts.shard,
         };
-        memory::reset_peak_rss();
+        crate::memory::reset_peak_rss();
         let summary = crate::stage::run_stage(&ctx, name, stage)?;
         self.finish(job, summary)
     }
@@ -39,24 +39,16 @@ impl Engine<'_> {
     ) -> Result<(String, StageSummary, String), EngineError> {
         let p = &self.pipelines[job.node.p];
         let name = &job.node.name;
-        let kind = p.stage(name).map(|s| s.kind()).unwrap_or("");
+        let Some(kind) = p.stage(name).map(|s| s.kind()) else {
+            return Err(EngineError::Io(format!("{name}: no such stage")));
+        };
         let start = std::time::Instant::now();
         let source = Manifest::read(from).map_err(StageError::from)?;
         let rel = self.rel(from);
-        let area = if rel.starts_with("reports") {
-            "reports"
-        } else {
-            "datasets"
-        };
         let force = self.opts.replace_foreign || job.forced;
-        let dir = crate::stage::output::StageDir::begin(
-            &self.opts.root,
-            area,
-            &p.config.name,
-            name,
-            force,
-        )
-        .map_err(StageError::from)?;
+        let dir = store::Outputs::new(&self.opts.root, &p.config.name)
+            .begin_of_kind(name, kind, force)
+            .map_err(StageError::from)?;
         for (file, _) in &source.files {
             let to = dir.file(file).map_err(StageError::from)?;
             let src = from.join(file);
@@ -96,8 +88,7 @@ impl Engine<'_> {
         for (file, bytes) in &m.files {
             let blake3 = match m.hashes.get(file) {
                 Some(h) => h.clone(),
-                None => crate::stage::output::hash_file(&summary.dir.join(file))
-                    .map_err(StageError::from)?,
+                None => store::hash_file(&summary.dir.join(file)).map_err(StageError::from)?,
             };
             self.cache.remember(&summary.dir.join(file), &blake3);
             files.insert(

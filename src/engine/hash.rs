@@ -42,7 +42,7 @@ fn stat(path: &Path) -> Option<(u64, u128)> {
 impl HashCache {
     /// The cache of `root` (empty if it has none or it does not read).
     pub fn open(root: &Path) -> HashCache {
-        let path = root.join(".fovea-cache").join("hashes.json");
+        let path = crate::store::Outputs::hash_cache(root);
         let seen = std::fs::read_to_string(&path)
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
@@ -73,7 +73,7 @@ impl HashCache {
                 }
             }
         }
-        let blake3 = crate::stage::output::hash_file(path).ok()?;
+        let blake3 = crate::store::hash_file(path).ok()?;
         self.remember_stat(key, bytes, mtime_ns, &blake3);
         Some((bytes, blake3))
     }

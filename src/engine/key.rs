@@ -44,7 +44,7 @@ impl Expected {
 /// The key and its parts for `stage` of `pipeline`, given its inputs' output digests.
 pub fn expected(pipeline: &Pipeline, stage: &str, inputs: BTreeMap<String, String>) -> Expected {
     let config = pipeline.stage(stage);
-    let kind = config.map(|c| c.kind()).unwrap_or("").to_string();
+    let kind = config.map(|c| c.kind().name()).unwrap_or("").to_string();
     let params = serde_json::to_value(config).unwrap_or(Value::Null);
     let seed = pipeline.config.seed;
     let fovea_version = env!("CARGO_PKG_VERSION").to_string();

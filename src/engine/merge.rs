@@ -10,11 +10,9 @@
 use super::hash::HashCache;
 use super::key;
 use super::lock::{FileRecord, LockFile, Outputs};
-use super::shard::{shards_kind, Shard};
 use super::{runlock, EngineError};
-use crate::pipeline::config::StageConfig;
 use crate::pipeline::Pipeline;
-use crate::stage::output::Manifest;
+use crate::store::{self, Manifest, Shard};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -41,27 +39,11 @@ fn err(s: String) -> EngineError {
     EngineError::Merge(s)
 }
 
-/// The simulate stage's episode count behind a sharded stage.
-fn episodes_of(p: &Pipeline, stage: &str) -> u32 {
-    let mut name = stage.to_string();
-    for _ in 0..p.config.stages.len() {
-        match p.stage(&name) {
-            Some(StageConfig::Simulate(c)) => return c.episodes,
-            Some(s) => match s.inputs().first() {
-                Some(i) => name = i.clone(),
-                None => break,
-            },
-            None => break,
-        }
-    }
-    0
-}
-
 /// Merges the sharded stages of each pipeline.
 pub fn merge(pipelines: &[Pipeline], opts: &MergeOptions) -> Result<Vec<Merged>, EngineError> {
     let mut guarded: Vec<PathBuf> = pipelines
         .iter()
-        .map(|p| opts.root.join("datasets").join(&p.config.name))
+        .map(|p| store::Outputs::new(&opts.root, &p.config.name).datasets())
         .collect();
     guarded.push(opts.lock_path.clone());
     let _guard = runlock::acquire(&guarded, opts.wait)?;
@@ -75,7 +57,7 @@ pub fn merge(pipelines: &[Pipeline], opts: &MergeOptions) -> Result<Vec<Merged>,
         let mut merged_digests: BTreeMap<String, String> = BTreeMap::new();
         for name in &p.order {
             let Some(stage) = p.stage(name) else { continue };
-            if !shards_kind(stage.kind()) {
+            if !stage.kind().shards() {
                 continue;
             }
             let m = merge_stage(
@@ -115,7 +97,7 @@ fn merge_stage(
     let stage = p
         .stage(name)
         .ok_or_else(|| err(format!("{name}: no such stage")))?;
-    let stage_dir = opts.root.join("datasets").join(&p.config.name).join(name);
+    let stage_dir = store::Outputs::new(&opts.root, &p.config.name).stage(name);
     // The shard folders present, by index.
     let mut found: BTreeMap<u32, (PathBuf, Manifest)> = BTreeMap::new();
     if let Ok(entries) = std::fs::read_dir(&stage_dir) {
@@ -158,7 +140,7 @@ fn merge_stage(
             "{name}: shard {extra} does not belong to a run in {count} shards"
         )));
     }
-    let episodes = episodes_of(p, name);
+    let episodes = p.episodes_of(name);
     let mut files = BTreeMap::new();
     let mut digests = Vec::new();
     let mut rows = 0u64;
@@ -241,7 +223,7 @@ fn merge_stage(
     let manifest = Manifest {
         pipeline: p.config.name.clone(),
         stage: name.to_string(),
-        kind: stage.kind().to_string(),
+        kind: stage.kind(),
         config_hash: p.config_hash(),
         stage_hash: p.stage_hash(name),
         fovea_version: env!("CARGO_PKG_VERSION").to_string(),

@@ -10,19 +10,18 @@
 //! - **Parallel stages**: every stage whose inputs are ready runs at once, all on the one
 //!   rayon pool of `threads` workers (stages put their work on that pool, so it is never
 //!   oversubscribed); a stage reads only finished inputs, so results do not depend on timing.
-//! - **Shards** ([`shard`], [`merge`]): `--shard K/N` makes a slice of the dataset stages.
+//! - **Shards** ([`crate::store::Shard`], [`merge`]): `--shard K/N` makes a slice of the
+//!   dataset stages.
 //! - **Safety** ([`runlock`]): one run per pipeline at a time. Outputs are swapped in whole
-//!   (`stage::output`), the lock file is rewritten atomically after each stage, and a stage
+//!   (`crate::store`), the lock file is rewritten atomically after each stage, and a stage
 //!   folder whose manifest carries the expected key counts as finished even if a kill came
 //!   before the lock file was updated; so a killed run is resumed by running again.
 
 pub mod hash;
 pub mod key;
 pub mod lock;
-pub mod memory;
 pub mod merge;
 pub mod runlock;
-pub mod shard;
 pub mod table;
 
 mod exec;
@@ -33,13 +32,12 @@ use plan::Engine;
 
 use crate::pipeline::overrides::OverrideError;
 use crate::pipeline::Pipeline;
-use crate::stage::output::Manifest;
 use crate::stage::{StageContext, StageError, StageSummary};
+use crate::store::{self, Manifest, Shard};
 use hash::HashCache;
 use key::Expected;
 use lock::{FileRecord, LockEntry, LockError, LockFile, Outputs};
 use runlock::RunLockError;
-use shard::Shard;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -288,7 +286,7 @@ fn guards(pipelines: &[Pipeline], opts: &RunOptions) -> Vec<PathBuf> {
     let mut what: Vec<PathBuf> = pipelines
         .iter()
         .map(|p| {
-            let d = opts.root.join("datasets").join(&p.config.name);
+            let d = store::Outputs::new(&opts.root, &p.config.name).datasets();
             match opts.shard {
                 Some(s) => d.join(s.dir_name()),
                 None => d,
@@ -398,4 +396,23 @@ stages:
             "--force nope: no such stage in d (stages: other, sim, ren, tr)"
         );
     }
+}
+
+/// Runs every stage (no lock file, no caching: every stage runs), independent stages in
+/// parallel on one pool of `threads` workers: what tests and benchmarks use. `fovea run` goes
+/// through [`run`] instead, with the lock file, partial runs and sweeps.
+pub fn run_pipeline(
+    pipeline: &Pipeline,
+    root: &Path,
+    quiet: bool,
+    force: bool,
+) -> Result<Vec<StageSummary>, EngineError> {
+    let opts = RunOptions {
+        root: root.to_path_buf(),
+        quiet,
+        replace_foreign: force,
+        ..RunOptions::default()
+    };
+    let report = run(std::slice::from_ref(pipeline), &opts)?;
+    Ok(report.summaries.into_iter().map(|(_, s)| s).collect())
 }

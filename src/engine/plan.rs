@@ -3,11 +3,6 @@
 
 use super::*;
 
-/// Stage kinds whose files are a function of their key alone (the pipeline's name appears only
-/// in their Parquet metadata), so that a sweep may link one variant's stage into another's.
-/// A kind whose outputs name the pipeline (a report) is made for each variant.
-const LINKABLE_KINDS: [&str; 3] = ["simulate", "render", "train"];
-
 /// Shared state of one engine call.
 pub(super) struct Engine<'a> {
     pub(super) pipelines: &'a [Pipeline],
@@ -26,17 +21,12 @@ impl Engine<'_> {
 
     /// Where a stage's outputs would be (this shard's folder in a sharded run).
     pub(super) fn stage_dirs(&self, p: &Pipeline, stage: &str) -> Vec<PathBuf> {
-        let root = &self.opts.root;
-        let name = &p.config.name;
         // A report stage writes the pipeline's whole `reports/<pipeline>/` folder.
-        if p.stage(stage).is_some_and(|s| s.kind() == "report") {
-            return vec![root.join("reports").join(name)];
-        }
-        let data = root.join("datasets").join(name).join(stage);
-        match self.opts.shard {
-            Some(s) => vec![data.join(s.dir_name())],
-            None => vec![data],
-        }
+        let Some(kind) = p.stage(stage).map(|s| s.kind()) else {
+            return Vec::new();
+        };
+        let outputs = store::Outputs::new(&self.opts.root, &p.config.name);
+        vec![outputs.of_kind(stage, kind, self.opts.shard)]
     }
 
     pub(super) fn rel(&self, dir: &Path) -> String {
@@ -206,7 +196,7 @@ impl Engine<'_> {
             report.decisions.push(d);
         };
         let key_of = (node.p, name.clone());
-        if self.opts.shard.is_some() && !shard::shards_kind(stage.kind()) {
+        if self.opts.shard.is_some() && !stage.kind().shards() {
             say(Action::Skipped(
                 "does not shard: run it after fovea merge".into(),
             ));
@@ -279,11 +269,7 @@ impl Engine<'_> {
                     Ok(_) => "forced".to_string(),
                 };
                 let mut link = None;
-                if !self.dry
-                    && !forced
-                    && self.opts.shard.is_none()
-                    && LINKABLE_KINDS.contains(&stage.kind())
-                {
+                if !self.dry && !forced && self.opts.shard.is_none() && stage.kind().linkable() {
                     if let Ok(mut made) = self.made.lock() {
                         let label = format!("{}/{name}", p.config.name);
                         match made.get(&(name.clone(), expected.key.clone())) {

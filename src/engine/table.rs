@@ -96,8 +96,7 @@ pub fn compare(variants: &[Variant], root: &Path) -> Table {
     for v in variants {
         let mut f = BTreeMap::new();
         for stage in &v.pipeline.order {
-            for area in ["datasets", "reports"] {
-                let dir = root.join(area).join(&v.name).join(stage);
+            for dir in crate::store::Outputs::new(root, &v.name).candidates(stage) {
                 f.extend(stage_figures(stage, &dir));
             }
         }

@@ -50,14 +50,15 @@ pub enum StageConfig {
 }
 
 impl StageConfig {
-    /// The stage kind as written in YAML.
-    pub fn kind(&self) -> &'static str {
+    /// The stage's kind.
+    pub fn kind(&self) -> super::StageKind {
+        use super::StageKind as K;
         match self {
-            StageConfig::Simulate(_) => "simulate",
-            StageConfig::Render(_) => "render",
-            StageConfig::Train(_) => "train",
-            StageConfig::Evaluate(_) => "evaluate",
-            StageConfig::Report(_) => "report",
+            StageConfig::Simulate(_) => K::Simulate,
+            StageConfig::Render(_) => K::Render,
+            StageConfig::Train(_) => K::Train,
+            StageConfig::Evaluate(_) => K::Evaluate,
+            StageConfig::Report(_) => K::Report,
         }
     }
 

@@ -23,96 +23,18 @@ use super::graph;
 use super::path::{FieldPath, Seg};
 use super::positions::{self, Pos, PositionMap, StructureIssue, Walk};
 use super::validate::{self, At, Scope};
+use super::{Pipeline, StageKind};
 use serde_yaml::Value;
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-/// A checked pipeline: its resolved config (defaults filled in), where it came from, and the
-/// order its stages run in.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Pipeline {
-    pub config: PipelineConfig,
-    /// The file it was read from (for [`Pipeline::parse`], the source name given).
-    pub source: PathBuf,
-    /// Stage names in dependency order (every stage after the stages it reads; ties by name).
-    pub order: Vec<String>,
-}
-
-/// Stage kinds as written in YAML, in the order error messages list them.
-const STAGE_KINDS: [&str; 5] = ["simulate", "render", "train", "evaluate", "report"];
-
-/// Version tags of the hashed serialisations: bump when the canonical form changes, so that
-/// old hashes stop matching instead of matching something else.
-const CONFIG_HASH_DOMAIN: &[u8] = b"fovea.pipeline-config.v1\n";
-const STAGE_HASH_DOMAIN: &[u8] = b"fovea.stage-config.v1\n";
-
-impl Pipeline {
-    /// Reads and checks the pipeline file at `path`.
-    pub fn load(path: &Path) -> Result<Pipeline, ConfigError> {
-        load(path)
-    }
-
-    /// Checks pipeline YAML `text`; `source_name` names it in errors (usually its path).
-    pub fn parse(text: &str, source_name: &str) -> Result<Pipeline, ConfigError> {
-        parse(text, source_name)
-    }
-
-    /// Hex BLAKE3 of the resolved config's canonical JSON (struct fields in declaration order,
-    /// stages sorted by name, defaults filled in): the same settings give the same hash however
-    /// the YAML is formatted, commented or ordered, and whether a default is written or not.
-    /// `threads` is left out: it changes how fast outputs are made, never what they are.
-    pub fn config_hash(&self) -> String {
-        let mut c = self.config.clone();
-        c.threads = 0;
-        hash_json(CONFIG_HASH_DOMAIN, &c)
-    }
-
-    /// Hex BLAKE3 of one stage's resolved config (its kind, inputs and parameters). It covers
-    /// neither the stage's name nor the seed nor its inputs' configs: callers that cache a
-    /// stage's output must combine it with those. A name that is no stage hashes as an absent
-    /// stage (JSON null), which matches no real stage's hash.
-    pub fn stage_hash(&self, name: &str) -> String {
-        hash_json(STAGE_HASH_DOMAIN, &self.config.stages.get(name))
-    }
-
-    /// The stage called `name`.
-    pub fn stage(&self, name: &str) -> Option<&StageConfig> {
-        self.config.stages.get(name)
-    }
-}
-
-fn hash_json<T: serde::Serialize>(domain: &[u8], value: &T) -> String {
-    let mut hasher = blake3::Hasher::new();
-    hasher.update(domain);
-    // Writing into a hasher cannot fail, and these types always serialise (string map keys
-    // only; non-finite floats become null, and validation rejects them anyway).
-    if let Err(e) = serde_json::to_writer(&mut hasher, value) {
-        unreachable!("pipeline config failed to serialise to JSON: {e}");
-    }
-    hasher.finalize().to_hex().to_string()
-}
-
-/// Reads and checks the pipeline file at `path`; errors name the file as `path` displays.
-pub fn load(path: &Path) -> Result<Pipeline, ConfigError> {
-    load_all_errors(path).map_err(first)
-}
-
-/// Checks pipeline YAML `text`; `source_name` names it in errors and in [`Pipeline::source`].
-pub fn parse(text: &str, source_name: &str) -> Result<Pipeline, ConfigError> {
-    parse_all_errors(text, source_name).map_err(first)
-}
-
-/// Like [`load`], but reports every value and graph error (sorted by position). A file that
-/// does not parse or fit the schema yields one error, as there is no config to check further.
-pub fn load_all_errors(path: &Path) -> Result<Pipeline, Vec<ConfigError>> {
-    let text = std::fs::read_to_string(path).map_err(|e| vec![ConfigError::io(path, &e)])?;
-    let mut pipeline = parse_all_errors(&text, &path.display().to_string())?;
-    pipeline.source = path.to_path_buf();
-    Ok(pipeline)
-}
-
-/// Like [`parse`], but reports every value and graph error (sorted by position).
-pub fn parse_all_errors(text: &str, source_name: &str) -> Result<Pipeline, Vec<ConfigError>> {
+/// Parses and checks pipeline YAML `text` (every value and graph error, sorted by position),
+/// except the `matrix:` block, which `super::parse_all_errors` checks with the returned
+/// positions (its variants are loaded again through here, so it lives beside the overrides).
+pub(super) fn parse_document(
+    text: &str,
+    source_name: &str,
+) -> Result<(Pipeline, PositionMap), Vec<ConfigError>> {
     let walk = positions::walk(text);
     let value: Value = match serde_yaml::from_str(text) {
         Ok(v) => v,
@@ -171,16 +93,10 @@ pub fn parse_all_errors(text: &str, source_name: &str) -> Result<Pipeline, Vec<C
         source: PathBuf::from(source_name),
         order,
     };
-    if !pipeline.config.matrix.is_empty() {
-        let errors = super::overrides::check_matrix(&pipeline, &walk.map, source_name);
-        if !errors.is_empty() {
-            return Err(errors);
-        }
-    }
-    Ok(pipeline)
+    Ok((pipeline, walk.map))
 }
 
-fn first(mut errors: Vec<ConfigError>) -> ConfigError {
+pub(super) fn first(mut errors: Vec<ConfigError>) -> ConfigError {
     // parse_all_errors never returns an empty list; this fallback only keeps `first` total.
     if errors.is_empty() {
         return ConfigError {
@@ -414,7 +330,7 @@ fn stage_expectation() -> String {
 }
 
 fn kinds_list() -> String {
-    STAGE_KINDS.map(quote).join(" or ")
+    StageKind::ALL.map(|k| quote(k.name())).join(" or ")
 }
 
 /// Turns a serde error at `path` into a located, readable error. `scope` is the kind of the
@@ -535,26 +451,26 @@ fn check_stage(
             schema_error(src, path, Some(scope), &e.inner().to_string())
         }
     };
-    match stage_kind {
-        "simulate" => serde_path_to_error::deserialize::<_, SimulateConfig>(body)
+    match StageKind::from_name(stage_kind) {
+        Some(StageKind::Simulate) => serde_path_to_error::deserialize::<_, SimulateConfig>(body)
             .map(StageConfig::Simulate)
             .map_err(to_error(Scope::Simulate)),
-        "render" => serde_path_to_error::deserialize::<_, RenderConfig>(body)
+        Some(StageKind::Render) => serde_path_to_error::deserialize::<_, RenderConfig>(body)
             .map(StageConfig::Render)
             .map_err(to_error(Scope::Render)),
-        "train" => serde_path_to_error::deserialize::<_, TrainConfig>(body)
+        Some(StageKind::Train) => serde_path_to_error::deserialize::<_, TrainConfig>(body)
             .map(StageConfig::Train)
             .map_err(to_error(Scope::Train)),
-        "evaluate" => serde_path_to_error::deserialize::<_, EvaluateConfig>(body)
+        Some(StageKind::Evaluate) => serde_path_to_error::deserialize::<_, EvaluateConfig>(body)
             .map(StageConfig::Evaluate)
             .map_err(to_error(Scope::Evaluate)),
-        "report" => serde_path_to_error::deserialize::<_, ReportConfig>(body)
+        Some(StageKind::Report) => serde_path_to_error::deserialize::<_, ReportConfig>(body)
             .map(StageConfig::Report)
             .map_err(to_error(Scope::Report)),
-        unknown => {
+        None => {
             let message = format!(
                 "unknown stage kind {}, expected {}",
-                quote(unknown),
+                quote(stage_kind),
                 kinds_list()
             );
             Err(src.error(&kind_path, At::Value, kind, message))
@@ -565,6 +481,7 @@ fn check_stage(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::pipeline::parse;
 
     const QUICK: &str = r#"name: quick
 seed: 7
@@ -591,14 +508,14 @@ stages:
             "{QUICK}  train:\n    kind: train\n    inputs: [simulate, render]\n    episodes: 4\n  evaluate:\n    kind: evaluate\n    inputs: [simulate, render, train]\n    episodes: 2\n    steps_per_episode: 5\n    policies: {{dqn: {{kind: dqn, model: train}}}}\n"
         );
         let p = parse(&with_train, "q.yaml").unwrap();
-        let mut kinds: Vec<&str> = ["simulate", "render", "train", "evaluate"]
+        let mut kinds: Vec<StageKind> = ["simulate", "render", "train", "evaluate"]
             .iter()
             .map(|n| p.config.stages[*n].kind())
             .collect();
         // A report needs an evaluate stage upstream to validate: checked on its own.
         let report: StageConfig = serde_yaml::from_str("{kind: report, inputs: [e]}").unwrap();
         kinds.push(report.kind());
-        assert_eq!(kinds, STAGE_KINDS);
+        assert_eq!(kinds, StageKind::ALL);
     }
 
     #[test]

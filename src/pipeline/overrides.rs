@@ -3,15 +3,16 @@
 //!
 //! An override is applied to the *resolved* configuration (defaults filled in), so every field
 //! the schema has can be set, written in the file or not. The result is written back to YAML
-//! text and loaded again by the same loader as a file ([`super::parse_all_errors`]), so an
+//! text and loaded again by the same loader as a file (`super::load`), so an
 //! override is type-checked and value-checked exactly like the file, with the same messages,
 //! and no stage kind needs code here.
 
 use super::config::PipelineConfig;
 use super::error::{ConfigError, ErrorKind};
-use super::load::{at_pos, parse_all_errors, Pipeline};
+use super::load::{at_pos, parse_document};
 use super::path::{FieldPath, Seg};
 use super::positions::PositionMap;
+use super::Pipeline;
 use serde_yaml::Value;
 
 /// One `PATH=VALUE` setting: a dotted field path and a YAML value.
@@ -112,7 +113,14 @@ fn apply_config(
         path: "<document>".into(),
         message: e.to_string(),
     })?;
-    match parse_all_errors(&text, &pipeline.source.display().to_string()) {
+    let name = pipeline.source.display().to_string();
+    let checked = parse_document(&text, &name).and_then(|(p, positions)| {
+        match check_matrix(&p, &positions, &name) {
+            errors if errors.is_empty() => Ok(p),
+            errors => Err(errors),
+        }
+    });
+    match checked {
         Ok(mut p) => {
             p.source = pipeline.source.clone();
             Ok(p)
@@ -281,7 +289,10 @@ fn label_of(s: &Setting) -> String {
 /// Checks a file's `matrix:` block while its positions are known: every axis must be a field
 /// path with at least one value, and every variant must be a valid pipeline. Errors point at
 /// the axis (or the value) in the file.
-pub(crate) fn check_matrix(pipeline: &Pipeline, map: &PositionMap, file: &str) -> Vec<ConfigError> {
+pub(super) fn check_matrix(pipeline: &Pipeline, map: &PositionMap, file: &str) -> Vec<ConfigError> {
+    if pipeline.config.matrix.is_empty() {
+        return Vec::new();
+    }
     let matrix_path = FieldPath::root().key("matrix");
     let mut errors = Vec::new();
     let at = |path: &FieldPath, message: String, kind: ErrorKind| {

@@ -15,9 +15,10 @@ use super::error::ErrorKind;
 use super::graph;
 use super::path::{FieldPath, Seg};
 use super::positions::PositionMap;
+use super::StageKind;
 use crate::dataset::record::Split;
 // The simulator's own split rule, so that the check and the run cannot disagree.
-use crate::stage::split::split_counts;
+use super::split::split_counts;
 use serde_json::Value as Json;
 use std::collections::BTreeMap;
 
@@ -739,7 +740,7 @@ fn check_evaluate_graph(
                     "expected a train stage that reads [{sim}, {ren}], but {} is a {} stage{}",
                     show_json(&Json::String(input.clone())),
                     other.kind(),
-                    if other.kind() == "train" {
+                    if other.kind() == StageKind::Train {
                         " reading other inputs"
                     } else {
                         ""
@@ -909,7 +910,7 @@ fn check_reports(config: &PipelineConfig, stages_path: &FieldPath, out: &mut Vec
         match r.inputs.as_slice() {
             [input] => match config.stages.get(input) {
                 None => {} // reported as an unknown input
-                Some(s) if s.kind() == "evaluate" => {}
+                Some(s) if s.kind() == StageKind::Evaluate => {}
                 Some(other) => {
                     let message = format!(
                         "a report stage reads exactly one evaluate stage, but {} is a {} stage",

@@ -36,7 +36,7 @@ pub mod retina;
 pub mod shadow;
 pub mod texture;
 
-pub use self::png::{decode_png, encode_png};
+pub use self::png::{decode_png, decode_rgb, encode_png, DecodeError, Decoded};
 pub use look::{draw_look, plain_look};
 
 use crate::dataset::record::{LookParams, PixelLabels};

@@ -25,16 +25,49 @@ pub fn encode_png(rgb: &[u8], size: u32) -> Result<Vec<u8>, RenderError> {
     Ok(out)
 }
 
-/// Decodes a PNG into its raw pixel bytes (for fovea's frames: RGB8, top row first). The
-/// error is the decoder's message.
-pub fn decode_png(png_bytes: &[u8]) -> Result<Vec<u8>, String> {
-    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes))
-        .read_info()
-        .map_err(|e| e.to_string())?;
-    let mut buf = vec![0; reader.output_buffer_size().ok_or("PNG too large")?];
-    let info = reader.next_frame(&mut buf).map_err(|e| e.to_string())?;
+/// Why a frame's PNG does not decode.
+#[derive(Debug, thiserror::Error)]
+pub enum DecodeError {
+    #[error(transparent)]
+    Png(#[from] png::DecodingError),
+    #[error("expected an 8-bit RGB PNG, found {0}")]
+    Format(String),
+}
+
+/// A decoded frame: RGB8 bytes, row-major, top row first.
+pub struct Decoded {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
+/// Decodes one of fovea's frames (8-bit RGB), the one PNG decoder every reader of frames uses.
+pub fn decode_rgb(png_bytes: &[u8]) -> Result<Decoded, DecodeError> {
+    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes)).read_info()?;
+    let size = reader
+        .output_buffer_size()
+        .ok_or_else(|| DecodeError::Format("an image too large for this platform".into()))?;
+    let mut buf = vec![0; size];
+    let info = reader.next_frame(&mut buf)?;
+    if info.color_type != png::ColorType::Rgb || info.bit_depth != png::BitDepth::Eight {
+        return Err(DecodeError::Format(format!(
+            "{:?} at {:?} bits",
+            info.color_type, info.bit_depth
+        )));
+    }
     buf.truncate(info.buffer_size());
-    Ok(buf)
+    Ok(Decoded {
+        width: info.width,
+        height: info.height,
+        rgb: buf,
+    })
+}
+
+/// [`decode_rgb`]'s bytes, with the error as text.
+pub fn decode_png(png_bytes: &[u8]) -> Result<Vec<u8>, String> {
+    decode_rgb(png_bytes)
+        .map(|d| d.rgb)
+        .map_err(|e| e.to_string())
 }
 
 #[cfg(test)]

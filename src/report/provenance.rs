@@ -6,7 +6,7 @@ use super::doc::Block;
 use super::sources::Sources;
 use super::ReportError;
 use crate::pipeline::Pipeline;
-use crate::stage::output::MANIFEST;
+use crate::store::MANIFEST;
 use serde_json::Value as Json;
 use std::io::Read;
 use std::path::Path;
@@ -90,7 +90,7 @@ pub fn blocks(
             .unwrap_or_default();
         stage_rows.push(vec![
             s.name.clone(),
-            s.kind.clone(),
+            s.kind.to_string(),
             m.get("stage_hash")
                 .and_then(Json::as_str)
                 .map(|h| h.chars().take(16).collect())

@@ -2,7 +2,8 @@
 //! upstream of it the train stages (logs), the render stage (test frames) and every stage's
 //! manifest (provenance).
 
-use crate::pipeline::Pipeline;
+use crate::pipeline::{Pipeline, StageKind};
+use crate::store::Outputs;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
@@ -10,7 +11,7 @@ use std::path::{Path, PathBuf};
 #[derive(Debug, Clone, PartialEq)]
 pub struct StageRef {
     pub name: String,
-    pub kind: String,
+    pub kind: StageKind,
     pub dir: PathBuf,
 }
 
@@ -55,34 +56,34 @@ impl Sources {
     /// `(name, kind, inputs)` in run order; `dir` gives a stage's folder. Pure, so the rules
     /// are testable with any stage kinds.
     pub fn from_graph(
-        stages: &[(String, String, Vec<String>)],
+        stages: &[(String, StageKind, Vec<String>)],
         inputs: &[String],
         dir: impl Fn(&str) -> PathBuf,
     ) -> Result<Sources, String> {
         let order: Vec<String> = stages.iter().map(|s| s.0.clone()).collect();
         let deps: BTreeMap<String, Vec<String>> =
             stages.iter().map(|s| (s.0.clone(), s.2.clone())).collect();
-        let kind: BTreeMap<&str, &str> = stages
-            .iter()
-            .map(|s| (s.0.as_str(), s.1.as_str()))
-            .collect();
-        let stage_ref = |name: &str| StageRef {
-            name: name.to_string(),
-            kind: kind.get(name).copied().unwrap_or("").to_string(),
-            dir: dir(name),
+        let kind: BTreeMap<&str, StageKind> = stages.iter().map(|s| (s.0.as_str(), s.1)).collect();
+        let stage_ref = |name: &str| {
+            kind.get(name).map(|&kind| StageRef {
+                name: name.to_string(),
+                kind,
+                dir: dir(name),
+            })
         };
         let evaluate = match inputs {
-            [e] if kind.get(e.as_str()) == Some(&"evaluate") => stage_ref(e),
-            _ => return Err("a report reads exactly one evaluate stage".to_string()),
-        };
+            [e] if kind.get(e.as_str()) == Some(&StageKind::Evaluate) => stage_ref(e),
+            _ => None,
+        }
+        .ok_or("a report reads exactly one evaluate stage")?;
         let upstream: Vec<StageRef> = upstream_of(&order, &deps, inputs)
             .iter()
-            .map(|n| stage_ref(n))
+            .filter_map(|n| stage_ref(n))
             .collect();
-        let of_kind = |k: &str| -> Vec<StageRef> {
+        let of_kind = |k: StageKind| -> Vec<StageRef> {
             upstream.iter().filter(|s| s.kind == k).cloned().collect()
         };
-        let renders = of_kind("render");
+        let renders = of_kind(StageKind::Render);
         let direct = deps.get(&evaluate.name).cloned().unwrap_or_default();
         let render = renders
             .iter()
@@ -91,7 +92,7 @@ impl Sources {
             .cloned();
         Ok(Sources {
             evaluate,
-            trains: of_kind("train"),
+            trains: of_kind(StageKind::Train),
             render,
             upstream,
         })
@@ -99,16 +100,16 @@ impl Sources {
 
     /// The sources of the report stage that reads `inputs` in `pipeline`, under `root`.
     pub fn resolve(pipeline: &Pipeline, root: &Path, inputs: &[String]) -> Result<Sources, String> {
-        let stages: Vec<(String, String, Vec<String>)> = pipeline
+        let stages: Vec<(String, StageKind, Vec<String>)> = pipeline
             .order
             .iter()
             .filter_map(|n| {
                 let s = pipeline.stage(n)?;
-                Some((n.clone(), s.kind().to_string(), s.inputs().to_vec()))
+                Some((n.clone(), s.kind(), s.inputs().to_vec()))
             })
             .collect();
-        let base = root.join("datasets").join(&pipeline.config.name);
-        Sources::from_graph(&stages, inputs, |n| base.join(n))
+        let outputs = Outputs::new(root, &pipeline.config.name);
+        Sources::from_graph(&stages, inputs, |n| outputs.stage(n))
     }
 }
 
@@ -116,10 +117,10 @@ impl Sources {
 mod tests {
     use super::*;
 
-    fn s(name: &str, kind: &str, inputs: &[&str]) -> (String, String, Vec<String>) {
+    fn s(name: &str, kind: &str, inputs: &[&str]) -> (String, StageKind, Vec<String>) {
         (
             name.into(),
-            kind.into(),
+            StageKind::from_name(kind).unwrap(),
             inputs.iter().map(|i| i.to_string()).collect(),
         )
     }

@@ -14,7 +14,6 @@
 //! `evaluate-bootstrap`. So the same pipeline gives the same files for the same thread count
 //! (the Q-network's parallel kernels may sum in another order under another thread count).
 
-use super::output::StageDir;
 use super::{StageContext, StageError, StageSummary};
 use crate::agent::tabular::TabularQ;
 use crate::agent::{NetConfig, QNet};
@@ -31,6 +30,7 @@ use crate::evaluation::unambiguous;
 use crate::pipeline::config::{
     EvaluateConfig, PolicyKind, RenderConfig, SimulateConfig, StageConfig,
 };
+use crate::pipeline::StageKind;
 use crate::progress::Progress;
 use crate::render::decode_png;
 use crate::render::pinhole;
@@ -73,13 +73,7 @@ fn load_policies(
         let agent = match p.kind {
             PolicyKind::Dqn => {
                 let (m, t, dir) = model()?;
-                let net_cfg = NetConfig {
-                    resolution: ren.resolution as usize,
-                    channels: t.network.channels,
-                    dense: t.network.dense,
-                    actions,
-                    dropout: t.network.dropout,
-                };
+                let net_cfg = NetConfig::for_stage(t, ren.resolution, actions);
                 let path = dir.join("model.safetensors");
                 let (net, _) = QNet::load(net_cfg, &path).map_err(|e| {
                     StageError::input(
@@ -288,15 +282,10 @@ fn label_frames(
     pipeline_seed: u64,
 ) -> crate::agent::Result<Vec<PredictionRow>> {
     let mut rows = Vec::with_capacity(frames.records.len());
-    let mut start = 0;
     let recs = &frames.records;
-    while start < recs.len() {
-        let ep = recs[start].state.episode;
-        let len = recs[start..]
-            .iter()
-            .take_while(|r| r.state.episode == ep)
-            .count();
-        let views: Vec<View> = (start..start + len)
+    for range in crate::dataset::episode_ranges(recs, |r| r.state.episode) {
+        let ep = recs[range.start].state.episode;
+        let views: Vec<View> = range
             .map(|i| View {
                 rgb: &frames.rgb[i],
                 resolution: recs[i].resolution,
@@ -317,7 +306,6 @@ fn label_frames(
                 d,
             ));
         }
-        start += len;
     }
     Ok(rows)
 }
@@ -341,13 +329,7 @@ pub fn run(
     let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
     let seed = ctx.pipeline.config.seed;
     let policies = load_policies(ctx, name, cfg, sim, ren)?;
-    let dir = StageDir::begin(
-        &ctx.root,
-        "datasets",
-        &ctx.pipeline.config.name,
-        name,
-        ctx.force,
-    )?;
+    let dir = ctx.outputs().begin_stage(name, None, ctx.force)?;
     let scene = Scene {
         sim: SimulateConfig {
             steps_per_episode: cfg.steps_per_episode,
@@ -495,10 +477,10 @@ pub fn run(
     )?;
     let wall_s = progress.elapsed_s();
     progress.finish();
-    let out = dir.commit(ctx.manifest(name, "evaluate", written, wall_s))?;
+    let out = dir.commit(ctx.manifest(name, StageKind::Evaluate, written, wall_s))?;
     Ok(StageSummary {
         stage: name.to_string(),
-        kind: "evaluate",
+        kind: StageKind::Evaluate,
         dir: out,
         rows: written,
         wall_s,

@@ -1,17 +1,16 @@
 //! Running a pipeline's stages: each stage kind reads its inputs' outputs, does its work on the
-//! shared thread pool, and commits its outputs atomically (see [`output`]).
+//! shared thread pool, and commits its outputs atomically through [`crate::store`].
 
 pub mod evaluate;
-pub mod output;
 pub mod render;
 pub mod report;
 pub mod simulate;
-pub mod split;
 pub mod train;
 
 use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
-use crate::pipeline::Pipeline;
-use std::path::{Path, PathBuf};
+use crate::pipeline::{Pipeline, StageKind};
+use crate::store::{Manifest, OutputError, Outputs, Shard, StageDir};
+use std::path::PathBuf;
 
 /// Everything a stage needs besides its own parameters.
 pub struct StageContext<'a> {
@@ -26,32 +25,23 @@ pub struct StageContext<'a> {
     pub key: Option<String>,
     /// For `fovea run --shard K/N`: the slice of the episodes this run makes (simulate and
     /// render only); their folders are then `<stage>/shard=K/`.
-    pub shard: Option<crate::engine::shard::Shard>,
+    pub shard: Option<Shard>,
 }
 
 impl StageContext<'_> {
+    /// This pipeline's output paths under the output root.
+    pub fn outputs(&self) -> Outputs {
+        Outputs::new(&self.root, &self.pipeline.config.name)
+    }
+
     /// The folder of a stage's dataset outputs (in a sharded run, this shard's folder).
     pub fn dataset_dir(&self, stage: &str) -> PathBuf {
-        let dir = self
-            .root
-            .join("datasets")
-            .join(&self.pipeline.config.name)
-            .join(stage);
-        match self.shard {
-            Some(s) => dir.join(s.dir_name()),
-            None => dir,
-        }
+        self.outputs().stage_or_shard(stage, self.shard)
     }
 
     /// Starts writing a stage's dataset folder (this shard's, in a sharded run).
-    pub fn begin_output(&self, stage: &str) -> Result<output::StageDir, output::OutputError> {
-        let name = &self.pipeline.config.name;
-        match self.shard {
-            None => output::StageDir::begin(&self.root, "datasets", name, stage, self.force),
-            Some(s) => {
-                output::StageDir::begin_shard(&self.root, name, stage, &s.dir_name(), self.force)
-            }
-        }
+    pub fn begin_output(&self, stage: &str) -> Result<StageDir, OutputError> {
+        self.outputs().begin_stage(stage, self.shard, self.force)
     }
 
     /// The episodes a simulate stage of `episodes` episodes rolls out in this run: all, or this
@@ -64,11 +54,11 @@ impl StageContext<'_> {
     }
 
     /// The manifest of a finished stage (file sizes are filled in at commit).
-    pub fn manifest(&self, stage: &str, kind: &str, rows: u64, wall_s: f64) -> output::Manifest {
-        output::Manifest {
+    pub fn manifest(&self, stage: &str, kind: StageKind, rows: u64, wall_s: f64) -> Manifest {
+        Manifest {
             pipeline: self.pipeline.config.name.clone(),
             stage: stage.to_string(),
-            kind: kind.to_string(),
+            kind,
             config_hash: self.pipeline.config_hash(),
             stage_hash: self.pipeline.stage_hash(stage),
             fovea_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -77,28 +67,10 @@ impl StageContext<'_> {
             wall_s,
             key: self.key.clone(),
             hashes: Default::default(),
-            peak_rss_bytes: crate::engine::memory::peak_rss_bytes(),
-            shard: self.shard.map(|s| s.info(self.stage_episodes(stage))),
+            peak_rss_bytes: crate::memory::peak_rss_bytes(),
+            shard: self.shard.map(|s| s.info(self.pipeline.episodes_of(stage))),
             linked_from: None,
         }
-    }
-
-    /// The episode count of the simulate stage behind `stage` (itself, or the simulate stage a
-    /// render stage reads), for the shard record of a manifest.
-    fn stage_episodes(&self, stage: &str) -> u32 {
-        let stages = &self.pipeline.config.stages;
-        let mut name = stage;
-        for _ in 0..stages.len() {
-            match stages.get(name) {
-                Some(StageConfig::Simulate(c)) => return c.episodes,
-                Some(s) => match s.inputs().first() {
-                    Some(i) => name = i,
-                    None => break,
-                },
-                None => break,
-            }
-        }
-        0
     }
 
     /// The scene a stage acts in: the simulate and render stages its `inputs` start with (train
@@ -138,7 +110,7 @@ impl StageContext<'_> {
 #[derive(Debug, thiserror::Error)]
 pub enum StageError {
     #[error(transparent)]
-    Output(#[from] output::OutputError),
+    Output(#[from] OutputError),
     #[error(transparent)]
     Dataset(#[from] crate::dataset::DatasetError),
     #[error(transparent)]
@@ -147,9 +119,6 @@ pub enum StageError {
     Report(#[from] crate::report::ReportError),
     #[error("stage {stage}: {message}")]
     Input { stage: String, message: String },
-    /// The engine around the stages failed (lock file, run lock, overrides).
-    #[error("{0}")]
-    Engine(String),
     #[error("could not start {threads} worker threads: {message}")]
     Threads { threads: usize, message: String },
 }
@@ -168,7 +137,7 @@ impl StageError {
 #[derive(Debug, Clone)]
 pub struct StageSummary {
     pub stage: String,
-    pub kind: &'static str,
+    pub kind: StageKind,
     pub dir: PathBuf,
     pub rows: u64,
     pub wall_s: f64,
@@ -188,27 +157,4 @@ pub fn run_stage(
         StageConfig::Report(c) => report::run(ctx, name, c)?,
     };
     Ok(summary)
-}
-
-/// Runs every stage (no lock file, no caching: every stage runs), independent stages in
-/// parallel on one pool of `threads` workers. `fovea run` goes through [`crate::engine`]
-/// instead, which adds the lock file, partial runs and sweeps.
-pub fn run_pipeline(
-    pipeline: &Pipeline,
-    root: &Path,
-    quiet: bool,
-    force: bool,
-) -> Result<Vec<StageSummary>, StageError> {
-    let opts = crate::engine::RunOptions {
-        root: root.to_path_buf(),
-        quiet,
-        replace_foreign: force,
-        ..crate::engine::RunOptions::default()
-    };
-    let report =
-        crate::engine::run(std::slice::from_ref(pipeline), &opts).map_err(|e| match e {
-            crate::engine::EngineError::Stage(e) => e,
-            other => StageError::Engine(other.to_string()),
-        })?;
-    Ok(report.summaries.into_iter().map(|(_, s)| s).collect())
 }

@@ -7,6 +7,7 @@
 use super::{StageContext, StageError, StageSummary};
 use crate::dataset::{read_states, FrameRecord, FrameWriter, Split, StateRecord, WriteOptions};
 use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
+use crate::pipeline::StageKind;
 use crate::progress::Progress;
 use crate::render::{encode_png, Renderer};
 use crate::rng::derive_seed;
@@ -99,14 +100,13 @@ where
 }
 
 /// Splits rows (in file order) into episodes.
-fn episodes(rows: Vec<StateRecord>) -> Vec<Vec<StateRecord>> {
-    let mut out: Vec<Vec<StateRecord>> = Vec::new();
-    for r in rows {
-        match out.last_mut() {
-            Some(ep) if ep[0].episode == r.episode => ep.push(r),
-            _ => out.push(vec![r]),
-        }
+fn episodes(mut rows: Vec<StateRecord>) -> Vec<Vec<StateRecord>> {
+    let ranges = crate::dataset::episode_ranges(&rows, |r| r.episode);
+    let mut out: Vec<Vec<StateRecord>> = Vec::with_capacity(ranges.len());
+    for r in ranges.into_iter().rev() {
+        out.push(rows.split_off(r.start));
     }
+    out.reverse();
     out
 }
 
@@ -165,10 +165,10 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSu
     }
     let wall_s = progress.elapsed_s();
     progress.finish();
-    let out = dir.commit(ctx.manifest(name, "render", rows, wall_s))?;
+    let out = dir.commit(ctx.manifest(name, StageKind::Render, rows, wall_s))?;
     Ok(StageSummary {
         stage: name.to_string(),
-        kind: "render",
+        kind: StageKind::Render,
         dir: out,
         rows,
         wall_s,

@@ -3,9 +3,9 @@
 //! one unit: files go to a hidden partial folder, swapped in with a manifest when complete, and
 //! an existing folder is replaced only if fovea wrote every file in it.
 
-use super::output::StageDir;
 use super::{StageContext, StageError, StageSummary};
 use crate::pipeline::config::ReportConfig;
+use crate::pipeline::StageKind;
 use crate::report::{self, sources::Sources};
 use std::time::Instant;
 
@@ -24,19 +24,18 @@ pub fn run_with(
 ) -> Result<StageSummary, StageError> {
     let start = Instant::now();
     let built = report::build(ctx.pipeline, sources, cfg)?;
-    let reports = ctx.root.join("reports");
-    let out = StageDir::begin_in(&reports, &ctx.pipeline.config.name, ctx.force)?;
+    let out = ctx.outputs().begin_report(ctx.force)?;
     report::write_files(&built, out.partial())?;
     let manifest = ctx.manifest(
         name,
-        "report",
+        StageKind::Report,
         built.figures as u64,
         start.elapsed().as_secs_f64(),
     );
     let dir = out.commit(manifest)?;
     Ok(StageSummary {
         stage: name.to_string(),
-        kind: "report",
+        kind: StageKind::Report,
         dir,
         rows: built.figures as u64,
         wall_s: start.elapsed().as_secs_f64(),

@@ -1,10 +1,11 @@
 //! The `simulate` stage: rolls out every episode with the behaviour policy, in parallel, and
 //! writes one trajectory file per split (`train.parquet`, `val.parquet`, `test.parquet`).
 
-use super::split::{split_counts, split_of};
 use super::{StageContext, StageError, StageSummary};
 use crate::dataset::{Split, StateRecord, StateWriter, WriteOptions};
 use crate::pipeline::config::SimulateConfig;
+use crate::pipeline::split::{split_counts, split_of};
+use crate::pipeline::StageKind;
 use crate::progress::Progress;
 use crate::scene::behaviour::record_episode;
 use crate::scene::ActionSet;
@@ -63,10 +64,10 @@ pub fn run(
     }
     let wall_s = progress.elapsed_s();
     progress.finish();
-    let out = dir.commit(ctx.manifest(name, "simulate", rows, wall_s))?;
+    let out = dir.commit(ctx.manifest(name, StageKind::Simulate, rows, wall_s))?;
     Ok(StageSummary {
         stage: name.to_string(),
-        kind: "simulate",
+        kind: StageKind::Simulate,
         dir: out,
         rows,
         wall_s,

@@ -18,16 +18,8 @@ const BAND: u32 = 44;
 const PER_ROW: usize = 4;
 
 fn decode(png_bytes: &[u8]) -> Option<(u32, Vec<u8>)> {
-    let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes))
-        .read_info()
-        .ok()?;
-    let mut buf = vec![0; reader.output_buffer_size()?];
-    let info = reader.next_frame(&mut buf).ok()?;
-    if info.color_type != png::ColorType::Rgb || info.width != info.height {
-        return None;
-    }
-    buf.truncate(info.buffer_size());
-    Some((info.width, buf))
+    let d = crate::render::decode_rgb(png_bytes).ok()?;
+    (d.width == d.height).then_some((d.width, d.rgb))
 }
 
 /// `n` indices spread evenly over `len` items.

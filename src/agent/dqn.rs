@@ -1,0 +1,454 @@
+//! The DQN learner (paper Algorithm 1): acting epsilon-greedily in the live scene, the replay
+//! buffer, gradient steps on the online network against the target network, target updates,
+//! and the periodic greedy evaluation on labelled frames. The train stage around it reads and
+//! writes files, checkpoints and progress; everything that decides what the network learns is
+//! here.
+//!
+//! Rounds: the episodes of a round are played in parallel with the same frozen online network
+//! ([`Dqn::play`]); their transitions then enter the replay buffer in episode order and the
+//! learner takes its gradient steps ([`Dqn::learn`]). Every random draw comes from the seed and
+//! a counter (exploration from the episode index, mini-batches and dropout masks from the
+//! gradient-step index), so the result depends on the seed and the thread count (floating-point
+//! summation order in the kernels), never on thread timing.
+//!
+//! Reward shaping (the lost-marker penalty) is applied in one place, [`Shaping::apply`], to
+//! online and offline transitions alike.
+
+use super::checkpoint::{Counters, Resumed};
+use super::explore::{greedy, EpsilonSchedule};
+use super::log::StepRow;
+use super::replay::{Frame, ReplayBuffer, Transition};
+use super::{AdamConfig, Batch, NetConfig, QNet, Result, TdLoss};
+use crate::dataset::{FrameRecord, Split};
+use crate::env::Environment;
+use crate::nn::Adam;
+use crate::pipeline::config::{LossKind, RenderConfig, SimulateConfig, TrainConfig};
+use crate::render::decode_png;
+use crate::rng::{derive_seed, episode_rng, unit};
+use rand::RngExt;
+use rayon::prelude::*;
+use std::sync::Arc;
+
+/// The lost-marker penalty: a transition that terminates (the marker left the field stop)
+/// gets `penalty_mm` subtracted from its Eq. 8 reward, so losing the marker costs more than
+/// any distance.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shaping {
+    pub penalty_mm: f64,
+}
+
+impl Shaping {
+    /// The shaped reward of `t`, in place.
+    pub fn apply(&self, t: &mut Transition) {
+        if t.terminated {
+            t.reward -= self.penalty_mm;
+        }
+    }
+}
+
+/// The scene the learner plays in: the simulate and render configurations and the scene seed
+/// of the training stream (`train-scenes`, disjoint from every dataset and evaluation scene).
+#[derive(Clone, Copy)]
+pub struct Scene<'a> {
+    pub sim: &'a SimulateConfig,
+    pub ren: &'a RenderConfig,
+    pub scene_seed: u64,
+}
+
+/// What one played episode produced.
+pub struct Played {
+    pub episode: u32,
+    pub transitions: Vec<Transition>,
+    pub steps: Vec<StepRow>,
+    pub reward_sum: f64,
+    /// Max Q of each greedy step.
+    pub max_q: Vec<f64>,
+    pub terminated: bool,
+    pub truncated: bool,
+}
+
+/// What the learner did with one episode's transitions.
+pub struct Learnt {
+    /// Mean training loss of the gradient steps taken (None: none taken).
+    pub mean_loss: Option<f64>,
+    /// Mean of the greedy steps' max Q and the gradient steps' batch mean max Q.
+    pub mean_max_q: Option<f64>,
+}
+
+/// Labelled frames for evaluation: whole episodes, spread over the split, at most `max` frames.
+pub struct EvalSet {
+    pub split: Split,
+    pub frames: Vec<Frame>,
+    pub oracle: Vec<usize>,
+    /// Transitions within the selected episodes (for the TD loss).
+    pub transitions: Vec<Transition>,
+}
+
+/// Picks every k-th episode of `rows` so that at most `max` frames are kept.
+pub fn eval_set(
+    split: Split,
+    rows: &[FrameRecord],
+    max: usize,
+) -> std::result::Result<EvalSet, String> {
+    let episodes = crate::dataset::episodes(rows, |r| r.state.episode);
+    let stride = rows.len().div_ceil(max.max(1)).max(1);
+    let mut set = EvalSet {
+        split,
+        frames: Vec::new(),
+        oracle: Vec::new(),
+        transitions: Vec::new(),
+    };
+    for ep in episodes.into_iter().step_by(stride) {
+        if set.frames.len() + ep.len() > max && !set.frames.is_empty() {
+            break;
+        }
+        let frames: Vec<Frame> = ep
+            .iter()
+            .map(|r| decode_png(&r.png).map(Arc::from))
+            .collect::<std::result::Result<_, _>>()?;
+        for (i, r) in ep.iter().enumerate() {
+            if let (Some(a), Some(rew), Some(next)) =
+                (r.state.action, r.state.reward, frames.get(i + 1))
+            {
+                set.transitions.push(Transition {
+                    state: frames[i].clone(),
+                    action: a as usize,
+                    reward: rew,
+                    next_state: next.clone(),
+                    terminated: r.state.terminated,
+                });
+            }
+            set.oracle.push(r.state.oracle_action as usize);
+        }
+        set.frames.extend(frames);
+    }
+    Ok(set)
+}
+
+/// Adam's learning rate for the round starting at `episode`: linear from `learning_rate` at
+/// episode 0 to `learning_rate * learning_rate_final_fraction` at the last episode.
+pub fn learning_rate(cfg: &TrainConfig, episode: u32) -> f64 {
+    let t = if cfg.episodes > 1 {
+        (episode as f64 / (cfg.episodes - 1) as f64).min(1.0)
+    } else {
+        0.0
+    };
+    cfg.learning_rate * (1.0 + t * (cfg.learning_rate_final_fraction - 1.0))
+}
+
+/// The epsilon schedule of a train stage (Eq. 9, linear over its total step budget).
+pub fn schedule(cfg: &TrainConfig, sim: &SimulateConfig) -> EpsilonSchedule {
+    EpsilonSchedule::Linear {
+        initial_eps: cfg.exploration.initial,
+        final_eps: cfg.exploration.final_,
+        fraction: cfg.exploration.fraction,
+        total_steps: cfg.episodes as u64 * sim.steps_per_episode as u64,
+    }
+}
+
+/// The online and target networks, the optimiser, the replay buffer and the counters.
+pub struct Dqn<'c> {
+    pub online: QNet,
+    pub target: QNet,
+    pub opt: Adam,
+    pub replay: ReplayBuffer,
+    pub counters: Counters,
+    cfg: &'c TrainConfig,
+    seed: u64,
+    loss: TdLoss,
+    shaping: Shaping,
+}
+
+impl<'c> Dqn<'c> {
+    /// A fresh learner: both networks from the same seeded initialisation, an empty buffer.
+    pub fn new(net: NetConfig, cfg: &'c TrainConfig, seed: u64, resolution: u32) -> Result<Self> {
+        let online = QNet::new(net.clone(), derive_seed(seed, "net-init", 0))?;
+        let mut target = QNet::new(net, derive_seed(seed, "net-init", 0))?;
+        target.copy_from(&online)?;
+        let opt = online.adam(AdamConfig {
+            lr: cfg.learning_rate,
+            ..AdamConfig::default()
+        })?;
+        let replay = ReplayBuffer::new(cfg.buffer_size, resolution)?;
+        let counters = Counters {
+            episodes_done: 0,
+            env_steps: 0,
+            grad_steps: 0,
+        };
+        Ok(Self::assemble(
+            online, target, opt, replay, counters, cfg, seed,
+        ))
+    }
+
+    /// The learner a checkpoint saved, to continue exactly where it stopped.
+    pub fn resume(r: Resumed, cfg: &'c TrainConfig, seed: u64) -> Self {
+        Self::assemble(r.online, r.target, r.opt, r.replay, r.counters, cfg, seed)
+    }
+
+    fn assemble(
+        online: QNet,
+        target: QNet,
+        opt: Adam,
+        replay: ReplayBuffer,
+        counters: Counters,
+        cfg: &'c TrainConfig,
+        seed: u64,
+    ) -> Self {
+        let loss = match cfg.loss {
+            LossKind::Huber => TdLoss::Huber,
+            LossKind::Mse => TdLoss::Mse,
+        };
+        Dqn {
+            online,
+            target,
+            opt,
+            replay,
+            counters,
+            cfg,
+            seed,
+            loss,
+            shaping: Shaping {
+                penalty_mm: cfg.lost_marker_penalty_mm,
+            },
+        }
+    }
+
+    /// Seeds the replay buffer with a dataset's recorded transitions (demonstrations), shaped
+    /// like online ones.
+    pub fn seed_from_frames(&mut self, rows: &[FrameRecord]) -> Result<usize> {
+        let shaping = self.shaping;
+        Ok(self
+            .replay
+            .extend_from_frames(rows, &|t| shaping.apply(t))?)
+    }
+
+    /// Sets the learning rate of the round that starts now.
+    pub fn start_round(&mut self) -> Result<()> {
+        let lr = learning_rate(self.cfg, self.counters.episodes_done);
+        Ok(self.opt.set_lr(lr)?)
+    }
+
+    /// Plays the episodes of one round in parallel with the frozen online network; each
+    /// episode's epsilon count starts at the round's first step. `done` is called as each
+    /// episode ends. Results are in `episodes` order.
+    pub fn play(
+        &self,
+        scene: Scene<'_>,
+        schedule: &EpsilonSchedule,
+        episodes: &[u32],
+        done: &(dyn Fn() + Sync),
+    ) -> Vec<Result<Played>> {
+        let step0 = self.counters.env_steps;
+        episodes
+            .par_iter()
+            .map(|&e| {
+                let p = play(&self.online, scene, self.seed, e, e, schedule, step0);
+                done();
+                p
+            })
+            .collect()
+    }
+
+    /// Puts an episode's transitions into the replay buffer, shaped, in order, taking a
+    /// gradient step every `train_every` environment steps once `learning_starts` are done,
+    /// and updating the target network every `target_update_every` gradient steps.
+    pub fn learn(&mut self, played: Played) -> Result<Learnt> {
+        let cfg = self.cfg;
+        let mut losses = Vec::new();
+        let mut qs = played.max_q;
+        for mut t in played.transitions {
+            self.shaping.apply(&mut t);
+            self.replay.push(t)?;
+            self.counters.env_steps += 1;
+            let steps = self.counters.env_steps;
+            if steps >= cfg.learning_starts && steps.is_multiple_of(cfg.train_every) {
+                let mut rng = episode_rng(self.seed, "learner", self.counters.grad_steps);
+                let sample = self.replay.sample(cfg.batch_size, &mut rng)?;
+                let batch = Batch {
+                    states: sample.iter().map(|t| &t.state[..]).collect(),
+                    actions: sample.iter().map(|t| t.action).collect(),
+                    rewards: sample.iter().map(|t| t.reward as f32).collect(),
+                    next_states: sample.iter().map(|t| &t.next_state[..]).collect(),
+                    dones: sample.iter().map(|t| t.terminated).collect(),
+                    gamma: cfg.gamma as f32,
+                    loss: self.loss,
+                    double_dqn: cfg.double_dqn,
+                    max_grad_norm: Some(cfg.max_grad_norm),
+                };
+                let stats =
+                    self.online
+                        .train_step(&self.target, &batch, &mut self.opt, &mut rng)?;
+                losses.push(stats.loss as f64);
+                qs.push(stats.mean_max_q as f64);
+                self.counters.grad_steps += 1;
+                if self
+                    .counters
+                    .grad_steps
+                    .is_multiple_of(cfg.target_update_every)
+                {
+                    if cfg.tau >= 1.0 {
+                        self.target.copy_from(&self.online)?;
+                    } else {
+                        self.target.soft_update(&self.online, cfg.tau)?;
+                    }
+                }
+            }
+        }
+        let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+        Ok(Learnt {
+            mean_loss: mean(&losses),
+            mean_max_q: mean(&qs),
+        })
+    }
+
+    /// Greedy accuracy against the oracle label, and the TD loss (Huber or MSE, as trained) on
+    /// the set's transitions with the online and target networks, in eval mode.
+    pub fn evaluate(&self, set: &EvalSet) -> Result<(f64, Option<f64>)> {
+        evaluate(
+            &self.online,
+            &self.target,
+            set,
+            self.cfg.gamma,
+            self.cfg.loss,
+        )
+    }
+}
+
+/// See [`Dqn::evaluate`].
+pub fn evaluate(
+    online: &QNet,
+    target: &QNet,
+    set: &EvalSet,
+    gamma: f64,
+    loss: LossKind,
+) -> Result<(f64, Option<f64>)> {
+    let mut agree = 0usize;
+    for (chunk, labels) in set.frames.chunks(64).zip(set.oracle.chunks(64)) {
+        let views: Vec<&[u8]> = chunk.iter().map(|f| &f[..]).collect();
+        let q = online.q_values(&views)?;
+        agree += q
+            .iter()
+            .zip(labels)
+            .filter(|(q, l)| greedy(q) == **l)
+            .count();
+    }
+    let accuracy = agree as f64 / set.frames.len().max(1) as f64;
+    if set.transitions.is_empty() {
+        return Ok((accuracy, None));
+    }
+    let mut total = 0.0;
+    for chunk in set.transitions.chunks(64) {
+        let s: Vec<&[u8]> = chunk.iter().map(|t| &t.state[..]).collect();
+        let n: Vec<&[u8]> = chunk.iter().map(|t| &t.next_state[..]).collect();
+        let q = online.q_values(&s)?;
+        let qn = target.q_values(&n)?;
+        for ((t, q), qn) in chunk.iter().zip(&q).zip(&qn) {
+            let max_next = qn.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64;
+            let y = t.reward + if t.terminated { 0.0 } else { gamma * max_next };
+            let d = q[t.action] as f64 - y;
+            total += match loss {
+                LossKind::Mse => d * d,
+                LossKind::Huber if d.abs() <= 1.0 => 0.5 * d * d,
+                LossKind::Huber => d.abs() - 0.5,
+            };
+        }
+    }
+    Ok((accuracy, Some(total / set.transitions.len() as f64)))
+}
+
+/// Plays one training episode with the frozen `net`, epsilon-greedy from `schedule` starting at
+/// global step `step0`. The network is only run on greedy steps.
+fn play(
+    net: &QNet,
+    scene: Scene<'_>,
+    explore_seed: u64,
+    episode: u32,
+    index_in_run: u32,
+    schedule: &EpsilonSchedule,
+    step0: u64,
+) -> Result<Played> {
+    let mut env = Environment::new(scene.sim, scene.ren, scene.scene_seed);
+    let n_actions = env.actions().len();
+    let mut rng = episode_rng(explore_seed, "train-explore", episode as u64);
+    let mut frame: Frame = Arc::from(env.reset(episode, Split::Train).rgb);
+    let half = scene.ren.resolution as f64 / 2.0;
+    let mut out = Played {
+        episode,
+        transitions: Vec::new(),
+        steps: Vec::new(),
+        reward_sum: 0.0,
+        max_q: Vec::new(),
+        terminated: false,
+        truncated: false,
+    };
+    let mut t = 0u64;
+    loop {
+        let eps = schedule.epsilon(step0 + t, index_in_run);
+        let random = unit(&mut rng) < eps;
+        let action = if random {
+            rng.random_range(0..n_actions as u64) as usize
+        } else {
+            let q = net.q_values(&[&frame[..]])?.remove(0);
+            out.max_q
+                .push(q.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64);
+            greedy(&q)
+        };
+        let seen = env.observed().cloned();
+        let s = env.step(action);
+        if let Some(o) = seen {
+            out.steps.push(StepRow {
+                episode,
+                step: t as u32,
+                offset_x_mm: o.marker_offset_mm[0],
+                offset_y_mm: o.marker_offset_mm[1],
+                offset_u_px: o.pixels.ellipse_u_px - half,
+                offset_v_px: o.pixels.ellipse_v_px - half,
+                marker_visible: o.state.marker_visible,
+                action: action as u8,
+                random,
+                oracle: o.state.oracle_action,
+                reward: s.reward,
+                epsilon: eps,
+            });
+        }
+        let next: Frame = Arc::from(s.observation.rgb);
+        out.reward_sum += s.reward;
+        out.transitions.push(Transition {
+            state: frame,
+            action,
+            reward: s.reward,
+            next_state: next.clone(),
+            terminated: s.terminated,
+        });
+        frame = next;
+        t += 1;
+        if s.terminated || s.truncated {
+            out.terminated = s.terminated;
+            out.truncated = s.truncated;
+            return Ok(out);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Arc;
+
+    #[test]
+    fn shaping_penalises_only_terminating_transitions() {
+        let f: Frame = Arc::from(vec![0u8; 3]);
+        let t = |terminated| Transition {
+            state: f.clone(),
+            action: 0,
+            reward: -0.5,
+            next_state: f.clone(),
+            terminated,
+        };
+        let s = Shaping { penalty_mm: 10.0 };
+        let (mut a, mut b) = (t(true), t(false));
+        s.apply(&mut a);
+        s.apply(&mut b);
+        assert_eq!((a.reward, b.reward), (-10.5, -0.5));
+    }
+}

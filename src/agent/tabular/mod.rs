@@ -1,0 +1,93 @@
+//! Tabular Q-learning (Eq. 10), the paper's simpler variant of the agent. It does not look at
+//! pixels: its state is the marker's exact image offset from the frame centre (from the
+//! labels), binned on a square grid, plus one "lost" state for a marker that is not visible.
+//! It is the baseline that shows what the reward and action set allow before a CNN has to learn
+//! to find the marker.
+//!
+//! Eq. 10's target is `r + gamma * max_a' Q(s', a')`, except after a *terminated* step (marker
+//! lost: nothing follows, the target is `r`). A *truncated* step (step limit) still bootstraps,
+//! because the limit is not part of the state and the task itself goes on.
+//!
+//! Reward scale: Eq. 8 rewards are minus distances in mm, so the zero-initialised table is
+//! optimistic, which by itself drives some exploration.
+
+//!
+//! * [`bins`]: the state discretisation ([`StateBins`]).
+//! * [`table`]: the Q-table, its update and its JSON file ([`TabularQ`]).
+//! * [`train`]: the discrete-state environment, the surgical scene seen through the bins, and the
+//!   training loop with the lost-marker penalty.
+//! * [`agreement`]: how often the greedy table agrees with the oracle.
+
+pub mod agreement;
+pub mod bins;
+pub mod table;
+#[cfg(test)]
+mod tests;
+pub mod train;
+
+pub use agreement::{clearly_off_centre, oracle_agreement, OracleAgreement};
+pub use bins::StateBins;
+pub use table::TabularQ;
+pub use train::{
+    check_training, train, DiscreteEnv, DiscreteStep, Penalised, SceneStates, TabularTrainConfig,
+};
+
+use super::explore::ExploreError;
+use crate::dataset::DatasetError;
+use std::path::PathBuf;
+
+/// Why a table, its bins or its file are unusable.
+#[derive(Debug, thiserror::Error)]
+pub enum TabularError {
+    #[error("{name} = {value}: {expected}")]
+    Param {
+        name: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+    #[error(transparent)]
+    Output(#[from] DatasetError),
+    #[error("{path}: {op}: {source}")]
+    Io {
+        path: PathBuf,
+        op: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {source}")]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{path}: {message}")]
+    Contents { path: PathBuf, message: String },
+    #[error("exploration schedule: {0}")]
+    Schedule(#[from] ExploreError),
+    #[error(
+        "environment has {env_states} states and {env_actions} actions, table {states} x {actions}"
+    )]
+    Shape {
+        env_states: usize,
+        env_actions: usize,
+        states: usize,
+        actions: usize,
+    },
+}
+
+fn param(
+    name: &'static str,
+    value: f64,
+    ok: bool,
+    expected: &'static str,
+) -> Result<(), TabularError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(TabularError::Param {
+            name,
+            value,
+            expected,
+        })
+    }
+}

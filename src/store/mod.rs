@@ -1,0 +1,195 @@
+//! fovea's output store: where every output lives under an output root, and how a stage's
+//! outputs are committed so that a crash never leaves a half-written folder that looks finished.
+//!
+//! * [`Outputs`]: the one type that joins output paths: `<root>/datasets/<pipeline>/<stage>`
+//!   (with `shard=K/` partitions), `<root>/reports/<pipeline>/`, checkpoints beside the stage
+//!   folders, the hash cache. No other module joins these by hand.
+//! * [`StageDir`]: a stage folder being written: a hidden partial folder, committed with its
+//!   manifest by one swap.
+//! * [`Manifest`]: what a finished folder holds (files, sizes, BLAKE3, key, provenance).
+//! * [`Shard`]: the `--shard K/N` slice of a dataset stage's episodes.
+//!
+//! The store knows stage kinds only through [`StageKind`]; it runs nothing.
+
+mod manifest;
+mod shard;
+mod stage_dir;
+
+pub use manifest::{hash_file, Manifest, ShardInfo, MANIFEST};
+pub use shard::{Shard, ShardSyntax};
+pub use stage_dir::StageDir;
+
+use crate::pipeline::StageKind;
+use std::path::{Component, Path, PathBuf};
+
+/// Errors about output locations.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: holds files fovea did not write ({files}); move them away or pass --force")]
+    Foreign { path: PathBuf, files: String },
+    #[error("{name:?}: not a plain file or folder name inside the output root")]
+    Escapes { name: String },
+    #[error("{path}: manifest is not valid: {message}")]
+    BadManifest { path: PathBuf, message: String },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
+    move |source| OutputError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Checks that `name` is one plain path component (no separators, `..`, or root).
+pub fn plain_name(name: &str) -> Result<&str, OutputError> {
+    let mut comps = Path::new(name).components();
+    match (comps.next(), comps.next()) {
+        (Some(Component::Normal(c)), None) if c == name && !name.starts_with('.') => Ok(name),
+        _ => Err(OutputError::Escapes {
+            name: name.to_string(),
+        }),
+    }
+}
+
+/// Every path fovea reads or writes for one pipeline under one output root (`--out`, default the
+/// working directory).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Outputs {
+    root: PathBuf,
+    pipeline: String,
+}
+
+impl Outputs {
+    /// The outputs of pipeline `pipeline` under `root`. The pipeline's name was checked to be a
+    /// plain name when the pipeline was loaded; the folders that write re-check it.
+    pub fn new(root: &Path, pipeline: &str) -> Outputs {
+        Outputs {
+            root: root.to_path_buf(),
+            pipeline: pipeline.to_string(),
+        }
+    }
+
+    /// The output root.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// `<root>/datasets/<pipeline>/`: every dataset stage's folder, and their checkpoints.
+    pub fn datasets(&self) -> PathBuf {
+        self.root.join("datasets").join(&self.pipeline)
+    }
+
+    /// `<root>/datasets/<pipeline>/<stage>/`.
+    pub fn stage(&self, stage: &str) -> PathBuf {
+        self.datasets().join(stage)
+    }
+
+    /// A stage's folder in a run that is one shard (`<stage>/shard=K/`), or the stage's folder.
+    pub fn stage_or_shard(&self, stage: &str, shard: Option<Shard>) -> PathBuf {
+        match shard {
+            Some(s) => self.stage(stage).join(s.dir_name()),
+            None => self.stage(stage),
+        }
+    }
+
+    /// `<root>/reports/<pipeline>/`: the report stage's folder, written as one unit.
+    pub fn report(&self) -> PathBuf {
+        self.root.join("reports").join(&self.pipeline)
+    }
+
+    /// Where a stage of `kind` keeps its outputs: the report folder for a report stage, else
+    /// its dataset folder (this shard's, in a sharded run).
+    pub fn of_kind(&self, stage: &str, kind: StageKind, shard: Option<Shard>) -> PathBuf {
+        match kind {
+            StageKind::Report => self.report(),
+            _ => self.stage_or_shard(stage, shard),
+        }
+    }
+
+    /// Every folder a stage of this pipeline may have written to, report folder included, for
+    /// tools that look a stage up by name (the sweep table).
+    pub fn candidates(&self, stage: &str) -> [PathBuf; 2] {
+        [
+            self.stage(stage),
+            self.root.join("reports").join(&self.pipeline).join(stage),
+        ]
+    }
+
+    /// The folder a sweep's comparison table goes into (`reports/<pipeline>/`).
+    pub fn matrix_table(&self) -> PathBuf {
+        self.report().join("matrix.csv")
+    }
+
+    /// The machine-local hash cache (`<root>/.fovea-cache/hashes.json`).
+    pub fn hash_cache(root: &Path) -> PathBuf {
+        root.join(".fovea-cache").join("hashes.json")
+    }
+
+    /// Starts writing a dataset stage's folder (this shard's, in a sharded run).
+    pub fn begin_stage(
+        &self,
+        stage: &str,
+        shard: Option<Shard>,
+        force: bool,
+    ) -> Result<StageDir, OutputError> {
+        let parent = self.root.join("datasets").join(plain_name(&self.pipeline)?);
+        match shard {
+            None => StageDir::begin_in(&parent, stage, force),
+            Some(s) => {
+                StageDir::begin_shard(&parent.join(plain_name(stage)?), &s.dir_name(), force)
+            }
+        }
+    }
+
+    /// Starts writing the report folder `reports/<pipeline>/`.
+    pub fn begin_report(&self, force: bool) -> Result<StageDir, OutputError> {
+        StageDir::begin_in(&self.root.join("reports"), &self.pipeline, force)
+    }
+
+    /// Starts writing the folder of a stage of `kind` (report or dataset, unsharded).
+    pub fn begin_of_kind(
+        &self,
+        stage: &str,
+        kind: StageKind,
+        force: bool,
+    ) -> Result<StageDir, OutputError> {
+        match kind {
+            StageKind::Report => self.begin_report(force),
+            _ => self.begin_stage(stage, None, force),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_cannot_escape_the_root() {
+        assert!(plain_name("render").is_ok());
+        for bad in ["../x", "a/b", "/etc", "..", ".hidden", ""] {
+            assert!(plain_name(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn paths_follow_the_layout() {
+        let o = Outputs::new(Path::new("/out"), "quick");
+        assert_eq!(o.stage("render"), Path::new("/out/datasets/quick/render"));
+        let s = Shard { index: 2, count: 4 };
+        assert_eq!(
+            o.stage_or_shard("render", Some(s)),
+            Path::new("/out/datasets/quick/render/shard=2")
+        );
+        assert_eq!(o.report(), Path::new("/out/reports/quick"));
+        assert_eq!(
+            o.of_kind("report", StageKind::Report, Some(s)),
+            Path::new("/out/reports/quick")
+        );
+    }
+}

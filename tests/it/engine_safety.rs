@@ -1,0 +1,166 @@
+//! Safety of `fovea run`: a second run of the same pipeline waits or refuses; a run killed at
+//! any moment leaves consistent outputs and lock file, and the next run redoes only what was
+//! not finished.
+
+use crate::common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn pipeline(episodes: u32, steps: u32) -> String {
+    format!(
+        "name: safe
+seed: 11
+stages:
+  simulate:
+    kind: simulate
+    episodes: {episodes}
+    steps_per_episode: {steps}
+    splits: {{train: 0.5, val: 0.25, test: 0.25}}
+  render:
+    kind: render
+    inputs: [simulate]
+    resolution: 32
+"
+    )
+}
+
+fn fovea(file: &Path, out: &Path, args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_fovea"));
+    c.args(["--quiet", "run"])
+        .arg(file)
+        .arg("--out")
+        .arg(out)
+        .args(args);
+    c
+}
+
+fn setup(tag: &str, episodes: u32, steps: u32) -> (common::Scratch, PathBuf, PathBuf) {
+    let dir = common::scratch(&format!("engine-safety-{tag}"));
+    let file = dir.join("p.yaml");
+    std::fs::write(&file, pipeline(episodes, steps)).unwrap();
+    let out = dir.join("out");
+    (dir, file, out)
+}
+
+fn run_ok(file: &Path, out: &Path) -> String {
+    let o = fovea(file, out, &[]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+#[test]
+fn a_second_run_refuses_or_waits_while_one_holds_the_pipeline() {
+    let (_dir, file, out) = setup("busy", 3, 4);
+    // Stand in for a first run: hold the guards `fovea run` takes.
+    let held = fovea::engine::runlock::acquire(&[out.join("datasets/safe")], false).unwrap();
+    let o = fovea(&file, &out, &[]).output().unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains(&format!("another fovea run (pid {})", std::process::id())),
+        "{err}"
+    );
+    assert!(err.contains("--wait"), "{err}");
+    assert!(
+        !out.join("datasets/safe/simulate").exists(),
+        "nothing written"
+    );
+
+    let mut waiting = fovea(&file, &out, &["--wait"])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    assert!(
+        waiting.try_wait().unwrap().is_none(),
+        "it waits for the holder"
+    );
+    assert!(!out.join("datasets/safe/simulate").exists());
+    drop(held);
+    let o = waiting.wait_with_output().unwrap();
+    assert!(o.status.success());
+    assert!(out.join("datasets/safe/render/fovea-stage.json").exists());
+}
+
+/// Every stage folder that exists is complete (has its manifest), no partial folder looks
+/// finished, and the lock file (if any) reads.
+fn assert_consistent(dir: &Path, out: &Path) {
+    let base = out.join("datasets/safe");
+    if let Ok(entries) = std::fs::read_dir(&base) {
+        for e in entries.flatten() {
+            let n = e.file_name().to_string_lossy().into_owned();
+            if !n.starts_with('.') {
+                assert!(
+                    e.path().join("fovea-stage.json").exists(),
+                    "{n} exists without its manifest"
+                );
+            }
+        }
+    }
+    fovea::engine::lock::LockFile::read(&dir.join("p.lock.yaml")).unwrap();
+}
+
+#[test]
+fn a_killed_run_resumes_where_it_stopped() {
+    let (dir, file, out) = setup("kill", 10, 20);
+    let mut child = fovea(&file, &out, &[])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let sim_manifest = out.join("datasets/safe/simulate/fovea-stage.json");
+    let start = Instant::now();
+    while !sim_manifest.exists() && start.elapsed() < Duration::from_secs(120) {
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let _ = child.kill(); // SIGKILL: no clean-up code runs
+    let _ = child.wait();
+    assert_consistent(&dir, &out);
+    let rendered = out.join("datasets/safe/render/fovea-stage.json").exists();
+
+    let again = run_ok(&file, &out);
+    assert!(again.contains("simulate: up to date"), "{again}");
+    if rendered {
+        assert!(again.contains("render: up to date"), "{again}");
+    } else {
+        assert!(again.contains("render (render)"), "{again}");
+    }
+    assert!(run_ok(&file, &out).contains("render: up to date"));
+
+    // The resumed outputs are those of an uninterrupted run.
+    let clean = dir.join("clean");
+    run_ok(&file, &clean);
+    for stage in ["simulate", "render"] {
+        for split in ["train", "val", "test"] {
+            let f = format!("datasets/safe/{stage}/{split}.parquet");
+            assert!(
+                std::fs::read(out.join(&f)).unwrap() == std::fs::read(clean.join(&f)).unwrap(),
+                "{f} differs from an uninterrupted run"
+            );
+        }
+    }
+}
+
+#[test]
+fn finished_stages_are_recognised_when_the_lock_file_was_not_updated() {
+    // A kill between a stage's commit and the lock file's update: the manifest's key stands in.
+    let (dir, file, out) = setup("nolock", 3, 4);
+    run_ok(&file, &out);
+    let lock = dir.join("p.lock.yaml");
+    let recorded = std::fs::read_to_string(&lock).unwrap();
+    std::fs::remove_file(&lock).unwrap();
+    let again = run_ok(&file, &out);
+    assert!(
+        again.contains("simulate: up to date") && again.contains("render: up to date"),
+        "{again}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(&lock).unwrap(),
+        recorded,
+        "lock rebuilt"
+    );
+}

@@ -1,0 +1,213 @@
+//! Shards: `fovea run --shard K/N` for each K, then `fovea merge`, equals the unsharded run row
+//! for row; the stages after them read the merged (Hive-style) layout; merge refuses missing or
+//! inconsistent shards; Polars and DuckDB read the shards as one dataset.
+
+use crate::common;
+
+use fovea::dataset::{read_frames, read_states};
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+const PIPELINE: &str = "name: sharded
+seed: 21
+threads: 2
+stages:
+  simulate:
+    kind: simulate
+    episodes: 7
+    steps_per_episode: 6
+    splits: {train: 0.6, val: 0.2, test: 0.2}
+  render:
+    kind: render
+    inputs: [simulate]
+    resolution: 16
+  dqn:
+    kind: train
+    inputs: [simulate, render]
+    episodes: 2
+    learning_starts: 8
+    batch_size: 4
+    target_update_every: 5
+    eval_every: 1
+    network: {channels: [2, 2, 2], dense: [4, 4], dropout: 0.0}
+";
+
+fn fovea(cmd: &str, file: &Path, out: &Path, args: &[&str]) -> (bool, String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
+        .args(["--quiet", cmd])
+        .arg(file)
+        .arg("--out")
+        .arg(out)
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+fn ok(cmd: &str, file: &Path, out: &Path, args: &[&str]) -> String {
+    let (success, stdout, stderr) = fovea(cmd, file, out, args);
+    assert!(success, "fovea {cmd} {args:?}:\n{stdout}\n{stderr}");
+    stdout
+}
+
+struct Setup {
+    dir: common::Scratch,
+    file: PathBuf,
+}
+
+fn setup(tag: &str) -> Setup {
+    let dir = common::scratch(&format!("engine-shards-{tag}"));
+    let file = dir.join("s.yaml");
+    std::fs::write(&file, PIPELINE).unwrap();
+    Setup { dir, file }
+}
+
+#[test]
+fn the_union_of_the_shards_is_the_unsharded_run_and_later_stages_read_it() {
+    let s = setup("union");
+    let whole = s.dir.join("whole");
+    let parts = s.dir.join("parts");
+    ok("run", &s.file, &whole, &[]);
+    for k in 0..3 {
+        let out = ok("run", &s.file, &parts, &["--shard", &format!("{k}/3")]);
+        assert!(out.contains("dqn: skipped (does not shard"), "{out}");
+    }
+    assert!(!parts.join("datasets/sharded/dqn").exists());
+    let merged = ok("merge", &s.file, &parts, &[]);
+    assert!(
+        merged.contains("sharded/render: 3 shards, 49 rows merged"),
+        "{merged}"
+    );
+
+    for split in ["train", "val", "test"] {
+        let f = |root: &Path, stage: &str| {
+            root.join(format!("datasets/sharded/{stage}/{split}.parquet"))
+        };
+        assert!(
+            !f(&parts, "simulate").exists(),
+            "merged in place, as partitions"
+        );
+        let (a, ma) = read_states(&f(&whole, "simulate")).unwrap();
+        let (b, mb) = read_states(&f(&parts, "simulate")).unwrap();
+        assert_eq!(a, b, "simulate {split}");
+        assert_eq!(ma, mb);
+        let (a, _) = read_frames(&f(&whole, "render")).unwrap();
+        let (b, _) = read_frames(&f(&parts, "render")).unwrap();
+        assert_eq!(a, b, "render {split}");
+    }
+
+    // The rest of the pipeline runs on the merged shards as on the whole run.
+    let after = ok("run", &s.file, &parts, &[]);
+    assert!(after.contains("simulate: up to date"), "{after}");
+    assert!(after.contains("render: up to date"), "{after}");
+    assert!(after.contains("dqn (train)"), "{after}");
+    let eval =
+        |root: &Path| std::fs::read_to_string(root.join("datasets/sharded/dqn/eval.csv")).unwrap();
+    assert!(
+        eval(&whole).contains(",val,"),
+        "evaluated on render's frames"
+    );
+    assert_eq!(eval(&whole), eval(&parts), "train read the same frames");
+    assert!(ok("status", &s.file, &parts, &[]).contains("dqn: up to date"));
+
+    // A shard rerun is up to date (its folder's manifest has its key).
+    let again = ok("run", &s.file, &parts, &["--shard", "1/3"]);
+    assert!(again.contains("render: up to date"), "{again}");
+}
+
+#[test]
+fn merge_refuses_missing_or_inconsistent_shards() {
+    let s = setup("refuse");
+    let out = s.dir.join("out");
+    ok("run", &s.file, &out, &["--shard", "0/3"]);
+    ok("run", &s.file, &out, &["--shard", "2/3"]);
+    let (success, _, err) = fovea("merge", &s.file, &out, &[]);
+    assert!(!success);
+    assert!(err.contains("simulate: shards 1 of 3 are missing"), "{err}");
+    assert!(!s.dir.join("s.lock.yaml").exists(), "nothing recorded");
+
+    // Shard 1 made with another render setting does not belong.
+    ok(
+        "run",
+        &s.file,
+        &out,
+        &["--shard", "1/3", "-S", "stages.render.resolution=24"],
+    );
+    let (success, _, err) = fovea("merge", &s.file, &out, &[]);
+    assert!(!success);
+    assert!(
+        err.contains("render: shard 1 was made from other settings or inputs"),
+        "{err}"
+    );
+    ok("run", &s.file, &out, &["--shard", "1/3"]);
+    let (success, _, err) = fovea("merge", &s.file, &out, &["--shards", "4"]);
+    assert!(
+        !success && err.contains("shards 3 of 4 are missing"),
+        "{err}"
+    );
+    ok("merge", &s.file, &out, &[]);
+
+    // A modified shard file is caught.
+    let f = out.join("datasets/sharded/simulate/shard=0/train.parquet");
+    let mut bytes = std::fs::read(&f).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 1;
+    std::fs::write(&f, bytes).unwrap();
+    let (success, _, err) = fovea("merge", &s.file, &out, &[]);
+    assert!(
+        !success
+            && err
+                .contains("shard 0: datasets/sharded/simulate/shard=0/train.parquet was modified"),
+        "{err}"
+    );
+}
+
+const HIVE_SCRIPT: &str = r#"
+import json, sys
+import duckdb, polars as pl
+root = sys.argv[1]
+lf = pl.scan_parquet(f"{root}/*/*.parquet", hive_partitioning=True)
+df = lf.select(["episode", "step", "split", "shard"]).collect()
+con = duckdb.connect()
+n = con.execute(f"SELECT count(*), count(DISTINCT shard) FROM read_parquet('{root}/*/*.parquet', hive_partitioning = true)").fetchone()
+print(json.dumps({
+    "polars_rows": df.height,
+    "polars_shards": sorted(set(int(s) for s in df["shard"].to_list())),
+    "episodes": sorted(set(df["episode"].to_list())),
+    "duckdb_rows": n[0],
+    "duckdb_shards": n[1],
+}))
+"#;
+
+#[test]
+fn polars_and_duckdb_read_the_shards_as_one_dataset() {
+    let s = setup("hive");
+    let out = s.dir.join("out");
+    for k in 0..3 {
+        ok(
+            "run",
+            &s.file,
+            &out,
+            &["--shard", &format!("{k}/3"), "--until", "render"],
+        );
+    }
+    ok("merge", &s.file, &out, &[]);
+    let script = s.dir.join("hive.py");
+    std::fs::write(&script, HIVE_SCRIPT).unwrap();
+    let o = Command::new(common::python())
+        .arg(&script)
+        .arg(out.join("datasets/sharded/render"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["polars_rows"], 49, "{v}");
+    assert_eq!(v["duckdb_rows"], 49, "{v}");
+    assert_eq!(v["polars_shards"], serde_json::json!([0, 1, 2]));
+    assert_eq!(v["duckdb_shards"], 3);
+    assert_eq!(v["episodes"], serde_json::json!([0, 1, 2, 3, 4, 5, 6]));
+}

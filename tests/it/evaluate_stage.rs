@@ -1,0 +1,310 @@
+//! The evaluate stage end to end on a tiny pipeline: simulate -> render -> a tiny DQN and a
+//! tabular agent -> evaluate with all five policy kinds. Checks the stable `metrics.json` keys,
+//! what the oracle and the random policy must score by construction, `predictions.parquet` as
+//! pyarrow reads it (columns, scores summing to 1, metrics recomputed from the rows), that two
+//! runs give identical files, and that a bad policy is reported at its line.
+
+use crate::common;
+
+use fovea::engine::run_pipeline;
+use fovea::pipeline::parse;
+use serde_json::Value;
+use std::process::Command;
+
+const PIPELINE: &str = r#"
+name: evtiny
+seed: 4
+threads: 2
+stages:
+  simulate:
+    kind: simulate
+    episodes: 6
+    steps_per_episode: 10
+    splits: {train: 0.5, val: 0.17, test: 0.33}
+    instrument: {quick_move_rate_hz: 1.5}
+  render:
+    kind: render
+    inputs: [simulate]
+    resolution: 24
+  dqn:
+    kind: train
+    inputs: [simulate, render]
+    episodes: 4
+    learning_starts: 20
+    batch_size: 8
+    target_update_every: 5
+    eval_every: 4
+    network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5}
+  tab:
+    kind: train
+    inputs: [simulate, render]
+    agent: tabular
+    episodes: 20
+  evaluate:
+    kind: evaluate
+    inputs: [simulate, render, dqn, tab]
+    episodes: 3
+    steps_per_episode: 12
+    tolerance_mm: 0.5
+    bootstrap_resamples: 50
+    policies:
+      dqn: {kind: dqn, model: dqn}
+      tabular: {kind: tabular, model: tab}
+      servo: {kind: visual_servo}
+      random: {kind: random}
+      oracle: {kind: oracle}
+"#;
+
+const SCRIPT: &str = r#"
+import json, sys
+import pyarrow.parquet as pq
+t = pq.read_table(sys.argv[1])
+types = {f.name: str(f.type) for f in t.schema}
+d = t.to_pydict()
+n = len(d["policy"])
+sums = [sum(s) for s in d["scores"]]
+out = {"types": types, "rows": n,
+       "max_sum_error": max(abs(s - 1.0) for s in sums),
+       "score_lengths": sorted(set(len(s) for s in d["scores"])),
+       "policies": {}}
+for p in sorted(set(d["policy"])):
+    for mode in ["closed_loop", "open_loop"]:
+        idx = [i for i in range(n) if d["policy"][i] == p and d["mode"][i] == mode]
+        if not idx:
+            continue
+        rec = {"frames": len(idx),
+               "accuracy": sum(d["label"][i] == d["action"][i] for i in idx) / len(idx),
+               "q_values_null": all(d["q_values"][i] is None for i in idx)}
+        if mode == "closed_loop":
+            errs = [-d["reward"][i] for i in idx]
+            rec["mean_error_after_mm"] = sum(errs) / len(errs)
+            rec["terminated"] = sum(bool(d["terminated"][i]) for i in idx)
+        out["policies"][p + "/" + mode] = rec
+print(json.dumps(out))
+"#;
+
+fn metrics(root: &std::path::Path) -> (Value, String) {
+    let text = std::fs::read_to_string(root.join("datasets/evtiny/evaluate/metrics.json")).unwrap();
+    (serde_json::from_str(&text).unwrap(), text)
+}
+
+fn close(a: f64, b: f64) -> bool {
+    (a - b).abs() < 1e-9
+}
+
+#[test]
+fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducible() {
+    let a = common::scratch("evaluate-a");
+    let b = common::scratch("evaluate-b");
+    let p = parse(PIPELINE, "evtiny.yaml").unwrap();
+    run_pipeline(&p, &a, true, false).unwrap();
+    run_pipeline(&p, &b, true, false).unwrap();
+    let (m, text_a) = metrics(&a);
+    let (_, text_b) = metrics(&b);
+    assert!(text_a == text_b, "two runs, identical metrics.json");
+    let pa = std::fs::read(a.join("datasets/evtiny/evaluate/predictions.parquet")).unwrap();
+    let pb = std::fs::read(b.join("datasets/evtiny/evaluate/predictions.parquet")).unwrap();
+    assert!(pa == pb, "two runs, identical predictions.parquet");
+
+    assert_eq!(m["test_scenes"]["seed_stream"], "evaluate-scenes");
+    assert_eq!(m["actions"].as_array().unwrap().len(), 4);
+    let policies = m["policies"].as_object().unwrap();
+    assert_eq!(
+        policies.keys().collect::<Vec<_>>(),
+        ["dqn", "oracle", "random", "servo", "tabular"]
+    );
+    let defs = m["definitions"].as_object().unwrap();
+    for (name, pm) in policies {
+        let c = &pm["classification"];
+        for key in [
+            "accuracy",
+            "precision_macro",
+            "recall_macro",
+            "f1_macro",
+            "precision_weighted",
+            "recall_weighted",
+            "f1_weighted",
+        ] {
+            let v = c[key].as_f64().unwrap_or_else(|| panic!("{name}: {key}"));
+            assert!((0.0..=1.0).contains(&v), "{name}: {key} = {v}");
+            assert!(defs.contains_key(key), "{key} is defined");
+        }
+        assert!(c.get("auc_macro").is_some(), "{name}: auc_macro present");
+        let k = &pm["control"];
+        for key in [
+            "in_view_fraction",
+            "within_tolerance_fraction",
+            "centring_error_mm_mean",
+            "centring_error_mm_p95",
+            "centring_error_px_mean",
+            "centring_error_px_p95",
+            "episodes_lost",
+            "retina_contacts",
+            "recentre_steps_mean",
+        ] {
+            assert!(k.get(key).is_some(), "{name}: control.{key}");
+            assert!(defs.contains_key(key), "{key} is defined");
+        }
+        assert_eq!(k["episodes"], 3);
+        assert_eq!(k["steps"], 36);
+        let fr = k["in_view_fraction"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&fr));
+        let ci = k["ci95"]["centring_error_mm_mean"].as_array().unwrap();
+        let mean = k["centring_error_mm_mean"].as_f64().unwrap();
+        let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+        assert!(
+            lo <= hi && lo.is_finite() && hi.is_finite(),
+            "{name}: {ci:?}"
+        );
+        assert!(mean.is_finite());
+        // Frames = actions taken.
+        assert_eq!(c["frames"], k["steps_played"], "{name}");
+        let confusion: u64 = c["confusion"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .flat_map(|r| r.as_array().unwrap().iter().map(|x| x.as_u64().unwrap()))
+            .sum();
+        assert_eq!(Some(confusion), c["frames"].as_u64());
+    }
+    // The same scenes for every policy: the instrument's quick moves come from the scene's own
+    // stream, so policies that kept the marker saw the same ones.
+    let kept: Vec<u64> = policies
+        .values()
+        .filter(|p| p["control"]["episodes_lost"] == 0)
+        .map(|p| p["control"]["quick_moves"].as_u64().unwrap())
+        .collect();
+    assert!(kept.len() >= 2 && kept[0] > 0, "{kept:?}");
+    assert!(kept.iter().all(|&n| n == kept[0]), "{kept:?}");
+    // By construction: the oracle is its own label; uniform scores rank nothing (AUC 0.5).
+    let oracle = &policies["oracle"]["classification"];
+    assert_eq!(oracle["accuracy"], 1.0);
+    assert_eq!(oracle["f1_macro"], 1.0);
+    // Frames with an unambiguous label are a subset, measured the same way.
+    for (name, pm) in policies {
+        let u = &pm["classification_unambiguous"];
+        if u.is_null() {
+            continue;
+        }
+        assert!(
+            u["frames"].as_u64() <= pm["classification"]["frames"].as_u64(),
+            "{name}"
+        );
+    }
+    let clear = &policies["oracle"]["classification_unambiguous"];
+    assert!(clear["frames"].as_u64().unwrap() > 0);
+    assert_eq!(clear["accuracy"], 1.0);
+    assert_eq!(policies["random"]["classification"]["auc_macro"], 0.5);
+    assert_eq!(policies["oracle"]["kind"], "oracle");
+    assert_eq!(policies["servo"]["kind"], "visual_servo");
+    // The kinds with Q-values report an AUC from their softmax scores.
+    assert!(policies["dqn"]["classification"]["auc_macro"].is_number());
+
+    // Open loop: every test frame of the render stage, for every policy.
+    let (test_rows, _) =
+        fovea::dataset::read_frames(&a.join("datasets/evtiny/render/test.parquet")).unwrap();
+    assert!(!test_rows.is_empty());
+    let open = m["open_loop"].as_object().unwrap();
+    assert_eq!(open.len(), 5);
+    assert_eq!(
+        open["dqn"]["classification"]["frames"].as_u64(),
+        Some(test_rows.len() as u64)
+    );
+    assert_eq!(open["oracle"]["classification"]["accuracy"], 1.0);
+
+    // pyarrow reads what a researcher would: the columns, scores summing to 1, and enough to
+    // recompute the metrics.
+    let script = a.join("read.py");
+    std::fs::write(&script, SCRIPT).unwrap();
+    let out = Command::new(common::python())
+        .arg(&script)
+        .arg(a.join("datasets/evtiny/evaluate/predictions.parquet"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let py: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let types = &py["types"];
+    for (col, ty) in [
+        ("mode", "string"),
+        ("policy", "string"),
+        ("episode", "uint32"),
+        ("step", "uint32"),
+        ("label", "uint8"),
+        ("action", "uint8"),
+        ("scores", "list<item: float>"),
+        ("q_values", "list<item: float>"),
+        ("offset_x_mm", "double"),
+        ("offset_v_px", "double"),
+        ("centring_error_mm", "double"),
+        ("centring_error_px", "double"),
+        ("in_view", "bool"),
+        ("reward", "double"),
+        ("terminated", "bool"),
+    ] {
+        assert_eq!(types[col], ty, "column {col}");
+    }
+    assert!(py["max_sum_error"].as_f64().unwrap() < 1e-5, "{py}");
+    assert_eq!(py["score_lengths"], serde_json::json!([4]));
+    let closed_frames: u64 = policies
+        .values()
+        .map(|p| p["classification"]["frames"].as_u64().unwrap())
+        .sum();
+    assert_eq!(
+        py["rows"].as_u64(),
+        Some(closed_frames + 5 * test_rows.len() as u64)
+    );
+    for (name, pm) in policies {
+        let rec = &py["policies"][format!("{name}/closed_loop")];
+        let c = &pm["classification"];
+        let k = &pm["control"];
+        assert_eq!(rec["frames"], c["frames"], "{name}");
+        assert!(
+            close(
+                rec["accuracy"].as_f64().unwrap(),
+                c["accuracy"].as_f64().unwrap()
+            ),
+            "{name}"
+        );
+        // The control metrics are measured after each action: minus the Eq. 8 reward.
+        assert!(
+            close(
+                rec["mean_error_after_mm"].as_f64().unwrap(),
+                k["centring_error_mm_mean"].as_f64().unwrap()
+            ),
+            "{name}: {rec} vs {k}"
+        );
+        assert_eq!(rec["terminated"], k["episodes_lost"], "{name}");
+        let has_q = name == "dqn" || name == "tabular";
+        assert_eq!(rec["q_values_null"], !has_q, "{name}");
+    }
+}
+
+#[test]
+fn a_policy_mistake_is_reported_at_its_line() {
+    let bad = PIPELINE.replace("random: {kind: random}", "random: {kind: random, gain: 2}");
+    let e = parse(&bad, "evtiny.yaml").unwrap_err().to_string();
+    assert!(
+        e.starts_with("evtiny.yaml:41:36: stages.evaluate.policies.random.gain: "),
+        "{e}"
+    );
+    let bad = PIPELINE.replace("model: tab}", "model: tabb}");
+    let e = parse(&bad, "evtiny.yaml").unwrap_err().to_string();
+    assert!(
+        e.contains("stages.evaluate.policies.tabular.model: ")
+            && e.contains("not one of this stage's train inputs"),
+        "{e}"
+    );
+    let bad = PIPELINE.replace("tolerance_mm: 0.5", "tolerance_mm: -1");
+    let e = parse(&bad, "evtiny.yaml").unwrap_err().to_string();
+    assert!(
+        e.starts_with("evtiny.yaml:35:19: stages.evaluate.tolerance_mm: expected a number > 0"),
+        "{e}"
+    );
+    let bad = PIPELINE.replace("servo: {kind: visual_servo}", "servo: {kind: servo}");
+    let e = parse(&bad, "evtiny.yaml").unwrap_err().to_string();
+    assert!(e.contains("stages.evaluate.policies.servo"), "{e}");
+}

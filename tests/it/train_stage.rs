@@ -1,0 +1,199 @@
+//! The train stage end to end on a tiny pipeline: both agents run, log every episode, evaluate
+//! on the render stage's frames, and write a model that loads back; the same seed gives the
+//! same model.
+
+use crate::common;
+
+use fovea::agent::log::TrainingLog;
+use fovea::agent::{NetConfig, QNet};
+use fovea::engine::run_pipeline;
+use fovea::pipeline::parse;
+
+const PIPELINE: &str = r#"
+name: trtiny
+seed: 3
+threads: 2
+stages:
+  simulate:
+    kind: simulate
+    episodes: 6
+    steps_per_episode: 12
+  render:
+    kind: render
+    inputs: [simulate]
+    resolution: 24
+  dqn:
+    kind: train
+    inputs: [simulate, render]
+    episodes: 6
+    learning_starts: 30
+    batch_size: 8
+    target_update_every: 5
+    eval_every: 3
+    network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5}
+  tab:
+    kind: train
+    inputs: [simulate, render]
+    agent: tabular
+    episodes: 20
+"#;
+
+#[test]
+fn both_agents_train_log_and_save_and_the_seed_fixes_the_model() {
+    let a = common::scratch("train-a");
+    let b = common::scratch("train-b");
+    let p = parse(PIPELINE, "trtiny.yaml").unwrap();
+    run_pipeline(&p, &a, true, false).unwrap();
+    run_pipeline(&p, &b, true, false).unwrap();
+
+    let dqn = a.join("datasets/trtiny/dqn");
+    let log = TrainingLog::read(&dqn).unwrap();
+    assert_eq!(log.episodes.len(), 6);
+    assert!(log.episodes.iter().all(|e| e.length >= 1 && e.length <= 12));
+    assert!(
+        log.episodes.iter().any(|e| e.mean_loss.is_some()),
+        "learning started"
+    );
+    // Evaluations after episodes 3 and 6, on train and val.
+    assert_eq!(log.evals.len(), 4);
+    assert!(log
+        .evals
+        .iter()
+        .all(|e| (0.0..=1.0).contains(&e.accuracy_vs_oracle)));
+
+    let cfg = NetConfig {
+        resolution: 24,
+        channels: [4, 8, 8],
+        dense: [16, 8],
+        actions: 4,
+        dropout: 0.5,
+    };
+    let (net, adam) = QNet::load(cfg.clone(), &dqn.join("model.safetensors")).unwrap();
+    assert!(
+        adam.is_some(),
+        "the optimiser state is saved with the model"
+    );
+    assert_eq!(net.param_count(), cfg.param_count());
+    let wrong = NetConfig {
+        channels: [4, 8, 9],
+        ..cfg
+    };
+    assert!(
+        QNet::load(wrong, &dqn.join("model.safetensors")).is_err(),
+        "a mismatched network is refused"
+    );
+
+    let model_a = std::fs::read(dqn.join("model.safetensors")).unwrap();
+    let model_b = std::fs::read(b.join("datasets/trtiny/dqn/model.safetensors")).unwrap();
+    assert!(model_a == model_b, "same seed and threads, same weights");
+
+    let tab = TrainingLog::read(&a.join("datasets/trtiny/tab")).unwrap();
+    assert_eq!(tab.episodes.len(), 20);
+    assert!(a.join("datasets/trtiny/tab/q_table.json").exists());
+}
+
+const RESUMABLE: &str = r#"
+name: trresume
+seed: 5
+threads: 2
+stages:
+  simulate:
+    kind: simulate
+    episodes: 6
+    steps_per_episode: 10
+  render:
+    kind: render
+    inputs: [simulate]
+    resolution: 16
+  dqn:
+    kind: train
+    inputs: [simulate, render]
+    episodes: 8
+    episodes_per_round: 2
+    checkpoint_every: 4
+    learning_starts: 10
+    batch_size: 8
+    train_every: 2
+    target_update_every: 3
+    eval_every: 4
+    network: {channels: [2, 4, 4], dense: [8, 8], dropout: 0.5}
+"#;
+
+fn run_cli(dir: &std::path::Path, abort_after_checkpoint: bool) -> std::process::Output {
+    let file = dir.join("trresume.yaml");
+    std::fs::write(&file, RESUMABLE).unwrap();
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_fovea"));
+    c.arg("run").arg(&file).arg("--out").arg(dir);
+    c.env_remove(fovea::stage::train::FAULT_ABORT_AFTER_CHECKPOINT);
+    if abort_after_checkpoint {
+        c.env(fovea::stage::train::FAULT_ABORT_AFTER_CHECKPOINT, "1");
+    }
+    c.output().unwrap()
+}
+
+fn files_of(dir: &std::path::Path) -> Vec<(String, Vec<u8>)> {
+    let mut out: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| {
+            let e = e.unwrap();
+            let name = e.file_name().to_string_lossy().into_owned();
+            (name, std::fs::read(e.path()).unwrap())
+        })
+        .filter(|(n, _)| n != "fovea-stage.json") // holds the wall time
+        .collect();
+    out.sort();
+    out
+}
+
+#[test]
+fn an_interrupted_train_stage_resumes_from_its_checkpoint_to_the_same_model() {
+    let full = common::scratch("resume-full");
+    let out = run_cli(&full, false);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let crash = common::scratch("resume-crash");
+    let out = run_cli(&crash, true);
+    assert!(!out.status.success(), "the fault hook should abort the run");
+    let parent = crash.join("datasets/trresume");
+    assert!(
+        parent
+            .join(".dqn.checkpoint-00000004/checkpoint.json")
+            .exists(),
+        "a complete checkpoint after 4 episodes"
+    );
+    assert!(!parent.join("dqn").exists(), "no finished-looking output");
+
+    let out = run_cli(&crash, false);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("resuming from"), "{stderr}");
+    assert!(stderr.contains("4 of 8 episodes done"), "{stderr}");
+    // Model, optimiser state, target network and every log equal the uninterrupted run's.
+    let a = files_of(&full.join("datasets/trresume/dqn"));
+    let b = files_of(&parent.join("dqn"));
+    assert_eq!(
+        a.iter().map(|f| &f.0).collect::<Vec<_>>(),
+        b.iter().map(|f| &f.0).collect::<Vec<_>>()
+    );
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        assert!(x == y, "{name} differs after resuming");
+    }
+    let log = TrainingLog::read(&parent.join("dqn")).unwrap();
+    let played: u32 = log.episodes.iter().map(|e| e.length).sum();
+    assert_eq!(
+        log.steps.len(),
+        played as usize,
+        "one step row per step played"
+    );
+    // The checkpoint is gone once the output is committed.
+    let left: Vec<String> = std::fs::read_dir(&parent)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.contains("checkpoint"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+}
