@@ -349,6 +349,25 @@ fn selected_for(p: &Pipeline, opts: &RunOptions) -> Result<BTreeSet<String>, Eng
     selected(p, &opts.selection, &opts.force)
 }
 
+/// Runs every stage (no lock file, no caching: every stage runs), independent stages in
+/// parallel on one pool of `threads` workers: what tests and benchmarks use. `fovea run` goes
+/// through [`run`] instead, with the lock file, partial runs and sweeps.
+pub fn run_pipeline(
+    pipeline: &Pipeline,
+    root: &Path,
+    quiet: bool,
+    force: bool,
+) -> Result<Vec<StageSummary>, EngineError> {
+    let opts = RunOptions {
+        root: root.to_path_buf(),
+        quiet,
+        replace_foreign: force,
+        ..RunOptions::default()
+    };
+    let report = run(std::slice::from_ref(pipeline), &opts)?;
+    Ok(report.summaries.into_iter().map(|(_, s)| s).collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -396,23 +415,4 @@ stages:
             "--force nope: no such stage in d (stages: other, sim, ren, tr)"
         );
     }
-}
-
-/// Runs every stage (no lock file, no caching: every stage runs), independent stages in
-/// parallel on one pool of `threads` workers: what tests and benchmarks use. `fovea run` goes
-/// through [`run`] instead, with the lock file, partial runs and sweeps.
-pub fn run_pipeline(
-    pipeline: &Pipeline,
-    root: &Path,
-    quiet: bool,
-    force: bool,
-) -> Result<Vec<StageSummary>, EngineError> {
-    let opts = RunOptions {
-        root: root.to_path_buf(),
-        quiet,
-        replace_foreign: force,
-        ..RunOptions::default()
-    };
-    let report = run(std::slice::from_ref(pipeline), &opts)?;
-    Ok(report.summaries.into_iter().map(|(_, s)| s).collect())
 }
