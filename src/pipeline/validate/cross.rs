@@ -1,0 +1,184 @@
+//! Checks that combine fields of one stage: the split arithmetic, the eye's wall against its
+//! radius, the marker against the shaft, the workspace against the retina, and each evaluated
+//! policy's model and gain against its kind.
+
+use super::super::config::{EvaluateConfig, PolicyKind, SimulateConfig};
+use super::super::error::ErrorKind;
+use super::super::path::FieldPath;
+use super::super::positions::PositionMap;
+// The simulator's own split rule, so that the check and the run cannot disagree.
+use super::super::split::split_counts;
+use super::{is_safe_name, show_json, At, Issue};
+use crate::dataset::record::Split;
+use serde_json::Value as Json;
+
+fn finite_in(x: f64, lo: f64, hi: f64) -> bool {
+    x.is_finite() && lo <= x && x <= hi
+}
+
+/// Cross-field limits of a simulate stage. Each runs only when the fields it combines passed
+/// their own rules, so that one mistake gives one message.
+pub(super) fn check_simulate(
+    s: &SimulateConfig,
+    base: &FieldPath,
+    written: &PositionMap,
+    out: &mut Vec<Issue>,
+) {
+    let default_note = |p: &FieldPath| {
+        if written.is_written(p) {
+            ""
+        } else {
+            " (the default)"
+        }
+    };
+
+    let sp = &s.splits;
+    let fractions = [sp.train, sp.val, sp.test];
+    if fractions.iter().all(|&f| finite_in(f, 0.0, 1.0)) {
+        let sum: f64 = fractions.iter().sum();
+        if (sum - 1.0).abs() > 1e-9 {
+            let path = base.key("splits");
+            // Rounded to 12 digits so that 0.7 + 0.2 + 0.15 reads 1.05, not 1.0499999999999998.
+            let shown_sum = (sum * 1e12).round() / 1e12;
+            let message = format!(
+                "expected split fractions summing to 1, got {} + {} + {} = {shown_sum}{}",
+                sp.train,
+                sp.val,
+                sp.test,
+                default_note(&path)
+            );
+            out.push(Issue::value(path, message));
+        } else if s.episodes >= 1 {
+            let counts = split_counts(s.episodes, sp);
+            let starved = Split::ALL
+                .iter()
+                .zip(fractions)
+                .zip(counts)
+                .any(|((_, f), c)| f > 0.0 && c == 0);
+            if starved {
+                let share: Vec<String> = Split::ALL
+                    .iter()
+                    .zip(counts)
+                    .map(|(split, c)| format!("{} {c}", split.name()))
+                    .collect();
+                let path = base.key("episodes");
+                let message = format!(
+                    "expected enough episodes for every split with a non-zero fraction to get at least one, got {} ({})",
+                    s.episodes,
+                    share.join(", ")
+                );
+                out.push(Issue::value(path, message));
+            }
+        }
+    }
+
+    let eye = &s.eye;
+    let radius_ok = eye.radius_mm.is_finite() && eye.radius_mm > 5.0 && eye.radius_mm < 20.0;
+    let wall_ok = eye.wall_thickness_mm.is_finite() && eye.wall_thickness_mm > 0.0;
+    if radius_ok && wall_ok && eye.wall_thickness_mm >= eye.radius_mm / 4.0 {
+        let path = base.key("eye").key("wall_thickness_mm");
+        let message = format!(
+            "expected a number > 0 and < radius_mm / 4 = {}, got {}{}",
+            eye.radius_mm / 4.0,
+            eye.wall_thickness_mm,
+            default_note(&path)
+        );
+        out.push(Issue::value(path, message));
+    }
+
+    let ins = &s.instrument;
+    let positive = |x: f64| x.is_finite() && x > 0.0;
+    if positive(ins.shaft_diameter_mm)
+        && positive(ins.marker_diameter_mm)
+        && ins.marker_diameter_mm <= ins.shaft_diameter_mm
+    {
+        let path = base.key("instrument").key("marker_diameter_mm");
+        let message = format!(
+            "expected a number > shaft_diameter_mm = {} (the marker disc must stand out from the shaft), got {}{}",
+            ins.shaft_diameter_mm,
+            ins.marker_diameter_mm,
+            default_note(&path)
+        );
+        out.push(Issue::value(path, message));
+    }
+    if radius_ok
+        && wall_ok
+        && eye.wall_thickness_mm < eye.radius_mm / 4.0
+        && positive(ins.workspace_radius_mm)
+    {
+        let retina = eye.radius_mm - eye.wall_thickness_mm;
+        if ins.workspace_radius_mm >= retina {
+            let path = base.key("instrument").key("workspace_radius_mm");
+            let message = format!(
+                "expected a number < the retina's radius (radius_mm - wall_thickness_mm = {retina}), got {}{}",
+                ins.workspace_radius_mm,
+                default_note(&path)
+            );
+            out.push(Issue::value(path, message));
+        }
+    }
+}
+
+/// The policies of an evaluate stage, one by one: a safe name, a model exactly where one is
+/// needed, a gain only for the visual servo. Whether the model is the right kind of train stage
+/// is a graph check.
+pub(super) fn check_policies(e: &EvaluateConfig, base: &FieldPath, out: &mut Vec<Issue>) {
+    let policies_path = base.key("policies");
+    if e.policies.is_empty() {
+        out.push(Issue::value(
+            policies_path.clone(),
+            "expected at least one policy, got none".to_string(),
+        ));
+    }
+    for (name, p) in &e.policies {
+        let path = policies_path.key(name);
+        if !is_safe_name(name) {
+            out.push(Issue {
+                path: path.clone(),
+                at: At::Key,
+                kind: ErrorKind::Value,
+                message: format!(
+                    "policy name {} is not a safe name: use only letters, digits, \"_\" and \"-\"",
+                    show_json(&Json::String(name.clone()))
+                ),
+            });
+        }
+        let needs_model = matches!(p.kind, PolicyKind::Dqn | PolicyKind::Tabular);
+        match (&p.model, needs_model) {
+            (None, true) => out.push(Issue::value(
+                path.key("kind"),
+                format!(
+                    "a {} policy needs \"model\": the train stage whose agent it runs",
+                    p.kind.name()
+                ),
+            )),
+            (Some(_), false) => out.push(Issue::value(
+                path.key("model"),
+                format!(
+                    "a {} policy has no model; \"model\" is for dqn and tabular policies",
+                    p.kind.name()
+                ),
+            )),
+            _ => {}
+        }
+        if let Some(g) = p.gain {
+            if p.kind != PolicyKind::VisualServo {
+                out.push(Issue::value(
+                    path.key("gain"),
+                    format!(
+                        "a {} policy has no gain; \"gain\" is for visual_servo policies",
+                        p.kind.name()
+                    ),
+                ));
+            } else if !(g.is_finite() && g > 0.0) {
+                out.push(Issue::value(
+                    path.key("gain"),
+                    format!(
+                        "expected a number > 0, got {}",
+                        show_json(&serde_json::json!(g))
+                    ),
+                ));
+            }
+        }
+    }
+}

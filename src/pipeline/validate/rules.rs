@@ -1,0 +1,381 @@
+//! The rules table: every single-field limit of the file, declared once, in [`RULES`].
+//!
+//! A rule is checked against the resolved config (defaults filled in, via its JSON form), and
+//! the same rule words the expectation in a type error (`resolution: big` -> "expected an
+//! integer >= 16 and <= 1024"), so the two kinds of error never describe one field
+//! differently.
+
+use super::super::config::StageConfig;
+use super::super::path::FieldPath;
+use serde_json::Value as Json;
+
+/// One end of an allowed interval.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Bound {
+    Free,
+    Incl(f64),
+    Excl(f64),
+}
+
+/// The allowed values of one field.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rule {
+    /// A whole number in `min..=max`.
+    Int { min: u64, max: Option<u64> },
+    /// A finite number within the bounds.
+    Num { low: Bound, high: Bound },
+    /// A `[low, high]` pair of finite numbers with `low <= high`, both within the bounds.
+    Range { low: Bound, high: Bound },
+}
+
+/// Which part of the file a rule's field path is relative to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scope {
+    /// The top level of the file.
+    Top,
+    /// A stage of kind `simulate` (`stages.<name>.`).
+    Simulate,
+    /// A stage of kind `render`.
+    Render,
+    /// A stage of kind `train`.
+    Train,
+    /// A stage of kind `evaluate`.
+    Evaluate,
+    /// A stage of kind `report`.
+    Report,
+}
+
+impl Scope {
+    pub fn of(stage: &StageConfig) -> Scope {
+        match stage {
+            StageConfig::Simulate(_) => Scope::Simulate,
+            StageConfig::Render(_) => Scope::Render,
+            StageConfig::Train(_) => Scope::Train,
+            StageConfig::Evaluate(_) => Scope::Evaluate,
+            StageConfig::Report(_) => Scope::Report,
+        }
+    }
+}
+
+/// A rule for the field at the dotted path `field` of `scope`.
+#[derive(Debug, Clone, Copy)]
+pub struct FieldRule {
+    pub scope: Scope,
+    pub field: &'static str,
+    pub rule: Rule,
+}
+
+use Bound::{Excl, Free, Incl};
+use Scope::{Evaluate, Render, Report, Simulate, Top, Train};
+
+const fn int(scope: Scope, field: &'static str, min: u64, max: Option<u64>) -> FieldRule {
+    FieldRule {
+        scope,
+        field,
+        rule: Rule::Int { min, max },
+    }
+}
+const fn num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
+    FieldRule {
+        scope,
+        field,
+        rule: Rule::Num { low, high },
+    }
+}
+const fn range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
+    FieldRule {
+        scope,
+        field,
+        rule: Rule::Range { low, high },
+    }
+}
+
+/// Single-field limits. Physical reasons, where not obvious: an eye globe is 10-13 mm in
+/// radius, so (5, 20) mm admits every real eye and rejects unit mistakes (m, cm, µm); a trocar
+/// enters between the anterior pole (0°) and the equator (90°); a microscope's full field of
+/// view must be under 90° for the pinhole model to hold; frequencies must be positive while
+/// amplitudes, speeds and rates may be 0 (the effect switched off); colour temperatures of
+/// real light sources lie in 1000-20000 K.
+pub const RULES: &[FieldRule] = &[
+    int(Top, "threads", 1, Some(256)),
+    int(Simulate, "episodes", 1, None),
+    int(Simulate, "steps_per_episode", 1, None),
+    num(Simulate, "splits.train", Incl(0.0), Incl(1.0)),
+    num(Simulate, "splits.val", Incl(0.0), Incl(1.0)),
+    num(Simulate, "splits.test", Incl(0.0), Incl(1.0)),
+    num(Simulate, "control_hz", Excl(0.0), Free),
+    int(Simulate, "physics_substeps", 1, None),
+    num(Simulate, "eye.radius_mm", Excl(5.0), Excl(20.0)),
+    num(Simulate, "eye.wall_thickness_mm", Excl(0.0), Free),
+    num(Simulate, "eye.motion_mm", Incl(0.0), Free),
+    num(Simulate, "eye.motion_time_constant_s", Excl(0.0), Free),
+    num(Simulate, "instrument.shaft_diameter_mm", Excl(0.0), Free),
+    num(Simulate, "instrument.marker_diameter_mm", Excl(0.0), Free),
+    num(Simulate, "instrument.marker_offset_mm", Excl(0.0), Free),
+    num(
+        Simulate,
+        "instrument.trocar_polar_deg",
+        Excl(0.0),
+        Excl(90.0),
+    ),
+    range(
+        Simulate,
+        "instrument.trocar_azimuth_deg",
+        Incl(-360.0),
+        Incl(360.0),
+    ),
+    num(Simulate, "instrument.workspace_radius_mm", Excl(0.0), Free),
+    range(Simulate, "instrument.marker_height_mm", Excl(0.0), Free),
+    range(Simulate, "instrument.wander_speed_mm_s", Incl(0.0), Free),
+    num(
+        Simulate,
+        "instrument.wander_time_constant_s",
+        Excl(0.0),
+        Free,
+    ),
+    range(Simulate, "instrument.tremor_hz", Excl(0.0), Free),
+    range(Simulate, "instrument.tremor_amplitude_mm", Incl(0.0), Free),
+    num(Simulate, "instrument.quick_move_rate_hz", Incl(0.0), Free),
+    range(
+        Simulate,
+        "instrument.quick_move_distance_mm",
+        Incl(0.0),
+        Free,
+    ),
+    num(
+        Simulate,
+        "instrument.quick_move_duration_s",
+        Excl(0.0),
+        Free,
+    ),
+    num(Simulate, "instrument.contact_distance_mm", Incl(0.0), Free),
+    num(Simulate, "microscope.working_distance_mm", Excl(0.0), Free),
+    num(
+        Simulate,
+        "microscope.field_of_view_deg",
+        Excl(0.0),
+        Excl(90.0),
+    ),
+    num(
+        Simulate,
+        "microscope.field_stop_fraction",
+        Excl(0.0),
+        Incl(1.0),
+    ),
+    num(Simulate, "microscope.action_step_mm", Excl(0.0), Free),
+    num(Simulate, "microscope.joint_travel_mm", Excl(0.0), Free),
+    num(Simulate, "microscope.servo_hz", Excl(0.0), Free),
+    num(Simulate, "behaviour.random_fraction", Incl(0.0), Incl(1.0)),
+    int(Render, "resolution", 16, Some(1024)),
+    int(Render, "row_group_rows", 1, None),
+    range(Render, "lighting.spot_offset_mm", Incl(0.0), Free),
+    range(Render, "lighting.spot_radius_mm", Excl(0.0), Free),
+    range(Render, "lighting.intensity", Incl(0.0), Free),
+    range(
+        Render,
+        "lighting.colour_temperature_k",
+        Incl(1000.0),
+        Incl(20000.0),
+    ),
+    range(Render, "lighting.ambient", Incl(0.0), Free),
+    num(Render, "lighting.drift_mm", Incl(0.0), Free),
+    range(Render, "lighting.shadow_strength", Incl(0.0), Incl(1.0)),
+    range(Render, "optics.noise_sigma", Incl(0.0), Free),
+    num(Render, "optics.defocus_px_per_mm", Incl(0.0), Free),
+    range(Render, "optics.focus_height_mm", Free, Free),
+    int(Train, "episodes", 1, None),
+    int(Train, "episodes_per_round", 1, Some(256)),
+    num(Train, "gamma", Incl(0.0), Excl(1.0)),
+    num(Train, "learning_rate", Excl(0.0), Incl(1.0)),
+    num(Train, "learning_rate_final_fraction", Excl(0.0), Incl(1.0)),
+    int(Train, "batch_size", 1, Some(4096)),
+    int(Train, "buffer_size", 1, None),
+    int(Train, "train_every", 1, None),
+    int(Train, "target_update_every", 1, None),
+    num(Train, "tau", Excl(0.0), Incl(1.0)),
+    num(Train, "max_grad_norm", Excl(0.0), Free),
+    num(Train, "lost_marker_penalty_mm", Incl(0.0), Free),
+    num(Train, "exploration.initial", Incl(0.0), Incl(1.0)),
+    num(Train, "exploration.final", Incl(0.0), Incl(1.0)),
+    num(Train, "exploration.fraction", Excl(0.0), Incl(1.0)),
+    int(Train, "eval_every", 1, None),
+    int(Train, "eval_frames", 1, None),
+    int(Train, "checkpoint_every", 1, None),
+    int(Train, "network.channels.0", 1, Some(1024)),
+    int(Train, "network.channels.1", 1, Some(1024)),
+    int(Train, "network.channels.2", 1, Some(1024)),
+    int(Train, "network.dense.0", 1, Some(65536)),
+    int(Train, "network.dense.1", 1, Some(65536)),
+    num(Train, "network.dropout", Incl(0.0), Excl(1.0)),
+    int(Train, "tabular.bins_per_axis", 1, Some(101)),
+    num(Train, "tabular.range_fraction", Excl(0.0), Incl(1.0)),
+    num(Train, "tabular.learning_rate", Excl(0.0), Incl(1.0)),
+    int(Evaluate, "episodes", 1, None),
+    int(Evaluate, "steps_per_episode", 1, None),
+    num(Evaluate, "tolerance_mm", Excl(0.0), Free),
+    int(Evaluate, "bootstrap_resamples", 1, Some(1_000_000)),
+    num(Evaluate, "unambiguous_min_error_mm", Incl(0.0), Free),
+    num(Evaluate, "unambiguous_axis_ratio", Incl(1.0), Free),
+    int(Report, "sample_frames", 0, Some(64)),
+];
+
+fn lower_text(b: Bound) -> Option<String> {
+    match b {
+        Free => None,
+        Incl(x) => Some(format!(">= {x}")),
+        Excl(x) => Some(format!("> {x}")),
+    }
+}
+
+fn upper_text(b: Bound) -> Option<String> {
+    match b {
+        Free => None,
+        Incl(x) => Some(format!("<= {x}")),
+        Excl(x) => Some(format!("< {x}")),
+    }
+}
+
+fn above(x: f64, b: Bound) -> bool {
+    match b {
+        Free => true,
+        Incl(l) => x >= l,
+        Excl(l) => x > l,
+    }
+}
+
+fn below(x: f64, b: Bound) -> bool {
+    match b {
+        Free => true,
+        Incl(h) => x <= h,
+        Excl(h) => x < h,
+    }
+}
+
+impl Rule {
+    /// What the field must be, worded to follow "expected ".
+    pub fn describe(&self) -> String {
+        match *self {
+            Rule::Int { min, max: None } => format!("an integer >= {min}"),
+            Rule::Int {
+                min,
+                max: Some(max),
+            } => format!("an integer >= {min} and <= {max}"),
+            Rule::Num { low, high } => {
+                let parts: Vec<String> = [lower_text(low), upper_text(high)]
+                    .into_iter()
+                    .flatten()
+                    .collect();
+                if parts.is_empty() {
+                    "a finite number".to_string()
+                } else {
+                    format!("a number {}", parts.join(" and "))
+                }
+            }
+            Rule::Range { low, high } => {
+                let lo = match low {
+                    Free => String::new(),
+                    Incl(x) => format!("{x} <= "),
+                    Excl(x) => format!("{x} < "),
+                };
+                let hi = match high {
+                    Free => String::new(),
+                    Incl(x) => format!(" <= {x}"),
+                    Excl(x) => format!(" < {x}"),
+                };
+                format!("a range [low, high] with {lo}low <= high{hi}")
+            }
+        }
+    }
+
+    /// Whether a resolved (JSON) value satisfies the rule. Non-finite floats serialise to
+    /// JSON null, so they fail every numeric rule, as they should.
+    pub fn accepts(&self, v: &Json) -> bool {
+        let finite = |v: &Json| v.as_f64().filter(|x| x.is_finite());
+        match *self {
+            Rule::Int { min, max } => v
+                .as_u64()
+                .is_some_and(|x| x >= min && max.is_none_or(|m| x <= m)),
+            Rule::Num { low, high } => finite(v).is_some_and(|x| above(x, low) && below(x, high)),
+            Rule::Range { low, high } => match v.as_array().map(Vec::as_slice) {
+                Some([a, b]) => match (finite(a), finite(b)) {
+                    (Some(a), Some(b)) => a <= b && above(a, low) && below(b, high),
+                    _ => false,
+                },
+                _ => false,
+            },
+        }
+    }
+}
+
+/// The rule for `field` (a path relative to its scope), if the table has one.
+pub fn rule_for(scope: Scope, field: &FieldPath) -> Option<&'static FieldRule> {
+    RULES
+        .iter()
+        .find(|r| r.scope == scope && FieldPath::from_dotted(r.field) == *field)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn describes_rules() {
+        assert_eq!(
+            Rule::Int {
+                min: 16,
+                max: Some(1024)
+            }
+            .describe(),
+            "an integer >= 16 and <= 1024"
+        );
+        assert_eq!(
+            Rule::Num {
+                low: Excl(0.0),
+                high: Incl(1.0)
+            }
+            .describe(),
+            "a number > 0 and <= 1"
+        );
+        assert_eq!(
+            Rule::Range {
+                low: Incl(1000.0),
+                high: Incl(20000.0)
+            }
+            .describe(),
+            "a range [low, high] with 1000 <= low <= high <= 20000"
+        );
+        assert_eq!(
+            Rule::Range {
+                low: Free,
+                high: Free
+            }
+            .describe(),
+            "a range [low, high] with low <= high"
+        );
+    }
+
+    #[test]
+    fn rules_accept_and_reject() {
+        let r = Rule::Range {
+            low: Excl(0.0),
+            high: Free,
+        };
+        assert!(r.accepts(&serde_json::json!([1.0, 2.0])));
+        assert!(r.accepts(&serde_json::json!([1.0, 1.0])));
+        assert!(!r.accepts(&serde_json::json!([2.0, 1.0])));
+        assert!(!r.accepts(&serde_json::json!([0.0, 1.0])));
+        assert!(!r.accepts(&serde_json::json!([null, 1.0])));
+        let n = Rule::Num {
+            low: Excl(5.0),
+            high: Excl(20.0),
+        };
+        assert!(n.accepts(&serde_json::json!(12)));
+        assert!(!n.accepts(&serde_json::json!(20.0)));
+        assert!(!n.accepts(&Json::Null));
+        let i = Rule::Int {
+            min: 1,
+            max: Some(256),
+        };
+        assert!(i.accepts(&serde_json::json!(256)) && !i.accepts(&serde_json::json!(0)));
+    }
+}

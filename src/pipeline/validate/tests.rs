@@ -1,0 +1,174 @@
+//! Tests of the whole check on small pipelines.
+
+use super::*;
+use crate::pipeline::positions::walk;
+
+const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n  ev:\n    kind: evaluate\n    inputs: [sim, ren, tr]\n    episodes: 2\n    steps_per_episode: 4\n    policies:\n      dqn: {kind: dqn, model: tr}\n      servo: {kind: visual_servo}\n";
+
+fn parse(text: &str) -> (PipelineConfig, PositionMap) {
+    (serde_yaml::from_str(text).unwrap(), walk(text).map)
+}
+
+#[test]
+fn every_rule_names_a_field_of_its_scope() {
+    let (config, _) = parse(MINIMAL);
+    let json = serde_json::to_value(&config).unwrap();
+    // A report stage needs an evaluate stage to pass the graph check; its rules are checked
+    // on a report stage alone.
+    let report: StageConfig = serde_yaml::from_str("{kind: report, inputs: [e]}").unwrap();
+    let report = serde_json::to_value(&report).unwrap();
+    for r in RULES {
+        let root = match r.scope {
+            Scope::Top => &json,
+            Scope::Simulate => &json["stages"]["sim"],
+            Scope::Render => &json["stages"]["ren"],
+            Scope::Train => &json["stages"]["tr"],
+            Scope::Evaluate => &json["stages"]["ev"],
+            Scope::Report => &report,
+        };
+        let v = json_at(root, &FieldPath::from_dotted(r.field));
+        assert!(v.is_some(), "rule for {} names no field", r.field);
+        // And the defaults satisfy every rule.
+        assert!(
+            r.rule.accepts(v.unwrap()),
+            "default of {} breaks its rule",
+            r.field
+        );
+    }
+}
+
+#[test]
+fn minimal_config_with_defaults_passes() {
+    let (config, map) = parse(MINIMAL);
+    assert_eq!(check(&config, &map), vec![]);
+}
+
+#[test]
+fn names_type_error_expectations_from_the_table() {
+    let p = FieldPath::from_dotted("stages.r.resolution");
+    assert_eq!(
+        expectation(&p, Some(Scope::Render)).as_deref(),
+        Some("an integer >= 16 and <= 1024")
+    );
+    assert_eq!(
+        expectation(&FieldPath::from_dotted("threads"), None).as_deref(),
+        Some("an integer >= 1 and <= 256")
+    );
+    let elem = FieldPath::from_dotted("stages.r.lighting.ambient").index(0);
+    assert_eq!(
+        expectation(&elem, Some(Scope::Render)).as_deref(),
+        Some("a number")
+    );
+    assert_eq!(expectation(&p, Some(Scope::Simulate)), None);
+}
+
+#[test]
+fn cross_field_checks_mark_defaults() {
+    let text = MINIMAL.replace(
+        "    steps_per_episode: 5\n",
+        "    steps_per_episode: 5\n    instrument: {shaft_diameter_mm: 2.0}\n",
+    );
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    assert_eq!(issues.len(), 1, "{issues:?}");
+    assert_eq!(
+        issues[0].path.to_string(),
+        "stages.sim.instrument.marker_diameter_mm"
+    );
+    assert!(
+        issues[0].message.ends_with("got 1.2 (the default)"),
+        "{}",
+        issues[0].message
+    );
+}
+
+#[test]
+fn starved_splits_are_reported_at_episodes() {
+    let text = MINIMAL.replace("episodes: 10", "episodes: 2");
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    assert_eq!(issues.len(), 1, "{issues:?}");
+    assert_eq!(issues[0].path.to_string(), "stages.sim.episodes");
+    assert!(
+        issues[0].message.contains("got 2 (train 2, val 0, test 0)"),
+        "{}",
+        issues[0].message
+    );
+}
+
+#[test]
+fn a_report_reads_one_evaluate_stage_and_is_the_only_one() {
+    let text = format!(
+        "{MINIMAL}  rep:\n    kind: report\n    inputs: [tr]\n  rep2:\n    kind: report\n    inputs: [tr, ren]\n    sample_frames: 65\n"
+    );
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    let shown: Vec<(String, &str)> = issues
+        .iter()
+        .map(|i| (i.path.to_string(), i.message.as_str()))
+        .collect();
+    assert_eq!(issues.len(), 4, "{shown:?}");
+    assert!(shown.iter().any(|(p, m)| p == "stages.rep2.sample_frames"
+        && m.starts_with("expected an integer >= 0 and <= 64")));
+    assert!(shown
+        .iter()
+        .any(|(p, m)| p == "stages.rep2" && m.contains("at most one report stage")));
+    assert!(shown.iter().any(|(p, m)| p == "stages.rep.inputs[0]"
+        && m.contains("reads exactly one evaluate stage, but \"tr\" is a train stage")));
+    assert!(shown
+        .iter()
+        .any(|(p, m)| p == "stages.rep2.inputs" && m.ends_with("got 2 inputs")));
+}
+
+#[test]
+fn safe_names() {
+    assert!(is_safe_name("run_1-b"));
+    assert!(!is_safe_name(""));
+    assert!(!is_safe_name("a b"));
+    assert!(!is_safe_name("../x"));
+    assert!(!is_safe_name("é"));
+}
+
+#[test]
+fn evaluate_policies_are_checked_where_they_are_written() {
+    let text = MINIMAL
+        .replace("dqn: {kind: dqn, model: tr}", "dqn: {kind: tabular, model: tr}")
+        .replace("servo: {kind: visual_servo}", "servo: {kind: visual_servo, model: tr}\n      bad: {kind: dqn, model: nope}\n      g: {kind: random, gain: 2}");
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    let got: Vec<(String, &str)> = issues
+        .iter()
+        .map(|i| (i.path.to_string(), i.message.as_str()))
+        .collect();
+    let paths: Vec<&str> = got.iter().map(|(p, _)| p.as_str()).collect();
+    assert_eq!(
+        paths,
+        [
+            "stages.ev.policies.g.gain",
+            "stages.ev.policies.servo.model",
+            "stages.ev.policies.bad.model",
+            "stages.ev.policies.dqn.model",
+        ],
+        "{got:?}"
+    );
+    assert!(got[3].1.contains("trains agent dqn"), "{}", got[3].1);
+    assert!(
+        got[2].1.contains("not one of this stage's train inputs"),
+        "{}",
+        got[2].1
+    );
+}
+
+#[test]
+fn evaluate_inputs_must_start_with_simulate_and_render() {
+    let text = MINIMAL.replace("inputs: [sim, ren, tr]", "inputs: [ren, sim, tr]");
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    assert_eq!(issues.len(), 1, "{issues:?}");
+    assert_eq!(issues[0].path.to_string(), "stages.ev.inputs");
+    let text = MINIMAL.replace("inputs: [sim, ren, tr]", "inputs: [sim, ren, ren]");
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    assert_eq!(issues.len(), 2, "{issues:?}"); // ren is no train stage; tr is no input
+    assert_eq!(issues[0].path.to_string(), "stages.ev.inputs[2]");
+}
