@@ -11,17 +11,16 @@ use super::super::split::split_counts;
 use super::{is_safe_name, show_json, At, Issue};
 use crate::dataset::record::Split;
 use serde_json::Value as Json;
-
-fn finite_in(x: f64, lo: f64, hi: f64) -> bool {
-    x.is_finite() && lo <= x && x <= hi
-}
+use std::collections::BTreeSet;
 
 /// Cross-field limits of a simulate stage. Each runs only when the fields it combines passed
-/// their own rules, so that one mistake gives one message.
+/// their own rules (`failed` holds the paths of those that did not), so that one mistake gives
+/// one message and no bound of the rules table is written twice.
 pub(super) fn check_simulate(
     s: &SimulateConfig,
     base: &FieldPath,
     written: &PositionMap,
+    failed: &BTreeSet<FieldPath>,
     out: &mut Vec<Issue>,
 ) {
     let default_note = |p: &FieldPath| {
@@ -32,9 +31,14 @@ pub(super) fn check_simulate(
         }
     };
 
+    let passed = |rel: &str| !failed.contains(&base.join(&FieldPath::from_dotted(rel)));
+
     let sp = &s.splits;
     let fractions = [sp.train, sp.val, sp.test];
-    if fractions.iter().all(|&f| finite_in(f, 0.0, 1.0)) {
+    if ["splits.train", "splits.val", "splits.test"]
+        .iter()
+        .all(|f| passed(f))
+    {
         let sum: f64 = fractions.iter().sum();
         if (sum - 1.0).abs() > 1e-9 {
             let path = base.key("splits");
@@ -48,7 +52,7 @@ pub(super) fn check_simulate(
                 default_note(&path)
             );
             out.push(Issue::value(path, message));
-        } else if s.episodes >= 1 {
+        } else if passed("episodes") {
             let counts = split_counts(s.episodes, sp);
             let starved = Split::ALL
                 .iter()
@@ -73,9 +77,8 @@ pub(super) fn check_simulate(
     }
 
     let eye = &s.eye;
-    let radius_ok = eye.radius_mm.is_finite() && eye.radius_mm > 5.0 && eye.radius_mm < 20.0;
-    let wall_ok = eye.wall_thickness_mm.is_finite() && eye.wall_thickness_mm > 0.0;
-    if radius_ok && wall_ok && eye.wall_thickness_mm >= eye.radius_mm / 4.0 {
+    let eye_ok = passed("eye.radius_mm") && passed("eye.wall_thickness_mm");
+    if eye_ok && eye.wall_thickness_mm >= eye.radius_mm / 4.0 {
         let path = base.key("eye").key("wall_thickness_mm");
         let message = format!(
             "expected a number > 0 and < radius_mm / 4 = {}, got {}{}",
@@ -87,9 +90,8 @@ pub(super) fn check_simulate(
     }
 
     let ins = &s.instrument;
-    let positive = |x: f64| x.is_finite() && x > 0.0;
-    if positive(ins.shaft_diameter_mm)
-        && positive(ins.marker_diameter_mm)
+    if passed("instrument.shaft_diameter_mm")
+        && passed("instrument.marker_diameter_mm")
         && ins.marker_diameter_mm <= ins.shaft_diameter_mm
     {
         let path = base.key("instrument").key("marker_diameter_mm");
@@ -101,10 +103,9 @@ pub(super) fn check_simulate(
         );
         out.push(Issue::value(path, message));
     }
-    if radius_ok
-        && wall_ok
+    if eye_ok
         && eye.wall_thickness_mm < eye.radius_mm / 4.0
-        && positive(ins.workspace_radius_mm)
+        && passed("instrument.workspace_radius_mm")
     {
         let retina = eye.radius_mm - eye.wall_thickness_mm;
         if ins.workspace_radius_mm >= retina {

@@ -20,8 +20,9 @@ use super::error::ErrorKind;
 use super::path::{FieldPath, Seg};
 use super::positions::PositionMap;
 use graph_checks::{EVALUATE_INPUTS, REPORT_INPUTS};
-use rules::{rule_for, FieldRule, Rule, RULES};
+use rules::{rule_for, FieldRule, Rule};
 use serde_json::Value as Json;
+use std::collections::BTreeSet;
 
 /// How the value at `path` (a full path) must look, for a type error there: the rule's
 /// wording when the table has a rule for it. `stage_scope` is the kind of the stage the path
@@ -156,18 +157,6 @@ pub fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue> {
             format!("{shown} (the default)")
         }
     };
-    let check_rules = |scope: Scope, base: &FieldPath, root: &Json, out: &mut Vec<Issue>| {
-        for r in RULES.iter().filter(|r| r.scope == scope) {
-            let rel = FieldPath::from_dotted(r.field);
-            let v = json_at(root, &rel).unwrap_or(&Json::Null);
-            if !r.rule.accepts(v) {
-                let path = base.join(&rel);
-                let message = format!("expected {}, got {}", r.rule.describe(), got(&path, v));
-                out.push(Issue::value(path, message));
-            }
-        }
-    };
-
     let name_path = FieldPath::root().key("name");
     if !is_safe_name(&config.name) {
         let message = format!(
@@ -176,7 +165,7 @@ pub fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue> {
         );
         out.push(Issue::value(name_path, message));
     }
-    check_rules(Scope::Top, &FieldPath::root(), &json, &mut out);
+    out.extend(rules::check(Scope::Top, &FieldPath::root(), &json, &got));
 
     let stages_path = FieldPath::root().key("stages");
     if config.stages.is_empty() {
@@ -202,9 +191,12 @@ pub fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue> {
             .get("stages")
             .and_then(|s| s.get(name))
             .unwrap_or(&Json::Null);
-        check_rules(Scope::of(stage), &base, stage_json, &mut out);
+        let rule_issues = rules::check(Scope::of(stage), &base, stage_json, &got);
+        // A cross-field check skips a field that already failed its own rule.
+        let failed: BTreeSet<FieldPath> = rule_issues.iter().map(|i| i.path.clone()).collect();
+        out.extend(rule_issues);
         if let StageConfig::Simulate(s) = stage {
-            cross::check_simulate(s, &base, written, &mut out);
+            cross::check_simulate(s, &base, written, &failed, &mut out);
         }
         if let StageConfig::Evaluate(e) = stage {
             cross::check_policies(e, &base, &mut out);

@@ -7,6 +7,7 @@
 
 use super::super::config::StageConfig;
 use super::super::path::FieldPath;
+use super::{json_at, Issue};
 use serde_json::Value as Json;
 
 /// One end of an allowed interval.
@@ -312,6 +313,27 @@ pub fn rule_for(scope: Scope, field: &FieldPath) -> Option<&'static FieldRule> {
     RULES
         .iter()
         .find(|r| r.scope == scope && FieldPath::from_dotted(r.field) == *field)
+}
+
+/// Checks every rule of `scope` on `root`, the resolved JSON of the part of the file at `base`.
+/// `got` words a value for the message, saying whether it is a default.
+pub(super) fn check(
+    scope: Scope,
+    base: &FieldPath,
+    root: &Json,
+    got: &dyn Fn(&FieldPath, &Json) -> String,
+) -> Vec<Issue> {
+    let mut out = Vec::new();
+    for r in RULES.iter().filter(|r| r.scope == scope) {
+        let rel = FieldPath::from_dotted(r.field);
+        let v = json_at(root, &rel).unwrap_or(&Json::Null);
+        if !r.rule.accepts(v) {
+            let path = base.join(&rel);
+            let message = format!("expected {}, got {}", r.rule.describe(), got(&path, v));
+            out.push(Issue::value(path, message));
+        }
+    }
+    out
 }
 
 #[cfg(test)]
