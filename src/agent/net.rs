@@ -18,10 +18,21 @@ use crate::nn::conv::ConvBlock;
 use crate::nn::dense::Dense;
 use crate::nn::init::{kaiming_uniform_bound, uniform_tensor};
 use crate::nn::optim::{Adam, AdamConfig, Lerp};
+use crate::pipeline::limits::{Rule, NETWORK_DROPOUT, RESOLUTION_PX};
 use candle_core::{DType, Device, Tensor, Var};
 use rand::Rng;
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
+
+/// The smallest input side the network takes, px: each of the three 2x2 poolings halves it,
+/// and the last must leave at least one pixel. Small test networks use it; a pipeline file's
+/// render stage has its own, higher minimum, which this asserts is at least this one.
+pub const MIN_RESOLUTION: usize = 8;
+
+const _: () = match RESOLUTION_PX {
+    Rule::Int { min, .. } => assert!(min as usize >= MIN_RESOLUTION),
+    _ => panic!("pipeline::limits::RESOLUTION_PX is not an integer rule"),
+};
 
 /// Shape of the network. `channels` are the three convolution widths, `dense` the two hidden
 /// dense widths; `dropout` is the drop probability after each hidden dense layer (training only).
@@ -75,9 +86,9 @@ impl NetConfig {
 
     pub fn validate(&self) -> Result<()> {
         let mut problems = Vec::new();
-        if self.resolution < 8 {
+        if self.resolution < MIN_RESOLUTION {
             problems.push(format!(
-                "resolution {} is below 8 (three 2x2 poolings)",
+                "resolution {} is below {MIN_RESOLUTION} (three 2x2 poolings)",
                 self.resolution
             ));
         }
@@ -90,8 +101,12 @@ impl NetConfig {
         if self.actions == 0 {
             problems.push("no actions".into());
         }
-        if !(0.0..1.0).contains(&self.dropout) {
-            problems.push(format!("dropout {} is outside [0, 1)", self.dropout));
+        if !NETWORK_DROPOUT.allows_num(self.dropout) {
+            problems.push(format!(
+                "dropout {} is not {}",
+                self.dropout,
+                NETWORK_DROPOUT.describe()
+            ));
         }
         if problems.is_empty() {
             Ok(())

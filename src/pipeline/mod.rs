@@ -11,6 +11,7 @@ pub mod config;
 pub mod error;
 pub mod graph;
 mod kind;
+pub mod limits;
 pub mod load;
 pub mod overrides;
 mod path;

@@ -2,6 +2,7 @@
 
 use super::{param, TabularError};
 use crate::dataset::{PixelLabels, StateRecord};
+use crate::pipeline::limits::TABULAR_BINS_PER_AXIS;
 use serde::{Deserialize, Serialize};
 
 /// The state discretisation: the marker's offset from the image centre, `(du, dv)` px (u right,
@@ -41,8 +42,8 @@ impl StateBins {
         param(
             "bins_per_axis",
             self.bins_per_axis as f64,
-            (1..=4096).contains(&self.bins_per_axis),
-            "must lie in 1..=4096",
+            TABULAR_BINS_PER_AXIS.allows_int(self.bins_per_axis.into()),
+            format!("must be {}", TABULAR_BINS_PER_AXIS.describe()),
         )?;
         param(
             "range_px",

@@ -43,7 +43,7 @@ pub enum TabularError {
     Param {
         name: &'static str,
         value: f64,
-        expected: &'static str,
+        expected: String,
     },
     #[error(transparent)]
     Output(#[from] DatasetError),
@@ -79,7 +79,7 @@ fn param(
     name: &'static str,
     value: f64,
     ok: bool,
-    expected: &'static str,
+    expected: impl Into<String>,
 ) -> Result<(), TabularError> {
     if ok {
         Ok(())
@@ -87,7 +87,7 @@ fn param(
         Err(TabularError::Param {
             name,
             value,
-            expected,
+            expected: expected.into(),
         })
     }
 }

@@ -3,6 +3,7 @@
 use super::{param, StateBins, TabularError};
 use crate::agent::explore::{choose, greedy};
 use crate::dataset::atomic::write_file;
+use crate::pipeline::limits::TABULAR_LEARNING_RATE;
 use crate::rng::FoveaRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -18,7 +19,8 @@ pub struct TabularQ {
 }
 
 impl TabularQ {
-    /// A zero table. `alpha` (Eq. 10's learning rate) in (0, 1], `gamma` in [0, 1].
+    /// A zero table. `alpha` (Eq. 10's learning rate) as `pipeline::limits::TABULAR_LEARNING_RATE`
+    /// allows, `gamma` in [0, 1].
     pub fn new(
         n_states: usize,
         n_actions: usize,
@@ -40,8 +42,8 @@ impl TabularQ {
         param(
             "alpha",
             alpha,
-            alpha > 0.0 && alpha <= 1.0,
-            "must lie in (0, 1]",
+            TABULAR_LEARNING_RATE.allows_num(alpha),
+            format!("must be {}", TABULAR_LEARNING_RATE.describe()),
         )?;
         param(
             "gamma",
@@ -52,7 +54,7 @@ impl TabularQ {
         let len = n_states.checked_mul(n_actions).ok_or(TabularError::Param {
             name: "n_states * n_actions",
             value: f64::INFINITY,
-            expected: "must fit in memory",
+            expected: "must fit in memory".to_string(),
         })?;
         Ok(TabularQ {
             n_states,

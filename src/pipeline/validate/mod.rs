@@ -17,10 +17,11 @@ pub use rules::Scope;
 
 use super::config::{PipelineConfig, StageConfig};
 use super::error::ErrorKind;
+use super::limits::Rule;
 use super::path::{FieldPath, Seg};
 use super::positions::PositionMap;
 use graph_checks::{EVALUATE_INPUTS, REPORT_INPUTS};
-use rules::{rule_for, FieldRule, Rule};
+use rules::{rule_for, FieldRule};
 use serde_json::Value as Json;
 use std::collections::BTreeSet;
 

@@ -6,28 +6,13 @@
 //! differently.
 
 use super::super::config::StageConfig;
+use super::super::limits::{self, Bound, Rule};
 use super::super::path::FieldPath;
 use super::{json_at, Issue};
 use serde_json::Value as Json;
 
-/// One end of an allowed interval.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Bound {
-    Free,
-    Incl(f64),
-    Excl(f64),
-}
-
-/// The allowed values of one field.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Rule {
-    /// A whole number in `min..=max`.
-    Int { min: u64, max: Option<u64> },
-    /// A finite number within the bounds.
-    Num { low: Bound, high: Bound },
-    /// A `[low, high]` pair of finite numbers with `low <= high`, both within the bounds.
-    Range { low: Bound, high: Bound },
-}
+// Bound and Rule are `pipeline::limits`' (shared with the constructors that check the same
+// fields); the table names a shared limit by its constant and writes the others inline.
 
 /// Which part of the file a rule's field path is relative to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -69,6 +54,9 @@ pub struct FieldRule {
 use Bound::{Excl, Free, Incl};
 use Scope::{Evaluate, Render, Report, Simulate, Top, Train};
 
+const fn rule(scope: Scope, field: &'static str, rule: Rule) -> FieldRule {
+    FieldRule { scope, field, rule }
+}
 const fn int(scope: Scope, field: &'static str, min: u64, max: Option<u64>) -> FieldRule {
     FieldRule {
         scope,
@@ -167,7 +155,7 @@ pub const RULES: &[FieldRule] = &[
     num(Simulate, "microscope.joint_travel_mm", Excl(0.0), Free),
     num(Simulate, "microscope.servo_hz", Excl(0.0), Free),
     num(Simulate, "behaviour.random_fraction", Incl(0.0), Incl(1.0)),
-    int(Render, "resolution", 16, Some(1024)),
+    rule(Render, "resolution", limits::RESOLUTION_PX),
     int(Render, "row_group_rows", 1, None),
     range(Render, "lighting.spot_offset_mm", Incl(0.0), Free),
     range(Render, "lighting.spot_radius_mm", Excl(0.0), Free),
@@ -207,10 +195,18 @@ pub const RULES: &[FieldRule] = &[
     int(Train, "network.channels.2", 1, Some(1024)),
     int(Train, "network.dense.0", 1, Some(65536)),
     int(Train, "network.dense.1", 1, Some(65536)),
-    num(Train, "network.dropout", Incl(0.0), Excl(1.0)),
-    int(Train, "tabular.bins_per_axis", 1, Some(101)),
+    rule(Train, "network.dropout", limits::NETWORK_DROPOUT),
+    rule(
+        Train,
+        "tabular.bins_per_axis",
+        limits::TABULAR_BINS_PER_AXIS,
+    ),
     num(Train, "tabular.range_fraction", Excl(0.0), Incl(1.0)),
-    num(Train, "tabular.learning_rate", Excl(0.0), Incl(1.0)),
+    rule(
+        Train,
+        "tabular.learning_rate",
+        limits::TABULAR_LEARNING_RATE,
+    ),
     int(Evaluate, "episodes", 1, None),
     int(Evaluate, "steps_per_episode", 1, None),
     num(Evaluate, "tolerance_mm", Excl(0.0), Free),
@@ -219,94 +215,6 @@ pub const RULES: &[FieldRule] = &[
     num(Evaluate, "unambiguous_axis_ratio", Incl(1.0), Free),
     int(Report, "sample_frames", 0, Some(64)),
 ];
-
-fn lower_text(b: Bound) -> Option<String> {
-    match b {
-        Free => None,
-        Incl(x) => Some(format!(">= {x}")),
-        Excl(x) => Some(format!("> {x}")),
-    }
-}
-
-fn upper_text(b: Bound) -> Option<String> {
-    match b {
-        Free => None,
-        Incl(x) => Some(format!("<= {x}")),
-        Excl(x) => Some(format!("< {x}")),
-    }
-}
-
-fn above(x: f64, b: Bound) -> bool {
-    match b {
-        Free => true,
-        Incl(l) => x >= l,
-        Excl(l) => x > l,
-    }
-}
-
-fn below(x: f64, b: Bound) -> bool {
-    match b {
-        Free => true,
-        Incl(h) => x <= h,
-        Excl(h) => x < h,
-    }
-}
-
-impl Rule {
-    /// What the field must be, worded to follow "expected ".
-    pub fn describe(&self) -> String {
-        match *self {
-            Rule::Int { min, max: None } => format!("an integer >= {min}"),
-            Rule::Int {
-                min,
-                max: Some(max),
-            } => format!("an integer >= {min} and <= {max}"),
-            Rule::Num { low, high } => {
-                let parts: Vec<String> = [lower_text(low), upper_text(high)]
-                    .into_iter()
-                    .flatten()
-                    .collect();
-                if parts.is_empty() {
-                    "a finite number".to_string()
-                } else {
-                    format!("a number {}", parts.join(" and "))
-                }
-            }
-            Rule::Range { low, high } => {
-                let lo = match low {
-                    Free => String::new(),
-                    Incl(x) => format!("{x} <= "),
-                    Excl(x) => format!("{x} < "),
-                };
-                let hi = match high {
-                    Free => String::new(),
-                    Incl(x) => format!(" <= {x}"),
-                    Excl(x) => format!(" < {x}"),
-                };
-                format!("a range [low, high] with {lo}low <= high{hi}")
-            }
-        }
-    }
-
-    /// Whether a resolved (JSON) value satisfies the rule. Non-finite floats serialise to
-    /// JSON null, so they fail every numeric rule, as they should.
-    pub fn accepts(&self, v: &Json) -> bool {
-        let finite = |v: &Json| v.as_f64().filter(|x| x.is_finite());
-        match *self {
-            Rule::Int { min, max } => v
-                .as_u64()
-                .is_some_and(|x| x >= min && max.is_none_or(|m| x <= m)),
-            Rule::Num { low, high } => finite(v).is_some_and(|x| above(x, low) && below(x, high)),
-            Rule::Range { low, high } => match v.as_array().map(Vec::as_slice) {
-                Some([a, b]) => match (finite(a), finite(b)) {
-                    (Some(a), Some(b)) => a <= b && above(a, low) && below(b, high),
-                    _ => false,
-                },
-                _ => false,
-            },
-        }
-    }
-}
 
 /// The rule for `field` (a path relative to its scope), if the table has one.
 pub fn rule_for(scope: Scope, field: &FieldPath) -> Option<&'static FieldRule> {
@@ -334,70 +242,4 @@ pub(super) fn check(
         }
     }
     out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn describes_rules() {
-        assert_eq!(
-            Rule::Int {
-                min: 16,
-                max: Some(1024)
-            }
-            .describe(),
-            "an integer >= 16 and <= 1024"
-        );
-        assert_eq!(
-            Rule::Num {
-                low: Excl(0.0),
-                high: Incl(1.0)
-            }
-            .describe(),
-            "a number > 0 and <= 1"
-        );
-        assert_eq!(
-            Rule::Range {
-                low: Incl(1000.0),
-                high: Incl(20000.0)
-            }
-            .describe(),
-            "a range [low, high] with 1000 <= low <= high <= 20000"
-        );
-        assert_eq!(
-            Rule::Range {
-                low: Free,
-                high: Free
-            }
-            .describe(),
-            "a range [low, high] with low <= high"
-        );
-    }
-
-    #[test]
-    fn rules_accept_and_reject() {
-        let r = Rule::Range {
-            low: Excl(0.0),
-            high: Free,
-        };
-        assert!(r.accepts(&serde_json::json!([1.0, 2.0])));
-        assert!(r.accepts(&serde_json::json!([1.0, 1.0])));
-        assert!(!r.accepts(&serde_json::json!([2.0, 1.0])));
-        assert!(!r.accepts(&serde_json::json!([0.0, 1.0])));
-        assert!(!r.accepts(&serde_json::json!([null, 1.0])));
-        let n = Rule::Num {
-            low: Excl(5.0),
-            high: Excl(20.0),
-        };
-        assert!(n.accepts(&serde_json::json!(12)));
-        assert!(!n.accepts(&serde_json::json!(20.0)));
-        assert!(!n.accepts(&Json::Null));
-        let i = Rule::Int {
-            min: 1,
-            max: Some(256),
-        };
-        assert!(i.accepts(&serde_json::json!(256)) && !i.accepts(&serde_json::json!(0)));
-    }
 }
