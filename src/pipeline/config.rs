@@ -4,6 +4,11 @@
 //! setting. Defaults are physically plausible for vitreoretinal surgery; ranges are
 //! `[low, high]` pairs from which each episode draws uniformly. Checking values (ranges,
 //! positivity, split fractions, stage graph) is `pipeline::validate`'s job, not serde's.
+//!
+//! Defaults live in one place per struct: a struct whose every field has one is
+//! `#[serde(default)]` and takes them from its `impl Default`, so a missing block and a missing
+//! field agree; a struct with required fields (a stage's parameters, the file itself) names a
+//! `d_*` function per defaulted field instead.
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -146,246 +151,136 @@ impl SimulateConfig {
 
 /// The eye globe and the patient's slow eye motion.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct EyeConfig {
     /// Outer radius of the globe (sclera), mm. Adult eyes: about 12.
-    #[serde(default = "d_eye_radius")]
     pub radius_mm: f64,
     /// Thickness of sclera + choroid, mm: the retina is the sphere of radius
     /// `radius_mm - wall_thickness_mm`.
-    #[serde(default = "d_wall")]
     pub wall_thickness_mm: f64,
     /// Standard deviation of the slow drift of the globe in the retina plane, mm (0 = still).
-    #[serde(default)]
     pub motion_mm: f64,
     /// Time constant of that drift, s.
-    #[serde(default = "d_eye_tau")]
     pub motion_time_constant_s: f64,
-}
-
-fn d_eye_radius() -> f64 {
-    12.0
-}
-fn d_wall() -> f64 {
-    1.0
-}
-fn d_eye_tau() -> f64 {
-    4.0
 }
 
 impl Default for EyeConfig {
     fn default() -> Self {
         EyeConfig {
-            radius_mm: d_eye_radius(),
-            wall_thickness_mm: d_wall(),
+            radius_mm: 12.0,
+            wall_thickness_mm: 1.0,
             motion_mm: 0.0,
-            motion_time_constant_s: d_eye_tau(),
+            motion_time_constant_s: 4.0,
         }
     }
 }
 
 /// The instrument, its trocar and its random 3-D motion.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct InstrumentConfig {
     /// Shaft diameter, mm (23 G: 0.6).
-    #[serde(default = "d_shaft")]
     pub shaft_diameter_mm: f64,
     /// Diameter of the circular marker disc, mm.
-    #[serde(default = "d_marker")]
     pub marker_diameter_mm: f64,
     /// Distance from the tip up the shaft to the marker's centre, mm.
-    #[serde(default = "d_marker_offset")]
     pub marker_offset_mm: f64,
     /// Polar angle of the trocar from the anterior pole (+z), degrees (pars plana: ~50).
-    #[serde(default = "d_trocar_polar")]
     pub trocar_polar_deg: f64,
     /// Range of the trocar's azimuth about the optical axis, degrees, drawn per episode.
-    #[serde(default = "d_trocar_azimuth")]
     pub trocar_azimuth_deg: [f64; 2],
     /// Radius of the region of the retina plane the tip wanders in, around the pole, mm.
-    #[serde(default = "d_workspace")]
     pub workspace_radius_mm: f64,
     /// Range of the marker's height above the retina, mm.
-    #[serde(default = "d_height")]
     pub marker_height_mm: [f64; 2],
     /// RMS speed of the smooth wander (Ornstein-Uhlenbeck velocity), mm/s, drawn per episode.
-    #[serde(default = "d_wander")]
     pub wander_speed_mm_s: [f64; 2],
     /// Correlation time of the wander velocity, s.
-    #[serde(default = "d_wander_tau")]
     pub wander_time_constant_s: f64,
     /// Physiological tremor frequency range, Hz.
-    #[serde(default = "d_tremor_hz")]
     pub tremor_hz: [f64; 2],
     /// Tremor amplitude range, mm (tens of micrometres).
-    #[serde(default = "d_tremor_amp")]
     pub tremor_amplitude_mm: [f64; 2],
     /// Mean rate of quick repositioning moves, per second.
-    #[serde(default = "d_quick_rate")]
     pub quick_move_rate_hz: f64,
     /// Range of the length of a quick move, mm.
-    #[serde(default = "d_quick_dist")]
     pub quick_move_distance_mm: [f64; 2],
     /// Duration of a quick move, s.
-    #[serde(default = "d_quick_dur")]
     pub quick_move_duration_s: f64,
     /// Tip-to-retina distance below which the tip counts as touching the retina, mm.
-    #[serde(default = "d_contact")]
     pub contact_distance_mm: f64,
-}
-
-fn d_shaft() -> f64 {
-    0.6
-}
-fn d_marker() -> f64 {
-    1.2
-}
-fn d_marker_offset() -> f64 {
-    1.5
-}
-fn d_trocar_polar() -> f64 {
-    50.0
-}
-fn d_trocar_azimuth() -> [f64; 2] {
-    [150.0, 210.0]
-}
-fn d_workspace() -> f64 {
-    3.0
-}
-fn d_height() -> [f64; 2] {
-    [1.5, 3.5]
-}
-fn d_wander() -> [f64; 2] {
-    [0.4, 1.0]
-}
-fn d_wander_tau() -> f64 {
-    1.0
-}
-fn d_tremor_hz() -> [f64; 2] {
-    [8.0, 12.0]
-}
-fn d_tremor_amp() -> [f64; 2] {
-    [0.01, 0.04]
-}
-fn d_quick_rate() -> f64 {
-    0.1
-}
-fn d_quick_dist() -> [f64; 2] {
-    [1.0, 2.0]
-}
-fn d_quick_dur() -> f64 {
-    0.3
-}
-fn d_contact() -> f64 {
-    0.05
 }
 
 impl Default for InstrumentConfig {
     fn default() -> Self {
         InstrumentConfig {
-            shaft_diameter_mm: d_shaft(),
-            marker_diameter_mm: d_marker(),
-            marker_offset_mm: d_marker_offset(),
-            trocar_polar_deg: d_trocar_polar(),
-            trocar_azimuth_deg: d_trocar_azimuth(),
-            workspace_radius_mm: d_workspace(),
-            marker_height_mm: d_height(),
-            wander_speed_mm_s: d_wander(),
-            wander_time_constant_s: d_wander_tau(),
-            tremor_hz: d_tremor_hz(),
-            tremor_amplitude_mm: d_tremor_amp(),
-            quick_move_rate_hz: d_quick_rate(),
-            quick_move_distance_mm: d_quick_dist(),
-            quick_move_duration_s: d_quick_dur(),
-            contact_distance_mm: d_contact(),
+            shaft_diameter_mm: 0.6,
+            marker_diameter_mm: 1.2,
+            marker_offset_mm: 1.5,
+            trocar_polar_deg: 50.0,
+            trocar_azimuth_deg: [150.0, 210.0],
+            workspace_radius_mm: 3.0,
+            marker_height_mm: [1.5, 3.5],
+            wander_speed_mm_s: [0.4, 1.0],
+            wander_time_constant_s: 1.0,
+            tremor_hz: [8.0, 12.0],
+            tremor_amplitude_mm: [0.01, 0.04],
+            quick_move_rate_hz: 0.1,
+            quick_move_distance_mm: [1.0, 2.0],
+            quick_move_duration_s: 0.3,
+            contact_distance_mm: 0.05,
         }
     }
 }
 
 /// The microscope on its robot arm, and the discrete actions that move its field of view.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct MicroscopeConfig {
     /// Distance from the (effective) lens centre to the retina plane at home, mm.
-    #[serde(default = "d_wd")]
     pub working_distance_mm: f64,
     /// Full field-of-view angle across the image side, degrees.
-    #[serde(default = "d_fov")]
     pub field_of_view_deg: f64,
     /// Radius of the circular field stop as a fraction of the half image side, (0, 1].
-    #[serde(default = "d_field_stop")]
     pub field_stop_fraction: f64,
     /// How far one action moves the field of view in the retina plane, mm.
-    #[serde(default = "d_step")]
     pub action_step_mm: f64,
     /// Adds a fifth action, `stay`, to the paper's four.
-    #[serde(default)]
     pub stay_action: bool,
     /// Travel limit of each of the arm's two translation joints from home, mm.
-    #[serde(default = "d_travel")]
     pub joint_travel_mm: f64,
     /// Natural frequency of the arm's joint position servos, Hz.
-    #[serde(default = "d_servo_hz")]
     pub servo_hz: f64,
-}
-
-fn d_wd() -> f64 {
-    40.0
-}
-fn d_fov() -> f64 {
-    14.0
-}
-fn d_field_stop() -> f64 {
-    0.95
-}
-fn d_step() -> f64 {
-    0.3
-}
-fn d_travel() -> f64 {
-    8.0
-}
-fn d_servo_hz() -> f64 {
-    6.0
 }
 
 impl Default for MicroscopeConfig {
     fn default() -> Self {
         MicroscopeConfig {
-            working_distance_mm: d_wd(),
-            field_of_view_deg: d_fov(),
-            field_stop_fraction: d_field_stop(),
-            action_step_mm: d_step(),
+            working_distance_mm: 40.0,
+            field_of_view_deg: 14.0,
+            field_stop_fraction: 0.95,
+            action_step_mm: 0.3,
             stay_action: false,
-            joint_travel_mm: d_travel(),
-            servo_hz: d_servo_hz(),
+            joint_travel_mm: 8.0,
+            servo_hz: 6.0,
         }
     }
 }
 
 /// The policy that drives the microscope while a dataset is recorded.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct BehaviourConfig {
-    #[serde(default = "d_policy")]
     pub policy: BehaviourPolicy,
     /// Share of steps on which a uniformly random action replaces the policy's, [0, 1].
-    #[serde(default = "d_random_fraction")]
     pub random_fraction: f64,
-}
-
-fn d_policy() -> BehaviourPolicy {
-    BehaviourPolicy::Oracle
-}
-fn d_random_fraction() -> f64 {
-    0.2
 }
 
 impl Default for BehaviourConfig {
     fn default() -> Self {
         BehaviourConfig {
             policy: BehaviourPolicy::Oracle,
-            random_fraction: d_random_fraction(),
+            random_fraction: 0.2,
         }
     }
 }
@@ -441,99 +336,57 @@ impl RenderConfig {
 
 /// Endo-illumination and ambient light, drawn per episode and drifting within it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct LightingConfig {
     /// Range of the spot centre's offset from the pole in the retina plane, mm.
-    #[serde(default = "d_spot_offset")]
     pub spot_offset_mm: [f64; 2],
     /// Range of the spot's radius (1/e² of the Gaussian), mm.
-    #[serde(default = "d_spot_radius")]
     pub spot_radius_mm: [f64; 2],
     /// Range of the spot's peak intensity (relative; 1 = nominal).
-    #[serde(default = "d_intensity")]
     pub intensity: [f64; 2],
     /// Range of the light's colour temperature, kelvin.
-    #[serde(default = "d_temperature")]
     pub colour_temperature_k: [f64; 2],
     /// Range of the ambient (diffuse) light level, relative.
-    #[serde(default = "d_ambient")]
     pub ambient: [f64; 2],
     /// RMS drift of the spot centre within an episode, mm.
-    #[serde(default = "d_drift")]
     pub drift_mm: f64,
     /// Range of the darkness of the instrument's shadow, [0, 1].
-    #[serde(default = "d_shadow")]
     pub shadow_strength: [f64; 2],
-}
-
-fn d_spot_offset() -> [f64; 2] {
-    [0.0, 3.0]
-}
-fn d_spot_radius() -> [f64; 2] {
-    [3.0, 6.0]
-}
-fn d_intensity() -> [f64; 2] {
-    [0.8, 1.2]
-}
-fn d_temperature() -> [f64; 2] {
-    [3500.0, 6500.0]
-}
-fn d_ambient() -> [f64; 2] {
-    [0.15, 0.35]
-}
-fn d_drift() -> f64 {
-    0.3
-}
-fn d_shadow() -> [f64; 2] {
-    [0.3, 0.6]
 }
 
 impl Default for LightingConfig {
     fn default() -> Self {
         LightingConfig {
-            spot_offset_mm: d_spot_offset(),
-            spot_radius_mm: d_spot_radius(),
-            intensity: d_intensity(),
-            colour_temperature_k: d_temperature(),
-            ambient: d_ambient(),
-            drift_mm: d_drift(),
-            shadow_strength: d_shadow(),
+            spot_offset_mm: [0.0, 3.0],
+            spot_radius_mm: [3.0, 6.0],
+            intensity: [0.8, 1.2],
+            colour_temperature_k: [3500.0, 6500.0],
+            ambient: [0.15, 0.35],
+            drift_mm: 0.3,
+            shadow_strength: [0.3, 0.6],
         }
     }
 }
 
 /// Sensor and lens effects.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct OpticsConfig {
     /// Range of the sensor noise's standard deviation, in 8-bit grey levels.
-    #[serde(default = "d_noise")]
     pub noise_sigma: [f64; 2],
     /// Blur radius per millimetre of distance from the focal plane, pixels/mm at 128 px
     /// (scaled with resolution). 0 disables defocus.
-    #[serde(default = "d_defocus")]
     pub defocus_px_per_mm: f64,
     /// Range of the focal plane's height above the retina, mm, drawn per episode.
-    #[serde(default = "d_focus")]
     pub focus_height_mm: [f64; 2],
-}
-
-fn d_noise() -> [f64; 2] {
-    [1.0, 4.0]
-}
-fn d_defocus() -> f64 {
-    0.6
-}
-fn d_focus() -> [f64; 2] {
-    [0.0, 1.5]
 }
 
 impl Default for OpticsConfig {
     fn default() -> Self {
         OpticsConfig {
-            noise_sigma: d_noise(),
-            defocus_px_per_mm: d_defocus(),
-            focus_height_mm: d_focus(),
+            noise_sigma: [1.0, 4.0],
+            defocus_px_per_mm: 0.6,
+            focus_height_mm: [0.0, 1.5],
         }
     }
 }
@@ -690,35 +543,22 @@ pub enum LossKind {
 
 /// The CNN of paper Table 1, with widths configurable so smaller presets keep its shape.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct NetworkConfig {
     /// Filters of the three 3x3 convolutions.
-    #[serde(default = "d_channels")]
     pub channels: [usize; 3],
     /// Widths of the two dense layers.
-    #[serde(default = "d_dense")]
     pub dense: [usize; 2],
     /// Dropout after each dense layer, [0, 1).
-    #[serde(default = "d_dropout")]
     pub dropout: f64,
-}
-
-fn d_channels() -> [usize; 3] {
-    [32, 64, 128]
-}
-fn d_dense() -> [usize; 2] {
-    [256, 128]
-}
-fn d_dropout() -> f64 {
-    0.5
 }
 
 impl Default for NetworkConfig {
     fn default() -> Self {
         NetworkConfig {
-            channels: d_channels(),
-            dense: d_dense(),
-            dropout: d_dropout(),
+            channels: [32, 64, 128],
+            dense: [256, 128],
+            dropout: 0.5,
         }
     }
 }
@@ -726,67 +566,42 @@ impl Default for NetworkConfig {
 /// Epsilon-greedy exploration (Eq. 9), decaying linearly over the first `fraction` of the
 /// training steps from `initial` to `final`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ExplorationConfig {
-    #[serde(default = "d_eps0")]
     pub initial: f64,
-    #[serde(default = "d_eps1", rename = "final")]
+    #[serde(rename = "final")]
     pub final_: f64,
-    #[serde(default = "d_eps_fraction")]
     pub fraction: f64,
-}
-
-fn d_eps0() -> f64 {
-    1.0
-}
-fn d_eps1() -> f64 {
-    0.05
-}
-fn d_eps_fraction() -> f64 {
-    0.3
 }
 
 impl Default for ExplorationConfig {
     fn default() -> Self {
         ExplorationConfig {
-            initial: d_eps0(),
-            final_: d_eps1(),
-            fraction: d_eps_fraction(),
+            initial: 1.0,
+            final_: 0.05,
+            fraction: 0.3,
         }
     }
 }
 
 /// The tabular agent's state discretisation and step size.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct TabularConfig {
     /// Bins per image axis of the marker's offset from the centre (odd keeps a centre bin).
-    #[serde(default = "d_bins")]
     pub bins_per_axis: usize,
     /// Half-width of the binned offset range, as a fraction of the half image side.
-    #[serde(default = "d_bin_range")]
     pub range_fraction: f64,
     /// Step size alpha of Eq. 10.
-    #[serde(default = "d_alpha")]
     pub learning_rate: f64,
-}
-
-fn d_bins() -> usize {
-    9
-}
-fn d_bin_range() -> f64 {
-    0.5
-}
-fn d_alpha() -> f64 {
-    0.1
 }
 
 impl Default for TabularConfig {
     fn default() -> Self {
         TabularConfig {
-            bins_per_axis: d_bins(),
-            range_fraction: d_bin_range(),
-            learning_rate: d_alpha(),
+            bins_per_axis: 9,
+            range_fraction: 0.5,
+            learning_rate: 0.1,
         }
     }
 }
