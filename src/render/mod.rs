@@ -193,7 +193,8 @@ impl Renderer {
     /// effect on. `seed` is the episode's render seed
     /// (`crate::rng::derive_seed(pipeline_seed, "render", episode)`).
     ///
-    /// `render.resolution` must be at least 1 (as `pipeline::validate` checks).
+    /// `render.resolution` must be at least 1 (a pipeline file asks more:
+    /// `pipeline::limits::RESOLUTION_PX`).
     pub fn new(render: &RenderConfig, microscope: &MicroscopeConfig, seed: u64) -> Self {
         let mut rng = FoveaRng::seed_from_u64(seed);
         let look = draw_look(&render.lighting, &render.optics, &mut rng);
