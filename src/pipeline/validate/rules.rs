@@ -1,0 +1,245 @@
+//! The rules table: every single-field limit of the file, declared once, in [`RULES`].
+//!
+//! A rule is checked against the resolved config (defaults filled in, via its JSON form), and
+//! the same rule words the expectation in a type error (`resolution: big` -> "expected an
+//! integer >= 16 and <= 1024"), so the two kinds of error never describe one field
+//! differently.
+
+use super::super::config::StageConfig;
+use super::super::limits::{self, Bound, Rule};
+use super::super::path::FieldPath;
+use super::{json_at, Issue};
+use serde_json::Value as Json;
+
+// Bound and Rule are `pipeline::limits`' (shared with the constructors that check the same
+// fields); the table names a shared limit by its constant and writes the others inline.
+
+/// Which part of the file a rule's field path is relative to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Scope {
+    /// The top level of the file.
+    Top,
+    /// A stage of kind `simulate` (`stages.<name>.`).
+    Simulate,
+    /// A stage of kind `render`.
+    Render,
+    /// A stage of kind `train`.
+    Train,
+    /// A stage of kind `evaluate`.
+    Evaluate,
+    /// A stage of kind `report`.
+    Report,
+}
+
+impl Scope {
+    pub fn of(stage: &StageConfig) -> Scope {
+        match stage {
+            StageConfig::Simulate(_) => Scope::Simulate,
+            StageConfig::Render(_) => Scope::Render,
+            StageConfig::Train(_) => Scope::Train,
+            StageConfig::Evaluate(_) => Scope::Evaluate,
+            StageConfig::Report(_) => Scope::Report,
+        }
+    }
+}
+
+/// A rule for the field at the dotted path `field` of `scope`.
+#[derive(Debug, Clone, Copy)]
+pub struct FieldRule {
+    pub scope: Scope,
+    pub field: &'static str,
+    pub rule: Rule,
+}
+
+use Bound::{Excl, Free, Incl};
+use Scope::{Evaluate, Render, Report, Simulate, Top, Train};
+
+const fn rule(scope: Scope, field: &'static str, rule: Rule) -> FieldRule {
+    FieldRule { scope, field, rule }
+}
+const fn int(scope: Scope, field: &'static str, min: u64, max: Option<u64>) -> FieldRule {
+    FieldRule {
+        scope,
+        field,
+        rule: Rule::Int { min, max },
+    }
+}
+const fn num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
+    FieldRule {
+        scope,
+        field,
+        rule: Rule::Num { low, high },
+    }
+}
+const fn range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
+    FieldRule {
+        scope,
+        field,
+        rule: Rule::Range { low, high },
+    }
+}
+
+/// Single-field limits. Physical reasons, where not obvious: an eye globe is 10-13 mm in
+/// radius, so (5, 20) mm admits every real eye and rejects unit mistakes (m, cm, µm); a trocar
+/// enters between the anterior pole (0°) and the equator (90°); a microscope's full field of
+/// view must be under 90° for the pinhole model to hold; frequencies must be positive while
+/// amplitudes, speeds and rates may be 0 (the effect switched off); colour temperatures of
+/// real light sources lie in 1000-20000 K.
+pub const RULES: &[FieldRule] = &[
+    int(Top, "threads", 1, Some(256)),
+    int(Simulate, "episodes", 1, None),
+    int(Simulate, "steps_per_episode", 1, None),
+    num(Simulate, "splits.train", Incl(0.0), Incl(1.0)),
+    num(Simulate, "splits.val", Incl(0.0), Incl(1.0)),
+    num(Simulate, "splits.test", Incl(0.0), Incl(1.0)),
+    num(Simulate, "control_hz", Excl(0.0), Free),
+    int(Simulate, "physics_substeps", 1, None),
+    num(Simulate, "eye.radius_mm", Excl(5.0), Excl(20.0)),
+    num(Simulate, "eye.wall_thickness_mm", Excl(0.0), Free),
+    num(Simulate, "eye.motion_mm", Incl(0.0), Free),
+    num(Simulate, "eye.motion_time_constant_s", Excl(0.0), Free),
+    num(Simulate, "instrument.shaft_diameter_mm", Excl(0.0), Free),
+    num(Simulate, "instrument.marker_diameter_mm", Excl(0.0), Free),
+    num(Simulate, "instrument.marker_offset_mm", Excl(0.0), Free),
+    num(
+        Simulate,
+        "instrument.trocar_polar_deg",
+        Excl(0.0),
+        Excl(90.0),
+    ),
+    range(
+        Simulate,
+        "instrument.trocar_azimuth_deg",
+        Incl(-360.0),
+        Incl(360.0),
+    ),
+    num(Simulate, "instrument.workspace_radius_mm", Excl(0.0), Free),
+    range(Simulate, "instrument.marker_height_mm", Excl(0.0), Free),
+    range(Simulate, "instrument.wander_speed_mm_s", Incl(0.0), Free),
+    num(
+        Simulate,
+        "instrument.wander_time_constant_s",
+        Excl(0.0),
+        Free,
+    ),
+    range(Simulate, "instrument.tremor_hz", Excl(0.0), Free),
+    range(Simulate, "instrument.tremor_amplitude_mm", Incl(0.0), Free),
+    num(Simulate, "instrument.quick_move_rate_hz", Incl(0.0), Free),
+    range(
+        Simulate,
+        "instrument.quick_move_distance_mm",
+        Incl(0.0),
+        Free,
+    ),
+    num(
+        Simulate,
+        "instrument.quick_move_duration_s",
+        Excl(0.0),
+        Free,
+    ),
+    num(Simulate, "instrument.contact_distance_mm", Incl(0.0), Free),
+    num(Simulate, "microscope.working_distance_mm", Excl(0.0), Free),
+    num(
+        Simulate,
+        "microscope.field_of_view_deg",
+        Excl(0.0),
+        Excl(90.0),
+    ),
+    num(
+        Simulate,
+        "microscope.field_stop_fraction",
+        Excl(0.0),
+        Incl(1.0),
+    ),
+    num(Simulate, "microscope.action_step_mm", Excl(0.0), Free),
+    num(Simulate, "microscope.joint_travel_mm", Excl(0.0), Free),
+    num(Simulate, "microscope.servo_hz", Excl(0.0), Free),
+    num(Simulate, "behaviour.random_fraction", Incl(0.0), Incl(1.0)),
+    rule(Render, "resolution", limits::RESOLUTION_PX),
+    int(Render, "row_group_rows", 1, None),
+    range(Render, "lighting.spot_offset_mm", Incl(0.0), Free),
+    range(Render, "lighting.spot_radius_mm", Excl(0.0), Free),
+    range(Render, "lighting.intensity", Incl(0.0), Free),
+    range(
+        Render,
+        "lighting.colour_temperature_k",
+        Incl(1000.0),
+        Incl(20000.0),
+    ),
+    range(Render, "lighting.ambient", Incl(0.0), Free),
+    num(Render, "lighting.drift_mm", Incl(0.0), Free),
+    range(Render, "lighting.shadow_strength", Incl(0.0), Incl(1.0)),
+    range(Render, "optics.noise_sigma", Incl(0.0), Free),
+    num(Render, "optics.defocus_px_per_mm", Incl(0.0), Free),
+    range(Render, "optics.focus_height_mm", Free, Free),
+    int(Train, "episodes", 1, None),
+    int(Train, "episodes_per_round", 1, Some(256)),
+    num(Train, "gamma", Incl(0.0), Excl(1.0)),
+    num(Train, "learning_rate", Excl(0.0), Incl(1.0)),
+    num(Train, "learning_rate_final_fraction", Excl(0.0), Incl(1.0)),
+    int(Train, "batch_size", 1, Some(4096)),
+    int(Train, "buffer_size", 1, None),
+    int(Train, "train_every", 1, None),
+    int(Train, "target_update_every", 1, None),
+    num(Train, "tau", Excl(0.0), Incl(1.0)),
+    num(Train, "max_grad_norm", Excl(0.0), Free),
+    num(Train, "lost_marker_penalty_mm", Incl(0.0), Free),
+    num(Train, "exploration.initial", Incl(0.0), Incl(1.0)),
+    num(Train, "exploration.final", Incl(0.0), Incl(1.0)),
+    num(Train, "exploration.fraction", Excl(0.0), Incl(1.0)),
+    int(Train, "eval_every", 1, None),
+    int(Train, "eval_frames", 1, None),
+    int(Train, "checkpoint_every", 1, None),
+    int(Train, "network.channels.0", 1, Some(1024)),
+    int(Train, "network.channels.1", 1, Some(1024)),
+    int(Train, "network.channels.2", 1, Some(1024)),
+    int(Train, "network.dense.0", 1, Some(65536)),
+    int(Train, "network.dense.1", 1, Some(65536)),
+    rule(Train, "network.dropout", limits::NETWORK_DROPOUT),
+    rule(
+        Train,
+        "tabular.bins_per_axis",
+        limits::TABULAR_BINS_PER_AXIS,
+    ),
+    num(Train, "tabular.range_fraction", Excl(0.0), Incl(1.0)),
+    rule(
+        Train,
+        "tabular.learning_rate",
+        limits::TABULAR_LEARNING_RATE,
+    ),
+    int(Evaluate, "episodes", 1, None),
+    int(Evaluate, "steps_per_episode", 1, None),
+    num(Evaluate, "tolerance_mm", Excl(0.0), Free),
+    int(Evaluate, "bootstrap_resamples", 1, Some(1_000_000)),
+    num(Evaluate, "unambiguous_min_error_mm", Incl(0.0), Free),
+    num(Evaluate, "unambiguous_axis_ratio", Incl(1.0), Free),
+    int(Report, "sample_frames", 0, Some(64)),
+];
+
+/// The rule for `field` (a path relative to its scope), if the table has one.
+pub fn rule_for(scope: Scope, field: &FieldPath) -> Option<&'static FieldRule> {
+    RULES
+        .iter()
+        .find(|r| r.scope == scope && FieldPath::from_dotted(r.field) == *field)
+}
+
+/// Checks every rule of `scope` on `root`, the resolved JSON of the part of the file at `base`.
+/// `got` words a value for the message, saying whether it is a default.
+pub(super) fn check(
+    scope: Scope,
+    base: &FieldPath,
+    root: &Json,
+    got: &dyn Fn(&FieldPath, &Json) -> String,
+) -> Vec<Issue> {
+    let mut out = Vec::new();
+    for r in RULES.iter().filter(|r| r.scope == scope) {
+        let rel = FieldPath::from_dotted(r.field);
+        let v = json_at(root, &rel).unwrap_or(&Json::Null);
+        if !r.rule.accepts(v) {
+            let path = base.join(&rel);
+            let message = format!("expected {}, got {}", r.rule.describe(), got(&path, v));
+            out.push(Issue::value(path, message));
+        }
+    }
+    out
+}
