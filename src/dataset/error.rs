@@ -1,4 +1,5 @@
-//! The one error type of the dataset layer. Every variant names the file it concerns, because a
+//! The one error type of the dataset layer's Parquet files (CSV text has its own,
+//! `csv::CsvError`). Every variant names the file it concerns, because a
 //! pipeline run touches many files and "invalid column" without a path is useless.
 
 use std::path::PathBuf;

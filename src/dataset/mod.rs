@@ -1,9 +1,11 @@
 //! fovea's Parquet datasets: the row types ([`record`]), their column layout ([`schema`]),
 //! atomic buffered writers ([`StateWriter`], [`FrameWriter`]), exact readers ([`read_states`],
-//! [`read_frames`]) and a Polars-based summary ([`inspect`]). `datasets/README.md` documents
-//! every column for the Python side.
+//! [`read_frames`]), a Polars-based summary ([`inspect`]) and the crate's one CSV path
+//! ([`csv`]: training logs, the report's step table, the sweep's matrix).
+//! `datasets/README.md` documents every column for the Python side.
 
 pub mod atomic;
+pub mod csv;
 mod error;
 pub mod inspect;
 pub mod reader;
