@@ -1,12 +1,14 @@
 //! Training logs as CSV: one [`EpisodeRow`] per training episode and one [`EvalRow`] per
 //! periodic evaluation, each kind in its own file with a header line.
 //!
+//! The text goes through the crate's one CSV path, [`crate::dataset::csv`].
 //! Files are replaced whole through [`crate::dataset::atomic::AtomicOutput`] (written under a
 //! temporary name, synced, renamed), so a crash mid-write leaves the previous complete log, never
 //! half a file. Floats are written with Rust's shortest round-trip formatting, so reading a log
 //! back gives exactly the values written; a null (`Option::None`) is an empty field.
 
 use crate::dataset::atomic::write_file;
+use crate::dataset::csv::{field, opt, CsvError, CsvTable, CsvWriter};
 use crate::dataset::{DatasetError, Split};
 use std::path::{Path, PathBuf};
 
@@ -26,7 +28,7 @@ pub enum LogError {
     Header {
         path: PathBuf,
         found: String,
-        expected: &'static str,
+        expected: String,
     },
     #[error("{path} line {line}: {message}")]
     Parse {
@@ -95,181 +97,126 @@ pub struct StepRow {
 }
 
 pub const STEP_HEADER: &str = "episode,step,offset_x_mm,offset_y_mm,offset_u_px,offset_v_px,marker_visible,action,random,oracle,reward,epsilon";
+pub const EPISODE_HEADER: &str =
+    "episode,reward_sum,length,mean_loss,epsilon,mean_max_q,terminated,truncated";
+pub const EVAL_HEADER: &str = "episode,split,accuracy_vs_oracle,loss";
+
+impl From<CsvError> for LogError {
+    fn from(e: CsvError) -> Self {
+        match e {
+            CsvError::Header {
+                path,
+                found,
+                expected,
+            } => LogError::Header {
+                path,
+                found,
+                expected,
+            },
+            CsvError::Line {
+                path,
+                line,
+                message,
+            } => LogError::Parse {
+                path,
+                line,
+                message,
+            },
+        }
+    }
+}
 
 /// The CSV text of step rows, header first.
 pub fn steps_to_csv(rows: &[StepRow]) -> String {
-    let mut s = String::with_capacity(96 * (rows.len() + 1));
-    s.push_str(STEP_HEADER);
-    s.push('\n');
+    let mut w = CsvWriter::new(STEP_HEADER);
     for r in rows {
-        s.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{}\n",
-            r.episode,
-            r.step,
-            r.offset_x_mm,
-            r.offset_y_mm,
-            r.offset_u_px,
-            r.offset_v_px,
-            r.marker_visible,
-            r.action,
-            r.random,
-            r.oracle,
-            r.reward,
-            r.epsilon
-        ));
+        w.row([
+            field(r.episode),
+            field(r.step),
+            field(r.offset_x_mm),
+            field(r.offset_y_mm),
+            field(r.offset_u_px),
+            field(r.offset_v_px),
+            field(r.marker_visible),
+            field(r.action),
+            field(r.random),
+            field(r.oracle),
+            field(r.reward),
+            field(r.epsilon),
+        ]);
     }
-    s
+    w.finish()
+}
+
+/// The CSV text of episode rows, header first, one line per row.
+pub fn episodes_to_csv(rows: &[EpisodeRow]) -> String {
+    let mut w = CsvWriter::new(EPISODE_HEADER);
+    for r in rows {
+        w.row([
+            field(r.episode),
+            field(r.reward_sum),
+            field(r.length),
+            opt(r.mean_loss),
+            field(r.epsilon),
+            opt(r.mean_max_q),
+            field(r.terminated),
+            field(r.truncated),
+        ]);
+    }
+    w.finish()
+}
+
+/// The CSV text of evaluation rows, header first.
+pub fn evals_to_csv(rows: &[EvalRow]) -> String {
+    let mut w = CsvWriter::new(EVAL_HEADER);
+    for r in rows {
+        w.row([
+            field(r.episode),
+            field(r.split.name()),
+            field(r.accuracy_vs_oracle),
+            opt(r.loss),
+        ]);
+    }
+    w.finish()
 }
 
 /// Parses the text [`steps_to_csv`] writes. `path` only labels errors.
 pub fn steps_from_csv(text: &str, path: &Path) -> Result<Vec<StepRow>, LogError> {
-    records(text, STEP_HEADER, path)?
-        .into_iter()
-        .map(|(line, f)| {
-            let p = Fields { path, line };
+    let t = CsvTable::parse_with_header(text, STEP_HEADER, path)?;
+    t.rows()
+        .map(|f| {
             Ok(StepRow {
-                episode: p.parse("episode", f[0])?,
-                step: p.parse("step", f[1])?,
-                offset_x_mm: p.parse("offset_x_mm", f[2])?,
-                offset_y_mm: p.parse("offset_y_mm", f[3])?,
-                offset_u_px: p.parse("offset_u_px", f[4])?,
-                offset_v_px: p.parse("offset_v_px", f[5])?,
-                marker_visible: p.parse("marker_visible", f[6])?,
-                action: p.parse("action", f[7])?,
-                random: p.parse("random", f[8])?,
-                oracle: p.parse("oracle", f[9])?,
-                reward: p.parse("reward", f[10])?,
-                epsilon: p.parse("epsilon", f[11])?,
+                episode: f.get(0)?,
+                step: f.get(1)?,
+                offset_x_mm: f.get(2)?,
+                offset_y_mm: f.get(3)?,
+                offset_u_px: f.get(4)?,
+                offset_v_px: f.get(5)?,
+                marker_visible: f.get(6)?,
+                action: f.get(7)?,
+                random: f.get(8)?,
+                oracle: f.get(9)?,
+                reward: f.get(10)?,
+                epsilon: f.get(11)?,
             })
         })
         .collect()
 }
 
-pub const EPISODE_HEADER: &str =
-    "episode,reward_sum,length,mean_loss,epsilon,mean_max_q,terminated,truncated";
-pub const EVAL_HEADER: &str = "episode,split,accuracy_vs_oracle,loss";
-
-fn opt(x: Option<f64>) -> String {
-    x.map_or_else(String::new, |v| v.to_string())
-}
-
-/// The CSV text of episode rows, header first, one line per row.
-pub fn episodes_to_csv(rows: &[EpisodeRow]) -> String {
-    let mut s = String::with_capacity(64 * (rows.len() + 1));
-    s.push_str(EPISODE_HEADER);
-    s.push('\n');
-    for r in rows {
-        s.push_str(&format!(
-            "{},{},{},{},{},{},{},{}\n",
-            r.episode,
-            r.reward_sum,
-            r.length,
-            opt(r.mean_loss),
-            r.epsilon,
-            opt(r.mean_max_q),
-            r.terminated,
-            r.truncated
-        ));
-    }
-    s
-}
-
-/// The CSV text of evaluation rows, header first.
-pub fn evals_to_csv(rows: &[EvalRow]) -> String {
-    let mut s = String::with_capacity(40 * (rows.len() + 1));
-    s.push_str(EVAL_HEADER);
-    s.push('\n');
-    for r in rows {
-        s.push_str(&format!(
-            "{},{},{},{}\n",
-            r.episode,
-            r.split.name(),
-            r.accuracy_vs_oracle,
-            opt(r.loss)
-        ));
-    }
-    s
-}
-
-/// Splits a CSV text into checked records of `columns` fields, after the expected header.
-/// `path` only labels errors.
-fn records<'a>(
-    text: &'a str,
-    header: &'static str,
-    path: &Path,
-) -> Result<Vec<(usize, Vec<&'a str>)>, LogError> {
-    let mut lines = text.lines();
-    let found = lines.next().unwrap_or("");
-    if found.trim_end() != header {
-        return Err(LogError::Header {
-            path: path.to_path_buf(),
-            found: found.to_string(),
-            expected: header,
-        });
-    }
-    let columns = header.split(',').count();
-    let mut out = Vec::new();
-    for (i, line) in lines.enumerate() {
-        let line = line.trim_end();
-        if line.is_empty() {
-            continue;
-        }
-        let fields: Vec<&str> = line.split(',').collect();
-        if fields.len() != columns {
-            return Err(LogError::Parse {
-                path: path.to_path_buf(),
-                line: i + 2,
-                message: format!("{} fields, expected {columns}", fields.len()),
-            });
-        }
-        out.push((i + 2, fields));
-    }
-    Ok(out)
-}
-
-/// Parses fields of one line, naming the line and column in errors.
-struct Fields<'a> {
-    path: &'a Path,
-    line: usize,
-}
-
-impl Fields<'_> {
-    fn err(&self, column: &str, value: &str) -> LogError {
-        LogError::Parse {
-            path: self.path.to_path_buf(),
-            line: self.line,
-            message: format!("column {column}: cannot parse `{value}`"),
-        }
-    }
-
-    fn parse<T: std::str::FromStr>(&self, column: &str, v: &str) -> Result<T, LogError> {
-        v.parse().map_err(|_| self.err(column, v))
-    }
-
-    fn opt_f64(&self, column: &str, v: &str) -> Result<Option<f64>, LogError> {
-        if v.is_empty() {
-            Ok(None)
-        } else {
-            self.parse(column, v).map(Some)
-        }
-    }
-}
-
 /// Parses the text [`episodes_to_csv`] writes. `path` only labels errors.
 pub fn episodes_from_csv(text: &str, path: &Path) -> Result<Vec<EpisodeRow>, LogError> {
-    records(text, EPISODE_HEADER, path)?
-        .into_iter()
-        .map(|(line, f)| {
-            let p = Fields { path, line };
+    let t = CsvTable::parse_with_header(text, EPISODE_HEADER, path)?;
+    t.rows()
+        .map(|f| {
             Ok(EpisodeRow {
-                episode: p.parse("episode", f[0])?,
-                reward_sum: p.parse("reward_sum", f[1])?,
-                length: p.parse("length", f[2])?,
-                mean_loss: p.opt_f64("mean_loss", f[3])?,
-                epsilon: p.parse("epsilon", f[4])?,
-                mean_max_q: p.opt_f64("mean_max_q", f[5])?,
-                terminated: p.parse("terminated", f[6])?,
-                truncated: p.parse("truncated", f[7])?,
+                episode: f.get(0)?,
+                reward_sum: f.get(1)?,
+                length: f.get(2)?,
+                mean_loss: f.opt(3)?,
+                epsilon: f.get(4)?,
+                mean_max_q: f.opt(5)?,
+                terminated: f.get(6)?,
+                truncated: f.get(7)?,
             })
         })
         .collect()
@@ -277,15 +224,14 @@ pub fn episodes_from_csv(text: &str, path: &Path) -> Result<Vec<EpisodeRow>, Log
 
 /// Parses the text [`evals_to_csv`] writes. `path` only labels errors.
 pub fn evals_from_csv(text: &str, path: &Path) -> Result<Vec<EvalRow>, LogError> {
-    records(text, EVAL_HEADER, path)?
-        .into_iter()
-        .map(|(line, f)| {
-            let p = Fields { path, line };
+    let t = CsvTable::parse_with_header(text, EVAL_HEADER, path)?;
+    t.rows()
+        .map(|f| {
             Ok(EvalRow {
-                episode: p.parse("episode", f[0])?,
-                split: Split::from_name(f[1]).ok_or_else(|| p.err("split", f[1]))?,
-                accuracy_vs_oracle: p.parse("accuracy_vs_oracle", f[2])?,
-                loss: p.opt_f64("loss", f[3])?,
+                episode: f.get(0)?,
+                split: Split::from_name(f.text(1)).ok_or_else(|| f.error(1))?,
+                accuracy_vs_oracle: f.get(2)?,
+                loss: f.opt(3)?,
             })
         })
         .collect()
@@ -440,6 +386,135 @@ mod tests {
         assert_eq!(lines.len(), 3);
         let text = evals_to_csv(&log.evals);
         assert_eq!(text.lines().nth(2), Some("10,test,0.5,"));
+    }
+
+    /// Rows whose field text covers every formatting case (nulls, `-0`, tiny, huge and
+    /// non-finite floats, integer extremes), with the exact text the hand-written formatter
+    /// produced before the logs went through `dataset::csv` (taken from that code's output):
+    /// the logs' bytes must not change.
+    #[test]
+    fn csv_text_is_byte_identical_to_the_old_formatter_and_reads_back() {
+        let episodes = vec![
+            EpisodeRow {
+                episode: 0,
+                reward_sum: -12.345678901234567,
+                length: 30,
+                mean_loss: None,
+                epsilon: 1.0,
+                mean_max_q: None,
+                terminated: false,
+                truncated: true,
+            },
+            EpisodeRow {
+                episode: u32::MAX,
+                reward_sum: -3.0e-7,
+                length: 0,
+                mean_loss: Some(0.1 + 0.2),
+                epsilon: 0.95,
+                mean_max_q: Some(-1.5e10),
+                terminated: true,
+                truncated: false,
+            },
+            EpisodeRow {
+                episode: 2,
+                reward_sum: -0.0,
+                length: 7,
+                mean_loss: Some(1e21),
+                epsilon: 5e-324,
+                mean_max_q: Some(f64::INFINITY),
+                terminated: true,
+                truncated: true,
+            },
+            EpisodeRow {
+                episode: 3,
+                reward_sum: f64::MAX,
+                length: 1,
+                mean_loss: Some(f64::NAN),
+                epsilon: 0.0,
+                mean_max_q: Some(f64::NEG_INFINITY),
+                terminated: false,
+                truncated: false,
+            },
+        ];
+        let evals = vec![
+            EvalRow {
+                episode: 10,
+                split: Split::Train,
+                accuracy_vs_oracle: 2.0 / 3.0,
+                loss: Some(0.25),
+            },
+            EvalRow {
+                episode: 10,
+                split: Split::Val,
+                accuracy_vs_oracle: 1.0,
+                loss: None,
+            },
+            EvalRow {
+                episode: 20,
+                split: Split::Test,
+                accuracy_vs_oracle: 0.0,
+                loss: Some(1e-300),
+            },
+        ];
+        let steps = vec![
+            StepRow {
+                episode: 1,
+                step: 3,
+                offset_x_mm: -0.125,
+                offset_y_mm: 1.0 / 3.0,
+                offset_u_px: 7.25,
+                offset_v_px: -2.0,
+                marker_visible: true,
+                action: 2,
+                random: false,
+                oracle: 3,
+                reward: -0.35,
+                epsilon: 0.05,
+            },
+            StepRow {
+                episode: 1,
+                step: 4,
+                offset_x_mm: 123456789.5,
+                offset_y_mm: -1e-5,
+                offset_u_px: 0.0,
+                offset_v_px: 1e16,
+                marker_visible: false,
+                action: 255,
+                random: true,
+                oracle: 0,
+                reward: 0.1 + 0.2,
+                epsilon: 1.0,
+            },
+        ];
+        let old_episodes = "\
+            episode,reward_sum,length,mean_loss,epsilon,mean_max_q,terminated,truncated\n\
+            0,-12.345678901234567,30,,1,,false,true\n\
+            4294967295,-0.0000003,0,0.30000000000000004,0.95,-15000000000,true,false\n\
+            2,-0,7,1000000000000000000000,0.000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000005,inf,true,true\n\
+            3,179769313486231570000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000,1,NaN,0,-inf,false,false\n\
+        ";
+        let old_evals = "\
+            episode,split,accuracy_vs_oracle,loss\n\
+            10,train,0.6666666666666666,0.25\n\
+            10,val,1,\n\
+            20,test,0,0.000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000000001\n\
+        ";
+        let old_steps = "\
+            episode,step,offset_x_mm,offset_y_mm,offset_u_px,offset_v_px,marker_visible,action,random,oracle,reward,epsilon\n\
+            1,3,-0.125,0.3333333333333333,7.25,-2,true,2,false,3,-0.35,0.05\n\
+            1,4,123456789.5,-0.00001,0,10000000000000000,false,255,true,0,0.30000000000000004,1\n\
+        ";
+        assert_eq!(episodes_to_csv(&episodes), old_episodes);
+        assert_eq!(evals_to_csv(&evals), old_evals);
+        assert_eq!(steps_to_csv(&steps), old_steps);
+        // Read back to the same values, bit for bit (Debug shows `-0.0` and `NaN`, which
+        // `==` would not tell apart or would never call equal).
+        let p = Path::new("x.csv");
+        let back = episodes_from_csv(old_episodes, p).unwrap();
+        assert_eq!(format!("{back:?}"), format!("{episodes:?}"));
+        assert!(back[2].reward_sum.is_sign_negative());
+        assert_eq!(evals_from_csv(old_evals, p).unwrap(), evals);
+        assert_eq!(steps_from_csv(old_steps, p).unwrap(), steps);
     }
 
     #[test]
