@@ -1,6 +1,7 @@
 //! The report's row-level inputs as polars DataFrames: the evaluate stage's
 //! `predictions.parquet` (read with arrow-rs, which takes the contract's `u8` label and action
-//! columns as they are, then handed to polars) and the train stage's `steps.csv`.
+//! columns as they are, then handed to polars) and the train stage's `steps.csv` (read through
+//! [`crate::dataset::csv`], the crate's one CSV path).
 //!
 //! Prediction columns: `mode`, `policy` (strings); `episode`, `step`, `label`, `action` (Int64);
 //! `offset_x_mm`, `offset_y_mm`, `offset_u_px`, `offset_v_px`, `centring_error_mm` (Float64);
@@ -8,6 +9,7 @@
 //! Step columns: `episode`, `step`, `action`, `oracle` (Int64) and `offset_x_mm`,
 //! `offset_y_mm`, `offset_u_px`, `offset_v_px`, `reward`, `epsilon` (Float64).
 
+use crate::dataset::csv::{CsvError, CsvTable};
 use arrow::array::{Array, AsArray};
 use arrow::compute::cast;
 use arrow::datatypes::DataType as ArrowType;
@@ -33,6 +35,30 @@ pub enum TableError {
         #[source]
         source: PolarsError,
     },
+}
+
+impl From<CsvError> for TableError {
+    fn from(e: CsvError) -> Self {
+        match e {
+            CsvError::Line {
+                path,
+                line,
+                message,
+            } => TableError::Line {
+                path,
+                line,
+                message,
+            },
+            CsvError::Header {
+                path,
+                found,
+                expected,
+            } => TableError::Read {
+                path,
+                message: format!("header is `{found}`, expected `{expected}`"),
+            },
+        }
+    }
 }
 
 fn read_err(path: &Path) -> impl Fn(String) -> TableError + '_ {
@@ -144,64 +170,23 @@ const STEP_FLOATS: [&str; 6] = [
 /// Parses the text of a train stage's `steps.csv` (one row per training step); `path` only
 /// labels errors. Empty fields are nulls.
 pub fn parse_steps(text: &str, path: &Path) -> Result<DataFrame, TableError> {
-    let mut lines = text.lines().enumerate();
-    let header: Vec<&str> = lines
-        .next()
-        .map(|(_, h)| h.trim_end().split(',').collect())
-        .unwrap_or_default();
-    let index = |name: &str| {
-        header
-            .iter()
-            .position(|h| *h == name)
-            .ok_or_else(|| TableError::Line {
-                path: path.to_path_buf(),
-                line: 1,
-                message: format!("no column `{name}` in the header"),
-            })
-    };
+    let table = CsvTable::parse(text, path)?;
     let int_at: Vec<usize> = STEP_INTS
         .iter()
-        .map(|n| index(n))
+        .map(|n| table.column(n))
         .collect::<Result<_, _>>()?;
     let float_at: Vec<usize> = STEP_FLOATS
         .iter()
-        .map(|n| index(n))
+        .map(|n| table.column(n))
         .collect::<Result<_, _>>()?;
     let mut ints: Vec<Vec<Option<i64>>> = vec![Vec::new(); STEP_INTS.len()];
     let mut floats: Vec<Vec<Option<f64>>> = vec![Vec::new(); STEP_FLOATS.len()];
-    for (i, line) in lines {
-        let line = line.trim_end();
-        if line.is_empty() {
-            continue;
+    for row in table.rows() {
+        for (&at, col) in int_at.iter().zip(&mut ints) {
+            col.push(row.opt(at)?);
         }
-        let fields: Vec<&str> = line.split(',').collect();
-        let bad = |column: &str, value: &str| TableError::Line {
-            path: path.to_path_buf(),
-            line: i + 1,
-            message: format!("column {column}: cannot parse `{value}`"),
-        };
-        if fields.len() != header.len() {
-            return Err(TableError::Line {
-                path: path.to_path_buf(),
-                line: i + 1,
-                message: format!("{} fields, expected {}", fields.len(), header.len()),
-            });
-        }
-        for ((name, &at), col) in STEP_INTS.iter().zip(&int_at).zip(&mut ints) {
-            let f = fields[at];
-            col.push(if f.is_empty() {
-                None
-            } else {
-                Some(f.parse().map_err(|_| bad(name, f))?)
-            });
-        }
-        for ((name, &at), col) in STEP_FLOATS.iter().zip(&float_at).zip(&mut floats) {
-            let f = fields[at];
-            col.push(if f.is_empty() {
-                None
-            } else {
-                Some(f.parse().map_err(|_| bad(name, f))?)
-            });
+        for (&at, col) in float_at.iter().zip(&mut floats) {
+            col.push(row.opt(at)?);
         }
     }
     let mut cols = Vec::new();
