@@ -6,6 +6,7 @@
 //! each combination of the text columns, such as `split`, the last row's numbers, `episode`
 //! and `step` left out). Nothing is computed here: every number is one a stage wrote.
 
+use crate::dataset::csv::{CsvTable, CsvWriter};
 use crate::pipeline::overrides::{flow, Variant};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -46,12 +47,14 @@ pub fn stage_figures(stage: &str, dir: &Path) -> BTreeMap<String, String> {
 }
 
 fn csv_figures(stage: &str, text: &str, out: &mut BTreeMap<String, String>) {
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let Some(header) = lines.next() else { return };
-    let cols: Vec<&str> = header.split(',').map(str::trim).collect();
-    let rows: Vec<Vec<&str>> = lines
-        .map(|l| l.split(',').map(str::trim).collect::<Vec<_>>())
-        .filter(|r| r.len() == cols.len())
+    // The path only labels errors, and a summary that does not parse has no figures.
+    let Ok(table) = CsvTable::parse_lenient(text, Path::new(stage)) else {
+        return;
+    };
+    let cols: Vec<&str> = table.header().iter().map(String::as_str).collect();
+    let rows: Vec<Vec<&str>> = table
+        .rows()
+        .map(|r| (0..cols.len()).map(|c| r.text(c)).collect())
         .collect();
     let numeric: Vec<bool> = (0..cols.len())
         .map(|c| {
@@ -128,21 +131,13 @@ pub fn compare(variants: &[Variant], root: &Path) -> Table {
 }
 
 impl Table {
-    /// CSV text (cells holding a comma are quoted).
+    /// CSV text (cells holding a comma, a quote or a line end are quoted).
     pub fn to_csv(&self) -> String {
-        let cell = |c: &String| {
-            if c.contains(',') || c.contains('"') {
-                format!("\"{}\"", c.replace('"', "\"\""))
-            } else {
-                c.clone()
-            }
-        };
-        let mut s = String::new();
-        for r in std::iter::once(&self.header).chain(&self.rows) {
-            s.push_str(&r.iter().map(cell).collect::<Vec<_>>().join(","));
-            s.push('\n');
+        let mut w = CsvWriter::with_header(&self.header);
+        for r in &self.rows {
+            w.row(r);
         }
-        s
+        w.finish()
     }
 
     /// Aligned columns for a terminal.
