@@ -1,6 +1,8 @@
 //! The whole pipeline with the real evaluate stage and the report: twice from the same YAML,
 //! identical metrics.json and figures, report text identical outside its timing block.
-//! (For after the evaluate branch is merged: replaces the fixture in report_stage.rs.)
+//! Unlike `report_stage.rs`, whose fixture (`report_fixture`, also with the real evaluate stage)
+//! runs the report stage on its own after the engine, here the report is a stage of the pipeline
+//! file and the engine runs it, as `fovea run` does.
 
 use crate::common;
 
