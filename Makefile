@@ -27,17 +27,24 @@ bench: build bench-net
 	$(FOVEA) bench frames --resolution 128 --threads 1,2
 
 # The Q-network's training step, batch forward and batch-1 inference for the paper's network at
-# 128 px and quick.yaml's at 64 px, each beside the same cases in PyTorch when a Python with
-# torch is at $(TORCH_PYTHON) (python3 -m venv .venv-bench && .venv-bench/bin/pip install torch
-# --index-url https://download.pytorch.org/whl/cpu). Interleaved so both see the same load.
+# 128 px and quick.yaml's at 64 px, in fp32 and bf16, each beside the same case in PyTorch
+# (fp32, and bf16 under CPU autocast) when a Python with torch is at $(TORCH_PYTHON)
+# (python3 -m venv .venv-bench && .venv-bench/bin/pip install torch; PyPI's build is the CUDA
+# one, several GB). Interleaved, $(BENCH_ROUNDS) rounds, so both see the same load: compare
+# medians over the rounds. fovea's bf16 needs AMX; elsewhere those lines say why they are missing.
 TORCH_PYTHON ?= .venv-bench/bin/python
+BENCH_ROUNDS ?= 3
 NET_PAPER = --resolution 128 --channels 32,64,128 --dense 256,128 --batch 64 --threads 2
 NET_QUICK = --resolution 64 --channels 16,32,64 --dense 128,64 --batch 64 --threads 2
 bench-net: build
-	@for net in "$(NET_PAPER)" "$(NET_QUICK)"; do \
-	  $(FOVEA) bench net --quiet $$net; \
-	  if [ -x "$(TORCH_PYTHON)" ]; then $(TORCH_PYTHON) bench/torch_net.py $$net; \
-	  else echo "(no PyTorch at $(TORCH_PYTHON): fovea's figures only)"; fi; \
+	@for round in $$(seq $(BENCH_ROUNDS)); do \
+	  for net in "$(NET_PAPER)" "$(NET_QUICK)"; do \
+	    for p in fp32 bf16; do \
+	      $(FOVEA) bench net --quiet $$net --precision $$p || true; \
+	      if [ -x "$(TORCH_PYTHON)" ]; then $(TORCH_PYTHON) bench/torch_net.py $$net --dtype $$p; \
+	      else echo "(no PyTorch at $(TORCH_PYTHON): fovea's figures only)"; fi; \
+	    done; \
+	  done; \
 	done
 
 fmt:

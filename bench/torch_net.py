@@ -67,17 +67,21 @@ def main():
     p.add_argument("--resolution", type=int, default=128)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--actions", type=int, default=4)
-    p.add_argument("--channels", default="32,64,128",
-                   help="filters of the three convolutions (fovea: quick.yaml uses 16,32,64)")
-    p.add_argument("--dense", default="256,128",
-                   help="widths of the two dense layers (fovea: quick.yaml uses 128,64)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--cases", default="infer_b1,forward_b,train_step")
     p.add_argument("--layout", choices=["channels_last", "nchw"], default="channels_last",
                    help="memory layout; channels_last is PyTorch's fastest on CPU")
+    p.add_argument("--channels", default="32,64,128",
+                   help="filters of the three convolutions (fovea: quick.yaml uses 16,32,64)")
+    p.add_argument("--dense", default="256,128",
+                   help="widths of the two dense layers (fovea: quick.yaml uses 128,64)")
+    p.add_argument("--dtype", choices=["fp32", "bf16"], default="fp32",
+                   help="bf16: forward passes under CPU autocast (oneDNN uses AMX where the CPU has it)")
     a = p.parse_args()
+    import contextlib
+    amp = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if a.dtype == "bf16" else contextlib.nullcontext
 
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
@@ -100,20 +104,21 @@ def main():
     one = torch.rand(1, 3, r, r).to(memory_format=fmt)
 
     def infer_b1():
-        with torch.inference_mode():
+        with torch.inference_mode(), amp():
             online.eval()
             float(online(one).argmax())
 
     def forward_b():
-        with torch.inference_mode():
+        with torch.inference_mode(), amp():
             online.eval()
             float(online(states).sum())
 
     def train_step():
         online.train()
-        with torch.no_grad():
-            y = rewards + 0.99 * not_done * target(next_states).max(1).values
-        q = online(states).gather(1, actions.unsqueeze(1)).squeeze(1)
+        with torch.no_grad(), amp():
+            y = rewards + 0.99 * not_done * target(next_states).float().max(1).values
+        with amp():
+            q = online(states).float().gather(1, actions.unsqueeze(1)).squeeze(1)
         loss = F.smooth_l1_loss(q, y)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -127,7 +132,7 @@ def main():
         ms = timed(fn, a.warmup, iters)
         print(json.dumps({
             "framework": "torch", "case": name, "resolution": r, "batch": batch,
-            "actions": a.actions, "threads": a.threads, "params": params, "layout": a.layout,
+            "actions": a.actions, "threads": a.threads, "params": params, "layout": a.layout, "dtype": a.dtype,
             "median_ms": round(statistics.median(ms), 3), "min_ms": round(min(ms), 3),
             "max_ms": round(max(ms), 3), "n": len(ms),
         }), flush=True)

@@ -1,5 +1,9 @@
 //! The `fovea` command line: validate and run pipelines, inspect datasets, run benchmarks.
 
+/// Large tensors on transparent huge pages (see `fovea::memory::HugePageAlloc`).
+#[global_allocator]
+static ALLOC: fovea::memory::HugePageAlloc = fovea::memory::HugePageAlloc;
+
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -158,6 +162,10 @@ enum BenchCommand {
         /// Widths of the two dense layers (Table 1: 256,128; quick.yaml: 128,64).
         #[arg(long, default_value = "256,128", value_delimiter = ',')]
         dense: Vec<usize>,
+        /// Operand precision: fp32, or bf16 (Intel AMX, fp32 accumulation); the reference's
+        /// --dtype.
+        #[arg(long, default_value = "fp32")]
+        precision: String,
         /// Threads for every compute pool (rayon, gemm, candle's element-wise pool).
         #[arg(long, default_value_t = 2)]
         threads: usize,
@@ -336,12 +344,16 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                     actions,
                     channels,
                     dense,
+                    precision,
                     threads,
                     warmup,
                     iters,
                     cases,
                 },
         } => {
+            let Some(precision) = fovea::nn::Precision::from_name(&precision) else {
+                return Err(format!("--precision {precision}: expected fp32 or bf16").into());
+            };
             // candle sizes its element-wise pool from these on first use; set them while this
             // is still the only thread so `--threads` bounds every pool.
             for (key, value) in fovea::agent::bench::thread_env(threads) {
@@ -361,6 +373,7 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
                 actions,
                 channels,
                 dense,
+                precision,
                 threads,
                 warmup,
                 iters,

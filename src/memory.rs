@@ -1,4 +1,5 @@
-//! The process's peak resident memory, for stage manifests (the report's provenance).
+//! The process's memory: its peak resident set, for stage manifests (the report's provenance),
+//! and the allocator the binary installs ([`HugePageAlloc`]).
 //!
 //! Linux keeps the high-water mark of the resident set (`VmHWM` in `/proc/self/status`);
 //! writing `5` to `/proc/self/clear_refs` resets it to the current size. The engine resets it
@@ -28,9 +29,173 @@ fn parse_vm_hwm(status: &str) -> Option<u64> {
     }
 }
 
+/// The process's allocator: the system allocator, except that large blocks (4 MiB and more)
+/// are backed by transparent huge pages and, when freed, kept for the next request of the same
+/// rounded size instead of being returned to the kernel.
+///
+/// Why: a DQN training step allocates a few hundred MB of fresh tensors (activations, argmax
+/// codes, gradients, im2col bands, packed operands) and frees them again, with the same sizes
+/// every step. glibc serves such blocks with `mmap` and returns them with `munmap`, so every
+/// step faulted every page in anew and the kernel zeroed it: measured with `perf` on a bf16
+/// training step of the paper's network, 28% of the time was the 4 KiB page-fault path, and
+/// with huge pages alone still 22% was the kernel zeroing them. Reusing the blocks removes
+/// both. The cache holds at most [`CACHE_BYTES`] in [`CACHE_SLOTS`] blocks, so a process keeps
+/// at most that much beyond what it uses; its peak resident memory is unchanged.
+pub struct HugePageAlloc;
+
+/// Blocks at least this large are rounded up to whole huge pages, hinted and cached.
+const LARGE: usize = 4 << 20;
+const HUGE_PAGE: usize = 2 << 20;
+/// At most this many freed blocks, and bytes, are kept for reuse.
+pub const CACHE_SLOTS: usize = 64;
+pub const CACHE_BYTES: usize = 2 << 30;
+
+/// Freed large blocks by rounded size; `(0, null)` is an empty slot. A fixed array, because the
+/// allocator cannot allocate its own bookkeeping.
+struct Cache {
+    blocks: [(usize, usize); CACHE_SLOTS],
+    bytes: usize,
+}
+
+static CACHE: std::sync::Mutex<Cache> = std::sync::Mutex::new(Cache {
+    blocks: [(0, 0); CACHE_SLOTS],
+    bytes: 0,
+});
+
+/// The layout large blocks are really allocated with: whole huge pages, huge-page aligned.
+fn large_layout(layout: std::alloc::Layout) -> Option<std::alloc::Layout> {
+    if layout.size() < LARGE || layout.align() > HUGE_PAGE {
+        return None;
+    }
+    let size = layout.size().checked_next_multiple_of(HUGE_PAGE)?;
+    std::alloc::Layout::from_size_align(size, HUGE_PAGE).ok()
+}
+
+impl HugePageAlloc {
+    /// A cached block of exactly `size` bytes, if one is free.
+    fn take(size: usize) -> Option<*mut u8> {
+        let mut c = CACHE.lock().ok()?;
+        let slot = c.blocks.iter().position(|&(s, _)| s == size)?;
+        let (_, p) = std::mem::take(&mut c.blocks[slot]);
+        c.bytes -= size;
+        Some(p as *mut u8)
+    }
+
+    /// Keeps a freed block for reuse; false when the cache is full (the caller frees it).
+    fn keep(p: *mut u8, size: usize) -> bool {
+        let Ok(mut c) = CACHE.lock() else {
+            return false;
+        };
+        if c.bytes + size > CACHE_BYTES {
+            return false;
+        }
+        match c.blocks.iter().position(|&(s, _)| s == 0) {
+            Some(slot) => {
+                c.blocks[slot] = (size, p as usize);
+                c.bytes += size;
+                true
+            }
+            None => false,
+        }
+    }
+
+    fn alloc_large(layout: std::alloc::Layout, zeroed: bool) -> *mut u8 {
+        use std::alloc::GlobalAlloc;
+        let Some(big) = large_layout(layout) else {
+            // SAFETY: forwarded with the caller's guarantees (a non-zero size).
+            return unsafe {
+                if zeroed {
+                    std::alloc::System.alloc_zeroed(layout)
+                } else {
+                    std::alloc::System.alloc(layout)
+                }
+            };
+        };
+        if let Some(p) = Self::take(big.size()) {
+            if zeroed {
+                // SAFETY: the block holds `big.size() >= layout.size()` bytes and is ours.
+                unsafe { std::ptr::write_bytes(p, 0, layout.size()) };
+            }
+            return p;
+        }
+        // SAFETY: `big` has a non-zero size; a fresh mapping is zeroed by the kernel anyway.
+        let p = unsafe { std::alloc::System.alloc_zeroed(big) };
+        advise_huge(p, big.size());
+        p
+    }
+}
+
+// SAFETY: small blocks are forwarded to `System` unchanged. A large block is allocated by
+// `System` with `large_layout` (at least the requested size and alignment), handed out once,
+// and on `dealloc` either kept in the cache (never handed out twice: `take` empties its slot
+// under the lock) or freed with that same layout.
+unsafe impl std::alloc::GlobalAlloc for HugePageAlloc {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        Self::alloc_large(layout, false)
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
+        Self::alloc_large(layout, true)
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        match large_layout(layout) {
+            Some(big) if Self::keep(ptr, big.size()) => {}
+            // SAFETY: allocated above with exactly this layout.
+            Some(big) => unsafe { std::alloc::System.dealloc(ptr, big) },
+            // SAFETY: forwarded with the caller's guarantees.
+            None => unsafe { std::alloc::System.dealloc(ptr, layout) },
+        }
+    }
+}
+
+/// Asks the kernel to back the whole 2 MiB pages inside `[p, p + len)` with huge pages.
+fn advise_huge(p: *mut u8, len: usize) {
+    #[cfg(target_os = "linux")]
+    if !p.is_null() {
+        let start = (p as usize).next_multiple_of(HUGE_PAGE);
+        let end = (p as usize + len) & !(HUGE_PAGE - 1);
+        if end > start {
+            // SAFETY: the range lies inside a block the allocator just returned and that the
+            // caller owns; MADV_HUGEPAGE changes no contents and no permissions, and its
+            // failure (THP disabled) leaves the block as it was.
+            unsafe {
+                libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE);
+            }
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = (p, len);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn large_blocks_are_rounded_to_huge_pages_and_reused() {
+        use std::alloc::{GlobalAlloc, Layout};
+        let a = HugePageAlloc;
+        let l = Layout::from_size_align(5 << 20, 64).unwrap();
+        assert_eq!(large_layout(l).map(|b| b.size()), Some(6 << 20));
+        assert_eq!(
+            large_layout(Layout::from_size_align(1 << 20, 8).unwrap()),
+            None
+        );
+        // SAFETY: a non-zero layout; the block is written within its size and freed once.
+        unsafe {
+            let p = a.alloc(l);
+            assert!(!p.is_null() && (p as usize).is_multiple_of(64));
+            p.write_bytes(7, l.size());
+            a.dealloc(p, l);
+            // The same rounded size comes back zeroed when asked zeroed.
+            let q = a.alloc_zeroed(Layout::from_size_align(6 << 20, 64).unwrap());
+            assert!(std::slice::from_raw_parts(q, 6 << 20)
+                .iter()
+                .all(|&b| b == 0));
+            a.dealloc(q, Layout::from_size_align(6 << 20, 64).unwrap());
+        }
+    }
 
     #[test]
     fn parses_the_high_water_mark() {

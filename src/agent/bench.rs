@@ -12,6 +12,7 @@
 
 use super::net::{Batch, NetConfig, QNet, TdLoss};
 use super::{AdamConfig, AgentError, Result};
+use crate::nn::Precision;
 use rand::Rng;
 use std::time::Instant;
 
@@ -24,6 +25,8 @@ pub struct NetBenchOptions {
     /// Filters of the three convolutions and widths of the two dense layers.
     pub channels: [usize; 3],
     pub dense: [usize; 2],
+    /// Operand precision of the network's products (the reference's `--dtype`).
+    pub precision: Precision,
     pub threads: usize,
     pub warmup: usize,
     pub iters: usize,
@@ -42,6 +45,8 @@ pub struct NetBenchResult {
     pub params: usize,
     /// Activation layout (the reference reports `channels_last` or `nchw`).
     pub layout: &'static str,
+    /// `fp32` or `bf16` (the reference's `--dtype`).
+    pub dtype: &'static str,
     pub median_ms: f64,
     pub min_ms: f64,
     pub max_ms: f64,
@@ -103,6 +108,7 @@ pub fn run(
         actions: opts.actions,
         channels: opts.channels,
         dense: opts.dense,
+        precision: opts.precision,
         ..NetConfig::paper(opts.actions)
     };
     let pool = rayon::ThreadPoolBuilder::new()
@@ -178,6 +184,7 @@ pub fn run(
                 threads: opts.threads,
                 params,
                 layout: "nhwc",
+                dtype: opts.precision.name(),
                 median_ms: round3(median(&ms)),
                 min_ms: round3(ms.iter().copied().fold(f64::INFINITY, f64::min)),
                 max_ms: round3(ms.iter().copied().fold(f64::NEG_INFINITY, f64::max)),
@@ -221,6 +228,7 @@ mod tests {
             threads: 1,
             params: 10,
             layout: "nhwc",
+            dtype: "fp32",
             median_ms: 1.0,
             min_ms: 0.5,
             max_ms: 2.0,
@@ -237,6 +245,7 @@ mod tests {
             "threads",
             "params",
             "layout",
+            "dtype",
             "median_ms",
             "min_ms",
             "max_ms",
@@ -260,6 +269,7 @@ mod tests {
             actions: 3,
             channels: [4, 8, 8],
             dense: [16, 8],
+            precision: Precision::Fp32,
             threads: 1,
             warmup: 0,
             iters: 1,

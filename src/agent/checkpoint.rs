@@ -294,6 +294,7 @@ mod tests {
             dense: [4, 4],
             actions: 4,
             dropout: 0.0,
+            precision: Default::default(),
         }
     }
 

@@ -19,6 +19,7 @@ use crate::nn::dense::Dense;
 use crate::nn::init::{kaiming_uniform_bound, uniform_tensor};
 use crate::nn::optim::{Adam, AdamConfig, Lerp};
 use crate::pipeline::limits::{Rule, NETWORK_DROPOUT, RESOLUTION_PX};
+use crate::nn::Precision;
 use candle_core::{DType, Device, Tensor, Var};
 use rand::Rng;
 use std::collections::{HashMap, HashSet};
@@ -33,6 +34,16 @@ const _: () = match RESOLUTION_PX {
     Rule::Int { min, .. } => assert!(min as usize >= MIN_RESOLUTION),
     _ => panic!("pipeline::limits::RESOLUTION_PX is not an integer rule"),
 };
+/// A train stage's `network.precision` as it runs on this machine: `auto` is bf16 where the CPU
+/// has AMX-BF16 and the kernel grants the tile state, fp32 otherwise.
+pub fn resolve_precision(setting: crate::pipeline::config::Precision) -> Precision {
+    use crate::pipeline::config::Precision as Setting;
+    match setting {
+        Setting::Fp32 => Precision::Fp32,
+        Setting::Bf16 => Precision::Bf16,
+        Setting::Auto => Precision::auto(),
+    }
+}
 
 /// Shape of the network. `channels` are the three convolution widths, `dense` the two hidden
 /// dense widths; `dropout` is the drop probability after each hidden dense layer (training only).
@@ -45,6 +56,11 @@ pub struct NetConfig {
     pub dense: [usize; 2],
     pub actions: usize,
     pub dropout: f64,
+    /// Operand precision of the convolutions' and hidden dense layers' products (the Q-value
+    /// head, the loss and the optimiser are fp32 in both). Saved with checkpoints, so a run is
+    /// never resumed in the other precision.
+    #[serde(default)]
+    pub precision: Precision,
 }
 
 impl NetConfig {
@@ -61,6 +77,7 @@ impl NetConfig {
             dense: cfg.network.dense,
             actions,
             dropout: cfg.network.dropout,
+            precision: resolve_precision(cfg.network.precision),
         }
     }
 
@@ -72,6 +89,7 @@ impl NetConfig {
             dense: [256, 128],
             actions,
             dropout: 0.5,
+            precision: Precision::Fp32,
         }
     }
 
@@ -107,6 +125,9 @@ impl NetConfig {
                 self.dropout,
                 NETWORK_DROPOUT.describe()
             ));
+        }
+        if let Err(why) = self.precision.check_available() {
+            problems.push(why);
         }
         if problems.is_empty() {
             Ok(())
@@ -432,16 +453,24 @@ impl QNet {
         let mut h = x.clone();
         for l in 0..3 {
             h = if train {
-                h.apply_op3(p(2 * l), p(2 * l + 1), ConvBlock::train())?
+                h.apply_op3(p(2 * l), p(2 * l + 1), ConvBlock::train(self.cfg.precision))?
             } else {
-                h.apply_op3_no_bwd(p(2 * l), p(2 * l + 1), &ConvBlock::eval())?
+                h.apply_op3_no_bwd(p(2 * l), p(2 * l + 1), &ConvBlock::eval(self.cfg.precision))?
             };
         }
         let n = h.dim(0)?;
         h = h.reshape((n, self.cfg.flat_features()))?;
         for l in 0..3 {
             let (w, b) = (p(6 + 2 * l), p(7 + 2 * l));
-            let op = Dense { relu: l < 2 };
+            // The Q-value head (l = 2) stays fp32: its outputs are the action values.
+            let op = Dense {
+                relu: l < 2,
+                precision: if l < 2 {
+                    self.cfg.precision
+                } else {
+                    Precision::Fp32
+                },
+            };
             h = if train {
                 h.apply_op3(w, b, op)?
             } else {

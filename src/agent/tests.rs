@@ -29,6 +29,7 @@ fn tiny(resolution: usize) -> NetConfig {
         dense: [5, 4],
         actions: 3,
         dropout: 0.5,
+        precision: Default::default(),
     }
 }
 
@@ -280,6 +281,7 @@ fn f32_kernels_match_the_candle_reference() {
         dense: [64, 16],
         actions: 3,
         dropout: 0.5,
+        precision: Default::default(),
     };
     check_against_reference(&cfg, DType::F32, 9, 2e-4);
     check_against_reference(&cfg, DType::F32, 1, 2e-4);
@@ -652,4 +654,98 @@ fn checkpoint_round_trip_resumes_training_exactly() {
     assert!(err.contains("dense1.weight"), "{err}");
     assert!(QNet::load(cfg, &dir.join("missing.safetensors")).is_err());
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Mixed precision against fp32 on the same initial weights. Each bf16 operand carries a
+/// relative error of at most 2^-8 (8 significant bits), accumulation is fp32, and the Q-value
+/// head is fp32, so through three convolutions and two dense layers the Q-values may differ by a
+/// few percent of their scale: the stated tolerance is 5% of the largest |Q| (plus 1e-4), and
+/// training in bf16 must learn like fp32 (a first loss within 5%, a final one within 20%).
+#[test]
+fn bf16_network_matches_fp32_within_bf16_tolerance() {
+    if let Err(why) = crate::nn::Precision::Bf16.check_available() {
+        eprintln!("skipping the bf16 network test: {why}");
+        return;
+    }
+    let cfg32 = NetConfig {
+        resolution: 32,
+        channels: [16, 32, 32],
+        dense: [64, 32],
+        actions: 4,
+        dropout: 0.0,
+        precision: crate::nn::Precision::Fp32,
+    };
+    let cfg16 = NetConfig {
+        precision: crate::nn::Precision::Bf16,
+        ..cfg32.clone()
+    };
+    let f = frames(&cfg32, 16, 40);
+    let q32 = QNet::new(cfg32.clone(), 6)
+        .unwrap()
+        .q_values(&refs(&f))
+        .unwrap();
+    let q16 = QNet::new(cfg16.clone(), 6)
+        .unwrap()
+        .q_values(&refs(&f))
+        .unwrap();
+    let scale = q32.iter().flatten().fold(0f32, |m, q| m.max(q.abs()));
+    let worst = q32
+        .iter()
+        .flatten()
+        .zip(q16.iter().flatten())
+        .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(
+        worst <= 0.05 * scale + 1e-4,
+        "bf16 Q-values differ by {worst} (scale {scale})"
+    );
+    assert_ne!(q32, q16, "bf16 must actually round the operands");
+
+    let ns = frames(&cfg32, 16, 41);
+    let b = batch(&f, &ns, cfg32.actions);
+    let losses = |cfg: &NetConfig| {
+        let mut online = QNet::new(cfg.clone(), 6).unwrap();
+        let mut target = QNet::new(cfg.clone(), 7).unwrap();
+        target.copy_from(&online).unwrap();
+        let mut opt = online
+            .adam(AdamConfig {
+                lr: 1e-2,
+                ..AdamConfig::default()
+            })
+            .unwrap();
+        let mut rng = crate::rng::episode_rng(1, "agent-test-bf16", 0);
+        (0..40)
+            .map(|_| {
+                online
+                    .train_step(&target, &b, &mut opt, &mut rng)
+                    .unwrap()
+                    .loss
+            })
+            .collect::<Vec<f32>>()
+    };
+    let (l32, l16) = (losses(&cfg32), losses(&cfg16));
+    assert!(
+        (l32[0] - l16[0]).abs() <= 0.05 * l32[0].abs() + 1e-4,
+        "first losses {} vs {}",
+        l32[0],
+        l16[0]
+    );
+    // Both learn, and bf16 ends where fp32 does (within 20%).
+    assert!(
+        l32[39] < 0.7 * l32[0],
+        "fp32 loss {} -> {}",
+        l32[0],
+        l32[39]
+    );
+    assert!(
+        l16[39] < 0.7 * l16[0],
+        "bf16 loss {} -> {}",
+        l16[0],
+        l16[39]
+    );
+    assert!(
+        (l16[39] - l32[39]).abs() <= 0.2 * l32[39],
+        "final losses fp32 {} vs bf16 {}",
+        l32[39],
+        l16[39]
+    );
 }

@@ -2,7 +2,9 @@
 //!
 //! The key hashes what a stage's outputs are a function of: its kind, its resolved parameters
 //! (defaults filled in, formatting ignored; see `Pipeline::stage_hash`), the pipeline seed,
-//! fovea's version and the content digests of its inputs' outputs. It leaves out `threads`
+//! fovea's version and the content digests of its inputs' outputs. Parameters that depend on
+//! the machine are keyed as resolved here (`stage::resolved_config`: a train stage's `auto`
+//! precision as `fp32` or `bf16`). It leaves out `threads`
 //! (it changes how fast, not what) and the stage's name. A stage whose key matches the lock
 //! file's, and whose recorded outputs are present and unchanged, is up to date.
 
@@ -45,7 +47,8 @@ impl Expected {
 pub fn expected(pipeline: &Pipeline, stage: &str, inputs: BTreeMap<String, String>) -> Expected {
     let config = pipeline.stage(stage);
     let kind = config.map(|c| c.kind().name()).unwrap_or("").to_string();
-    let params = serde_json::to_value(config).unwrap_or(Value::Null);
+    let params =
+        serde_json::to_value(config.map(crate::stage::resolved_config)).unwrap_or(Value::Null);
     let seed = pipeline.config.seed;
     let fovea_version = env!("CARGO_PKG_VERSION").to_string();
     let mut h = blake3::Hasher::new();

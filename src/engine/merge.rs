@@ -243,6 +243,7 @@ fn merge_stage(
         peak_rss_bytes: peak,
         shard: None,
         linked_from: None,
+        precision: None,
     };
     manifest
         .write(&stage_dir)

@@ -18,8 +18,11 @@
 //! pool); the weight gradient is summed per fixed group of images and the groups are added in
 //! order, so the result does not depend on how rayon schedules the tasks.
 
+use super::kernels::amx;
 use super::kernels::avx512 as simd;
-use super::kernels::{self, flip_kernel, im2col, matmul, relu_pool, relu_pool_bwd, MatRef, Real};
+use super::kernels::{
+    self, flip_kernel, im2col, matmul_in, relu_pool, relu_pool_bwd, MatRef, Precision, Real,
+};
 use super::storage::{scratch, slice, with_slice, Pixels};
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
@@ -91,6 +94,16 @@ struct Scratch<T> {
     dy: Vec<T>,
     /// Zero-padded f32 image for the direct first-layer kernels.
     pad: Vec<f32>,
+    /// The bf16 path's buffers.
+    bf: Bf16Scratch,
+}
+
+/// The bf16 path's image and im2col band (bf16 bits) and band output.
+#[derive(Default)]
+struct Bf16Scratch {
+    img: Vec<u16>,
+    cols: Vec<u16>,
+    y: Vec<f32>,
 }
 
 impl<T> Scratch<T> {
@@ -101,6 +114,7 @@ impl<T> Scratch<T> {
             y: Vec::new(),
             dy: Vec::new(),
             pad: Vec::new(),
+            bf: Bf16Scratch::default(),
         }
     }
 }
@@ -111,16 +125,22 @@ pub struct ConvBlock {
     /// Argmax code of every pooled output, written by the forward and read by the backward:
     /// the only activation state the backward needs besides the block's input.
     codes: Option<Mutex<Vec<u8>>>,
+    /// Operand precision of the im2col products (forward, weight and input gradients).
+    precision: Precision,
 }
 
 impl ConvBlock {
-    pub fn train() -> Self {
+    pub fn train(precision: Precision) -> Self {
         Self {
             codes: Some(Mutex::new(Vec::new())),
+            precision,
         }
     }
-    pub fn eval() -> Self {
-        Self { codes: None }
+    pub fn eval(precision: Precision) -> Self {
+        Self {
+            codes: None,
+            precision,
+        }
     }
 }
 
@@ -135,6 +155,7 @@ fn forward_band<T: Real>(
     out: &mut [T],
     mut codes: Option<&mut [u8]>,
     s: &mut Scratch<T>,
+    precision: Precision,
 ) {
     let (k, row_out) = (9 * d.cin, d.wp() * d.cout);
     let step = d.band_prows();
@@ -146,7 +167,8 @@ fn forward_band<T: Real>(
         im2col(img, d.h, d.w, d.cin, 2 * p, 2 * pe, cols);
         let y = scratch(&mut s.y, pixels * d.cout);
         kernels::fill_bias(y, bias);
-        matmul(
+        matmul_in(
+            precision,
             pixels,
             d.cout,
             k,
@@ -168,12 +190,54 @@ fn forward_band<T: Real>(
     }
 }
 
+/// [`forward_band`] for f32 data in bf16: the image is converted to bf16 once, so im2col copies
+/// half the bytes and the AMX product reads each band in place from L2, against weights packed
+/// once per call. The same bf16 values as the generic path's, so the same result bit for bit.
+#[allow(clippy::too_many_arguments)]
+fn forward_band_bf16(
+    img: &[f32],
+    d: BlockDims,
+    wk: &amx::PackedB,
+    bias: &[f32],
+    (p0, p1): (usize, usize),
+    out: &mut [f32],
+    mut codes: Option<&mut [u8]>,
+    s: &mut Bf16Scratch,
+) {
+    let (k, row_out) = (9 * d.cin, d.wp() * d.cout);
+    s.img.resize(img.len(), 0);
+    amx::convert_to_bf16(img, &mut s.img);
+    let step = d.band_prows();
+    let mut p = p0;
+    while p < p1 {
+        let pe = (p + step).min(p1);
+        let pixels = 2 * (pe - p) * d.w;
+        s.cols.resize(pixels * k, 0);
+        im2col(&s.img, d.h, d.w, d.cin, 2 * p, 2 * pe, &mut s.cols);
+        s.y.resize(pixels * d.cout, 0.0);
+        let y = &mut s.y[..pixels * d.cout];
+        kernels::fill_bias(y, bias);
+        let cols = MatRef::rows(&s.cols[..pixels * k], k);
+        amx::matmul_bf16_a16(pixels, d.cout, k, y, true, cols, wk, 1);
+        let range = (p - p0) * row_out..(pe - p0) * row_out;
+        relu_pool(
+            y,
+            d.w,
+            d.cout,
+            &mut out[range.clone()],
+            codes.as_deref_mut().map(|c| &mut c[range]),
+        );
+        p = pe;
+    }
+}
+
 fn forward<T: Real>(
     x: Pixels<'_, T>,
     d: BlockDims,
     wk: &[T],
     bias: &[T],
     keep_codes: bool,
+    precision: Precision,
 ) -> (Vec<T>, Vec<u8>) {
     let threads = rayon::current_num_threads().max(1);
     // One task per image, or bands of each image when the batch cannot fill the pool.
@@ -206,6 +270,16 @@ fn forward<T: Real>(
     } else {
         units.iter().map(|_| None).collect()
     };
+    let direct = simd::first_layer_applies(d.cin, d.cout);
+    // bf16: the weights packed into AMX tiles once for every band of the batch.
+    let packed = match (precision, T::as_f32(wk)) {
+        (Precision::Bf16, Some(w32)) if !direct => Some(amx::PackedB::pack(
+            9 * d.cin,
+            d.cout,
+            MatRef::rows(w32, d.cout),
+        )),
+        _ => None,
+    };
     units
         .into_par_iter()
         .zip(out_parts)
@@ -214,18 +288,21 @@ fn forward<T: Real>(
             let (i, p0, p1) = u;
             let mut img_buf = std::mem::take(&mut s.img);
             let img = x.image(i, d.in_len(), &mut img_buf);
-            let direct = simd::first_layer_applies(d.cin, d.cout);
-            match (
-                T::as_f32(img).filter(|_| direct),
+            let views = (
+                T::as_f32(img),
                 T::as_f32(wk),
                 T::as_f32(bias),
                 T::as_f32_mut(o),
-            ) {
-                (Some(img32), Some(wk32), Some(b32), Some(o32)) => {
+            );
+            match (views, packed.as_ref()) {
+                ((Some(img32), Some(wk32), Some(b32), Some(o32)), _) if direct => {
                     simd::pad_image(img32, d.h, d.w, d.cin, &mut s.pad);
                     simd::conv_pool(&s.pad, d.w, d.cin, d.cout, wk32, b32, (p0, p1), o32, c);
                 }
-                _ => forward_band(img, d, wk, bias, (p0, p1), o, c, s),
+                ((Some(img32), _, Some(b32), Some(o32)), Some(pk)) => {
+                    forward_band_bf16(img32, d, pk, b32, (p0, p1), o32, c, &mut s.bf);
+                }
+                _ => forward_band(img, d, wk, bias, (p0, p1), o, c, s, precision),
             }
             s.img = img_buf;
         });
@@ -245,6 +322,7 @@ fn backward_group<T: Real>(
     db: &mut [T],
     mut dx: Option<&mut [T]>,
     s: &mut Scratch<T>,
+    precision: Precision,
 ) {
     let (k, kt) = (9 * d.cin, 9 * d.cout);
     let band_rows = 2 * d.band_prows();
@@ -277,7 +355,8 @@ fn backward_group<T: Real>(
             let cols = scratch(&mut s.cols, pixels * k);
             im2col(img, d.h, d.w, d.cin, r, re, cols);
             let dyb = &dy[r * d.w * d.cout..re * d.w * d.cout];
-            matmul(
+            matmul_in(
+                precision,
                 k,
                 d.cout,
                 pixels,
@@ -299,7 +378,8 @@ fn backward_group<T: Real>(
                 let cols = scratch(&mut s.cols, pixels * kt);
                 im2col(dy, d.h, d.w, d.cout, r, re, cols);
                 let dst = &mut dxi[r * d.w * d.cin..re * d.w * d.cin];
-                matmul(
+                matmul_in(
+                    precision,
                     pixels,
                     d.cin,
                     kt,
@@ -328,6 +408,7 @@ fn backward<T: Real>(
     dp: &[T],
     codes: &[u8],
     need_dx: bool,
+    precision: Precision,
 ) -> Grads<T> {
     let zero = T::from_f64(0.0);
     let per_group = d.n.div_ceil(GROUPS).max(1);
@@ -352,7 +433,9 @@ fn backward<T: Real>(
         .map_init(Scratch::new, |s, (g, dxg)| {
             let mut dw = vec![zero; 9 * d.cin * d.cout];
             let mut db = vec![zero; d.cout];
-            backward_group(x, d, g, dp, codes, &wflip, &mut dw, &mut db, dxg, s);
+            backward_group(
+                x, d, g, dp, codes, &wflip, &mut dw, &mut db, dxg, s, precision,
+            );
             (dw, db)
         })
         .collect();
@@ -387,6 +470,7 @@ impl ConvBlock {
             slice::<T>(s2, l2)?,
             slice::<T>(s3, l3)?,
             self.codes.is_some(),
+            self.precision,
         );
         if let Some(saved) = &self.codes {
             *saved
@@ -433,7 +517,9 @@ impl ConvBlock {
         };
         let pixels = Pixels::<T>::from_storage(xs, xl)?;
         let g = with_slice::<T, _>(wk, |wks| {
-            with_slice::<T, _>(grad, |dp| backward(pixels, d, wks, dp, &codes, need_dx))
+            with_slice::<T, _>(grad, |dp| {
+                backward(pixels, d, wks, dp, &codes, need_dx, self.precision)
+            })
         })??;
         let dev = wk.device();
         let dx = match g.dx {

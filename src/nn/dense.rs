@@ -8,16 +8,18 @@
 //! row-major; the backward's transposes are stride swaps.
 
 use super::kernels::avx512 as simd;
-use super::kernels::{fill_bias, matmul, pool_parallelism, MatRef, Real};
+use super::kernels::{fill_bias, matmul, matmul_in, pool_parallelism, MatRef, Precision, Real};
 use super::storage::{slice, with_slice};
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-/// The op; `relu` fuses the activation.
+/// The op; `relu` fuses the activation; `precision` is that of the batch products (forward
+/// and both gradients).
 pub struct Dense {
     pub relu: bool,
+    pub precision: Precision,
 }
 
 fn dims(x: &Layout, w: &Layout, b: &Layout) -> Result<(usize, usize, usize)> {
@@ -39,6 +41,7 @@ fn forward<T: Real>(
     b: &[T],
     (n, fin, fout): (usize, usize, usize),
     relu: bool,
+    precision: Precision,
 ) -> Vec<T> {
     let mut y = vec![T::from_f64(0.0); n * fout];
     fill_bias(&mut y, b);
@@ -77,7 +80,17 @@ fn forward<T: Real>(
         }
     } else {
         let (xr, wr) = (MatRef::rows(x, fin), MatRef::rows(w, fout));
-        matmul(n, fout, fin, &mut y, true, xr, wr, pool_parallelism());
+        matmul_in(
+            precision,
+            n,
+            fout,
+            fin,
+            &mut y,
+            true,
+            xr,
+            wr,
+            pool_parallelism(),
+        );
     }
     if relu {
         let zero = T::from_f64(0.0);
@@ -147,7 +160,8 @@ impl Dense {
         let par = pool_parallelism();
         let mut dw = vec![zero; fin * fout];
         with_slice::<T, _>(x, |xs| {
-            matmul(
+            matmul_in(
+                self.precision,
                 fin,
                 fout,
                 n,
@@ -161,7 +175,8 @@ impl Dense {
         let dx = if x.track_op() {
             let mut dx = vec![zero; n * fin];
             with_slice::<T, _>(w, |ws| {
-                matmul(
+                matmul_in(
+                    self.precision,
                     n,
                     fin,
                     fout,
@@ -211,6 +226,7 @@ impl CustomOp3 for Dense {
                 slice(s3, l3)?,
                 d,
                 self.relu,
+                self.precision,
             )),
             CpuStorage::F64(_) => CpuStorage::F64(forward(
                 slice(s1, l1)?,
@@ -218,6 +234,7 @@ impl CustomOp3 for Dense {
                 slice(s3, l3)?,
                 d,
                 self.relu,
+                self.precision,
             )),
             _ => bail!("dense: weights must be f32 or f64, got {:?}", s2.dtype()),
         };

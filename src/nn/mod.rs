@@ -24,6 +24,7 @@ pub mod kernels;
 pub mod optim;
 mod storage;
 
+pub use kernels::Precision;
 pub use optim::{Adam, AdamConfig};
 
 /// Errors of the neural-network layer.

@@ -551,6 +551,29 @@ pub struct NetworkConfig {
     pub dense: [usize; 2],
     /// Dropout after each dense layer, [0, 1).
     pub dropout: f64,
+    /// Operand precision of the large matrix products: `fp32`, `bf16` (Intel AMX, fp32
+    /// accumulation; fp32 master weights, optimiser, loss and Q-value head) or `auto` (bf16 where
+    /// the CPU has AMX-BF16, fp32 otherwise). The engine keys the stage on the resolved value,
+    /// which the manifest, the checkpoint and the report record. Left out of the resolved
+    /// config when `auto`, so configs that do not set it hash as before.
+    #[serde(default, skip_serializing_if = "Precision::is_auto")]
+    pub precision: Precision,
+}
+
+/// `network.precision` as written: a concrete precision or `auto`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    Fp32,
+    Bf16,
+    #[default]
+    Auto,
+}
+
+impl Precision {
+    pub fn is_auto(&self) -> bool {
+        *self == Precision::Auto
+    }
 }
 
 impl Default for NetworkConfig {
@@ -559,6 +582,7 @@ impl Default for NetworkConfig {
             channels: [32, 64, 128],
             dense: [256, 128],
             dropout: 0.5,
+            precision: Precision::Auto,
         }
     }
 }

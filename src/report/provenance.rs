@@ -109,6 +109,17 @@ pub fn blocks(
             .map(mib)
             .unwrap_or_else(|| "not recorded".into());
         timing_rows.push(vec![s.name.clone(), wall, peak]);
+        if let Some(p) = m.get("precision").and_then(Json::as_str) {
+            facts.push(format!(
+                "{}: network precision {p} ({})",
+                s.name,
+                if p == "bf16" {
+                    "bf16 operands with fp32 accumulation on Intel AMX; fp32 master weights, optimiser, loss and Q-value head"
+                } else {
+                    "fp32 throughout"
+                }
+            ));
+        }
         for (name, bytes) in files {
             let hash = hash_file(&s.dir.join(&name))?;
             file_rows.push(vec![format!("{}/{name}", s.name), bytes.to_string(), hash]);

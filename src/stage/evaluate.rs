@@ -27,6 +27,7 @@ use crate::evaluation::predictions::{write_predictions, Mode, PredictionRow};
 use crate::evaluation::servo::ServoLaw;
 use crate::evaluation::stats::{interval95, resamples};
 use crate::evaluation::unambiguous;
+use crate::nn::Precision;
 use crate::pipeline::config::{
     EvaluateConfig, PolicyKind, RenderConfig, SimulateConfig, StageConfig,
 };
@@ -36,6 +37,7 @@ use crate::render::decode_png;
 use crate::render::pinhole;
 use crate::rng::{derive_seed, episode_rng};
 use crate::scene::ActionSet;
+use crate::store::Manifest;
 use rayon::prelude::*;
 use serde_json::{json, Map, Value};
 
@@ -73,7 +75,15 @@ fn load_policies(
         let agent = match p.kind {
             PolicyKind::Dqn => {
                 let (m, t, dir) = model()?;
-                let net_cfg = NetConfig::for_stage(t, ren.resolution, actions);
+                // The model runs in the precision it was trained in (its manifest says which).
+                let mut net_cfg = NetConfig::for_stage(t, ren.resolution, actions);
+                let trained = Manifest::read(&dir)
+                    .ok()
+                    .and_then(|m| m.precision)
+                    .and_then(|p| Precision::from_name(&p));
+                if let Some(p) = trained {
+                    net_cfg.precision = p;
+                }
                 let path = dir.join("model.safetensors");
                 let (net, _) = QNet::load(net_cfg, &path).map_err(|e| {
                     StageError::input(

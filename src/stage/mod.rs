@@ -70,6 +70,7 @@ impl StageContext<'_> {
             peak_rss_bytes: crate::memory::peak_rss_bytes(),
             shard: self.shard.map(|s| s.info(self.pipeline.episodes_of(stage))),
             linked_from: None,
+            precision: None,
         }
     }
 
@@ -141,6 +142,24 @@ pub struct StageSummary {
     pub dir: PathBuf,
     pub rows: u64,
     pub wall_s: f64,
+}
+
+/// A stage's configuration as it runs on this machine: settings that depend on the CPU are
+/// resolved (a train stage's `network.precision: auto` becomes `fp32` or `bf16`). The engine
+/// keys stages on this, so an output made in one precision is never reused as the other.
+pub fn resolved_config(stage: &StageConfig) -> StageConfig {
+    use crate::pipeline::config::Precision as Setting;
+    match stage {
+        StageConfig::Train(t) if t.network.precision.is_auto() => {
+            let mut t = t.clone();
+            t.network.precision = match crate::agent::net::resolve_precision(Setting::Auto) {
+                crate::nn::Precision::Fp32 => Setting::Fp32,
+                crate::nn::Precision::Bf16 => Setting::Bf16,
+            };
+            StageConfig::Train(t)
+        }
+        other => other.clone(),
+    }
 }
 
 /// Runs one stage: the one place that maps a stage kind to its code (one arm per kind).

@@ -11,6 +11,7 @@ use crate::agent::checkpoint::{CheckpointError, Checkpoints, Found};
 use crate::agent::dqn::{self, eval_set, Dqn, EvalSet, Scene};
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
+use crate::agent::net::resolve_precision;
 use crate::agent::tabular::{
     self, Penalised, SceneStates, StateBins, TabularQ, TabularTrainConfig,
 };
@@ -86,7 +87,11 @@ pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSum
         .map_err(|e| StageError::input(name, e))?;
     let wall_s = progress.elapsed_s();
     progress.finish();
-    let out = dir.commit(ctx.manifest(name, StageKind::Train, rows, wall_s))?;
+    let mut manifest = ctx.manifest(name, StageKind::Train, rows, wall_s);
+    if cfg.agent == AgentKind::Dqn {
+        manifest.precision = Some(resolve_precision(cfg.network.precision).name().to_string());
+    }
+    let out = dir.commit(manifest)?;
     // The finished output supersedes any checkpoint.
     checkpoints(ctx, name)
         .clear()
@@ -116,6 +121,15 @@ fn train_dqn(
     let (sim, ren) = (scene.sim, scene.ren);
     let actions = ActionSet::from_config(&sim.microscope).len();
     let net_cfg = NetConfig::for_stage(cfg, ren.resolution, actions);
+    progress.note(&format!(
+        "network precision {}{}",
+        net_cfg.precision.name(),
+        if cfg.network.precision.is_auto() {
+            " (auto)"
+        } else {
+            ""
+        }
+    ));
     let ae = |e: crate::agent::AgentError| StageError::input(name, e);
     let ce = |e: CheckpointError| StageError::input(name, e);
     let checkpoints = checkpoints(ctx, name);

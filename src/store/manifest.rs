@@ -47,6 +47,10 @@ pub struct Manifest {
     /// files' metadata then names the variant that made them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub linked_from: Option<String>,
+    /// A train stage's network precision as it ran (`fp32` or `bf16`): the evaluate stage runs
+    /// the model in it, the report shows it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub precision: Option<String>,
 }
 
 /// One shard of a stage: the `index`-th of `count` equal slices of the episodes, which are

@@ -205,6 +205,7 @@ mod tests {
             peak_rss_bytes: None,
             shard: None,
             linked_from: None,
+            precision: None,
         }
     }
 

@@ -51,6 +51,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "env",
             "evaluation",
             "memory",
+            "nn",
             "pipeline",
             "progress",
             "render",

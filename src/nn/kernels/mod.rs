@@ -13,6 +13,7 @@
 //! weights are `[ky][kx][c_in][c_out]` (HWIO), which is the im2col matrix `[9 * c_in, c_out]`
 //! read row-major; pooling floors odd sizes (the last row/column is dropped), as PyTorch does.
 
+pub mod amx;
 pub mod avx512;
 
 use candle_core::WithDType;
@@ -21,7 +22,7 @@ use gemm::Parallelism;
 /// The float types the network runs in: `f32` for training and inference, `f64` for the
 /// finite-difference gradient checks. The `f32` views let generic code hand f32 data to the
 /// SIMD kernels of [`avx512`] without unsafe casts.
-pub trait Real: WithDType {
+pub trait Real: WithDType + Default {
     fn as_f32(s: &[Self]) -> Option<&[f32]>;
     fn as_f32_mut(s: &mut [Self]) -> Option<&mut [f32]>;
 }
@@ -49,7 +50,7 @@ pub const NO_GRAD: u8 = 4;
 /// Writes the im2col matrix of conv rows `r0..r1` of one `h x w x c` image into `cols`
 /// (`(r1 - r0) * w` rows of `9 * c` values, column `(ky * 3 + kx) * c + ci`), with zero padding
 /// of one pixel on every side.
-pub fn im2col<T: Real>(
+pub fn im2col<T: Copy + Default>(
     img: &[T],
     h: usize,
     w: usize,
@@ -60,7 +61,7 @@ pub fn im2col<T: Real>(
 ) {
     let k = 9 * c;
     let run = 3 * c;
-    let zero = T::from_f64(0.0);
+    let zero = T::default(); // +0.0, also as bf16 bits
     assert!(img.len() >= h * w * c && r1 <= h && cols.len() >= (r1 - r0) * w * k);
     for r in r0..r1 {
         for x in 0..w {
@@ -254,7 +255,10 @@ pub fn flip_kernel<T: Real>(wk: &[T], cin: usize, cout: usize) -> Vec<T> {
 
 /// A read-only matrix operand for [`matmul`]: its data and the strides (in elements) between
 /// consecutive rows and consecutive columns, so transposes are free.
-#[derive(Clone, Copy)]
+/// A read-only matrix operand: its data and the strides (in elements) between consecutive rows
+/// and consecutive columns, so transposes are free. Element `(i, j)` is
+/// `data[i * row_stride + j * col_stride]`.
+#[derive(Clone, Copy, Debug)]
 pub struct MatRef<'a, T> {
     pub data: &'a [T],
     pub row_stride: usize,
@@ -278,10 +282,117 @@ impl<'a, T> MatRef<'a, T> {
             col_stride: cols,
         }
     }
-    fn check(&self, rows: usize, cols: usize) {
-        if rows > 0 && cols > 0 {
-            let last = (rows - 1) * self.row_stride + (cols - 1) * self.col_stride;
-            assert!(last < self.data.len(), "gemm operand out of bounds");
+    /// Panics unless every element of a `rows x cols` matrix lies inside `data` (checked
+    /// arithmetic: no stride can wrap around).
+    pub(super) fn check(&self, rows: usize, cols: usize, what: &str) {
+        if rows == 0 || cols == 0 {
+            return;
+        }
+        let last = (rows - 1)
+            .checked_mul(self.row_stride)
+            .zip((cols - 1).checked_mul(self.col_stride))
+            .and_then(|(r, c)| r.checked_add(c));
+        assert!(
+            matches!(last, Some(l) if l < self.data.len()),
+            "matmul: operand {what} ({rows} x {cols}, row stride {}, col stride {}) \
+             does not fit in its {} elements",
+            self.row_stride,
+            self.col_stride,
+            self.data.len()
+        );
+    }
+}
+
+/// The operand precision of the network's large matrix products. Accumulation, master weights,
+/// reductions, the optimiser and the loss stay fp32 (f64 in the gradient checks) in both.
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// fp32 operands (gemm's AVX-512, AVX2 or portable kernels).
+    #[default]
+    Fp32,
+    /// bf16 operands with fp32 accumulation in AMX tiles (mixed precision, as PyTorch's CPU
+    /// autocast does it).
+    Bf16,
+}
+
+impl Precision {
+    /// As written in YAML and manifests.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+
+    /// The precision written `name` (`fp32`, `bf16`).
+    pub fn from_name(name: &str) -> Option<Precision> {
+        [Precision::Fp32, Precision::Bf16]
+            .into_iter()
+            .find(|p| p.name() == name)
+    }
+
+    /// What `auto` means on this machine: bf16 where the CPU has AMX-BF16 and the kernel grants
+    /// the tile state, fp32 otherwise.
+    pub fn auto() -> Precision {
+        if amx::available() {
+            Precision::Bf16
+        } else {
+            Precision::Fp32
+        }
+    }
+
+    /// Whether this precision runs here; the error names what is missing.
+    pub fn check_available(self) -> Result<(), String> {
+        match (self, amx::unavailable_reason()) {
+            (Precision::Bf16, Some(why)) => Err(format!(
+                "precision bf16 needs Intel AMX-BF16, which this machine cannot use: {why}"
+            )),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// [`matmul`] in `precision`: for f32 data in [`Precision::Bf16`], both operands are rounded to
+/// bf16 and multiplied on AMX with fp32 accumulation (`amx::matmul_bf16`, bit-identical for any
+/// thread count); f64 data (the gradient checks) and fp32 go through gemm.
+#[allow(clippy::too_many_arguments)] // the BLAS shape: sizes, destination, two operands
+pub fn matmul_in<T: Real>(
+    precision: Precision,
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [T],
+    accumulate: bool,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    parallelism: Parallelism,
+) {
+    if precision == Precision::Bf16 {
+        if let (Some(a32), Some(b32)) = (T::as_f32(a.data), T::as_f32(b.data)) {
+            if let Some(d32) = T::as_f32_mut(dst) {
+                let threads = match parallelism {
+                    Parallelism::Rayon(t) => t.max(1),
+                    _ => 1,
+                };
+                let (a, b) = (a.with_data(a32), b.with_data(b32));
+                amx::matmul_bf16(m, n, k, d32, accumulate, a, b, threads);
+                return;
+            }
+        }
+    }
+    matmul(m, n, k, dst, accumulate, a, b, parallelism)
+}
+
+impl<T> MatRef<'_, T> {
+    /// The same strides over `data` (another view of the same elements).
+    fn with_data<'b, U>(&self, data: &'b [U]) -> MatRef<'b, U> {
+        MatRef {
+            data,
+            row_stride: self.row_stride,
+            col_stride: self.col_stride,
         }
     }
 }
@@ -301,8 +412,8 @@ pub fn matmul<T: Real>(
     parallelism: Parallelism,
 ) {
     assert!(dst.len() >= m * n, "gemm destination too small");
-    a.check(m, k);
-    b.check(k, n);
+    a.check(m, k, "a");
+    b.check(k, n, "b");
     if m == 0 || n == 0 {
         return;
     }
