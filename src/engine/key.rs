@@ -159,6 +159,22 @@ pub fn verify(outputs: &Outputs, root: &Path, cache: &HashCache) -> Result<(), S
 mod tests {
     use super::*;
 
+    #[test]
+    fn a_dqn_stage_is_keyed_on_the_precision_it_resolves_to_here() {
+        use crate::pipeline::overrides::{apply, Setting};
+        let quick = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/quick.yaml");
+        let base = crate::pipeline::load(&quick).unwrap();
+        let with = |p: &str| {
+            let s = Setting::parse(&format!("stages.dqn.network.precision={p}")).unwrap();
+            apply(&base, &[s]).unwrap()
+        };
+        let key = |p: &Pipeline| expected(p, "dqn", BTreeMap::new()).key;
+        let here = crate::nn::Precision::auto().name();
+        let other = if here == "bf16" { "fp32" } else { "bf16" };
+        assert_eq!(key(&base), key(&with(here)), "auto is keyed as {here}");
+        assert_ne!(key(&base), key(&with(other)));
+    }
+
     fn pipeline(lr: &str) -> Pipeline {
         crate::pipeline::parse(
             &format!(

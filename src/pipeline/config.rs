@@ -554,9 +554,7 @@ pub struct NetworkConfig {
     /// Operand precision of the large matrix products: `fp32`, `bf16` (Intel AMX, fp32
     /// accumulation; fp32 master weights, optimiser, loss and Q-value head) or `auto` (bf16 where
     /// the CPU has AMX-BF16, fp32 otherwise). The engine keys the stage on the resolved value,
-    /// which the manifest, the checkpoint and the report record. Left out of the resolved
-    /// config when `auto`, so configs that do not set it hash as before.
-    #[serde(default, skip_serializing_if = "Precision::is_auto")]
+    /// which the manifest, the checkpoint and the report record.
     pub precision: Precision,
 }
 

@@ -150,7 +150,10 @@ pub struct StageSummary {
 pub fn resolved_config(stage: &StageConfig) -> StageConfig {
     use crate::pipeline::config::Precision as Setting;
     match stage {
-        StageConfig::Train(t) if t.network.precision.is_auto() => {
+        StageConfig::Train(t)
+            if t.agent == crate::pipeline::config::AgentKind::Dqn
+                && t.network.precision.is_auto() =>
+        {
             let mut t = t.clone();
             t.network.precision = match crate::agent::net::resolve_precision(Setting::Auto) {
                 crate::nn::Precision::Fp32 => Setting::Fp32,
