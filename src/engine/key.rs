@@ -169,7 +169,13 @@ mod tests {
             apply(&base, &[s]).unwrap()
         };
         let key = |p: &Pipeline| expected(p, "dqn", BTreeMap::new()).key;
-        let here = crate::nn::Precision::auto().name();
+        let resolved = base.stage("dqn").map(crate::stage::resolved_config);
+        let Some(crate::pipeline::config::StageConfig::Train(t)) = resolved else {
+            panic!("quick.yaml has a dqn train stage")
+        };
+        let here = serde_json::to_value(t.network.precision).unwrap();
+        let here = here.as_str().unwrap();
+        assert!(here == "fp32" || here == "bf16", "auto resolves: {here}");
         let other = if here == "bf16" { "fp32" } else { "bf16" };
         assert_eq!(key(&base), key(&with(here)), "auto is keyed as {here}");
         assert_ne!(key(&base), key(&with(other)));
