@@ -104,6 +104,7 @@ struct Bf16Scratch {
     img: Vec<u16>,
     cols: Vec<u16>,
     y: Vec<f32>,
+    dy: Vec<u16>,
 }
 
 impl<T> Scratch<T> {
@@ -323,6 +324,7 @@ fn backward_group<T: Real>(
     mut dx: Option<&mut [T]>,
     s: &mut Scratch<T>,
     precision: Precision,
+    wflip_bf16: Option<&amx::PackedB>,
 ) {
     let (k, kt) = (9 * d.cin, 9 * d.cout);
     let band_rows = 2 * d.band_prows();
@@ -347,6 +349,15 @@ fn backward_group<T: Real>(
         }
         let dy = scratch(&mut s.dy, d.h * d.w * d.cout);
         relu_pool_bwd(&dp[range.clone()], &codes[range], d.w, d.cout, dy, db);
+        let views = (wflip_bf16, T::as_f32(img), T::as_f32(dy), T::as_f32_mut(dw));
+        if let (Some(wflip16), Some(img32), Some(dy32), Some(dw32)) = views {
+            let dxi = dx.as_deref_mut().and_then(|dx| {
+                T::as_f32_mut(&mut dx[(i - first) * d.in_len()..(i - first + 1) * d.in_len()])
+            });
+            backward_image_bf16(d, img32, dy32, wflip16, dw32, dxi, &mut s.bf);
+            s.img = img_buf;
+            continue;
+        }
         // Weight gradient over the rows that were pooled (an odd last row gets none).
         let mut r = 0;
         while r < 2 * d.hp() {
@@ -395,6 +406,56 @@ fn backward_group<T: Real>(
     }
 }
 
+/// The weight gradient and (when `dx` is given) the input gradient of one image in bf16, from
+/// its f32 input and the f32 gradient `dy` of its convolution output: both are converted to
+/// bf16 once, so every band's im2col copies half the bytes and the AMX products read their
+/// bands in place; the flipped kernel is packed once per backward. The same bf16 values as the
+/// generic path's, so the same result bit for bit.
+fn backward_image_bf16(
+    d: BlockDims,
+    img: &[f32],
+    dy: &[f32],
+    wflip: &amx::PackedB,
+    dw: &mut [f32],
+    dx: Option<&mut [f32]>,
+    s: &mut Bf16Scratch,
+) {
+    let (k, kt) = (9 * d.cin, 9 * d.cout);
+    let band_rows = 2 * d.band_prows();
+    s.img.resize(img.len(), 0);
+    amx::convert_to_bf16(img, &mut s.img);
+    // Weight gradient over the rows that were pooled (an odd last row gets none).
+    let mut r = 0;
+    while r < 2 * d.hp() {
+        let re = (r + band_rows).min(2 * d.hp());
+        let pixels = (re - r) * d.w;
+        s.cols.resize(pixels * k, 0);
+        im2col(&s.img, d.h, d.w, d.cin, r, re, &mut s.cols);
+        let dyb = amx::PackedB::pack(
+            pixels,
+            d.cout,
+            MatRef::rows(&dy[r * d.w * d.cout..re * d.w * d.cout], d.cout),
+        );
+        let cols_t = MatRef::transposed(&s.cols[..pixels * k], k);
+        amx::matmul_bf16_a16(k, d.cout, pixels, dw, true, cols_t, &dyb, 1);
+        r = re;
+    }
+    let Some(dx) = dx else { return };
+    s.dy.resize(dy.len(), 0);
+    amx::convert_to_bf16(dy, &mut s.dy);
+    let mut r = 0;
+    while r < d.h {
+        let re = (r + band_rows).min(d.h);
+        let pixels = (re - r) * d.w;
+        s.cols.resize(pixels * kt, 0);
+        im2col(&s.dy, d.h, d.w, d.cout, r, re, &mut s.cols);
+        let dst = &mut dx[r * d.w * d.cin..re * d.w * d.cin];
+        let cols = MatRef::rows(&s.cols[..pixels * kt], kt);
+        amx::matmul_bf16_a16(pixels, d.cin, kt, dst, false, cols, wflip, 1);
+        r = re;
+    }
+}
+
 struct Grads<T> {
     dx: Option<Vec<T>>,
     dw: Vec<T>,
@@ -417,6 +478,15 @@ fn backward<T: Real>(
         .map(|i| i..(i + per_group).min(d.n))
         .collect();
     let wflip = flip_kernel(wk, d.cin, d.cout);
+    // bf16: the flipped kernel packed into AMX tiles once for every image.
+    let wflip_bf16 = match (precision, T::as_f32(&wflip)) {
+        (Precision::Bf16, Some(w32)) => Some(amx::PackedB::pack(
+            9 * d.cout,
+            d.cin,
+            MatRef::rows(w32, d.cin),
+        )),
+        _ => None,
+    };
     let mut dx = vec![zero; if need_dx { d.n * d.in_len() } else { 0 }];
     let dx_parts: Vec<Option<&mut [T]>> = if need_dx {
         let lengths: Vec<usize> = groups.iter().map(|g| g.len() * d.in_len()).collect();
@@ -434,7 +504,18 @@ fn backward<T: Real>(
             let mut dw = vec![zero; 9 * d.cin * d.cout];
             let mut db = vec![zero; d.cout];
             backward_group(
-                x, d, g, dp, codes, &wflip, &mut dw, &mut db, dxg, s, precision,
+                x,
+                d,
+                g,
+                dp,
+                codes,
+                &wflip,
+                &mut dw,
+                &mut db,
+                dxg,
+                s,
+                precision,
+                wflip_bf16.as_ref(),
             );
             (dw, db)
         })
@@ -572,5 +653,88 @@ impl CustomOp3 for ConvBlock {
             other => bail!("conv block: weights must be f32 or f64, got {other:?}"),
         };
         Ok((dx, dw, db))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pseudo(n: usize, salt: u64) -> Vec<f32> {
+        (0..n)
+            .map(|i| {
+                let z = (i as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ salt;
+                ((z >> 17) % 2001) as f32 / 1000.0 - 1.0
+            })
+            .collect()
+    }
+
+    /// The bf16 fast paths (image and gradient converted once, weights packed once) give the
+    /// generic bf16 products' results (operands rounded while the AMX kernel packs them), bit
+    /// for bit, over several bands.
+    #[test]
+    fn bf16_fast_paths_equal_the_generic_bf16_products() {
+        if let Err(why) = Precision::Bf16.check_available() {
+            eprintln!("skipping the bf16 conv test: {why}");
+            return;
+        }
+        let d = BlockDims {
+            n: 2,
+            h: 40,
+            w: 36,
+            cin: 16,
+            cout: 32,
+        };
+        let x = pseudo(d.n * d.in_len(), 1);
+        let (wk, b) = (pseudo(9 * d.cin * d.cout, 2), pseudo(d.cout, 3));
+        let (fast, codes) = forward(Pixels::Real(&x), d, &wk, &b, true, Precision::Bf16);
+        let mut generic = vec![0.0f32; fast.len()];
+        let mut gcodes = vec![0u8; fast.len()];
+        let mut s = Scratch::new();
+        for i in 0..d.n {
+            let o = i * d.out_len()..(i + 1) * d.out_len();
+            let img = &x[i * d.in_len()..(i + 1) * d.in_len()];
+            let (out, c) = (&mut generic[o.clone()], Some(&mut gcodes[o]));
+            forward_band(
+                img,
+                d,
+                &wk,
+                &b,
+                (0, d.hp()),
+                out,
+                c,
+                &mut s,
+                Precision::Bf16,
+            );
+        }
+        assert_eq!(fast, generic);
+        assert_eq!(codes, gcodes);
+
+        // One image, so the fast backward's per-group sum is the generic one's.
+        let d1 = BlockDims { n: 1, ..d };
+        let x1 = &x[..d1.in_len()];
+        let dp = pseudo(d1.out_len(), 4);
+        let c1 = &codes[..d1.out_len()];
+        let fast = backward(Pixels::Real(x1), d1, &wk, &dp, c1, true, Precision::Bf16);
+        let wflip = flip_kernel(&wk, d.cin, d.cout);
+        let (mut dw, mut db) = (vec![0.0f32; 9 * d.cin * d.cout], vec![0.0f32; d.cout]);
+        let mut dx = vec![0.0f32; d1.in_len()];
+        backward_group(
+            Pixels::Real(x1),
+            d1,
+            0..1,
+            &dp,
+            c1,
+            &wflip,
+            &mut dw,
+            &mut db,
+            Some(&mut dx),
+            &mut Scratch::new(),
+            Precision::Bf16,
+            None,
+        );
+        assert_eq!(fast.dw, dw);
+        assert_eq!(fast.db, db);
+        assert_eq!(fast.dx, Some(dx));
     }
 }
