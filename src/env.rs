@@ -11,14 +11,14 @@ use crate::scene::ActionSet;
 
 /// A rendered RGB frame, `resolution` x `resolution` x 3 bytes, top row first.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Observation {
+pub(crate) struct Observation {
     pub rgb: Vec<u8>,
     pub resolution: u32,
 }
 
 /// Side information of a step: the exact scene state and labels (not for the agent's eyes).
 #[derive(Debug, Clone, PartialEq)]
-pub struct StepInfo {
+pub(crate) struct StepInfo {
     pub state: StateRecord,
     pub pixels: PixelLabels,
     /// The tip came within the contact distance of the retina during the step.
@@ -27,7 +27,7 @@ pub struct StepInfo {
 
 /// What `step` returns.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Step {
+pub(crate) struct Step {
     pub observation: Observation,
     /// Eq. 8 reward, mm (negative distance).
     pub reward: f64,
@@ -38,7 +38,7 @@ pub struct Step {
 
 /// The exact state behind the latest observation (for logs and evaluation, not the agent).
 #[derive(Debug, Clone, PartialEq)]
-pub struct Observed {
+pub(crate) struct Observed {
     pub state: StateRecord,
     pub pixels: PixelLabels,
     /// Marker centre minus field-of-view centre in the retina plane, mm.
@@ -46,7 +46,7 @@ pub struct Observed {
 }
 
 /// A scene environment for one pipeline seed.
-pub struct Environment {
+pub(crate) struct Environment {
     sim_cfg: SimulateConfig,
     render_cfg: RenderConfig,
     seed: u64,
@@ -57,7 +57,7 @@ pub struct Environment {
 }
 
 impl Environment {
-    pub fn new(sim: &SimulateConfig, render: &RenderConfig, pipeline_seed: u64) -> Self {
+    pub(crate) fn new(sim: &SimulateConfig, render: &RenderConfig, pipeline_seed: u64) -> Self {
         Environment {
             sim_cfg: sim.clone(),
             render_cfg: render.clone(),
@@ -70,17 +70,17 @@ impl Environment {
     }
 
     /// The state and labels behind the latest observation (`None` before the first reset).
-    pub fn observed(&self) -> Option<&Observed> {
+    pub(crate) fn observed(&self) -> Option<&Observed> {
         self.observed.as_ref()
     }
 
-    pub fn actions(&self) -> ActionSet {
+    pub(crate) fn actions(&self) -> ActionSet {
         ActionSet::from_config(&self.sim_cfg.microscope)
     }
 
     /// Starts episode `episode`: its scene and look are drawn from (pipeline seed, episode), so
     /// the same index always gives the same episode. `split` only labels the rows.
-    pub fn reset(&mut self, episode: u32, split: Split) -> Observation {
+    pub(crate) fn reset(&mut self, episode: u32, split: Split) -> Observation {
         let sim = Simulation::new(&self.sim_cfg, self.seed, episode as u64);
         let renderer = Renderer::new(
             &self.render_cfg,
@@ -115,7 +115,7 @@ impl Environment {
 
     /// Start time of the instrument's latest quick move in the running episode, s (None before
     /// the first, or before `reset`). Side information, like [`StepInfo`].
-    pub fn last_quick_move_s(&self) -> Option<f64> {
+    pub(crate) fn last_quick_move_s(&self) -> Option<f64> {
         self.running
             .as_ref()
             .and_then(|(sim, _)| sim.last_quick_move_s())
@@ -123,7 +123,7 @@ impl Environment {
 
     /// Applies `action` (an index into `actions()`). Panics if no episode is running or it has
     /// ended (a programming error in the caller's loop).
-    pub fn step(&mut self, action: usize) -> Step {
+    pub(crate) fn step(&mut self, action: usize) -> Step {
         let (sim, _) = self.running.as_mut().expect("reset() before step()");
         let out = sim.step(action);
         let (observation, state, pixels) = self.observe();

@@ -8,12 +8,12 @@
 //! other systems, or where `/proc` is not writable, there is no figure (`None`), never a guess.
 
 /// Resets the peak to the current resident size; false where that is not possible.
-pub fn reset_peak_rss() -> bool {
+pub(crate) fn reset_peak_rss() -> bool {
     std::fs::write("/proc/self/clear_refs", b"5").is_ok()
 }
 
 /// The peak resident set size since the last reset (or the process start), bytes.
-pub fn peak_rss_bytes() -> Option<u64> {
+pub(crate) fn peak_rss_bytes() -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     parse_vm_hwm(&status)
 }
@@ -47,8 +47,8 @@ pub struct HugePageAlloc;
 const LARGE: usize = 4 << 20;
 const HUGE_PAGE: usize = 2 << 20;
 /// At most this many freed blocks, and bytes, are kept for reuse.
-pub const CACHE_SLOTS: usize = 64;
-pub const CACHE_BYTES: usize = 2 << 30;
+pub(crate) const CACHE_SLOTS: usize = 64;
+pub(crate) const CACHE_BYTES: usize = 2 << 30;
 
 /// Freed large blocks by rounded size; `(0, null)` is an empty slot. A fixed array, because the
 /// allocator cannot allocate its own bookkeeping.

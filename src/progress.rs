@@ -27,7 +27,7 @@ const LINE_INTERVAL: Duration = Duration::from_secs(5);
 
 impl Progress {
     /// `total` items of `unit` (e.g. "frames") for the stage `label`.
-    pub fn new(label: &str, total: u64, unit: &'static str, quiet: bool) -> Self {
+    pub(crate) fn new(label: &str, total: u64, unit: &'static str, quiet: bool) -> Self {
         let terminal = std::io::stderr().is_terminal();
         let bar = (!quiet && terminal).then(|| {
             let b = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
@@ -55,7 +55,7 @@ impl Progress {
     }
 
     /// Records `n` more items done.
-    pub fn inc(&self, n: u64) {
+    pub(crate) fn inc(&self, n: u64) {
         let done = self.done.fetch_add(n, Ordering::Relaxed) + n;
         if let Some(b) = &self.bar {
             b.inc(n);
@@ -90,7 +90,7 @@ impl Progress {
 
     /// Prints a line about the work (e.g. an intermediate result) above the bar, or as a plain
     /// line; nothing when quiet.
-    pub fn note(&self, message: &str) {
+    pub(crate) fn note(&self, message: &str) {
         if let Some(b) = &self.bar {
             b.println(format!("{}: {message}", self.label));
         } else if self.lines.is_some() {
@@ -99,17 +99,17 @@ impl Progress {
     }
 
     /// Items done so far.
-    pub fn done(&self) -> u64 {
+    pub(crate) fn done(&self) -> u64 {
         self.done.load(Ordering::Relaxed)
     }
 
     /// Seconds since the reporter was created.
-    pub fn elapsed_s(&self) -> f64 {
+    pub(crate) fn elapsed_s(&self) -> f64 {
         self.start.elapsed().as_secs_f64()
     }
 
     /// Ends the bar and returns a summary line (also printed unless quiet).
-    pub fn finish(&self) -> String {
+    pub(crate) fn finish(&self) -> String {
         let done = self.done();
         let secs = self.elapsed_s();
         let msg = format!(

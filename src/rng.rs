@@ -6,7 +6,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 /// The RNG type used everywhere.
-pub type FoveaRng = ChaCha8Rng;
+pub(crate) type FoveaRng = ChaCha8Rng;
 
 /// SplitMix64 finaliser: a bijective mixer with good avalanche.
 fn mix64(mut z: u64) -> u64 {
@@ -24,28 +24,28 @@ fn stream_id(stream: &str) -> u64 {
 }
 
 /// Seed for one (pipeline seed, stream, episode) triple.
-pub fn derive_seed(seed: u64, stream: &str, episode: u64) -> u64 {
+pub(crate) fn derive_seed(seed: u64, stream: &str, episode: u64) -> u64 {
     mix64(mix64(seed ^ mix64(stream_id(stream))) ^ episode)
 }
 
 /// The RNG of one episode for one named stream (e.g. `"scene"`, `"render"`, `"behaviour"`).
-pub fn episode_rng(seed: u64, stream: &str, episode: u64) -> FoveaRng {
+pub(crate) fn episode_rng(seed: u64, stream: &str, episode: u64) -> FoveaRng {
     FoveaRng::seed_from_u64(derive_seed(seed, stream, episode))
 }
 
 /// A uniform draw in `[lo, hi]` (returns `lo` when the range is empty).
-pub fn uniform(rng: &mut impl Rng, range: [f64; 2]) -> f64 {
+pub(crate) fn uniform(rng: &mut impl Rng, range: [f64; 2]) -> f64 {
     let u = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
     range[0] + (range[1] - range[0]) * u
 }
 
 /// A uniform draw in `[0, 1)`.
-pub fn unit(rng: &mut impl Rng) -> f64 {
+pub(crate) fn unit(rng: &mut impl Rng) -> f64 {
     (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64
 }
 
 /// A standard normal draw (Box-Muller; one of the pair is discarded for simplicity).
-pub fn gaussian(rng: &mut impl Rng) -> f64 {
+pub(crate) fn gaussian(rng: &mut impl Rng) -> f64 {
     let u1 = 1.0 - unit(rng); // (0, 1]
     let u2 = unit(rng);
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()

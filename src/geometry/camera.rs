@@ -10,7 +10,7 @@ use super::{Iso3, Point3, Vec3};
 
 /// Intrinsics of a square pinhole camera, pixels.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Pinhole {
+pub(crate) struct Pinhole {
     /// Image side, pixels (frames are square).
     pub size_px: u32,
     /// Focal length, pixels.
@@ -23,7 +23,7 @@ pub struct Pinhole {
 
 impl Pinhole {
     /// Intrinsics from the full field-of-view angle across the image side (radians).
-    pub fn from_fov(size_px: u32, fov_rad: f64) -> Self {
+    pub(crate) fn from_fov(size_px: u32, fov_rad: f64) -> Self {
         let half = size_px as f64 / 2.0;
         Pinhole {
             size_px,
@@ -34,7 +34,7 @@ impl Pinhole {
     }
 
     /// Projects a point given in the camera frame; `None` behind or on the lens plane.
-    pub fn project_camera(&self, p: &Point3) -> Option<[f64; 2]> {
+    pub(crate) fn project_camera(&self, p: &Point3) -> Option<[f64; 2]> {
         if p.z <= 1e-9 {
             return None;
         }
@@ -45,7 +45,8 @@ impl Pinhole {
     }
 
     /// Unnormalised direction, camera frame, of the ray through pixel coordinates `(u, v)`.
-    pub fn ray_camera(&self, u: f64, v: f64) -> Vec3 {
+    #[cfg(test)]
+    pub(crate) fn ray_camera(&self, u: f64, v: f64) -> Vec3 {
         Vec3::new(
             (u - self.cx) / self.focal_px,
             (v - self.cy) / self.focal_px,
@@ -54,7 +55,7 @@ impl Pinhole {
     }
 
     /// The intrinsic matrix K.
-    pub fn k(&self) -> nalgebra::Matrix3<f64> {
+    pub(crate) fn k(&self) -> nalgebra::Matrix3<f64> {
         nalgebra::Matrix3::new(
             self.focal_px,
             0.0,
@@ -69,14 +70,14 @@ impl Pinhole {
     }
 
     /// Radius of the circular field stop in pixels, given as a fraction of the half side.
-    pub fn field_stop_radius_px(&self, field_stop_fraction: f64) -> f64 {
+    pub(crate) fn field_stop_radius_px(&self, field_stop_fraction: f64) -> f64 {
         field_stop_fraction * self.size_px as f64 / 2.0
     }
 }
 
 /// Where the microscope camera is: its frame in the world.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CameraPose {
+pub(crate) struct CameraPose {
     /// Maps camera-frame coordinates to world coordinates, mm.
     pub world_from_camera: Iso3,
 }
@@ -84,7 +85,7 @@ pub struct CameraPose {
 impl CameraPose {
     /// A camera at `position` looking straight down the world -z axis, image +x along world +x
     /// and image +y (down) along world -y: the microscope's home orientation.
-    pub fn looking_down(position: Point3) -> Self {
+    pub(crate) fn looking_down(position: Point3) -> Self {
         // Columns: camera x, y, z axes expressed in the world frame.
         let r = nalgebra::Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0);
         let rot = nalgebra::UnitQuaternion::from_matrix(&r);
@@ -94,27 +95,27 @@ impl CameraPose {
     }
 
     /// The lens centre in the world, mm.
-    pub fn position(&self) -> Point3 {
+    pub(crate) fn position(&self) -> Point3 {
         Point3::from(self.world_from_camera.translation.vector)
     }
 
     /// Unit optical axis in the world frame.
-    pub fn optical_axis(&self) -> Vec3 {
+    pub(crate) fn optical_axis(&self) -> Vec3 {
         self.world_from_camera.rotation * Vec3::z()
     }
 
     /// A world point in the camera frame.
-    pub fn to_camera(&self, p: &Point3) -> Point3 {
+    pub(crate) fn to_camera(self, p: &Point3) -> Point3 {
         self.world_from_camera.inverse_transform_point(p)
     }
 
     /// Projects a world point to pixel coordinates.
-    pub fn project(&self, k: &Pinhole, p: &Point3) -> Option<[f64; 2]> {
+    pub(crate) fn project(&self, k: &Pinhole, p: &Point3) -> Option<[f64; 2]> {
         k.project_camera(&self.to_camera(p))
     }
 
     /// Whether a world point images inside the field stop (and in front of the lens).
-    pub fn sees(&self, k: &Pinhole, field_stop_fraction: f64, p: &Point3) -> bool {
+    pub(crate) fn sees(&self, k: &Pinhole, field_stop_fraction: f64, p: &Point3) -> bool {
         match self.project(k, p) {
             Some([u, v]) => {
                 let r = k.field_stop_radius_px(field_stop_fraction);

@@ -15,7 +15,7 @@ use nalgebra::{Matrix3, Vector3};
 /// The image of the marker disc: an ellipse in pixel coordinates (origin at the top-left
 /// corner, `u` right, `v` down).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Ellipse {
+pub(crate) struct Ellipse {
     /// Centre of the ellipse `(u, v)`, px.
     pub centre: [f64; 2],
     /// Half the long axis, px.
@@ -31,7 +31,8 @@ pub struct Ellipse {
 
 impl Ellipse {
     /// The conic's value at `(u, v)`: negative inside, zero on the rim, positive outside.
-    pub fn conic_value(&self, u: f64, v: f64) -> f64 {
+    #[cfg(test)]
+    pub(crate) fn conic_value(&self, u: f64, v: f64) -> f64 {
         let x = Vector3::new(u, v, 1.0);
         x.dot(&(self.conic * x))
     }
@@ -41,7 +42,8 @@ impl Ellipse {
     /// within a pixel or two of it, which is all anti-aliasing needs. Further inside it is
     /// only indicative, but stays negative; at the exact centre, where the gradient vanishes,
     /// it returns `-semi_minor`.
-    pub fn inside_distance_px(&self, u: f64, v: f64) -> f64 {
+    #[cfg(test)]
+    pub(crate) fn inside_distance_px(&self, u: f64, v: f64) -> f64 {
         let c = &self.conic;
         let f = self.conic_value(u, v);
         let gu = 2.0 * (c[(0, 0)] * u + c[(0, 1)] * v + c[(0, 2)]);
@@ -60,7 +62,7 @@ impl Ellipse {
 ///
 /// Returns `None` when part of the disc is behind (or on) the lens plane, when it is seen
 /// exactly edge-on, or when the result is otherwise degenerate (zero radius, non-finite input).
-pub fn project_disc(
+pub(crate) fn project_disc(
     k: &Pinhole,
     cam: &CameraPose,
     centre: &Point3,

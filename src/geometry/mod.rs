@@ -5,37 +5,37 @@
 //! and radians, so it is unit-tested on its own. Scalars are `f64`; rapier's `f32` appears only
 //! inside `scene::physics`.
 
-pub mod camera;
-pub mod ellipse;
+pub(crate) mod camera;
+pub(crate) mod ellipse;
 
-pub use camera::{CameraPose, Pinhole};
-pub use ellipse::{project_disc, Ellipse};
+pub(crate) use camera::{CameraPose, Pinhole};
+pub(crate) use ellipse::{project_disc, Ellipse};
 
 /// A point or direction in the world frame, millimetres. World frame: origin at the centre of
 /// the eye globe, +z towards the microscope (anterior), x and y spanning the retina plane.
-pub type Vec3 = nalgebra::Vector3<f64>;
+pub(crate) type Vec3 = nalgebra::Vector3<f64>;
 /// A point in the world frame, millimetres.
-pub type Point3 = nalgebra::Point3<f64>;
+pub(crate) type Point3 = nalgebra::Point3<f64>;
 /// A rigid transform, millimetres and radians.
-pub type Iso3 = nalgebra::Isometry3<f64>;
+pub(crate) type Iso3 = nalgebra::Isometry3<f64>;
 
 /// The plane tangent to the retina at the posterior pole, `z = -retina_radius_mm`. Eq. 8's two
 /// points (marker centre and optical-axis hit) are compared here, in (x, y) millimetres.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RetinaPlane {
+pub(crate) struct RetinaPlane {
     /// Height of the plane in the world frame, mm (negative: posterior).
     pub z_mm: f64,
 }
 
 impl RetinaPlane {
     /// Orthogonal projection of a world point onto the plane, as (x, y) mm.
-    pub fn project(&self, p: &Point3) -> [f64; 2] {
+    pub(crate) fn project(&self, p: &Point3) -> [f64; 2] {
         [p.x, p.y]
     }
 
     /// Where a ray (origin, direction) meets the plane, as (x, y) mm; `None` if it runs
     /// parallel to the plane or points away from it.
-    pub fn intersect_ray(&self, origin: &Point3, dir: &Vec3) -> Option<[f64; 2]> {
+    pub(crate) fn intersect_ray(&self, origin: &Point3, dir: &Vec3) -> Option<[f64; 2]> {
         if dir.z.abs() < 1e-12 {
             return None;
         }
@@ -48,7 +48,7 @@ impl RetinaPlane {
 }
 
 /// Euclidean distance between two points of the retina plane, mm.
-pub fn plane_distance_mm(a: [f64; 2], b: [f64; 2]) -> f64 {
+pub(crate) fn plane_distance_mm(a: [f64; 2], b: [f64; 2]) -> f64 {
     ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
 }
 

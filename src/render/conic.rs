@@ -7,7 +7,7 @@ use crate::geometry::Ellipse;
 
 /// The ellipse as `q(x) = a x^2 + 2 b x y + c y^2 = 1` with `(x, y)` taken from the centre.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CentredConic {
+pub(crate) struct CentredConic {
     pub u0: f32,
     pub v0: f32,
     a: f32,
@@ -20,7 +20,7 @@ pub struct CentredConic {
 impl CentredConic {
     /// Re-centres an ellipse's conic (its linear terms vanish about the centre) and scales it
     /// to 1 on the rim.
-    pub fn new(e: &Ellipse) -> Self {
+    pub(crate) fn new(e: &Ellipse) -> Self {
         let m = &e.conic;
         let (u0, v0) = (e.centre[0], e.centre[1]);
         let x = nalgebra::Vector3::new(u0, v0, 1.0);
@@ -46,7 +46,7 @@ impl CentredConic {
     /// estimate `(rho - 1) / |grad rho|` of the "elliptical radius" `rho = sqrt(q)`, exact for
     /// a circle at any distance and for an ellipse on its axes.
     #[inline(always)]
-    pub fn signed_distance(&self, u: f32, v: f32) -> f32 {
+    pub(crate) fn signed_distance(&self, u: f32, v: f32) -> f32 {
         let (x, y) = (u - self.u0, v - self.v0);
         let (gx, gy) = (self.a * x + self.b * y, self.b * x + self.c * y);
         let q = x * gx + y * gy;

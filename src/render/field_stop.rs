@@ -6,7 +6,7 @@ const VIGNETTE: f32 = 0.2;
 
 /// The field stop's per-pixel gains, precomputed once per renderer.
 #[derive(Debug, Clone)]
-pub struct FieldStop {
+pub(crate) struct FieldStop {
     size: usize,
     /// 255 x edge coverage x vignetting, per pixel.
     gain: Vec<f32>,
@@ -18,7 +18,7 @@ pub struct FieldStop {
 
 impl FieldStop {
     /// A stop of `radius_px` about the image centre, with or without vignetting.
-    pub fn new(size: usize, radius_px: f64, vignette: bool) -> Self {
+    pub(crate) fn new(size: usize, radius_px: f64, vignette: bool) -> Self {
         let c = size as f64 / 2.0;
         let mut gain = vec![0f32; size * size];
         let mut cover = vec![0f32; size * size];
@@ -55,19 +55,19 @@ impl FieldStop {
 
     /// Columns `[a, b)` of row `j` that the stop lets through.
     #[inline]
-    pub fn visible(&self, j: usize) -> (usize, usize) {
+    pub(crate) fn visible(&self, j: usize) -> (usize, usize) {
         self.visible[j]
     }
 
     /// Row `j` of the per-pixel gain: 255 x edge coverage x vignetting.
     #[inline]
-    pub fn gain_row(&self, j: usize) -> &[f32] {
+    pub(crate) fn gain_row(&self, j: usize) -> &[f32] {
         &self.gain[j * self.size..(j + 1) * self.size]
     }
 
     /// Row `j` of the edge coverage, [0, 1] (the stop blocks the noise too).
     #[inline]
-    pub fn cover_row(&self, j: usize) -> &[f32] {
+    pub(crate) fn cover_row(&self, j: usize) -> &[f32] {
         &self.cover[j * self.size..(j + 1) * self.size]
     }
 }

@@ -31,7 +31,7 @@ const DISC_EDGE_MM: f64 = 0.06;
 /// Where texels lie: texel `(i, j)` has its centre at `origin + (i + 0.5, j + 0.5) * texel`
 /// mm from the pole (`j` along +y).
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TexelGrid {
+pub(crate) struct TexelGrid {
     pub n: usize,
     pub origin_mm: f64,
     pub texel_mm: f64,
@@ -40,12 +40,12 @@ pub struct TexelGrid {
 impl TexelGrid {
     /// Centre of texel `i` along either axis, mm from the pole.
     #[inline]
-    pub fn centre_mm(&self, i: usize) -> f64 {
+    pub(crate) fn centre_mm(&self, i: usize) -> f64 {
         self.origin_mm + (i as f64 + 0.5) * self.texel_mm
     }
 
     /// Texel indices whose centres may lie within `[lo, hi]` mm (clamped to `0..n`).
-    pub fn range(&self, lo: f64, hi: f64) -> std::ops::Range<usize> {
+    pub(crate) fn range(&self, lo: f64, hi: f64) -> std::ops::Range<usize> {
         let to = |x: f64| (x - self.origin_mm) / self.texel_mm - 0.5;
         let a = to(lo).floor().clamp(0.0, self.n as f64) as usize;
         let b = (to(hi).ceil() + 1.0).clamp(0.0, self.n as f64) as usize;
@@ -85,7 +85,7 @@ pub(crate) struct OpticDisc {
 
 /// Everything random about one episode's fundus.
 #[derive(Debug, Clone)]
-pub struct FundusRecipe {
+pub(crate) struct FundusRecipe {
     base: [f32; 3],
     /// `None`: a plain fundus of the base colour.
     detail: Option<Detail>,
@@ -101,7 +101,7 @@ struct Detail {
 impl FundusRecipe {
     /// Draws the episode's fundus from `seed`, over `span_mm` around the pole. With `detail`
     /// false it is the plain base colour (no mottling, macula, disc or vessels).
-    pub fn new(seed: u64, span_mm: f64, detail: bool) -> Self {
+    pub(crate) fn new(seed: u64, span_mm: f64, detail: bool) -> Self {
         let mut rng = FoveaRng::seed_from_u64(seed);
         let pigment = uniform(&mut rng, [0.9, 1.1]) as f32;
         let base = [
@@ -141,7 +141,7 @@ impl FundusRecipe {
 
     /// Bounding boxes `[x0, y0, x1, y1]` (mm from the pole) of what each vessel segment
     /// paints on a grid of `texel_mm`, in segment order: lets a caller bin them into tiles.
-    pub fn vessel_boxes(&self, texel_mm: f64) -> Vec<[f64; 4]> {
+    pub(crate) fn vessel_boxes(&self, texel_mm: f64) -> Vec<[f64; 4]> {
         self.detail.as_ref().map_or(Vec::new(), |d| {
             d.vessels.iter().map(|s| s.bbox(texel_mm)).collect()
         })
@@ -151,7 +151,7 @@ impl FundusRecipe {
     /// `grid.n`, the whole texture). `vessels`: the indices (into [`Self::vessel_boxes`]) of
     /// the segments that may touch the rectangle, or `None` to test them all. `scratch` is
     /// reused between calls.
-    pub fn paint(
+    pub(crate) fn paint(
         &self,
         grid: &TexelGrid,
         (i0, i1): (usize, usize),

@@ -17,7 +17,7 @@ use super::conic::CentredConic;
 use crate::geometry::{Ellipse, Pinhole, Point3};
 
 /// Marker albedo: light green, unlike anything in a fundus.
-pub const MARKER_RGB: [f32; 3] = [0.62, 1.0, 0.64];
+pub(crate) const MARKER_RGB: [f32; 3] = [0.62, 1.0, 0.64];
 /// Shaft albedo: brushed steel.
 const SHAFT_RGB: [f32; 3] = [0.56, 0.58, 0.62];
 /// Camera-frame depth at which the shaft is clipped before projection, mm.
@@ -25,7 +25,7 @@ const NEAR_MM: f64 = 1.0;
 
 /// Premultiplied RGBA, `size * size * 4` floats, row-major; cleared every frame.
 #[derive(Debug, Clone)]
-pub struct Layer {
+pub(crate) struct Layer {
     pub size: usize,
     pub rgba: Vec<f32>,
     /// Rows `[first, last)` touched since the last clear (so clearing is cheap).
@@ -33,7 +33,7 @@ pub struct Layer {
 }
 
 impl Layer {
-    pub fn new(size: usize) -> Self {
+    pub(crate) fn new(size: usize) -> Self {
         Layer {
             size,
             rgba: vec![0.0; size * size * 4],
@@ -42,7 +42,7 @@ impl Layer {
     }
 
     /// Clears what the previous frame drew.
-    pub fn clear(&mut self) {
+    pub(crate) fn clear(&mut self) {
         let (a, b) = self.dirty;
         if a < b {
             self.rgba[a * self.size * 4..b * self.size * 4].fill(0.0);
@@ -51,7 +51,7 @@ impl Layer {
     }
 
     /// Rows `[first, last)` that may hold anything (empty when `first >= last`).
-    pub fn dirty_rows(&self) -> (usize, usize) {
+    pub(crate) fn dirty_rows(&self) -> (usize, usize) {
         self.dirty
     }
 
@@ -71,7 +71,7 @@ impl Layer {
 
     /// Paints the marker disc (its exact image ellipse) in `rgb`, already lit, defocused by a
     /// box of `blur_px`.
-    pub fn draw_disc(&mut self, e: &Ellipse, rgb: [f32; 3], blur_px: f32) {
+    pub(crate) fn draw_disc(&mut self, e: &Ellipse, rgb: [f32; 3], blur_px: f32) {
         let c = CentredConic::new(e);
         let inv_ramp = 1.0 / (1.0 + 2.0 * blur_px.max(0.0));
         let reach = e.semi_major + 1.0 + blur_px as f64;
@@ -98,7 +98,7 @@ impl Layer {
     /// cross-section there (`base`, its image ellipse) is added, which is exactly what the
     /// cylinder looks like where it leaves the marker disc.
     #[allow(clippy::too_many_arguments)]
-    pub fn draw_shaft(
+    pub(crate) fn draw_shaft(
         &mut self,
         k: &Pinhole,
         a: &Point3,

@@ -6,7 +6,7 @@
 /// Tanner Helland's fit to the CIE blackbody colours (good to a few percent between 1,000 K and
 /// 40,000 K), which is all a tint needs: warm halogen light at 3,500 K comes out orange
 /// (1, 0.76, 0.55), xenon at 6,500 K nearly white.
-pub fn colour_temperature_rgb(kelvin: f64) -> [f32; 3] {
+pub(crate) fn colour_temperature_rgb(kelvin: f64) -> [f32; 3] {
     let t = kelvin.clamp(1000.0, 40000.0) / 100.0;
     let r = if t <= 66.0 {
         255.0
@@ -32,7 +32,7 @@ pub fn colour_temperature_rgb(kelvin: f64) -> [f32; 3] {
 
 /// The spot's relative intensity at squared distance `d2_mm2` from its centre, for a spot whose
 /// 1/e² radius is `radius_mm`: `exp(-2 d² / R²)`.
-pub fn spot_profile(d2_mm2: f64, radius_mm: f64) -> f64 {
+pub(crate) fn spot_profile(d2_mm2: f64, radius_mm: f64) -> f64 {
     (-2.0 * d2_mm2 / (radius_mm * radius_mm).max(1e-12)).exp()
 }
 
@@ -41,7 +41,7 @@ pub fn spot_profile(d2_mm2: f64, radius_mm: f64) -> f64 {
 /// a smooth gradient)
 /// and saves an `exp` per pixel.
 #[derive(Debug, Clone)]
-pub struct LightGrid {
+pub(crate) struct LightGrid {
     cells: usize,
     /// `(cells + 1)^2` node values, row-major.
     nodes: Vec<f32>,
@@ -52,10 +52,10 @@ pub struct LightGrid {
 
 impl LightGrid {
     /// Cells across the image.
-    pub const CELLS: usize = 24;
+    pub(crate) const CELLS: usize = 24;
 
     /// A grid for square frames of `size` pixels.
-    pub fn new(size: usize) -> Self {
+    pub(crate) fn new(size: usize) -> Self {
         let cells = Self::CELLS;
         let mut index = Vec::with_capacity(size);
         let mut weight = Vec::with_capacity(size);
@@ -74,12 +74,12 @@ impl LightGrid {
     }
 
     /// Pixel coordinate of node `i` (along either axis) for frames of `size` pixels.
-    pub fn node_px(&self, i: usize, size: usize) -> f64 {
+    pub(crate) fn node_px(&self, i: usize, size: usize) -> f64 {
         i as f64 * size as f64 / self.cells as f64
     }
 
     /// Fills the nodes from `f(u, v)` at the node positions, px.
-    pub fn fill(&mut self, size: usize, mut f: impl FnMut(f64, f64) -> f32) {
+    pub(crate) fn fill(&mut self, size: usize, mut f: impl FnMut(f64, f64) -> f32) {
         let n = self.cells + 1;
         for j in 0..n {
             for i in 0..n {
@@ -89,7 +89,7 @@ impl LightGrid {
     }
 
     /// The interpolated values along pixel row `row`, one per column, into `out`.
-    pub fn interpolate_row(&self, row: usize, out: &mut [f32]) {
+    pub(crate) fn interpolate_row(&self, row: usize, out: &mut [f32]) {
         let n = self.cells + 1;
         let c = self.index[row] as usize;
         let wv = self.weight[row];

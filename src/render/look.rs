@@ -8,11 +8,11 @@ use rand::Rng;
 
 /// Correlation time of the spot's drift, s: slow against the 10 Hz frame rate, like a surgeon's
 /// hand holding the light pipe.
-pub const DRIFT_TIME_CONSTANT_S: f64 = 3.0;
+pub(crate) const DRIFT_TIME_CONSTANT_S: f64 = 3.0;
 
 /// Draws one episode's look from the configured ranges. The spot offset's direction is uniform
 /// and its distance uniform in `spot_offset_mm`; every other field is uniform in its range.
-pub fn draw_look(
+pub(crate) fn draw_look(
     lighting: &LightingConfig,
     optics: &OpticsConfig,
     rng: &mut FoveaRng,
@@ -36,7 +36,8 @@ pub fn draw_look(
 
 /// Flat white light (ambient 1, no spot, no shadow, no noise, focus on the retina): for tests
 /// and for users who want the geometry without the photometry.
-pub fn plain_look(fundus_seed: u64) -> LookParams {
+#[cfg(test)]
+pub(crate) fn plain_look(fundus_seed: u64) -> LookParams {
     LookParams {
         fundus_seed,
         light_spot_x_mm: 0.0,
@@ -54,7 +55,7 @@ pub fn plain_look(fundus_seed: u64) -> LookParams {
 /// An Ornstein-Uhlenbeck drift of the spot centre, mm, per axis, sampled exactly at the frame
 /// times it is asked for. Its 2-D RMS displacement is `rms_mm`.
 #[derive(Debug, Clone)]
-pub struct SpotDrift {
+pub(crate) struct SpotDrift {
     sigma_axis_mm: f64,
     offset_mm: [f64; 2],
     last_time_s: Option<f64>,
@@ -62,7 +63,7 @@ pub struct SpotDrift {
 
 impl SpotDrift {
     /// Starts the drift from its stationary distribution (so the first frame is typical).
-    pub fn new(rms_mm: f64, rng: &mut FoveaRng) -> Self {
+    pub(crate) fn new(rms_mm: f64, rng: &mut FoveaRng) -> Self {
         let sigma_axis_mm = rms_mm.max(0.0) / std::f64::consts::SQRT_2;
         let offset_mm = [sigma_axis_mm * gaussian(rng), sigma_axis_mm * gaussian(rng)];
         SpotDrift {
@@ -74,7 +75,7 @@ impl SpotDrift {
 
     /// Advances the drift to `time_s` and returns the offset, mm. The first call only records
     /// the time; a time that does not advance leaves the offset unchanged.
-    pub fn advance(&mut self, time_s: f64, rng: &mut FoveaRng) -> [f64; 2] {
+    pub(crate) fn advance(&mut self, time_s: f64, rng: &mut FoveaRng) -> [f64; 2] {
         if let Some(last) = self.last_time_s {
             let dt = time_s - last;
             if dt > 0.0 {

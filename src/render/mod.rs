@@ -25,19 +25,21 @@
 //! look is drawn and the fundus tiles a frame needs are painted once. See the `timing` test.
 
 mod conic;
-pub mod field_stop;
-pub mod fundus;
-pub mod instrument;
-pub mod lighting;
-pub mod look;
-pub mod noise;
+pub(crate) mod field_stop;
+pub(crate) mod fundus;
+pub(crate) mod instrument;
+pub(crate) mod lighting;
+pub(crate) mod look;
+pub(crate) mod noise;
 mod png;
-pub mod retina;
-pub mod shadow;
-pub mod texture;
+pub(crate) mod retina;
+pub(crate) mod shadow;
+pub(crate) mod texture;
 
-pub use self::png::{decode_png, decode_rgb, encode_png, DecodeError, Decoded};
-pub use look::{draw_look, plain_look};
+pub(crate) use self::png::{decode_png, decode_rgb, encode_png, DecodeError};
+pub(crate) use look::draw_look;
+#[cfg(test)]
+pub(crate) use look::plain_look;
 
 use crate::dataset::record::{LookParams, PixelLabels};
 use crate::geometry::{project_disc, Ellipse, Pinhole, Point3};
@@ -71,7 +73,7 @@ pub enum RenderError {
 
 /// One rendered frame.
 #[derive(Debug, Clone, PartialEq)]
-pub struct RenderedFrame {
+pub(crate) struct RenderedFrame {
     /// `size * size * 3` bytes, RGB, row-major, top row first.
     pub rgb: Vec<u8>,
     /// The look of this frame: the episode's draws with the spot's drift applied (spot centre
@@ -84,7 +86,7 @@ pub struct RenderedFrame {
 /// Which effects a renderer applies. The pipeline uses [`Effects::ALL`]; tests and users who
 /// want clean geometry switch some off.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Effects {
+pub(crate) struct Effects {
     /// Sensor noise.
     pub noise: bool,
     /// Defocus of the retina and instrument by their distances to the focal plane.
@@ -103,7 +105,7 @@ pub struct Effects {
 
 impl Effects {
     /// Everything: what the pipeline renders.
-    pub const ALL: Effects = Effects {
+    pub(crate) const ALL: Effects = Effects {
         noise: true,
         defocus: true,
         shadow: true,
@@ -113,7 +115,8 @@ impl Effects {
         shaft: true,
     };
     /// Nothing but flat geometry: uniform fundus, marker disc only, no shadow, blur or noise.
-    pub const NONE: Effects = Effects {
+    #[cfg(test)]
+    pub(crate) const NONE: Effects = Effects {
         noise: false,
         defocus: false,
         shadow: false,
@@ -125,13 +128,14 @@ impl Effects {
 }
 
 /// The microscope's camera intrinsics for a render configuration.
-pub fn pinhole(render: &RenderConfig, microscope: &MicroscopeConfig) -> Pinhole {
+pub(crate) fn pinhole(render: &RenderConfig, microscope: &MicroscopeConfig) -> Pinhole {
     Pinhole::from_fov(render.resolution, microscope.field_of_view_deg.to_radians())
 }
 
 /// Where the marker images: the projection of its centre and its ellipse (full axis lengths).
 /// Fields are NaN where undefined (marker behind the lens, or its disc seen edge-on).
-pub fn pixel_labels(k: &Pinhole, snap: &SceneSnapshot) -> PixelLabels {
+#[cfg(test)]
+pub(crate) fn pixel_labels(k: &Pinhole, snap: &SceneSnapshot) -> PixelLabels {
     labels(k, snap, marker_ellipse(k, snap).as_ref())
 }
 
@@ -169,7 +173,7 @@ fn labels(k: &Pinhole, snap: &SceneSnapshot, e: Option<&Ellipse>) -> PixelLabels
 /// Renders one episode's frames. Holds the episode's look, fundus texture, random streams and
 /// every buffer a frame needs, so rendering allocates only the output image.
 #[derive(Debug, Clone)]
-pub struct Renderer {
+pub(crate) struct Renderer {
     k: Pinhole,
     size: usize,
     effects: Effects,
@@ -195,7 +199,7 @@ impl Renderer {
     ///
     /// `render.resolution` must be at least 1 (a pipeline file asks more:
     /// `pipeline::limits::RESOLUTION_PX`).
-    pub fn new(render: &RenderConfig, microscope: &MicroscopeConfig, seed: u64) -> Self {
+    pub(crate) fn new(render: &RenderConfig, microscope: &MicroscopeConfig, seed: u64) -> Self {
         let mut rng = FoveaRng::seed_from_u64(seed);
         let look = draw_look(&render.lighting, &render.optics, &mut rng);
         Self::build(render, microscope, look, Effects::ALL, rng)
@@ -203,7 +207,8 @@ impl Renderer {
 
     /// A renderer with a given look and choice of effects (e.g. [`plain_look`] and
     /// [`Effects::NONE`] for clean geometry). `seed` seeds the drift and noise streams.
-    pub fn with_look(
+    #[cfg(test)]
+    pub(crate) fn with_look(
         render: &RenderConfig,
         microscope: &MicroscopeConfig,
         look: LookParams,
@@ -257,23 +262,8 @@ impl Renderer {
         }
     }
 
-    /// The episode's look (spot before drift).
-    pub fn look(&self) -> LookParams {
-        self.look
-    }
-
-    /// The camera intrinsics frames are rendered with.
-    pub fn pinhole(&self) -> Pinhole {
-        self.k
-    }
-
-    /// The effects this renderer applies.
-    pub fn effects(&self) -> Effects {
-        self.effects
-    }
-
     /// Renders the scene at one instant and advances the spot's drift to `snap.time_s`.
-    pub fn render(&mut self, snap: &SceneSnapshot) -> RenderedFrame {
+    pub(crate) fn render(&mut self, snap: &SceneSnapshot) -> RenderedFrame {
         let mut look = self.look;
         if self.effects.drift {
             let d = self.drift.advance(snap.time_s, &mut self.rng);

@@ -71,14 +71,14 @@ fn inverse_normal_cdf(p: f64) -> f64 {
 
 /// A per-episode stream of Gaussian noise triples.
 #[derive(Debug, Clone)]
-pub struct NoiseSource {
+pub(crate) struct NoiseSource {
     state: u64,
     table: &'static [f32; TABLE_LEN],
 }
 
 impl NoiseSource {
     /// A stream seeded from the episode's RNG.
-    pub fn new(seed: u64) -> Self {
+    pub(crate) fn new(seed: u64) -> Self {
         NoiseSource {
             state: seed,
             table: gaussian_table(),
@@ -95,7 +95,7 @@ impl NoiseSource {
 
     /// Three independent standard-normal draws (from one random word).
     #[inline(always)]
-    pub fn triple(&mut self) -> [f32; 3] {
+    pub(crate) fn triple(&mut self) -> [f32; 3] {
         let w = self.next_u64();
         let mask = (TABLE_LEN - 1) as u64;
         [

@@ -4,7 +4,7 @@
 use super::RenderError;
 
 /// Encodes a square RGB8 frame (`size * size * 3` bytes, row-major, top row first) as PNG.
-pub fn encode_png(rgb: &[u8], size: u32) -> Result<Vec<u8>, RenderError> {
+pub(crate) fn encode_png(rgb: &[u8], size: u32) -> Result<Vec<u8>, RenderError> {
     let side = size as usize;
     let expected = side * side * 3;
     if rgb.len() != expected || size == 0 {
@@ -27,7 +27,7 @@ pub fn encode_png(rgb: &[u8], size: u32) -> Result<Vec<u8>, RenderError> {
 
 /// Why a frame's PNG does not decode.
 #[derive(Debug, thiserror::Error)]
-pub enum DecodeError {
+pub(crate) enum DecodeError {
     #[error(transparent)]
     Png(#[from] png::DecodingError),
     #[error("expected an 8-bit RGB PNG, found {0}")]
@@ -35,14 +35,14 @@ pub enum DecodeError {
 }
 
 /// A decoded frame: RGB8 bytes, row-major, top row first.
-pub struct Decoded {
+pub(crate) struct Decoded {
     pub width: u32,
     pub height: u32,
     pub rgb: Vec<u8>,
 }
 
 /// Decodes one of fovea's frames (8-bit RGB), the one PNG decoder every reader of frames uses.
-pub fn decode_rgb(png_bytes: &[u8]) -> Result<Decoded, DecodeError> {
+pub(crate) fn decode_rgb(png_bytes: &[u8]) -> Result<Decoded, DecodeError> {
     let mut reader = png::Decoder::new(std::io::Cursor::new(png_bytes)).read_info()?;
     let size = reader
         .output_buffer_size()
@@ -64,7 +64,7 @@ pub fn decode_rgb(png_bytes: &[u8]) -> Result<Decoded, DecodeError> {
 }
 
 /// [`decode_rgb`]'s bytes, with the error as text.
-pub fn decode_png(png_bytes: &[u8]) -> Result<Vec<u8>, String> {
+pub(crate) fn decode_png(png_bytes: &[u8]) -> Result<Vec<u8>, String> {
     decode_rgb(png_bytes)
         .map(|d| d.rgb)
         .map_err(|e| e.to_string())

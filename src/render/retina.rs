@@ -16,7 +16,7 @@ use crate::scene::SceneSnapshot;
 /// Where pixel rays meet the retina plane. The world direction of the ray through `(u, v)` is
 /// linear in `(u, v)`: `du u + dv v + d0`.
 #[derive(Debug, Clone, Copy)]
-pub struct RayMap {
+pub(crate) struct RayMap {
     du: Vec3,
     dv: Vec3,
     d0: Vec3,
@@ -27,7 +27,7 @@ pub struct RayMap {
 }
 
 impl RayMap {
-    pub fn new(k: &Pinhole, snap: &SceneSnapshot) -> Self {
+    pub(crate) fn new(k: &Pinhole, snap: &SceneSnapshot) -> Self {
         let rot = snap.camera.world_from_camera.rotation.to_rotation_matrix();
         let r = rot.matrix();
         let du = r.column(0) / k.focal_px;
@@ -45,7 +45,7 @@ impl RayMap {
 
     /// Where the ray through `(u, v)` px meets the retina plane, mm from the pole; `None` if
     /// it never does.
-    pub fn hit(&self, u: f64, v: f64) -> Option<[f64; 2]> {
+    pub(crate) fn hit(&self, u: f64, v: f64) -> Option<[f64; 2]> {
         let d = self.du * u + self.dv * v + self.d0;
         let t = (self.plane_z - self.origin.z) / d.z;
         (t > 0.0 && t.is_finite()).then(|| {
@@ -58,7 +58,7 @@ impl RayMap {
 
     /// Bounding box `[x0, y0, x1, y1]` (mm from the pole) of the retina a `size`-px frame sees:
     /// the plane's image is a projective map of the frame, so its corners bound it.
-    pub fn visible_rect(&self, size: usize) -> Option<[f64; 4]> {
+    pub(crate) fn visible_rect(&self, size: usize) -> Option<[f64; 4]> {
         let s = size as f64;
         let mut b = [
             f64::INFINITY,
@@ -81,7 +81,7 @@ impl RayMap {
 
 /// What lights the retina this frame.
 #[derive(Debug, Clone, Copy)]
-pub struct Illumination {
+pub(crate) struct Illumination {
     /// Colour of the light times the exposure, per channel.
     pub tint: [f32; 3],
     pub ambient: f32,
@@ -90,7 +90,7 @@ pub struct Illumination {
 }
 
 impl Illumination {
-    pub fn new(look: &LookParams, exposure: f32) -> Self {
+    pub(crate) fn new(look: &LookParams, exposure: f32) -> Self {
         Illumination {
             tint: colour_temperature_rgb(look.light_colour_temperature_k).map(|c| c * exposure),
             ambient: look.light_ambient as f32,
@@ -102,7 +102,7 @@ impl Illumination {
 
 /// Everything one frame's retina shading needs, prepared once per frame.
 #[derive(Debug, Clone, Copy)]
-pub struct Shading<'a> {
+pub(crate) struct Shading<'a> {
     rays: RayMap,
     texture: TextureView<'a>,
     shadow: Option<Shadow>,
@@ -114,7 +114,7 @@ impl<'a> Shading<'a> {
     /// Prepares a frame: the spot's profile on `grid`, the shadow (if `shadow`; of the shaft
     /// too if `shaft`), and the fundus texels the frame sees, defocused by `blur_px`.
     #[allow(clippy::too_many_arguments)]
-    pub fn prepare(
+    pub(crate) fn prepare(
         k: &Pinhole,
         snap: &SceneSnapshot,
         look: &LookParams,
@@ -155,7 +155,7 @@ impl<'a> Shading<'a> {
     /// Shades the retina and composes the frame into `out` (`size * size * 3` bytes, zeros
     /// outside the field stop): retina under the instrument `layer`, times the stop's gain,
     /// plus the sensor noise (`sigma` grey levels) where the stop is open.
-    pub fn compose(
+    pub(crate) fn compose(
         &self,
         grid: &LightGrid,
         light_row: &mut [f32],

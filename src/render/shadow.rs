@@ -12,7 +12,7 @@ use crate::geometry::{project_disc, CameraPose, Pinhole, Point3};
 use crate::scene::SceneSnapshot;
 
 /// Height of the light above the retina plane, mm (a light pipe's tip inside the eye).
-pub const LIGHT_HEIGHT_MM: f64 = 8.0;
+pub(crate) const LIGHT_HEIGHT_MM: f64 = 8.0;
 /// Effective diameter of the light source, mm: sets the penumbra.
 const LIGHT_SIZE_MM: f64 = 0.8;
 /// Narrowest half-width of the soft shadow edge, mm (scatter in the retina).
@@ -24,7 +24,7 @@ const MAX_OCCLUDER_FRACTION: f64 = 0.75;
 /// Where the shadows fall this frame, in retina-plane mm relative to the eye's pole (the same
 /// coordinates the fundus texture uses).
 #[derive(Debug, Clone, Copy)]
-pub struct Shadow {
+pub(crate) struct Shadow {
     shaft: Option<Band>,
     disc: Option<(CentredConic, f32, [f32; 4])>,
     /// Bounding box `[x0, y0, x1, y1]` of both, mm; outside it there is no shadow.
@@ -51,7 +51,12 @@ impl Shadow {
     /// Casts the shadows of the shaft (if `with_shaft`) and of the marker disc from a light
     /// above the spot centre `spot_mm` (retina-plane mm relative to the pole). `blur_mm`
     /// widens every edge (the retina's defocus, in mm on the retina).
-    pub fn cast(snap: &SceneSnapshot, spot_mm: [f64; 2], with_shaft: bool, blur_mm: f64) -> Shadow {
+    pub(crate) fn cast(
+        snap: &SceneSnapshot,
+        spot_mm: [f64; 2],
+        with_shaft: bool,
+        blur_mm: f64,
+    ) -> Shadow {
         let plane_z = snap.retina_plane().z_mm;
         let (ex, ey) = (snap.eye_centre_mm.x, snap.eye_centre_mm.y);
         let light = Point3::new(ex + spot_mm[0], ey + spot_mm[1], plane_z + LIGHT_HEIGHT_MM);
@@ -137,12 +142,12 @@ impl Shadow {
     }
 
     /// Whether any shadow falls this frame.
-    pub fn is_empty(&self) -> bool {
+    pub(crate) fn is_empty(&self) -> bool {
         self.shaft.is_none() && self.disc.is_none()
     }
 
     /// Whether any shadow may fall on the segment `p -> q` (mm from the pole).
-    pub fn may_touch(&self, p: [f64; 2], q: [f64; 2]) -> bool {
+    pub(crate) fn may_touch(&self, p: [f64; 2], q: [f64; 2]) -> bool {
         let b = self.bbox.map(|x| x as f64);
         p[0].max(q[0]) >= b[0]
             && p[0].min(q[0]) <= b[2]
@@ -152,7 +157,7 @@ impl Shadow {
 
     /// Fraction of the light blocked at `(x, y)` mm from the pole, [0, 1].
     #[inline(always)]
-    pub fn occlusion(&self, x: f32, y: f32, light_xy: [f32; 2]) -> f32 {
+    pub(crate) fn occlusion(&self, x: f32, y: f32, light_xy: [f32; 2]) -> f32 {
         if x < self.bbox[0] || y < self.bbox[1] || x > self.bbox[2] || y > self.bbox[3] {
             return 0.0;
         }
@@ -183,7 +188,7 @@ impl Shadow {
 }
 
 /// The light's position in the plane relative to the pole, as [`Shadow::occlusion`] wants it.
-pub fn light_xy(spot_mm: [f64; 2]) -> [f32; 2] {
+pub(crate) fn light_xy(spot_mm: [f64; 2]) -> [f32; 2] {
     [spot_mm[0] as f32, spot_mm[1] as f32]
 }
 

@@ -6,7 +6,7 @@
 use super::fundus::{FundusRecipe, TexelGrid};
 
 /// Tile side, texels.
-pub const TILE: usize = 16;
+pub(crate) const TILE: usize = 16;
 /// Defocused copies kept (one per focus setting seen; the oldest goes first).
 const MAX_BLURRED: usize = 3;
 
@@ -67,7 +67,7 @@ impl std::fmt::Debug for Plane {
 
 /// The episode's fundus texture over `[-span/2, span/2]^2` mm around the pole.
 #[derive(Debug, Clone)]
-pub struct FundusTexture {
+pub(crate) struct FundusTexture {
     grid: TexelGrid,
     tiles: usize,
     recipe: FundusRecipe,
@@ -81,7 +81,7 @@ pub struct FundusTexture {
 
 /// Read access to one prepared layer, for per-pixel bilinear lookups.
 #[derive(Debug, Clone, Copy)]
-pub struct TextureView<'a> {
+pub(crate) struct TextureView<'a> {
     texels: &'a [[f32; 3]],
     n: usize,
     /// Largest texel coordinate a lookup may start from (`n - 1` less a hair).
@@ -97,7 +97,7 @@ impl TextureView<'_> {
     /// This is the renderer's innermost lookup, hence the explicit wrapping index arithmetic
     /// (the clamps already bound it) and one bounds check per texel row.
     #[inline(always)]
-    pub fn sample(&self, x_mm: f32, y_mm: f32) -> [f32; 3] {
+    pub(crate) fn sample(&self, x_mm: f32, y_mm: f32) -> [f32; 3] {
         // Branch-free clamps (minss/maxss); NaN goes to 0.
         let clamp = |f: f32| {
             if f > 0.0 {
@@ -135,7 +135,7 @@ impl TextureView<'_> {
 impl FundusTexture {
     /// A texture of about `texels` per side (rounded up to whole tiles) over `span_mm`; nothing
     /// is painted yet.
-    pub fn new(recipe: FundusRecipe, span_mm: f64, texels: usize) -> Self {
+    pub(crate) fn new(recipe: FundusRecipe, span_mm: f64, texels: usize) -> Self {
         let tiles = texels.div_ceil(TILE).max(1);
         let n = tiles * TILE;
         let grid = TexelGrid {
@@ -168,14 +168,14 @@ impl FundusTexture {
     }
 
     /// Side of one texel, mm.
-    pub fn texel_size_mm(&self) -> f64 {
+    pub(crate) fn texel_size_mm(&self) -> f64 {
         self.grid.texel_mm
     }
 
     /// Paints (if not yet done) the texels bilinear lookups inside `rect_mm` = `[x0, y0, x1,
     /// y1]` (mm from the pole; `None`: everywhere) need, defocused by a box of `blur` texels,
     /// and returns that layer for sampling.
-    pub fn prepare(&mut self, rect_mm: Option<[f64; 4]>, blur: usize) -> TextureView<'_> {
+    pub(crate) fn prepare(&mut self, rect_mm: Option<[f64; 4]>, blur: usize) -> TextureView<'_> {
         let tiles = self.tile_range(rect_mm);
         if blur == 0 {
             self.paint_sharp(tiles);

@@ -5,7 +5,7 @@ use crate::pipeline::config::MicroscopeConfig;
 
 /// One action: a name and the field-of-view displacement it commands in the retina plane, mm.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Action {
+pub(crate) struct Action {
     pub name: &'static str,
     pub delta_mm: [f64; 2],
 }
@@ -18,7 +18,7 @@ pub struct ActionSet {
 
 impl ActionSet {
     /// The paper's four moves of `step_mm`, in this order: +x, -x, +y, -y; then `stay` if asked.
-    pub fn new(step_mm: f64, stay: bool) -> Self {
+    pub(crate) fn new(step_mm: f64, stay: bool) -> Self {
         let mut actions = vec![
             Action {
                 name: "fov_plus_x",
@@ -46,28 +46,24 @@ impl ActionSet {
         ActionSet { actions }
     }
 
-    pub fn from_config(m: &MicroscopeConfig) -> Self {
+    pub(crate) fn from_config(m: &MicroscopeConfig) -> Self {
         Self::new(m.action_step_mm, m.stay_action)
     }
 
-    pub fn len(&self) -> usize {
+    pub(crate) fn len(&self) -> usize {
         self.actions.len()
     }
 
-    pub fn is_empty(&self) -> bool {
-        self.actions.is_empty()
-    }
-
-    pub fn get(&self, index: usize) -> Option<&Action> {
+    pub(crate) fn get(&self, index: usize) -> Option<&Action> {
         self.actions.get(index)
     }
 
-    pub fn iter(&self) -> impl Iterator<Item = &Action> {
+    pub(crate) fn iter(&self) -> impl Iterator<Item = &Action> {
         self.actions.iter()
     }
 
     /// Action names in index order (written to dataset metadata).
-    pub fn names(&self) -> Vec<String> {
+    pub(crate) fn names(&self) -> Vec<String> {
         self.actions.iter().map(|a| a.name.to_string()).collect()
     }
 }

@@ -10,7 +10,7 @@ use rand::Rng;
 /// Rolls out episode `episode` (seeded from the pipeline `seed`) with the configured behaviour
 /// policy and returns its rows: one per observation, the last with no action (see
 /// `dataset::record` for the transition convention).
-pub fn record_episode(
+pub(crate) fn record_episode(
     cfg: &SimulateConfig,
     seed: u64,
     episode: u32,

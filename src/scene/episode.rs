@@ -26,7 +26,7 @@ const REFERENCE_PX: u32 = 1024;
 
 /// What one control step did.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StepOutcome {
+pub(crate) struct StepOutcome {
     /// Eq. 8: minus the marker-to-field-of-view-centre distance in the retina plane, mm.
     pub reward: f64,
     pub terminated: bool,
@@ -36,7 +36,7 @@ pub struct StepOutcome {
 }
 
 /// A running episode.
-pub struct Simulation {
+pub(crate) struct Simulation {
     cfg: SimulateConfig,
     actions: ActionSet,
     physics: SurgicalPhysics,
@@ -57,7 +57,7 @@ pub struct Simulation {
 
 impl Simulation {
     /// Sets up episode `episode` of a pipeline seeded with `seed`.
-    pub fn new(cfg: &SimulateConfig, seed: u64, episode: u64) -> Self {
+    pub(crate) fn new(cfg: &SimulateConfig, seed: u64, episode: u64) -> Self {
         let mut rng = episode_rng(seed, "scene", episode);
         let retina_radius_mm = cfg.eye.radius_mm - cfg.eye.wall_thickness_mm;
         let azimuth = uniform(&mut rng, cfg.instrument.trocar_azimuth_deg).to_radians();
@@ -120,15 +120,11 @@ impl Simulation {
         sim
     }
 
-    pub fn actions(&self) -> &ActionSet {
+    pub(crate) fn actions(&self) -> &ActionSet {
         &self.actions
     }
 
-    pub fn params(&self) -> SceneParams {
-        self.params
-    }
-
-    pub fn eye_centre(&self) -> Point3 {
+    pub(crate) fn eye_centre(&self) -> Point3 {
         Point3::from(self.eye_offset)
     }
 
@@ -153,7 +149,7 @@ impl Simulation {
     }
 
     /// The camera's pose, from the arm's last link and the camera mount.
-    pub fn camera(&self) -> CameraPose {
+    pub(crate) fn camera(&self) -> CameraPose {
         let mount = CameraPose::looking_down(Point3::origin()).world_from_camera;
         CameraPose {
             world_from_camera: self.physics.arm_head_pose() * mount,
@@ -161,7 +157,7 @@ impl Simulation {
     }
 
     /// The scene's geometry now.
-    pub fn snapshot(&self) -> SceneSnapshot {
+    pub(crate) fn snapshot(&self) -> SceneSnapshot {
         let (tip, axis) = self.physics.tip_and_axis();
         let i = &self.cfg.instrument;
         SceneSnapshot {
@@ -180,7 +176,7 @@ impl Simulation {
     }
 
     /// Where the optical axis meets the retina plane (Eq. 8's `p_arm`), mm.
-    pub fn fov_centre(&self, snap: &SceneSnapshot) -> [f64; 2] {
+    pub(crate) fn fov_centre(&self, snap: &SceneSnapshot) -> [f64; 2] {
         let cam = snap.camera;
         snap.retina_plane()
             .intersect_ray(&cam.position(), &cam.optical_axis())
@@ -189,14 +185,14 @@ impl Simulation {
 
     /// The marker centre relative to the field-of-view centre in the retina plane (Eq. 8's
     /// `p_instrument - p_arm` as a vector), mm.
-    pub fn marker_offset_mm(&self, snap: &SceneSnapshot) -> [f64; 2] {
+    pub(crate) fn marker_offset_mm(&self, snap: &SceneSnapshot) -> [f64; 2] {
         let m = snap.retina_plane().project(&snap.marker_centre_mm);
         let c = self.fov_centre(snap);
         [m[0] - c[0], m[1] - c[1]]
     }
 
     /// Eq. 8's distance for a snapshot, mm.
-    pub fn centring_error_mm(&self, snap: &SceneSnapshot) -> f64 {
+    pub(crate) fn centring_error_mm(&self, snap: &SceneSnapshot) -> f64 {
         plane_distance_mm(
             snap.retina_plane().project(&snap.marker_centre_mm),
             self.fov_centre(snap),
@@ -204,7 +200,7 @@ impl Simulation {
     }
 
     /// Whether the marker centre images inside the field stop.
-    pub fn marker_visible(&self, snap: &SceneSnapshot) -> bool {
+    pub(crate) fn marker_visible(&self, snap: &SceneSnapshot) -> bool {
         snap.camera.sees(
             &self.reference,
             self.cfg.microscope.field_stop_fraction,
@@ -213,7 +209,7 @@ impl Simulation {
     }
 
     /// The oracle's action now.
-    pub fn oracle_action(&self) -> usize {
+    pub(crate) fn oracle_action(&self) -> usize {
         let snap = self.snapshot();
         oracle_action(
             &self.actions,
@@ -224,22 +220,18 @@ impl Simulation {
 
     /// Start time of the instrument's latest quick move, s (None before the first): lets an
     /// evaluation time the re-centring after one.
-    pub fn last_quick_move_s(&self) -> Option<f64> {
+    pub(crate) fn last_quick_move_s(&self) -> Option<f64> {
         self.motion.last_quick_move_s
     }
 
-    pub fn step_index(&self) -> u32 {
-        self.step
-    }
-
-    pub fn is_done(&self) -> bool {
+    pub(crate) fn is_done(&self) -> bool {
         self.done
     }
 
     /// Applies an action (an index into `actions()`) and advances one control step.
     /// Stepping a finished episode, or with an out-of-range action, is a programming error and
     /// panics.
-    pub fn step(&mut self, action: usize) -> StepOutcome {
+    pub(crate) fn step(&mut self, action: usize) -> StepOutcome {
         assert!(!self.done, "step() on a finished episode");
         let a = self
             .actions
@@ -294,7 +286,7 @@ impl Simulation {
 
     /// The current state as a dataset row, without the transition fields (action, reward,
     /// terminated, truncated), which the caller fills once the step is taken.
-    pub fn state_record(&self, episode: u32, split: Split) -> StateRecord {
+    pub(crate) fn state_record(&self, episode: u32, split: Split) -> StateRecord {
         let snap = self.snapshot();
         let cam = snap.camera;
         let tip_cam = cam.to_camera(&snap.tip_mm);
@@ -337,7 +329,7 @@ impl Simulation {
 }
 
 /// Rebuilds the geometric snapshot a state row describes (the render stage uses it).
-pub fn snapshot_from_record(cfg: &SimulateConfig, r: &StateRecord) -> SceneSnapshot {
+pub(crate) fn snapshot_from_record(cfg: &SimulateConfig, r: &StateRecord) -> SceneSnapshot {
     let p = |a: [f64; 3]| Point3::new(a[0], a[1], a[2]);
     let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
         r.camera_quat[0],

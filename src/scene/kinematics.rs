@@ -11,7 +11,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 
 /// The instrument's three joint coordinates.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RcmJoints {
+pub(crate) struct RcmJoints {
     /// Rotation about world z, rad.
     pub yaw_rad: f64,
     /// Rotation about the yawed y axis, rad (negative tilts the shaft towards +x of the yawed frame).
@@ -21,19 +21,20 @@ pub struct RcmJoints {
 }
 
 /// Orientation of the shaft frame (its local -z runs from the trocar to the tip).
-pub fn shaft_rotation(yaw_rad: f64, pitch_rad: f64) -> UnitQuaternion<f64> {
+pub(crate) fn shaft_rotation(yaw_rad: f64, pitch_rad: f64) -> UnitQuaternion<f64> {
     UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_rad)
         * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), pitch_rad)
 }
 
 /// Tip position for joint coordinates (forward kinematics).
-pub fn rcm_tip(trocar: &Point3, j: &RcmJoints) -> Point3 {
+#[cfg(test)]
+pub(crate) fn rcm_tip(trocar: &Point3, j: &RcmJoints) -> Point3 {
     trocar + shaft_rotation(j.yaw_rad, j.pitch_rad) * Vec3::new(0.0, 0.0, -j.depth_mm)
 }
 
 /// Joint coordinates that put the tip at `tip` (inverse kinematics). The shaft must point into
 /// the eye (downwards, `tip.z < trocar.z`), which the pars-plana geometry guarantees.
-pub fn rcm_joints(trocar: &Point3, tip: &Point3) -> RcmJoints {
+pub(crate) fn rcm_joints(trocar: &Point3, tip: &Point3) -> RcmJoints {
     let v = tip - trocar;
     let depth = v.norm();
     let d = v / depth.max(1e-12);
@@ -49,7 +50,7 @@ pub fn rcm_joints(trocar: &Point3, tip: &Point3) -> RcmJoints {
 
 /// A point on the sphere of radius `r` about `centre` at polar angle `polar_rad` from +z and
 /// azimuth `azimuth_rad` from +x: where the trocar sits on the sclera.
-pub fn sphere_point(centre: &Point3, r: f64, polar_rad: f64, azimuth_rad: f64) -> Point3 {
+pub(crate) fn sphere_point(centre: &Point3, r: f64, polar_rad: f64, azimuth_rad: f64) -> Point3 {
     centre
         + Vec3::new(
             r * polar_rad.sin() * azimuth_rad.cos(),
@@ -59,7 +60,7 @@ pub fn sphere_point(centre: &Point3, r: f64, polar_rad: f64, azimuth_rad: f64) -
 }
 
 /// Signed distance from a point inside the eye to the retina sphere, mm (negative: beyond it).
-pub fn retina_distance_mm(eye_centre: &Point3, retina_radius_mm: f64, p: &Point3) -> f64 {
+pub(crate) fn retina_distance_mm(eye_centre: &Point3, retina_radius_mm: f64, p: &Point3) -> f64 {
     retina_radius_mm - (p - eye_centre).norm()
 }
 

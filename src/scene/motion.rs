@@ -10,7 +10,7 @@ use crate::rng::{gaussian, uniform, unit, FoveaRng};
 
 /// Per-episode draws that shape the motion.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct MotionParams {
+pub(crate) struct MotionParams {
     pub wander_speed_mm_s: f64,
     pub tremor_hz: f64,
     pub tremor_amplitude_mm: f64,
@@ -20,7 +20,7 @@ pub struct MotionParams {
 }
 
 impl MotionParams {
-    pub fn draw(cfg: &InstrumentConfig, rng: &mut FoveaRng) -> Self {
+    pub(crate) fn draw(cfg: &InstrumentConfig, rng: &mut FoveaRng) -> Self {
         let dir = Vec3::new(gaussian(rng), gaussian(rng), 0.5 * gaussian(rng));
         let dir = if dir.norm() > 1e-9 {
             dir.normalize()
@@ -47,7 +47,7 @@ struct QuickMove {
 }
 
 /// Minimum-jerk profile: 0 at s=0, 1 at s=1, zero velocity and acceleration at both ends.
-pub fn minimum_jerk(s: f64) -> f64 {
+pub(crate) fn minimum_jerk(s: f64) -> f64 {
     let s = s.clamp(0.0, 1.0);
     s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
@@ -55,7 +55,7 @@ pub fn minimum_jerk(s: f64) -> f64 {
 /// The motion generator's state. `base` is the marker's smooth position relative to the eye
 /// centre: (x, y) in the retina plane and z as height above the retina plane.
 #[derive(Debug, Clone)]
-pub struct InstrumentMotion {
+pub(crate) struct InstrumentMotion {
     cfg: InstrumentConfig,
     pub params: MotionParams,
     base: Vec3,
@@ -68,7 +68,7 @@ pub struct InstrumentMotion {
 impl InstrumentMotion {
     /// Starts with the marker at `(0, 0)` above the pole (the centre of the view) at a height
     /// drawn from the configured range.
-    pub fn new(cfg: &InstrumentConfig, rng: &mut FoveaRng) -> Self {
+    pub(crate) fn new(cfg: &InstrumentConfig, rng: &mut FoveaRng) -> Self {
         let params = MotionParams::draw(cfg, rng);
         let h = uniform(rng, cfg.marker_height_mm);
         InstrumentMotion {
@@ -82,7 +82,7 @@ impl InstrumentMotion {
     }
 
     /// Advances by `dt_s` to time `t_s` (the time at the end of the step).
-    pub fn advance(&mut self, t_s: f64, dt_s: f64, rng: &mut FoveaRng) {
+    pub(crate) fn advance(&mut self, t_s: f64, dt_s: f64, rng: &mut FoveaRng) {
         let c = &self.cfg;
         let tau = c.wander_time_constant_s.max(1e-6);
         // Per-axis RMS speed so that the 3-D RMS speed is the drawn one; height moves less.
@@ -154,7 +154,7 @@ impl InstrumentMotion {
     }
 
     /// The tremor displacement at time `t_s`, mm.
-    pub fn tremor(&self, t_s: f64) -> Vec3 {
+    pub(crate) fn tremor(&self, t_s: f64) -> Vec3 {
         let p = &self.params;
         let s = (std::f64::consts::TAU * p.tremor_hz * t_s + p.tremor_phase_rad).sin();
         Vec3::from(p.tremor_direction) * (p.tremor_amplitude_mm * s)
@@ -162,13 +162,8 @@ impl InstrumentMotion {
 
     /// The marker's set-point relative to the eye centre at time `t_s`: wander, quick moves and
     /// tremor; (x, y) in the retina plane, z as height above the retina plane.
-    pub fn marker_setpoint(&self, t_s: f64) -> Vec3 {
+    pub(crate) fn marker_setpoint(&self, t_s: f64) -> Vec3 {
         self.base + self.tremor(t_s)
-    }
-
-    /// Whether a quick move is under way.
-    pub fn in_quick_move(&self) -> bool {
-        self.quick.is_some()
     }
 }
 

@@ -13,11 +13,11 @@ use super::action::ActionSet;
 use crate::geometry::plane_distance_mm;
 
 /// Two predicted distances closer than this are a tie, mm (1 nm).
-pub const TIE_TOLERANCE_MM: f64 = 1e-6;
+pub(crate) const TIE_TOLERANCE_MM: f64 = 1e-6;
 
 /// The oracle action for a marker at `marker_mm` and a field-of-view centre at `fov_mm`, both in
 /// the retina plane (mm).
-pub fn oracle_action(actions: &ActionSet, marker_mm: [f64; 2], fov_mm: [f64; 2]) -> usize {
+pub(crate) fn oracle_action(actions: &ActionSet, marker_mm: [f64; 2], fov_mm: [f64; 2]) -> usize {
     let mut best = 0;
     let mut best_d = f64::INFINITY;
     for (i, a) in actions.iter().enumerate() {

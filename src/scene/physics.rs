@@ -59,7 +59,7 @@ fn link(at: Vector, rot: Rotation, mass: f32, inertia: f32) -> RigidBodyBuilder 
 /// The joints of the microscope arm that fovea drives: x and y translation of the field of
 /// view, focus translation and head tilt (the paper's "last four joints").
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ArmJoints {
+pub(crate) struct ArmJoints {
     pub x_mm: f64,
     pub y_mm: f64,
     pub focus_mm: f64,
@@ -68,7 +68,7 @@ pub struct ArmJoints {
 
 /// Tuning of the physical model.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PhysicsParams {
+pub(crate) struct PhysicsParams {
     /// Physics time step, s.
     pub dt_s: f64,
     /// The arm's servo natural frequency, Hz.
@@ -80,7 +80,7 @@ pub struct PhysicsParams {
 }
 
 /// The rapier world and the handles fovea needs.
-pub struct SurgicalPhysics {
+pub(crate) struct SurgicalPhysics {
     world: PhysicsWorld,
     params: PhysicsParams,
     home_mm: Point3,
@@ -108,7 +108,12 @@ const SHAFT_MASS: f32 = 0.01;
 impl SurgicalPhysics {
     /// Builds the scene with the arm at `home_mm` (the camera's lens centre at home) and the
     /// instrument at joint coordinates `rcm` about `trocar_mm`.
-    pub fn new(params: PhysicsParams, home_mm: Point3, trocar_mm: Point3, rcm: RcmJoints) -> Self {
+    pub(crate) fn new(
+        params: PhysicsParams,
+        home_mm: Point3,
+        trocar_mm: Point3,
+        rcm: RcmJoints,
+    ) -> Self {
         let mut world = PhysicsWorld::new();
         world.gravity = Vector::ZERO;
         world.integration_parameters.dt = params.dt_s as f32;
@@ -204,7 +209,7 @@ impl SurgicalPhysics {
     }
 
     /// Sets the arm's joint position targets (clamped to the joint limits).
-    pub fn command_arm(&mut self, target: ArmJoints) {
+    pub(crate) fn command_arm(&mut self, target: ArmJoints) {
         let travel = self.params.arm_travel_mm;
         let t = ArmJoints {
             x_mm: target.x_mm.clamp(-travel, travel),
@@ -232,12 +237,12 @@ impl SurgicalPhysics {
     }
 
     /// The arm's current joint targets (after clamping).
-    pub fn arm_target(&self) -> ArmJoints {
+    pub(crate) fn arm_target(&self) -> ArmJoints {
         self.arm_target
     }
 
     /// Sets the instrument holder's joint targets and the trocar's position for the next step.
-    pub fn command_instrument(&mut self, trocar_mm: Point3, rcm: RcmJoints) {
+    pub(crate) fn command_instrument(&mut self, trocar_mm: Point3, rcm: RcmJoints) {
         if let Some(b) = self.world.bodies.get_mut(self.trocar_body) {
             b.set_next_kinematic_translation(v3(&trocar_mm.coords));
         }
@@ -255,7 +260,7 @@ impl SurgicalPhysics {
     }
 
     /// Advances the simulation by one physics step.
-    pub fn step(&mut self) {
+    pub(crate) fn step(&mut self) {
         self.world.step();
     }
 
@@ -268,12 +273,12 @@ impl SurgicalPhysics {
     }
 
     /// The last arm link's pose (the camera mount), world frame.
-    pub fn arm_head_pose(&self) -> Iso3 {
+    pub(crate) fn arm_head_pose(&self) -> Iso3 {
         self.pose(self.arm_bodies[3])
     }
 
     /// The arm's joint values as measured from the simulated links.
-    pub fn arm_joints(&self) -> ArmJoints {
+    pub(crate) fn arm_joints(&self) -> ArmJoints {
         let p: Vec<Iso3> = self.arm_bodies.iter().map(|h| self.pose(*h)).collect();
         let home = self.home_mm.coords;
         let rel_tilt = p[2].rotation.inverse() * p[3].rotation;
@@ -286,13 +291,13 @@ impl SurgicalPhysics {
     }
 
     /// The instrument tip and the unit shaft axis (tip towards trocar), world frame.
-    pub fn tip_and_axis(&self) -> (Point3, Vec3) {
+    pub(crate) fn tip_and_axis(&self) -> (Point3, Vec3) {
         let s = self.pose(self.shaft_body);
         (Point3::from(s.translation.vector), s.rotation * Vec3::z())
     }
 
     /// The trocar's current position, world frame.
-    pub fn trocar(&self) -> Point3 {
+    pub(crate) fn trocar(&self) -> Point3 {
         Point3::from(self.pose(self.trocar_body).translation.vector)
     }
 }

@@ -5,7 +5,7 @@ use crate::geometry::{CameraPose, Point3, RetinaPlane, Vec3};
 
 /// The scene's geometric state at one frame, world frame, millimetres.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SceneSnapshot {
+pub(crate) struct SceneSnapshot {
     /// Time since the episode started, s.
     pub time_s: f64,
     /// The microscope camera's pose (from the simulated arm).
@@ -34,7 +34,7 @@ pub struct SceneSnapshot {
 
 impl SceneSnapshot {
     /// The plane tangent to the retina at the posterior pole.
-    pub fn retina_plane(&self) -> RetinaPlane {
+    pub(crate) fn retina_plane(&self) -> RetinaPlane {
         RetinaPlane {
             z_mm: self.eye_centre_mm.z - self.retina_radius_mm,
         }
