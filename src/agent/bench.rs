@@ -72,7 +72,7 @@ fn round3(x: f64) -> f64 {
 }
 
 /// Median (mean of the middle two for an even count, as Python's `statistics.median`).
-pub fn median(v: &[f64]) -> f64 {
+pub(crate) fn median(v: &[f64]) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(f64::total_cmp);
     match s.len() {

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// Name of the state file that completes a checkpoint folder.
-pub const STATE_FILE: &str = "checkpoint.json";
+pub(crate) const STATE_FILE: &str = "checkpoint.json";
 const ONLINE: &str = "online.safetensors";
 const TARGET: &str = "target.safetensors";
 const REPLAY: &str = "replay.bin";
@@ -30,7 +30,7 @@ const FORMAT: u32 = 1;
 
 /// Why a checkpoint could not be written or read.
 #[derive(Debug, thiserror::Error)]
-pub enum CheckpointError {
+pub(crate) enum CheckpointError {
     #[error("{path}: {source}")]
     Io {
         path: PathBuf,
@@ -64,7 +64,7 @@ fn hash_file(path: &Path) -> Result<(u64, String), CheckpointError> {
 /// Where the training loop stands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Counters {
+pub(crate) struct Counters {
     /// Training episodes completed (the next one to play has this index).
     pub episodes_done: u32,
     /// Environment steps taken (transitions pushed), including offline pre-training ones only
@@ -86,7 +86,7 @@ struct State {
 }
 
 /// Everything a resumed run continues from.
-pub struct Resumed {
+pub(crate) struct Resumed {
     pub counters: Counters,
     pub online: QNet,
     pub target: QNet,
@@ -97,7 +97,7 @@ pub struct Resumed {
 }
 
 /// What looking for a checkpoint found.
-pub enum Found {
+pub(crate) enum Found {
     None,
     /// A complete checkpoint for another configuration (not resumed; removed by the caller's
     /// next save or by [`Checkpoints::clear`]).
@@ -108,7 +108,7 @@ pub enum Found {
 }
 
 /// The checkpoints of one train stage.
-pub struct Checkpoints {
+pub(crate) struct Checkpoints {
     parent: PathBuf,
     stage: String,
 }
@@ -116,7 +116,7 @@ pub struct Checkpoints {
 impl Checkpoints {
     /// Checkpoints of `stage`, kept beside its output folder in `parent`
     /// (`datasets/<pipeline>`).
-    pub fn new(parent: &Path, stage: &str) -> Self {
+    pub(crate) fn new(parent: &Path, stage: &str) -> Self {
         Checkpoints {
             parent: parent.to_path_buf(),
             stage: stage.to_string(),
@@ -150,7 +150,7 @@ impl Checkpoints {
     /// Writes a complete checkpoint after `counters.episodes_done` episodes, then removes the
     /// older ones. Returns its folder.
     #[allow(clippy::too_many_arguments)]
-    pub fn save(
+    pub(crate) fn save(
         &self,
         key: &str,
         counters: Counters,
@@ -213,7 +213,7 @@ impl Checkpoints {
     /// The newest complete checkpoint, loaded if its key is `key`. Incomplete folders (no state
     /// file: a crash while writing) are removed; a folder whose files do not match its state
     /// file is an error (something else changed it).
-    pub fn find(
+    pub(crate) fn find(
         &self,
         key: &str,
         net: &NetConfig,
@@ -264,7 +264,7 @@ impl Checkpoints {
 
     /// Removes every checkpoint of the stage (after its output is committed, or when starting
     /// over).
-    pub fn clear(&self) -> Result<(), CheckpointError> {
+    pub(crate) fn clear(&self) -> Result<(), CheckpointError> {
         for (_, f) in self.folders()? {
             std::fs::remove_dir_all(&f).map_err(io(&f))?;
         }

@@ -33,13 +33,13 @@ use std::sync::Arc;
 /// gets `penalty_mm` subtracted from its Eq. 8 reward, so losing the marker costs more than
 /// any distance.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Shaping {
+pub(crate) struct Shaping {
     pub penalty_mm: f64,
 }
 
 impl Shaping {
     /// The shaped reward of `t`, in place.
-    pub fn apply(&self, t: &mut Transition) {
+    pub(crate) fn apply(&self, t: &mut Transition) {
         if t.terminated {
             t.reward -= self.penalty_mm;
         }
@@ -49,14 +49,14 @@ impl Shaping {
 /// The scene the learner plays in: the simulate and render configurations and the scene seed
 /// of the training stream (`train-scenes`, disjoint from every dataset and evaluation scene).
 #[derive(Clone, Copy)]
-pub struct Scene<'a> {
+pub(crate) struct Scene<'a> {
     pub sim: &'a SimulateConfig,
     pub ren: &'a RenderConfig,
     pub scene_seed: u64,
 }
 
 /// What one played episode produced.
-pub struct Played {
+pub(crate) struct Played {
     pub episode: u32,
     pub transitions: Vec<Transition>,
     pub steps: Vec<StepRow>,
@@ -68,7 +68,7 @@ pub struct Played {
 }
 
 /// What the learner did with one episode's transitions.
-pub struct Learnt {
+pub(crate) struct Learnt {
     /// Mean training loss of the gradient steps taken (None: none taken).
     pub mean_loss: Option<f64>,
     /// Mean of the greedy steps' max Q and the gradient steps' batch mean max Q.
@@ -76,7 +76,7 @@ pub struct Learnt {
 }
 
 /// Labelled frames for evaluation: whole episodes, spread over the split, at most `max` frames.
-pub struct EvalSet {
+pub(crate) struct EvalSet {
     pub split: Split,
     pub frames: Vec<Frame>,
     pub oracle: Vec<usize>,
@@ -85,7 +85,7 @@ pub struct EvalSet {
 }
 
 /// Picks every k-th episode of `rows` so that at most `max` frames are kept.
-pub fn eval_set(
+pub(crate) fn eval_set(
     split: Split,
     rows: &[FrameRecord],
     max: usize,
@@ -127,7 +127,7 @@ pub fn eval_set(
 
 /// Adam's learning rate for the round starting at `episode`: linear from `learning_rate` at
 /// episode 0 to `learning_rate * learning_rate_final_fraction` at the last episode.
-pub fn learning_rate(cfg: &TrainConfig, episode: u32) -> f64 {
+pub(crate) fn learning_rate(cfg: &TrainConfig, episode: u32) -> f64 {
     let t = if cfg.episodes > 1 {
         (episode as f64 / (cfg.episodes - 1) as f64).min(1.0)
     } else {
@@ -137,7 +137,7 @@ pub fn learning_rate(cfg: &TrainConfig, episode: u32) -> f64 {
 }
 
 /// The epsilon schedule of a train stage (Eq. 9, linear over its total step budget).
-pub fn schedule(cfg: &TrainConfig, sim: &SimulateConfig) -> EpsilonSchedule {
+pub(crate) fn schedule(cfg: &TrainConfig, sim: &SimulateConfig) -> EpsilonSchedule {
     EpsilonSchedule::Linear {
         initial_eps: cfg.exploration.initial,
         final_eps: cfg.exploration.final_,
@@ -147,7 +147,7 @@ pub fn schedule(cfg: &TrainConfig, sim: &SimulateConfig) -> EpsilonSchedule {
 }
 
 /// The online and target networks, the optimiser, the replay buffer and the counters.
-pub struct Dqn<'c> {
+pub(crate) struct Dqn<'c> {
     pub online: QNet,
     pub target: QNet,
     pub opt: Adam,
@@ -161,7 +161,12 @@ pub struct Dqn<'c> {
 
 impl<'c> Dqn<'c> {
     /// A fresh learner: both networks from the same seeded initialisation, an empty buffer.
-    pub fn new(net: NetConfig, cfg: &'c TrainConfig, seed: u64, resolution: u32) -> Result<Self> {
+    pub(crate) fn new(
+        net: NetConfig,
+        cfg: &'c TrainConfig,
+        seed: u64,
+        resolution: u32,
+    ) -> Result<Self> {
         let online = QNet::new(net.clone(), derive_seed(seed, "net-init", 0))?;
         let mut target = QNet::new(net, derive_seed(seed, "net-init", 0))?;
         target.copy_from(&online)?;
@@ -181,7 +186,7 @@ impl<'c> Dqn<'c> {
     }
 
     /// The learner a checkpoint saved, to continue exactly where it stopped.
-    pub fn resume(r: Resumed, cfg: &'c TrainConfig, seed: u64) -> Self {
+    pub(crate) fn resume(r: Resumed, cfg: &'c TrainConfig, seed: u64) -> Self {
         Self::assemble(r.online, r.target, r.opt, r.replay, r.counters, cfg, seed)
     }
 
@@ -215,7 +220,7 @@ impl<'c> Dqn<'c> {
 
     /// Seeds the replay buffer with a dataset's recorded transitions (demonstrations), shaped
     /// like online ones.
-    pub fn seed_from_frames(&mut self, rows: &[FrameRecord]) -> Result<usize> {
+    pub(crate) fn seed_from_frames(&mut self, rows: &[FrameRecord]) -> Result<usize> {
         let shaping = self.shaping;
         Ok(self
             .replay
@@ -223,7 +228,7 @@ impl<'c> Dqn<'c> {
     }
 
     /// Sets the learning rate of the round that starts now.
-    pub fn start_round(&mut self) -> Result<()> {
+    pub(crate) fn start_round(&mut self) -> Result<()> {
         let lr = learning_rate(self.cfg, self.counters.episodes_done);
         Ok(self.opt.set_lr(lr)?)
     }
@@ -231,7 +236,7 @@ impl<'c> Dqn<'c> {
     /// Plays the episodes of one round in parallel with the frozen online network; each
     /// episode's epsilon count starts at the round's first step. `done` is called as each
     /// episode ends. Results are in `episodes` order.
-    pub fn play(
+    pub(crate) fn play(
         &self,
         scene: Scene<'_>,
         schedule: &EpsilonSchedule,
@@ -252,7 +257,7 @@ impl<'c> Dqn<'c> {
     /// Puts an episode's transitions into the replay buffer, shaped, in order, taking a
     /// gradient step every `train_every` environment steps once `learning_starts` are done,
     /// and updating the target network every `target_update_every` gradient steps.
-    pub fn learn(&mut self, played: Played) -> Result<Learnt> {
+    pub(crate) fn learn(&mut self, played: Played) -> Result<Learnt> {
         let cfg = self.cfg;
         let mut losses = Vec::new();
         let mut qs = played.max_q;
@@ -303,7 +308,7 @@ impl<'c> Dqn<'c> {
 
     /// Greedy accuracy against the oracle label, and the TD loss (Huber or MSE, as trained) on
     /// the set's transitions with the online and target networks, in eval mode.
-    pub fn evaluate(&self, set: &EvalSet) -> Result<(f64, Option<f64>)> {
+    pub(crate) fn evaluate(&self, set: &EvalSet) -> Result<(f64, Option<f64>)> {
         evaluate(
             &self.online,
             &self.target,
@@ -315,7 +320,7 @@ impl<'c> Dqn<'c> {
 }
 
 /// See [`Dqn::evaluate`].
-pub fn evaluate(
+pub(crate) fn evaluate(
     online: &QNet,
     target: &QNet,
     set: &EvalSet,

@@ -16,7 +16,8 @@ use serde::{Deserialize, Serialize};
 
 /// Why a schedule's parameters are unusable.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum ExploreError {
+#[cfg(test)]
+pub(crate) enum ExploreError {
     #[error("{name} = {value} must lie in [0, 1]")]
     NotAProbability { name: &'static str, value: f64 },
     #[error("fraction = {0} must lie in (0, 1]")]
@@ -30,7 +31,7 @@ pub enum ExploreError {
 /// How epsilon falls during training.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum EpsilonSchedule {
+pub(crate) enum EpsilonSchedule {
     /// The same epsilon throughout (e.g. 0 for greedy evaluation).
     Constant { epsilon: f64 },
     /// Stable-Baselines3's `get_linear_fn`: `initial_eps` at step 0, falling linearly to
@@ -50,6 +51,7 @@ pub enum EpsilonSchedule {
     },
 }
 
+#[cfg(test)]
 fn probability(name: &'static str, value: f64) -> Result<(), ExploreError> {
     if (0.0..=1.0).contains(&value) {
         Ok(())
@@ -60,7 +62,8 @@ fn probability(name: &'static str, value: f64) -> Result<(), ExploreError> {
 
 impl EpsilonSchedule {
     /// Stable-Baselines3's DQN defaults (1.0 to 0.05 over the first 10% of `total_steps`).
-    pub fn sb3_default(total_steps: u64) -> Self {
+    #[cfg(test)]
+    pub(crate) fn sb3_default(total_steps: u64) -> Self {
         EpsilonSchedule::Linear {
             initial_eps: 1.0,
             final_eps: 0.05,
@@ -70,7 +73,8 @@ impl EpsilonSchedule {
     }
 
     /// Checks the parameters (NaN fails every range check).
-    pub fn validate(&self) -> Result<(), ExploreError> {
+    #[cfg(test)]
+    pub(crate) fn validate(&self) -> Result<(), ExploreError> {
         match *self {
             EpsilonSchedule::Constant { epsilon } => probability("epsilon", epsilon),
             EpsilonSchedule::Linear {
@@ -107,7 +111,7 @@ impl EpsilonSchedule {
     /// Epsilon at global environment step `step` (0-based, counted over the whole run) during
     /// episode `episode` (0-based, counted over the run). The linear schedule reads only `step`,
     /// the exponential one only `episode`.
-    pub fn epsilon(&self, step: u64, episode: u32) -> f64 {
+    pub(crate) fn epsilon(&self, step: u64, episode: u32) -> f64 {
         match *self {
             EpsilonSchedule::Constant { epsilon } => epsilon,
             EpsilonSchedule::Linear {
@@ -135,7 +139,7 @@ impl EpsilonSchedule {
 /// The greedy action: the index of the largest Q-value, ties to the lowest index (the same rule
 /// as the oracle's). NaN values are never chosen unless every value is NaN (then 0). Panics on
 /// an empty slice: the action count is fixed when the agent is built, so that is a bug.
-pub fn greedy<T: Copy + Into<f64>>(q_values: &[T]) -> usize {
+pub(crate) fn greedy<T: Copy + Into<f64>>(q_values: &[T]) -> usize {
     assert!(!q_values.is_empty(), "greedy() over no actions");
     let mut best = 0;
     let mut best_q = f64::NEG_INFINITY;
@@ -157,7 +161,7 @@ pub fn greedy<T: Copy + Into<f64>>(q_values: &[T]) -> usize {
 /// Eq. 9: with probability `epsilon` a uniformly random action (all actions, the greedy one
 /// included, as in SB3), otherwise [`greedy`]. Returns the action and whether it was the random
 /// draw (the datasets' `action_random`). Panics on an empty slice, like [`greedy`].
-pub fn choose<T: Copy + Into<f64>>(
+pub(crate) fn choose<T: Copy + Into<f64>>(
     q_values: &[T],
     epsilon: f64,
     rng: &mut impl Rng,

@@ -96,10 +96,10 @@ pub struct StepRow {
     pub epsilon: f64,
 }
 
-pub const STEP_HEADER: &str = "episode,step,offset_x_mm,offset_y_mm,offset_u_px,offset_v_px,marker_visible,action,random,oracle,reward,epsilon";
-pub const EPISODE_HEADER: &str =
+pub(crate) const STEP_HEADER: &str = "episode,step,offset_x_mm,offset_y_mm,offset_u_px,offset_v_px,marker_visible,action,random,oracle,reward,epsilon";
+pub(crate) const EPISODE_HEADER: &str =
     "episode,reward_sum,length,mean_loss,epsilon,mean_max_q,terminated,truncated";
-pub const EVAL_HEADER: &str = "episode,split,accuracy_vs_oracle,loss";
+pub(crate) const EVAL_HEADER: &str = "episode,split,accuracy_vs_oracle,loss";
 
 impl From<CsvError> for LogError {
     fn from(e: CsvError) -> Self {
@@ -127,7 +127,7 @@ impl From<CsvError> for LogError {
 }
 
 /// The CSV text of step rows, header first.
-pub fn steps_to_csv(rows: &[StepRow]) -> String {
+pub(crate) fn steps_to_csv(rows: &[StepRow]) -> String {
     let mut w = CsvWriter::new(STEP_HEADER);
     for r in rows {
         w.row([
@@ -149,7 +149,7 @@ pub fn steps_to_csv(rows: &[StepRow]) -> String {
 }
 
 /// The CSV text of episode rows, header first, one line per row.
-pub fn episodes_to_csv(rows: &[EpisodeRow]) -> String {
+pub(crate) fn episodes_to_csv(rows: &[EpisodeRow]) -> String {
     let mut w = CsvWriter::new(EPISODE_HEADER);
     for r in rows {
         w.row([
@@ -167,7 +167,7 @@ pub fn episodes_to_csv(rows: &[EpisodeRow]) -> String {
 }
 
 /// The CSV text of evaluation rows, header first.
-pub fn evals_to_csv(rows: &[EvalRow]) -> String {
+pub(crate) fn evals_to_csv(rows: &[EvalRow]) -> String {
     let mut w = CsvWriter::new(EVAL_HEADER);
     for r in rows {
         w.row([
@@ -181,7 +181,7 @@ pub fn evals_to_csv(rows: &[EvalRow]) -> String {
 }
 
 /// Parses the text [`steps_to_csv`] writes. `path` only labels errors.
-pub fn steps_from_csv(text: &str, path: &Path) -> Result<Vec<StepRow>, LogError> {
+pub(crate) fn steps_from_csv(text: &str, path: &Path) -> Result<Vec<StepRow>, LogError> {
     let t = CsvTable::parse_with_header(text, STEP_HEADER, path)?;
     t.rows()
         .map(|f| {
@@ -204,7 +204,7 @@ pub fn steps_from_csv(text: &str, path: &Path) -> Result<Vec<StepRow>, LogError>
 }
 
 /// Parses the text [`episodes_to_csv`] writes. `path` only labels errors.
-pub fn episodes_from_csv(text: &str, path: &Path) -> Result<Vec<EpisodeRow>, LogError> {
+pub(crate) fn episodes_from_csv(text: &str, path: &Path) -> Result<Vec<EpisodeRow>, LogError> {
     let t = CsvTable::parse_with_header(text, EPISODE_HEADER, path)?;
     t.rows()
         .map(|f| {
@@ -223,7 +223,7 @@ pub fn episodes_from_csv(text: &str, path: &Path) -> Result<Vec<EpisodeRow>, Log
 }
 
 /// Parses the text [`evals_to_csv`] writes. `path` only labels errors.
-pub fn evals_from_csv(text: &str, path: &Path) -> Result<Vec<EvalRow>, LogError> {
+pub(crate) fn evals_from_csv(text: &str, path: &Path) -> Result<Vec<EvalRow>, LogError> {
     let t = CsvTable::parse_with_header(text, EVAL_HEADER, path)?;
     t.rows()
         .map(|f| {
@@ -251,20 +251,20 @@ fn read_text(path: &Path) -> Result<String, LogError> {
 }
 
 /// Writes (replacing) an episode log.
-pub fn write_episodes(path: &Path, rows: &[EpisodeRow]) -> Result<(), LogError> {
+pub(crate) fn write_episodes(path: &Path, rows: &[EpisodeRow]) -> Result<(), LogError> {
     write_atomic(path, &episodes_to_csv(rows))
 }
 
-pub fn read_episodes(path: &Path) -> Result<Vec<EpisodeRow>, LogError> {
+pub(crate) fn read_episodes(path: &Path) -> Result<Vec<EpisodeRow>, LogError> {
     episodes_from_csv(&read_text(path)?, path)
 }
 
 /// Writes (replacing) an evaluation log.
-pub fn write_evals(path: &Path, rows: &[EvalRow]) -> Result<(), LogError> {
+pub(crate) fn write_evals(path: &Path, rows: &[EvalRow]) -> Result<(), LogError> {
     write_atomic(path, &evals_to_csv(rows))
 }
 
-pub fn read_evals(path: &Path) -> Result<Vec<EvalRow>, LogError> {
+pub(crate) fn read_evals(path: &Path) -> Result<Vec<EvalRow>, LogError> {
     evals_from_csv(&read_text(path)?, path)
 }
 
@@ -280,13 +280,13 @@ pub struct TrainingLog {
 }
 
 impl TrainingLog {
-    pub const EPISODES_FILE: &'static str = "episodes.csv";
-    pub const EVALS_FILE: &'static str = "eval.csv";
-    pub const STEPS_FILE: &'static str = "steps.csv";
+    pub(crate) const EPISODES_FILE: &'static str = "episodes.csv";
+    pub(crate) const EVALS_FILE: &'static str = "eval.csv";
+    pub(crate) const STEPS_FILE: &'static str = "steps.csv";
 
     /// Writes `dir/episodes.csv`, `dir/eval.csv` and (when there are step rows)
     /// `dir/steps.csv`, each atomically.
-    pub fn write(&self, dir: &Path) -> Result<(), LogError> {
+    pub(crate) fn write(&self, dir: &Path) -> Result<(), LogError> {
         write_episodes(&dir.join(Self::EPISODES_FILE), &self.episodes)?;
         write_evals(&dir.join(Self::EVALS_FILE), &self.evals)?;
         if !self.steps.is_empty() {

@@ -11,18 +11,21 @@
 //! thread count fix a run bit for bit.
 
 pub mod bench;
-pub mod checkpoint;
-pub mod dqn;
-pub mod explore;
+pub(crate) mod checkpoint;
+pub(crate) mod dqn;
+pub(crate) mod explore;
 pub mod log;
-pub mod net;
-pub mod replay;
-pub mod tabular;
+pub(crate) mod net;
+pub(crate) mod replay;
+pub(crate) mod tabular;
 #[cfg(test)]
 mod tests;
 
-pub use crate::nn::{Adam, AdamConfig};
-pub use net::{Batch, LayerInfo, NetConfig, QNet, StepStats, TdLoss};
+pub(crate) use crate::nn::{Adam, AdamConfig};
+#[cfg(test)]
+pub(crate) use net::StepStats;
+pub(crate) use net::{Batch, TdLoss};
+pub use net::{NetConfig, QNet};
 
 use std::path::PathBuf;
 
@@ -59,4 +62,4 @@ pub enum AgentError {
     ThreadPool(#[from] rayon::ThreadPoolBuildError),
 }
 
-pub type Result<T> = std::result::Result<T, AgentError>;
+pub(crate) type Result<T> = std::result::Result<T, AgentError>;

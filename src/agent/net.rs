@@ -28,7 +28,7 @@ use std::path::Path;
 /// The smallest input side the network takes, px: each of the three 2x2 poolings halves it,
 /// and the last must leave at least one pixel. Small test networks use it; a pipeline file's
 /// render stage has its own, higher minimum, which this asserts is at least this one.
-pub const MIN_RESOLUTION: usize = 8;
+pub(crate) const MIN_RESOLUTION: usize = 8;
 
 const _: () = match RESOLUTION_PX {
     Rule::Int { min, .. } => assert!(min as usize >= MIN_RESOLUTION),
@@ -36,7 +36,7 @@ const _: () = match RESOLUTION_PX {
 };
 /// A train stage's `network.precision` as it runs on this machine: `auto` is bf16 where the CPU
 /// has AMX-BF16 and the kernel grants the tile state, fp32 otherwise.
-pub fn resolve_precision(setting: crate::pipeline::config::Precision) -> Precision {
+pub(crate) fn resolve_precision(setting: crate::pipeline::config::Precision) -> Precision {
     use crate::pipeline::config::Precision as Setting;
     match setting {
         Setting::Fp32 => Precision::Fp32,
@@ -66,7 +66,7 @@ pub struct NetConfig {
 impl NetConfig {
     /// The network a train stage trains (and an evaluate stage loads): its `network` block on
     /// the render stage's `resolution`, one output per action.
-    pub fn for_stage(
+    pub(crate) fn for_stage(
         cfg: &crate::pipeline::config::TrainConfig,
         resolution: u32,
         actions: usize,
@@ -82,7 +82,7 @@ impl NetConfig {
     }
 
     /// The paper's network: 128x128 input, widths 32/64/128 and 256/128, dropout 0.5.
-    pub fn paper(actions: usize) -> Self {
+    pub(crate) fn paper(actions: usize) -> Self {
         Self {
             resolution: 128,
             channels: [32, 64, 128],
@@ -95,14 +95,15 @@ impl NetConfig {
 
     /// The paper's widths on 64x64 frames (2,224,068 parameters with 4 actions): a faster preset
     /// with the same shape.
-    pub fn preset64(actions: usize) -> Self {
+    #[cfg(test)]
+    pub(crate) fn preset64(actions: usize) -> Self {
         Self {
             resolution: 64,
             ..Self::paper(actions)
         }
     }
 
-    pub fn validate(&self) -> Result<()> {
+    pub(crate) fn validate(&self) -> Result<()> {
         let mut problems = Vec::new();
         if self.resolution < MIN_RESOLUTION {
             problems.push(format!(
@@ -137,7 +138,7 @@ impl NetConfig {
     }
 
     /// Bytes of one input frame (`resolution^2 * 3`, RGB).
-    pub fn frame_len(&self) -> usize {
+    pub(crate) fn frame_len(&self) -> usize {
         self.resolution * self.resolution * 3
     }
 
@@ -147,14 +148,14 @@ impl NetConfig {
     }
 
     /// Length of the flattened features fed to the first dense layer.
-    pub fn flat_features(&self) -> usize {
+    pub(crate) fn flat_features(&self) -> usize {
         let s = self.side_after(3);
         s * s * self.channels[2]
     }
 
     /// Every layer's name, output shape (per sample: `[H, W, C]` or `[features]`) and parameter
     /// count, as in the paper's Table 1.
-    pub fn layers(&self) -> Vec<LayerInfo> {
+    pub(crate) fn layers(&self) -> Vec<LayerInfo> {
         let mut out = vec![LayerInfo::new(
             "input",
             vec![self.resolution, self.resolution, 3],
@@ -234,7 +235,7 @@ impl NetConfig {
 
 /// One row of Table 1.
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
-pub struct LayerInfo {
+pub(crate) struct LayerInfo {
     pub name: String,
     pub output: Vec<usize>,
     pub params: usize,
@@ -270,7 +271,7 @@ impl ParamSpec {
 /// The TD loss on the taken actions' Q-values.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
-pub enum TdLoss {
+pub(crate) enum TdLoss {
     /// Huber with threshold 1 (PyTorch's `smooth_l1_loss`), mean over the batch.
     #[default]
     Huber,
@@ -282,7 +283,7 @@ pub enum TdLoss {
 /// terminated transitions only (a time-limit truncation must keep bootstrapping, so pass
 /// `false` for it).
 #[derive(Clone, Debug)]
-pub struct Batch<'a> {
+pub(crate) struct Batch<'a> {
     pub states: Vec<&'a [u8]>,
     pub actions: Vec<usize>,
     pub rewards: Vec<f32>,
@@ -299,11 +300,8 @@ pub struct Batch<'a> {
 }
 
 impl Batch<'_> {
-    pub fn len(&self) -> usize {
+    pub(crate) fn len(&self) -> usize {
         self.states.len()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.states.is_empty()
     }
 
     fn validate(&self, cfg: &NetConfig) -> Result<()> {
@@ -349,7 +347,7 @@ impl Batch<'_> {
 
 /// What one training step measured.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
-pub struct StepStats {
+pub(crate) struct StepStats {
     /// The TD loss before the update.
     pub loss: f32,
     /// Mean over the batch of max_a Q(s, a) from the online network's training forward.
@@ -376,7 +374,7 @@ impl std::fmt::Debug for QNet {
 
 impl QNet {
     /// A freshly initialised f32 network; `seed` fixes every initial weight.
-    pub fn new(cfg: NetConfig, seed: u64) -> Result<Self> {
+    pub(crate) fn new(cfg: NetConfig, seed: u64) -> Result<Self> {
         Self::with_dtype(cfg, seed, DType::F32)
     }
 
@@ -397,17 +395,13 @@ impl QNet {
         Ok(Self { cfg, dtype, params })
     }
 
-    pub fn config(&self) -> &NetConfig {
-        &self.cfg
-    }
-
     /// Number of scalar parameters (8,515,524 for [`NetConfig::paper`] with 4 actions).
     pub fn param_count(&self) -> usize {
         self.params.iter().map(|p| p.elem_count()).sum()
     }
 
     /// Parameter names in order (the keys of a saved checkpoint).
-    pub fn param_names(&self) -> Vec<String> {
+    pub(crate) fn param_names(&self) -> Vec<String> {
         self.cfg.param_specs().into_iter().map(|s| s.name).collect()
     }
 
@@ -417,7 +411,7 @@ impl QNet {
     }
 
     /// Fresh Adam state for this network.
-    pub fn adam(&self, config: AdamConfig) -> Result<Adam> {
+    pub(crate) fn adam(&self, config: AdamConfig) -> Result<Adam> {
         let sizes: Vec<usize> = self.params.iter().map(|p| p.elem_count()).collect();
         Ok(Adam::with_sizes(config, &sizes)?)
     }
@@ -495,7 +489,7 @@ impl QNet {
 
     /// Q-values of each frame (one `Vec` of `actions` values per frame), in eval mode (no
     /// dropout).
-    pub fn q_values(&self, frames: &[&[u8]]) -> Result<Vec<Vec<f32>>> {
+    pub(crate) fn q_values(&self, frames: &[&[u8]]) -> Result<Vec<Vec<f32>>> {
         let q = self.q_flat(frames)?;
         Ok(q.chunks(self.cfg.actions).map(<[f32]>::to_vec).collect())
     }
@@ -562,7 +556,7 @@ impl QNet {
     /// (Double DQN: the online network's argmax valued by the target network), computed without
     /// gradients and without dropout; online forward with fresh dropout masks from `rng`; loss
     /// on the taken actions; backward; one Adam update of this network.
-    pub fn train_step(
+    pub(crate) fn train_step(
         &mut self,
         target: &QNet,
         batch: &Batch<'_>,
@@ -617,7 +611,7 @@ impl QNet {
 
     /// Copies every weight of `other` into this network (a deep copy: later updates of either
     /// leave the other alone). Used to refresh the target network.
-    pub fn copy_from(&mut self, other: &QNet) -> Result<()> {
+    pub(crate) fn copy_from(&mut self, other: &QNet) -> Result<()> {
         self.check_same_shape(other)?;
         for (p, o) in self.params.iter().zip(&other.params) {
             p.set(o.as_tensor())?;
@@ -626,7 +620,7 @@ impl QNet {
     }
 
     /// Polyak update `self <- tau * other + (1 - tau) * self`, in place (`tau` in [0, 1]).
-    pub fn soft_update(&mut self, other: &QNet, tau: f64) -> Result<()> {
+    pub(crate) fn soft_update(&mut self, other: &QNet, tau: f64) -> Result<()> {
         self.check_same_shape(other)?;
         if !(0.0..=1.0).contains(&tau) {
             return Err(AgentError::Config(format!(
@@ -642,7 +636,7 @@ impl QNet {
     /// Writes the weights (and, if given, the Adam state) to a safetensors file, atomically
     /// (temporary file + rename). Keys: the parameter names, `adam.m.<name>`, `adam.v.<name>`,
     /// `adam.step` (i64) and `adam.hyper` (f64: lr, beta1, beta2, eps).
-    pub fn save(&self, path: &Path, opt: Option<&Adam>) -> Result<()> {
+    pub(crate) fn save(&self, path: &Path, opt: Option<&Adam>) -> Result<()> {
         let names = self.param_names();
         let mut map: HashMap<String, Tensor> = HashMap::new();
         for (name, p) in names.iter().zip(&self.params) {
@@ -785,7 +779,7 @@ impl QNet {
 
 /// TD targets `r + gamma * (1 - done) * q_next[argmax chooser]`, per transition: `chooser` is
 /// `q_next` itself for DQN and the online network's next-state values for Double DQN.
-pub fn td_targets(
+pub(crate) fn td_targets(
     q_next: &[f32],
     chooser: &[f32],
     actions: usize,

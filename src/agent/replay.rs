@@ -20,7 +20,7 @@ use std::sync::Arc;
 
 /// One observation's RGB bytes, `resolution * resolution * 3`, top row first, shared between
 /// the transitions that start and end at it.
-pub type Frame = Arc<[u8]>;
+pub(crate) type Frame = Arc<[u8]>;
 
 /// Why a transition or a dataset cannot go into the buffer.
 #[derive(Debug, thiserror::Error)]
@@ -65,7 +65,7 @@ pub enum ReplayError {
 
 /// One stored step.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Transition {
+pub(crate) struct Transition {
     /// Observation the action was taken from.
     pub state: Frame,
     /// Index into the environment's action set.
@@ -80,7 +80,7 @@ pub struct Transition {
 
 /// A bounded FIFO of transitions: when full, a push evicts the oldest.
 #[derive(Debug, Clone)]
-pub struct ReplayBuffer {
+pub(crate) struct ReplayBuffer {
     capacity: usize,
     resolution: u32,
     frame_len: usize,
@@ -90,7 +90,7 @@ pub struct ReplayBuffer {
 impl ReplayBuffer {
     /// An empty buffer for `capacity` transitions of `resolution`-pixel square RGB frames.
     /// Storage grows with use, not up front.
-    pub fn new(capacity: usize, resolution: u32) -> Result<Self, ReplayError> {
+    pub(crate) fn new(capacity: usize, resolution: u32) -> Result<Self, ReplayError> {
         if capacity == 0 {
             return Err(ReplayError::ZeroCapacity);
         }
@@ -106,25 +106,19 @@ impl ReplayBuffer {
         })
     }
 
-    pub fn len(&self) -> usize {
+    #[cfg(test)]
+    pub(crate) fn len(&self) -> usize {
         self.items.len()
     }
 
-    pub fn is_empty(&self) -> bool {
+    #[cfg(test)]
+    pub(crate) fn is_empty(&self) -> bool {
         self.items.is_empty()
     }
 
-    pub fn capacity(&self) -> usize {
+    #[cfg(test)]
+    pub(crate) fn capacity(&self) -> usize {
         self.capacity
-    }
-
-    pub fn resolution(&self) -> u32 {
-        self.resolution
-    }
-
-    /// Bytes of one frame.
-    pub fn frame_len(&self) -> usize {
-        self.frame_len
     }
 
     fn check_frame(&self, f: &[u8]) -> Result<(), ReplayError> {
@@ -152,7 +146,7 @@ impl ReplayBuffer {
     ///     s = s2;
     /// }
     /// ```
-    pub fn push(&mut self, t: Transition) -> Result<(), ReplayError> {
+    pub(crate) fn push(&mut self, t: Transition) -> Result<(), ReplayError> {
         self.check_frame(&t.state)?;
         self.check_frame(&t.next_state)?;
         if self.items.len() == self.capacity {
@@ -163,22 +157,21 @@ impl ReplayBuffer {
     }
 
     /// The stored transitions, oldest first.
-    pub fn iter(&self) -> impl Iterator<Item = &Transition> {
+    #[cfg(test)]
+    pub(crate) fn iter(&self) -> impl Iterator<Item = &Transition> {
         self.items.iter()
     }
 
     /// The `i`-th stored transition, oldest first.
-    pub fn get(&self, i: usize) -> Option<&Transition> {
+    #[cfg(test)]
+    pub(crate) fn get(&self, i: usize) -> Option<&Transition> {
         self.items.get(i)
-    }
-
-    pub fn clear(&mut self) {
-        self.items.clear();
     }
 
     /// Number of distinct frame allocations the buffer holds (for memory accounting: with
     /// shared frames an unbroken run of `n` transitions holds `n + 1`).
-    pub fn distinct_frames(&self) -> usize {
+    #[cfg(test)]
+    pub(crate) fn distinct_frames(&self) -> usize {
         let mut ptrs: Vec<*const u8> = self
             .items
             .iter()
@@ -190,13 +183,14 @@ impl ReplayBuffer {
     }
 
     /// Bytes of frame data held (distinct frames times frame size).
-    pub fn frame_bytes(&self) -> usize {
+    #[cfg(test)]
+    pub(crate) fn frame_bytes(&self) -> usize {
         self.distinct_frames() * self.frame_len
     }
 
     /// A mini-batch of `batch` transitions drawn uniformly with replacement (DQN's usual rule).
     /// The draws depend only on `rng` and the buffer's length.
-    pub fn sample(
+    pub(crate) fn sample(
         &self,
         batch: usize,
         rng: &mut FoveaRng,
@@ -218,7 +212,7 @@ impl ReplayBuffer {
     /// share their common frame. Returns the number of transitions the rows contain (more than
     /// were kept when they exceed the capacity). `shape` is the learner's reward shaping, applied
     /// to each transition before it is stored. On error the buffer is unchanged.
-    pub fn extend_from_frames(
+    pub(crate) fn extend_from_frames(
         &mut self,
         rows: &[FrameRecord],
         shape: &dyn Fn(&mut Transition),
@@ -328,7 +322,7 @@ impl ReplayBuffer {
     /// identical buffer (same order, same sampling). Little-endian binary: magic, resolution
     /// (u32), capacity (u64), frame count (u64), transition count (u64), the frames, then per
     /// transition `state (u32), action (u32), reward (f64), next_state (u32), terminated (u8)`.
-    pub fn write_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
+    pub(crate) fn write_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
         let mut index: std::collections::HashMap<*const u8, u32> = Default::default();
         let mut frames: Vec<&[u8]> = Vec::new();
         let mut rows = Vec::with_capacity(self.items.len());
@@ -357,7 +351,7 @@ impl ReplayBuffer {
 
     /// Reads what [`ReplayBuffer::write_to`] wrote. The stored resolution and capacity must equal
     /// the expected ones (a buffer of another configuration is refused).
-    pub fn read_from(
+    pub(crate) fn read_from(
         r: &mut impl std::io::Read,
         capacity: usize,
         resolution: u32,

@@ -21,7 +21,7 @@ fn live() -> MutexGuard<'static, Option<HashSet<PathBuf>>> {
 }
 
 /// The temporary name of `path` for this process: `<path>.tmp-<pid>`.
-pub fn temp_path(path: &Path) -> PathBuf {
+pub(crate) fn temp_path(path: &Path) -> PathBuf {
     let mut name = OsString::from(path.as_os_str());
     name.push(format!(".tmp-{}", std::process::id()));
     PathBuf::from(name)
@@ -30,7 +30,7 @@ pub fn temp_path(path: &Path) -> PathBuf {
 /// An output being written: owns the temporary file's name and removes the file when dropped
 /// unless [`AtomicOutput::commit`] renamed it into place.
 #[derive(Debug)]
-pub struct AtomicOutput {
+pub(crate) struct AtomicOutput {
     path: PathBuf,
     temp: PathBuf,
     overwrite: bool,
@@ -41,7 +41,10 @@ impl AtomicOutput {
     /// Checks that `path` may be written, creates its parent folder and opens the temporary
     /// file. A leftover temp file of the same name can only come from a dead process that had
     /// this pid (this process's own live writers are tracked), so it is truncated.
-    pub fn create(path: &Path, overwrite: bool) -> Result<(AtomicOutput, File), DatasetError> {
+    pub(crate) fn create(
+        path: &Path,
+        overwrite: bool,
+    ) -> Result<(AtomicOutput, File), DatasetError> {
         if !overwrite && path.exists() {
             return Err(DatasetError::AlreadyExists {
                 path: path.to_path_buf(),
@@ -74,18 +77,18 @@ impl AtomicOutput {
     }
 
     /// The final path.
-    pub fn path(&self) -> &Path {
+    pub(crate) fn path(&self) -> &Path {
         &self.path
     }
 
     /// The temporary path being written.
-    pub fn temp(&self) -> &Path {
+    pub(crate) fn temp(&self) -> &Path {
         &self.temp
     }
 
     /// Makes the complete file durable and renames it into place. `file` must be the handle
     /// returned by [`AtomicOutput::create`], with everything written.
-    pub fn commit(mut self, file: File) -> Result<(), DatasetError> {
+    pub(crate) fn commit(mut self, file: File) -> Result<(), DatasetError> {
         // Data on disk before the name: after a power cut the final name must not point at a
         // file whose blocks never made it.
         file.sync_all()

@@ -21,7 +21,7 @@ use std::str::FromStr;
 
 /// Why a CSV text could not be read.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-pub enum CsvError {
+pub(crate) enum CsvError {
     #[error("{path}: header is `{found}`, expected `{expected}`")]
     Header {
         path: PathBuf,
@@ -38,19 +38,19 @@ pub enum CsvError {
 
 /// Builds the text of one CSV file: the header, then rows (of the header's width: the caller
 /// keeps it).
-pub struct CsvWriter {
+pub(crate) struct CsvWriter {
     core: csv_core::Writer,
     text: Vec<u8>,
 }
 
 impl CsvWriter {
     /// A file whose header is `header`'s comma-separated names.
-    pub fn new(header: &str) -> Self {
+    pub(crate) fn new(header: &str) -> Self {
         Self::with_header(header.split(','))
     }
 
     /// A file whose header is the given names.
-    pub fn with_header<I, F>(names: I) -> Self
+    pub(crate) fn with_header<I, F>(names: I) -> Self
     where
         I: IntoIterator<Item = F>,
         F: AsRef<[u8]>,
@@ -81,7 +81,7 @@ impl CsvWriter {
 
     /// Appends one row; each field is written as given (format values with [`field`] and
     /// [`opt`]).
-    pub fn row<I, F>(&mut self, fields: I)
+    pub(crate) fn row<I, F>(&mut self, fields: I)
     where
         I: IntoIterator<Item = F>,
         F: AsRef<[u8]>,
@@ -109,7 +109,7 @@ impl CsvWriter {
     }
 
     /// The file's text.
-    pub fn finish(mut self) -> String {
+    pub(crate) fn finish(mut self) -> String {
         self.emit(|w, out| {
             let (r, n) = w.finish(out);
             (r == csv_core::WriteResult::InputEmpty, n)
@@ -120,18 +120,18 @@ impl CsvWriter {
 }
 
 /// A value's field text: its `Display` text.
-pub fn field<T: std::fmt::Display>(value: T) -> String {
+pub(crate) fn field<T: std::fmt::Display>(value: T) -> String {
     value.to_string()
 }
 
 /// An optional value's field text: empty for `None`.
-pub fn opt<T: std::fmt::Display>(value: Option<T>) -> String {
+pub(crate) fn opt<T: std::fmt::Display>(value: Option<T>) -> String {
     value.map_or_else(String::new, |v| v.to_string())
 }
 
 /// A parsed CSV text: its header and its records, each with the line it starts on.
 #[derive(Debug, Clone)]
-pub struct CsvTable {
+pub(crate) struct CsvTable {
     path: PathBuf,
     header: Vec<String>,
     rows: Vec<(usize, Vec<String>)>,
@@ -139,7 +139,7 @@ pub struct CsvTable {
 
 /// One record of a [`CsvTable`], reading fields by position and naming the column in errors.
 #[derive(Debug, Clone, Copy)]
-pub struct Row<'a> {
+pub(crate) struct Row<'a> {
     table: &'a CsvTable,
     line: usize,
     fields: &'a [String],
@@ -200,19 +200,23 @@ fn records(text: &str) -> Vec<(usize, Vec<String>)> {
 impl CsvTable {
     /// Parses `text`; `path` only labels errors. Every record must have the header's width
     /// (the first record of another width is an error naming its line).
-    pub fn parse(text: &str, path: &Path) -> Result<Self, CsvError> {
+    pub(crate) fn parse(text: &str, path: &Path) -> Result<Self, CsvError> {
         Self::read(text, path, None, false)
     }
 
     /// [`CsvTable::parse`] for a file whose header must be exactly `header` (comma-separated
     /// names); a wrong header is reported before any record.
-    pub fn parse_with_header(text: &str, header: &str, path: &Path) -> Result<Self, CsvError> {
+    pub(crate) fn parse_with_header(
+        text: &str,
+        header: &str,
+        path: &Path,
+    ) -> Result<Self, CsvError> {
         Self::read(text, path, Some(header), false)
     }
 
     /// Parses `text` keeping only the records of the header's width (for summary files of
     /// any origin, where a stray line should cost its figures, not the whole table).
-    pub fn parse_lenient(text: &str, path: &Path) -> Result<Self, CsvError> {
+    pub(crate) fn parse_lenient(text: &str, path: &Path) -> Result<Self, CsvError> {
         Self::read(text, path, None, true)
     }
 
@@ -252,18 +256,13 @@ impl CsvTable {
         })
     }
 
-    /// The file's label in errors.
-    pub fn path(&self) -> &Path {
-        &self.path
-    }
-
     /// The header's names.
-    pub fn header(&self) -> &[String] {
+    pub(crate) fn header(&self) -> &[String] {
         &self.header
     }
 
     /// The position of column `name` in the header.
-    pub fn column(&self, name: &str) -> Result<usize, CsvError> {
+    pub(crate) fn column(&self, name: &str) -> Result<usize, CsvError> {
         self.header
             .iter()
             .position(|h| h == name)
@@ -275,7 +274,7 @@ impl CsvTable {
     }
 
     /// The records, in file order.
-    pub fn rows(&self) -> impl Iterator<Item = Row<'_>> {
+    pub(crate) fn rows(&self) -> impl Iterator<Item = Row<'_>> {
         self.rows.iter().map(move |(line, fields)| Row {
             table: self,
             line: *line,
@@ -286,17 +285,18 @@ impl CsvTable {
 
 impl<'a> Row<'a> {
     /// The line the record starts on, from 1 (the header's).
-    pub fn line(&self) -> usize {
+    #[cfg(test)]
+    pub(crate) fn line(&self) -> usize {
         self.line
     }
 
     /// The field at `at` as text (the row has the header's width).
-    pub fn text(&self, at: usize) -> &'a str {
+    pub(crate) fn text(&self, at: usize) -> &'a str {
         self.fields.get(at).map_or("", String::as_str)
     }
 
     /// An error naming this row's line and the column at `at`.
-    pub fn error(&self, at: usize) -> CsvError {
+    pub(crate) fn error(&self, at: usize) -> CsvError {
         let column = self.table.header.get(at).map_or("?", String::as_str);
         CsvError::Line {
             path: self.table.path.clone(),
@@ -306,12 +306,12 @@ impl<'a> Row<'a> {
     }
 
     /// The field at `at`, parsed.
-    pub fn get<T: FromStr>(&self, at: usize) -> Result<T, CsvError> {
+    pub(crate) fn get<T: FromStr>(&self, at: usize) -> Result<T, CsvError> {
         self.text(at).parse().map_err(|_| self.error(at))
     }
 
     /// The field at `at`, parsed; `None` when empty.
-    pub fn opt<T: FromStr>(&self, at: usize) -> Result<Option<T>, CsvError> {
+    pub(crate) fn opt<T: FromStr>(&self, at: usize) -> Result<Option<T>, CsvError> {
         match self.text(at) {
             "" => Ok(None),
             _ => self.get(at).map(Some),

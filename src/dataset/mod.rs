@@ -5,19 +5,25 @@
 //! `datasets/README.md` documents every column for the Python side.
 
 pub mod atomic;
-pub mod csv;
+pub(crate) mod csv;
 mod error;
-pub mod inspect;
-pub mod reader;
-pub mod record;
-pub mod schema;
-pub mod writer;
+pub(crate) mod inspect;
+pub(crate) mod reader;
+pub(crate) mod record;
+pub(crate) mod schema;
+pub(crate) mod writer;
 
-pub use error::DatasetError;
+pub(crate) use error::DatasetError;
 pub use inspect::inspect;
-pub use reader::{read_frames, read_meta, read_states, shard_files, split_file_exists};
+#[cfg(test)]
+pub(crate) use reader::read_meta;
+pub(crate) use reader::split_file_exists;
+pub use reader::{read_frames, read_states};
 pub use record::*;
-pub use writer::{FrameWriter, StateWriter, WriteOptions, WriteSummary};
+pub(crate) use writer::StateWriter;
+#[cfg(test)]
+pub(crate) use writer::WriteSummary;
+pub use writer::{FrameWriter, WriteOptions};
 
 #[cfg(test)]
 mod tests;

@@ -47,7 +47,7 @@ pub fn read_frames(path: &Path) -> Result<(Vec<FrameRecord>, DatasetMeta), Datas
 /// shard order (so rows stay in episode order, shards being consecutive episode slices). Empty
 /// when `path` exists or there are no such shards. This is the Hive-style layout that Polars,
 /// DuckDB and Spark read as one dataset with a `shard` column.
-pub fn shard_files(path: &Path) -> Vec<std::path::PathBuf> {
+pub(crate) fn shard_files(path: &Path) -> Vec<std::path::PathBuf> {
     let (Some(dir), Some(file)) = (path.parent(), path.file_name()) else {
         return Vec::new();
     };
@@ -71,7 +71,7 @@ pub fn shard_files(path: &Path) -> Vec<std::path::PathBuf> {
 }
 
 /// Whether a split file exists, as one file or as shards (see [`shard_files`]).
-pub fn split_file_exists(path: &Path) -> bool {
+pub(crate) fn split_file_exists(path: &Path) -> bool {
     path.exists() || !shard_files(path).is_empty()
 }
 
@@ -107,7 +107,8 @@ fn read_split<R>(
 }
 
 /// Reads the `fovea.*` metadata of a file without reading its rows.
-pub fn read_meta(path: &Path) -> Result<DatasetMeta, DatasetError> {
+#[cfg(test)]
+pub(crate) fn read_meta(path: &Path) -> Result<DatasetMeta, DatasetError> {
     let file = File::open(path).map_err(|e| DatasetError::io(path, "open", e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
         .map_err(|e| DatasetError::parquet(path, e))?;

@@ -28,7 +28,7 @@ impl Split {
         }
     }
 
-    pub fn from_name(s: &str) -> Option<Split> {
+    pub(crate) fn from_name(s: &str) -> Option<Split> {
         Split::ALL.into_iter().find(|x| x.name() == s)
     }
 }
@@ -172,7 +172,10 @@ pub const SCHEMA_VERSION: u32 = 1;
 
 /// The rows of each episode, in file order: a split file holds whole episodes, each as one
 /// consecutive run of rows in step order, so an episode is a maximal run of equal `episode`.
-pub fn episode_ranges<T>(rows: &[T], episode: impl Fn(&T) -> u32) -> Vec<std::ops::Range<usize>> {
+pub(crate) fn episode_ranges<T>(
+    rows: &[T],
+    episode: impl Fn(&T) -> u32,
+) -> Vec<std::ops::Range<usize>> {
     let mut out: Vec<std::ops::Range<usize>> = Vec::new();
     for (i, r) in rows.iter().enumerate() {
         match out.last_mut() {
@@ -184,7 +187,7 @@ pub fn episode_ranges<T>(rows: &[T], episode: impl Fn(&T) -> u32) -> Vec<std::op
 }
 
 /// [`episode_ranges`] as slices.
-pub fn episodes<T>(rows: &[T], episode: impl Fn(&T) -> u32) -> Vec<&[T]> {
+pub(crate) fn episodes<T>(rows: &[T], episode: impl Fn(&T) -> u32) -> Vec<&[T]> {
     episode_ranges(rows, episode)
         .into_iter()
         .map(|r| &rows[r])

@@ -17,23 +17,23 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 /// Name of the image column (frames only).
-pub const IMAGE: &str = "image";
+pub(crate) const IMAGE: &str = "image";
 
 /// Parquet/Arrow metadata keys written into every file.
-pub mod keys {
-    pub const PIPELINE: &str = "fovea.pipeline";
-    pub const STAGE: &str = "fovea.stage";
-    pub const SEED: &str = "fovea.seed";
-    pub const CONFIG_HASH: &str = "fovea.config_hash";
-    pub const VERSION: &str = "fovea.version";
-    pub const SCHEMA_VERSION: &str = "fovea.schema_version";
-    pub const ACTION_NAMES: &str = "fovea.action_names";
+pub(crate) mod keys {
+    pub(crate) const PIPELINE: &str = "fovea.pipeline";
+    pub(crate) const STAGE: &str = "fovea.stage";
+    pub(crate) const SEED: &str = "fovea.seed";
+    pub(crate) const CONFIG_HASH: &str = "fovea.config_hash";
+    pub(crate) const VERSION: &str = "fovea.version";
+    pub(crate) const SCHEMA_VERSION: &str = "fovea.schema_version";
+    pub(crate) const ACTION_NAMES: &str = "fovea.action_names";
     /// Hugging Face `datasets` feature description.
-    pub const HUGGINGFACE: &str = "huggingface";
+    pub(crate) const HUGGINGFACE: &str = "huggingface";
 }
 
 /// Rows that carry a [`StateRecord`], so the state columns can be shared by both files.
-pub trait StateRow {
+pub(crate) trait StateRow {
     fn state(&self) -> &StateRecord;
     fn state_mut(&mut self) -> &mut StateRecord;
 }
@@ -59,7 +59,7 @@ impl StateRow for FrameRecord {
 /// How one column reads its value from a row and writes it back. The variant fixes the Arrow
 /// type, so the writer, the reader, the schema and the Hugging Face features agree by
 /// construction.
-pub enum Access<R> {
+pub(crate) enum Access<R> {
     /// `UInt32`, not null.
     U32(fn(&R) -> u32, fn(&mut R, u32)),
     /// `UInt64`, not null.
@@ -83,14 +83,14 @@ pub enum Access<R> {
 }
 
 /// One column of a file.
-pub struct Column<R> {
+pub(crate) struct Column<R> {
     pub name: &'static str,
     pub access: Access<R>,
 }
 
 impl<R> Column<R> {
     /// The column's Arrow type.
-    pub fn data_type(&self) -> DataType {
+    pub(crate) fn data_type(&self) -> DataType {
         match self.access {
             Access::U32(..) => DataType::UInt32,
             Access::U64(..) => DataType::UInt64,
@@ -102,25 +102,16 @@ impl<R> Column<R> {
         }
     }
 
-    /// Whether the column may hold nulls (`action`, `action_random`, `reward` on an episode's
-    /// last row). The others never do, and the reader rejects a null in them.
-    pub fn optional(&self) -> bool {
-        matches!(
-            self.access,
-            Access::OptF64(..) | Access::OptBool(..) | Access::OptIndex(..)
-        )
-    }
-
     /// The column's Arrow field. Every field is declared nullable, even those that never hold a
     /// null: Hugging Face `datasets` uses the features in the `huggingface` metadata only for
     /// fields equal to its own (always nullable) schema, so a non-nullable `image` field would
     /// load as a raw struct instead of an `Image`.
-    pub fn field(&self) -> Field {
+    pub(crate) fn field(&self) -> Field {
         Field::new(self.name, self.data_type(), true)
     }
 
     /// The column's Hugging Face feature, as JSON.
-    pub fn hf_feature(&self) -> &'static str {
+    pub(crate) fn hf_feature(&self) -> &'static str {
         match self.access {
             Access::U32(..) => r#"{"dtype":"uint32","_type":"Value"}"#,
             Access::U64(..) => r#"{"dtype":"uint64","_type":"Value"}"#,
@@ -134,7 +125,7 @@ impl<R> Column<R> {
 }
 
 /// The children of the image struct, in Hugging Face's order.
-pub fn image_fields() -> Fields {
+pub(crate) fn image_fields() -> Fields {
     Fields::from(vec![
         Field::new("bytes", DataType::Binary, true),
         Field::new("path", DataType::Utf8, true),
@@ -167,7 +158,7 @@ macro_rules! fr {
 }
 
 /// The columns of a state row, in file order (also the middle part of a frame row).
-pub fn state_columns<R: StateRow>() -> Vec<Column<R>> {
+pub(crate) fn state_columns<R: StateRow>() -> Vec<Column<R>> {
     vec![
         st!("episode", U32, episode),
         st!("step", U32, step),
@@ -224,7 +215,7 @@ pub fn state_columns<R: StateRow>() -> Vec<Column<R>> {
 
 /// The columns of a frame row, in file order: the image first (dataset viewers show the first
 /// column most prominently), then the state columns, the pixel labels and the look parameters.
-pub fn frame_columns() -> Vec<Column<FrameRecord>> {
+pub(crate) fn frame_columns() -> Vec<Column<FrameRecord>> {
     let mut cols = vec![Column {
         name: IMAGE,
         access: Access::Image(
@@ -262,7 +253,7 @@ pub fn frame_columns() -> Vec<Column<FrameRecord>> {
 
 /// The `huggingface` metadata value: `{"info": {"features": {...}}}` with one feature per
 /// column, in column order (written by hand because `serde_json`'s map would sort the keys).
-pub fn hf_features<R>(columns: &[Column<R>]) -> String {
+pub(crate) fn hf_features<R>(columns: &[Column<R>]) -> String {
     let entries: Vec<String> = columns
         .iter()
         .map(|c| format!("{}:{}", json_string(c.name), c.hf_feature()))
@@ -275,7 +266,7 @@ fn json_string(s: &str) -> String {
 }
 
 /// The `fovea.*` key-value metadata of a file, in a fixed order.
-pub fn fovea_metadata(meta: &DatasetMeta) -> Vec<(String, String)> {
+pub(crate) fn fovea_metadata(meta: &DatasetMeta) -> Vec<(String, String)> {
     let names = serde_json::Value::Array(
         meta.action_names
             .iter()
@@ -294,7 +285,7 @@ pub fn fovea_metadata(meta: &DatasetMeta) -> Vec<(String, String)> {
 }
 
 /// Every metadata entry of a file: the `fovea.*` keys and the Hugging Face features.
-pub fn file_metadata<R>(meta: &DatasetMeta, columns: &[Column<R>]) -> Vec<(String, String)> {
+pub(crate) fn file_metadata<R>(meta: &DatasetMeta, columns: &[Column<R>]) -> Vec<(String, String)> {
     let mut kv = fovea_metadata(meta);
     kv.push((keys::HUGGINGFACE.into(), hf_features(columns)));
     kv
@@ -302,7 +293,7 @@ pub fn file_metadata<R>(meta: &DatasetMeta, columns: &[Column<R>]) -> Vec<(Strin
 
 /// The Arrow schema of a file, carrying the metadata too (pyarrow shows it as
 /// `schema.metadata`, which is where Hugging Face `datasets` looks for its features).
-pub fn arrow_schema<R>(columns: &[Column<R>], metadata: &[(String, String)]) -> Arc<Schema> {
+pub(crate) fn arrow_schema<R>(columns: &[Column<R>], metadata: &[(String, String)]) -> Arc<Schema> {
     let fields: Vec<Field> = columns.iter().map(Column::field).collect();
     let md: HashMap<String, String> = metadata.iter().cloned().collect();
     Arc::new(Schema::new_with_metadata(fields, md))
@@ -310,7 +301,7 @@ pub fn arrow_schema<R>(columns: &[Column<R>], metadata: &[(String, String)]) -> 
 
 /// Parses the `fovea.*` metadata back into a [`DatasetMeta`] and the schema version it names.
 /// `lookup` returns a key's value; errors name the missing or malformed key.
-pub fn parse_metadata(
+pub(crate) fn parse_metadata(
     lookup: impl Fn(&str) -> Option<String>,
 ) -> Result<(DatasetMeta, u32), (String, String)> {
     let get = |key: &str| lookup(key).ok_or_else(|| (key.to_owned(), "missing".to_owned()));

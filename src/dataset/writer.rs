@@ -39,7 +39,7 @@ pub struct WriteOptions {
 impl WriteOptions {
     /// 64 MiB: large enough for efficient scans, small enough that a reader decoding one row
     /// group of images stays well within a laptop's memory.
-    pub const DEFAULT_ROW_GROUP_IMAGE_BYTES: usize = 64 * 1024 * 1024;
+    pub(crate) const DEFAULT_ROW_GROUP_IMAGE_BYTES: usize = 64 * 1024 * 1024;
 }
 
 impl Default for WriteOptions {
@@ -64,13 +64,13 @@ pub struct WriteSummary {
 }
 
 /// Writes `states.parquet`-style files: one [`StateRecord`] per row.
-pub struct StateWriter {
+pub(crate) struct StateWriter {
     inner: TableWriter<StateRecord>,
 }
 
 impl StateWriter {
     /// Opens `<path>.tmp-<pid>` for writing; fails if `path` exists and `opts.overwrite` is false.
-    pub fn create(
+    pub(crate) fn create(
         path: &Path,
         meta: &DatasetMeta,
         opts: WriteOptions,
@@ -81,12 +81,12 @@ impl StateWriter {
 
     /// Buffers a row, writing a row group when the buffer is full. After an error, drop the
     /// writer (which removes the temporary file).
-    pub fn push(&mut self, rec: &StateRecord) -> Result<(), DatasetError> {
+    pub(crate) fn push(&mut self, rec: &StateRecord) -> Result<(), DatasetError> {
         self.inner.push(rec)
     }
 
     /// Writes the last row group and the footer, then renames the file into place.
-    pub fn finish(self) -> Result<WriteSummary, DatasetError> {
+    pub(crate) fn finish(self) -> Result<WriteSummary, DatasetError> {
         self.inner.finish()
     }
 }

@@ -16,7 +16,7 @@
 
 /// Per-action figures.
 #[derive(Debug, Clone, PartialEq)]
-pub struct PerAction {
+pub(crate) struct PerAction {
     pub precision: f64,
     pub recall: f64,
     pub f1: f64,
@@ -28,14 +28,14 @@ pub struct PerAction {
 
 /// A ROC curve: false- and true-positive rates at decreasing thresholds, from (0, 0) to (1, 1).
 #[derive(Debug, Clone, PartialEq)]
-pub struct Roc {
+pub(crate) struct Roc {
     pub fpr: Vec<f64>,
     pub tpr: Vec<f64>,
 }
 
 /// Everything measured on one set of (label, action, scores) frames.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Classification {
+pub(crate) struct Classification {
     pub frames: u64,
     pub accuracy: f64,
     pub precision_macro: f64,
@@ -55,7 +55,7 @@ pub struct Classification {
 
 /// The confusion matrix of `n_actions` classes: rows are labels, columns chosen actions.
 /// Indices at or beyond `n_actions` are a caller bug and panic.
-pub fn confusion(labels: &[usize], actions: &[usize], n_actions: usize) -> Vec<Vec<u64>> {
+pub(crate) fn confusion(labels: &[usize], actions: &[usize], n_actions: usize) -> Vec<Vec<u64>> {
     let mut m = vec![vec![0u64; n_actions]; n_actions];
     for (&l, &a) in labels.iter().zip(actions) {
         m[l][a] += 1;
@@ -97,7 +97,7 @@ fn threshold_counts(positive: &[bool], scores: &[f64]) -> Vec<(u64, u64)> {
 
 /// The one-vs-rest ROC curve of `scores` for the frames marked `positive`; None when there is
 /// no positive or no negative frame.
-pub fn roc_curve(positive: &[bool], scores: &[f64]) -> Option<Roc> {
+pub(crate) fn roc_curve(positive: &[bool], scores: &[f64]) -> Option<Roc> {
     let pos = positive.iter().filter(|&&p| p).count() as u64;
     let neg = positive.len() as u64 - pos;
     if pos == 0 || neg == 0 {
@@ -126,7 +126,7 @@ pub fn roc_curve(positive: &[bool], scores: &[f64]) -> Option<Roc> {
 
 /// Area under the one-vs-rest ROC curve (trapezoidal, ties counted half); None when there is no
 /// positive or no negative frame.
-pub fn auc(positive: &[bool], scores: &[f64]) -> Option<f64> {
+pub(crate) fn auc(positive: &[bool], scores: &[f64]) -> Option<f64> {
     let pos = positive.iter().filter(|&&p| p).count() as u64;
     let neg = positive.len() as u64 - pos;
     if pos == 0 || neg == 0 {
@@ -144,7 +144,7 @@ pub fn auc(positive: &[bool], scores: &[f64]) -> Option<f64> {
 
 /// All the metrics of frames with oracle `labels`, chosen `actions` and per-action `scores`
 /// (each `n_actions` long). None for no frames.
-pub fn classify(
+pub(crate) fn classify(
     labels: &[usize],
     actions: &[usize],
     scores: &[Vec<f32>],

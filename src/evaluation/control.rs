@@ -15,7 +15,7 @@ use super::stats::{mean, percentile};
 
 /// One state after an action.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StateAfter {
+pub(crate) struct StateAfter {
     /// Time since the episode started, s.
     pub time_s: f64,
     /// Eq. 8 distance between the marker and the field-of-view centre in the retina plane, mm.
@@ -31,7 +31,7 @@ pub struct StateAfter {
 
 /// One closed-loop episode of one policy.
 #[derive(Debug, Clone, PartialEq)]
-pub struct EpisodeTrace {
+pub(crate) struct EpisodeTrace {
     /// Actions the episode may take (its step limit).
     pub budget_steps: u32,
     /// The state after each action taken, in order.
@@ -45,7 +45,7 @@ pub struct EpisodeTrace {
 
 /// The control metrics of a set of episodes.
 #[derive(Debug, Clone, PartialEq)]
-pub struct ControlMetrics {
+pub(crate) struct ControlMetrics {
     pub episodes: u64,
     /// Step budget of all episodes together.
     pub steps: u64,
@@ -69,7 +69,7 @@ pub struct ControlMetrics {
 /// `start` indexes `states` (the state after the step in which the move began); the count
 /// includes that step, so a move absorbed by the time it ends takes its own duration in steps.
 /// None if no such state comes before the episode ends.
-pub fn recentre_steps(
+pub(crate) fn recentre_steps(
     states: &[StateAfter],
     start: usize,
     end_s: f64,
@@ -85,7 +85,7 @@ pub fn recentre_steps(
 
 /// The control metrics of `episodes` (an episode may appear more than once, as in a bootstrap
 /// resample).
-pub fn control_metrics(episodes: &[&EpisodeTrace], tolerance_mm: f64) -> ControlMetrics {
+pub(crate) fn control_metrics(episodes: &[&EpisodeTrace], tolerance_mm: f64) -> ControlMetrics {
     let steps: u64 = episodes.iter().map(|e| e.budget_steps as u64).sum();
     let states: Vec<&StateAfter> = episodes.iter().flat_map(|e| e.states.iter()).collect();
     let count = |f: &dyn Fn(&StateAfter) -> bool| states.iter().filter(|s| f(s)).count() as u64;
@@ -131,7 +131,7 @@ pub fn control_metrics(episodes: &[&EpisodeTrace], tolerance_mm: f64) -> Control
 
 impl ControlMetrics {
     /// The metrics that get bootstrap intervals, by their `metrics.json` key.
-    pub fn interval_metrics(&self) -> Vec<(&'static str, Option<f64>)> {
+    pub(crate) fn interval_metrics(&self) -> Vec<(&'static str, Option<f64>)> {
         vec![
             ("in_view_fraction", Some(self.in_view_fraction)),
             (

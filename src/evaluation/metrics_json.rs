@@ -7,12 +7,13 @@ use super::control::ControlMetrics;
 use serde_json::{json, Map, Value};
 
 /// The sentence defining the label every classification metric compares against.
-pub const LABEL: &str = "The oracle action: the move whose commanded one-step displacement of \
+pub(crate) const LABEL: &str =
+    "The oracle action: the move whose commanded one-step displacement of \
 the field of view brings its centre closest to the marker in the retina plane (Eq. 8), the \
 marker assumed to stay put; ties go to the lowest action index.";
 
 /// `(key, definition)` for every metric key.
-pub const DEFINITIONS: &[(&str, &str)] = &[
+pub(crate) const DEFINITIONS: &[(&str, &str)] = &[
     ("frames", "Frames the policy chose an action on (closed loop: one per step played; open loop: every frame of the render stage's test split)."),
     ("accuracy", "Share of frames on which the chosen action equals the oracle's label."),
     ("per_action", "precision, recall, f1, support and auc of each action, keyed by action name."),
@@ -50,7 +51,7 @@ pub const DEFINITIONS: &[(&str, &str)] = &[
 ];
 
 /// The definitions as a JSON object.
-pub fn definitions() -> Value {
+pub(crate) fn definitions() -> Value {
     let map: Map<String, Value> = DEFINITIONS
         .iter()
         .map(|(k, v)| (k.to_string(), Value::String(v.to_string())))
@@ -59,7 +60,7 @@ pub fn definitions() -> Value {
 }
 
 /// A classification block, per-action entries keyed by action name.
-pub fn classification_json(c: &Classification, action_names: &[String]) -> Value {
+pub(crate) fn classification_json(c: &Classification, action_names: &[String]) -> Value {
     let mut per_action = Map::new();
     let mut roc = Map::new();
     for (k, name) in action_names.iter().enumerate() {
@@ -99,7 +100,7 @@ pub fn classification_json(c: &Classification, action_names: &[String]) -> Value
 }
 
 /// A control block with its bootstrap intervals (`ci95`, by metric key).
-pub fn control_json(
+pub(crate) fn control_json(
     m: &ControlMetrics,
     tolerance_mm: f64,
     ci95: &[(&'static str, Option<[f64; 2]>)],

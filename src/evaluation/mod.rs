@@ -13,17 +13,17 @@
 //!
 //! Everything here is deterministic given its inputs (the bootstrap given its RNG).
 
-pub mod classification;
-pub mod control;
-pub mod metrics_json;
-pub mod policy;
-pub mod predictions;
-pub mod servo;
-pub mod stats;
+pub(crate) mod classification;
+pub(crate) mod control;
+pub(crate) mod metrics_json;
+pub(crate) mod policy;
+pub(crate) mod predictions;
+pub(crate) mod servo;
+pub(crate) mod stats;
 
 /// Softmax of `values` as f32 scores that sum to 1 (computed in f64 after subtracting the
 /// maximum, so large Q-values cannot overflow). Non-finite inputs give uniform scores.
-pub fn softmax(values: &[f64]) -> Vec<f32> {
+pub(crate) fn softmax(values: &[f64]) -> Vec<f32> {
     let n = values.len();
     if n == 0 {
         return Vec::new();
@@ -41,20 +41,20 @@ pub fn softmax(values: &[f64]) -> Vec<f32> {
 /// field-of-view centre in the retina plane) is at least `min_error_mm` off and its offset along
 /// one axis is at least `axis_ratio` times the other, so that one move is clearly the best (the
 /// rule of `agent::tabular::clearly_off_centre`).
-pub fn unambiguous(offset_mm: [f64; 2], min_error_mm: f64, axis_ratio: f64) -> bool {
+pub(crate) fn unambiguous(offset_mm: [f64; 2], min_error_mm: f64, axis_ratio: f64) -> bool {
     let (dx, dy) = (offset_mm[0].abs(), offset_mm[1].abs());
     dx.hypot(dy) >= min_error_mm && dx.max(dy) >= axis_ratio * dx.min(dy)
 }
 
 /// Scores that put all the weight on `action` (policies that commit to one action).
-pub fn one_hot(action: usize, n_actions: usize) -> Vec<f32> {
+pub(crate) fn one_hot(action: usize, n_actions: usize) -> Vec<f32> {
     (0..n_actions)
         .map(|k| if k == action { 1.0 } else { 0.0 })
         .collect()
 }
 
 /// Equal scores for every action (a policy with no preference).
-pub fn uniform(n_actions: usize) -> Vec<f32> {
+pub(crate) fn uniform(n_actions: usize) -> Vec<f32> {
     vec![1.0 / n_actions as f32; n_actions]
 }
 

@@ -23,7 +23,7 @@ use crate::scene::ActionSet;
 use rand::RngExt;
 
 /// A loaded, ready policy.
-pub enum Agent {
+pub(crate) enum Agent {
     Dqn(QNet),
     Tabular(TabularQ, StateBins),
     VisualServo(ServoLaw),
@@ -32,7 +32,7 @@ pub enum Agent {
 }
 
 impl Agent {
-    pub fn kind(&self) -> PolicyKind {
+    pub(crate) fn kind(&self) -> PolicyKind {
         match self {
             Agent::Dqn(_) => PolicyKind::Dqn,
             Agent::Tabular(..) => PolicyKind::Tabular,
@@ -46,7 +46,7 @@ impl Agent {
 /// What one frame shows: its pixels (for the policies that see) and its exact state and labels
 /// (for the oracle and the tabular agent, and for measuring).
 #[derive(Debug, Clone, Copy)]
-pub struct View<'a> {
+pub(crate) struct View<'a> {
     /// RGB, `resolution` x `resolution` x 3 bytes, top row first.
     pub rgb: &'a [u8],
     pub resolution: u32,
@@ -56,7 +56,7 @@ pub struct View<'a> {
 
 /// A policy's choice on one frame.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Decision {
+pub(crate) struct Decision {
     pub action: usize,
     /// One per action, summing to 1.
     pub scores: Vec<f32>,
@@ -65,7 +65,7 @@ pub struct Decision {
 }
 
 /// What a policy carries from frame to frame within an episode.
-pub struct Memory {
+pub(crate) struct Memory {
     /// The random policy's stream.
     pub rng: FoveaRng,
     /// The visual servo's previous action.
@@ -73,7 +73,7 @@ pub struct Memory {
 }
 
 impl Memory {
-    pub fn new(rng: FoveaRng) -> Self {
+    pub(crate) fn new(rng: FoveaRng) -> Self {
         Memory {
             rng,
             last_action: 0,
@@ -94,7 +94,7 @@ fn from_q(q: Vec<f32>) -> Decision {
 
 impl Agent {
     /// Decides on one frame. Only the DQN can fail (a frame of the wrong size).
-    pub fn decide(
+    pub(crate) fn decide(
         &self,
         actions: &ActionSet,
         view: &View,
@@ -140,7 +140,7 @@ impl Agent {
 
     /// Decisions on many frames of one episode in order: the DQN evaluates them in batches, the
     /// others one by one (so the servo's memory follows the episode).
-    pub fn decide_all(
+    pub(crate) fn decide_all(
         &self,
         actions: &ActionSet,
         views: &[View],

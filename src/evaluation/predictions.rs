@@ -18,11 +18,11 @@ use std::path::Path;
 use std::sync::Arc;
 
 /// Version of this column layout, in the file's `fovea.predictions_version` metadata key.
-pub const PREDICTIONS_VERSION: u32 = 1;
+pub(crate) const PREDICTIONS_VERSION: u32 = 1;
 
 /// How the frames were produced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Mode {
+pub(crate) enum Mode {
     /// The policy's own actions drove the scene.
     ClosedLoop,
     /// Frames of the render stage's test split, recorded under the behaviour policy.
@@ -30,7 +30,7 @@ pub enum Mode {
 }
 
 impl Mode {
-    pub fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         match self {
             Mode::ClosedLoop => "closed_loop",
             Mode::OpenLoop => "open_loop",
@@ -40,7 +40,7 @@ impl Mode {
 
 /// One row.
 #[derive(Debug, Clone, PartialEq)]
-pub struct PredictionRow {
+pub(crate) struct PredictionRow {
     pub mode: Mode,
     pub policy: String,
     pub episode: u32,
@@ -74,7 +74,7 @@ fn list(values: impl Iterator<Item = Option<Vec<f32>>>) -> ListArray {
 
 /// Writes `rows` to `path` (refusing to replace an existing file), with the `fovea.*` metadata
 /// of `meta`.
-pub fn write_predictions(
+pub(crate) fn write_predictions(
     path: &Path,
     meta: &DatasetMeta,
     rows: &[PredictionRow],

@@ -28,13 +28,13 @@ use crate::geometry::Point3;
 use crate::scene::ActionSet;
 
 /// A marker pixel's green exceeds its blue by this factor (and its red at all).
-pub const GREEN_OVER_BLUE: f64 = 1.15;
+pub(crate) const GREEN_OVER_BLUE: f64 = 1.15;
 /// A marker pixel's green is at least this bright (8-bit grey levels).
-pub const MIN_GREEN: u8 = 24;
+pub(crate) const MIN_GREEN: u8 = 24;
 
 /// The marker's image position `(u, v)` px in a `resolution` x `resolution` RGB frame (top row
 /// first), or None if no pixel looks like the marker.
-pub fn detect_marker(rgb: &[u8], resolution: u32) -> Option<[f64; 2]> {
+pub(crate) fn detect_marker(rgb: &[u8], resolution: u32) -> Option<[f64; 2]> {
     let n = resolution as usize;
     let (mut wsum, mut usum, mut vsum) = (0.0f64, 0.0f64, 0.0f64);
     for (i, px) in rgb.chunks_exact(3).take(n * n).enumerate() {
@@ -53,7 +53,7 @@ pub fn detect_marker(rgb: &[u8], resolution: u32) -> Option<[f64; 2]> {
 
 /// The proportional IBVS law for one microscope: its pixel scale and image orientation.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ServoLaw {
+pub(crate) struct ServoLaw {
     /// lambda: the share of the measured offset commanded per control step.
     pub gain: f64,
     /// Retina-plane millimetres per image pixel at the working distance: `Z / f`.
@@ -66,7 +66,7 @@ pub struct ServoLaw {
 impl ServoLaw {
     /// The law for a microscope at its home pose (looking straight down) with focal length
     /// `focal_px` at `working_distance_mm` from the retina plane.
-    pub fn new(gain: f64, focal_px: f64, working_distance_mm: f64) -> Self {
+    pub(crate) fn new(gain: f64, focal_px: f64, working_distance_mm: f64) -> Self {
         let rot = CameraPose::looking_down(Point3::origin())
             .world_from_camera
             .rotation;
@@ -82,7 +82,7 @@ impl ServoLaw {
 
     /// The commanded field-of-view displacement in the retina plane, mm, for the marker at
     /// image offset `e` px from the image centre.
-    pub fn command_mm(&self, e: [f64; 2]) -> [f64; 2] {
+    pub(crate) fn command_mm(&self, e: [f64; 2]) -> [f64; 2] {
         let k = self.gain * self.mm_per_px;
         [
             k * (e[0] * self.u_axis[0] + e[1] * self.v_axis[0]),
@@ -91,7 +91,7 @@ impl ServoLaw {
     }
 
     /// The action nearest to the commanded displacement (ties to the lowest index).
-    pub fn action(&self, actions: &ActionSet, e: [f64; 2]) -> usize {
+    pub(crate) fn action(&self, actions: &ActionSet, e: [f64; 2]) -> usize {
         let c = self.command_mm(e);
         let mut best = (0, f64::INFINITY);
         for (i, a) in actions.iter().enumerate() {

@@ -10,14 +10,14 @@ use crate::rng::FoveaRng;
 use rand::RngExt;
 
 /// Arithmetic mean; None for no values.
-pub fn mean(values: &[f64]) -> Option<f64> {
+pub(crate) fn mean(values: &[f64]) -> Option<f64> {
     (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
 }
 
 /// The `q`-th percentile (`q` in [0, 100]) with linear interpolation between the closest
 /// ranks, as `numpy.percentile(values, q)`; None for no values. NaNs are a caller bug (they sort
 /// last and so bias the result): filter them first.
-pub fn percentile(values: &[f64], q: f64) -> Option<f64> {
+pub(crate) fn percentile(values: &[f64], q: f64) -> Option<f64> {
     if values.is_empty() {
         return None;
     }
@@ -34,7 +34,7 @@ fn percentile_sorted(v: &[f64], q: f64) -> f64 {
 }
 
 /// `count` resamples of `n` items drawn uniformly with replacement (item indices).
-pub fn resamples(n: usize, count: usize, rng: &mut FoveaRng) -> Vec<Vec<usize>> {
+pub(crate) fn resamples(n: usize, count: usize, rng: &mut FoveaRng) -> Vec<Vec<usize>> {
     (0..count)
         .map(|_| {
             (0..n)
@@ -47,7 +47,8 @@ pub fn resamples(n: usize, count: usize, rng: &mut FoveaRng) -> Vec<Vec<usize>> 
 /// The 95% percentile-bootstrap interval `[2.5th, 97.5th percentile]` of `stat` over the
 /// resamples. Resamples on which the statistic is undefined (None) are left out; None when it
 /// is undefined on all of them.
-pub fn bootstrap_ci(
+#[cfg(test)]
+pub(crate) fn bootstrap_ci(
     resamples: &[Vec<usize>],
     stat: impl Fn(&[usize]) -> Option<f64>,
 ) -> Option<[f64; 2]> {
@@ -56,7 +57,7 @@ pub fn bootstrap_ci(
 
 /// `[2.5th, 97.5th percentile]` of the defined, finite values of a statistic over bootstrap
 /// resamples; None when there is none.
-pub fn interval95(values: impl IntoIterator<Item = Option<f64>>) -> Option<[f64; 2]> {
+pub(crate) fn interval95(values: impl IntoIterator<Item = Option<f64>>) -> Option<[f64; 2]> {
     let mut values: Vec<f64> = values
         .into_iter()
         .flatten()

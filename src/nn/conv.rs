@@ -41,7 +41,7 @@ const GROUPS: usize = 8;
 
 /// Shapes of one block: batch, input height/width/channels, output channels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct BlockDims {
+pub(crate) struct BlockDims {
     pub n: usize,
     pub h: usize,
     pub w: usize,
@@ -51,11 +51,11 @@ pub struct BlockDims {
 
 impl BlockDims {
     /// Pooled height (floor, as PyTorch).
-    pub fn hp(&self) -> usize {
+    pub(crate) fn hp(&self) -> usize {
         self.h / 2
     }
     /// Pooled width (floor).
-    pub fn wp(&self) -> usize {
+    pub(crate) fn wp(&self) -> usize {
         self.w / 2
     }
     fn in_len(&self) -> usize {
@@ -121,7 +121,7 @@ impl<T> Scratch<T> {
 
 /// The fused block. Build with [`ConvBlock::train`] for a forward that will be differentiated
 /// (it keeps the pooling argmax for the backward) or [`ConvBlock::eval`] for inference.
-pub struct ConvBlock {
+pub(crate) struct ConvBlock {
     /// Argmax code of every pooled output, written by the forward and read by the backward:
     /// the only activation state the backward needs besides the block's input.
     codes: Option<Mutex<Vec<u8>>>,
@@ -130,13 +130,13 @@ pub struct ConvBlock {
 }
 
 impl ConvBlock {
-    pub fn train(precision: Precision) -> Self {
+    pub(crate) fn train(precision: Precision) -> Self {
         Self {
             codes: Some(Mutex::new(Vec::new())),
             precision,
         }
     }
-    pub fn eval(precision: Precision) -> Self {
+    pub(crate) fn eval(precision: Precision) -> Self {
         Self {
             codes: None,
             precision,

@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 /// The op; `relu` fuses the activation; `precision` is that of the batch products (forward
 /// and both gradients).
-pub struct Dense {
+pub(crate) struct Dense {
     pub relu: bool,
     pub precision: Precision,
 }

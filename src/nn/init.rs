@@ -12,12 +12,12 @@ use candle_core::{DType, Device, Result, Tensor};
 use rand::Rng;
 
 /// PyTorch's default bound for a layer with `fan_in` inputs per output.
-pub fn kaiming_uniform_bound(fan_in: usize) -> f64 {
+pub(crate) fn kaiming_uniform_bound(fan_in: usize) -> f64 {
     1.0 / (fan_in.max(1) as f64).sqrt()
 }
 
 /// A tensor of `shape` with entries U(-bound, bound) from `rng`, in `dtype`.
-pub fn uniform_tensor(
+pub(crate) fn uniform_tensor(
     rng: &mut impl Rng,
     shape: &[usize],
     bound: f64,

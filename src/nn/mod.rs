@@ -17,15 +17,15 @@
 //! This module knows nothing of reinforcement learning, scenes or files: `crate::agent` builds
 //! the Q-network from it.
 
-pub mod conv;
-pub mod dense;
-pub mod init;
-pub mod kernels;
-pub mod optim;
+pub(crate) mod conv;
+pub(crate) mod dense;
+pub(crate) mod init;
+pub(crate) mod kernels;
+pub(crate) mod optim;
 mod storage;
 
 pub use kernels::Precision;
-pub use optim::{Adam, AdamConfig};
+pub(crate) use optim::{Adam, AdamConfig};
 
 /// Errors of the neural-network layer.
 #[derive(Debug, thiserror::Error)]
@@ -36,4 +36,4 @@ pub enum NnError {
     Candle(#[from] candle_core::Error),
 }
 
-pub type Result<T> = std::result::Result<T, NnError>;
+pub(crate) type Result<T> = std::result::Result<T, NnError>;

@@ -21,7 +21,7 @@ const CHUNK: usize = 1 << 15;
 /// Adam's hyper-parameters; the default is PyTorch's (lr 1e-3, betas (0.9, 0.999), eps 1e-8).
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct AdamConfig {
+pub(crate) struct AdamConfig {
     pub lr: f64,
     pub beta1: f64,
     pub beta2: f64,
@@ -87,12 +87,12 @@ impl Adam {
         Ok(Self { config, step, m, v })
     }
 
-    pub fn config(&self) -> AdamConfig {
+    pub(crate) fn config(&self) -> AdamConfig {
         self.config
     }
 
     /// Changes the learning rate (e.g. for a schedule) without touching the moments.
-    pub fn set_lr(&mut self, lr: f64) -> Result<()> {
+    pub(crate) fn set_lr(&mut self, lr: f64) -> Result<()> {
         let config = AdamConfig { lr, ..self.config };
         config.validate()?;
         self.config = config;
@@ -100,7 +100,7 @@ impl Adam {
     }
 
     /// Number of updates applied so far.
-    pub fn steps(&self) -> u64 {
+    pub(crate) fn steps(&self) -> u64 {
         self.step
     }
 
@@ -182,7 +182,7 @@ fn global_norm(params: &[Var], grads: &GradStore) -> Result<f64> {
 
 /// The factor that brings a gradient of norm `norm` down to `max` (PyTorch's rule, with its
 /// 1e-6 guard), or `None` when no clipping is asked for or needed.
-pub fn clip_scale(norm: f64, max: Option<f64>) -> Option<f64> {
+pub(crate) fn clip_scale(norm: f64, max: Option<f64>) -> Option<f64> {
     let max = max?;
     let s = max / (norm + 1e-6);
     (s < 1.0).then_some(s)
@@ -202,7 +202,7 @@ struct AdamUpdate<'a> {
 /// `m.lerp_(g, 1 - b1)`, `v.mul_(b2).addcmul_(g, g, 1 - b2)`,
 /// `p.addcdiv_(m, v.sqrt() / sqrt(1 - b2^t) + eps, -lr / (1 - b1^t))`.
 #[allow(clippy::too_many_arguments)]
-pub fn adam_kernel(
+pub(crate) fn adam_kernel(
     p: &mut [f32],
     g: &[f32],
     m: &mut [f32],

@@ -6,7 +6,7 @@ use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor, WithDType};
 
 /// The contiguous elements of `layout` in `storage`, or an error for strided views (the
 /// network only ever hands contiguous tensors to its ops).
-pub fn slice<'a, T: WithDType>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [T]> {
+pub(crate) fn slice<'a, T: WithDType>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [T]> {
     match layout.contiguous_offsets() {
         Some((start, end)) => Ok(&storage.as_slice::<T>()?[start..end]),
         None => bail!(
@@ -17,7 +17,7 @@ pub fn slice<'a, T: WithDType>(storage: &'a CpuStorage, layout: &Layout) -> Resu
 }
 
 /// Runs `f` on the contiguous CPU data of `t` (read-locked for the duration).
-pub fn with_slice<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> R) -> Result<R> {
+pub(crate) fn with_slice<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> R) -> Result<R> {
     let t = if t.is_contiguous() {
         t.clone()
     } else {
@@ -33,14 +33,14 @@ pub fn with_slice<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> R) -> Res
 /// A pixel source for the first layer: raw `u8` frames (scaled to [0, 1] on the fly, so the
 /// float copy of the batch is never materialised) or float activations.
 #[derive(Clone, Copy)]
-pub enum Pixels<'a, T> {
+pub(crate) enum Pixels<'a, T> {
     Bytes(&'a [u8]),
     Real(&'a [T]),
 }
 
 impl<'a, T: Real> Pixels<'a, T> {
     /// Reads the pixel operand of a custom op: `u8` or the op's float type.
-    pub fn from_storage(storage: &'a CpuStorage, layout: &Layout) -> Result<Self> {
+    pub(crate) fn from_storage(storage: &'a CpuStorage, layout: &Layout) -> Result<Self> {
         Ok(match storage {
             CpuStorage::U8(_) => Pixels::Bytes(slice::<u8>(storage, layout)?),
             _ => Pixels::Real(slice::<T>(storage, layout)?),
@@ -49,7 +49,7 @@ impl<'a, T: Real> Pixels<'a, T> {
 
     /// Image `i` of `len` elements as floats, borrowed when it already is, else converted into
     /// `buf` (x / 255, through a 256-entry table).
-    pub fn image<'b>(&'b self, i: usize, len: usize, buf: &'b mut Vec<T>) -> &'b [T] {
+    pub(crate) fn image<'b>(&'b self, i: usize, len: usize, buf: &'b mut Vec<T>) -> &'b [T] {
         match self {
             Pixels::Real(x) => &x[i * len..(i + 1) * len],
             Pixels::Bytes(b) => {
@@ -64,7 +64,7 @@ impl<'a, T: Real> Pixels<'a, T> {
 
 /// `v` resized to at least `n` elements (growing only, so a reused buffer never re-zeroes) and
 /// viewed as its first `n`.
-pub fn scratch<T: Real>(v: &mut Vec<T>, n: usize) -> &mut [T] {
+pub(crate) fn scratch<T: Real>(v: &mut Vec<T>, n: usize) -> &mut [T] {
     if v.len() < n {
         v.resize(n, T::from_f64(0.0));
     }

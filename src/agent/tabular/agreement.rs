@@ -8,7 +8,7 @@ use crate::rng::episode_rng;
 /// Whether a state has an unambiguous oracle action: the marker is at least `min_error_mm`
 /// from the field-of-view centre in the retina plane (Eq. 8's distance) and its offset along
 /// one axis is at least `axis_ratio` times the other (the oracle moves along the larger one).
-pub fn clearly_off_centre(s: &StateRecord, min_error_mm: f64, axis_ratio: f64) -> bool {
+pub(crate) fn clearly_off_centre(s: &StateRecord, min_error_mm: f64, axis_ratio: f64) -> bool {
     let dx = (s.marker_mm[0] - s.fov_centre_mm[0]).abs();
     let dy = (s.marker_mm[1] - s.fov_centre_mm[1]).abs();
     s.centring_error_mm >= min_error_mm && dx.max(dy) >= axis_ratio * dx.min(dy)
@@ -16,14 +16,14 @@ pub fn clearly_off_centre(s: &StateRecord, min_error_mm: f64, axis_ratio: f64) -
 
 /// Agreement of the greedy table with the oracle over visited states.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub struct OracleAgreement {
+pub(crate) struct OracleAgreement {
     pub agree: usize,
     pub states: usize,
 }
 
 impl OracleAgreement {
     /// Share of states where the two agree; NaN when no state qualified.
-    pub fn accuracy(&self) -> f64 {
+    pub(crate) fn accuracy(&self) -> f64 {
         self.agree as f64 / self.states as f64
     }
 }
@@ -33,7 +33,7 @@ impl OracleAgreement {
 /// table's greedy action with the oracle's on every visited state (marker visible) that
 /// `judge` accepts, e.g. [`clearly_off_centre`]: near the centre, or on a diagonal, the
 /// oracle's choice is nearly arbitrary.
-pub fn oracle_agreement(
+pub(crate) fn oracle_agreement(
     env: &mut SceneStates,
     q: &TabularQ,
     episodes: std::ops::Range<u32>,

@@ -12,14 +12,14 @@ use serde::{Deserialize, Serialize};
 /// count gives a centre bin.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct StateBins {
+pub(crate) struct StateBins {
     pub bins_per_axis: u32,
     /// Half-width of the binned square, px.
     pub range_px: f64,
 }
 
 impl StateBins {
-    pub fn new(bins_per_axis: u32, range_px: f64) -> Result<Self, TabularError> {
+    pub(crate) fn new(bins_per_axis: u32, range_px: f64) -> Result<Self, TabularError> {
         let b = StateBins {
             bins_per_axis,
             range_px,
@@ -30,7 +30,8 @@ impl StateBins {
 
     /// Bins spanning the circular field stop (radius `field_stop_fraction * resolution / 2`
     /// px), the whole region where the marker can be seen.
-    pub fn covering_field_stop(
+    #[cfg(test)]
+    pub(crate) fn covering_field_stop(
         bins_per_axis: u32,
         resolution: u32,
         field_stop_fraction: f64,
@@ -38,7 +39,7 @@ impl StateBins {
         Self::new(bins_per_axis, field_stop_fraction * resolution as f64 / 2.0)
     }
 
-    pub fn validate(&self) -> Result<(), TabularError> {
+    pub(crate) fn validate(&self) -> Result<(), TabularError> {
         param(
             "bins_per_axis",
             self.bins_per_axis as f64,
@@ -54,12 +55,12 @@ impl StateBins {
     }
 
     /// Number of states: the grid plus "lost".
-    pub fn n_states(&self) -> usize {
+    pub(crate) fn n_states(&self) -> usize {
         let b = self.bins_per_axis as usize;
         b * b + 1
     }
 
-    pub fn lost_state(&self) -> usize {
+    pub(crate) fn lost_state(&self) -> usize {
         self.n_states() - 1
     }
 
@@ -70,7 +71,7 @@ impl StateBins {
     }
 
     /// The state of an offset from the image centre, px; non-finite offsets are "lost".
-    pub fn state_of_offset(&self, du_px: f64, dv_px: f64) -> usize {
+    pub(crate) fn state_of_offset(&self, du_px: f64, dv_px: f64) -> usize {
         if !(du_px.is_finite() && dv_px.is_finite()) {
             return self.lost_state();
         }
@@ -79,7 +80,12 @@ impl StateBins {
 
     /// The state of a frame of side `resolution` px whose marker images at `pixels` (the
     /// principal point is the image centre, see `geometry::Pinhole`).
-    pub fn state(&self, pixels: &PixelLabels, marker_visible: bool, resolution: u32) -> usize {
+    pub(crate) fn state(
+        &self,
+        pixels: &PixelLabels,
+        marker_visible: bool,
+        resolution: u32,
+    ) -> usize {
         if !marker_visible {
             return self.lost_state();
         }
@@ -88,12 +94,18 @@ impl StateBins {
     }
 
     /// [`StateBins::state`] for a dataset or environment row.
-    pub fn state_of_record(&self, s: &StateRecord, pixels: &PixelLabels, resolution: u32) -> usize {
+    pub(crate) fn state_of_record(
+        &self,
+        s: &StateRecord,
+        pixels: &PixelLabels,
+        resolution: u32,
+    ) -> usize {
         self.state(pixels, s.marker_visible, resolution)
     }
 
     /// The offset at the centre of a grid state's bin, px; `None` for "lost" or out of range.
-    pub fn bin_centre(&self, state: usize) -> Option<[f64; 2]> {
+    #[cfg(test)]
+    pub(crate) fn bin_centre(&self, state: usize) -> Option<[f64; 2]> {
         let b = self.bins_per_axis as usize;
         if state >= b * b {
             return None;

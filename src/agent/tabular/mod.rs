@@ -18,27 +18,30 @@
 //!   training loop with the lost-marker penalty.
 //! * [`agreement`]: how often the greedy table agrees with the oracle.
 
-pub mod agreement;
-pub mod bins;
-pub mod table;
+#[cfg(test)]
+pub(crate) mod agreement;
+pub(crate) mod bins;
+pub(crate) mod table;
 #[cfg(test)]
 mod tests;
-pub mod train;
+pub(crate) mod train;
 
-pub use agreement::{clearly_off_centre, oracle_agreement, OracleAgreement};
-pub use bins::StateBins;
-pub use table::TabularQ;
-pub use train::{
-    check_training, train, DiscreteEnv, DiscreteStep, Penalised, SceneStates, TabularTrainConfig,
-};
+#[cfg(test)]
+pub(crate) use agreement::{clearly_off_centre, oracle_agreement};
+pub(crate) use bins::StateBins;
+pub(crate) use table::TabularQ;
+#[cfg(test)]
+pub(crate) use train::{check_training, DiscreteEnv, DiscreteStep};
+pub(crate) use train::{train, Penalised, SceneStates, TabularTrainConfig};
 
+#[cfg(test)]
 use super::explore::ExploreError;
 use crate::dataset::DatasetError;
 use std::path::PathBuf;
 
 /// Why a table, its bins or its file are unusable.
 #[derive(Debug, thiserror::Error)]
-pub enum TabularError {
+pub(crate) enum TabularError {
     #[error("{name} = {value}: {expected}")]
     Param {
         name: &'static str,
@@ -63,10 +66,12 @@ pub enum TabularError {
     #[error("{path}: {message}")]
     Contents { path: PathBuf, message: String },
     #[error("exploration schedule: {0}")]
+    #[cfg(test)]
     Schedule(#[from] ExploreError),
     #[error(
         "environment has {env_states} states and {env_actions} actions, table {states} x {actions}"
     )]
+    #[cfg(test)]
     Shape {
         env_states: usize,
         env_actions: usize,

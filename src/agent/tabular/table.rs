@@ -1,7 +1,9 @@
 //! The Q-table: Eq. 10's update, epsilon-greedy acting, and its JSON file.
 
 use super::{param, StateBins, TabularError};
-use crate::agent::explore::{choose, greedy};
+use crate::agent::explore::choose;
+#[cfg(test)]
+use crate::agent::explore::greedy;
 use crate::dataset::atomic::write_file;
 use crate::pipeline::limits::TABULAR_LEARNING_RATE;
 use crate::rng::FoveaRng;
@@ -10,7 +12,7 @@ use std::path::Path;
 
 /// A Q-table, row-major `n_states x n_actions`, zero-initialised.
 #[derive(Debug, Clone, PartialEq)]
-pub struct TabularQ {
+pub(crate) struct TabularQ {
     pub(super) n_states: usize,
     pub(super) n_actions: usize,
     alpha: f64,
@@ -21,7 +23,7 @@ pub struct TabularQ {
 impl TabularQ {
     /// A zero table. `alpha` (Eq. 10's learning rate) as `pipeline::limits::TABULAR_LEARNING_RATE`
     /// allows, `gamma` in [0, 1].
-    pub fn new(
+    pub(crate) fn new(
         n_states: usize,
         n_actions: usize,
         alpha: f64,
@@ -65,34 +67,17 @@ impl TabularQ {
         })
     }
 
-    pub fn n_states(&self) -> usize {
-        self.n_states
-    }
-
-    pub fn n_actions(&self) -> usize {
+    pub(crate) fn n_actions(&self) -> usize {
         self.n_actions
     }
 
-    pub fn alpha(&self) -> f64 {
-        self.alpha
-    }
-
-    pub fn gamma(&self) -> f64 {
-        self.gamma
-    }
-
-    /// The whole table, row-major: `q_table()[s * n_actions + a]`.
-    pub fn q_table(&self) -> &[f64] {
-        &self.q
-    }
-
     /// Q-values of state `s` (panics if `s` is out of range, a caller bug).
-    pub fn q_values(&self, s: usize) -> &[f64] {
+    pub(crate) fn q_values(&self, s: usize) -> &[f64] {
         &self.q[s * self.n_actions..(s + 1) * self.n_actions]
     }
 
     /// `max_a Q(s, a)`.
-    pub fn max_q(&self, s: usize) -> f64 {
+    pub(crate) fn max_q(&self, s: usize) -> f64 {
         self.q_values(s)
             .iter()
             .copied()
@@ -100,18 +85,26 @@ impl TabularQ {
     }
 
     /// The greedy action in `s`, ties to the lowest index.
-    pub fn greedy(&self, s: usize) -> usize {
+    #[cfg(test)]
+    pub(crate) fn greedy(&self, s: usize) -> usize {
         greedy(self.q_values(s))
     }
 
     /// Eq. 9 in state `s`: `(action, explored)`.
-    pub fn act(&self, s: usize, epsilon: f64, rng: &mut FoveaRng) -> (usize, bool) {
+    pub(crate) fn act(&self, s: usize, epsilon: f64, rng: &mut FoveaRng) -> (usize, bool) {
         choose(self.q_values(s), epsilon, rng)
     }
 
     /// Eq. 10 for one transition; returns the TD error (target minus the old value). Only
     /// `terminated` drops the bootstrap term; pass `false` for a truncated step.
-    pub fn update(&mut self, s: usize, a: usize, r: f64, s_next: usize, terminated: bool) -> f64 {
+    pub(crate) fn update(
+        &mut self,
+        s: usize,
+        a: usize,
+        r: f64,
+        s_next: usize,
+        terminated: bool,
+    ) -> f64 {
         let bootstrap = if terminated {
             0.0
         } else {
@@ -124,7 +117,11 @@ impl TabularQ {
     }
 
     /// Writes the table (and the bins it was trained on, if any) as JSON, atomically.
-    pub fn save_json(&self, path: &Path, bins: Option<&StateBins>) -> Result<(), TabularError> {
+    pub(crate) fn save_json(
+        &self,
+        path: &Path,
+        bins: Option<&StateBins>,
+    ) -> Result<(), TabularError> {
         let file = TableFile {
             format: TABLE_FORMAT.to_string(),
             n_states: self.n_states,
@@ -142,7 +139,7 @@ impl TabularQ {
     }
 
     /// Reads what [`TabularQ::save_json`] wrote, checking its shape and values.
-    pub fn load_json(path: &Path) -> Result<(TabularQ, Option<StateBins>), TabularError> {
+    pub(crate) fn load_json(path: &Path) -> Result<(TabularQ, Option<StateBins>), TabularError> {
         let text = std::fs::read_to_string(path).map_err(|source| TabularError::Io {
             path: path.to_path_buf(),
             op: "read",

@@ -1,7 +1,9 @@
 //! Training the table online: the discrete-state environment it sees, the surgical scene
 //! through [`StateBins`], the lost-marker penalty, and the loop.
 
-use super::{StateBins, TabularError, TabularQ};
+#[cfg(test)]
+use super::TabularError;
+use super::{StateBins, TabularQ};
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::EpisodeRow;
 use crate::dataset::{Split, StateRecord};
@@ -11,7 +13,7 @@ use crate::rng::episode_rng;
 
 /// What a step of a discrete-state environment returns.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct DiscreteStep {
+pub(crate) struct DiscreteStep {
     pub state: usize,
     pub reward: f64,
     pub terminated: bool,
@@ -19,7 +21,7 @@ pub struct DiscreteStep {
 }
 
 /// An episodic environment with discrete states, as tabular Q-learning sees it.
-pub trait DiscreteEnv {
+pub(crate) trait DiscreteEnv {
     fn n_states(&self) -> usize;
     fn n_actions(&self) -> usize;
     /// Starts episode `episode` and returns its first state.
@@ -30,7 +32,7 @@ pub trait DiscreteEnv {
 
 /// The surgical scene seen through [`StateBins`]: an [`Environment`] whose observation is the
 /// binned marker offset of the rendered frame (from its labels, not its pixels).
-pub struct SceneStates {
+pub(crate) struct SceneStates {
     env: Environment,
     render: RenderConfig,
     bins: StateBins,
@@ -40,7 +42,7 @@ pub struct SceneStates {
 
 impl SceneStates {
     /// Episodes of the pipeline seeded `pipeline_seed`; `split` only labels the rows.
-    pub fn new(
+    pub(crate) fn new(
         sim: &SimulateConfig,
         render: &RenderConfig,
         pipeline_seed: u64,
@@ -56,12 +58,9 @@ impl SceneStates {
         }
     }
 
-    pub fn bins(&self) -> &StateBins {
-        &self.bins
-    }
-
     /// The full state record of the current observation (it carries the oracle's action).
-    pub fn current(&self) -> Option<&StateRecord> {
+    #[cfg(test)]
+    pub(crate) fn current(&self) -> Option<&StateRecord> {
         self.current.as_ref()
     }
 }
@@ -105,7 +104,7 @@ impl DiscreteEnv for SceneStates {
 
 /// How [`train`] runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TabularTrainConfig {
+pub(crate) struct TabularTrainConfig {
     /// Episodes to run; the environment's episodes `first_episode..first_episode + episodes`.
     pub episodes: u32,
     pub first_episode: u32,
@@ -118,7 +117,8 @@ pub struct TabularTrainConfig {
 
 /// Checks a training run before [`train`]: the schedule's parameters, and that the table's
 /// shape matches the environment's.
-pub fn check_training(
+#[cfg(test)]
+pub(crate) fn check_training(
     env: &impl DiscreteEnv,
     q: &TabularQ,
     cfg: &TabularTrainConfig,
@@ -140,7 +140,7 @@ pub fn check_training(
 /// `mean_max_q` the mean of `max_a Q(s, a)` over the states acted from, `epsilon` the value at
 /// the episode's first step. Panics if the table's shape differs from the environment's (a
 /// caller bug; [`check_training`] reports it, and the schedule's validity, as an error).
-pub fn train(
+pub(crate) fn train(
     env: &mut impl DiscreteEnv,
     q: &mut TabularQ,
     cfg: &TabularTrainConfig,
@@ -194,7 +194,7 @@ pub fn train(
 
 /// A discrete environment with the lost-marker penalty on terminating steps (the reward
 /// shaping the DQN applies through `agent::dqn::Shaping`).
-pub struct Penalised<E> {
+pub(crate) struct Penalised<E> {
     pub inner: E,
     /// Subtracted from the reward of a step that terminates, mm.
     pub penalty_mm: f64,

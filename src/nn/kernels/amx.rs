@@ -73,13 +73,13 @@ use super::MatRef;
 /// Whether AMX bf16 can be used in this process: the CPU has AMX-TILE, AMX-BF16 and
 /// AVX-512F/BW/BF16 (used for packing), and the kernel granted the tile state. The first call
 /// (from any entry point) makes the permission request; later calls return the cached answer.
-pub fn available() -> bool {
+pub(crate) fn available() -> bool {
     support().is_ok()
 }
 
 /// Why [`available`] is false (`None` when it is true), e.g. "CPU lacks AMX-BF16",
 /// "kernel refused tile state: errno 22" or "not x86_64".
-pub fn unavailable_reason() -> Option<String> {
+pub(crate) fn unavailable_reason() -> Option<String> {
     support().as_ref().err().cloned()
 }
 
@@ -163,7 +163,7 @@ fn require_available() {
 /// bits does not turn into infinity); values beyond the bf16 range become infinity; and f32
 /// subnormals (|x| < 2^-126) become zero of the same sign, as AMX would treat them as zero
 /// anyway. Matching the instruction bit for bit keeps every path of this module identical.
-pub fn to_bf16(x: f32) -> u16 {
+pub(crate) fn to_bf16(x: f32) -> u16 {
     let bits = x.to_bits();
     if x.is_nan() {
         ((bits >> 16) | 0x0040) as u16
@@ -176,13 +176,14 @@ pub fn to_bf16(x: f32) -> u16 {
 }
 
 /// Widens a bf16 to f32 (exact).
-pub fn from_bf16(h: u16) -> f32 {
+#[cfg(test)]
+pub(crate) fn from_bf16(h: u16) -> f32 {
     f32::from_bits(u32::from(h) << 16)
 }
 
 /// Converts a slice to bf16 with [`to_bf16`] (bit-identical results), 32 values per
 /// `vcvtne2ps2bf16` where the CPU has AVX-512 BF16.
-pub fn convert_to_bf16(src: &[f32], dst: &mut [u16]) {
+pub(crate) fn convert_to_bf16(src: &[f32], dst: &mut [u16]) {
     assert_eq!(
         src.len(),
         dst.len(),
@@ -223,7 +224,7 @@ const FUSE_B_BYTES: usize = 512 << 10;
 /// panel may have one) 1 KiB tiles of 16 k-pairs x 16 columns, where tile row `r` holds
 /// `(b[2r][j], b[2r+1][j])` for each column `j`. Zero padding fills k to a multiple of 32 and
 /// n to a multiple of 16.
-pub struct PackedB {
+pub(crate) struct PackedB {
     k: usize,
     n: usize,
     data: Vec<Line>,
@@ -232,13 +233,13 @@ pub struct PackedB {
 impl PackedB {
     /// Packs `b[k x n]` on the calling thread. Panics if `b` is out of bounds or AMX is
     /// unavailable.
-    pub fn pack(k: usize, n: usize, b: MatRef<'_, f32>) -> Self {
+    pub(crate) fn pack(k: usize, n: usize, b: MatRef<'_, f32>) -> Self {
         Self::pack_parallel(k, n, b, 1)
     }
 
     /// Like [`PackedB::pack`], splitting the panels across the current rayon pool when
     /// `threads > 1`.
-    pub fn pack_parallel(k: usize, n: usize, b: MatRef<'_, f32>, threads: usize) -> Self {
+    pub(crate) fn pack_parallel(k: usize, n: usize, b: MatRef<'_, f32>, threads: usize) -> Self {
         b.check(k, n, "b");
         let mut packed = PackedB {
             k,
@@ -252,16 +253,6 @@ impl PackedB {
         }
         packed
     }
-
-    /// Rows of the packed matrix.
-    pub fn k(&self) -> usize {
-        self.k
-    }
-
-    /// Columns of the packed matrix.
-    pub fn n(&self) -> usize {
-        self.n
-    }
 }
 
 /// `dst[m x n] (row-major) = (accumulate ? dst : 0) + a[m x k] * b[k x n]` in bf16 on AMX
@@ -272,7 +263,7 @@ impl PackedB {
 /// thread; more splits the output blocks across the current rayon pool (results do not depend
 /// on it). Panics if an operand is out of bounds or AMX is unavailable ([`available`]).
 #[allow(clippy::too_many_arguments)] // the BLAS shape: sizes, destination, two operands
-pub fn matmul_bf16(
+pub(crate) fn matmul_bf16(
     m: usize,
     n: usize,
     k: usize,
@@ -294,7 +285,8 @@ pub fn matmul_bf16(
 /// [`matmul_bf16`] with B already packed ([`PackedB`]); `b.k()` and `b.n()` must equal `k`
 /// and `n`.
 #[allow(clippy::too_many_arguments)] // the BLAS shape: sizes, destination, two operands
-pub fn matmul_bf16_packed(
+#[cfg(test)]
+pub(crate) fn matmul_bf16_packed(
     m: usize,
     n: usize,
     k: usize,
@@ -316,7 +308,7 @@ pub fn matmul_bf16_packed(
 /// [`matmul_bf16_packed`] with A already in bf16 (`u16` bit patterns, e.g. from
 /// [`convert_to_bf16`]), any strides. Bit-identical to the f32 version on the same values.
 #[allow(clippy::too_many_arguments)] // the BLAS shape: sizes, destination, two operands
-pub fn matmul_bf16_a16(
+pub(crate) fn matmul_bf16_a16(
     m: usize,
     n: usize,
     k: usize,

@@ -13,7 +13,7 @@
 use super::NO_GRAD;
 
 /// Whether the AVX-512 kernels can run on this CPU (checked once, cached by std).
-pub fn available() -> bool {
+pub(crate) fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         std::arch::is_x86_feature_detected!("avx512f")
@@ -84,7 +84,7 @@ mod imp {
 
     /// See [`super::relu_pool`]; `c.is_multiple_of(16)`.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn relu_pool(
+    pub(crate) unsafe fn relu_pool(
         y: &[f32],
         w: usize,
         c: usize,
@@ -127,7 +127,7 @@ mod imp {
 
     /// See [`super::relu_pool_bwd`]; `c.is_multiple_of(16)`.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn relu_pool_bwd(
+    pub(crate) unsafe fn relu_pool_bwd(
         dp: &[f32],
         codes: &[u8],
         w: usize,
@@ -234,7 +234,7 @@ mod imp {
     /// matrix nor the full-resolution output is ever written. `cout.is_multiple_of(32)`.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn conv_pool(
+    pub(crate) unsafe fn conv_pool(
         xpad: &[f32],
         w: usize,
         cin: usize,
@@ -295,7 +295,7 @@ mod imp {
     /// `n - n % 16` parameters and returns that count; the caller runs the tail.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn adam(
+    pub(crate) unsafe fn adam(
         p: &mut [f32],
         g: &[f32],
         m: &mut [f32],
@@ -344,7 +344,7 @@ mod imp {
     /// streaming the weight rows once with 256 outputs (16 accumulators) in registers.
     /// `fout % 16 == 0`.
     #[target_feature(enable = "avx512f")]
-    pub unsafe fn gemv_rows(
+    pub(crate) unsafe fn gemv_rows(
         x: &[f32],
         w: &[f32],
         fout: usize,
@@ -393,7 +393,7 @@ mod imp {
     /// (one kernel row: 3 taps x 3 channels) stay in registers per 16-channel block.
     #[target_feature(enable = "avx512f")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn conv3_pool_dw(
+    pub(crate) unsafe fn conv3_pool_dw(
         xpad: &[f32],
         w: usize,
         hp: usize,
@@ -462,7 +462,13 @@ mod imp {
 
 /// AVX-512 [`super::relu_pool`] for f32 with `c % 16 == 0`; `false` (nothing done)
 /// when the CPU or the shape does not allow it.
-pub fn relu_pool(y: &[f32], w: usize, c: usize, out: &mut [f32], codes: Option<&mut [u8]>) -> bool {
+pub(crate) fn relu_pool(
+    y: &[f32],
+    w: usize,
+    c: usize,
+    out: &mut [f32],
+    codes: Option<&mut [u8]>,
+) -> bool {
     #[cfg(target_arch = "x86_64")]
     if c.is_multiple_of(16) && available() {
         // SAFETY: AVX-512F is present (checked above); the kernel asserts every bound it uses.
@@ -475,7 +481,7 @@ pub fn relu_pool(y: &[f32], w: usize, c: usize, out: &mut [f32], codes: Option<&
 
 /// AVX-512 [`super::relu_pool_bwd`] for f32 with `c % 16 == 0`; `false` when not
 /// applicable.
-pub fn relu_pool_bwd(
+pub(crate) fn relu_pool_bwd(
     dp: &[f32],
     codes: &[u8],
     w: usize,
@@ -496,14 +502,14 @@ pub fn relu_pool_bwd(
 /// Whether the direct AVX-512 first-layer kernels apply: 3 input channels (RGB frames),
 /// `cout % 32 == 0`, AVX-512F. Wider layers go through im2col + gemm, which is faster for them
 /// (k = 9 * c_in is large enough for gemm's packed kernels; with k = 27 it is not).
-pub fn first_layer_applies(cin: usize, cout: usize) -> bool {
+pub(crate) fn first_layer_applies(cin: usize, cout: usize) -> bool {
     cin == 3 && cout.is_multiple_of(32) && available()
 }
 
 /// Direct conv + bias + ReLU + max-pool of pooled rows `rows` from the padded image (see the
 /// kernel); call only when [`first_layer_applies`].
 #[allow(clippy::too_many_arguments)]
-pub fn conv_pool(
+pub(crate) fn conv_pool(
     xpad: &[f32],
     w: usize,
     cin: usize,
@@ -525,7 +531,7 @@ pub fn conv_pool(
 /// Direct first-layer weight/bias gradient of one image (see the AVX-512 kernel); call only
 /// when [`first_layer_applies`].
 #[allow(clippy::too_many_arguments)]
-pub fn conv3_pool_dw(
+pub(crate) fn conv3_pool_dw(
     xpad: &[f32],
     w: usize,
     hp: usize,
@@ -546,7 +552,7 @@ pub fn conv3_pool_dw(
 /// AVX-512 Adam update of the first `len - len % 16` parameters (bit-identical to the portable
 /// kernel); returns how many it updated (0 when the CPU lacks AVX-512F), the caller does the rest.
 #[allow(clippy::too_many_arguments)]
-pub fn adam(
+pub(crate) fn adam(
     p: &mut [f32],
     g: &[f32],
     m: &mut [f32],
@@ -568,7 +574,7 @@ pub fn adam(
 
 /// One-sample dense forward over weight rows `rows`, accumulated into `y` (see the kernel);
 /// `false` (nothing done) unless AVX-512F and `fout % 16 == 0`.
-pub fn gemv_rows(
+pub(crate) fn gemv_rows(
     x: &[f32],
     w: &[f32],
     fout: usize,
@@ -587,7 +593,7 @@ pub fn gemv_rows(
 
 /// Zero-pads an `h x w x c` image by one pixel on every side into `out`
 /// (`(h + 2) x (w + 2) x c`).
-pub fn pad_image(img: &[f32], h: usize, w: usize, c: usize, out: &mut Vec<f32>) {
+pub(crate) fn pad_image(img: &[f32], h: usize, w: usize, c: usize, out: &mut Vec<f32>) {
     out.clear();
     out.resize((h + 2) * (w + 2) * c, 0.0);
     for r in 0..h {

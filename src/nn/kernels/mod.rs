@@ -13,8 +13,8 @@
 //! weights are `[ky][kx][c_in][c_out]` (HWIO), which is the im2col matrix `[9 * c_in, c_out]`
 //! read row-major; pooling floors odd sizes (the last row/column is dropped), as PyTorch does.
 
-pub mod amx;
-pub mod avx512;
+pub(crate) mod amx;
+pub(crate) mod avx512;
 
 use candle_core::WithDType;
 use gemm::Parallelism;
@@ -22,7 +22,7 @@ use gemm::Parallelism;
 /// The float types the network runs in: `f32` for training and inference, `f64` for the
 /// finite-difference gradient checks. The `f32` views let generic code hand f32 data to the
 /// SIMD kernels of [`avx512`] without unsafe casts.
-pub trait Real: WithDType + Default {
+pub(crate) trait Real: WithDType + Default {
     fn as_f32(s: &[Self]) -> Option<&[f32]>;
     fn as_f32_mut(s: &mut [Self]) -> Option<&mut [f32]>;
 }
@@ -45,12 +45,12 @@ impl Real for f64 {
 
 /// Argmax code of a pooling window whose maximum is not positive: after the ReLU the output is
 /// 0 and no gradient flows (PyTorch's ReLU has gradient 0 at 0).
-pub const NO_GRAD: u8 = 4;
+pub(crate) const NO_GRAD: u8 = 4;
 
 /// Writes the im2col matrix of conv rows `r0..r1` of one `h x w x c` image into `cols`
 /// (`(r1 - r0) * w` rows of `9 * c` values, column `(ky * 3 + kx) * c + ci`), with zero padding
 /// of one pixel on every side.
-pub fn im2col<T: Copy + Default>(
+pub(crate) fn im2col<T: Copy + Default>(
     img: &[T],
     h: usize,
     w: usize,
@@ -94,7 +94,7 @@ pub fn im2col<T: Copy + Default>(
 
 /// Fills `rows` with `bias` repeated, so that a following accumulating gemm adds the product to
 /// it: the bias add then costs one `memcpy` per pixel instead of a pass of its own.
-pub fn fill_bias<T: Real>(rows: &mut [T], bias: &[T]) {
+pub(crate) fn fill_bias<T: Real>(rows: &mut [T], bias: &[T]) {
     for row in rows.chunks_exact_mut(bias.len()) {
         row.copy_from_slice(bias);
     }
@@ -104,7 +104,7 @@ pub fn fill_bias<T: Real>(rows: &mut [T], bias: &[T]) {
 /// (`w x c` per row, pre-activation). Writes the pooled values to `out` (`wp = w / 2` columns)
 /// and, when asked, each output's argmax code `dy * 2 + dx` (the first maximum in row-major
 /// window order, as PyTorch picks it) or [`NO_GRAD`] when the window's maximum is not positive.
-pub fn relu_pool<T: Real>(
+pub(crate) fn relu_pool<T: Real>(
     y: &[T],
     w: usize,
     c: usize,
@@ -120,7 +120,7 @@ pub fn relu_pool<T: Real>(
 }
 
 /// The portable body of [`relu_pool`] (also the reference the SIMD version is tested against).
-pub fn relu_pool_scalar<T: Real>(
+pub(crate) fn relu_pool_scalar<T: Real>(
     y: &[T],
     w: usize,
     c: usize,
@@ -186,7 +186,7 @@ pub fn relu_pool_scalar<T: Real>(
 /// Adjoint of [`relu_pool`]: writes the gradient of the conv rows (`dy`, `w x c` per row, every
 /// value, zeros where no gradient flows) from the pooled gradient `dp` and the argmax `codes`,
 /// and adds each channel's total to `db` (the bias gradient).
-pub fn relu_pool_bwd<T: Real>(
+pub(crate) fn relu_pool_bwd<T: Real>(
     dp: &[T],
     codes: &[u8],
     w: usize,
@@ -205,7 +205,7 @@ pub fn relu_pool_bwd<T: Real>(
 }
 
 /// The portable body of [`relu_pool_bwd`].
-pub fn relu_pool_bwd_scalar<T: Real>(
+pub(crate) fn relu_pool_bwd_scalar<T: Real>(
     dp: &[T],
     codes: &[u8],
     w: usize,
@@ -237,7 +237,7 @@ pub fn relu_pool_bwd_scalar<T: Real>(
 /// Flips a HWIO 3x3 kernel `[9 * cin, cout]` into the kernel of its transposed convolution,
 /// `[9 * cout, cin]`: the input gradient of a 'same' 3x3 convolution is the 'same' convolution of
 /// the output gradient with this kernel, so it reuses [`im2col`] and one gemm (no scatter-add).
-pub fn flip_kernel<T: Real>(wk: &[T], cin: usize, cout: usize) -> Vec<T> {
+pub(crate) fn flip_kernel<T: Real>(wk: &[T], cin: usize, cout: usize) -> Vec<T> {
     let mut out = vec![T::from_f64(0.0); 9 * cin * cout];
     for ky in 0..3 {
         for kx in 0..3 {
@@ -259,7 +259,7 @@ pub fn flip_kernel<T: Real>(wk: &[T], cin: usize, cout: usize) -> Vec<T> {
 /// and consecutive columns, so transposes are free. Element `(i, j)` is
 /// `data[i * row_stride + j * col_stride]`.
 #[derive(Clone, Copy, Debug)]
-pub struct MatRef<'a, T> {
+pub(crate) struct MatRef<'a, T> {
     pub data: &'a [T],
     pub row_stride: usize,
     pub col_stride: usize,
@@ -267,7 +267,7 @@ pub struct MatRef<'a, T> {
 
 impl<'a, T> MatRef<'a, T> {
     /// A row-major matrix with `cols` columns.
-    pub fn rows(data: &'a [T], cols: usize) -> Self {
+    pub(crate) fn rows(data: &'a [T], cols: usize) -> Self {
         Self {
             data,
             row_stride: cols,
@@ -275,7 +275,7 @@ impl<'a, T> MatRef<'a, T> {
         }
     }
     /// The transpose of a row-major matrix with `cols` columns.
-    pub fn transposed(data: &'a [T], cols: usize) -> Self {
+    pub(crate) fn transposed(data: &'a [T], cols: usize) -> Self {
         Self {
             data,
             row_stride: 1,
@@ -320,7 +320,7 @@ pub enum Precision {
 
 impl Precision {
     /// As written in YAML and manifests.
-    pub fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         match self {
             Precision::Fp32 => "fp32",
             Precision::Bf16 => "bf16",
@@ -336,7 +336,7 @@ impl Precision {
 
     /// What `auto` means on this machine: bf16 where the CPU has AMX-BF16 and the kernel grants
     /// the tile state, fp32 otherwise.
-    pub fn auto() -> Precision {
+    pub(crate) fn auto() -> Precision {
         if amx::available() {
             Precision::Bf16
         } else {
@@ -345,7 +345,7 @@ impl Precision {
     }
 
     /// Whether this precision runs here; the error names what is missing.
-    pub fn check_available(self) -> Result<(), String> {
+    pub(crate) fn check_available(self) -> Result<(), String> {
         match (self, amx::unavailable_reason()) {
             (Precision::Bf16, Some(why)) => Err(format!(
                 "precision bf16 needs Intel AMX-BF16, which this machine cannot use: {why}"
@@ -359,7 +359,7 @@ impl Precision {
 /// bf16 and multiplied on AMX with fp32 accumulation (`amx::matmul_bf16`, bit-identical for any
 /// thread count); f64 data (the gradient checks) and fp32 go through gemm.
 #[allow(clippy::too_many_arguments)] // the BLAS shape: sizes, destination, two operands
-pub fn matmul_in<T: Real>(
+pub(crate) fn matmul_in<T: Real>(
     precision: Precision,
     m: usize,
     n: usize,
@@ -401,7 +401,7 @@ impl<T> MatRef<'_, T> {
 /// crate (which picks AVX-512, AVX2+FMA or scalar kernels at run time). Bounds are checked
 /// before the unsafe call.
 #[allow(clippy::too_many_arguments)] // the BLAS shape: sizes, destination, two operands
-pub fn matmul<T: Real>(
+pub(crate) fn matmul<T: Real>(
     m: usize,
     n: usize,
     k: usize,
@@ -452,7 +452,7 @@ pub fn matmul<T: Real>(
 }
 
 /// gemm's parallelism for work that should use the whole current rayon pool.
-pub fn pool_parallelism() -> Parallelism {
+pub(crate) fn pool_parallelism() -> Parallelism {
     match rayon::current_num_threads() {
         0 | 1 => Parallelism::None,
         n => Parallelism::Rayon(n),
@@ -461,7 +461,7 @@ pub fn pool_parallelism() -> Parallelism {
 
 /// Splits `data` into consecutive pieces of the given lengths (which must sum to at most
 /// `data.len()`), so parallel tasks can each own one disjoint piece without unsafe code.
-pub fn split_lengths<'a, T>(mut data: &'a mut [T], lengths: &[usize]) -> Vec<&'a mut [T]> {
+pub(crate) fn split_lengths<'a, T>(mut data: &'a mut [T], lengths: &[usize]) -> Vec<&'a mut [T]> {
     let mut out = Vec::with_capacity(lengths.len());
     for &len in lengths {
         let (head, tail) = std::mem::take(&mut data).split_at_mut(len);
