@@ -20,7 +20,7 @@ struct Seen {
 }
 
 /// The remembered hashes of one output root, safe to share between stage threads.
-pub struct HashCache {
+pub(crate) struct HashCache {
     path: PathBuf,
     root: PathBuf,
     seen: Mutex<BTreeMap<String, Seen>>,
@@ -41,7 +41,7 @@ fn stat(path: &Path) -> Option<(u64, u128)> {
 
 impl HashCache {
     /// The cache of `root` (empty if it has none or it does not read).
-    pub fn open(root: &Path) -> HashCache {
+    pub(crate) fn open(root: &Path) -> HashCache {
         let path = crate::store::Outputs::hash_cache(root);
         let seen = std::fs::read_to_string(&path)
             .ok()
@@ -63,7 +63,7 @@ impl HashCache {
     }
 
     /// The file's size and BLAKE3, or None if it is missing or unreadable.
-    pub fn hash(&self, path: &Path) -> Option<(u64, String)> {
+    pub(crate) fn hash(&self, path: &Path) -> Option<(u64, String)> {
         let (bytes, mtime_ns) = stat(path)?;
         let key = self.rel(path);
         if let Ok(seen) = self.seen.lock() {
@@ -79,7 +79,7 @@ impl HashCache {
     }
 
     /// Records a hash computed elsewhere (a stage's manifest) for the file as it is now.
-    pub fn remember(&self, path: &Path, blake3: &str) {
+    pub(crate) fn remember(&self, path: &Path, blake3: &str) {
         if let Some((bytes, mtime_ns)) = stat(path) {
             self.remember_stat(self.rel(path), bytes, mtime_ns, blake3);
         }
@@ -103,7 +103,7 @@ impl HashCache {
 
     /// Writes the cache back if it learnt anything (atomically; a failure only costs a re-hash
     /// next time, so it is not an error).
-    pub fn save(&self) {
+    pub(crate) fn save(&self) {
         let dirty = self.dirty.lock().map(|d| *d).unwrap_or(false);
         if !dirty {
             return;

@@ -19,7 +19,7 @@ const KEY_DOMAIN: &[u8] = b"fovea.stage-key.v1\n";
 
 /// What a stage would be made from now.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Expected {
+pub(crate) struct Expected {
     pub kind: String,
     pub key: String,
     pub seed: u64,
@@ -30,7 +30,7 @@ pub struct Expected {
 
 impl Expected {
     /// The lock entry recording a stage made from this with `outputs`.
-    pub fn entry(&self, outputs: Outputs) -> LockEntry {
+    pub(crate) fn entry(&self, outputs: Outputs) -> LockEntry {
         LockEntry {
             kind: self.kind.clone(),
             key: self.key.clone(),
@@ -44,7 +44,11 @@ impl Expected {
 }
 
 /// The key and its parts for `stage` of `pipeline`, given its inputs' output digests.
-pub fn expected(pipeline: &Pipeline, stage: &str, inputs: BTreeMap<String, String>) -> Expected {
+pub(crate) fn expected(
+    pipeline: &Pipeline,
+    stage: &str,
+    inputs: BTreeMap<String, String>,
+) -> Expected {
     let config = pipeline.stage(stage);
     let kind = config.map(|c| c.kind().name()).unwrap_or("").to_string();
     let params =
@@ -73,7 +77,7 @@ pub fn expected(pipeline: &Pipeline, stage: &str, inputs: BTreeMap<String, Strin
 }
 
 /// Why a stage made as `old` is not what `new` asks for; None when the keys agree.
-pub fn key_change(old: &LockEntry, new: &Expected, stage: &str) -> Option<String> {
+pub(crate) fn key_change(old: &LockEntry, new: &Expected, stage: &str) -> Option<String> {
     if old.key == new.key {
         return None;
     }
@@ -137,7 +141,7 @@ fn diff(old: &Value, new: &Value, path: &str, out: &mut Vec<String>) {
 
 /// Checks that the recorded outputs are all present with the recorded content; the reason
 /// otherwise.
-pub fn verify(outputs: &Outputs, root: &Path, cache: &HashCache) -> Result<(), String> {
+pub(crate) fn verify(outputs: &Outputs, root: &Path, cache: &HashCache) -> Result<(), String> {
     let dir = root.join(&outputs.dir);
     if outputs.files.is_empty() {
         return Err(format!("{} records no files", outputs.dir));

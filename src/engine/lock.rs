@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// Version of the lock file layout.
-pub const LOCK_VERSION: u32 = 1;
+pub(crate) const LOCK_VERSION: u32 = 1;
 
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -69,7 +69,7 @@ pub fn lock_path_for(pipeline_file: &Path) -> PathBuf {
 
 impl Outputs {
     /// One digest of all the files (names and contents): what a consumer's key includes.
-    pub fn digest(&self) -> String {
+    pub(crate) fn digest(&self) -> String {
         let mut h = blake3::Hasher::new();
         h.update(b"fovea.outputs.v1\n");
         for (name, f) in &self.files {
@@ -115,7 +115,7 @@ impl LockFile {
 
     /// Writes the lock atomically (temporary name, then rename): a kill leaves the old or the
     /// new file, never half of one.
-    pub fn write(&self, path: &Path) -> Result<(), LockError> {
+    pub(crate) fn write(&self, path: &Path) -> Result<(), LockError> {
         let body = serde_yaml::to_string(self).map_err(|e| LockError::Io {
             path: path.into(),
             message: e.to_string(),
@@ -130,11 +130,11 @@ impl LockFile {
         })
     }
 
-    pub fn entry(&self, pipeline: &str, stage: &str) -> Option<&LockEntry> {
+    pub(crate) fn entry(&self, pipeline: &str, stage: &str) -> Option<&LockEntry> {
         self.pipelines.get(pipeline)?.get(stage)
     }
 
-    pub fn set(&mut self, pipeline: &str, stage: &str, entry: LockEntry) {
+    pub(crate) fn set(&mut self, pipeline: &str, stage: &str, entry: LockEntry) {
         self.pipelines
             .entry(pipeline.to_string())
             .or_default()

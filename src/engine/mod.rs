@@ -17,8 +17,8 @@
 //!   folder whose manifest carries the expected key counts as finished even if a kill came
 //!   before the lock file was updated; so a killed run is resumed by running again.
 
-pub mod hash;
-pub mod key;
+pub(crate) mod hash;
+pub(crate) mod key;
 pub mod lock;
 pub mod merge;
 pub mod runlock;
@@ -209,7 +209,7 @@ enum Made {
 }
 
 /// Checks a selection against a pipeline and returns the selected stage names.
-pub fn selected(
+pub(crate) fn selected(
     pipeline: &Pipeline,
     sel: &Selection,
     force: &Force,

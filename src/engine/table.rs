@@ -25,7 +25,7 @@ pub struct Table {
 }
 
 /// Figures of one stage folder, as `<stage>.<group>.<column>` -> value text.
-pub fn stage_figures(stage: &str, dir: &Path) -> BTreeMap<String, String> {
+pub(crate) fn stage_figures(stage: &str, dir: &Path) -> BTreeMap<String, String> {
     let mut out = BTreeMap::new();
     for file in SUMMARY_FILES {
         let Ok(text) = std::fs::read_to_string(dir.join(file)) else {

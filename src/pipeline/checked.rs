@@ -36,7 +36,7 @@ impl Pipeline {
     /// stages sorted by name, defaults filled in): the same settings give the same hash however
     /// the YAML is formatted, commented or ordered, and whether a default is written or not.
     /// `threads` is left out: it changes how fast outputs are made, never what they are.
-    pub fn config_hash(&self) -> String {
+    pub(crate) fn config_hash(&self) -> String {
         let mut c = self.config.clone();
         c.threads = 0;
         hash_json(CONFIG_HASH_DOMAIN, &c)
@@ -46,18 +46,18 @@ impl Pipeline {
     /// neither the stage's name nor the seed nor its inputs' configs: callers that cache a
     /// stage's output must combine it with those. A name that is no stage hashes as an absent
     /// stage (JSON null), which matches no real stage's hash.
-    pub fn stage_hash(&self, name: &str) -> String {
+    pub(crate) fn stage_hash(&self, name: &str) -> String {
         hash_json(STAGE_HASH_DOMAIN, &self.config.stages.get(name))
     }
 
     /// The stage called `name`.
-    pub fn stage(&self, name: &str) -> Option<&StageConfig> {
+    pub(crate) fn stage(&self, name: &str) -> Option<&StageConfig> {
         self.config.stages.get(name)
     }
 
     /// The episode count of the simulate stage behind `stage` (itself, or the simulate stage a
     /// render stage reads, following first inputs); 0 if there is none.
-    pub fn episodes_of(&self, stage: &str) -> u32 {
+    pub(crate) fn episodes_of(&self, stage: &str) -> u32 {
         let mut name = stage;
         for _ in 0..self.config.stages.len() {
             match self.stage(name) {

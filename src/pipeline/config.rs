@@ -56,7 +56,7 @@ pub enum StageConfig {
 
 impl StageConfig {
     /// The stage's kind.
-    pub fn kind(&self) -> super::StageKind {
+    pub(crate) fn kind(&self) -> super::StageKind {
         use super::StageKind as K;
         match self {
             StageConfig::Simulate(_) => K::Simulate,
@@ -68,7 +68,7 @@ impl StageConfig {
     }
 
     /// Names of the stages this one takes input from.
-    pub fn inputs(&self) -> &[String] {
+    pub(crate) fn inputs(&self) -> &[String] {
         match self {
             StageConfig::Simulate(_) => &[],
             StageConfig::Render(r) => &r.inputs,
@@ -569,7 +569,7 @@ pub enum Precision {
 }
 
 impl Precision {
-    pub fn is_auto(&self) -> bool {
+    pub(crate) fn is_auto(&self) -> bool {
         *self == Precision::Auto
     }
 }
@@ -713,7 +713,7 @@ pub enum PolicyKind {
 
 impl PolicyKind {
     /// The kind as written in YAML.
-    pub fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         match self {
             PolicyKind::Dqn => "dqn",
             PolicyKind::Tabular => "tabular",

@@ -8,14 +8,14 @@ use std::collections::{BTreeMap, BTreeSet};
 
 /// An input that names no stage: `stage`'s `inputs[index]` is `input`.
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct UnknownInput {
+pub(crate) struct UnknownInput {
     pub stage: String,
     pub index: usize,
     pub input: String,
 }
 
 /// Every input naming a stage that does not exist, in stage-name then input order.
-pub fn unknown_inputs(deps: &BTreeMap<String, Vec<String>>) -> Vec<UnknownInput> {
+pub(crate) fn unknown_inputs(deps: &BTreeMap<String, Vec<String>>) -> Vec<UnknownInput> {
     deps.iter()
         .flat_map(|(stage, inputs)| {
             inputs
@@ -35,7 +35,7 @@ pub fn unknown_inputs(deps: &BTreeMap<String, Vec<String>>) -> Vec<UnknownInput>
 /// to start at its alphabetically first stage; None when the graph is acyclic. Inputs naming
 /// no stage are ignored (they are reported by [`unknown_inputs`]). Deterministic: stages are
 /// explored in name order and inputs in written order.
-pub fn find_cycle(deps: &BTreeMap<String, Vec<String>>) -> Option<Vec<String>> {
+pub(crate) fn find_cycle(deps: &BTreeMap<String, Vec<String>>) -> Option<Vec<String>> {
     #[derive(Clone, Copy, PartialEq)]
     enum Mark {
         New,
@@ -84,7 +84,9 @@ pub fn find_cycle(deps: &BTreeMap<String, Vec<String>>) -> Option<Vec<String>> {
 /// stages ready at the same time, the alphabetically first runs first (so the order depends
 /// only on the graph, never on hashing or file order). Returns the cycle (as from
 /// [`find_cycle`]) when there is no such order. Inputs naming no stage are ignored.
-pub fn topological_order(deps: &BTreeMap<String, Vec<String>>) -> Result<Vec<String>, Vec<String>> {
+pub(crate) fn topological_order(
+    deps: &BTreeMap<String, Vec<String>>,
+) -> Result<Vec<String>, Vec<String>> {
     // For each stage, the distinct existing stages it still waits for.
     let mut waiting: BTreeMap<&str, BTreeSet<&str>> = deps
         .iter()
@@ -121,7 +123,7 @@ pub fn topological_order(deps: &BTreeMap<String, Vec<String>>) -> Result<Vec<Str
 }
 
 /// Formats a cycle as `a -> b -> a`.
-pub fn format_cycle(cycle: &[String]) -> String {
+pub(crate) fn format_cycle(cycle: &[String]) -> String {
     cycle.join(" -> ")
 }
 

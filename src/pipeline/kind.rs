@@ -16,7 +16,7 @@ pub enum StageKind {
 
 impl StageKind {
     /// Every kind, in the order error messages list them.
-    pub const ALL: [StageKind; 5] = [
+    pub(crate) const ALL: [StageKind; 5] = [
         StageKind::Simulate,
         StageKind::Render,
         StageKind::Train,
@@ -25,7 +25,7 @@ impl StageKind {
     ];
 
     /// The kind as written in YAML.
-    pub fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         match self {
             StageKind::Simulate => "simulate",
             StageKind::Render => "render",
@@ -36,19 +36,19 @@ impl StageKind {
     }
 
     /// The kind written `name` in YAML.
-    pub fn from_name(name: &str) -> Option<StageKind> {
+    pub(crate) fn from_name(name: &str) -> Option<StageKind> {
         StageKind::ALL.into_iter().find(|k| k.name() == name)
     }
 
     /// Whether `--shard K/N` slices this kind: the per-episode dataset stages.
-    pub fn shards(self) -> bool {
+    pub(crate) fn shards(self) -> bool {
         matches!(self, StageKind::Simulate | StageKind::Render)
     }
 
     /// Whether a sweep may hard-link this kind's files from an identical stage of another
     /// variant instead of making them again: stages whose outputs depend only on their key.
     /// Evaluate and report stages name their variant in their outputs, so they always run.
-    pub fn linkable(self) -> bool {
+    pub(crate) fn linkable(self) -> bool {
         matches!(
             self,
             StageKind::Simulate | StageKind::Render | StageKind::Train

@@ -11,7 +11,7 @@ use Bound::{Excl, Incl};
 
 /// One end of an allowed interval.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Bound {
+pub(crate) enum Bound {
     Free,
     Incl(f64),
     Excl(f64),
@@ -19,7 +19,7 @@ pub enum Bound {
 
 /// The allowed values of one field.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Rule {
+pub(crate) enum Rule {
     /// A whole number in `min..=max`.
     Int { min: u64, max: Option<u64> },
     /// A finite number within the bounds.
@@ -30,25 +30,25 @@ pub enum Rule {
 
 /// Side of a render stage's square frames, px. (The Q-network's own minimum, three 2x2
 /// poolings, is lower; `agent::net` asserts at compile time that this one is at least it.)
-pub const RESOLUTION_PX: Rule = Rule::Int {
+pub(crate) const RESOLUTION_PX: Rule = Rule::Int {
     min: 16,
     max: Some(1024),
 };
 
 /// Dropout probability after each dense layer of the Q-network: 1 would drop every unit.
-pub const NETWORK_DROPOUT: Rule = Rule::Num {
+pub(crate) const NETWORK_DROPOUT: Rule = Rule::Num {
     low: Incl(0.0),
     high: Excl(1.0),
 };
 
 /// Bins per image axis of the tabular agent's state (at most 101^2 + 1 = 10,202 states).
-pub const TABULAR_BINS_PER_AXIS: Rule = Rule::Int {
+pub(crate) const TABULAR_BINS_PER_AXIS: Rule = Rule::Int {
     min: 1,
     max: Some(101),
 };
 
 /// Step size alpha of the tabular agent's update (Eq. 10).
-pub const TABULAR_LEARNING_RATE: Rule = Rule::Num {
+pub(crate) const TABULAR_LEARNING_RATE: Rule = Rule::Num {
     low: Excl(0.0),
     high: Incl(1.0),
 };
@@ -87,17 +87,17 @@ fn below(x: f64, b: Bound) -> bool {
 
 impl Rule {
     /// Whether the whole number `x` satisfies the rule (as it would in a pipeline file).
-    pub fn allows_int(&self, x: u64) -> bool {
+    pub(crate) fn allows_int(&self, x: u64) -> bool {
         self.accepts(&Json::from(x))
     }
 
     /// Whether the number `x` satisfies the rule; a non-finite `x` never does.
-    pub fn allows_num(&self, x: f64) -> bool {
+    pub(crate) fn allows_num(&self, x: f64) -> bool {
         self.accepts(&Json::from(x))
     }
 
     /// What the field must be, worded to follow "expected ".
-    pub fn describe(&self) -> String {
+    pub(crate) fn describe(&self) -> String {
         match *self {
             Rule::Int { min, max: None } => format!("an integer >= {min}"),
             Rule::Int {
@@ -133,7 +133,7 @@ impl Rule {
 
     /// Whether a resolved (JSON) value satisfies the rule. Non-finite floats serialise to
     /// JSON null, so they fail every numeric rule, as they should.
-    pub fn accepts(&self, v: &Json) -> bool {
+    pub(crate) fn accepts(&self, v: &Json) -> bool {
         let finite = |v: &Json| v.as_f64().filter(|x| x.is_finite());
         match *self {
             Rule::Int { min, max } => v

@@ -8,20 +8,20 @@
 
 mod checked;
 pub mod config;
-pub mod error;
-pub mod graph;
+pub(crate) mod error;
+pub(crate) mod graph;
 mod kind;
-pub mod limits;
-pub mod load;
+pub(crate) mod limits;
+pub(crate) mod load;
 pub mod overrides;
 mod path;
 mod positions;
-pub mod split;
+pub(crate) mod split;
 mod validate;
 
 pub use checked::Pipeline;
 pub use error::{ConfigError, ErrorKind};
-pub use kind::StageKind;
+pub(crate) use kind::StageKind;
 
 use std::path::Path;
 
@@ -37,7 +37,7 @@ pub fn parse(text: &str, source_name: &str) -> Result<Pipeline, ConfigError> {
 
 /// Like [`load`], but reports every value and graph error (sorted by position). A file that
 /// does not parse or fit the schema yields one error, as there is no config to check further.
-pub fn load_all_errors(path: &Path) -> Result<Pipeline, Vec<ConfigError>> {
+pub(crate) fn load_all_errors(path: &Path) -> Result<Pipeline, Vec<ConfigError>> {
     let text = std::fs::read_to_string(path).map_err(|e| vec![ConfigError::io(path, &e)])?;
     let mut pipeline = parse_all_errors(&text, &path.display().to_string())?;
     pipeline.source = path.to_path_buf();

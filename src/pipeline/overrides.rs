@@ -65,13 +65,13 @@ impl Setting {
     }
 
     /// `PATH=VALUE` as the user would write it (the value in YAML flow style).
-    pub fn display(&self) -> String {
+    pub(crate) fn display(&self) -> String {
         format!("{}={}", self.path, flow(&self.value))
     }
 }
 
 /// A YAML value on one line (`[0.1, 0.3]`, `0.0003`, `dqn`).
-pub fn flow(v: &Value) -> String {
+pub(crate) fn flow(v: &Value) -> String {
     match v {
         Value::Sequence(items) => {
             format!(

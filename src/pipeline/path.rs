@@ -8,23 +8,23 @@ use std::fmt;
 
 /// One step of a [`FieldPath`]: a mapping key or a sequence index.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum Seg {
+pub(crate) enum Seg {
     Key(String),
     Index(usize),
 }
 
 /// A path from the document root to one node; the empty path is the root itself.
 #[derive(Debug, Clone, Default, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub struct FieldPath(Vec<Seg>);
+pub(crate) struct FieldPath(Vec<Seg>);
 
 impl FieldPath {
     /// The document root.
-    pub fn root() -> Self {
+    pub(crate) fn root() -> Self {
         FieldPath(Vec::new())
     }
 
     /// Parses a dotted path of keys (`eye.radius_mm`); indices are not needed by the callers.
-    pub fn from_dotted(dotted: &str) -> Self {
+    pub(crate) fn from_dotted(dotted: &str) -> Self {
         FieldPath(
             dotted
                 .split('.')
@@ -39,49 +39,49 @@ impl FieldPath {
     }
 
     /// This path extended by a mapping key.
-    pub fn key(&self, key: &str) -> Self {
+    pub(crate) fn key(&self, key: &str) -> Self {
         let mut segs = self.0.clone();
         segs.push(Seg::Key(key.to_string()));
         FieldPath(segs)
     }
 
     /// This path extended by a sequence index.
-    pub fn index(&self, index: usize) -> Self {
+    pub(crate) fn index(&self, index: usize) -> Self {
         let mut segs = self.0.clone();
         segs.push(Seg::Index(index));
         FieldPath(segs)
     }
 
     /// This path followed by all of `other`.
-    pub fn join(&self, other: &FieldPath) -> Self {
+    pub(crate) fn join(&self, other: &FieldPath) -> Self {
         let mut segs = self.0.clone();
         segs.extend(other.0.iter().cloned());
         FieldPath(segs)
     }
 
     /// The enclosing node's path; the root's parent is the root.
-    pub fn parent(&self) -> Self {
+    pub(crate) fn parent(&self) -> Self {
         let mut segs = self.0.clone();
         segs.pop();
         FieldPath(segs)
     }
 
-    pub fn segments(&self) -> &[Seg] {
+    pub(crate) fn segments(&self) -> &[Seg] {
         &self.0
     }
 
-    pub fn is_root(&self) -> bool {
+    pub(crate) fn is_root(&self) -> bool {
         self.0.is_empty()
     }
 
     /// Whether `prefix` is this path or one of its ancestors.
-    pub fn starts_with(&self, prefix: &FieldPath) -> bool {
+    pub(crate) fn starts_with(&self, prefix: &FieldPath) -> bool {
         self.0.starts_with(&prefix.0)
     }
 
     /// Builds a path from what serde_path_to_error recorded. An `Unknown` segment (a value
     /// serde could not name) ends the path there, so the path still points at a real ancestor.
-    pub fn from_serde(path: &serde_path_to_error::Path) -> Self {
+    pub(crate) fn from_serde(path: &serde_path_to_error::Path) -> Self {
         use serde_path_to_error::Segment;
         let mut segs = Vec::new();
         for seg in path.iter() {

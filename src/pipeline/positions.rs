@@ -15,14 +15,14 @@ use yaml_rust2::Event;
 
 /// A 1-based line and column (columns in characters).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-pub struct Pos {
+pub(crate) struct Pos {
     pub line: usize,
     pub column: usize,
 }
 
 impl Pos {
     /// The start of the file: where an error with no better place points.
-    pub const START: Pos = Pos { line: 1, column: 1 };
+    pub(crate) const START: Pos = Pos { line: 1, column: 1 };
 
     fn from_marker(m: &Marker) -> Pos {
         // yaml-rust2 counts lines from 1 but columns from 0.
@@ -44,7 +44,7 @@ struct Node {
 
 /// Positions of the nodes of one YAML document.
 #[derive(Debug, Clone, Default)]
-pub struct PositionMap {
+pub(crate) struct PositionMap {
     nodes: BTreeMap<FieldPath, Node>,
     /// Nodes written as an alias (`*name`): what lies below them has no positions of its own.
     aliases: BTreeSet<FieldPath>,
@@ -53,13 +53,13 @@ pub struct PositionMap {
 impl PositionMap {
     /// Whether the value at `path` was written in the file, directly or inside an alias; false
     /// for a value that serde filled in by default.
-    pub fn is_written(&self, path: &FieldPath) -> bool {
+    pub(crate) fn is_written(&self, path: &FieldPath) -> bool {
         self.nodes.contains_key(path) || self.aliases.iter().any(|a| path.starts_with(a))
     }
 
     /// Where the value at `path` starts, or, when the file has no such node (a default, or a
     /// node inside an alias), where its nearest written ancestor starts.
-    pub fn value_pos(&self, path: &FieldPath) -> Pos {
+    pub(crate) fn value_pos(&self, path: &FieldPath) -> Pos {
         let mut p = path.clone();
         loop {
             if let Some(n) = self.nodes.get(&p) {
@@ -73,7 +73,7 @@ impl PositionMap {
     }
 
     /// Where the key naming `path` starts; falls back like [`PositionMap::value_pos`].
-    pub fn key_pos(&self, path: &FieldPath) -> Pos {
+    pub(crate) fn key_pos(&self, path: &FieldPath) -> Pos {
         match self.nodes.get(path) {
             Some(Node { key: Some(k), .. }) => *k,
             _ => self.value_pos(path),
@@ -83,7 +83,7 @@ impl PositionMap {
 
 /// A structural problem serde_yaml reports without a position, or not at all.
 #[derive(Debug, Clone, PartialEq)]
-pub enum StructureIssue {
+pub(crate) enum StructureIssue {
     DuplicateKey {
         path: FieldPath,
         at: Pos,
@@ -100,7 +100,7 @@ pub enum StructureIssue {
 
 /// A YAML syntax error as yaml-rust2 saw it, with the path it was inside.
 #[derive(Debug, Clone, PartialEq)]
-pub struct ScanFailure {
+pub(crate) struct ScanFailure {
     pub at: Pos,
     pub path: FieldPath,
     pub message: String,
@@ -108,7 +108,7 @@ pub struct ScanFailure {
 
 /// What walking the text found.
 #[derive(Debug, Clone, Default)]
-pub struct Walk {
+pub(crate) struct Walk {
     pub map: PositionMap,
     /// The first structural issue, in document order.
     pub issue: Option<StructureIssue>,
@@ -262,7 +262,7 @@ impl MarkedEventReceiver for Recorder<'_> {
 
 /// Walks `text` and records every node's position. Never fails: a syntax error ends the walk
 /// and is reported in [`Walk::scan_failure`], with the positions recorded up to it.
-pub fn walk(text: &str) -> Walk {
+pub(crate) fn walk(text: &str) -> Walk {
     let chars: Vec<char> = text.chars().collect();
     let mut rec = Recorder {
         chars: &chars,

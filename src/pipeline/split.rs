@@ -7,7 +7,7 @@ use super::config::Splits;
 use crate::dataset::Split;
 
 /// Episodes per split, `[train, val, test]`.
-pub fn split_counts(episodes: u32, splits: &Splits) -> [u32; 3] {
+pub(crate) fn split_counts(episodes: u32, splits: &Splits) -> [u32; 3] {
     let f = [splits.train, splits.val, splits.test];
     let total: f64 = f.iter().sum();
     let exact: Vec<f64> = f.iter().map(|x| x / total * episodes as f64).collect();
@@ -33,7 +33,7 @@ pub fn split_counts(episodes: u32, splits: &Splits) -> [u32; 3] {
 }
 
 /// The split of one episode.
-pub fn split_of(episode: u32, counts: [u32; 3]) -> Split {
+pub(crate) fn split_of(episode: u32, counts: [u32; 3]) -> Split {
     if episode < counts[0] {
         Split::Train
     } else if episode < counts[0] + counts[1] {

@@ -7,40 +7,45 @@ use polars::prelude::*;
 use std::collections::BTreeMap;
 
 /// Rows of `df` whose string column `col` equals `value`.
-pub fn where_str(df: &DataFrame, col: &str, value: &str) -> PolarsResult<DataFrame> {
+pub(crate) fn where_str(df: &DataFrame, col: &str, value: &str) -> PolarsResult<DataFrame> {
     let mask = df.column(col)?.str()?.equal(value);
     df.filter(&mask)
 }
 
 /// Rows of `df` whose integer column `col` lies in `lo..=hi`.
-pub fn where_between(df: &DataFrame, col: &str, lo: i64, hi: i64) -> PolarsResult<DataFrame> {
+pub(crate) fn where_between(
+    df: &DataFrame,
+    col: &str,
+    lo: i64,
+    hi: i64,
+) -> PolarsResult<DataFrame> {
     let c = df.column(col)?.i64()?;
     let mask = c.gt_eq(lo) & c.lt_eq(hi);
     df.filter(&mask)
 }
 
 /// The values of a float column (nulls as None).
-pub fn floats(df: &DataFrame, col: &str) -> PolarsResult<Vec<Option<f64>>> {
+pub(crate) fn floats(df: &DataFrame, col: &str) -> PolarsResult<Vec<Option<f64>>> {
     Ok(df.column(col)?.f64()?.iter().collect())
 }
 
 /// The values of an integer column (nulls as None).
-pub fn ints(df: &DataFrame, col: &str) -> PolarsResult<Vec<Option<i64>>> {
+pub(crate) fn ints(df: &DataFrame, col: &str) -> PolarsResult<Vec<Option<i64>>> {
     Ok(df.column(col)?.i64()?.iter().collect())
 }
 
 /// Smallest value of an integer column.
-pub fn min_int(df: &DataFrame, col: &str) -> PolarsResult<Option<i64>> {
+pub(crate) fn min_int(df: &DataFrame, col: &str) -> PolarsResult<Option<i64>> {
     Ok(df.column(col)?.i64()?.min())
 }
 
 /// Largest value of an integer column.
-pub fn max_int(df: &DataFrame, col: &str) -> PolarsResult<Option<i64>> {
+pub(crate) fn max_int(df: &DataFrame, col: &str) -> PolarsResult<Option<i64>> {
     Ok(df.column(col)?.i64()?.max())
 }
 
 /// Rows per distinct value of the integer `keys` columns.
-pub fn counts(df: &DataFrame, keys: &[&str]) -> PolarsResult<BTreeMap<Vec<i64>, u64>> {
+pub(crate) fn counts(df: &DataFrame, keys: &[&str]) -> PolarsResult<BTreeMap<Vec<i64>, u64>> {
     let mut out = BTreeMap::new();
     if df.height() == 0 || keys.is_empty() {
         return Ok(out);
@@ -68,7 +73,7 @@ pub fn counts(df: &DataFrame, keys: &[&str]) -> PolarsResult<BTreeMap<Vec<i64>, 
 
 /// Means of the float `values` columns per distinct value of the integer `keys` columns
 /// (None where a group has only nulls).
-pub fn means(
+pub(crate) fn means(
     df: &DataFrame,
     keys: &[&str],
     values: &[&str],
@@ -109,7 +114,7 @@ pub fn means(
 
 /// The bin of `x` among `n` equal bins over `[lo, hi)`, values outside clamped to the end
 /// bins; None for a missing or non-finite value.
-pub fn bin_of(x: Option<f64>, lo: f64, hi: f64, n: usize) -> Option<i64> {
+pub(crate) fn bin_of(x: Option<f64>, lo: f64, hi: f64, n: usize) -> Option<i64> {
     let x = x.filter(|x| x.is_finite())?;
     let n = n.max(1);
     let w = (hi - lo) / n as f64;
@@ -120,7 +125,7 @@ pub fn bin_of(x: Option<f64>, lo: f64, hi: f64, n: usize) -> Option<i64> {
 }
 
 /// `df` with an integer column `name` holding the bin of each value of `col` (see [`bin_of`]).
-pub fn with_bins(
+pub(crate) fn with_bins(
     df: &DataFrame,
     col: &str,
     name: &str,

@@ -28,17 +28,17 @@ pub struct Row {
 }
 
 /// One report's metrics: values by dotted key, and the keys written as whole numbers.
-pub type Flat = (BTreeMap<String, Option<f64>>, BTreeSet<String>);
+pub(crate) type Flat = (BTreeMap<String, Option<f64>>, BTreeSet<String>);
 
 impl Row {
     /// B minus A, where both are numbers.
-    pub fn change(&self) -> Option<f64> {
+    pub(crate) fn change(&self) -> Option<f64> {
         Some(self.b.flatten()? - self.a.flatten()?)
     }
 }
 
 /// The metrics file a report argument names.
-pub fn metrics_path(arg: &Path) -> PathBuf {
+pub(crate) fn metrics_path(arg: &Path) -> PathBuf {
     if arg.is_dir() {
         arg.join(METRICS)
     } else {

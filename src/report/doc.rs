@@ -4,7 +4,7 @@
 
 /// One block of the report.
 #[derive(Debug, Clone, PartialEq)]
-pub enum Block {
+pub(crate) enum Block {
     /// A heading of level 1-3.
     Heading(u8, String),
     /// A paragraph of plain text.
@@ -29,7 +29,7 @@ pub enum Block {
 
 /// A drawn figure.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Figure {
+pub(crate) struct Figure {
     /// Path relative to the report folder, `figures/<name>.png`.
     pub file: String,
     pub title: String,
@@ -39,14 +39,14 @@ pub struct Figure {
 
 /// The whole report.
 #[derive(Debug, Clone, PartialEq, Default)]
-pub struct Document {
+pub(crate) struct Document {
     pub title: String,
     pub blocks: Vec<Block>,
 }
 
 impl Document {
     /// Every drawn figure, in document order.
-    pub fn figures(&self) -> Vec<&Figure> {
+    pub(crate) fn figures(&self) -> Vec<&Figure> {
         fn walk<'a>(blocks: &'a [Block], out: &mut Vec<&'a Figure>) {
             for b in blocks {
                 match b {
@@ -63,8 +63,8 @@ impl Document {
 }
 
 /// The markers around timing blocks in both renderings.
-pub const TIMING_START: &str = "<!-- fovea:timing -->";
-pub const TIMING_END: &str = "<!-- /fovea:timing -->";
+pub(crate) const TIMING_START: &str = "<!-- fovea:timing -->";
+pub(crate) const TIMING_END: &str = "<!-- /fovea:timing -->";
 
 /// `text` with the timing blocks (between [`TIMING_START`] and [`TIMING_END`]) removed: what
 /// must be identical between two runs of the same pipeline.

@@ -73,7 +73,7 @@ fn block(b: &Block, out: &mut String) {
 }
 
 /// Renders the document as Markdown.
-pub fn render(doc: &Document) -> String {
+pub(crate) fn render(doc: &Document) -> String {
     let mut out = format!("# {}\n\n", doc.title);
     for b in &doc.blocks {
         block(b, &mut out);

@@ -10,7 +10,7 @@ use std::collections::{BTreeMap, BTreeSet};
 /// The parts of `metrics.json` the report reads by name. Unknown keys are allowed: other
 /// tools and later versions may add to the file.
 #[derive(Debug, Clone, Default, Deserialize)]
-pub struct Metrics {
+pub(crate) struct Metrics {
     #[serde(default)]
     pub actions: Vec<String>,
     /// One sentence saying what the label (the oracle action) is.
@@ -26,7 +26,7 @@ pub struct Metrics {
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
-pub struct Policy {
+pub(crate) struct Policy {
     #[serde(default)]
     pub kind: String,
     #[serde(default)]
@@ -34,15 +34,13 @@ pub struct Policy {
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
-pub struct OpenLoop {
+pub(crate) struct OpenLoop {
     #[serde(default)]
     pub classification: Option<Classification>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
-pub struct Classification {
-    #[serde(default)]
-    pub frames: Option<f64>,
+pub(crate) struct Classification {
     #[serde(default)]
     pub accuracy: Option<f64>,
     #[serde(default)]
@@ -64,25 +62,25 @@ pub struct Classification {
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
-pub struct PerAction {
+pub(crate) struct PerAction {
     #[serde(default)]
     pub auc: Option<f64>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
-pub struct Roc {
+pub(crate) struct Roc {
     pub fpr: Vec<f64>,
     pub tpr: Vec<f64>,
 }
 
 impl Metrics {
-    pub fn parse(raw: &Json) -> Result<Metrics, serde_json::Error> {
+    pub(crate) fn parse(raw: &Json) -> Result<Metrics, serde_json::Error> {
         Metrics::deserialize(raw)
     }
 
     /// The policy the per-policy figures show: `wanted` if given, else the first `dqn` policy
     /// by name, else the first policy by name.
-    pub fn primary<'a>(&'a self, wanted: Option<&'a str>) -> Option<&'a str> {
+    pub(crate) fn primary<'a>(&'a self, wanted: Option<&'a str>) -> Option<&'a str> {
         if let Some(w) = wanted {
             return self.policies.contains_key(w).then_some(w);
         }
@@ -95,7 +93,7 @@ impl Metrics {
 
     /// The definition of a metric, looked up by its full key within a policy
     /// (`classification.accuracy`) and then by its last part (`accuracy`).
-    pub fn definition(&self, key: &str) -> Option<&str> {
+    pub(crate) fn definition(&self, key: &str) -> Option<&str> {
         let last = key.rsplit('.').next().unwrap_or(key);
         self.definitions
             .get(key)
@@ -113,7 +111,7 @@ const NOT_METRICS: [&str; 4] = ["confusion", "roc", "ci95", "definitions"];
 
 /// Every numeric metric as `dotted.key -> value` (None where the file has null, e.g. an AUC
 /// that is undefined), in key order.
-pub fn flatten(raw: &Json) -> BTreeMap<String, Option<f64>> {
+pub(crate) fn flatten(raw: &Json) -> BTreeMap<String, Option<f64>> {
     leaves(raw)
         .into_iter()
         .map(|(k, v)| (k, v.map(|n| n.0)))
@@ -122,7 +120,7 @@ pub fn flatten(raw: &Json) -> BTreeMap<String, Option<f64>> {
 
 /// The keys of [`flatten`] whose values the file writes as whole numbers (counts), which the
 /// tables print without decimals.
-pub fn integer_keys(raw: &Json) -> BTreeSet<String> {
+pub(crate) fn integer_keys(raw: &Json) -> BTreeSet<String> {
     leaves(raw)
         .into_iter()
         .filter(|(_, v)| v.is_some_and(|n| n.1))
@@ -163,7 +161,7 @@ fn leaves(raw: &Json) -> BTreeMap<String, Option<(f64, bool)>> {
 
 /// The 95% interval of the metric at `policies.<p>.<section>.<key>`, from the section's
 /// `ci95` map, when the file has one.
-pub fn interval(raw: &Json, policy: &str, section: &str, key: &str) -> Option<(f64, f64)> {
+pub(crate) fn interval(raw: &Json, policy: &str, section: &str, key: &str) -> Option<(f64, f64)> {
     let pair = raw
         .get("policies")?
         .get(policy)?
@@ -178,7 +176,7 @@ pub fn interval(raw: &Json, policy: &str, section: &str, key: &str) -> Option<(f
 }
 
 /// A metric value as the tables print it: counts whole, others to 3 decimals (1 above 100).
-pub fn show_as(v: Option<f64>, integer: bool) -> String {
+pub(crate) fn show_as(v: Option<f64>, integer: bool) -> String {
     match v {
         None => "n/a".to_string(),
         Some(x) if !x.is_finite() => x.to_string(),
@@ -189,7 +187,7 @@ pub fn show_as(v: Option<f64>, integer: bool) -> String {
 }
 
 /// [`show_as`] for a value that is not a count.
-pub fn show(v: Option<f64>) -> String {
+pub(crate) fn show(v: Option<f64>) -> String {
     show_as(v, false)
 }
 

@@ -13,17 +13,17 @@
 //! the run's outputs, so two runs of the same pipeline give identical figures, metrics.json and,
 //! timing aside, identical text.
 
-pub mod aggregate;
+pub(crate) mod aggregate;
 pub mod diff;
 pub mod doc;
-pub mod figures;
-pub mod html;
-pub mod markdown;
-pub mod metrics;
-pub mod plot;
-pub mod provenance;
+pub(crate) mod figures;
+pub(crate) mod html;
+pub(crate) mod markdown;
+pub(crate) mod metrics;
+pub(crate) mod plot;
+pub(crate) mod provenance;
 pub mod sources;
-pub mod tables;
+pub(crate) mod tables;
 
 use crate::agent::log::TrainingLog;
 use crate::pipeline::config::ReportConfig;
@@ -35,14 +35,12 @@ use serde_json::Value as Json;
 use sources::Sources;
 use std::path::{Path, PathBuf};
 
-pub use sources::StageRef;
-
 /// File names inside the report folder.
-pub const MARKDOWN: &str = "report.md";
-pub const HTML: &str = "report.html";
-pub const METRICS: &str = "metrics.json";
-pub const PREDICTIONS: &str = "predictions.parquet";
-pub const STEPS: &str = "steps.csv";
+pub(crate) const MARKDOWN: &str = "report.md";
+pub(crate) const HTML: &str = "report.html";
+pub(crate) const METRICS: &str = "metrics.json";
+pub(crate) const PREDICTIONS: &str = "predictions.parquet";
+pub(crate) const STEPS: &str = "steps.csv";
 
 /// Why a report could not be made.
 #[derive(Debug, thiserror::Error)]
@@ -72,7 +70,7 @@ pub enum ReportError {
 }
 
 impl ReportError {
-    pub fn io(path: &Path, source: std::io::Error) -> ReportError {
+    pub(crate) fn io(path: &Path, source: std::io::Error) -> ReportError {
         ReportError::Io {
             path: path.to_path_buf(),
             source,
@@ -82,7 +80,7 @@ impl ReportError {
 
 /// A finished report, in memory: the files to write, by path relative to the report folder.
 #[derive(Debug, Clone)]
-pub struct Built {
+pub(crate) struct Built {
     pub files: Vec<(String, Vec<u8>)>,
     pub figures: usize,
 }
@@ -119,7 +117,7 @@ fn at_a_glance(raw: &Json, policy: &str) -> Vec<String> {
 }
 
 /// Builds the report for the stages in `sources` (see the module doc for what it holds).
-pub fn build(
+pub(crate) fn build(
     pipeline: &Pipeline,
     sources: &Sources,
     cfg: &ReportConfig,
@@ -261,7 +259,7 @@ pub fn build(
 }
 
 /// Writes a built report's files under `dir` (creating `figures/`).
-pub fn write_files(built: &Built, dir: &Path) -> Result<(), ReportError> {
+pub(crate) fn write_files(built: &Built, dir: &Path) -> Result<(), ReportError> {
     for (name, bytes) in &built.files {
         let path = dir.join(name);
         if let Some(parent) = path.parent() {

@@ -16,18 +16,18 @@ use std::sync::OnceLock;
 #[error("{0}")]
 pub struct PlotError(pub String);
 
-pub type Result<T> = std::result::Result<T, PlotError>;
+pub(crate) type Result<T> = std::result::Result<T, PlotError>;
 
 fn pe<E: std::fmt::Display>(e: E) -> PlotError {
     PlotError(e.to_string())
 }
 
 /// The one font family every text uses.
-pub const FONT: &str = "sans-serif";
+pub(crate) const FONT: &str = "sans-serif";
 
 /// Registers the embedded DejaVu Sans as [`FONT`] (once per process). plotters' ab_glyph
 /// backend finds fonts only by registered name; without one, drawing text fails.
-pub fn register_font() -> Result<()> {
+pub(crate) fn register_font() -> Result<()> {
     static LOADED: OnceLock<bool> = OnceLock::new();
     let loaded = *LOADED.get_or_init(|| {
         plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok()
@@ -42,11 +42,11 @@ pub fn register_font() -> Result<()> {
 }
 
 /// Chart size, pixels.
-pub const WIDTH: u32 = 760;
-pub const HEIGHT: u32 = 440;
+pub(crate) const WIDTH: u32 = 760;
+pub(crate) const HEIGHT: u32 = 440;
 
 /// A colour-blind-safe palette (Okabe and Ito), cycled by series index.
-pub fn colour(i: usize) -> RGBColor {
+pub(crate) fn colour(i: usize) -> RGBColor {
     const P: [(u8, u8, u8); 8] = [
         (0, 114, 178),
         (230, 159, 0),
@@ -62,7 +62,7 @@ pub fn colour(i: usize) -> RGBColor {
 }
 
 /// Encodes an RGB8 buffer as PNG (no ancillary chunks).
-pub fn encode(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>> {
+pub(crate) fn encode(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>> {
     let mut out = Vec::new();
     let mut encoder = png::Encoder::new(&mut out, width, height);
     encoder.set_color(png::ColorType::Rgb);
@@ -74,7 +74,7 @@ pub fn encode(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>> {
 }
 
 /// Draws with `draw` on a white `width` x `height` canvas and returns the PNG.
-pub fn canvas(
+pub(crate) fn canvas(
     width: u32,
     height: u32,
     draw: impl FnOnce(&DrawingArea<BitMapBackend, Shift>) -> Result<()>,
@@ -91,7 +91,7 @@ pub fn canvas(
 
 /// Titles of a chart.
 #[derive(Debug, Clone, Default)]
-pub struct Axes {
+pub(crate) struct Axes {
     pub title: String,
     pub x: String,
     pub y: String,
@@ -103,13 +103,13 @@ pub struct Axes {
 
 /// One named series of points.
 #[derive(Debug, Clone)]
-pub struct Series {
+pub(crate) struct Series {
     pub name: String,
     pub points: Vec<(f64, f64)>,
 }
 
 /// `[lo, hi]` of the values with 5% padding, widened when empty or flat.
-pub fn fit_range(values: impl IntoIterator<Item = f64>) -> (f64, f64) {
+pub(crate) fn fit_range(values: impl IntoIterator<Item = f64>) -> (f64, f64) {
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for v in values.into_iter().filter(|v| v.is_finite()) {
         lo = lo.min(v);
@@ -180,7 +180,7 @@ fn emptiest_corner(points: &[(f64, f64)], xs: (f64, f64), ys: (f64, f64)) -> Ser
 }
 
 /// Lines through each series' points (in x order as given); `steps` draws a staircase.
-pub fn line_chart(axes: &Axes, series: &[Series], steps: bool) -> Result<Vec<u8>> {
+pub(crate) fn line_chart(axes: &Axes, series: &[Series], steps: bool) -> Result<Vec<u8>> {
     let xs = fit_range(series.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
     let ys = axes
         .y_range
@@ -250,7 +250,7 @@ fn y_tick(names: &[String], y: f64) -> String {
 
 /// The outline of a histogram of `bins` bins of `width` from `lo`, bin `b` of height
 /// `height(b)`: up from 0 at the first edge, across each bin, down to 0 at the last edge.
-pub fn histogram_outline(
+pub(crate) fn histogram_outline(
     lo: f64,
     width: f64,
     bins: usize,
@@ -278,7 +278,7 @@ fn staircase(points: &[(f64, f64)]) -> Vec<(f64, f64)> {
 }
 
 /// Points of each group as dots of the group's colour.
-pub fn scatter(axes: &Axes, groups: &[Series]) -> Result<Vec<u8>> {
+pub(crate) fn scatter(axes: &Axes, groups: &[Series]) -> Result<Vec<u8>> {
     let xs = fit_range(groups.iter().flat_map(|s| s.points.iter().map(|p| p.0)));
     let ys = fit_range(groups.iter().flat_map(|s| s.points.iter().map(|p| p.1)));
     canvas(WIDTH, HEIGHT, |root| {
@@ -320,7 +320,7 @@ pub fn scatter(axes: &Axes, groups: &[Series]) -> Result<Vec<u8>> {
 
 /// Grouped bars: one group per category, one bar per series within it; a missing value
 /// (None) leaves a gap. Values are printed above their bars.
-pub fn bars(
+pub(crate) fn bars(
     axes: &Axes,
     categories: &[String],
     series: &[(String, Vec<Option<f64>>)],
@@ -402,7 +402,7 @@ pub fn bars(
 
 /// One panel of a heatmap figure: `values[row][column]`, rows drawn top to bottom.
 #[derive(Debug, Clone)]
-pub struct HeatPanel {
+pub(crate) struct HeatPanel {
     pub title: String,
     pub x: String,
     pub y: String,
@@ -428,7 +428,12 @@ fn shade(v: Option<f64>, lo: f64, hi: f64) -> RGBColor {
 }
 
 /// Heatmap panels side by side under one title, sharing one colour scale (so panels compare).
-pub fn heatmaps(title: &str, panels: &[HeatPanel], width: u32, height: u32) -> Result<Vec<u8>> {
+pub(crate) fn heatmaps(
+    title: &str,
+    panels: &[HeatPanel],
+    width: u32,
+    height: u32,
+) -> Result<Vec<u8>> {
     let all = panels
         .iter()
         .flat_map(|p| p.values.iter().flatten().flatten().copied())

@@ -12,10 +12,10 @@ use std::io::Read;
 use std::path::Path;
 
 /// The git commit fovea was built from (see build.rs), or "unknown".
-pub const GIT_COMMIT: &str = env!("FOVEA_GIT_COMMIT");
+pub(crate) const GIT_COMMIT: &str = env!("FOVEA_GIT_COMMIT");
 
 /// Hex BLAKE3 of a file's bytes, read in chunks.
-pub fn hash_file(path: &Path) -> Result<String, ReportError> {
+pub(crate) fn hash_file(path: &Path) -> Result<String, ReportError> {
     let mut f = std::fs::File::open(path).map_err(|e| ReportError::io(path, e))?;
     let mut hasher = blake3::Hasher::new();
     let mut buf = vec![0u8; 1 << 20];
@@ -30,7 +30,7 @@ pub fn hash_file(path: &Path) -> Result<String, ReportError> {
 }
 
 /// A stage's manifest as JSON (read loosely: fields a newer fovea adds are simply shown).
-pub fn read_manifest(dir: &Path) -> Result<Json, ReportError> {
+pub(crate) fn read_manifest(dir: &Path) -> Result<Json, ReportError> {
     let path = dir.join(MANIFEST);
     let text = std::fs::read_to_string(&path).map_err(|e| ReportError::io(&path, e))?;
     serde_json::from_str(&text).map_err(|e| ReportError::Input {
@@ -44,7 +44,7 @@ fn mib(bytes: f64) -> String {
 }
 
 /// The provenance section.
-pub fn blocks(
+pub(crate) fn blocks(
     pipeline: &Pipeline,
     sources: &Sources,
     metrics: &Json,

@@ -30,7 +30,7 @@ pub struct Sources {
 }
 
 /// The stages `start` reads, directly or through others, with `start` itself, in `order`.
-pub fn upstream_of(
+pub(crate) fn upstream_of(
     order: &[String],
     deps: &BTreeMap<String, Vec<String>>,
     start: &[String],
@@ -55,7 +55,7 @@ impl Sources {
     /// Resolves the sources of a report that reads `inputs`, from a stage list of
     /// `(name, kind, inputs)` in run order; `dir` gives a stage's folder. Pure, so the rules
     /// are testable with any stage kinds.
-    pub fn from_graph(
+    pub(crate) fn from_graph(
         stages: &[(String, StageKind, Vec<String>)],
         inputs: &[String],
         dir: impl Fn(&str) -> PathBuf,

@@ -78,7 +78,7 @@ const FLOAT_COLUMNS: [&str; 5] = [
 ];
 
 /// Reads `predictions.parquet`; `actions` is the number of actions (the width of `q_values`).
-pub fn read_predictions(path: &Path, actions: usize) -> Result<DataFrame, TableError> {
+pub(crate) fn read_predictions(path: &Path, actions: usize) -> Result<DataFrame, TableError> {
     let err = read_err(path);
     let file = File::open(path).map_err(|e| err(e.to_string()))?;
     let reader = ParquetRecordBatchReaderBuilder::try_new(file)
@@ -169,7 +169,7 @@ const STEP_FLOATS: [&str; 6] = [
 
 /// Parses the text of a train stage's `steps.csv` (one row per training step); `path` only
 /// labels errors. Empty fields are nulls.
-pub fn parse_steps(text: &str, path: &Path) -> Result<DataFrame, TableError> {
+pub(crate) fn parse_steps(text: &str, path: &Path) -> Result<DataFrame, TableError> {
     let table = CsvTable::parse(text, path)?;
     let int_at: Vec<usize> = STEP_INTS
         .iter()
@@ -203,7 +203,7 @@ pub fn parse_steps(text: &str, path: &Path) -> Result<DataFrame, TableError> {
 }
 
 /// Reads a train stage's `steps.csv`.
-pub fn read_steps(path: &Path) -> Result<DataFrame, TableError> {
+pub(crate) fn read_steps(path: &Path) -> Result<DataFrame, TableError> {
     let text = std::fs::read_to_string(path).map_err(|e| read_err(path)(e.to_string()))?;
     parse_steps(&text, path)
 }

@@ -42,7 +42,7 @@ use rayon::prelude::*;
 use serde_json::{json, Map, Value};
 
 /// The seed stream of the closed-loop test scenes.
-pub const SCENE_STREAM: &str = "evaluate-scenes";
+pub(crate) const SCENE_STREAM: &str = "evaluate-scenes";
 
 /// A named, loaded policy.
 struct Policy {
@@ -331,7 +331,7 @@ fn classification_of(rows: &[&PredictionRow], names: &[String]) -> Value {
     }
 }
 
-pub fn run(
+pub(crate) fn run(
     ctx: &StageContext,
     name: &str,
     cfg: &EvaluateConfig,

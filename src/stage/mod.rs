@@ -1,10 +1,10 @@
 //! Running a pipeline's stages: each stage kind reads its inputs' outputs, does its work on the
 //! shared thread pool, and commits its outputs atomically through [`crate::store`].
 
-pub mod evaluate;
+pub(crate) mod evaluate;
 pub mod render;
 pub mod report;
-pub mod simulate;
+pub(crate) mod simulate;
 pub mod train;
 
 use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
@@ -30,23 +30,23 @@ pub struct StageContext<'a> {
 
 impl StageContext<'_> {
     /// This pipeline's output paths under the output root.
-    pub fn outputs(&self) -> Outputs {
+    pub(crate) fn outputs(&self) -> Outputs {
         Outputs::new(&self.root, &self.pipeline.config.name)
     }
 
     /// The folder of a stage's dataset outputs (in a sharded run, this shard's folder).
-    pub fn dataset_dir(&self, stage: &str) -> PathBuf {
+    pub(crate) fn dataset_dir(&self, stage: &str) -> PathBuf {
         self.outputs().stage_or_shard(stage, self.shard)
     }
 
     /// Starts writing a stage's dataset folder (this shard's, in a sharded run).
-    pub fn begin_output(&self, stage: &str) -> Result<StageDir, OutputError> {
+    pub(crate) fn begin_output(&self, stage: &str) -> Result<StageDir, OutputError> {
         self.outputs().begin_stage(stage, self.shard, self.force)
     }
 
     /// The episodes a simulate stage of `episodes` episodes rolls out in this run: all, or this
     /// shard's slice.
-    pub fn episode_range(&self, episodes: u32) -> std::ops::Range<u32> {
+    pub(crate) fn episode_range(&self, episodes: u32) -> std::ops::Range<u32> {
         match self.shard {
             Some(s) => s.episodes(episodes),
             None => 0..episodes,
@@ -54,7 +54,13 @@ impl StageContext<'_> {
     }
 
     /// The manifest of a finished stage (file sizes are filled in at commit).
-    pub fn manifest(&self, stage: &str, kind: StageKind, rows: u64, wall_s: f64) -> Manifest {
+    pub(crate) fn manifest(
+        &self,
+        stage: &str,
+        kind: StageKind,
+        rows: u64,
+        wall_s: f64,
+    ) -> Manifest {
         Manifest {
             pipeline: self.pipeline.config.name.clone(),
             stage: stage.to_string(),
@@ -76,7 +82,7 @@ impl StageContext<'_> {
 
     /// The scene a stage acts in: the simulate and render stages its `inputs` start with (train
     /// and evaluate stages; the validator has checked the shape), and the render stage's name.
-    pub fn scene_inputs(
+    pub(crate) fn scene_inputs(
         &self,
         stage: &str,
         inputs: &[String],
@@ -95,7 +101,11 @@ impl StageContext<'_> {
         ))
     }
 
-    pub fn meta(&self, stage: &str, action_names: Vec<String>) -> crate::dataset::DatasetMeta {
+    pub(crate) fn meta(
+        &self,
+        stage: &str,
+        action_names: Vec<String>,
+    ) -> crate::dataset::DatasetMeta {
         crate::dataset::DatasetMeta {
             pipeline: self.pipeline.config.name.clone(),
             stage: stage.to_string(),
@@ -126,7 +136,7 @@ pub enum StageError {
 
 impl StageError {
     /// A stage's own failure, with its message (any error or text).
-    pub fn input(stage: &str, message: impl std::fmt::Display) -> Self {
+    pub(crate) fn input(stage: &str, message: impl std::fmt::Display) -> Self {
         StageError::Input {
             stage: stage.to_string(),
             message: message.to_string(),
@@ -147,7 +157,7 @@ pub struct StageSummary {
 /// A stage's configuration as it runs on this machine: settings that depend on the CPU are
 /// resolved (a train stage's `network.precision: auto` becomes `fp32` or `bf16`). The engine
 /// keys stages on this, so an output made in one precision is never reused as the other.
-pub fn resolved_config(stage: &StageConfig) -> StageConfig {
+pub(crate) fn resolved_config(stage: &StageConfig) -> StageConfig {
     use crate::pipeline::config::Precision as Setting;
     match stage {
         StageConfig::Train(t)
@@ -166,7 +176,7 @@ pub fn resolved_config(stage: &StageConfig) -> StageConfig {
 }
 
 /// Runs one stage: the one place that maps a stage kind to its code (one arm per kind).
-pub fn run_stage(
+pub(crate) fn run_stage(
     ctx: &StageContext,
     name: &str,
     stage: &StageConfig,

@@ -53,7 +53,7 @@ pub fn render_episode(
 /// episode order on a separate writer thread while the next chunk renders. The order (and so
 /// the file) does not depend on the thread count; memory holds at most three chunks.
 /// Returns the number of frames written.
-pub fn render_ordered<F>(
+pub(crate) fn render_ordered<F>(
     pool: &rayon::ThreadPool,
     n: usize,
     chunk: usize,
@@ -110,7 +110,11 @@ fn episodes(mut rows: Vec<StateRecord>) -> Vec<Vec<StateRecord>> {
     out
 }
 
-pub fn run(ctx: &StageContext, name: &str, cfg: &RenderConfig) -> Result<StageSummary, StageError> {
+pub(crate) fn run(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &RenderConfig,
+) -> Result<StageSummary, StageError> {
     let input = cfg.inputs.first().cloned().unwrap_or_default();
     let sim = match ctx.pipeline.config.stages.get(&input) {
         Some(StageConfig::Simulate(s)) => s.clone(),

@@ -9,7 +9,11 @@ use crate::pipeline::StageKind;
 use crate::report::{self, sources::Sources};
 use std::time::Instant;
 
-pub fn run(ctx: &StageContext, name: &str, cfg: &ReportConfig) -> Result<StageSummary, StageError> {
+pub(crate) fn run(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &ReportConfig,
+) -> Result<StageSummary, StageError> {
     let sources = Sources::resolve(ctx.pipeline, &ctx.root, &cfg.inputs)
         .map_err(|message| StageError::input(name, message))?;
     run_with(ctx, name, cfg, &sources)

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 
 /// Rolls out all episodes of a simulate stage, in episode order (the thread count changes only
 /// the speed: each episode's randomness comes from the pipeline seed and its index).
-pub fn rollouts(
+pub(crate) fn rollouts(
     ctx: &StageContext,
     cfg: &SimulateConfig,
     progress: &Progress,
@@ -32,7 +32,7 @@ pub fn rollouts(
     })
 }
 
-pub fn run(
+pub(crate) fn run(
     ctx: &StageContext,
     name: &str,
     cfg: &SimulateConfig,

@@ -49,7 +49,11 @@ fn resume_key(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> String {
         .to_string()
 }
 
-pub fn run(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> Result<StageSummary, StageError> {
+pub(crate) fn run(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &TrainConfig,
+) -> Result<StageSummary, StageError> {
     let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
     let seed = ctx.pipeline.config.seed;
     let scene_seed = derive_seed(seed, "train-scenes", 0);

@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 /// Name of the manifest every finished stage folder holds.
-pub const MANIFEST: &str = "fovea-stage.json";
+pub(crate) const MANIFEST: &str = "fovea-stage.json";
 
 /// What a finished stage folder contains.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -73,7 +73,7 @@ impl Manifest {
     }
 
     /// Writes the manifest into `dir` atomically (temporary name, then rename).
-    pub fn write(&self, dir: &Path) -> Result<(), OutputError> {
+    pub(crate) fn write(&self, dir: &Path) -> Result<(), OutputError> {
         let path = dir.join(MANIFEST);
         let text = serde_json::to_string_pretty(self).map_err(|e| OutputError::BadManifest {
             path: path.clone(),
@@ -87,7 +87,7 @@ impl Manifest {
 }
 
 /// Hex BLAKE3 of a file's bytes, read in large blocks (memory stays bounded).
-pub fn hash_file(path: &Path) -> Result<String, OutputError> {
+pub(crate) fn hash_file(path: &Path) -> Result<String, OutputError> {
     let mut hasher = blake3::Hasher::new();
     hasher
         .update_reader(std::fs::File::open(path).map_err(super::io(path))?)

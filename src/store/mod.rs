@@ -15,9 +15,10 @@ mod manifest;
 mod shard;
 mod stage_dir;
 
-pub use manifest::{hash_file, Manifest, ShardInfo, MANIFEST};
-pub use shard::{Shard, ShardSyntax};
-pub use stage_dir::StageDir;
+pub use manifest::Manifest;
+pub(crate) use manifest::{hash_file, ShardInfo, MANIFEST};
+pub use shard::Shard;
+pub(crate) use stage_dir::StageDir;
 
 use crate::pipeline::StageKind;
 use std::path::{Component, Path, PathBuf};
@@ -46,7 +47,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
 }
 
 /// Checks that `name` is one plain path component (no separators, `..`, or root).
-pub fn plain_name(name: &str) -> Result<&str, OutputError> {
+pub(crate) fn plain_name(name: &str) -> Result<&str, OutputError> {
     let mut comps = Path::new(name).components();
     match (comps.next(), comps.next()) {
         (Some(Component::Normal(c)), None) if c == name && !name.starts_with('.') => Ok(name),
@@ -74,23 +75,18 @@ impl Outputs {
         }
     }
 
-    /// The output root.
-    pub fn root(&self) -> &Path {
-        &self.root
-    }
-
     /// `<root>/datasets/<pipeline>/`: every dataset stage's folder, and their checkpoints.
-    pub fn datasets(&self) -> PathBuf {
+    pub(crate) fn datasets(&self) -> PathBuf {
         self.root.join("datasets").join(&self.pipeline)
     }
 
     /// `<root>/datasets/<pipeline>/<stage>/`.
-    pub fn stage(&self, stage: &str) -> PathBuf {
+    pub(crate) fn stage(&self, stage: &str) -> PathBuf {
         self.datasets().join(stage)
     }
 
     /// A stage's folder in a run that is one shard (`<stage>/shard=K/`), or the stage's folder.
-    pub fn stage_or_shard(&self, stage: &str, shard: Option<Shard>) -> PathBuf {
+    pub(crate) fn stage_or_shard(&self, stage: &str, shard: Option<Shard>) -> PathBuf {
         match shard {
             Some(s) => self.stage(stage).join(s.dir_name()),
             None => self.stage(stage),
@@ -98,13 +94,13 @@ impl Outputs {
     }
 
     /// `<root>/reports/<pipeline>/`: the report stage's folder, written as one unit.
-    pub fn report(&self) -> PathBuf {
+    pub(crate) fn report(&self) -> PathBuf {
         self.root.join("reports").join(&self.pipeline)
     }
 
     /// Where a stage of `kind` keeps its outputs: the report folder for a report stage, else
     /// its dataset folder (this shard's, in a sharded run).
-    pub fn of_kind(&self, stage: &str, kind: StageKind, shard: Option<Shard>) -> PathBuf {
+    pub(crate) fn of_kind(&self, stage: &str, kind: StageKind, shard: Option<Shard>) -> PathBuf {
         match kind {
             StageKind::Report => self.report(),
             _ => self.stage_or_shard(stage, shard),
@@ -113,7 +109,7 @@ impl Outputs {
 
     /// Every folder a stage of this pipeline may have written to, report folder included, for
     /// tools that look a stage up by name (the sweep table).
-    pub fn candidates(&self, stage: &str) -> [PathBuf; 2] {
+    pub(crate) fn candidates(&self, stage: &str) -> [PathBuf; 2] {
         [
             self.stage(stage),
             self.root.join("reports").join(&self.pipeline).join(stage),
@@ -126,12 +122,12 @@ impl Outputs {
     }
 
     /// The machine-local hash cache (`<root>/.fovea-cache/hashes.json`).
-    pub fn hash_cache(root: &Path) -> PathBuf {
+    pub(crate) fn hash_cache(root: &Path) -> PathBuf {
         root.join(".fovea-cache").join("hashes.json")
     }
 
     /// Starts writing a dataset stage's folder (this shard's, in a sharded run).
-    pub fn begin_stage(
+    pub(crate) fn begin_stage(
         &self,
         stage: &str,
         shard: Option<Shard>,
@@ -147,12 +143,12 @@ impl Outputs {
     }
 
     /// Starts writing the report folder `reports/<pipeline>/`.
-    pub fn begin_report(&self, force: bool) -> Result<StageDir, OutputError> {
+    pub(crate) fn begin_report(&self, force: bool) -> Result<StageDir, OutputError> {
         StageDir::begin_in(&self.root.join("reports"), &self.pipeline, force)
     }
 
     /// Starts writing the folder of a stage of `kind` (report or dataset, unsharded).
-    pub fn begin_of_kind(
+    pub(crate) fn begin_of_kind(
         &self,
         stage: &str,
         kind: StageKind,

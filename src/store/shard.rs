@@ -38,18 +38,18 @@ impl std::str::FromStr for Shard {
 impl Shard {
     /// This shard's episodes of `episodes`: `[E*K/N, E*(K+1)/N)`. The slices are consecutive,
     /// disjoint, cover `0..E` and differ in length by at most one.
-    pub fn episodes(&self, episodes: u32) -> std::ops::Range<u32> {
+    pub(crate) fn episodes(&self, episodes: u32) -> std::ops::Range<u32> {
         let at = |k: u32| (episodes as u64 * k as u64 / self.count as u64) as u32;
         at(self.index)..at(self.index + 1)
     }
 
     /// The partition folder, `shard=K`.
-    pub fn dir_name(&self) -> String {
+    pub(crate) fn dir_name(&self) -> String {
         format!("shard={}", self.index)
     }
 
     /// The record of this shard in a manifest.
-    pub fn info(&self, episodes: u32) -> ShardInfo {
+    pub(crate) fn info(&self, episodes: u32) -> ShardInfo {
         let r = self.episodes(episodes);
         ShardInfo {
             index: self.index,

@@ -12,7 +12,7 @@ use super::{hash_file, io, plain_name, Manifest, OutputError, MANIFEST};
 use std::path::{Path, PathBuf};
 
 /// The folder of one stage's outputs while it is being written.
-pub struct StageDir {
+pub(crate) struct StageDir {
     final_dir: PathBuf,
     partial_dir: PathBuf,
     committed: bool,
@@ -83,22 +83,17 @@ impl StageDir {
     }
 
     /// Where to write the stage's file `name` (a plain file name) while the stage runs.
-    pub fn file(&self, name: &str) -> Result<PathBuf, OutputError> {
+    pub(crate) fn file(&self, name: &str) -> Result<PathBuf, OutputError> {
         Ok(self.partial_dir.join(plain_name(name)?))
     }
 
     /// The folder being written (for writers that take a folder).
-    pub fn partial(&self) -> &Path {
+    pub(crate) fn partial(&self) -> &Path {
         &self.partial_dir
     }
 
-    /// The folder the outputs will have once committed.
-    pub fn final_dir(&self) -> &Path {
-        &self.final_dir
-    }
-
     /// Writes the manifest (file sizes filled in here) and moves the outputs into place.
-    pub fn commit(mut self, mut manifest: Manifest) -> Result<PathBuf, OutputError> {
+    pub(crate) fn commit(mut self, mut manifest: Manifest) -> Result<PathBuf, OutputError> {
         manifest.files = files_under(&self.partial_dir)?;
         manifest.hashes.clear();
         for (n, _) in &manifest.files {

@@ -16,7 +16,7 @@
 //! * [`table`]: the Q-table, its update and its JSON file ([`TabularQ`]).
 //! * [`train`]: the discrete-state environment, the surgical scene seen through the bins, and the
 //!   training loop with the lost-marker penalty.
-//! * [`agreement`]: how often the greedy table agrees with the oracle.
+//! * `agreement` (tests only): how often the greedy table agrees with the oracle.
 
 #[cfg(test)]
 pub(crate) mod agreement;

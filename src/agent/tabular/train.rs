@@ -139,7 +139,7 @@ pub(crate) fn check_training(
 /// episodes. Returns one log row per episode: `mean_loss` is the mean squared TD error,
 /// `mean_max_q` the mean of `max_a Q(s, a)` over the states acted from, `epsilon` the value at
 /// the episode's first step. Panics if the table's shape differs from the environment's (a
-/// caller bug; [`check_training`] reports it, and the schedule's validity, as an error).
+/// caller bug; `check_training` (tests only) reports it, and the schedule's validity, as an error).
 pub(crate) fn train(
     env: &mut impl DiscreteEnv,
     q: &mut TabularQ,

@@ -24,7 +24,7 @@
 //! Every output element is computed by exactly one task, always in the same k order (k-blocks
 //! of `KC` 32-wide steps; a partial sum leaves the tile only as an exact fp32 store and
 //! reload), so results are bit-identical for any `threads` value, any rayon pool and any
-//! scheduling, and identical between [`matmul_bf16`], [`matmul_bf16_packed`] and
+//! scheduling, and identical between [`matmul_bf16`], `matmul_bf16_packed` (tests only) and
 //! [`matmul_bf16_a16`] given the same bf16 values, and between operand layouts. (The task
 //! split and the packing strategy change only where the bf16 values are read from, never the
 //! order in which they are summed.)
@@ -305,7 +305,7 @@ pub(crate) fn matmul_bf16_packed(
     x86::matmul_packed(m, n, k, dst, accumulate, a, b, threads);
 }
 
-/// [`matmul_bf16_packed`] with A already in bf16 (`u16` bit patterns, e.g. from
+/// `matmul_bf16_packed` (tests only) with A already in bf16 (`u16` bit patterns, e.g. from
 /// [`convert_to_bf16`]), any strides. Bit-identical to the f32 version on the same values.
 #[allow(clippy::too_many_arguments)] // the BLAS shape: sizes, destination, two operands
 pub(crate) fn matmul_bf16_a16(

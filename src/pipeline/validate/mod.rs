@@ -13,7 +13,7 @@ mod rules;
 #[cfg(test)]
 mod tests;
 
-pub use rules::Scope;
+pub(crate) use rules::Scope;
 
 use super::config::{PipelineConfig, StageConfig};
 use super::error::ErrorKind;
@@ -28,7 +28,7 @@ use std::collections::BTreeSet;
 /// How the value at `path` (a full path) must look, for a type error there: the rule's
 /// wording when the table has a rule for it. `stage_scope` is the kind of the stage the path
 /// is in, when known.
-pub fn expectation(path: &FieldPath, stage_scope: Option<Scope>) -> Option<String> {
+pub(crate) fn expectation(path: &FieldPath, stage_scope: Option<Scope>) -> Option<String> {
     let segs = path.segments();
     let (scope, rel) = match (segs, stage_scope) {
         ([Seg::Key(s), Seg::Key(_), rest @ ..], Some(scope)) if s == "stages" => {
@@ -73,14 +73,14 @@ const NAME_EXPECTATION: &str =
 
 /// Where an issue points: at the key naming the field (for a bad name) or at its value.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum At {
+pub(crate) enum At {
     Key,
     Value,
 }
 
 /// One failed check, before it is given a position.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Issue {
+pub(crate) struct Issue {
     pub path: FieldPath,
     pub at: At,
     pub kind: ErrorKind,
@@ -108,7 +108,7 @@ impl Issue {
 
 /// Whether `s` can name a folder on every platform without quoting or escaping:
 /// `[A-Za-z0-9_-]+`.
-pub fn is_safe_name(s: &str) -> bool {
+pub(crate) fn is_safe_name(s: &str) -> bool {
     !s.is_empty()
         && s.bytes()
             .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
@@ -145,7 +145,7 @@ fn json_at<'a>(root: &'a Json, rel: &FieldPath) -> Option<&'a Json> {
 /// split arithmetic and the stage graph. Returns every issue found (empty: the config is
 /// fine), in a deterministic order; the caller sorts them by position. `written` tells a value
 /// the user wrote from a default, so that a message can say "(the default)".
-pub fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue> {
+pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue> {
     let mut out = Vec::new();
     // Serialising these types cannot fail (all map keys are strings); a null here would make
     // every rule fail loudly rather than pass silently.

@@ -16,7 +16,7 @@ use serde_json::Value as Json;
 
 /// Which part of the file a rule's field path is relative to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Scope {
+pub(crate) enum Scope {
     /// The top level of the file.
     Top,
     /// A stage of kind `simulate` (`stages.<name>.`).
@@ -32,7 +32,7 @@ pub enum Scope {
 }
 
 impl Scope {
-    pub fn of(stage: &StageConfig) -> Scope {
+    pub(crate) fn of(stage: &StageConfig) -> Scope {
         match stage {
             StageConfig::Simulate(_) => Scope::Simulate,
             StageConfig::Render(_) => Scope::Render,
@@ -45,7 +45,7 @@ impl Scope {
 
 /// A rule for the field at the dotted path `field` of `scope`.
 #[derive(Debug, Clone, Copy)]
-pub struct FieldRule {
+pub(crate) struct FieldRule {
     pub scope: Scope,
     pub field: &'static str,
     pub rule: Rule,
@@ -85,7 +85,7 @@ const fn range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> Fi
 /// view must be under 90° for the pinhole model to hold; frequencies must be positive while
 /// amplitudes, speeds and rates may be 0 (the effect switched off); colour temperatures of
 /// real light sources lie in 1000-20000 K.
-pub const RULES: &[FieldRule] = &[
+pub(crate) const RULES: &[FieldRule] = &[
     int(Top, "threads", 1, Some(256)),
     int(Simulate, "episodes", 1, None),
     int(Simulate, "steps_per_episode", 1, None),
@@ -217,7 +217,7 @@ pub const RULES: &[FieldRule] = &[
 ];
 
 /// The rule for `field` (a path relative to its scope), if the table has one.
-pub fn rule_for(scope: Scope, field: &FieldPath) -> Option<&'static FieldRule> {
+pub(crate) fn rule_for(scope: Scope, field: &FieldPath) -> Option<&'static FieldRule> {
     RULES
         .iter()
         .find(|r| r.scope == scope && FieldPath::from_dotted(r.field) == *field)

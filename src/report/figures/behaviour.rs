@@ -15,7 +15,7 @@ const Q_BINS: usize = 7;
 const ERROR_BINS: usize = 20;
 
 /// Figs 14, 16, 17 and 18 for `policy`'s closed-loop rows of `predictions`.
-pub fn figures(
+pub(crate) fn figures(
     predictions: &DataFrame,
     policy: &str,
     actions: &[String],

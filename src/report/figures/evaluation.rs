@@ -12,7 +12,7 @@ use serde_json::Value as Json;
 
 /// The paper's reported test figures (Rajan & Vennila 2024, section 4 and Fig. 11; AUC from
 /// Fig. 15): metric key, name, value.
-pub const PAPER: [(&str, &str, f64); 5] = [
+pub(crate) const PAPER: [(&str, &str, f64); 5] = [
     ("accuracy", "accuracy", 0.95),
     ("precision_macro", "precision", 0.97),
     ("recall_macro", "recall", 0.96),
@@ -32,7 +32,7 @@ fn value(c: &Classification, key: &str) -> Option<f64> {
 }
 
 /// Figs 10, 11 and 15 for the `primary` policy.
-pub fn figures(m: &Metrics, primary: Option<&str>) -> Result<Vec<Block>, ReportError> {
+pub(crate) fn figures(m: &Metrics, primary: Option<&str>) -> Result<Vec<Block>, ReportError> {
     let mut out = Vec::new();
     const F10: &str = "Fig. 10: confusion matrix";
     const F15: &str = "Fig. 15: ROC curves";
@@ -149,7 +149,7 @@ fn bars(m: &Metrics) -> Result<Block, ReportError> {
 
 /// The baseline table (closed loop) and the open-loop table: every policy, every metric, with
 /// the 95% interval where the evaluate stage gave one, and the metric's definition.
-pub fn tables(m: &Metrics, raw: &Json) -> Vec<Block> {
+pub(crate) fn tables(m: &Metrics, raw: &Json) -> Vec<Block> {
     let flat = metrics::flatten(raw);
     let ints = metrics::integer_keys(raw);
     let mut out = vec![Block::Heading(
@@ -255,7 +255,7 @@ pub fn tables(m: &Metrics, raw: &Json) -> Vec<Block> {
 }
 
 /// The paper's reported figures beside ours for the `primary` policy.
-pub fn paper_table(m: &Metrics, primary: Option<&str>) -> Vec<Block> {
+pub(crate) fn paper_table(m: &Metrics, primary: Option<&str>) -> Vec<Block> {
     let Some(p) = primary else {
         return vec![missing("Paper comparison", "metrics.json has no policies")];
     };
@@ -285,7 +285,7 @@ pub fn paper_table(m: &Metrics, primary: Option<&str>) -> Vec<Block> {
 /// The acceptance bar issue 4 sets for the quick preset, checked for the `primary` policy:
 /// accuracy, macro precision, recall, F1 and AUC at least 0.95, the marker in view on at least
 /// 99% of steps, and a mean centring error within 1.5 times the visual-servo controller's.
-pub fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<Block> {
+pub(crate) fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<Block> {
     let Some(p) = primary else {
         return vec![];
     };
@@ -358,7 +358,7 @@ pub fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<Block> {
 }
 
 /// Per-action precision, recall, F1, support and AUC of `primary`, closed loop and open loop.
-pub fn per_action_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<Block> {
+pub(crate) fn per_action_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<Block> {
     let Some(p) = primary else {
         return vec![];
     };

@@ -23,14 +23,14 @@ fn decode(png_bytes: &[u8]) -> Option<(u32, Vec<u8>)> {
 }
 
 /// `n` indices spread evenly over `len` items.
-pub fn spread(len: usize, n: usize) -> Vec<usize> {
+pub(crate) fn spread(len: usize, n: usize) -> Vec<usize> {
     let n = n.min(len);
     (0..n).map(|i| i * len / n).collect()
 }
 
 /// The strip for `n` frames of `frames` (the render stage's test split) and `policy`'s
 /// open-loop actions from `predictions`.
-pub fn strip(
+pub(crate) fn strip(
     frames: &[FrameRecord],
     n: usize,
     predictions: Option<&DataFrame>,

@@ -3,17 +3,17 @@
 //! the strip of sample test frames (`frames`). Each returns blocks: a drawn figure, or a note
 //! saying which input was missing (never a figure made up to fill the gap).
 
-pub mod behaviour;
-pub mod evaluation;
-pub mod frames;
-pub mod training;
+pub(crate) mod behaviour;
+pub(crate) mod evaluation;
+pub(crate) mod frames;
+pub(crate) mod training;
 
 use super::doc::{Block, Figure};
 use super::plot::PlotError;
 use super::ReportError;
 
 /// A drawn figure block; `file` is the name under `figures/`.
-pub fn figure(
+pub(crate) fn figure(
     file: &str,
     title: &str,
     caption: String,
@@ -32,7 +32,7 @@ pub fn figure(
 }
 
 /// A figure that this run's outputs cannot give, and why.
-pub fn missing(title: &str, reason: impl Into<String>) -> Block {
+pub(crate) fn missing(title: &str, reason: impl Into<String>) -> Block {
     Block::Missing {
         title: title.to_string(),
         reason: reason.into(),

@@ -11,7 +11,7 @@ use crate::agent::log::TrainingLog;
 use polars::prelude::{Column, DataFrame};
 
 /// One train stage's logs.
-pub struct TrainLogs {
+pub(crate) struct TrainLogs {
     pub stage: String,
     pub log: TrainingLog,
     /// `steps.csv`, when the stage wrote one.
@@ -19,7 +19,7 @@ pub struct TrainLogs {
 }
 
 /// Figs 8, 9, 12 and 13.
-pub fn curves(logs: &[TrainLogs]) -> Result<Vec<Block>, ReportError> {
+pub(crate) fn curves(logs: &[TrainLogs]) -> Result<Vec<Block>, ReportError> {
     let mut out = Vec::new();
     let mut acc = Vec::new();
     let mut loss = Vec::new();
@@ -149,7 +149,10 @@ pub fn curves(logs: &[TrainLogs]) -> Result<Vec<Block>, ReportError> {
 
 /// Fig. 19: state (marker distance from the centre) and action distributions in the first and
 /// last fifth of training, from the first train stage with a `steps.csv`.
-pub fn early_late(logs: &[TrainLogs], actions: &[String]) -> Result<Vec<Block>, ReportError> {
+pub(crate) fn early_late(
+    logs: &[TrainLogs],
+    actions: &[String],
+) -> Result<Vec<Block>, ReportError> {
     const F19: &str = "Fig. 19: state and action distributions, early versus late in training";
     let Some((stage, steps)) = logs
         .iter()
