@@ -34,6 +34,33 @@ fn guard_path(what: &Path) -> PathBuf {
     std::env::temp_dir().join(format!("fovea-run-{}.lock", &h[..16]))
 }
 
+/// `try_lock`, retried for up to a second while the file says the holder is this process.
+///
+/// A guard this process just released can still be held for a moment by a child that another
+/// thread is starting: between `fork` and `exec` the child shares the lock's open file (std
+/// opens it close-on-exec, so `exec` releases it). Seen in the single test binary, whose tests
+/// run pipelines and spawn processes on parallel threads. A holder in another process, or one
+/// that stays, is refused as before.
+fn try_lock_settling(file: &File) -> Result<(), TryLockError> {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(1);
+    loop {
+        match file.try_lock() {
+            Err(TryLockError::WouldBlock) if std::time::Instant::now() < deadline => {
+                let mut text = String::new();
+                let mut reader = file;
+                let _ = reader.rewind();
+                let _ = reader.read_to_string(&mut text);
+                let _ = reader.rewind();
+                if text.trim() != std::process::id().to_string() {
+                    return Err(TryLockError::WouldBlock);
+                }
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            other => return other,
+        }
+    }
+}
+
 /// Takes the guards of every item of `what` (in a fixed order, so two waiting runs cannot
 /// deadlock); with `wait`, blocks until each is free, else refuses at the first held one.
 pub fn acquire(what: &[PathBuf], wait: bool) -> Result<RunGuard, RunLockError> {
@@ -53,7 +80,7 @@ pub fn acquire(what: &[PathBuf], wait: bool) -> Result<RunGuard, RunLockError> {
             .truncate(false)
             .open(&path)
             .map_err(io)?;
-        match file.try_lock() {
+        match try_lock_settling(&file) {
             Ok(()) => {}
             Err(TryLockError::WouldBlock) if wait => file.lock().map_err(io)?,
             Err(TryLockError::WouldBlock) => {
