@@ -3,13 +3,16 @@
 # ("epochs"), batch 64, dropout 0.5, ReLU.
 #
 # Cost on 2 cores, measured over a few episodes and extrapolated: this file with 20 simulate
-# episodes, 6 train episodes and learning_starts 64 ran the train stage in 31.6 s for 226
-# environment steps (~40 gradient steps; 2026-12-13, quiet 2-core machine): 0.14 s per
-# environment step, acting, rendering, learning and the final evaluation included. 1000
-# episodes x at most 100 steps = 100,000 steps -> ~3.9 h, plus 20 checkpoints of the ~2.5 GB
-# replay buffer (seconds each): about 4 hours. `fovea bench net --resolution 128 --batch 64
-# --threads 2` in the same session: training step 628 ms median (PyTorch 1037 ms), batch-1
-# inference 3.5 ms.
+# episodes, 6 train episodes and learning_starts 64 (`fovea run pipelines/paper.yaml --until
+# train -S stages.simulate.episodes=20 -S stages.train.episodes=6 -S
+# stages.train.learning_starts=64`) ran the train stage in 18.9 s for 226 environment steps
+# (~40 gradient steps; 2026-12-15, network.precision auto = bf16 on AMX, machine shared with
+# another build): 0.084 s per environment step, acting, rendering, learning and the final
+# evaluation included. 1000 episodes x at most 100 steps = 100,000 steps -> ~2.3 h, plus 20
+# checkpoints of the ~2.5 GB replay buffer (seconds each). In fp32 the same measurement was
+# 31.6 s (0.14 s per step, ~3.9 h; 2026-12-13, quiet machine). `make bench-net` in the same
+# session: bf16 training step 443 ms median of 3 interleaved rounds (PyTorch bf16 autocast
+# 1353 ms, fp32 1567 ms), batch-1 inference 3.6 ms.
 # pipelines/quick.yaml is the small default.
 name: paper
 seed: 2024
