@@ -611,6 +611,28 @@ mod tests {
     }
 
     #[test]
+    fn offline_transitions_get_the_learners_reward_shaping() {
+        // Offline seeding used to push terminated transitions without the lost-marker penalty.
+        let rows = dataset();
+        let mut plain = ReplayBuffer::new(100, RES).unwrap();
+        plain.extend_from_frames(&rows, &|_| {}).unwrap();
+        let shaping = crate::agent::dqn::Shaping { penalty_mm: 10.0 };
+        let mut shaped = ReplayBuffer::new(100, RES).unwrap();
+        shaped
+            .extend_from_frames(&rows, &|t| shaping.apply(t))
+            .unwrap();
+        assert!(plain.iter().any(|t| t.terminated));
+        for (a, b) in plain.iter().zip(shaped.iter()) {
+            let want = if a.terminated {
+                a.reward - 10.0
+            } else {
+                a.reward
+            };
+            assert_eq!(b.reward, want);
+        }
+    }
+
+    #[test]
     fn frames_dataset_rebuilds_transitions() {
         let rows = dataset();
         let mut b = ReplayBuffer::new(100, RES).unwrap();
