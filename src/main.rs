@@ -184,6 +184,14 @@ enum BenchCommand {
 }
 
 fn main() -> ExitCode {
+    // A closed stdout (`fovea status ... | head -2`) ends the process quietly, as `cat` or `ls`
+    // do, instead of Rust's default of ignoring SIGPIPE and panicking in the next `println!`.
+    #[cfg(unix)]
+    // SAFETY: restores the default disposition of one signal before any thread exists; no
+    // handler of ours is replaced.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,

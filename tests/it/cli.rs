@@ -90,3 +90,21 @@ fn validate_run_and_inspect_a_good_pipeline() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Output into a closed pipe (`fovea status ... | head -2`) ends the process quietly, without
+/// the panic "failed printing to stdout: Broken pipe".
+#[test]
+fn a_closed_stdout_ends_the_run_quietly() {
+    let (reader, writer) = std::io::pipe().expect("a pipe");
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_fovea"))
+        .args(["validate", "pipelines/quick.yaml"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .expect("run fovea");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(!stderr.contains("Broken pipe"), "{stderr}");
+}

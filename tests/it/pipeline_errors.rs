@@ -221,13 +221,13 @@ fn bad_range() {
     assert_error(
         &edit("episodes: 40", "episodes: 99999999999"),
         "pipelines/x.yaml:7:15: stages.simulate.episodes: ",
-        "expected an integer >= 1, got 99999999999, more than the largest allowed, 4294967295",
+        "expected an integer >= 1 and <= 1000000, got 99999999999, more than the largest allowed, 4294967295",
         ErrorKind::Schema,
     );
     assert_error(
         &edit("episodes: 40", "episodes: -3"),
         "pipelines/x.yaml:7:15: stages.simulate.episodes: ",
-        "expected an integer >= 1, got -3",
+        "expected an integer >= 1 and <= 1000000, got -3",
         ErrorKind::Schema,
     );
 }
@@ -309,7 +309,7 @@ fn unsafe_names() {
     assert_error(
         &edit("name: quick", "name: quick run"),
         "pipelines/x.yaml:1:7: name: ",
-        "expected a non-empty name of letters, digits",
+        "expected a non-empty name of at most 100 letters, digits",
         ErrorKind::Value,
     );
     let text = edit("  render:\n", "  ren/der:\n");

@@ -69,7 +69,11 @@ pub(crate) fn expectation(path: &FieldPath, stage_scope: Option<Scope>) -> Optio
 }
 
 const NAME_EXPECTATION: &str =
-    "a non-empty name of letters, digits, \"_\" and \"-\" (it names output folders)";
+    "a non-empty name of at most 100 letters, digits, \"_\" and \"-\" (it names output folders)";
+
+/// Longest pipeline or stage name, bytes: it becomes folder and file names (a 246-byte name
+/// passed validation and then failed in the report stage with "File name too long").
+pub(crate) const MAX_NAME_BYTES: usize = 100;
 
 /// Where an issue points: at the key naming the field (for a bad name) or at its value.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -110,6 +114,7 @@ impl Issue {
 /// `[A-Za-z0-9_-]+`.
 pub(crate) fn is_safe_name(s: &str) -> bool {
     !s.is_empty()
+        && s.len() <= MAX_NAME_BYTES
         && s.bytes()
             .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
 }
@@ -183,7 +188,7 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
                 at: At::Key,
                 kind: ErrorKind::Value,
                 message: format!(
-                    "stage name {} is not a safe folder name: use only letters, digits, \"_\" and \"-\"",
+                    "stage name {} is not a safe folder name: use at most 100 letters, digits, \"_\" and \"-\"",
                     show_json(&Json::String(name.clone()))
                 ),
             });

@@ -87,13 +87,16 @@ const fn range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> Fi
 /// real light sources lie in 1000-20000 K.
 pub(crate) const RULES: &[FieldRule] = &[
     int(Top, "threads", 1, Some(256)),
-    int(Simulate, "episodes", 1, None),
-    int(Simulate, "steps_per_episode", 1, None),
+    // Upper bounds keep allocations and loops sane (a typo such as 4e9 steps was a 1.4 TB
+    // allocation): a million episodes, 100,000 steps (2.8 h of surgery at 10 Hz).
+    int(Simulate, "episodes", 1, Some(1_000_000)),
+    int(Simulate, "steps_per_episode", 1, Some(100_000)),
     num(Simulate, "splits.train", Incl(0.0), Incl(1.0)),
     num(Simulate, "splits.val", Incl(0.0), Incl(1.0)),
     num(Simulate, "splits.test", Incl(0.0), Incl(1.0)),
-    num(Simulate, "control_hz", Excl(0.0), Free),
-    int(Simulate, "physics_substeps", 1, None),
+    // Microscope cameras run at 30-120 Hz; above 1 kHz the time step underflows `time_s`.
+    num(Simulate, "control_hz", Excl(0.0), Incl(1000.0)),
+    int(Simulate, "physics_substeps", 1, Some(1000)),
     num(Simulate, "eye.radius_mm", Excl(5.0), Excl(20.0)),
     num(Simulate, "eye.wall_thickness_mm", Excl(0.0), Free),
     num(Simulate, "eye.motion_mm", Incl(0.0), Free),

@@ -173,3 +173,56 @@ fn evaluate_inputs_must_start_with_simulate_and_render() {
     assert_eq!(issues.len(), 2, "{issues:?}"); // ren is no train stage; tr is no input
     assert_eq!(issues[0].path.to_string(), "stages.ev.inputs[2]");
 }
+
+#[test]
+fn oversized_counts_rates_and_names_are_rejected_before_any_work() {
+    // Each of these passed validation and then aborted, hung or failed late (issue 12: a 1.4 TB
+    // allocation, a hang in the physics loop, `time_s` 0 in every row, "File name too long").
+    let cases = [
+        (
+            "    steps_per_episode: 5\n",
+            "    steps_per_episode: 4000000000\n",
+            "stages.sim.steps_per_episode",
+        ),
+        (
+            "    steps_per_episode: 5\n",
+            "    steps_per_episode: 5\n    physics_substeps: 4000000000\n",
+            "stages.sim.physics_substeps",
+        ),
+        (
+            "    steps_per_episode: 5\n",
+            "    steps_per_episode: 5\n    control_hz: 1.0e308\n",
+            "stages.sim.control_hz",
+        ),
+        (
+            "    episodes: 10\n",
+            "    episodes: 4000000000\n",
+            "stages.sim.episodes",
+        ),
+    ];
+    for (from, to, path) in cases {
+        let (config, map) = parse(&MINIMAL.replacen(from, to, 1));
+        let issues = check(&config, &map);
+        assert!(
+            issues.iter().any(|i| i.path.to_string() == path),
+            "{path}: {issues:?}"
+        );
+    }
+    let long = "n".repeat(MAX_NAME_BYTES + 1);
+    let (config, map) = parse(&MINIMAL.replacen("name: t\n", &format!("name: {long}\n"), 1));
+    assert!(check(&config, &map)
+        .iter()
+        .any(|i| i.path.to_string() == "name"));
+    let (config, map) = parse(
+        &MINIMAL
+            .replacen("  ren:\n", &format!("  {long}:\n"), 1)
+            .replace("[sim, ren]", &format!("[sim, {long}]"))
+            .replace("[sim, ren, tr]", &format!("[sim, {long}, tr]")),
+    );
+    assert!(check(&config, &map)
+        .iter()
+        .any(|i| i.path.to_string() == format!("stages.{long}")));
+    let ok = "n".repeat(MAX_NAME_BYTES);
+    let (config, map) = parse(&MINIMAL.replacen("name: t\n", &format!("name: {ok}\n"), 1));
+    assert_eq!(check(&config, &map), vec![]);
+}
