@@ -136,16 +136,6 @@ pub(crate) fn learning_rate(cfg: &TrainConfig, episode: u32) -> f64 {
     cfg.learning_rate * (1.0 + t * (cfg.learning_rate_final_fraction - 1.0))
 }
 
-/// The epsilon schedule of a train stage (Eq. 9, linear over its total step budget).
-pub(crate) fn schedule(cfg: &TrainConfig, sim: &SimulateConfig) -> EpsilonSchedule {
-    EpsilonSchedule::Linear {
-        initial_eps: cfg.exploration.initial,
-        final_eps: cfg.exploration.final_,
-        fraction: cfg.exploration.fraction,
-        total_steps: cfg.episodes as u64 * sim.steps_per_episode as u64,
-    }
-}
-
 /// The online and target networks, the optimiser, the replay buffer and the counters.
 pub(crate) struct Dqn<'c> {
     pub online: QNet,

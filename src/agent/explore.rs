@@ -61,6 +61,19 @@ fn probability(name: &'static str, value: f64) -> Result<(), ExploreError> {
 }
 
 impl EpsilonSchedule {
+    /// A train stage's schedule (Eq. 9, linear over its total step budget), for either agent.
+    pub(crate) fn of_stage(
+        cfg: &crate::pipeline::config::TrainConfig,
+        sim: &crate::pipeline::config::SimulateConfig,
+    ) -> Self {
+        EpsilonSchedule::Linear {
+            initial_eps: cfg.exploration.initial,
+            final_eps: cfg.exploration.final_,
+            fraction: cfg.exploration.fraction,
+            total_steps: cfg.episodes as u64 * sim.steps_per_episode as u64,
+        }
+    }
+
     /// Stable-Baselines3's DQN defaults (1.0 to 0.05 over the first 10% of `total_steps`).
     #[cfg(test)]
     pub(crate) fn sb3_default(total_steps: u64) -> Self {

@@ -8,7 +8,7 @@
 
 use super::{StageContext, StageError, StageSummary};
 use crate::agent::checkpoint::{CheckpointError, Checkpoints, Found};
-use crate::agent::dqn::{self, eval_set, Dqn, EvalSet, Scene};
+use crate::agent::dqn::{eval_set, Dqn, EvalSet, Scene};
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
 use crate::agent::net::resolve_precision;
@@ -69,7 +69,7 @@ pub(crate) fn run(
             );
         }
     }
-    let schedule = dqn::schedule(cfg, sim);
+    let schedule = EpsilonSchedule::of_stage(cfg, sim);
     let progress = Progress::new(name, cfg.episodes as u64, "episodes", ctx.quiet);
     let mut log = TrainingLog::default();
     let rows = match cfg.agent {
