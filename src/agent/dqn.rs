@@ -154,6 +154,7 @@ impl<'c> Dqn<'c> {
     pub(crate) fn new(
         net: NetConfig,
         cfg: &'c TrainConfig,
+        shaping: Shaping,
         seed: u64,
         resolution: u32,
     ) -> Result<Self> {
@@ -171,15 +172,18 @@ impl<'c> Dqn<'c> {
             grad_steps: 0,
         };
         Ok(Self::assemble(
-            online, target, opt, replay, counters, cfg, seed,
+            online, target, opt, replay, counters, cfg, shaping, seed,
         ))
     }
 
     /// The learner a checkpoint saved, to continue exactly where it stopped.
-    pub(crate) fn resume(r: Resumed, cfg: &'c TrainConfig, seed: u64) -> Self {
-        Self::assemble(r.online, r.target, r.opt, r.replay, r.counters, cfg, seed)
+    pub(crate) fn resume(r: Resumed, cfg: &'c TrainConfig, shaping: Shaping, seed: u64) -> Self {
+        Self::assemble(
+            r.online, r.target, r.opt, r.replay, r.counters, cfg, shaping, seed,
+        )
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn assemble(
         online: QNet,
         target: QNet,
@@ -187,6 +191,7 @@ impl<'c> Dqn<'c> {
         replay: ReplayBuffer,
         counters: Counters,
         cfg: &'c TrainConfig,
+        shaping: Shaping,
         seed: u64,
     ) -> Self {
         let loss = match cfg.loss {
@@ -202,9 +207,7 @@ impl<'c> Dqn<'c> {
             cfg,
             seed,
             loss,
-            shaping: Shaping {
-                penalty_mm: cfg.lost_marker_penalty_mm,
-            },
+            shaping,
         }
     }
 
@@ -259,17 +262,7 @@ impl<'c> Dqn<'c> {
             if steps >= cfg.learning_starts && steps.is_multiple_of(cfg.train_every) {
                 let mut rng = episode_rng(self.seed, "learner", self.counters.grad_steps);
                 let sample = self.replay.sample(cfg.batch_size, &mut rng)?;
-                let batch = Batch {
-                    states: sample.iter().map(|t| &t.state[..]).collect(),
-                    actions: sample.iter().map(|t| t.action).collect(),
-                    rewards: sample.iter().map(|t| t.reward as f32).collect(),
-                    next_states: sample.iter().map(|t| &t.next_state[..]).collect(),
-                    dones: sample.iter().map(|t| t.terminated).collect(),
-                    gamma: cfg.gamma as f32,
-                    loss: self.loss,
-                    double_dqn: cfg.double_dqn,
-                    max_grad_norm: Some(cfg.max_grad_norm),
-                };
+                let batch = self.batch_rule().batch(&sample);
                 let stats =
                     self.online
                         .train_step(&self.target, &batch, &mut self.opt, &mut rng)?;
@@ -296,26 +289,61 @@ impl<'c> Dqn<'c> {
         })
     }
 
-    /// Greedy accuracy against the oracle label, and the TD loss (Huber or MSE, as trained) on
-    /// the set's transitions with the online and target networks, in eval mode.
+    /// Greedy accuracy against the oracle label, and the TD loss on the set's transitions with
+    /// the online and target networks in eval mode: the training loss exactly (the same reward
+    /// shaping, Double DQN rule, Huber or MSE, through [`QNet::td_loss`]), so the logged train
+    /// and val losses (Figs 8 and 9) are the loss being minimised.
     pub(crate) fn evaluate(&self, set: &EvalSet) -> Result<(f64, Option<f64>)> {
-        evaluate(
-            &self.online,
-            &self.target,
-            set,
-            self.cfg.gamma,
-            self.cfg.loss,
-        )
+        evaluate(&self.online, &self.target, set, &self.batch_rule())
+    }
+
+    /// How a mini-batch is scored: discount, loss, Double DQN, clipping and shaping, as trained.
+    fn batch_rule(&self) -> BatchRule {
+        BatchRule {
+            gamma: self.cfg.gamma as f32,
+            loss: self.loss,
+            double_dqn: self.cfg.double_dqn,
+            max_grad_norm: Some(self.cfg.max_grad_norm),
+            shaping: self.shaping,
+        }
     }
 }
 
-/// See [`Dqn::evaluate`].
+/// Everything about a mini-batch's loss that is not the transitions themselves: one value
+/// for the learner's gradient steps and for the logged evaluation loss.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct BatchRule {
+    pub gamma: f32,
+    pub loss: TdLoss,
+    pub double_dqn: bool,
+    pub max_grad_norm: Option<f64>,
+    pub shaping: Shaping,
+}
+
+impl BatchRule {
+    /// The batch of `ts`, whose rewards are already shaped (replay-buffer transitions).
+    pub(crate) fn batch<'a>(&self, ts: &[&'a Transition]) -> Batch<'a> {
+        Batch {
+            states: ts.iter().map(|t| &t.state[..]).collect(),
+            actions: ts.iter().map(|t| t.action).collect(),
+            rewards: ts.iter().map(|t| t.reward as f32).collect(),
+            next_states: ts.iter().map(|t| &t.next_state[..]).collect(),
+            dones: ts.iter().map(|t| t.terminated).collect(),
+            gamma: self.gamma,
+            loss: self.loss,
+            double_dqn: self.double_dqn,
+            max_grad_norm: self.max_grad_norm,
+        }
+    }
+}
+
+/// See [`Dqn::evaluate`]. The set's transitions carry the datasets' plain Eq. 8 reward; they
+/// are shaped here as replay transitions are.
 pub(crate) fn evaluate(
     online: &QNet,
     target: &QNet,
     set: &EvalSet,
-    gamma: f64,
-    loss: LossKind,
+    rule: &BatchRule,
 ) -> Result<(f64, Option<f64>)> {
     let mut agree = 0usize;
     for (chunk, labels) in set.frames.chunks(64).zip(set.oracle.chunks(64)) {
@@ -333,20 +361,16 @@ pub(crate) fn evaluate(
     }
     let mut total = 0.0;
     for chunk in set.transitions.chunks(64) {
-        let s: Vec<&[u8]> = chunk.iter().map(|t| &t.state[..]).collect();
-        let n: Vec<&[u8]> = chunk.iter().map(|t| &t.next_state[..]).collect();
-        let q = online.q_values(&s)?;
-        let qn = target.q_values(&n)?;
-        for ((t, q), qn) in chunk.iter().zip(&q).zip(&qn) {
-            let max_next = qn.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64;
-            let y = t.reward + if t.terminated { 0.0 } else { gamma * max_next };
-            let d = q[t.action] as f64 - y;
-            total += match loss {
-                LossKind::Mse => d * d,
-                LossKind::Huber if d.abs() <= 1.0 => 0.5 * d * d,
-                LossKind::Huber => d.abs() - 0.5,
-            };
-        }
+        let shaped: Vec<Transition> = chunk
+            .iter()
+            .map(|t| {
+                let mut t = t.clone();
+                rule.shaping.apply(&mut t);
+                t
+            })
+            .collect();
+        let refs: Vec<&Transition> = shaped.iter().collect();
+        total += online.td_loss(target, &rule.batch(&refs))? * chunk.len() as f64;
     }
     Ok((accuracy, Some(total / set.transitions.len() as f64)))
 }
@@ -445,5 +469,73 @@ mod tests {
         s.apply(&mut a);
         s.apply(&mut b);
         assert_eq!((a.reward, b.reward), (-10.5, -0.5));
+    }
+
+    /// The logged loss is the training loss: the eval-set TD loss equals the loss the training
+    /// step reports on the same transitions (dropout off, so both forwards agree), with the
+    /// lost-marker penalty and Double DQN in both. Plain Eq. 8 and a plain max (the old logged
+    /// loss) differ by the penalty on the terminated transition.
+    #[test]
+    fn the_logged_td_loss_is_the_training_loss() {
+        let cfg = NetConfig {
+            resolution: 16,
+            channels: [2, 3, 4],
+            dense: [5, 4],
+            actions: 4,
+            dropout: 0.0,
+            precision: crate::nn::Precision::Fp32,
+        };
+        let mut online = QNet::new(cfg.clone(), 1).unwrap();
+        let target = QNet::new(cfg.clone(), 2).unwrap();
+        let frame = |k: u8| -> Frame {
+            Arc::from(
+                (0..cfg.frame_len())
+                    .map(|i| (i as u8).wrapping_mul(k))
+                    .collect::<Vec<u8>>(),
+            )
+        };
+        let transitions: Vec<Transition> = (0..6u8)
+            .map(|k| Transition {
+                state: frame(k + 1),
+                action: k as usize % 4,
+                reward: -0.1 * k as f64,
+                next_state: frame(k + 2),
+                terminated: k == 5,
+            })
+            .collect();
+        let set = EvalSet {
+            split: Split::Val,
+            frames: transitions.iter().map(|t| t.state.clone()).collect(),
+            oracle: vec![0; transitions.len()],
+            transitions: transitions.clone(),
+        };
+        let rule = BatchRule {
+            gamma: 0.9,
+            loss: TdLoss::Huber,
+            double_dqn: true,
+            max_grad_norm: None,
+            shaping: Shaping { penalty_mm: 10.0 },
+        };
+        let (_, logged) = evaluate(&online, &target, &set, &rule).unwrap();
+        let shaped: Vec<Transition> = transitions
+            .iter()
+            .map(|t| {
+                let mut t = t.clone();
+                rule.shaping.apply(&mut t);
+                t
+            })
+            .collect();
+        let refs: Vec<&Transition> = shaped.iter().collect();
+        let mut opt = online.adam(AdamConfig::default()).unwrap();
+        let mut rng = episode_rng(3, "test", 0);
+        let trained = online
+            .train_step(&target, &rule.batch(&refs), &mut opt, &mut rng)
+            .unwrap()
+            .loss as f64;
+        let logged = logged.unwrap();
+        assert!(
+            (logged - trained).abs() <= 1e-5 * trained.abs().max(1.0),
+            "logged {logged} vs training {trained}"
+        );
     }
 }

@@ -571,20 +571,7 @@ impl QNet {
         }
         batch.validate(&self.cfg)?;
         let (n, a) = (batch.len(), self.cfg.actions);
-        let q_next = target.q_flat(&batch.next_states)?;
-        let chooser = if batch.double_dqn {
-            self.q_flat(&batch.next_states)?
-        } else {
-            q_next.clone()
-        };
-        let y = td_targets(
-            &q_next,
-            &chooser,
-            a,
-            &batch.rewards,
-            &batch.dones,
-            batch.gamma,
-        );
+        let y = self.targets(target, batch)?;
         let x = self.frames_tensor(&batch.states)?;
         let masks = self.dropout_masks(n, rng)?;
         let (loss, q) = self.loss_graph(&x, &batch.actions, &y, &masks, batch.loss)?;
@@ -597,6 +584,54 @@ impl QNet {
             mean_max_q,
             grad_norm: grad_norm as f32,
         })
+    }
+
+    /// The TD targets of `batch` (this network online, `target` the target network), without
+    /// gradients and without dropout: the one rule for the training step and the logged loss.
+    fn targets(&self, target: &QNet, batch: &Batch<'_>) -> Result<Vec<f64>> {
+        let q_next = target.q_flat(&batch.next_states)?;
+        let chooser = if batch.double_dqn {
+            self.q_flat(&batch.next_states)?
+        } else {
+            q_next.clone()
+        };
+        Ok(td_targets(
+            &q_next,
+            &chooser,
+            self.cfg.actions,
+            &batch.rewards,
+            &batch.dones,
+            batch.gamma,
+        ))
+    }
+
+    /// The mean TD loss of `batch` in eval mode (no dropout, no update): what
+    /// [`QNet::train_step`] minimises, with the same targets and loss, for logging.
+    pub(crate) fn td_loss(&self, target: &QNet, batch: &Batch<'_>) -> Result<f64> {
+        if target.cfg != self.cfg {
+            return Err(AgentError::Config(format!(
+                "target network {:?} differs from online {:?}",
+                target.cfg, self.cfg
+            )));
+        }
+        batch.validate(&self.cfg)?;
+        let y = self.targets(target, batch)?;
+        let q = self.q_flat(&batch.states)?;
+        let a = self.cfg.actions;
+        let total: f64 = y
+            .iter()
+            .zip(&batch.actions)
+            .enumerate()
+            .map(|(i, (&y, &act))| {
+                let d = q[i * a + act] as f64 - y;
+                match batch.loss {
+                    TdLoss::Mse => d * d,
+                    TdLoss::Huber if d.abs() <= 1.0 => 0.5 * d * d,
+                    TdLoss::Huber => d.abs() - 0.5,
+                }
+            })
+            .sum();
+        Ok(total / y.len() as f64)
     }
 
     fn check_same_shape(&self, other: &QNet) -> Result<()> {

@@ -244,6 +244,7 @@ fn merge_stage(
         shard: None,
         linked_from: None,
         precision: None,
+        lost_marker_penalty_mm: None,
     };
     manifest
         .write(&stage_dir)

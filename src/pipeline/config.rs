@@ -448,12 +448,13 @@ pub struct TrainConfig {
     /// norm (Stable-Baselines3's DQN default: 10). A large value turns it off in effect.
     #[serde(default = "d_max_grad_norm")]
     pub max_grad_norm: f64,
-    /// Subtracted from the reward of the step that loses the marker (terminates), mm. Eq. 8
-    /// alone pays minus the distance on every step and nothing after the end, so a far-sighted
-    /// agent would rather lose the marker than centre it; this makes losing it cost more than
-    /// any centring. The datasets keep the plain Eq. 8 reward.
-    #[serde(default = "d_lost_penalty")]
-    pub lost_marker_penalty_mm: f64,
+    /// Subtracted from the reward of the step that loses the marker (terminates), mm, or
+    /// `auto`. Eq. 8 alone pays minus the distance on every step and nothing after the end, so
+    /// a far-sighted agent would rather lose the marker than centre it; the penalty makes losing
+    /// it cost more than any centring. It must be at least [`TrainConfig::penalty_floor_mm`]
+    /// (validated); `auto` is that floor. The datasets keep the plain Eq. 8 reward.
+    #[serde(default)]
+    pub lost_marker_penalty_mm: PenaltySetting,
     #[serde(default)]
     pub exploration: ExplorationConfig,
     /// Evaluate the greedy policy on the render stage's train and val frames every this many
@@ -506,9 +507,6 @@ fn d_tau() -> f64 {
 fn d_max_grad_norm() -> f64 {
     10.0
 }
-fn d_lost_penalty() -> f64 {
-    10.0
-}
 fn d_eval_every() -> u32 {
     10
 }
@@ -517,6 +515,91 @@ fn d_eval_frames() -> usize {
 }
 fn d_checkpoint_every() -> u32 {
     25
+}
+
+/// `lost_marker_penalty_mm` as written: a value in mm, or `auto` (the smallest value that
+/// keeps re-centring better than losing the marker from anywhere in view; see
+/// [`TrainConfig::penalty_floor_mm`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub enum PenaltySetting {
+    #[default]
+    Auto,
+    Mm(f64),
+}
+
+impl Serialize for PenaltySetting {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match *self {
+            PenaltySetting::Auto => s.serialize_str("auto"),
+            PenaltySetting::Mm(mm) => s.serialize_f64(mm),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for PenaltySetting {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = PenaltySetting;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("a number of mm or \"auto\"")
+            }
+            fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<Self::Value, E> {
+                Ok(PenaltySetting::Mm(v))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Self::Value, E> {
+                Ok(PenaltySetting::Mm(v as f64))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Self::Value, E> {
+                Ok(PenaltySetting::Mm(v as f64))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Self::Value, E> {
+                if v == "auto" {
+                    Ok(PenaltySetting::Auto)
+                } else {
+                    Err(E::invalid_value(serde::de::Unexpected::Str(v), &self))
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+impl MicroscopeConfig {
+    /// Radius of the field stop's footprint on the retina plane at the working distance, mm:
+    /// how far from the field-of-view centre a marker can be and still be seen.
+    pub(crate) fn field_stop_radius_mm(&self) -> f64 {
+        self.working_distance_mm
+            * (self.field_of_view_deg.to_radians() / 2.0).tan()
+            * self.field_stop_fraction
+    }
+}
+
+impl TrainConfig {
+    /// The smallest lost-marker penalty under which losing the marker is never the better
+    /// move, mm: the largest discounted cost of staying in view for the rest of an episode,
+    /// the field stop's radius `R` on every one of the `T` steps left, `R (1 - gamma^T) /
+    /// (1 - gamma)` (`R T` at gamma 1). Below it, with gamma 0.9 and a marker near the field
+    /// stop, stepping out costs less than re-centring.
+    pub(crate) fn penalty_floor_mm(&self, sim: &SimulateConfig) -> f64 {
+        let r = sim.microscope.field_stop_radius_mm();
+        let t = sim.steps_per_episode as f64;
+        let horizon = if self.gamma >= 1.0 {
+            t
+        } else {
+            (1.0 - self.gamma.powf(t)) / (1.0 - self.gamma)
+        };
+        r * horizon
+    }
+
+    /// The lost-marker penalty this stage trains with, mm: the value written, or the floor for
+    /// `auto`.
+    pub(crate) fn lost_marker_penalty_mm(&self, sim: &SimulateConfig) -> f64 {
+        match self.lost_marker_penalty_mm {
+            PenaltySetting::Mm(mm) => mm,
+            PenaltySetting::Auto => self.penalty_floor_mm(sim),
+        }
+    }
 }
 
 /// Agents a train stage can run.

@@ -26,6 +26,8 @@ pub(crate) enum Rule {
     Num { low: Bound, high: Bound },
     /// A `[low, high]` pair of finite numbers with `low <= high`, both within the bounds.
     Range { low: Bound, high: Bound },
+    /// A finite number within the bounds, or the string `"auto"`.
+    NumOrAuto { low: Bound, high: Bound },
 }
 
 /// Side of a render stage's square frames, px. (The Q-network's own minimum, three 2x2
@@ -115,6 +117,9 @@ impl Rule {
                     format!("a number {}", parts.join(" and "))
                 }
             }
+            Rule::NumOrAuto { low, high } => {
+                format!("{}, or \"auto\"", Rule::Num { low, high }.describe())
+            }
             Rule::Range { low, high } => {
                 let lo = match low {
                     Bound::Free => String::new(),
@@ -140,6 +145,9 @@ impl Rule {
                 .as_u64()
                 .is_some_and(|x| x >= min && max.is_none_or(|m| x <= m)),
             Rule::Num { low, high } => finite(v).is_some_and(|x| above(x, low) && below(x, high)),
+            Rule::NumOrAuto { low, high } => {
+                v.as_str() == Some("auto") || Rule::Num { low, high }.accepts(v)
+            }
             Rule::Range { low, high } => match v.as_array().map(Vec::as_slice) {
                 Some([a, b]) => match (finite(a), finite(b)) {
                     (Some(a), Some(b)) => a <= b && above(a, low) && below(b, high),

@@ -120,6 +120,12 @@ pub(crate) fn blocks(
                 }
             ));
         }
+        if let Some(mm) = m.get("lost_marker_penalty_mm").and_then(Json::as_f64) {
+            facts.push(format!(
+                "{}: lost-marker penalty {mm:.2} mm subtracted from the reward of the step that loses the marker",
+                s.name
+            ));
+        }
         for (name, bytes) in files {
             let hash = hash_file(&s.dir.join(&name))?;
             file_rows.push(vec![format!("{}/{name}", s.name), bytes.to_string(), hash]);

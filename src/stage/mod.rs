@@ -77,6 +77,7 @@ impl StageContext<'_> {
             shard: self.shard.map(|s| s.info(self.pipeline.episodes_of(stage))),
             linked_from: None,
             precision: None,
+            lost_marker_penalty_mm: None,
         }
     }
 

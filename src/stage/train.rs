@@ -8,7 +8,7 @@
 
 use super::{StageContext, StageError, StageSummary};
 use crate::agent::checkpoint::{CheckpointError, Checkpoints, Found};
-use crate::agent::dqn::{eval_set, Dqn, EvalSet, Scene};
+use crate::agent::dqn::{eval_set, Dqn, EvalSet, Scene, Shaping};
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
 use crate::agent::net::resolve_precision;
@@ -17,7 +17,9 @@ use crate::agent::tabular::{
 };
 use crate::agent::NetConfig;
 use crate::dataset::{read_frames, Split};
-use crate::pipeline::config::{AgentKind, RenderConfig, SimulateConfig, TrainConfig};
+use crate::pipeline::config::{
+    AgentKind, PenaltySetting, RenderConfig, SimulateConfig, TrainConfig,
+};
 use crate::pipeline::StageKind;
 use crate::progress::Progress;
 use crate::rng::derive_seed;
@@ -95,6 +97,7 @@ pub(crate) fn run(
     if cfg.agent == AgentKind::Dqn {
         manifest.precision = Some(resolve_precision(cfg.network.precision).name().to_string());
     }
+    manifest.lost_marker_penalty_mm = Some(cfg.lost_marker_penalty_mm(sim));
     let out = dir.commit(manifest)?;
     // The finished output supersedes any checkpoint.
     checkpoints(ctx, name)
@@ -107,6 +110,18 @@ pub(crate) fn run(
         rows,
         wall_s,
     })
+}
+
+/// The lost-marker penalty the stage trains with, and where it came from.
+fn penalty_note(cfg: &TrainConfig, sim: &SimulateConfig) -> String {
+    format!(
+        "lost-marker penalty {:.2} mm{}",
+        cfg.lost_marker_penalty_mm(sim),
+        match cfg.lost_marker_penalty_mm {
+            PenaltySetting::Auto => " (auto: the floor for this gamma and field stop)",
+            PenaltySetting::Mm(_) => "",
+        }
+    )
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -134,6 +149,10 @@ fn train_dqn(
             ""
         }
     ));
+    let shaping = Shaping {
+        penalty_mm: cfg.lost_marker_penalty_mm(sim),
+    };
+    progress.note(&penalty_note(cfg, sim));
     let ae = |e: crate::agent::AgentError| StageError::input(name, e);
     let ce = |e: CheckpointError| StageError::input(name, e);
     let checkpoints = checkpoints(ctx, name);
@@ -151,7 +170,7 @@ fn train_dqn(
             ));
             progress.inc(r.counters.episodes_done as u64);
             *log = std::mem::take(&mut r.log);
-            Dqn::resume(*r, cfg, seed)
+            Dqn::resume(*r, cfg, shaping, seed)
         }
         found => {
             if let Found::Stale { folder } = found {
@@ -161,7 +180,7 @@ fn train_dqn(
                 ));
                 checkpoints.clear().map_err(ce)?;
             }
-            let mut dqn = Dqn::new(net_cfg, cfg, seed, ren.resolution).map_err(&ae)?;
+            let mut dqn = Dqn::new(net_cfg, cfg, shaping, seed, ren.resolution).map_err(&ae)?;
             if cfg.offline_pretrain {
                 let path = ctx.dataset_dir(&cfg.inputs[1]).join("train.parquet");
                 let (rows, _) = read_frames(&path)?;
@@ -279,8 +298,9 @@ fn train_tabular(
     .map_err(|e| StageError::input(name, e))?;
     let mut env = Penalised {
         inner: SceneStates::new(sim, ren, scene_seed, bins, Split::Train),
-        penalty_mm: cfg.lost_marker_penalty_mm,
+        penalty_mm: cfg.lost_marker_penalty_mm(sim),
     };
+    progress.note(&penalty_note(cfg, sim));
     let rows = tabular::train(
         &mut env,
         &mut q,

@@ -51,6 +51,10 @@ pub struct Manifest {
     /// the model in it, the report shows it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub precision: Option<String>,
+    /// A train stage's lost-marker penalty as it trained, mm (`auto` resolved): the report
+    /// shows it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lost_marker_penalty_mm: Option<f64>,
 }
 
 /// One shard of a stage: the `index`-th of `count` equal slices of the episodes, which are

@@ -201,6 +201,7 @@ mod tests {
             shard: None,
             linked_from: None,
             precision: None,
+            lost_marker_penalty_mm: None,
         }
     }
 

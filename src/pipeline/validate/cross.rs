@@ -1,8 +1,11 @@
 //! Checks that combine fields of one stage: the split arithmetic, the eye's wall against its
-//! radius, the marker against the shaft, the workspace against the retina, and each evaluated
-//! policy's model and gain against its kind.
+//! radius, the marker against the shaft, the workspace against the retina, a train stage's
+//! lost-marker penalty against its discount and scene, and each evaluated policy's model and
+//! gain against its kind.
 
-use super::super::config::{EvaluateConfig, PolicyKind, SimulateConfig};
+use super::super::config::{
+    EvaluateConfig, PenaltySetting, PolicyKind, SimulateConfig, TrainConfig,
+};
 use super::super::error::ErrorKind;
 use super::super::path::FieldPath;
 use super::super::positions::PositionMap;
@@ -181,5 +184,37 @@ pub(super) fn check_policies(e: &EvaluateConfig, base: &FieldPath, out: &mut Vec
                 ));
             }
         }
+    }
+}
+
+/// A train stage's lost-marker penalty must be at least [`TrainConfig::penalty_floor_mm`] for
+/// its discount and its simulate stage's field stop and episode length: below it, losing the
+/// marker near the field stop is the optimal move (with gamma 0.9 and a 10 mm penalty,
+/// re-centring a marker 4.3 mm off costs about 20 mm, stepping out about 14.6 mm).
+pub(super) fn check_penalty(
+    t: &TrainConfig,
+    sim: &SimulateConfig,
+    base: &FieldPath,
+    failed: &BTreeSet<FieldPath>,
+    out: &mut Vec<Issue>,
+) {
+    let path = base.key("lost_marker_penalty_mm");
+    if failed.contains(&path) || failed.contains(&base.key("gamma")) {
+        return;
+    }
+    let PenaltySetting::Mm(mm) = t.lost_marker_penalty_mm else {
+        return;
+    };
+    let floor = t.penalty_floor_mm(sim);
+    if mm < floor {
+        let message = format!(
+            "expected a lost-marker penalty of at least {floor:.2} mm (the field stop's radius \
+             {:.2} mm on every step of a {}-step episode, discounted at gamma {}), or \"auto\", \
+             got {mm}: below it, losing the marker near the field stop beats re-centring it",
+            sim.microscope.field_stop_radius_mm(),
+            sim.steps_per_episode,
+            t.gamma
+        );
+        out.push(Issue::value(path, message));
     }
 }

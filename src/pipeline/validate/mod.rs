@@ -207,6 +207,15 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
         if let StageConfig::Evaluate(e) = stage {
             cross::check_policies(e, &base, &mut out);
         }
+        if let StageConfig::Train(t) = stage {
+            let sim = t.inputs.first().and_then(|i| match config.stages.get(i) {
+                Some(StageConfig::Simulate(s)) => Some(s),
+                _ => None, // reported by the graph checks
+            });
+            if let Some(sim) = sim {
+                cross::check_penalty(t, sim, &base, &failed, &mut out);
+            }
+        }
     }
     graph_checks::check_graph(config, &stages_path, &mut out);
     out

@@ -186,7 +186,14 @@ pub(crate) const RULES: &[FieldRule] = &[
     int(Train, "target_update_every", 1, None),
     num(Train, "tau", Excl(0.0), Incl(1.0)),
     num(Train, "max_grad_norm", Excl(0.0), Free),
-    num(Train, "lost_marker_penalty_mm", Incl(0.0), Free),
+    rule(
+        Train,
+        "lost_marker_penalty_mm",
+        Rule::NumOrAuto {
+            low: Incl(0.0),
+            high: Free,
+        },
+    ),
     num(Train, "exploration.initial", Incl(0.0), Incl(1.0)),
     num(Train, "exploration.final", Incl(0.0), Incl(1.0)),
     num(Train, "exploration.fraction", Excl(0.0), Incl(1.0)),

@@ -2,6 +2,7 @@
 
 use super::rules::RULES;
 use super::*;
+use crate::pipeline::config::{PenaltySetting, TrainConfig};
 use crate::pipeline::positions::walk;
 
 const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n  ev:\n    kind: evaluate\n    inputs: [sim, ren, tr]\n    episodes: 2\n    steps_per_episode: 4\n    policies:\n      dqn: {kind: dqn, model: tr}\n      servo: {kind: visual_servo}\n";
@@ -225,4 +226,77 @@ fn oversized_counts_rates_and_names_are_rejected_before_any_work() {
     let ok = "n".repeat(MAX_NAME_BYTES);
     let (config, map) = parse(&MINIMAL.replacen("name: t\n", &format!("name: {ok}\n"), 1));
     assert_eq!(check(&config, &map), vec![]);
+}
+
+#[test]
+fn a_lost_marker_penalty_below_the_discounted_floor_is_rejected() {
+    // The paper's gamma 0.9 with a 10 mm penalty over 100-step episodes: losing the marker near
+    // the field stop (4.67 mm from the centre with the default microscope) would beat
+    // re-centring it, whose discounted cost approaches 4.67 / (1 - 0.9) = 46.7 mm.
+    let text = MINIMAL
+        .replace(
+            "steps_per_episode: 5\n  ren",
+            "steps_per_episode: 100\n  ren",
+        )
+        .replace(
+            "    episodes: 3\n",
+            "    episodes: 3\n    gamma: 0.9\n    lost_marker_penalty_mm: 10\n",
+        );
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    assert_eq!(issues.len(), 1, "{issues:?}");
+    assert_eq!(
+        issues[0].path.to_string(),
+        "stages.tr.lost_marker_penalty_mm"
+    );
+    assert!(
+        issues[0].message.contains("at least 46.66 mm"),
+        "{}",
+        issues[0].message
+    );
+    // At the floor, above it, and `auto` pass.
+    for ok in ["46.7", "100", "auto"] {
+        let text = text.replace(
+            "lost_marker_penalty_mm: 10",
+            &format!("lost_marker_penalty_mm: {ok}"),
+        );
+        let (config, map) = parse(&text);
+        let issues = check(&config, &map);
+        assert!(issues.is_empty(), "{ok}: {issues:?}");
+    }
+    // A short horizon lowers the floor: gamma 0.5 over 60 steps needs 2 x 4.67 mm.
+    let quick = text.replace("gamma: 0.9", "gamma: 0.5").replace(
+        "steps_per_episode: 100\n  ren",
+        "steps_per_episode: 60\n  ren",
+    );
+    let (config, map) = parse(&quick);
+    let issues = check(&config, &map);
+    assert!(issues.is_empty(), "{issues:?}");
+}
+
+#[test]
+fn auto_penalty_is_the_floor_and_records_as_written() {
+    let (config, _) = parse(MINIMAL);
+    let (StageConfig::Simulate(sim), StageConfig::Train(tr)) =
+        (&config.stages["sim"], &config.stages["tr"])
+    else {
+        panic!("fixture kinds")
+    };
+    assert_eq!(tr.lost_marker_penalty_mm, PenaltySetting::Auto);
+    let floor = tr.penalty_floor_mm(sim);
+    // R (1 - 0.9^5) / (1 - 0.9) with R = 40 tan(7 deg) 0.95.
+    let r = 40.0 * 7f64.to_radians().tan() * 0.95;
+    assert!((floor - r * (1.0 - 0.9f64.powi(5)) / 0.1).abs() < 1e-9);
+    assert_eq!(tr.lost_marker_penalty_mm(sim), floor);
+    let json = serde_json::to_value(tr).unwrap();
+    assert_eq!(json["lost_marker_penalty_mm"], "auto");
+    let written: TrainConfig = serde_json::from_value(serde_json::json!({
+        "inputs": ["sim", "ren"], "episodes": 1, "lost_marker_penalty_mm": 12.5
+    }))
+    .unwrap();
+    assert_eq!(written.lost_marker_penalty_mm, PenaltySetting::Mm(12.5));
+    assert_eq!(
+        serde_json::to_value(&written).unwrap()["lost_marker_penalty_mm"],
+        12.5
+    );
 }
