@@ -2,17 +2,14 @@
 # frames, the Table 1 CNN (8,515,524 parameters with the four actions), 1000 training episodes
 # ("epochs"), batch 64, dropout 0.5, ReLU.
 #
-# Cost on 2 cores, measured over a few episodes and extrapolated: this file with 20 simulate
-# episodes, 6 train episodes and learning_starts 64 (`fovea run pipelines/paper.yaml --until
-# train -S stages.simulate.episodes=20 -S stages.train.episodes=6 -S
-# stages.train.learning_starts=64`) ran the train stage in 18.9 s for 226 environment steps
-# (~40 gradient steps; 2026-12-15, network.precision auto = bf16 on AMX, machine shared with
-# another build): 0.084 s per environment step, acting, rendering, learning and the final
-# evaluation included. 1000 episodes x at most 100 steps = 100,000 steps -> ~2.3 h, plus 20
-# checkpoints of the ~2.5 GB replay buffer (seconds each). In fp32 the same measurement was
-# 31.6 s (0.14 s per step, ~3.9 h; 2026-12-13, quiet machine). `make bench-net` in the same
-# session: bf16 training step 443 ms median of 3 interleaved rounds (PyTorch bf16 autocast
-# 1353 ms, fp32 1567 ms), batch-1 inference 3.6 ms.
+# Choices the paper leaves open, made so that the whole file runs in about 90 minutes on 2
+# cores: 50-step episodes (5 s of surgery at 10 Hz) and a gradient step every 6 environment
+# steps (1000 episodes -> at most 50,000 steps and ~8,200 gradient steps of batch 64; Table 2
+# gives neither). Measured before the run (2026-12-15, bf16 on AMX, machine shared with builds):
+# acting ~13 ms per environment step, a 128 px batch-64 gradient step ~0.45 s, so ~75 min for
+# the train stage. The lost-marker penalty is `auto`: at gamma 0.9 the default microscope's
+# field stop (4.67 mm on the retina) needs at least 4.67 (1 - 0.9^50) / 0.1 = 46.6 mm, or
+# losing the marker near the edge would beat re-centring it.
 # pipelines/quick.yaml is the small default.
 name: paper
 seed: 2024
@@ -21,7 +18,7 @@ stages:
   simulate:
     kind: simulate
     episodes: 200
-    steps_per_episode: 100    # 10 s of surgery per episode at 10 Hz
+    steps_per_episode: 50     # 5 s of surgery per episode at 10 Hz
     splits: {train: 0.7, val: 0.15, test: 0.15}
     behaviour: {policy: oracle, random_fraction: 0.2}
   render:
@@ -43,12 +40,13 @@ stages:
     learning_rate: 0.0001
     buffer_size: 50000        # ~2.5 GB of 128x128 frames
     learning_starts: 1000
-    train_every: 4
+    train_every: 6            # ~5 replays per transition (SB3: 8 at batch 32, train_freq 4)
     target_update_every: 500
     loss: huber
+    lost_marker_penalty_mm: auto
     exploration: {initial: 1.0, final: 0.05, fraction: 0.3}
     eval_every: 50
-    checkpoint_every: 50
+    checkpoint_every: 100     # each checkpoint writes the ~2.4 GB replay buffer
   # The paper's simpler variant, tabular Q-learning (Eq. 10) on the binned marker offset.
   tabular:
     kind: train
