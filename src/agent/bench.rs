@@ -145,6 +145,8 @@ pub fn run(
             double_dqn: false,
             // The reference step (torch_reference.py) does not clip.
             max_grad_norm: None,
+            expert: Vec::new(),
+            margin: None,
         };
         let params = online.param_count();
         let mut results = Vec::new();

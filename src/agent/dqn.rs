@@ -147,6 +147,9 @@ pub(crate) struct Dqn<'c> {
     seed: u64,
     loss: TdLoss,
     shaping: Shaping,
+    /// DQfD's demonstrations with the demonstrator's action (empty: none), kept apart from
+    /// the replay ring so that they are never evicted.
+    demos: Vec<(Transition, usize)>,
 }
 
 impl<'c> Dqn<'c> {
@@ -208,6 +211,7 @@ impl<'c> Dqn<'c> {
             seed,
             loss,
             shaping,
+            demos: Vec::new(),
         }
     }
 
@@ -218,6 +222,97 @@ impl<'c> Dqn<'c> {
         Ok(self
             .replay
             .extend_from_frames(rows, &|t| shaping.apply(t))?)
+    }
+
+    /// Loads DQfD's demonstrations (the render stage's train split), shaped like online
+    /// transitions; without a `demonstrations` block this does nothing. Not checkpointed: a
+    /// resumed run loads the same rows again.
+    pub(crate) fn load_demonstrations(&mut self, rows: &[FrameRecord]) -> Result<usize> {
+        if self.cfg.demonstrations.is_none() {
+            return Ok(0);
+        }
+        let shaping = self.shaping;
+        self.demos = self
+            .replay
+            .demonstrations_from_frames(rows, &|t| shaping.apply(t))?;
+        Ok(self.demos.len())
+    }
+
+    /// DQfD's pre-training phase: `pretrain_steps` gradient steps on the demonstrations
+    /// alone, once, before the first episode (a resumed run has done them). Returns the mean
+    /// TD and margin losses, `None` when no step was taken.
+    pub(crate) fn pretrain(&mut self) -> Result<Option<(f64, Option<f64>)>> {
+        let steps = self
+            .cfg
+            .demonstrations
+            .as_ref()
+            .map_or(0, |d| d.pretrain_steps);
+        if steps == 0 || self.demos.is_empty() || self.counters.grad_steps > 0 {
+            return Ok(None);
+        }
+        let (mut td, mut margin, mut with_margin) = (0.0, 0.0, 0usize);
+        for _ in 0..steps {
+            let stats = self.gradient_step()?;
+            td += stats.loss as f64;
+            if let Some(m) = stats.margin_loss {
+                margin += m as f64;
+                with_margin += 1;
+            }
+        }
+        let n = steps as f64;
+        Ok(Some((
+            td / n,
+            (with_margin > 0).then(|| margin / with_margin as f64),
+        )))
+    }
+
+    /// One gradient step on a fresh mini-batch (its draws from the gradient-step counter), and
+    /// the target update it may be due.
+    fn gradient_step(&mut self) -> Result<super::net::StepStats> {
+        let cfg = self.cfg;
+        let mut rng = episode_rng(self.seed, "learner", self.counters.grad_steps);
+        let demo_cfg = cfg.demonstrations.as_ref();
+        let from_demos = match demo_cfg {
+            _ if self.demos.is_empty() => 0,
+            Some(_) if self.replay.is_empty() => cfg.batch_size,
+            Some(d) => ((d.share * cfg.batch_size as f64).round() as usize).min(cfg.batch_size),
+            None => 0,
+        };
+        let mut sample = if from_demos < cfg.batch_size {
+            self.replay.sample(cfg.batch_size - from_demos, &mut rng)?
+        } else {
+            Vec::new()
+        };
+        let mut expert = vec![None; sample.len()];
+        for _ in 0..from_demos {
+            let (t, e) = &self.demos[rng.random_range(0..self.demos.len() as u64) as usize];
+            sample.push(t);
+            expert.push(Some(*e));
+        }
+        let mut batch = self.batch_rule().batch(&sample);
+        if let Some(d) = demo_cfg.filter(|_| from_demos > 0) {
+            batch.expert = expert;
+            batch.margin = Some(super::net::MarginLoss {
+                margin: d.margin_mm as f32,
+                weight: d.weight as f32,
+            });
+        }
+        let stats = self
+            .online
+            .train_step(&self.target, &batch, &mut self.opt, &mut rng)?;
+        self.counters.grad_steps += 1;
+        if self
+            .counters
+            .grad_steps
+            .is_multiple_of(cfg.target_update_every)
+        {
+            if cfg.tau >= 1.0 {
+                self.target.copy_from(&self.online)?;
+            } else {
+                self.target.soft_update(&self.online, cfg.tau)?;
+            }
+        }
+        Ok(stats)
     }
 
     /// Sets the learning rate of the round that starts now.
@@ -260,26 +355,9 @@ impl<'c> Dqn<'c> {
             self.counters.env_steps += 1;
             let steps = self.counters.env_steps;
             if steps >= cfg.learning_starts && steps.is_multiple_of(cfg.train_every) {
-                let mut rng = episode_rng(self.seed, "learner", self.counters.grad_steps);
-                let sample = self.replay.sample(cfg.batch_size, &mut rng)?;
-                let batch = self.batch_rule().batch(&sample);
-                let stats =
-                    self.online
-                        .train_step(&self.target, &batch, &mut self.opt, &mut rng)?;
+                let stats = self.gradient_step()?;
                 losses.push(stats.loss as f64);
                 qs.push(stats.mean_max_q as f64);
-                self.counters.grad_steps += 1;
-                if self
-                    .counters
-                    .grad_steps
-                    .is_multiple_of(cfg.target_update_every)
-                {
-                    if cfg.tau >= 1.0 {
-                        self.target.copy_from(&self.online)?;
-                    } else {
-                        self.target.soft_update(&self.online, cfg.tau)?;
-                    }
-                }
             }
         }
         let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
@@ -333,6 +411,8 @@ impl BatchRule {
             loss: self.loss,
             double_dqn: self.double_dqn,
             max_grad_norm: self.max_grad_norm,
+            expert: Vec::new(),
+            margin: None,
         }
     }
 }

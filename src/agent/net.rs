@@ -297,6 +297,24 @@ pub(crate) struct Batch<'a> {
     /// Rescale the whole gradient to at most this global L2 norm before the Adam update
     /// (`torch.nn.utils.clip_grad_norm_`); `None` leaves it as it is.
     pub max_grad_norm: Option<f64>,
+    /// DQfD's large-margin loss: per transition the demonstrator's action (`None` for the
+    /// agent's own transitions); empty when the batch holds no demonstrations.
+    pub expert: Vec<Option<usize>>,
+    /// The margin loss's parameters; `None` turns it off.
+    pub margin: Option<MarginLoss>,
+}
+
+/// DQfD's supervised large-margin loss (Hester et al. 2018, Eq. 2): on a demonstration with
+/// the demonstrator's action `a_E`, `max_a [Q(s, a) + l(a_E, a)] - Q(s, a_E)` with `l = margin`
+/// for `a != a_E` and 0 for `a_E`, averaged over the batch's demonstrations and weighted. It
+/// is zero once `a_E`'s value beats every other action's by the margin, so the greedy action on
+/// the demonstrated states is the demonstrator's while the TD loss still shapes the values.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct MarginLoss {
+    /// `l`, in reward units (mm).
+    pub margin: f32,
+    /// `lambda`, the loss's weight beside the TD loss.
+    pub weight: f32,
 }
 
 impl Batch<'_> {
@@ -341,6 +359,26 @@ impl Batch<'_> {
         if let Some(r) = self.rewards.iter().find(|r| !r.is_finite()) {
             return Err(AgentError::Batch(format!("non-finite reward {r}")));
         }
+        if !self.expert.is_empty() && self.expert.len() != n {
+            return Err(AgentError::Batch(format!(
+                "{n} states but {} expert labels",
+                self.expert.len()
+            )));
+        }
+        if let Some(a) = self.expert.iter().flatten().find(|&&a| a >= cfg.actions) {
+            return Err(AgentError::Batch(format!(
+                "expert action {a} out of range (network has {})",
+                cfg.actions
+            )));
+        }
+        if let Some(m) = self.margin {
+            if !(m.margin.is_finite() && m.margin >= 0.0 && m.weight.is_finite() && m.weight >= 0.0)
+            {
+                return Err(AgentError::Batch(format!(
+                    "margin loss {m:?} must have a finite margin and weight >= 0"
+                )));
+            }
+        }
         Ok(())
     }
 }
@@ -350,6 +388,9 @@ impl Batch<'_> {
 pub(crate) struct StepStats {
     /// The TD loss before the update.
     pub loss: f32,
+    /// The weighted large-margin loss before the update (None: no demonstrations or no
+    /// margin loss); the step minimised `loss` plus this.
+    pub margin_loss: Option<f32>,
     /// Mean over the batch of max_a Q(s, a) from the online network's training forward.
     pub mean_max_q: f32,
     /// Global L2 norm of the gradient before clipping.
@@ -574,13 +615,24 @@ impl QNet {
         let y = self.targets(target, batch)?;
         let x = self.frames_tensor(&batch.states)?;
         let masks = self.dropout_masks(n, rng)?;
-        let (loss, q) = self.loss_graph(&x, &batch.actions, &y, &masks, batch.loss)?;
-        let grads = loss.backward()?;
+        let (td, q) = self.loss_graph(&x, &batch.actions, &y, &masks, batch.loss)?;
+        let margin = match batch.margin {
+            Some(m) => margin_loss(&q, &batch.expert, m)?,
+            None => None,
+        };
+        let total = match &margin {
+            Some(m) => td.add(m)?,
+            None => td.clone(),
+        };
+        let grads = total.backward()?;
         let grad_norm = opt.step(&self.params, &grads, batch.max_grad_norm)?;
         let q = q.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
         let mean_max_q = q.chunks(a).map(|r| r[argmax(r)]).sum::<f32>() / n as f32;
+        let scalar =
+            |t: &Tensor| -> Result<f32> { Ok(t.to_dtype(DType::F32)?.to_scalar::<f32>()?) };
         Ok(StepStats {
-            loss: loss.to_dtype(DType::F32)?.to_scalar::<f32>()?,
+            loss: scalar(&td)?,
+            margin_loss: margin.as_ref().map(scalar).transpose()?,
             mean_max_q,
             grad_norm: grad_norm as f32,
         })
@@ -812,6 +864,38 @@ impl QNet {
     }
 }
 
+/// The weighted [`MarginLoss`] of the training Q-values `q` (`[N, actions]`) on the rows with
+/// an expert action; `None` when there are none.
+fn margin_loss(q: &Tensor, expert: &[Option<usize>], m: MarginLoss) -> Result<Option<Tensor>> {
+    let demos = expert.iter().flatten().count();
+    if demos == 0 || m.weight == 0.0 {
+        return Ok(None);
+    }
+    let (n, a) = q.dims2()?;
+    let mut margins = vec![0f32; n * a];
+    let mut onehot = vec![0f32; n * a];
+    let mut mask = vec![0f32; n];
+    for (i, e) in expert.iter().enumerate() {
+        if let Some(e) = *e {
+            for k in 0..a {
+                if k != e {
+                    margins[i * a + k] = m.margin;
+                }
+            }
+            onehot[i * a + e] = 1.0;
+            mask[i] = m.weight / demos as f32;
+        }
+    }
+    let dev = &Device::Cpu;
+    let dt = q.dtype();
+    let margins = Tensor::from_vec(margins, (n, a), dev)?.to_dtype(dt)?;
+    let onehot = Tensor::from_vec(onehot, (n, a), dev)?.to_dtype(dt)?;
+    let mask = Tensor::from_vec(mask, n, dev)?.to_dtype(dt)?;
+    let best = q.add(&margins)?.max(1)?;
+    let taken = q.mul(&onehot)?.sum(1)?;
+    Ok(Some(best.sub(&taken)?.mul(&mask)?.sum_all()?))
+}
+
 /// TD targets `r + gamma * (1 - done) * q_next[argmax chooser]`, per transition: `chooser` is
 /// `q_next` itself for DQN and the online network's next-state values for Double DQN.
 pub(crate) fn td_targets(
@@ -847,4 +931,59 @@ fn argmax(row: &[f32]) -> usize {
         }
     }
     best
+}
+
+#[cfg(test)]
+mod margin_tests {
+    use super::*;
+
+    fn q(rows: &[[f32; 3]]) -> Tensor {
+        let flat: Vec<f32> = rows.iter().flatten().copied().collect();
+        Tensor::from_vec(flat, (rows.len(), 3), &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn margin_loss_is_dqfds_hinge_on_demonstrations_only() {
+        let m = MarginLoss {
+            margin: 0.5,
+            weight: 2.0,
+        };
+        // Row 0: max(1 + 0, 2 + 0.5, 0 + 0.5) - Q(a_E = 0) = 1.5. Row 1 is the agent's own.
+        // Row 2: the demonstrator's action already wins by more than the margin: 0.
+        let t = q(&[[1.0, 2.0, 0.0], [5.0, -5.0, 0.0], [3.0, 2.0, 0.0]]);
+        let loss = margin_loss(&t, &[Some(0), None, Some(0)], m)
+            .unwrap()
+            .unwrap();
+        // Mean over the two demonstrations, times the weight.
+        let v = loss.to_scalar::<f32>().unwrap();
+        assert!((v - 2.0 * (1.5 + 0.0) / 2.0).abs() < 1e-6, "{v}");
+        // No demonstrations, or weight 0: no loss at all.
+        assert!(margin_loss(&t, &[None, None, None], m).unwrap().is_none());
+        let off = MarginLoss { weight: 0.0, ..m };
+        assert!(margin_loss(&t, &[Some(0), None, None], off)
+            .unwrap()
+            .is_none());
+    }
+
+    #[test]
+    fn margin_loss_gradient_raises_the_demonstrated_action() {
+        let var = candle_core::Var::from_tensor(&q(&[[1.0, 2.0, 0.0]])).unwrap();
+        let m = MarginLoss {
+            margin: 0.5,
+            weight: 1.0,
+        };
+        let loss = margin_loss(var.as_tensor(), &[Some(0)], m)
+            .unwrap()
+            .unwrap();
+        let g = loss.backward().unwrap();
+        let g: Vec<f32> = g
+            .get(&var)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        // d/dQ: -1 on the demonstrated action, +1 on the margin-augmented maximum (action 1).
+        assert_eq!(g, vec![-1.0, 1.0, 0.0]);
+    }
 }

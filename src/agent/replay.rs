@@ -111,7 +111,6 @@ impl ReplayBuffer {
         self.items.len()
     }
 
-    #[cfg(test)]
     pub(crate) fn is_empty(&self) -> bool {
         self.items.is_empty()
     }
@@ -217,6 +216,36 @@ impl ReplayBuffer {
         rows: &[FrameRecord],
         shape: &dyn Fn(&mut Transition),
     ) -> Result<usize, ReplayError> {
+        let (total, kept) = self.transitions_from_frames(rows, self.capacity, shape)?;
+        for (t, _) in kept {
+            if self.items.len() == self.capacity {
+                self.items.pop_front();
+            }
+            self.items.push_back(t);
+        }
+        Ok(total)
+    }
+
+    /// The transitions of a render-stage dataset, as [`ReplayBuffer::extend_from_frames`]
+    /// builds them, each with the oracle's label of its state (the demonstrator's action for
+    /// DQfD's margin loss, whatever action the recording behaviour took): the whole dataset,
+    /// for a demonstration set kept apart from the replay ring.
+    pub(crate) fn demonstrations_from_frames(
+        &self,
+        rows: &[FrameRecord],
+        shape: &dyn Fn(&mut Transition),
+    ) -> Result<Vec<(Transition, usize)>, ReplayError> {
+        Ok(self.transitions_from_frames(rows, rows.len(), shape)?.1)
+    }
+
+    /// The last `keep` transitions of `rows` with their states' oracle labels, and the number
+    /// the rows contain.
+    fn transitions_from_frames(
+        &self,
+        rows: &[FrameRecord],
+        keep: usize,
+        shape: &dyn Fn(&mut Transition),
+    ) -> Result<(usize, Vec<(Transition, usize)>), ReplayError> {
         // Validate the whole structure before decoding anything.
         let mut starts = Vec::new();
         for (i, row) in rows.iter().enumerate() {
@@ -242,7 +271,7 @@ impl ReplayBuffer {
             starts.push((i, action as usize, reward, s.terminated));
         }
         let total = starts.len();
-        let kept = &starts[total.saturating_sub(self.capacity)..];
+        let kept = &starts[total.saturating_sub(keep)..];
 
         // Decode each needed row once (row i+1 serves as next of i and state of i+1).
         let mut needed: Vec<usize> = kept.iter().flat_map(|&(i, ..)| [i, i + 1]).collect();
@@ -260,12 +289,10 @@ impl ReplayBuffer {
             let (i, f) = d?;
             frames.insert(i, f);
         }
+        let mut out = Vec::with_capacity(kept.len());
         for &(i, action, reward, terminated) in kept {
             // Both present: every index in `kept` and its successor was decoded above.
             if let (Some(state), Some(next_state)) = (frames.get(&i), frames.get(&(i + 1))) {
-                if self.items.len() == self.capacity {
-                    self.items.pop_front();
-                }
                 let mut t = Transition {
                     state: state.clone(),
                     action,
@@ -274,10 +301,10 @@ impl ReplayBuffer {
                     terminated,
                 };
                 shape(&mut t);
-                self.items.push_back(t);
+                out.push((t, rows[i].state.oracle_action as usize));
             }
         }
-        Ok(total)
+        Ok((total, out))
     }
 
     fn decode_row(&self, row: &FrameRecord) -> Result<Frame, ReplayError> {

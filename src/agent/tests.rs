@@ -373,6 +373,8 @@ fn batch<'a>(states: &'a [Vec<u8>], next: &'a [Vec<u8>], actions: usize) -> Batc
         loss: TdLoss::Huber,
         double_dqn: false,
         max_grad_norm: None,
+        expert: Vec::new(),
+        margin: None,
     }
 }
 

@@ -467,6 +467,11 @@ pub struct TrainConfig {
     /// Fill the replay buffer with the render stage's train-split transitions before training.
     #[serde(default)]
     pub offline_pretrain: bool,
+    /// DQfD (Hester et al. 2018): learn from the render stage's train-split transitions as
+    /// demonstrations, with a large-margin loss towards the oracle's label. Absent: off (the
+    /// paper's plain DQN).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub demonstrations: Option<DemonstrationConfig>,
     /// Write a resumable checkpoint every this many episodes.
     #[serde(default = "d_checkpoint_every")]
     pub checkpoint_every: u32,
@@ -598,6 +603,37 @@ impl TrainConfig {
         match self.lost_marker_penalty_mm {
             PenaltySetting::Mm(mm) => mm,
             PenaltySetting::Auto => self.penalty_floor_mm(sim),
+        }
+    }
+}
+
+/// Demonstrations for a DQN (DQfD, Hester et al. 2018): every transition of the render
+/// stage's train split, kept apart from the replay ring (never evicted), with the oracle's
+/// label of its state as the demonstrator's action. They get the TD loss like any transition,
+/// and a large-margin loss that makes the labelled action's value beat every other by
+/// `margin_mm`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DemonstrationConfig {
+    /// Share of each mini-batch drawn from the demonstrations (the rest from the replay
+    /// buffer), [0, 1].
+    pub share: f64,
+    /// The margin `l`, in reward units (mm of Eq. 8's distance).
+    pub margin_mm: f64,
+    /// The margin loss's weight `lambda` beside the TD loss.
+    pub weight: f64,
+    /// Gradient steps on the demonstrations alone before the first episode (DQfD's
+    /// pre-training phase).
+    pub pretrain_steps: u64,
+}
+
+impl Default for DemonstrationConfig {
+    fn default() -> Self {
+        DemonstrationConfig {
+            share: 0.25,
+            margin_mm: 0.1,
+            weight: 1.0,
+            pretrain_steps: 0,
         }
     }
 }

@@ -189,6 +189,21 @@ fn train_dqn(
             dqn
         }
     };
+    if cfg.demonstrations.is_some() {
+        let path = ctx.dataset_dir(&cfg.inputs[1]).join("train.parquet");
+        let (rows, _) = read_frames(&path)?;
+        let n = dqn.load_demonstrations(&rows).map_err(&ae)?;
+        progress.note(&format!(
+            "{n} demonstrations from the render stage's train split (DQfD margin loss)"
+        ));
+        if let Some((td, margin)) = dqn.pretrain().map_err(&ae)? {
+            progress.note(&format!(
+                "pre-trained on the demonstrations: {} gradient steps, mean TD loss {td:.4}{}",
+                dqn.counters.grad_steps,
+                margin.map_or_else(String::new, |m| format!(", margin loss {m:.4}"))
+            ));
+        }
+    }
     while dqn.counters.episodes_done < cfg.episodes {
         let first = dqn.counters.episodes_done;
         let round: Vec<u32> = (first..(first + cfg.episodes_per_round).min(cfg.episodes)).collect();

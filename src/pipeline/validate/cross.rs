@@ -4,7 +4,7 @@
 //! gain against its kind.
 
 use super::super::config::{
-    EvaluateConfig, PenaltySetting, PolicyKind, SimulateConfig, TrainConfig,
+    AgentKind, EvaluateConfig, PenaltySetting, PolicyKind, SimulateConfig, TrainConfig,
 };
 use super::super::error::ErrorKind;
 use super::super::path::FieldPath;
@@ -216,5 +216,53 @@ pub(super) fn check_penalty(
             t.gamma
         );
         out.push(Issue::value(path, message));
+    }
+}
+
+/// A train stage's `demonstrations` block: shares and weights in range, a DQN agent.
+pub(super) fn check_demonstrations(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
+    let Some(d) = &t.demonstrations else {
+        return;
+    };
+    let at = base.key("demonstrations");
+    if t.agent != AgentKind::Dqn {
+        out.push(Issue::value(
+            at.clone(),
+            "expected no demonstrations for the tabular agent (they train a DQN)".to_string(),
+        ));
+    }
+    let checks: [(&str, f64, bool, &str); 3] = [
+        (
+            "share",
+            d.share,
+            (0.0..=1.0).contains(&d.share),
+            "a number >= 0 and <= 1",
+        ),
+        (
+            "margin_mm",
+            d.margin_mm,
+            d.margin_mm.is_finite() && d.margin_mm >= 0.0,
+            "a finite number >= 0",
+        ),
+        (
+            "weight",
+            d.weight,
+            d.weight.is_finite() && d.weight >= 0.0,
+            "a finite number >= 0",
+        ),
+    ];
+    for (field, v, ok, expected) in checks {
+        if !ok {
+            out.push(Issue::value(
+                at.key(field),
+                format!("expected {expected}, got {v}"),
+            ));
+        }
+    }
+    if d.pretrain_steps > 1_000_000 {
+        out.push(Issue::value(
+            at.key("pretrain_steps"),
+            format!("expected an integer <= 1000000, got {}", d.pretrain_steps),
+        ));
     }
 }

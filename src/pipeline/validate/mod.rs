@@ -215,6 +215,7 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
             if let Some(sim) = sim {
                 cross::check_penalty(t, sim, &base, &failed, &mut out);
             }
+            cross::check_demonstrations(t, &base, &mut out);
         }
     }
     graph_checks::check_graph(config, &stages_path, &mut out);
