@@ -638,6 +638,48 @@ impl QNet {
         })
     }
 
+    /// One supervised update (behaviour cloning): training forward on `frames` with fresh
+    /// dropout masks from `rng`, the mean cross-entropy of the softmax of the outputs against
+    /// `labels`, backward, one Adam update. Returns the loss before the update.
+    pub(crate) fn cross_entropy_step(
+        &mut self,
+        frames: &[&[u8]],
+        labels: &[usize],
+        opt: &mut Adam,
+        max_grad_norm: Option<f64>,
+        rng: &mut impl Rng,
+    ) -> Result<f32> {
+        if frames.is_empty() || frames.len() != labels.len() {
+            return Err(AgentError::Batch(format!(
+                "{} frames but {} labels",
+                frames.len(),
+                labels.len()
+            )));
+        }
+        if let Some(a) = labels.iter().find(|&&a| a >= self.cfg.actions) {
+            return Err(AgentError::Batch(format!(
+                "label {a} out of range (network has {})",
+                self.cfg.actions
+            )));
+        }
+        let x = self.frames_tensor(frames)?;
+        let masks = self.dropout_masks(frames.len(), rng)?;
+        let logits = self.forward(&x, true, &masks)?;
+        let loss = cross_entropy(&logits, labels)?;
+        let grads = loss.backward()?;
+        opt.step(&self.params, &grads, max_grad_norm)?;
+        Ok(loss.to_dtype(DType::F32)?.to_scalar::<f32>()?)
+    }
+
+    /// The mean cross-entropy of `frames` against `labels` in eval mode (no dropout, no update).
+    pub(crate) fn cross_entropy_loss(&self, frames: &[&[u8]], labels: &[usize]) -> Result<f64> {
+        let x = self.frames_tensor(frames)?;
+        let logits = self.forward(&x, false, &[])?;
+        Ok(cross_entropy(&logits, labels)?
+            .to_dtype(DType::F64)?
+            .to_scalar::<f64>()?)
+    }
+
     /// The TD targets of `batch` (this network online, `target` the target network), without
     /// gradients and without dropout: the one rule for the training step and the logged loss.
     fn targets(&self, target: &QNet, batch: &Batch<'_>) -> Result<Vec<f64>> {
@@ -864,6 +906,22 @@ impl QNet {
     }
 }
 
+/// Mean cross-entropy of softmax(`logits`) (`[N, actions]`) against `labels`:
+/// `logsumexp(z) - z[label]`, with the row maximum taken out (as a constant) for stability.
+fn cross_entropy(logits: &Tensor, labels: &[usize]) -> Result<Tensor> {
+    let (n, a) = logits.dims2()?;
+    let mut onehot = vec![0f32; n * a];
+    for (i, &l) in labels.iter().enumerate() {
+        onehot[i * a + l] = 1.0;
+    }
+    let onehot = Tensor::from_vec(onehot, (n, a), &Device::Cpu)?.to_dtype(logits.dtype())?;
+    let m = logits.max_keepdim(1)?.detach();
+    let shifted = logits.broadcast_sub(&m)?;
+    let lse = shifted.exp()?.sum(1)?.log()?;
+    let picked = shifted.mul(&onehot)?.sum(1)?;
+    Ok(lse.sub(&picked)?.mean_all()?)
+}
+
 /// The weighted [`MarginLoss`] of the training Q-values `q` (`[N, actions]`) on the rows with
 /// an expert action; `None` when there are none.
 fn margin_loss(q: &Tensor, expert: &[Option<usize>], m: MarginLoss) -> Result<Option<Tensor>> {
@@ -985,5 +1043,38 @@ mod margin_tests {
             .unwrap();
         // d/dQ: -1 on the demonstrated action, +1 on the margin-augmented maximum (action 1).
         assert_eq!(g, vec![-1.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn cross_entropy_matches_the_closed_form_and_its_gradient_is_softmax_minus_onehot() {
+        let z = [[1.0f32, 2.0, 0.5], [0.0, 0.0, 3.0]];
+        let labels = [1usize, 0];
+        let var = candle_core::Var::from_tensor(&q(&z)).unwrap();
+        let loss = cross_entropy(var.as_tensor(), &labels).unwrap();
+        let mut want = 0.0f64;
+        let mut grad_want = Vec::new();
+        for (row, &l) in z.iter().zip(&labels) {
+            let lse = row.iter().map(|&v| (v as f64).exp()).sum::<f64>().ln();
+            want += lse - row[l] as f64;
+            for (k, &v) in row.iter().enumerate() {
+                let p = ((v as f64) - lse).exp();
+                grad_want.push((p - if k == l { 1.0 } else { 0.0 }) / 2.0);
+            }
+        }
+        want /= 2.0;
+        let got = loss.to_scalar::<f32>().unwrap() as f64;
+        assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+        let g: Vec<f32> = loss
+            .backward()
+            .unwrap()
+            .get(&var)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for (g, w) in g.iter().zip(&grad_want) {
+            assert!((*g as f64 - w).abs() < 1e-6, "{g} vs {w}");
+        }
     }
 }

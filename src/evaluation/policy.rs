@@ -25,6 +25,8 @@ use rand::RngExt;
 /// A loaded, ready policy.
 pub(crate) enum Agent {
     Dqn(QNet),
+    /// The supervised baseline's network (same shape as the DQN's), greedy on its outputs.
+    Supervised(QNet),
     Tabular(TabularQ, StateBins),
     VisualServo(ServoLaw),
     Random,
@@ -35,6 +37,7 @@ impl Agent {
     pub(crate) fn kind(&self) -> PolicyKind {
         match self {
             Agent::Dqn(_) => PolicyKind::Dqn,
+            Agent::Supervised(_) => PolicyKind::Supervised,
             Agent::Tabular(..) => PolicyKind::Tabular,
             Agent::VisualServo(_) => PolicyKind::VisualServo,
             Agent::Random => PolicyKind::Random,
@@ -102,7 +105,9 @@ impl Agent {
     ) -> crate::agent::Result<Decision> {
         let n = actions.len();
         Ok(match self {
-            Agent::Dqn(net) => from_q(net.q_values(&[view.rgb])?.remove(0)),
+            Agent::Dqn(net) | Agent::Supervised(net) => {
+                from_q(net.q_values(&[view.rgb])?.remove(0))
+            }
             Agent::Tabular(q, bins) => {
                 let s = bins.state(view.pixels, view.state.marker_visible, view.resolution);
                 from_q(q.q_values(s).iter().map(|&x| x as f32).collect())
@@ -147,7 +152,7 @@ impl Agent {
         memory: &mut Memory,
     ) -> crate::agent::Result<Vec<Decision>> {
         match self {
-            Agent::Dqn(net) => {
+            Agent::Dqn(net) | Agent::Supervised(net) => {
                 let mut out = Vec::with_capacity(views.len());
                 for chunk in views.chunks(64) {
                     let frames: Vec<&[u8]> = chunk.iter().map(|v| v.rgb).collect();

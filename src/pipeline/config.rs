@@ -472,6 +472,10 @@ pub struct TrainConfig {
     /// paper's plain DQN).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub demonstrations: Option<DemonstrationConfig>,
+    /// `agent: supervised` only: stop after this many epochs without a better val accuracy
+    /// (default 3).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub early_stopping_patience: Option<u32>,
     /// Write a resumable checkpoint every this many episodes.
     #[serde(default = "d_checkpoint_every")]
     pub checkpoint_every: u32,
@@ -647,6 +651,21 @@ pub enum AgentKind {
     Dqn,
     /// Tabular Q-learning (Eq. 10) on the binned marker offset.
     Tabular,
+    /// Not the paper's method: the same network trained with cross-entropy on the oracle's
+    /// labels of the render stage's train frames (behaviour cloning), early-stopped on val;
+    /// `episodes` is then the most epochs.
+    Supervised,
+}
+
+impl AgentKind {
+    /// The agent as written in YAML.
+    pub(crate) fn name(self) -> &'static str {
+        match self {
+            AgentKind::Dqn => "dqn",
+            AgentKind::Tabular => "tabular",
+            AgentKind::Supervised => "supervised",
+        }
+    }
 }
 
 /// The TD loss.
@@ -804,7 +823,7 @@ fn d_unambiguous_ratio() -> f64 {
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
     pub kind: PolicyKind,
-    /// The train stage whose agent this is (`dqn` and `tabular` only; it must be one of the
+    /// The train stage whose agent this is (`dqn`, `tabular` and `supervised` only; it must be one of the
     /// evaluate stage's inputs and have trained that agent).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<String>,
@@ -822,6 +841,8 @@ pub enum PolicyKind {
     Dqn,
     /// A train stage's tabular Q-learning agent, greedy.
     Tabular,
+    /// A train stage's supervised (behaviour-cloning) network, greedy on its outputs.
+    Supervised,
     /// Classical image-based visual servoing on the marker detected in the frame's pixels.
     VisualServo,
     /// Uniformly random actions.
@@ -836,6 +857,7 @@ impl PolicyKind {
         match self {
             PolicyKind::Dqn => "dqn",
             PolicyKind::Tabular => "tabular",
+            PolicyKind::Supervised => "supervised",
             PolicyKind::VisualServo => "visual_servo",
             PolicyKind::Random => "random",
             PolicyKind::Oracle => "oracle",

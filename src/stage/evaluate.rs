@@ -73,7 +73,7 @@ fn load_policies(
             }
         };
         let agent = match p.kind {
-            PolicyKind::Dqn => {
+            PolicyKind::Dqn | PolicyKind::Supervised => {
                 let (m, t, dir) = model()?;
                 // The model runs in the precision it was trained in (its manifest says which).
                 let mut net_cfg = NetConfig::for_stage(t, ren.resolution, actions);
@@ -91,7 +91,11 @@ fn load_policies(
                         format!("policy {policy}: the model of train stage {m}: {e}"),
                     )
                 })?;
-                Agent::Dqn(net)
+                if p.kind == PolicyKind::Supervised {
+                    Agent::Supervised(net)
+                } else {
+                    Agent::Dqn(net)
+                }
             }
             PolicyKind::Tabular => {
                 let (m, _, dir) = model()?;

@@ -162,7 +162,7 @@ pub(crate) fn resolved_config(stage: &StageConfig) -> StageConfig {
     use crate::pipeline::config::Precision as Setting;
     match stage {
         StageConfig::Train(t)
-            if t.agent == crate::pipeline::config::AgentKind::Dqn
+            if t.agent != crate::pipeline::config::AgentKind::Tabular
                 && t.network.precision.is_auto() =>
         {
             let mut t = t.clone();

@@ -12,10 +12,11 @@ use crate::agent::dqn::{eval_set, Dqn, EvalSet, Scene, Shaping};
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
 use crate::agent::net::resolve_precision;
+use crate::agent::supervised::{self, LabelledFrames, SupervisedRun};
 use crate::agent::tabular::{
     self, Penalised, SceneStates, StateBins, TabularQ, TabularTrainConfig,
 };
-use crate::agent::NetConfig;
+use crate::agent::{AdamConfig, NetConfig, QNet};
 use crate::dataset::{read_frames, Split};
 use crate::pipeline::config::{
     AgentKind, PenaltySetting, RenderConfig, SimulateConfig, TrainConfig,
@@ -88,16 +89,21 @@ pub(crate) fn run(
         AgentKind::Tabular => train_tabular(
             name, cfg, sim, ren, scene_seed, &schedule, &progress, &dir, &mut log,
         )?,
+        AgentKind::Supervised => train_supervised(
+            ctx, name, cfg, sim, ren, &eval_sets, &progress, &dir, &mut log,
+        )?,
     };
     log.write(dir.partial())
         .map_err(|e| StageError::input(name, e))?;
     let wall_s = progress.elapsed_s();
     progress.finish();
     let mut manifest = ctx.manifest(name, StageKind::Train, rows, wall_s);
-    if cfg.agent == AgentKind::Dqn {
+    if cfg.agent != AgentKind::Tabular {
         manifest.precision = Some(resolve_precision(cfg.network.precision).name().to_string());
     }
-    manifest.lost_marker_penalty_mm = Some(cfg.lost_marker_penalty_mm(sim));
+    if cfg.agent != AgentKind::Supervised {
+        manifest.lost_marker_penalty_mm = Some(cfg.lost_marker_penalty_mm(sim));
+    }
     let out = dir.commit(manifest)?;
     // The finished output supersedes any checkpoint.
     checkpoints(ctx, name)
@@ -333,4 +339,140 @@ fn train_tabular(
     q.save_json(&dir.file("q_table.json")?, Some(&bins))
         .map_err(|e| StageError::input(name, e))?;
     Ok(steps)
+}
+
+/// Labelled frames of one render split: every frame with the oracle's label.
+fn labelled_frames(
+    name: &str,
+    rows: &[crate::dataset::FrameRecord],
+) -> Result<LabelledFrames, StageError> {
+    let mut out = LabelledFrames::default();
+    for r in rows {
+        let rgb = crate::render::decode_png(&r.png).map_err(|e| {
+            StageError::input(
+                name,
+                format!("episode {} step {}: {e}", r.state.episode, r.state.step),
+            )
+        })?;
+        out.frames.push(rgb.into());
+        out.labels.push(r.state.oracle_action as usize);
+    }
+    Ok(out)
+}
+
+/// The supervised baseline: cross-entropy on the render stage's train-split labels, at most
+/// `episodes` epochs, early-stopped on the val split; the best epoch's weights are the model.
+#[allow(clippy::too_many_arguments)]
+fn train_supervised(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &TrainConfig,
+    sim: &SimulateConfig,
+    ren: &RenderConfig,
+    eval_sets: &[EvalSet],
+    progress: &Progress,
+    dir: &StageDir,
+    log: &mut TrainingLog,
+) -> Result<u64, StageError> {
+    let seed = ctx.pipeline.config.seed;
+    let ae = |e: crate::agent::AgentError| StageError::input(name, e);
+    let actions = ActionSet::from_config(&sim.microscope).len();
+    let net_cfg = NetConfig::for_stage(cfg, ren.resolution, actions);
+    progress.note(&format!("network precision {}", net_cfg.precision.name()));
+    let ren_dir = ctx.dataset_dir(&cfg.inputs[1]);
+    let split = |s: Split| -> Result<LabelledFrames, StageError> {
+        let path = ren_dir.join(format!("{}.parquet", s.name()));
+        if !crate::dataset::split_file_exists(&path) {
+            return Err(StageError::input(
+                name,
+                format!(
+                    "a supervised agent needs the render stage's {} split, and {} has none",
+                    s.name(),
+                    path.display()
+                ),
+            ));
+        }
+        let (rows, _) = read_frames(&path)?;
+        labelled_frames(name, &rows)
+    };
+    let (train, val) = (split(Split::Train)?, split(Split::Val)?);
+    progress.note(&format!(
+        "{} train frames, {} val frames (oracle labels)",
+        train.frames.len(),
+        val.frames.len()
+    ));
+    let init = derive_seed(seed, "net-init", 0);
+    let mut net = QNet::new(net_cfg.clone(), init).map_err(&ae)?;
+    let mut best = QNet::new(net_cfg, init).map_err(&ae)?;
+    let mut opt = net
+        .adam(AdamConfig {
+            lr: cfg.learning_rate,
+            ..AdamConfig::default()
+        })
+        .map_err(&ae)?;
+    let run = SupervisedRun {
+        max_epochs: cfg.episodes,
+        patience: cfg.early_stopping_patience.unwrap_or(3),
+        batch_size: cfg.batch_size,
+        max_grad_norm: Some(cfg.max_grad_norm),
+        seed: derive_seed(seed, "supervised", 0),
+    };
+    let train_eval = eval_sets.iter().find(|s| s.split == Split::Train);
+    let epochs = supervised::train(
+        &mut net,
+        &mut best,
+        &mut opt,
+        &train,
+        &val,
+        run,
+        &mut |e, net| {
+            progress.inc(1);
+            // The train split's accuracy on the same frames the DQN's log uses.
+            if let Some(set) = train_eval {
+                let sub = LabelledFrames {
+                    frames: set.frames.clone(),
+                    labels: set.oracle.clone(),
+                };
+                let (accuracy, loss) = sub.score(net)?;
+                log.evals.push(EvalRow {
+                    episode: e.epoch - 1,
+                    split: Split::Train,
+                    accuracy_vs_oracle: accuracy,
+                    loss: Some(loss),
+                });
+            }
+            log.evals.push(EvalRow {
+                episode: e.epoch - 1,
+                split: Split::Val,
+                accuracy_vs_oracle: e.val_accuracy,
+                loss: Some(e.val_loss),
+            });
+            progress.note(&format!(
+                "epoch {}: train cross-entropy {:.4}, val accuracy {:.1}%, val cross-entropy {:.4}",
+                e.epoch,
+                e.train_loss,
+                100.0 * e.val_accuracy,
+                e.val_loss
+            ));
+            Ok(())
+        },
+    )
+    .map_err(&ae)?;
+    let best_epoch = epochs
+        .iter()
+        .fold(None::<&supervised::Epoch>, |b, e| match b {
+            Some(b) if b.val_accuracy >= e.val_accuracy => Some(b),
+            _ => Some(e),
+        });
+    if let Some(b) = best_epoch {
+        progress.note(&format!(
+            "kept epoch {} of {} (val accuracy {:.1}%)",
+            b.epoch,
+            epochs.len(),
+            100.0 * b.val_accuracy
+        ));
+    }
+    best.save(&dir.file("model.safetensors")?, None)
+        .map_err(&ae)?;
+    Ok(epochs.len() as u64)
 }

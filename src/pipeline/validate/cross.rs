@@ -147,7 +147,10 @@ pub(super) fn check_policies(e: &EvaluateConfig, base: &FieldPath, out: &mut Vec
                 ),
             });
         }
-        let needs_model = matches!(p.kind, PolicyKind::Dqn | PolicyKind::Tabular);
+        let needs_model = matches!(
+            p.kind,
+            PolicyKind::Dqn | PolicyKind::Tabular | PolicyKind::Supervised
+        );
         match (&p.model, needs_model) {
             (None, true) => out.push(Issue::value(
                 path.key("kind"),
@@ -159,7 +162,7 @@ pub(super) fn check_policies(e: &EvaluateConfig, base: &FieldPath, out: &mut Vec
             (Some(_), false) => out.push(Issue::value(
                 path.key("model"),
                 format!(
-                    "a {} policy has no model; \"model\" is for dqn and tabular policies",
+                    "a {} policy has no model; \"model\" is for dqn, tabular and supervised policies",
                     p.kind.name()
                 ),
             )),

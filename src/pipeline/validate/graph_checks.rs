@@ -90,14 +90,12 @@ fn check_evaluate_graph(
         let want = match p.kind {
             PolicyKind::Dqn => AgentKind::Dqn,
             PolicyKind::Tabular => AgentKind::Tabular,
+            PolicyKind::Supervised => AgentKind::Supervised,
             _ => continue,
         };
         if let Some(StageConfig::Train(t)) = stages.get(model) {
             if t.agent != want {
-                let agent = match t.agent {
-                    AgentKind::Dqn => "dqn",
-                    AgentKind::Tabular => "tabular",
-                };
+                let agent = t.agent.name();
                 out.push(Issue::graph(
                     path,
                     format!(
