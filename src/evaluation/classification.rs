@@ -1,7 +1,9 @@
 //! Classification metrics of a policy's actions against the oracle's labels, as the paper
 //! reports them (section 4, Figs 10, 11, 15): confusion matrix, accuracy, precision / recall /
 //! F1 per action with their macro and support-weighted means, and one-vs-rest ROC curves and
-//! AUC scored by the policy's per-action scores.
+//! AUC scored by the policy's per-action margins (`evaluation::margins`: scale- and
+//! shift-invariant, unlike a softmax); and the same with the near-optimal rule
+//! ([`classify_near_optimal`]).
 //!
 //! Conventions follow scikit-learn's defaults, so numbers can be checked against it:
 //! - a precision or recall whose denominator is 0 is 0 (`zero_division=0`), and so is F1 when
@@ -46,6 +48,10 @@ pub(crate) struct Classification {
     pub f1_weighted: f64,
     /// Mean of the defined per-action AUCs; None if none is defined.
     pub auc_macro: Option<f64>,
+    /// Mean and 95th percentile of the chosen moves' one-step regret, mm (`evaluation::regret`);
+    /// None where the caller has no regrets.
+    pub regret_mm_mean: Option<f64>,
+    pub regret_mm_p95: Option<f64>,
     pub per_action: Vec<PerAction>,
     /// `confusion[label][action]`: frames with that oracle label on which that action was chosen.
     pub confusion: Vec<Vec<u64>>,
@@ -143,12 +149,68 @@ pub(crate) fn auc(positive: &[bool], scores: &[f64]) -> Option<f64> {
 }
 
 /// All the metrics of frames with oracle `labels`, chosen `actions` and per-action `scores`
-/// (each `n_actions` long). None for no frames.
+/// (each `n_actions` long; the margins of [`super::margins`]), with the ROC curves. None for no
+/// frames.
 pub(crate) fn classify(
     labels: &[usize],
     actions: &[usize],
     scores: &[Vec<f32>],
     n_actions: usize,
+) -> Option<Classification> {
+    classify_by(labels, actions, scores, n_actions, true, &|i, k| {
+        labels[i] == k
+    })
+}
+
+/// The metrics with the near-optimal rule: `near[i][k]` says whether action `k` was
+/// near-optimal on frame `i` (see `evaluation::regret`). A frame's label becomes the chosen
+/// action where that action was near-optimal, and stays the oracle's label otherwise; so
+/// accuracy is the share of near-optimal choices, action `k`'s precision the share of its
+/// choices that were near-optimal, and its recall the share of the frames it was credited on
+/// (chosen and near-optimal) or missed on (the oracle's label, and a move outside the
+/// near-optimal set chosen). One-vs-rest AUC ranks `scores` against membership of the
+/// near-optimal set (`near[i][k]`), not against the relabelled label. `roc` as in
+/// [`classify`]. None for no frames.
+pub(crate) fn classify_near_optimal(
+    labels: &[usize],
+    actions: &[usize],
+    scores: &[Vec<f32>],
+    near: &[Vec<bool>],
+    n_actions: usize,
+    with_roc: bool,
+) -> Option<Classification> {
+    let relabelled: Vec<usize> = labels
+        .iter()
+        .zip(actions)
+        .zip(near)
+        .map(|((&l, &a), n)| if n[a] { a } else { l })
+        .collect();
+    classify_by(&relabelled, actions, scores, n_actions, with_roc, &|i, k| {
+        near[i][k]
+    })
+}
+
+/// [`classify`] without the ROC curves (the bootstrap needs only the scalars).
+pub(crate) fn classify_scalars(
+    labels: &[usize],
+    actions: &[usize],
+    scores: &[Vec<f32>],
+    n_actions: usize,
+) -> Option<Classification> {
+    classify_by(labels, actions, scores, n_actions, false, &|i, k| {
+        labels[i] == k
+    })
+}
+
+/// The metrics of `labels` against `actions`, AUC and ROC of action `k` ranking `scores[.][k]`
+/// against the frames `i` with `positive(i, k)`.
+fn classify_by(
+    labels: &[usize],
+    actions: &[usize],
+    scores: &[Vec<f32>],
+    n_actions: usize,
+    with_roc: bool,
+    positive: &dyn Fn(usize, usize) -> bool,
 ) -> Option<Classification> {
     let n = labels.len();
     if n == 0 {
@@ -169,16 +231,16 @@ pub(crate) fn classify(
         } else {
             0.0
         };
-        let positive: Vec<bool> = labels.iter().map(|&l| l == k).collect();
+        let pos: Vec<bool> = (0..n).map(|i| positive(i, k)).collect();
         let s: Vec<f64> = scores.iter().map(|s| s[k] as f64).collect();
         per_action.push(PerAction {
             precision,
             recall,
             f1,
             support,
-            auc: auc(&positive, &s),
+            auc: auc(&pos, &s),
         });
-        roc.push(roc_curve(&positive, &s));
+        roc.push(if with_roc { roc_curve(&pos, &s) } else { None });
     }
     let present: Vec<usize> = (0..n_actions)
         .filter(|&k| {
@@ -207,10 +269,30 @@ pub(crate) fn classify(
         recall_weighted: weighted_of(|p| p.recall),
         f1_weighted: weighted_of(|p| p.f1),
         auc_macro: (!aucs.is_empty()).then(|| aucs.iter().sum::<f64>() / aucs.len() as f64),
+        regret_mm_mean: None,
+        regret_mm_p95: None,
         per_action,
         confusion: m,
         roc,
     })
+}
+
+impl Classification {
+    /// The scalar metrics that get bootstrap intervals, by their `metrics.json` key.
+    pub(crate) fn interval_metrics(&self) -> Vec<(&'static str, Option<f64>)> {
+        vec![
+            ("accuracy", Some(self.accuracy)),
+            ("precision_macro", Some(self.precision_macro)),
+            ("recall_macro", Some(self.recall_macro)),
+            ("f1_macro", Some(self.f1_macro)),
+            ("precision_weighted", Some(self.precision_weighted)),
+            ("recall_weighted", Some(self.recall_weighted)),
+            ("f1_weighted", Some(self.f1_weighted)),
+            ("auc_macro", self.auc_macro),
+            ("regret_mm_mean", self.regret_mm_mean),
+            ("regret_mm_p95", self.regret_mm_p95),
+        ]
+    }
 }
 
 #[cfg(test)]

@@ -1,7 +1,10 @@
 //! Measuring policies: pure metric functions for the evaluate stage (`stage::evaluate`).
 //!
 //! - [`classification`]: the paper's per-frame metrics of chosen actions against the oracle's
-//!   labels (confusion, accuracy, precision / recall / F1, one-vs-rest ROC and AUC).
+//!   labels (confusion, accuracy, precision / recall / F1, one-vs-rest ROC and AUC), strict and
+//!   near-optimal.
+//! - [`regret`]: the oracle's one-step prediction of every move's outcome, the regret of a
+//!   move and the near-optimal set.
 //! - [`control`]: closed-loop control metrics over episodes (centring error, time in view and
 //!   within tolerance, lost episodes, re-centring after quick moves, retina contacts).
 //! - [`stats`]: means, percentiles and the seeded episode bootstrap for 95% intervals.
@@ -18,6 +21,7 @@ pub(crate) mod control;
 pub(crate) mod metrics_json;
 pub(crate) mod policy;
 pub(crate) mod predictions;
+pub(crate) mod regret;
 pub(crate) mod servo;
 pub(crate) mod stats;
 
@@ -35,6 +39,39 @@ pub(crate) fn softmax(values: &[f64]) -> Vec<f32> {
     let exps: Vec<f64> = values.iter().map(|v| (v - max).exp()).collect();
     let sum: f64 = exps.iter().sum();
     exps.iter().map(|e| (e / sum) as f32).collect()
+}
+
+/// The per-action ranking scores behind every AUC: the margin of each action over the best
+/// other one, `v_k - max_{j != k} v_j`. Unlike a softmax, the margin's ranking across frames
+/// does not change when the values are scaled by a positive factor or shifted (a reward in other
+/// units, a Q-network with another state value): both are affine maps of every margin alike.
+/// The greedy action is the one with a positive margin (or 0 on a tie). One action alone has
+/// nothing to beat: margin 0. Non-finite values give 0 everywhere (no ranking).
+pub(crate) fn margins(values: &[f64]) -> Vec<f32> {
+    let n = values.len();
+    if n < 2 || values.iter().any(|v| !v.is_finite()) {
+        return vec![0.0; n];
+    }
+    // The best and second-best values: the best other than k is the best unless k is it.
+    let (mut first, mut second) = (0, usize::MAX);
+    for k in 1..n {
+        if values[k] > values[first] {
+            second = first;
+            first = k;
+        } else if second == usize::MAX || values[k] > values[second] {
+            second = k;
+        }
+    }
+    (0..n)
+        .map(|k| {
+            let other = if k == first {
+                values[second]
+            } else {
+                values[first]
+            };
+            (values[k] - other) as f32
+        })
+        .collect()
 }
 
 /// Whether a frame's oracle label is unambiguous: the marker (at `offset_mm` from the
@@ -75,6 +112,23 @@ mod tests {
         assert_eq!(softmax(&[f64::NAN, 1.0]), [0.5, 0.5]);
         assert_eq!(one_hot(1, 3), [0.0, 1.0, 0.0]);
         assert_eq!(uniform(4), [0.25; 4]);
+    }
+
+    #[test]
+    fn margins_beat_the_best_other_action() {
+        assert_eq!(margins(&[1.0, 3.0, 2.0, 0.0]), [-2.0, 1.0, -1.0, -3.0]);
+        // A tie for the best: both margins 0.
+        assert_eq!(margins(&[2.0, 2.0, 1.0]), [0.0, 0.0, -1.0]);
+        assert_eq!(margins(&[5.0]), [0.0]);
+        assert_eq!(margins(&[]), Vec::<f32>::new());
+        assert_eq!(margins(&[f64::NAN, 1.0]), [0.0, 0.0]);
+        // Scaled by 10 and shifted by -7: every margin scales by 10, none moves.
+        let q = [0.3, -1.2, 0.9, 0.1];
+        let m = margins(&q);
+        let moved: Vec<f64> = q.iter().map(|v| 10.0 * v - 7.0).collect();
+        for (a, b) in m.iter().zip(margins(&moved)) {
+            assert!((10.0 * a - b).abs() < 1e-5, "{a} {b}");
+        }
     }
 
     #[test]

@@ -1,18 +1,25 @@
 //! The policies an evaluation runs, behind one interface: given what a frame shows, pick an
-//! action and say how strongly each action was preferred (scores summing to 1).
+//! action and say how strongly each action was preferred: scores summing to 1 (a softmax, for
+//! readers who want probabilities) and the margins every AUC ranks by (`evaluation::margins`,
+//! which a change of reward units cannot reorder).
 //!
-//! What each policy looks at and what its scores are:
-//! - `dqn`: the frame's pixels; greedy on the Q-network's Q-values; scores are their softmax.
+//! What each policy looks at and what its scores and margins are:
+//! - `dqn`: the frame's pixels; greedy on the Q-network's Q-values; scores are their softmax,
+//!   margins the Q-values' margins. (Any network loaded as a `QNet` and acted on greedily, e.g.
+//!   one trained on the labels, fits here unchanged: margins of its outputs.)
 //! - `tabular`: the marker's exact image offset from the labels, binned as in training
-//!   (`agent::tabular`); greedy on its Q-table row; scores are the row's softmax.
+//!   (`agent::tabular`); greedy on its Q-table row; softmax scores, the row's margins.
 //! - `visual_servo`: the frame's pixels (`evaluation::servo`); scores are one-hot on its action.
 //!   When no marker is detected it repeats its previous action (keeps moving where the marker
 //!   was last seen; `fov_plus_x` before any).
 //! - `random`: nothing; uniformly random actions from a seeded stream; uniform scores.
 //! - `oracle`: the state's oracle label (`scene::oracle`); one-hot scores.
+//!
+//! For the last three the margins are those of the scores (1 for the chosen action and -1 for
+//! the others; 0 everywhere for uniform scores), which rank frames as the scores do.
 
 use super::servo::{detect_marker, ServoLaw};
-use super::{one_hot, softmax, uniform};
+use super::{margins, one_hot, softmax, uniform};
 use crate::agent::explore::greedy;
 use crate::agent::tabular::{StateBins, TabularQ};
 use crate::agent::QNet;
@@ -60,6 +67,9 @@ pub(crate) struct Decision {
     pub action: usize,
     /// One per action, summing to 1.
     pub scores: Vec<f32>,
+    /// One per action: what AUC ranks frames by (`evaluation::margins` of the Q-values, or of
+    /// the scores for the policies without Q-values).
+    pub margins: Vec<f32>,
     /// The raw Q-values, for the policies that have them.
     pub q_values: Option<Vec<f32>>,
 }
@@ -84,11 +94,23 @@ impl Memory {
 /// The decision of a Q-value policy.
 fn from_q(q: Vec<f32>) -> Decision {
     let action = greedy(&q);
-    let scores = softmax(&q.iter().map(|&x| x as f64).collect::<Vec<_>>());
+    let q64: Vec<f64> = q.iter().map(|&x| x as f64).collect();
     Decision {
         action,
-        scores,
+        scores: softmax(&q64),
+        margins: margins(&q64),
         q_values: Some(q),
+    }
+}
+
+/// The decision of a policy that has scores but no Q-values.
+fn from_scores(action: usize, scores: Vec<f32>) -> Decision {
+    let s64: Vec<f64> = scores.iter().map(|&x| x as f64).collect();
+    Decision {
+        action,
+        margins: margins(&s64),
+        scores,
+        q_values: None,
     }
 }
 
@@ -116,24 +138,14 @@ impl Agent {
                     None => memory.last_action,
                 };
                 memory.last_action = action;
-                Decision {
-                    action,
-                    scores: one_hot(action, n),
-                    q_values: None,
-                }
+                from_scores(action, one_hot(action, n))
             }
-            Agent::Random => Decision {
-                action: memory.rng.random_range(0..n as u64) as usize,
-                scores: uniform(n),
-                q_values: None,
-            },
+            Agent::Random => {
+                from_scores(memory.rng.random_range(0..n as u64) as usize, uniform(n))
+            }
             Agent::Oracle => {
                 let action = view.state.oracle_action as usize;
-                Decision {
-                    action,
-                    scores: one_hot(action, n),
-                    q_values: None,
-                }
+                from_scores(action, one_hot(action, n))
             }
         })
     }
@@ -160,5 +172,50 @@ impl Agent {
                 .map(|v| self.decide(actions, v, memory))
                 .collect(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::evaluation::classification::classify;
+
+    /// The macro AUC of greedy decisions on `q` rows against `labels`, ranked as the evaluate
+    /// stage ranks them.
+    fn auc_of(q: &[[f32; 4]], labels: &[usize]) -> Option<f64> {
+        let d: Vec<Decision> = q.iter().map(|r| from_q(r.to_vec())).collect();
+        let actions: Vec<usize> = d.iter().map(|d| d.action).collect();
+        let margins: Vec<Vec<f32>> = d.iter().map(|d| d.margins.clone()).collect();
+        classify(labels, &actions, &margins, 4).unwrap().auc_macro
+    }
+
+    #[test]
+    fn auc_does_not_change_with_the_units_of_q() {
+        // Greedy is right on every frame and each frame's margins rank its label first, so AUC
+        // is 1 in any units. A softmax is not: action 0 scores 0.27 on frame 0 (its label, a
+        // small lead over three rivals) and 0.49 on frame 1 (not its label, one close rival and
+        // two far behind), so frame 1 outranks frame 0; at 10x the order flips (0.48 vs 0.38).
+        let q = [
+            [0.1, 0.0, 0.0, 0.0],
+            [0.0, 0.05, -10.0, -10.0],
+            [-1.0, -1.0, 0.5, -1.0],
+            [-1.0, -1.0, -1.0, 0.5],
+        ];
+        let labels = [0, 1, 2, 3];
+        let base = auc_of(&q, &labels).unwrap();
+        let scaled: Vec<[f32; 4]> = q.iter().map(|r| r.map(|x| 10.0 * x)).collect();
+        let shifted: Vec<[f32; 4]> = q.iter().map(|r| r.map(|x| x - 3.0)).collect();
+        let shrunk: Vec<[f32; 4]> = q.iter().map(|r| r.map(|x| 0.1 * x + 100.0)).collect();
+        assert_eq!(base, 1.0);
+        assert_eq!(auc_of(&scaled, &labels), Some(base));
+        assert_eq!(auc_of(&shifted, &labels), Some(base));
+        assert_eq!(auc_of(&shrunk, &labels), Some(base));
+    }
+
+    #[test]
+    fn policies_without_q_values_rank_by_their_scores() {
+        let d = from_scores(2, one_hot(2, 4));
+        assert_eq!(d.margins, [-1.0, -1.0, 1.0, -1.0]);
+        assert_eq!(from_scores(0, uniform(3)).margins, [0.0; 3]);
     }
 }

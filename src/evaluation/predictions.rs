@@ -8,7 +8,7 @@ use crate::dataset::{schema, DatasetError, DatasetMeta};
 use arrow::array::{
     ArrayRef, BooleanArray, Float64Array, ListArray, StringArray, UInt32Array, UInt8Array,
 };
-use arrow::datatypes::{Field, Float32Type, Schema};
+use arrow::datatypes::{Field, Float32Type, Float64Type, Schema};
 use arrow::record_batch::RecordBatch;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
@@ -17,8 +17,9 @@ use parquet::file::properties::WriterProperties;
 use std::path::Path;
 use std::sync::Arc;
 
-/// Version of this column layout, in the file's `fovea.predictions_version` metadata key.
-pub(crate) const PREDICTIONS_VERSION: u32 = 1;
+/// Version of this column layout, in the file's `fovea.predictions_version` metadata key
+/// (2: `margins`, `regret_mm` and `action_regrets_mm` added).
+pub(crate) const PREDICTIONS_VERSION: u32 = 2;
 
 /// How the frames were produced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -51,7 +52,12 @@ pub(crate) struct PredictionRow {
     pub action: u8,
     /// One per action, summing to 1.
     pub scores: Vec<f32>,
+    /// One per action: the margins AUC ranks by (`evaluation::margins`).
+    pub margins: Vec<f32>,
     pub q_values: Option<Vec<f32>>,
+    /// One per action: its one-step regret by the oracle's prediction model, mm
+    /// (`evaluation::regret`).
+    pub action_regrets_mm: Vec<f64>,
     /// Marker minus field-of-view centre in the retina plane, mm.
     pub offset_mm: [f64; 2],
     /// Marker's projected centre minus the image centre, px (u right, v down).
@@ -70,6 +76,19 @@ fn list(values: impl Iterator<Item = Option<Vec<f32>>>) -> ListArray {
     ListArray::from_iter_primitive::<Float32Type, _, _>(
         values.map(|v| v.map(|v| v.into_iter().map(Some).collect::<Vec<_>>())),
     )
+}
+
+fn list64(values: impl Iterator<Item = Vec<f64>>) -> ListArray {
+    ListArray::from_iter_primitive::<Float64Type, _, _>(
+        values.map(|v| Some(v.into_iter().map(Some).collect::<Vec<_>>())),
+    )
+}
+
+impl PredictionRow {
+    /// The regret of the chosen action, mm.
+    pub(crate) fn regret_mm(&self) -> f64 {
+        self.action_regrets_mm[self.action as usize]
+    }
 }
 
 /// Writes `rows` to `path` (refusing to replace an existing file), with the `fovea.*` metadata
@@ -120,6 +139,15 @@ pub(crate) fn write_predictions(
         (
             "q_values",
             Arc::new(list(rows.iter().map(|r| r.q_values.clone()))),
+        ),
+        (
+            "margins",
+            Arc::new(list(rows.iter().map(|r| Some(r.margins.clone())))),
+        ),
+        ("regret_mm", f64s(PredictionRow::regret_mm)),
+        (
+            "action_regrets_mm",
+            Arc::new(list64(rows.iter().map(|r| r.action_regrets_mm.clone()))),
         ),
         ("offset_x_mm", f64s(|r| r.offset_mm[0])),
         ("offset_y_mm", f64s(|r| r.offset_mm[1])),

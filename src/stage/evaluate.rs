@@ -25,7 +25,8 @@ use crate::evaluation::metrics_json::{classification_json, control_json, definit
 use crate::evaluation::policy::{Agent, Decision, Memory, View};
 use crate::evaluation::predictions::{write_predictions, Mode, PredictionRow};
 use crate::evaluation::servo::ServoLaw;
-use crate::evaluation::stats::{interval95, resamples};
+use crate::evaluation::regret::{predicted_distances_mm, regrets_mm};
+use crate::evaluation::stats::{interval95, mean, percentile, resamples};
 use crate::evaluation::unambiguous;
 use crate::nn::Precision;
 use crate::pipeline::config::{
@@ -141,12 +142,15 @@ fn error_px(pixels: &PixelLabels, resolution: u32) -> f64 {
 fn row(
     mode: Mode,
     policy: &str,
+    actions: &ActionSet,
     state: &StateRecord,
     pixels: &PixelLabels,
     resolution: u32,
     d: Decision,
 ) -> PredictionRow {
     let c = resolution as f64 / 2.0;
+    let marker = [state.marker_mm[0], state.marker_mm[1]];
+    let predicted = predicted_distances_mm(actions, marker, state.fov_centre_mm);
     PredictionRow {
         mode,
         policy: policy.to_string(),
@@ -155,7 +159,9 @@ fn row(
         label: state.oracle_action,
         action: d.action as u8,
         scores: d.scores,
+        margins: d.margins,
         q_values: d.q_values,
+        action_regrets_mm: regrets_mm(&predicted),
         offset_mm: [
             state.marker_mm[0] - state.fov_centre_mm[0],
             state.marker_mm[1] - state.fov_centre_mm[1],
@@ -209,7 +215,15 @@ fn play(
         };
         let d = policy.agent.decide(&scene.actions, &view, &mut memory)?;
         let s = env.step(d.action);
-        let mut r = row(Mode::ClosedLoop, &policy.name, &state, &pixels, res, d);
+        let mut r = row(
+            Mode::ClosedLoop,
+            &policy.name,
+            &scene.actions,
+            &state,
+            &pixels,
+            res,
+            d,
+        );
         r.reward = Some(s.reward);
         r.terminated = Some(s.terminated);
         rows.push(r);
@@ -310,6 +324,7 @@ fn label_frames(
             rows.push(row(
                 Mode::OpenLoop,
                 &policy.name,
+                actions,
                 v.state,
                 v.pixels,
                 v.resolution,
@@ -324,9 +339,14 @@ fn label_frames(
 fn classification_of(rows: &[&PredictionRow], names: &[String]) -> Value {
     let labels: Vec<usize> = rows.iter().map(|r| r.label as usize).collect();
     let chosen: Vec<usize> = rows.iter().map(|r| r.action as usize).collect();
-    let scores: Vec<Vec<f32>> = rows.iter().map(|r| r.scores.clone()).collect();
-    match classify(&labels, &chosen, &scores, names.len()) {
-        Some(c) => classification_json(&c, names),
+    let margins: Vec<Vec<f32>> = rows.iter().map(|r| r.margins.clone()).collect();
+    match classify(&labels, &chosen, &margins, names.len()) {
+        Some(mut c) => {
+            let regrets: Vec<f64> = rows.iter().map(|r| r.regret_mm()).collect();
+            c.regret_mm_mean = mean(&regrets);
+            c.regret_mm_p95 = percentile(&regrets, 95.0);
+            classification_json(&c, names)
+        }
         None => Value::Null,
     }
 }

@@ -91,7 +91,7 @@ pub(crate) fn figures(m: &Metrics, primary: Option<&str>) -> Result<Vec<Block>, 
             out.push(figure(
                 "fig15_roc.png",
                 F15,
-                format!("For each action, true against false positive rate as the threshold on {p}'s score for that action (softmax of the Q-values) sweeps, on the closed-loop test steps."),
+                format!("For each action, true against false positive rate as the threshold on {p}'s score for that action sweeps, on the closed-loop test steps; the score is the action's margin over the best other action (its Q-value minus the largest other Q-value; one-hot or uniform scores for the policies without Q-values)."),
                 plot::line_chart(&axes, &series, false),
             )?);
         }
