@@ -185,9 +185,14 @@ pub(crate) fn classify_near_optimal(
         .zip(near)
         .map(|((&l, &a), n)| if n[a] { a } else { l })
         .collect();
-    classify_by(&relabelled, actions, scores, n_actions, with_roc, &|i, k| {
-        near[i][k]
-    })
+    classify_by(
+        &relabelled,
+        actions,
+        scores,
+        n_actions,
+        with_roc,
+        &|i, k| near[i][k],
+    )
 }
 
 /// [`classify`] without the ROC curves (the bootstrap needs only the scalars).
@@ -277,8 +282,10 @@ fn classify_by(
     })
 }
 
+#[cfg(test)]
 impl Classification {
-    /// The scalar metrics that get bootstrap intervals, by their `metrics.json` key.
+    /// The scalar metrics that get bootstrap intervals, by their `metrics.json` key: the
+    /// reference that `evaluation::blocks`' weighted bootstrap is tested against.
     pub(crate) fn interval_metrics(&self) -> Vec<(&'static str, Option<f64>)> {
         vec![
             ("accuracy", Some(self.accuracy)),

@@ -8,8 +8,14 @@
 //! has a budget of `steps_per_episode` actions; when the marker leaves the field stop the
 //! episode ends early, and its unplayed steps count as steps with the marker out of view and
 //! not within tolerance (the marker is lost for them), so losing the marker cannot improve a
-//! fraction. Centring errors are averaged over the states that were reached (including the one
-//! in which the marker was lost).
+//! fraction. `centring_error_mm_mean` and `_p95` are over the states that were reached (including
+//! the one in which the marker was lost), which flatters a policy that loses episodes: the
+//! steps it never played, with the marker out of view, are left out. So the `_budget` variants
+//! run over the whole step budget, each step never played after a loss counting as the error of
+//! the state in which the marker was lost (the marker had just left the field stop, so that is
+//! about the field-stop radius in the retina plane; unobserved afterwards it drifts on, so the
+//! value is a lower bound of its distance, never an upper one). Losing the marker can then only
+//! raise the error.
 
 use super::stats::{mean, percentile};
 
@@ -55,6 +61,9 @@ pub(crate) struct ControlMetrics {
     pub within_tolerance_fraction: f64,
     pub centring_error_mm_mean: Option<f64>,
     pub centring_error_mm_p95: Option<f64>,
+    /// Over the whole step budget, unplayed steps after a loss at the loss state's error, mm.
+    pub centring_error_mm_budget_mean: Option<f64>,
+    pub centring_error_mm_budget_p95: Option<f64>,
     pub centring_error_px_mean: Option<f64>,
     pub centring_error_px_p95: Option<f64>,
     pub episodes_lost: u64,
@@ -83,6 +92,21 @@ pub(crate) fn recentre_steps(
         .map(|(j, _)| (j - start + 1) as u32)
 }
 
+/// An episode's centring errors over its whole step budget, mm: the states reached, then, if the
+/// marker was lost, the lost state's error once for every step never played (see the module
+/// doc). Non-finite errors are left out.
+pub(crate) fn budget_errors_mm(e: &EpisodeTrace) -> Vec<f64> {
+    let mut out: Vec<f64> = e.states.iter().map(|s| s.error_mm).collect();
+    if e.lost {
+        if let Some(last) = e.states.last() {
+            let unplayed = (e.budget_steps as usize).saturating_sub(e.states.len());
+            out.extend(std::iter::repeat_n(last.error_mm, unplayed));
+        }
+    }
+    out.retain(|x| x.is_finite());
+    out
+}
+
 /// The control metrics of `episodes` (an episode may appear more than once, as in a bootstrap
 /// resample).
 pub(crate) fn control_metrics(episodes: &[&EpisodeTrace], tolerance_mm: f64) -> ControlMetrics {
@@ -101,6 +125,7 @@ pub(crate) fn control_metrics(episodes: &[&EpisodeTrace], tolerance_mm: f64) -> 
         .map(|s| s.error_mm)
         .filter(|x| x.is_finite())
         .collect();
+    let budget_mm: Vec<f64> = episodes.iter().flat_map(|e| budget_errors_mm(e)).collect();
     let px: Vec<f64> = states
         .iter()
         .map(|s| s.error_px)
@@ -119,6 +144,8 @@ pub(crate) fn control_metrics(episodes: &[&EpisodeTrace], tolerance_mm: f64) -> 
         within_tolerance_fraction: frac(count(&|s| s.in_view && s.error_mm <= tolerance_mm)),
         centring_error_mm_mean: mean(&mm),
         centring_error_mm_p95: percentile(&mm, 95.0),
+        centring_error_mm_budget_mean: mean(&budget_mm),
+        centring_error_mm_budget_p95: percentile(&budget_mm, 95.0),
         centring_error_px_mean: mean(&px),
         centring_error_px_p95: percentile(&px, 95.0),
         episodes_lost: episodes.iter().filter(|e| e.lost).count() as u64,
@@ -140,6 +167,14 @@ impl ControlMetrics {
             ),
             ("centring_error_mm_mean", self.centring_error_mm_mean),
             ("centring_error_mm_p95", self.centring_error_mm_p95),
+            (
+                "centring_error_mm_budget_mean",
+                self.centring_error_mm_budget_mean,
+            ),
+            (
+                "centring_error_mm_budget_p95",
+                self.centring_error_mm_budget_p95,
+            ),
             ("centring_error_px_mean", self.centring_error_px_mean),
             ("centring_error_px_p95", self.centring_error_px_p95),
             ("episodes_lost", Some(self.episodes_lost as f64)),
@@ -203,6 +238,39 @@ mod tests {
         let twice = control_metrics(&[&kept, &kept], 0.5);
         assert_eq!(twice.in_view_fraction, 1.0);
         assert_eq!(twice.retina_contacts, 2);
+    }
+
+    #[test]
+    fn losing_the_marker_cannot_lower_the_budget_centring_error() {
+        // Policy a centres well for two steps and loses the marker on the third (2.5 mm off);
+        // policy b keeps it in view for all 100 steps at 1 mm. Over the states reached, a looks
+        // better (0.97 mm against 1.0 mm): the flattery of leaving out its 97 unplayed steps.
+        let a = EpisodeTrace {
+            budget_steps: 100,
+            states: vec![
+                state(0.1, 0.2, true),
+                state(0.2, 0.2, true),
+                state(0.3, 2.5, false),
+            ],
+            lost: true,
+            recentres: vec![],
+        };
+        let b = EpisodeTrace {
+            budget_steps: 100,
+            states: (0..100).map(|i| state(0.1 * i as f64, 1.0, true)).collect(),
+            lost: false,
+            recentres: vec![],
+        };
+        let (ma, mb) = (control_metrics(&[&a], 0.5), control_metrics(&[&b], 0.5));
+        assert!(ma.centring_error_mm_mean < mb.centring_error_mm_mean);
+        // Over the budget: (0.2 + 0.2 + 98 x 2.5) / 100 = 2.454 mm.
+        let budget = ma.centring_error_mm_budget_mean.unwrap();
+        assert!((budget - 2.454).abs() < 1e-12, "{budget}");
+        assert_eq!(ma.centring_error_mm_budget_p95, Some(2.5));
+        assert_eq!(mb.centring_error_mm_budget_mean, Some(1.0));
+        assert_eq!(budget_errors_mm(&a).len(), 100);
+        // An episode that ran to its step limit is the same either way.
+        assert_eq!(budget_errors_mm(&b).len(), 100);
     }
 
     #[test]

@@ -40,8 +40,10 @@ pub(crate) const DEFINITIONS: &[(&str, &str)] = &[
     ("in_view_fraction", "Share of the step budget after whose action the marker centre imaged inside the field stop (steps never played after the marker was lost count as out of view)."),
     ("within_tolerance_fraction", "Share of the step budget after whose action the marker was in view and within tolerance_mm of the field-of-view centre in the retina plane."),
     ("tolerance_mm", "The centring tolerance, mm (from the pipeline)."),
-    ("centring_error_mm_mean", "Mean over the states reached after each action of the Eq. 8 distance between the marker and the field-of-view centre in the retina plane, mm."),
-    ("centring_error_mm_p95", "95th percentile (linear interpolation) of that distance, mm."),
+    ("centring_error_mm_mean", "Mean over the states reached after each action of the Eq. 8 distance between the marker and the field-of-view centre in the retina plane, mm. Steps never played after the marker was lost are left out, which flatters a policy that loses episodes: see centring_error_mm_budget_mean."),
+    ("centring_error_mm_p95", "95th percentile (linear interpolation) of that distance over the states reached, mm."),
+    ("centring_error_mm_budget_mean", "Mean of the Eq. 8 distance over the whole step budget, mm: the states reached after each action, and for each step never played after the marker was lost, the distance in the state in which it was lost (about the field-stop radius; a lower bound of the unobserved distance), so losing the marker can only raise it."),
+    ("centring_error_mm_budget_p95", "95th percentile (linear interpolation) of that distance over the whole step budget, mm."),
     ("centring_error_px_mean", "Mean over the states reached after each action of the distance between the marker's projected centre and the image centre, pixels (from the exact pixel labels)."),
     ("centring_error_px_p95", "95th percentile (linear interpolation) of that image distance, pixels."),
     ("episodes_lost", "Episodes that ended because the marker left the field stop."),
@@ -49,7 +51,12 @@ pub(crate) const DEFINITIONS: &[(&str, &str)] = &[
     ("quick_moves_recentred", "Quick moves after which the marker was re-centred before its episode ended."),
     ("recentre_steps_mean", "Mean over the re-centred quick moves of the control steps from the step in which the move began to the first state, at or after the move's end, with the marker within tolerance_mm of the centre; null if no move was re-centred."),
     ("retina_contacts", "Steps played during which the instrument tip came within the contact distance of the retina (the instrument moves with the scene, not the microscope, so policies differ here only by the steps they played)."),
-    ("ci95", "95% percentile-bootstrap interval [low, high] of a control metric, resampling whole test episodes with replacement (bootstrap_resamples times, seeded, the same resamples for every policy); null where the metric is undefined on every resample."),
+    ("ci95", "95% percentile-bootstrap interval [low, high] of a metric, resampling whole episodes with replacement (bootstrap_resamples times, seeded; closed loop the test scenes, open loop the render test split's episodes; the same resamples for every policy); null where the metric is undefined on every resample."),
+    ("classification_near_optimal", "The classification block with the near-optimal rule: a chosen move counts as correct when its predicted distance (the oracle's one-step prediction) is within near_optimal.epsilon_mm (plus the oracle's 1 nm tie tolerance) of the best move's. Each frame's label is the chosen action if it was near-optimal, else the oracle's label; so an action's precision is the share of its choices that were near-optimal, and its recall the share of the frames credited to it (chosen and near-optimal) among those plus the frames labelled with it by the oracle on which a move outside the near-optimal set was chosen. Macro and weighted means, confusion and support follow that label. AUC ranks each action's margin against its membership of the near-optimal set."),
+    ("near_optimal_accuracy_by_epsilon", "The near-optimal accuracy (share of frames whose chosen move is within epsilon of the best move's predicted distance) at each epsilon_mm from 0 to half a pixel at the retina plane (near_optimal.half_pixel_mm)."),
+    ("paired_differences", "For each learned policy (dqn, tabular) and each baseline (visual_servo, random, oracle): the learned policy's control metric minus the baseline's (difference), and for the centring errors their ratio, each with a 95% paired bootstrap interval: both measured on the same resampled test scenes."),
+    ("difference", "A paired difference: the learned policy's metric minus the baseline's, on all test scenes."),
+    ("ratio", "A paired ratio: the learned policy's metric divided by the baseline's, on all test scenes."),
 ];
 
 /// The definitions as a JSON object.
@@ -103,16 +110,22 @@ pub(crate) fn classification_json(c: &Classification, action_names: &[String]) -
     })
 }
 
+/// A `ci95` map: `{metric key: [low, high] or null}`.
+pub(crate) fn ci95_json(ci95: &[(&'static str, Option<[f64; 2]>)]) -> Value {
+    Value::Object(
+        ci95.iter()
+            .map(|(k, v)| (k.to_string(), json!(v)))
+            .collect(),
+    )
+}
+
 /// A control block with its bootstrap intervals (`ci95`, by metric key).
 pub(crate) fn control_json(
     m: &ControlMetrics,
     tolerance_mm: f64,
     ci95: &[(&'static str, Option<[f64; 2]>)],
 ) -> Value {
-    let ci: Map<String, Value> = ci95
-        .iter()
-        .map(|(k, v)| (k.to_string(), json!(v)))
-        .collect();
+    let ci = ci95_json(ci95);
     json!({
         "episodes": m.episodes,
         "steps": m.steps,
@@ -122,6 +135,8 @@ pub(crate) fn control_json(
         "tolerance_mm": tolerance_mm,
         "centring_error_mm_mean": m.centring_error_mm_mean,
         "centring_error_mm_p95": m.centring_error_mm_p95,
+        "centring_error_mm_budget_mean": m.centring_error_mm_budget_mean,
+        "centring_error_mm_budget_p95": m.centring_error_mm_budget_p95,
         "centring_error_px_mean": m.centring_error_px_mean,
         "centring_error_px_p95": m.centring_error_px_p95,
         "episodes_lost": m.episodes_lost,

@@ -3,6 +3,8 @@
 //! - [`classification`]: the paper's per-frame metrics of chosen actions against the oracle's
 //!   labels (confusion, accuracy, precision / recall / F1, one-vs-rest ROC and AUC), strict and
 //!   near-optimal.
+//! - [`blocks`]: the classification blocks of prediction rows (strict and near-optimal, with
+//!   regret), their episode-bootstrap intervals and the accuracy as epsilon grows.
 //! - [`regret`]: the oracle's one-step prediction of every move's outcome, the regret of a
 //!   move and the near-optimal set.
 //! - [`control`]: closed-loop control metrics over episodes (centring error, time in view and
@@ -16,6 +18,7 @@
 //!
 //! Everything here is deterministic given its inputs (the bootstrap given its RNG).
 
+pub(crate) mod blocks;
 pub(crate) mod classification;
 pub(crate) mod control;
 pub(crate) mod metrics_json;

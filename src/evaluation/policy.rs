@@ -140,9 +140,7 @@ impl Agent {
                 memory.last_action = action;
                 from_scores(action, one_hot(action, n))
             }
-            Agent::Random => {
-                from_scores(memory.rng.random_range(0..n as u64) as usize, uniform(n))
-            }
+            Agent::Random => from_scores(memory.rng.random_range(0..n as u64) as usize, uniform(n)),
             Agent::Oracle => {
                 let action = view.state.oracle_action as usize;
                 from_scores(action, one_hot(action, n))

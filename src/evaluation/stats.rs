@@ -73,6 +73,26 @@ pub(crate) fn interval95(values: impl IntoIterator<Item = Option<f64>>) -> Optio
     ])
 }
 
+/// A paired bootstrap of `f(a, b)` (a difference or a ratio of one metric of two policies): the
+/// point value from the full sets, the 95% interval from `f` on each resample, where `a_r[i]`
+/// and `b_r[i]` were measured on the same resampled episodes. Resamples where either is
+/// undefined are left out.
+pub(crate) fn paired(
+    a: Option<f64>,
+    b: Option<f64>,
+    a_r: &[Option<f64>],
+    b_r: &[Option<f64>],
+    f: fn(f64, f64) -> f64,
+) -> (Option<f64>, Option<[f64; 2]>) {
+    let point = a.zip(b).map(|(a, b)| f(a, b));
+    let ci = interval95(
+        a_r.iter()
+            .zip(b_r)
+            .map(|(a, b)| a.zip(*b).map(|(a, b)| f(a, b))),
+    );
+    (point.filter(|x| x.is_finite()), ci)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -91,6 +111,37 @@ mod tests {
         assert_eq!(percentile(&[], 50.0), None);
         assert_eq!(mean(&[1.0, 2.0, 6.0]), Some(3.0));
         assert_eq!(mean(&[]), None);
+    }
+
+    #[test]
+    fn a_paired_interval_is_narrower_than_the_gap_between_unpaired_ones() {
+        // Two policies on the same 40 episodes: b is a plus a constant 0.1 plus small noise, and
+        // the episodes vary a lot. Unpaired, their intervals overlap; paired, the difference's
+        // interval is tight around 0.1 and excludes 0.
+        let a: Vec<f64> = (0..40).map(|i| (i % 9) as f64).collect();
+        let b: Vec<f64> = a
+            .iter()
+            .enumerate()
+            .map(|(i, x)| x + 0.1 + 0.01 * (i % 3) as f64)
+            .collect();
+        let r = resamples(40, 400, &mut episode_rng(2, "boot", 0));
+        let m = |v: &[f64], idx: &[usize]| mean(&idx.iter().map(|&i| v[i]).collect::<Vec<_>>());
+        let a_r: Vec<Option<f64>> = r.iter().map(|idx| m(&a, idx)).collect();
+        let b_r: Vec<Option<f64>> = r.iter().map(|idx| m(&b, idx)).collect();
+        let (d, ci) = paired(mean(&b), mean(&a), &b_r, &a_r, |x, y| x - y);
+        // 0.1 plus the noise's mean, 0.01 x (13 x 1 + 13 x 2) / 40.
+        assert!((d.unwrap() - (0.1 + 0.01 * 39.0 / 40.0)).abs() < 1e-9);
+        let [lo, hi] = ci.unwrap();
+        assert!(lo > 0.1 && hi < 0.12, "[{lo}, {hi}]");
+        let ia = interval95(a_r.iter().copied()).unwrap();
+        let ib = interval95(b_r.iter().copied()).unwrap();
+        assert!(ib[0] < ia[1], "the unpaired intervals overlap");
+        let (ratio, _) = paired(Some(2.0), Some(4.0), &[], &[], |x, y| x / y);
+        assert_eq!(ratio, Some(0.5));
+        assert_eq!(
+            paired(None, Some(1.0), &[], &[], |x, y| x - y),
+            (None, None)
+        );
     }
 
     #[test]

@@ -660,6 +660,13 @@ pub struct EvaluateConfig {
     /// ... and its offset along one axis at least this many times the other.
     #[serde(default = "d_unambiguous_ratio")]
     pub unambiguous_axis_ratio: f64,
+    /// A move whose predicted distance (the oracle's one-step prediction) is within this of the
+    /// best move's counts as correct in the `classification_near_optimal` blocks, mm. The
+    /// default, 10 um, is the low end of physiological hand tremor: a worse move below it harms
+    /// nothing. Fixed before the run, never tuned to it; must be below the action step (a whole
+    /// step would make every move near-optimal).
+    #[serde(default = "d_near_optimal_mm")]
+    pub near_optimal_epsilon_mm: f64,
     /// The policies, by name (names appear in `metrics.json` and `predictions.parquet`).
     pub policies: BTreeMap<String, PolicyConfig>,
 }
@@ -678,6 +685,9 @@ fn d_unambiguous_mm() -> f64 {
 }
 fn d_unambiguous_ratio() -> f64 {
     1.5
+}
+fn d_near_optimal_mm() -> f64 {
+    0.01
 }
 
 /// One evaluated policy.
@@ -720,6 +730,15 @@ impl PolicyKind {
             PolicyKind::VisualServo => "visual_servo",
             PolicyKind::Random => "random",
             PolicyKind::Oracle => "oracle",
+        }
+    }
+
+    /// Whether the policy was learned by a train stage (the evaluate stage reports each learned
+    /// policy's paired difference from each baseline, the others).
+    pub(crate) fn is_learned(self) -> bool {
+        match self {
+            PolicyKind::Dqn | PolicyKind::Tabular => true,
+            PolicyKind::VisualServo | PolicyKind::Random | PolicyKind::Oracle => false,
         }
     }
 }

@@ -19,14 +19,18 @@ use crate::agent::tabular::TabularQ;
 use crate::agent::{NetConfig, QNet};
 use crate::dataset::{atomic::write_file, read_frames, PixelLabels, Split, StateRecord};
 use crate::env::Environment;
-use crate::evaluation::classification::classify;
+use crate::evaluation::blocks::{
+    accuracy_by_epsilon, episode_groups, epsilon_grid, intervals, measure, Rule,
+};
 use crate::evaluation::control::{control_metrics, recentre_steps, EpisodeTrace, StateAfter};
-use crate::evaluation::metrics_json::{classification_json, control_json, definitions, LABEL};
+use crate::evaluation::metrics_json::{
+    ci95_json, classification_json, control_json, definitions, LABEL,
+};
 use crate::evaluation::policy::{Agent, Decision, Memory, View};
 use crate::evaluation::predictions::{write_predictions, Mode, PredictionRow};
-use crate::evaluation::servo::ServoLaw;
 use crate::evaluation::regret::{predicted_distances_mm, regrets_mm};
-use crate::evaluation::stats::{interval95, mean, percentile, resamples};
+use crate::evaluation::servo::ServoLaw;
+use crate::evaluation::stats::{interval95, paired, resamples};
 use crate::evaluation::unambiguous;
 use crate::nn::Precision;
 use crate::pipeline::config::{
@@ -44,6 +48,47 @@ use serde_json::{json, Map, Value};
 
 /// The seed stream of the closed-loop test scenes.
 pub(crate) const SCENE_STREAM: &str = "evaluate-scenes";
+
+/// Points of the near-optimal accuracy curve, epsilon from 0 to half a pixel.
+const EPSILON_POINTS: usize = 21;
+
+/// The control metrics that get a paired difference between a learned policy and a baseline,
+/// and whether a ratio is reported too (for the centring errors, which the goal states as a
+/// multiple of the oracle's).
+const PAIRED: [(&str, bool); 4] = [
+    ("centring_error_mm_budget_mean", true),
+    ("centring_error_mm_mean", true),
+    ("within_tolerance_fraction", false),
+    ("in_view_fraction", false),
+];
+
+/// One policy's control metrics on all episodes and on each resample (same resamples for all).
+type ControlSamples = (
+    Vec<(&'static str, Option<f64>)>,
+    Vec<Vec<(&'static str, Option<f64>)>>,
+);
+
+/// `{metric: {difference, ci95[, ratio, ratio_ci95]}}` of policy `a` minus policy `b`.
+fn paired_json_of(a: &ControlSamples, b: &ControlSamples) -> Value {
+    let get = |m: &[(&'static str, Option<f64>)], key: &str| {
+        m.iter().find(|(k, _)| *k == key).and_then(|(_, v)| *v)
+    };
+    let mut out = Map::new();
+    for (key, with_ratio) in PAIRED {
+        let (pa, pb) = (get(&a.0, key), get(&b.0, key));
+        let ra: Vec<Option<f64>> = a.1.iter().map(|m| get(m, key)).collect();
+        let rb: Vec<Option<f64>> = b.1.iter().map(|m| get(m, key)).collect();
+        let (d, d_ci) = paired(pa, pb, &ra, &rb, |x, y| x - y);
+        let mut entry = json!({"difference": d, "ci95": d_ci});
+        if with_ratio {
+            let (r, r_ci) = paired(pa, pb, &ra, &rb, |x, y| x / y);
+            entry["ratio"] = json!(r);
+            entry["ratio_ci95"] = json!(r_ci);
+        }
+        out.insert(key.to_string(), entry);
+    }
+    Value::Object(out)
+}
 
 /// A named, loaded policy.
 struct Policy {
@@ -335,20 +380,23 @@ fn label_frames(
     Ok(rows)
 }
 
-/// The classification block of some rows, or null when there are none.
-fn classification_of(rows: &[&PredictionRow], names: &[String]) -> Value {
-    let labels: Vec<usize> = rows.iter().map(|r| r.label as usize).collect();
-    let chosen: Vec<usize> = rows.iter().map(|r| r.action as usize).collect();
-    let margins: Vec<Vec<f32>> = rows.iter().map(|r| r.margins.clone()).collect();
-    match classify(&labels, &chosen, &margins, names.len()) {
-        Some(mut c) => {
-            let regrets: Vec<f64> = rows.iter().map(|r| r.regret_mm()).collect();
-            c.regret_mm_mean = mean(&regrets);
-            c.regret_mm_p95 = percentile(&regrets, 95.0);
-            classification_json(&c, names)
-        }
-        None => Value::Null,
+/// The classification block of some rows under `rule`, with its 95% intervals when
+/// `resamples` are given (over the episode `groups` of the rows), or null when there are none.
+fn classification_of(
+    rows: &[&PredictionRow],
+    names: &[String],
+    rule: Rule,
+    resamples: Option<&[Vec<usize>]>,
+) -> Value {
+    let Some(c) = measure(rows, names.len(), rule, true) else {
+        return Value::Null;
+    };
+    let mut block = classification_json(&c, names);
+    if let (Some(r), Some(map)) = (resamples, block.as_object_mut()) {
+        let ci = intervals(&episode_groups(rows), r, names.len(), rule);
+        map.insert("ci95".into(), ci95_json(&ci));
     }
+    block
 }
 
 pub(crate) fn run(
@@ -413,24 +461,52 @@ pub(crate) fn run(
         }
     }
 
-    // Metrics.
+    // Metrics. Closed loop: bootstrap resamples of the test scenes, shared by every policy (a
+    // paired bootstrap); open loop: of the render test split's episodes, likewise shared.
     let boot = resamples(
         cfg.episodes as usize,
         cfg.bootstrap_resamples as usize,
         &mut episode_rng(seed, "evaluate-bootstrap", 0),
     );
+    let open_episodes = open_rows
+        .iter()
+        .map(|rows| episode_groups(&rows.iter().collect::<Vec<_>>()).len())
+        .max()
+        .unwrap_or(0);
+    let open_boot = resamples(
+        open_episodes,
+        cfg.bootstrap_resamples as usize,
+        &mut episode_rng(seed, "evaluate-bootstrap-open-loop", 0),
+    );
+    let strict = Rule::Strict;
+    let near = Rule::NearOptimal {
+        epsilon_mm: cfg.near_optimal_epsilon_mm,
+    };
+    // The accuracy-against-epsilon curve runs from 0 to half a pixel at the retina plane (the
+    // image scale there: working distance / focal length).
+    let half_pixel_mm =
+        0.5 * sim.microscope.working_distance_mm / pinhole(ren, &sim.microscope).focal_px;
+    let epsilons = epsilon_grid(half_pixel_mm, EPSILON_POINTS);
+    let curve = |rows: &[&PredictionRow]| {
+        json!({
+            "epsilon_mm": epsilons,
+            "accuracy": accuracy_by_epsilon(rows, &epsilons),
+        })
+    };
     let mut policies_json = Map::new();
     let mut open_json = Map::new();
+    let mut controls = Vec::with_capacity(policies.len());
     for (p, policy) in policies.iter().enumerate() {
         let all: Vec<&EpisodeTrace> = traces[p].iter().collect();
         let control = control_metrics(&all, cfg.tolerance_mm);
-        let per_resample: Vec<_> = boot
-            .iter()
-            .map(|idx| {
-                let eps: Vec<&EpisodeTrace> = idx.iter().map(|&i| &traces[p][i]).collect();
-                control_metrics(&eps, cfg.tolerance_mm).interval_metrics()
-            })
-            .collect();
+        let per_resample: Vec<Vec<(&'static str, Option<f64>)>> = ctx.pool.install(|| {
+            boot.par_iter()
+                .map(|idx| {
+                    let eps: Vec<&EpisodeTrace> = idx.iter().map(|&i| &traces[p][i]).collect();
+                    control_metrics(&eps, cfg.tolerance_mm).interval_metrics()
+                })
+                .collect()
+        });
         let ci: Vec<(&'static str, Option<[f64; 2]>)> = control
             .interval_metrics()
             .iter()
@@ -447,25 +523,63 @@ pub(crate) fn run(
         };
         let closed: Vec<&PredictionRow> = closed_rows[p].iter().collect();
         let closed_clear: Vec<&PredictionRow> = closed.iter().copied().filter(clear).collect();
+        let (classification, near_optimal) = ctx.pool.install(|| {
+            (
+                classification_of(&closed, &names, strict, Some(&boot)),
+                classification_of(&closed, &names, near, Some(&boot)),
+            )
+        });
         policies_json.insert(
             policy.name.clone(),
             json!({
                 "kind": policy.agent.kind().name(),
-                "classification": classification_of(&closed, &names),
-                "classification_unambiguous": classification_of(&closed_clear, &names),
+                "classification": classification,
+                "classification_unambiguous": classification_of(&closed_clear, &names, strict, None),
+                "classification_near_optimal": near_optimal,
+                "near_optimal_accuracy_by_epsilon": curve(&closed),
                 "control": control_json(&control, cfg.tolerance_mm, &ci),
             }),
         );
+        controls.push((control.interval_metrics(), per_resample));
         if !open_rows[p].is_empty() {
             let open: Vec<&PredictionRow> = open_rows[p].iter().collect();
             let open_clear: Vec<&PredictionRow> = open.iter().copied().filter(clear).collect();
+            let (classification, near_optimal) = ctx.pool.install(|| {
+                (
+                    classification_of(&open, &names, strict, Some(&open_boot)),
+                    classification_of(&open, &names, near, Some(&open_boot)),
+                )
+            });
             open_json.insert(
                 policy.name.clone(),
                 json!({
-                    "classification": classification_of(&open, &names),
-                    "classification_unambiguous": classification_of(&open_clear, &names),
+                    "classification": classification,
+                    "classification_unambiguous": classification_of(&open_clear, &names, strict, None),
+                    "classification_near_optimal": near_optimal,
+                    "near_optimal_accuracy_by_epsilon": curve(&open),
                 }),
             );
+        }
+    }
+
+    // Each learned policy against each baseline, on the same resampled scenes.
+    let mut paired_json = Map::new();
+    for (l, learned) in policies.iter().enumerate() {
+        if !learned.agent.kind().is_learned() {
+            continue;
+        }
+        let mut versus = Map::new();
+        for (b, baseline) in policies.iter().enumerate() {
+            if baseline.agent.kind().is_learned() {
+                continue;
+            }
+            versus.insert(
+                baseline.name.clone(),
+                paired_json_of(&controls[l], &controls[b]),
+            );
+        }
+        if !versus.is_empty() {
+            paired_json.insert(learned.name.clone(), Value::Object(versus));
         }
     }
     let metrics = json!({
@@ -488,9 +602,14 @@ pub(crate) fn run(
             "min_error_mm": cfg.unambiguous_min_error_mm,
             "axis_ratio": cfg.unambiguous_axis_ratio,
         },
+        "near_optimal": {
+            "epsilon_mm": cfg.near_optimal_epsilon_mm,
+            "half_pixel_mm": half_pixel_mm,
+        },
         "bootstrap_resamples": cfg.bootstrap_resamples,
         "policies": policies_json,
         "open_loop": open_json,
+        "paired_differences": paired_json,
     });
     let text = serde_json::to_string_pretty(&metrics).map_err(|e| StageError::input(name, e))?;
     write_file(&dir.file("metrics.json")?, format!("{text}\n").as_bytes())?;

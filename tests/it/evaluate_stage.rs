@@ -66,6 +66,7 @@ sums = [sum(s) for s in d["scores"]]
 out = {"types": types, "rows": n,
        "max_sum_error": max(abs(s - 1.0) for s in sums),
        "score_lengths": sorted(set(len(s) for s in d["scores"])),
+       "margin_lengths": sorted(set(len(s) for s in d["margins"])),
        "policies": {}}
 for p in sorted(set(d["policy"])):
     for mode in ["closed_loop", "open_loop"]:
@@ -74,6 +75,12 @@ for p in sorted(set(d["policy"])):
             continue
         rec = {"frames": len(idx),
                "accuracy": sum(d["label"][i] == d["action"][i] for i in idx) / len(idx),
+               "regret_mm_mean": sum(d["regret_mm"][i] for i in idx) / len(idx),
+               "regret_mm_max": max(d["regret_mm"][i] for i in idx),
+               "regret_is_the_chosen_actions": all(
+                   d["regret_mm"][i] == d["action_regrets_mm"][i][d["action"][i]] for i in idx),
+               "near_optimal_accuracy": sum(
+                   d["regret_mm"][i] <= 0.01 + 1e-6 for i in idx) / len(idx),
                "q_values_null": all(d["q_values"][i] is None for i in idx)}
         if mode == "closed_loop":
             errs = [-d["reward"][i] for i in idx]
@@ -197,8 +204,62 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
     assert_eq!(policies["random"]["classification"]["auc_macro"], 0.5);
     assert_eq!(policies["oracle"]["kind"], "oracle");
     assert_eq!(policies["servo"]["kind"], "visual_servo");
-    // The kinds with Q-values report an AUC from their softmax scores.
+    // The kinds with Q-values report an AUC from their margins.
     assert!(policies["dqn"]["classification"]["auc_macro"].is_number());
+    assert_eq!(m["near_optimal"]["epsilon_mm"], 0.01);
+    for (name, pm) in policies {
+        // The near-optimal block has every key of the strict one, and credits at least as much.
+        let (c, n) = (&pm["classification"], &pm["classification_near_optimal"]);
+        let keys = |v: &Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+        assert_eq!(keys(c), keys(n), "{name}");
+        assert!(n["accuracy"].as_f64() >= c["accuracy"].as_f64(), "{name}");
+        for key in ["accuracy", "f1_macro", "regret_mm_mean"] {
+            let ci = c["ci95"][key]
+                .as_array()
+                .unwrap_or_else(|| panic!("{name} {key}"));
+            let v = c[key].as_f64().unwrap();
+            let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+            assert!(
+                lo <= v + 1e-12 && v <= hi + 1e-12,
+                "{name} {key}: {v} {ci:?}"
+            );
+        }
+        let curve = &pm["near_optimal_accuracy_by_epsilon"];
+        let acc: Vec<f64> = curve["accuracy"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert_eq!(acc.len(), curve["epsilon_mm"].as_array().unwrap().len());
+        assert!(acc.windows(2).all(|w| w[0] <= w[1]), "{name}: {acc:?}");
+        // Over the whole budget, a lost episode can only raise the centring error.
+        let k = &pm["control"];
+        if k["episodes_lost"] == 0 {
+            assert!(close(
+                k["centring_error_mm_budget_mean"].as_f64().unwrap(),
+                k["centring_error_mm_mean"].as_f64().unwrap()
+            ));
+        }
+    }
+    // Each learned policy against each baseline, paired.
+    let paired = m["paired_differences"].as_object().unwrap();
+    assert_eq!(paired.keys().collect::<Vec<_>>(), ["dqn", "tabular"]);
+    let versus = paired["dqn"].as_object().unwrap();
+    assert_eq!(
+        versus.keys().collect::<Vec<_>>(),
+        ["oracle", "random", "servo"]
+    );
+    let d = &versus["oracle"]["within_tolerance_fraction"];
+    let expected = policies["dqn"]["control"]["within_tolerance_fraction"]
+        .as_f64()
+        .unwrap()
+        - policies["oracle"]["control"]["within_tolerance_fraction"]
+            .as_f64()
+            .unwrap();
+    assert!(close(d["difference"].as_f64().unwrap(), expected), "{d}");
+    assert_eq!(d["ci95"].as_array().unwrap().len(), 2);
+    assert!(versus["servo"]["centring_error_mm_budget_mean"]["ratio"].is_number());
 
     // Open loop: every test frame of the render stage, for every policy.
     let (test_rows, _) =
@@ -242,6 +303,9 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
         ("centring_error_mm", "double"),
         ("centring_error_px", "double"),
         ("in_view", "bool"),
+        ("margins", "list<item: float>"),
+        ("regret_mm", "double"),
+        ("action_regrets_mm", "list<item: double>"),
         ("reward", "double"),
         ("terminated", "bool"),
     ] {
@@ -249,6 +313,16 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
     }
     assert!(py["max_sum_error"].as_f64().unwrap() < 1e-5, "{py}");
     assert_eq!(py["score_lengths"], serde_json::json!([4]));
+    assert_eq!(py["margin_lengths"], serde_json::json!([4]));
+    // The oracle's label is by definition a best move: no regret, closed or open loop (its
+    // label and the regret come from one prediction model).
+    for mode in ["closed_loop", "open_loop"] {
+        let max = py["policies"][format!("oracle/{mode}")]["regret_mm_max"]
+            .as_f64()
+            .unwrap();
+        assert!(max <= 1e-6, "{mode}: oracle regret {max}");
+    }
+
     let closed_frames: u64 = policies
         .values()
         .map(|p| p["classification"]["frames"].as_u64().unwrap())
@@ -278,6 +352,24 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
             "{name}: {rec} vs {k}"
         );
         assert_eq!(rec["terminated"], k["episodes_lost"], "{name}");
+        // Regret and the near-optimal block recomputed from the rows.
+        assert_eq!(rec["regret_is_the_chosen_actions"], true, "{name}");
+        assert!(
+            close(
+                rec["regret_mm_mean"].as_f64().unwrap(),
+                c["regret_mm_mean"].as_f64().unwrap()
+            ),
+            "{name}"
+        );
+        assert!(
+            close(
+                rec["near_optimal_accuracy"].as_f64().unwrap(),
+                pm["classification_near_optimal"]["accuracy"]
+                    .as_f64()
+                    .unwrap()
+            ),
+            "{name}"
+        );
         let has_q = name == "dqn" || name == "tabular";
         assert_eq!(rec["q_values_null"], !has_q, "{name}");
     }

@@ -1,8 +1,9 @@
 //! Checks that combine fields of one stage: the split arithmetic, the eye's wall against its
-//! radius, the marker against the shaft, the workspace against the retina, and each evaluated
-//! policy's model and gain against its kind.
+//! radius, the marker against the shaft, the workspace against the retina, each evaluated
+//! policy's model and gain against its kind, and the near-optimal epsilon against the action
+//! step of the scene an evaluate stage reads.
 
-use super::super::config::{EvaluateConfig, PolicyKind, SimulateConfig};
+use super::super::config::{EvaluateConfig, PolicyKind, SimulateConfig, StageConfig};
 use super::super::error::ErrorKind;
 use super::super::path::FieldPath;
 use super::super::positions::PositionMap;
@@ -11,7 +12,7 @@ use super::super::split::split_counts;
 use super::{is_safe_name, show_json, At, Issue};
 use crate::dataset::record::Split;
 use serde_json::Value as Json;
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 
 /// Cross-field limits of a simulate stage. Each runs only when the fields it combines passed
 /// their own rules (`failed` holds the paths of those that did not), so that one mistake gives
@@ -181,5 +182,36 @@ pub(super) fn check_policies(e: &EvaluateConfig, base: &FieldPath, out: &mut Vec
                 ));
             }
         }
+    }
+}
+
+/// An evaluate stage's `near_optimal_epsilon_mm` below its scene's action step (at a whole step
+/// every move but the worst would count as near-optimal). Skipped when the field failed its own
+/// rule or the first input is not a simulate stage (a graph error of its own).
+pub(super) fn check_epsilon(
+    e: &EvaluateConfig,
+    stages: &BTreeMap<String, StageConfig>,
+    base: &FieldPath,
+    failed: &BTreeSet<FieldPath>,
+    out: &mut Vec<Issue>,
+) {
+    let path = base.key("near_optimal_epsilon_mm");
+    if failed.contains(&path) {
+        return;
+    }
+    let Some((sim, StageConfig::Simulate(s))) =
+        e.inputs.first().and_then(|n| stages.get(n).map(|s| (n, s)))
+    else {
+        return;
+    };
+    let step = s.microscope.action_step_mm;
+    if step.is_finite() && e.near_optimal_epsilon_mm >= step {
+        out.push(Issue::value(
+            path,
+            format!(
+                "expected a number >= 0 and < the action step of {sim} (microscope.action_step_mm = {step}), got {}",
+                e.near_optimal_epsilon_mm
+            ),
+        ));
     }
 }

@@ -216,6 +216,8 @@ pub(crate) const RULES: &[FieldRule] = &[
     int(Evaluate, "bootstrap_resamples", 1, Some(1_000_000)),
     num(Evaluate, "unambiguous_min_error_mm", Incl(0.0), Free),
     num(Evaluate, "unambiguous_axis_ratio", Incl(1.0), Free),
+    // Below the action step too: a cross-field check with the scene (`cross::check_epsilon`).
+    num(Evaluate, "near_optimal_epsilon_mm", Incl(0.0), Free),
     int(Report, "sample_frames", 0, Some(64)),
 ];
 

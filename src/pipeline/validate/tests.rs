@@ -226,3 +226,35 @@ fn oversized_counts_rates_and_names_are_rejected_before_any_work() {
     let (config, map) = parse(&MINIMAL.replacen("name: t\n", &format!("name: {ok}\n"), 1));
     assert_eq!(check(&config, &map), vec![]);
 }
+
+#[test]
+fn the_near_optimal_epsilon_is_finite_non_negative_and_below_the_action_step() {
+    let with = |eps: &str| {
+        let text = MINIMAL.replace(
+            "    episodes: 2\n",
+            &format!("    episodes: 2\n    near_optimal_epsilon_mm: {eps}\n"),
+        );
+        let (config, map) = parse(&text);
+        check(&config, &map)
+            .into_iter()
+            .map(|i| format!("{}: {}", i.path, i.message))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(with("0"), Vec::<String>::new());
+    assert_eq!(with("0.29"), Vec::<String>::new());
+    for bad in ["-0.01", ".nan", ".inf"] {
+        let got = with(bad);
+        assert_eq!(got.len(), 1, "{bad}: {got:?}");
+        assert!(
+            got[0].starts_with("stages.ev.near_optimal_epsilon_mm: expected a number >= 0"),
+            "{got:?}"
+        );
+    }
+    // The default scene's action step is 0.3 mm.
+    let got = with("0.3");
+    assert_eq!(got.len(), 1, "{got:?}");
+    assert!(
+        got[0].contains("< the action step of sim (microscope.action_step_mm = 0.3), got 0.3"),
+        "{got:?}"
+    );
+}
