@@ -11,7 +11,8 @@
 //! - macro means run over the actions that occur as a label or as a prediction (sklearn's
 //!   `labels=None`); weighted means weight each action by its support (label count);
 //! - ROC points are one per distinct score threshold (ties form one step), collinear points
-//!   dropped (`drop_intermediate=True`), starting at (0, 0); AUC is the trapezoidal area under
+//!   dropped as `roc_curve(drop_intermediate=True)` drops them (on the threshold points, before
+//!   (0, 0) is prepended), starting at (0, 0); AUC is the trapezoidal area under
 //!   the full curve, which equals the Mann-Whitney probability that a positive outscores a
 //!   negative with ties counted half. AUC is undefined (None) for an action that is always or
 //!   never the label.
@@ -109,21 +110,29 @@ pub(crate) fn roc_curve(positive: &[bool], scores: &[f64]) -> Option<Roc> {
     if pos == 0 || neg == 0 {
         return None;
     }
-    let mut pts = vec![(0u64, 0u64)];
-    pts.extend(threshold_counts(positive, scores));
-    // Keep the ends and every point where the curve turns (sklearn's drop_intermediate).
-    let keep: Vec<(u64, u64)> = (0..pts.len())
-        .filter(|&i| {
-            if i == 0 || i + 1 == pts.len() {
-                return true;
-            }
-            let d2 = |f: fn(&(u64, u64)) -> u64| {
-                f(&pts[i + 1]) as i64 - 2 * f(&pts[i]) as i64 + f(&pts[i - 1]) as i64
-            };
-            d2(|p| p.0) != 0 || d2(|p| p.1) != 0
-        })
-        .map(|i| pts[i])
-        .collect();
+    // scikit-learn's `drop_intermediate`: among the threshold points (before the (0, 0) start
+    // is prepended, and only when there are more than two), keep the first, the last and every
+    // point where the curve turns. So the first threshold point stays even when it is collinear
+    // with (0, 0) and the next.
+    let pts = threshold_counts(positive, scores);
+    let mut keep: Vec<(u64, u64)> = vec![(0, 0)];
+    if pts.len() > 2 {
+        keep.extend(
+            (0..pts.len())
+                .filter(|&i| {
+                    if i == 0 || i + 1 == pts.len() {
+                        return true;
+                    }
+                    let d2 = |f: fn(&(u64, u64)) -> u64| {
+                        f(&pts[i + 1]) as i64 - 2 * f(&pts[i]) as i64 + f(&pts[i - 1]) as i64
+                    };
+                    d2(|p| p.0) != 0 || d2(|p| p.1) != 0
+                })
+                .map(|i| pts[i]),
+        );
+    } else {
+        keep.extend(pts);
+    }
     Some(Roc {
         fpr: keep.iter().map(|p| p.0 as f64 / neg as f64).collect(),
         tpr: keep.iter().map(|p| p.1 as f64 / pos as f64).collect(),
@@ -320,6 +329,55 @@ mod tests {
         assert_eq!(roc.fpr, [0.0, 0.0, 0.5, 0.5, 1.0]);
         assert_eq!(roc.tpr, [0.0, 0.5, 0.5, 1.0, 1.0]);
         assert!(close(auc(&positive, &scores).unwrap(), 0.75));
+    }
+
+    #[test]
+    fn roc_points_match_sklearns_drop_intermediate() {
+        // Each case as scikit-learn 1.9.1 gives it, roc_curve(y, s) with drop_intermediate=True.
+        let cases: [(&[bool], &[f64], &[f64], &[f64]); 5] = [
+            // The first threshold point (0, 0.5) is collinear with (0, 0) and (0, 1) but kept:
+            // sklearn drops only among the threshold points, before prepending (0, 0).
+            (
+                &[true, true, false, false, false],
+                &[0.9, 0.8, 0.5, 0.4, 0.1],
+                &[0.0, 0.0, 0.0, 1.0],
+                &[0.0, 0.5, 1.0, 1.0],
+            ),
+            (
+                &[true, true, false, true, false],
+                &[0.9, 0.9, 0.5, 0.5, 0.1],
+                &[0.0, 0.0, 0.5, 1.0],
+                &[0.0, 2.0 / 3.0, 1.0, 1.0],
+            ),
+            // Two threshold points: nothing is dropped.
+            (
+                &[true, false, false],
+                &[0.7, 0.2, 0.2],
+                &[0.0, 0.0, 1.0],
+                &[0.0, 1.0, 1.0],
+            ),
+            // A straight run of negatives in the middle loses its inner points.
+            (
+                &[true, false, false, false, true, false],
+                &[0.9, 0.8, 0.7, 0.6, 0.5, 0.4],
+                &[0.0, 0.0, 0.75, 0.75, 1.0],
+                &[0.0, 0.5, 0.5, 1.0, 1.0],
+            ),
+            (
+                &[false, true, false, true],
+                &[0.1, 0.4, 0.35, 0.8],
+                &[0.0, 0.0, 0.0, 1.0],
+                &[0.0, 0.5, 1.0, 1.0],
+            ),
+        ];
+        for (positive, scores, fpr, tpr) in cases {
+            let roc = roc_curve(positive, scores).unwrap();
+            assert_eq!(
+                (roc.fpr.as_slice(), roc.tpr.as_slice()),
+                (fpr, tpr),
+                "{scores:?}"
+            );
+        }
     }
 
     #[test]

@@ -90,6 +90,41 @@ for p in sorted(set(d["policy"])):
 print(json.dumps(out))
 "#;
 
+/// Recomputes every ROC curve, AUC and macro P/R/F1 of `metrics.json` with scikit-learn from
+/// `predictions.parquet` (labels and margins) and prints the mismatches as JSON.
+const SKLEARN: &str = r#"
+import json, sys
+import numpy as np, pyarrow.parquet as pq
+from sklearn.metrics import roc_curve, roc_auc_score, precision_recall_fscore_support
+d = pq.read_table(sys.argv[1]).to_pydict()
+m = json.load(open(sys.argv[2]))
+actions = m["actions"]
+bad, checked = [], 0
+for mode, root in [("closed_loop", "policies"), ("open_loop", "open_loop")]:
+    for p, block in m[root].items():
+        c = block["classification"]
+        idx = [i for i in range(len(d["policy"])) if d["policy"][i] == p and d["mode"][i] == mode]
+        y = np.array([d["label"][i] for i in idx]); a = np.array([d["action"][i] for i in idx])
+        s = np.array([d["margins"][i] for i in idx], dtype=np.float64)
+        for k, name in enumerate(actions):
+            pos = y == k
+            roc = c["roc"][name]
+            if pos.all() or not pos.any():
+                if roc is not None: bad.append([mode, p, name, "roc should be null"])
+                continue
+            fpr, tpr, _ = roc_curve(pos, s[:, k])
+            checked += 1
+            if len(fpr) != len(roc["fpr"]) or not (np.allclose(fpr, roc["fpr"]) and np.allclose(tpr, roc["tpr"])):
+                bad.append([mode, p, name, list(fpr), roc["fpr"], list(tpr), roc["tpr"]])
+            auc = roc_auc_score(pos, s[:, k])
+            if abs(auc - c["per_action"][name]["auc"]) > 1e-9:
+                bad.append([mode, p, name, "auc", auc, c["per_action"][name]["auc"]])
+        pr, rc, f1, _ = precision_recall_fscore_support(y, a, average="macro", zero_division=0)
+        for key, v in [("precision_macro", pr), ("recall_macro", rc), ("f1_macro", f1)]:
+            if abs(v - c[key]) > 1e-9: bad.append([mode, p, key, v, c[key]])
+print(json.dumps({"bad": bad, "checked": checked}))
+"#;
+
 fn metrics(root: &std::path::Path) -> (Value, String) {
     let text = std::fs::read_to_string(root.join("datasets/evtiny/evaluate/metrics.json")).unwrap();
     (serde_json::from_str(&text).unwrap(), text)
@@ -314,6 +349,31 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
     assert!(py["max_sum_error"].as_f64().unwrap() < 1e-5, "{py}");
     assert_eq!(py["score_lengths"], serde_json::json!([4]));
     assert_eq!(py["margin_lengths"], serde_json::json!([4]));
+    // scikit-learn agrees on every ROC curve, AUC and macro P/R/F1 (FOVEA_PYTHON's venv has it;
+    // `make test` sets it).
+    match std::env::var_os("FOVEA_PYTHON") {
+        None => eprintln!(
+            "skipping the scikit-learn cross-check of ROC, AUC and P/R/F1: FOVEA_PYTHON is not set (make test sets it)"
+        ),
+        Some(python) => {
+            let script = a.join("sklearn_check.py");
+            std::fs::write(&script, SKLEARN).unwrap();
+            let out = Command::new(python)
+                .arg(&script)
+                .arg(a.join("datasets/evtiny/evaluate/predictions.parquet"))
+                .arg(a.join("datasets/evtiny/evaluate/metrics.json"))
+                .output()
+                .unwrap();
+            assert!(
+                out.status.success(),
+                "{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            let check: Value = serde_json::from_slice(&out.stdout).unwrap();
+            assert_eq!(check["bad"], serde_json::json!([]), "{check}");
+            assert!(check["checked"].as_u64().unwrap() > 10, "{check}");
+        }
+    }
     // The oracle's label is by definition a best move: no regret, closed or open loop (its
     // label and the regret come from one prediction model).
     for mode in ["closed_loop", "open_loop"] {
