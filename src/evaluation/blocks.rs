@@ -152,10 +152,10 @@ impl Prepared {
         let ratio = |a: u64, b: u64| if b == 0 { 0.0 } else { a as f64 / b as f64 };
         let mut prf = Vec::with_capacity(n);
         let mut aucs = Vec::new();
-        for k in 0..n {
-            let support: u64 = m[k].iter().sum();
-            let predicted: u64 = (0..n).map(|l| m[l][k]).sum();
-            let (p, r) = (ratio(m[k][k], predicted), ratio(m[k][k], support));
+        for (k, row) in m.iter().enumerate() {
+            let support: u64 = row.iter().sum();
+            let predicted: u64 = m.iter().map(|l| l[k]).sum();
+            let (p, r) = (ratio(row[k], predicted), ratio(row[k], support));
             let f = if p + r > 0.0 {
                 2.0 * p * r / (p + r)
             } else {

@@ -334,7 +334,8 @@ mod tests {
     #[test]
     fn roc_points_match_sklearns_drop_intermediate() {
         // Each case as scikit-learn 1.9.1 gives it, roc_curve(y, s) with drop_intermediate=True.
-        let cases: [(&[bool], &[f64], &[f64], &[f64]); 5] = [
+        type Case<'a> = (&'a [bool], &'a [f64], &'a [f64], &'a [f64]);
+        let cases: [Case; 5] = [
             // The first threshold point (0, 0.5) is collinear with (0, 0) and (0, 1) but kept:
             // sklearn drops only among the threshold points, before prepending (0, 0).
             (

@@ -142,6 +142,28 @@ pub(crate) fn with_bins(
     Ok(out)
 }
 
+/// `df` with a column `a_<k>` per column `cols[k]`: that value minus the row's mean over `cols`
+/// (an action's advantage when `cols` are its Q-values); null where any of the row's is null.
+pub(crate) fn with_advantages(df: &DataFrame, cols: &[String]) -> PolarsResult<DataFrame> {
+    let values: Vec<Vec<Option<f64>>> = cols
+        .iter()
+        .map(|c| floats(df, c))
+        .collect::<PolarsResult<_>>()?;
+    let mut out = df.clone();
+    for k in 0..cols.len() {
+        let adv: Vec<Option<f64>> = (0..df.height())
+            .map(|i| {
+                let row: Option<Vec<f64>> = values.iter().map(|v| v[i]).collect();
+                let row = row?;
+                let mean = row.iter().sum::<f64>() / row.len() as f64;
+                Some(row[k] - mean)
+            })
+            .collect();
+        out.with_column(Column::new(format!("a_{k}").into(), adv))?;
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

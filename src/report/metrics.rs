@@ -103,7 +103,7 @@ impl Metrics {
 }
 
 /// Sub-trees of `metrics.json` that hold metrics (the rest is provenance).
-const METRIC_ROOTS: [&str; 3] = ["policies", "open_loop", "test_scenes"];
+const METRIC_ROOTS: [&str; 4] = ["policies", "open_loop", "test_scenes", "paired_differences"];
 
 /// Keys whose values are not single metrics: curves, matrices, intervals (shown beside their
 /// metric), and text.

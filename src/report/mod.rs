@@ -96,13 +96,24 @@ fn at_a_glance(raw: &Json, policy: &str) -> Vec<String> {
             "classification.accuracy",
             "accuracy against the oracle label",
         ),
+        (
+            "classification_near_optimal.accuracy",
+            "accuracy with near-optimal moves counted correct",
+        ),
         ("classification.f1_macro", "macro F1"),
         ("classification.auc_macro", "macro AUC"),
+        (
+            "classification.regret_mm_mean",
+            "mean one-step regret of the chosen moves, mm",
+        ),
         (
             "control.in_view_fraction",
             "share of steps with the marker in view",
         ),
-        ("control.centring_error_mm_mean", "mean centring error, mm"),
+        (
+            "control.centring_error_mm_budget_mean",
+            "mean centring error over the whole step budget, mm",
+        ),
         (
             "control.episodes_lost",
             "test episodes in which the marker was lost",
@@ -192,25 +203,20 @@ pub(crate) fn build(
             blocks.push(Block::List(glance));
         }
     }
-    blocks.extend(figures::evaluation::bar_table(&m, &raw, primary.as_deref()));
-    blocks.extend(figures::evaluation::tables(&m, &raw));
+    // Results first: the paper's figures beside ours and the headline figures, then the compact
+    // main tables; the full metric tables after the figures.
     blocks.extend(figures::evaluation::paper_table(&m, primary.as_deref()));
-    if !m.definitions.is_empty() {
-        blocks.push(Block::Heading(2, "Metric definitions".into()));
-        blocks.push(Block::List(
-            m.definitions
-                .iter()
-                .map(|(k, d)| format!("{k}: {d}"))
-                .collect(),
-        ));
-    }
+    blocks.push(figures::evaluation::bars(&m)?);
+    blocks.extend(figures::evaluation::epsilon_figures(&m, &raw)?);
+    blocks.extend(figures::evaluation::main_tables(&m, &raw));
+    blocks.extend(figures::evaluation::bar_table(&m, &raw, primary.as_deref()));
     blocks.push(Block::Heading(2, "Test-set classification".into()));
+    blocks.extend(figures::evaluation::figures(&m, primary.as_deref())?);
     blocks.extend(figures::evaluation::per_action_table(
         &m,
         &raw,
         primary.as_deref(),
     ));
-    blocks.extend(figures::evaluation::figures(&m, primary.as_deref())?);
     blocks.push(Block::Heading(2, "Behaviour on the test scenes".into()));
     match (&predictions, &primary) {
         (Some(df), Some(p)) => blocks.extend(figures::behaviour::figures(df, p, &m.actions)?),
@@ -238,6 +244,32 @@ pub(crate) fn build(
     blocks.push(Block::Heading(2, "Training".into()));
     blocks.extend(figures::training::curves(&logs)?);
     blocks.extend(figures::training::early_late(&logs, &m.actions)?);
+    blocks.extend(figures::evaluation::tables(&m, &raw));
+    if !m.definitions.is_empty() {
+        blocks.push(Block::Heading(2, "Metric definitions".into()));
+        let mut defs = Vec::new();
+        if let Some(l) = &m.label {
+            defs.push(format!("label: {l}"));
+        }
+        defs.push(format!("averaging: {}", figures::evaluation::AVERAGING));
+        let flat = metrics::flatten(&raw);
+        let tolerance = flat
+            .iter()
+            .find(|(k, _)| k.ends_with(".control.tolerance_mm"))
+            .and_then(|(_, v)| *v);
+        if let Some(t) = tolerance {
+            defs.push(format!("tolerance: the marker counts as centred within {t} mm of the field-of-view centre (retina plane)"));
+        }
+        if let Some(e) = raw
+            .get("near_optimal")
+            .and_then(|n| n.get("epsilon_mm"))
+            .and_then(Json::as_f64)
+        {
+            defs.push(format!("epsilon: a move counts as near-optimal within {e} mm ({} um) of the best move's predicted distance, fixed before the run", e * 1000.0));
+        }
+        defs.extend(m.definitions.iter().map(|(k, d)| format!("{k}: {d}")));
+        blocks.push(Block::List(defs));
+    }
     blocks.extend(provenance::blocks(pipeline, sources, &raw)?);
 
     let doc = Document {

@@ -41,6 +41,10 @@ pub(crate) fn register_font() -> Result<()> {
     }
 }
 
+/// Grid lines: faint, so the data stands out (the minor lines fainter still).
+const GRID: RGBColor = RGBColor(226, 226, 226);
+const LIGHT_GRID: RGBColor = RGBColor(244, 244, 244);
+
 /// Chart size, pixels.
 pub(crate) const WIDTH: u32 = 760;
 pub(crate) const HEIGHT: u32 = 440;
@@ -197,7 +201,9 @@ pub(crate) fn line_chart(axes: &Axes, series: &[Series], steps: bool) -> Result<
         let names = &axes.y_names;
         let y_fmt = |y: &f64| y_tick(names, *y);
         let mut mesh = chart.configure_mesh();
-        mesh.x_desc(&axes.x)
+        mesh.light_line_style(LIGHT_GRID)
+            .bold_line_style(GRID)
+            .x_desc(&axes.x)
             .y_desc(&axes.y)
             .label_style(label_style())
             .axis_desc_style(label_style());
@@ -292,6 +298,8 @@ pub(crate) fn scatter(axes: &Axes, groups: &[Series]) -> Result<Vec<u8>> {
             .map_err(pe)?;
         chart
             .configure_mesh()
+            .light_line_style(LIGHT_GRID)
+            .bold_line_style(GRID)
             .x_desc(&axes.x)
             .y_desc(&axes.y)
             .label_style(label_style())
@@ -355,6 +363,8 @@ pub(crate) fn bars(
         chart
             .configure_mesh()
             .disable_x_mesh()
+            .light_line_style(LIGHT_GRID)
+            .bold_line_style(GRID)
             .x_labels(categories.len() * 2 + 1)
             .x_label_formatter(&|x| fmt(x))
             .x_desc(&axes.x)
@@ -427,12 +437,58 @@ fn shade(v: Option<f64>, lo: f64, hi: f64) -> RGBColor {
     RGBColor(mix(247, 8), mix(251, 48), mix(255, 107))
 }
 
+/// Blue (negative) through white (0) to red (positive), by the value's position in
+/// `[-reach, reach]`; grey for a missing cell.
+fn diverge(v: Option<f64>, reach: f64) -> RGBColor {
+    let Some(v) = v.filter(|v| v.is_finite()) else {
+        return RGBColor(220, 220, 220);
+    };
+    let t = if reach > 0.0 {
+        (v / reach).clamp(-1.0, 1.0)
+    } else {
+        0.0
+    };
+    let mix = |a: u8, b: u8, t: f64| (a as f64 + (b as f64 - a as f64) * t).round() as u8;
+    let white = (247, 247, 247);
+    let end = if t < 0.0 {
+        (33, 102, 172)
+    } else {
+        (178, 24, 43)
+    };
+    let t = t.abs();
+    RGBColor(
+        mix(white.0, end.0, t),
+        mix(white.1, end.1, t),
+        mix(white.2, end.2, t),
+    )
+}
+
+/// How a heatmap maps values to colours.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum ColourScale {
+    /// White to blue from the smallest value to the largest (counts, means).
+    Sequential,
+    /// Blue-white-red, symmetric about 0 (signed values such as advantages).
+    Diverging,
+}
+
 /// Heatmap panels side by side under one title, sharing one colour scale (so panels compare).
 pub(crate) fn heatmaps(
     title: &str,
     panels: &[HeatPanel],
     width: u32,
     height: u32,
+) -> Result<Vec<u8>> {
+    heatmaps_scaled(title, panels, width, height, ColourScale::Sequential)
+}
+
+/// [`heatmaps`] with a chosen colour scale.
+pub(crate) fn heatmaps_scaled(
+    title: &str,
+    panels: &[HeatPanel],
+    width: u32,
+    height: u32,
+    scale: ColourScale,
 ) -> Result<Vec<u8>> {
     let all = panels
         .iter()
@@ -441,12 +497,20 @@ pub(crate) fn heatmaps(
     let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), v| {
         (l.min(v), h.max(v))
     });
+    let (lo, hi) = match scale {
+        ColourScale::Sequential => (lo, hi),
+        // Symmetric about 0, so white is 0 on every panel.
+        ColourScale::Diverging => {
+            let reach = lo.abs().max(hi.abs());
+            (-reach, reach)
+        }
+    };
     canvas(width, height, |root| {
         root.fill(&WHITE).map_err(pe)?;
         let body = root.titled(title, caption_style()).map_err(pe)?;
         let areas = body.split_evenly((1, panels.len().max(1)));
         for (panel, area) in panels.iter().zip(areas.iter()) {
-            heat_panel(area, panel, lo, hi)?;
+            heat_panel(area, panel, lo, hi, scale)?;
         }
         Ok(())
     })
@@ -457,7 +521,12 @@ fn heat_panel(
     p: &HeatPanel,
     lo: f64,
     hi: f64,
+    scale: ColourScale,
 ) -> Result<()> {
+    let colour_of = |v: Option<f64>| match scale {
+        ColourScale::Sequential => shade(v, lo, hi),
+        ColourScale::Diverging => diverge(v, hi),
+    };
     let (nc, nr) = (p.columns.len().max(1) as f64, p.rows.len().max(1) as f64);
     let cols = p.columns.clone();
     let rows = p.rows.clone();
@@ -494,12 +563,15 @@ fn heat_panel(
             chart
                 .draw_series(std::iter::once(Rectangle::new(
                     [(x0, y1 - 1.0), (x0 + 1.0, y1)],
-                    shade(*v, lo, hi).filled(),
+                    colour_of(*v).filled(),
                 )))
                 .map_err(pe)?;
             if p.annotate {
                 if let Some(v) = v {
-                    let dark = hi > lo && (v - lo) / (hi - lo) > 0.55;
+                    let dark = match scale {
+                        ColourScale::Sequential => hi > lo && (v - lo) / (hi - lo) > 0.55,
+                        ColourScale::Diverging => hi > 0.0 && v.abs() / hi > 0.55,
+                    };
                     let ink = if dark { WHITE } else { BLACK };
                     let text = if v.fract() == 0.0 && v.abs() < 1e9 {
                         format!("{v:.0}")

@@ -10,7 +10,7 @@ use fovea::report::doc::without_timing;
 use std::path::Path;
 use std::process::Command;
 
-const FIGURES: [&str; 18] = [
+const FIGURES: [&str; 20] = [
     "fig08_accuracy.png",
     "fig09_loss.png",
     "fig10_confusion.png",
@@ -24,6 +24,8 @@ const FIGURES: [&str; 18] = [
     "fig17a_state_histogram.png",
     "fig17b_action_histogram.png",
     "fig18_q_heatmap.png",
+    "fig_accuracy_vs_epsilon.png",
+    "fig_accuracy_vs_epsilon_open_loop.png",
     "fig19a_states_early_late.png",
     "fig19b_actions_early_late.png",
     "frames_strip.png",
@@ -68,6 +70,30 @@ fn report_is_complete_reproducible_and_owned() {
             "report.md links {f}"
         );
     }
+    // For the reader: results first (the paper's table, the headline figures, the main table),
+    // the full tables after the figures; no project-internal references; what each
+    // classification block is measured on, and the definitions with tolerance and epsilon.
+    let at = |needle: &str| {
+        md.find(needle)
+            .unwrap_or_else(|| panic!("report.md lacks {needle:?}"))
+    };
+    assert!(at("The paper's reported figures beside ours") < at("Main results"));
+    assert!(at("fig11_metrics.png") < at("Main results"));
+    assert!(at("fig_accuracy_vs_epsilon.png") < at("Main results"));
+    assert!(at("Main results") < at("fig10_confusion.png"));
+    assert!(at("fig18_q_heatmap.png") < at("## All metrics"));
+    assert!(at("## All metrics") < at("## Metric definitions"));
+    assert!(
+        !md.to_lowercase().contains("issue "),
+        "an internal reference"
+    );
+    at("each policy is scored on the states it visited itself");
+    at("that is the like-for-like comparison");
+    at("dqn vs oracle");
+    at("- tolerance: the marker counts as centred within 0.5 mm");
+    at("- epsilon: a move counts as near-optimal within 0.01 mm");
+    at("- averaging: ");
+    at("q_k - max over j != k of q_j");
     // metrics.json is the evaluate stage's, byte for byte, and the tables show its numbers.
     let metrics = read(&a.join("datasets/rtiny/evaluate/metrics.json"));
     assert_eq!(read(&ra.join("metrics.json")), metrics);
@@ -76,7 +102,7 @@ fn report_is_complete_reproducible_and_owned() {
         .as_f64()
         .unwrap();
     assert!(
-        md.contains(&format!("| classification.accuracy | {acc:.3} |")),
+        md.contains(&format!("| classification.accuracy | {acc:.3} [")),
         "{md}"
     );
     assert!(

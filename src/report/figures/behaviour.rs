@@ -1,6 +1,8 @@
 //! Closed-loop behaviour of the shown policy on the test scenes, from `predictions.parquet`:
 //! states and actions over one episode (paper Fig. 14), the state-action scatter (16), state
-//! and action histograms (17) and the Q-value heatmap over state bins and actions (18).
+//! and action histograms (17) and the advantage heatmap over state bins and actions (18: each
+//! action's Q-value minus the state's mean Q-value, since the state's value dominates raw
+//! Q-values and makes every action's panel look alike).
 
 use super::super::aggregate;
 use super::super::doc::Block;
@@ -23,7 +25,7 @@ pub(crate) fn figures(
     const F14: &str = "Fig. 14: states and actions over time";
     const F16: &str = "Fig. 16: state-action scatter";
     const F17: &str = "Fig. 17: state and action histograms";
-    const F18: &str = "Fig. 18: Q-value heatmap";
+    const F18: &str = "Fig. 18: advantage heatmap";
     let rows = aggregate::where_str(predictions, "mode", "closed_loop")?;
     let rows = aggregate::where_str(&rows, "policy", policy)?;
     if rows.height() == 0 {
@@ -209,10 +211,12 @@ pub(crate) fn figures(
         .flatten()
         .fold(0.0f64, |m, v| m.max(v.abs()))
         .max(1e-6);
-    let binned = aggregate::with_bins(&rows, "offset_x_mm", "bx", -reach, reach, Q_BINS)?;
+    let with_adv = aggregate::with_advantages(&rows, &q_cols)?;
+    let binned = aggregate::with_bins(&with_adv, "offset_x_mm", "bx", -reach, reach, Q_BINS)?;
     let binned = aggregate::with_bins(&binned, "offset_y_mm", "by", -reach, reach, Q_BINS)?;
-    let q_refs: Vec<&str> = q_cols.iter().map(String::as_str).collect();
-    let means = aggregate::means(&binned, &["bx", "by"], &q_refs)?;
+    let a_cols: Vec<String> = (0..actions.len()).map(|a| format!("a_{a}")).collect();
+    let a_refs: Vec<&str> = a_cols.iter().map(String::as_str).collect();
+    let means = aggregate::means(&binned, &["bx", "by"], &a_refs)?;
     let w = 2.0 * reach / Q_BINS as f64;
     let centre = |b: usize| format!("{:.2}", -reach + (b as f64 + 0.5) * w);
     let ticks: Vec<String> = (0..Q_BINS).map(centre).collect();
@@ -238,8 +242,8 @@ pub(crate) fn figures(
     out.push(figure(
         "fig18_q_heatmap.png",
         F18,
-        format!("Mean Q-value of each action (panels) over the test steps whose marker offset falls in each of {Q_BINS} x {Q_BINS} bins (retina plane, mm; grey: no step there), {policy} in control; one colour scale for all panels."),
-        plot::heatmaps(&format!("Q-values over state bins, {policy}"), &panels, 300 * actions.len().max(1) as u32, 360),
+        format!("Mean advantage of each action (panels): its Q-value minus the mean of the state's Q-values, over the test steps whose marker offset falls in each of {Q_BINS} x {Q_BINS} bins (retina plane, mm; grey: no step there), {policy} in control. Red: better than the state's average action, blue: worse; one colour scale, symmetric about 0, for all panels. The greedy action is the reddest panel at a cell."),
+        plot::heatmaps_scaled(&format!("Advantage (Q minus the state's mean Q) over state bins, {policy}"), &panels, 300 * actions.len().max(1) as u32, 360, plot::ColourScale::Diverging),
     )?);
     Ok(out)
 }

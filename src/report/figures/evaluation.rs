@@ -31,7 +31,10 @@ fn value(c: &Classification, key: &str) -> Option<f64> {
     }
 }
 
-/// Figs 10, 11 and 15 for the `primary` policy.
+/// How the macro and weighted means average, for the report's definitions.
+pub(crate) const AVERAGING: &str = "precision, recall and F1 are computed per action, one action against the rest; macro means are unweighted over the actions that occur as a label or a choice, weighted means weight each action by its support (frames labelled with it); AUC is per action, one against the rest, ranked by the action's margin (its Q-value minus the best other action's), and auc_macro averages the defined ones. Intervals are 95% percentile-bootstrap intervals resampling whole episodes.";
+
+/// Figs 10 and 15 for the `primary` policy.
 pub(crate) fn figures(m: &Metrics, primary: Option<&str>) -> Result<Vec<Block>, ReportError> {
     let mut out = Vec::new();
     const F10: &str = "Fig. 10: confusion matrix";
@@ -62,7 +65,6 @@ pub(crate) fn figures(m: &Metrics, primary: Option<&str>) -> Result<Vec<Block>, 
             "metrics.json has no confusion matrix for the policy shown",
         )),
     }
-    out.push(bars(m)?);
     match closed {
         Some((p, c)) if c.roc.values().any(Option::is_some) => {
             let mut series: Vec<Series> = m
@@ -117,7 +119,7 @@ fn confusion_panel(title: &str, c: &Classification, actions: &[String]) -> HeatP
 }
 
 /// Fig. 11: the paper's metrics for every policy (closed loop) and the paper's values.
-fn bars(m: &Metrics) -> Result<Block, ReportError> {
+pub(crate) fn bars(m: &Metrics) -> Result<Block, ReportError> {
     let cats: Vec<String> = PAPER.iter().map(|p| p.1.to_string()).collect();
     let mut series: Vec<(String, Vec<Option<f64>>)> = m
         .policies
@@ -152,10 +154,7 @@ fn bars(m: &Metrics) -> Result<Block, ReportError> {
 pub(crate) fn tables(m: &Metrics, raw: &Json) -> Vec<Block> {
     let flat = metrics::flatten(raw);
     let ints = metrics::integer_keys(raw);
-    let mut out = vec![Block::Heading(
-        2,
-        "Baselines on the held-out test scenes".into(),
-    )];
+    let mut out = vec![Block::Heading(2, "All metrics".into())];
     if let Some(l) = &m.label {
         out.push(Block::Para(format!("Label: {l}")));
     }
@@ -282,7 +281,7 @@ pub(crate) fn paper_table(m: &Metrics, primary: Option<&str>) -> Vec<Block> {
     ]
 }
 
-/// The acceptance bar issue 4 sets for the quick preset, checked for the `primary` policy:
+/// The project's acceptance bar for the quick preset, checked for the `primary` policy:
 /// accuracy, macro precision, recall, F1 and AUC at least 0.95, the marker in view on at least
 /// 99% of steps, and a mean centring error within 1.5 times the visual-servo controller's.
 pub(crate) fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<Block> {
@@ -348,7 +347,7 @@ pub(crate) fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<B
         ]),
     }
     vec![
-        Block::Heading(2, format!("Acceptance bar (issue 4), {p}")),
+        Block::Heading(2, format!("Acceptance bar, {p}")),
         Block::Para("The bar the project set for the quick preset, on the held-out test scenes (closed loop).".into()),
         Block::Table {
             header: ["criterion", "required", "measured", "met"].map(String::from).to_vec(),
@@ -396,4 +395,257 @@ pub(crate) fn per_action_table(m: &Metrics, raw: &Json, primary: Option<&str>) -
         out.push(Block::Table { header, rows });
     }
     out
+}
+
+/// A metric of a block as the tables print it, with its 95% interval from the block's `ci95`
+/// when there is one; "-" where the block or the metric is absent.
+fn cell(block: Option<&Json>, key: &str, scale: f64) -> String {
+    let Some(b) = block.filter(|b| !b.is_null()) else {
+        return "-".into();
+    };
+    let v = b.get(key);
+    let integer = v.is_some_and(|v| v.is_u64() || v.is_i64());
+    let x = v.and_then(Json::as_f64).map(|x| x * scale);
+    let mut out = metrics::show_as(x, integer);
+    if let Some([lo, hi]) = b
+        .get("ci95")
+        .and_then(|c| c.get(key))
+        .and_then(Json::as_array)
+        .and_then(|a| Some([a.first()?.as_f64()?, a.get(1)?.as_f64()?]))
+    {
+        out.push_str(&format!(
+            " [{}, {}]",
+            metrics::show(Some(lo * scale)),
+            metrics::show(Some(hi * scale))
+        ));
+    }
+    out
+}
+
+/// The near-optimal epsilon of the run, um, for headers ("10 um"); None if the file lacks it.
+fn epsilon_um(raw: &Json) -> Option<f64> {
+    raw.get("near_optimal")?
+        .get("epsilon_mm")?
+        .as_f64()
+        .map(|e| e * 1000.0)
+}
+
+/// What the closed- and open-loop classification figures are measured on, for the reader.
+pub(crate) const SCOPE_NOTE: &str = "Closed loop, each policy is scored on the states it visited itself: a policy that keeps the marker near the centre is scored mostly on frames near the centre, where the label is hardest, and another policy on other frames, so closed-loop classification figures do not compare like with like. The open-loop block labels the same frames for every policy (the render stage's test split, recorded under the behaviour policy): that is the like-for-like comparison of how well each policy reads the frame.";
+
+/// The compact main tables: per policy, the headline classification (strict and near-optimal)
+/// and control figures with their intervals, closed loop, then open loop.
+pub(crate) fn main_tables(m: &Metrics, raw: &Json) -> Vec<Block> {
+    let eps = epsilon_um(raw)
+        .map(|e| format!("{e:.0} um"))
+        .unwrap_or_else(|| "epsilon".into());
+    let block = |root: &str, p: &str, section: &str| -> Option<Json> {
+        raw.get(root)?.get(p)?.get(section).cloned()
+    };
+    let mut out = vec![Block::Heading(2, "Main results".into())];
+    let header: Vec<String> = [
+        "policy",
+        "accuracy",
+        &format!("accuracy within {eps}"),
+        "macro F1",
+        "macro AUC",
+        "mean regret, um",
+        "centring error, mm (whole budget)",
+        "within tolerance",
+        "episodes lost",
+    ]
+    .map(String::from)
+    .to_vec();
+    let rows: Vec<Vec<String>> = m
+        .policies
+        .iter()
+        .map(|(p, x)| {
+            let c = block("policies", p, "classification");
+            let n = block("policies", p, "classification_near_optimal");
+            let k = block("policies", p, "control");
+            vec![
+                format!("{p} ({})", x.kind),
+                cell(c.as_ref(), "accuracy", 1.0),
+                cell(n.as_ref(), "accuracy", 1.0),
+                cell(c.as_ref(), "f1_macro", 1.0),
+                cell(c.as_ref(), "auc_macro", 1.0),
+                cell(c.as_ref(), "regret_mm_mean", 1000.0),
+                cell(k.as_ref(), "centring_error_mm_budget_mean", 1.0),
+                cell(k.as_ref(), "within_tolerance_fraction", 1.0),
+                cell(k.as_ref(), "episodes_lost", 1.0),
+            ]
+        })
+        .collect();
+    out.push(Block::Para(format!("Closed loop on the held-out test scenes. Brackets: 95% bootstrap intervals over test episodes. Accuracy within {eps}: the chosen move's predicted distance within {eps} of the best move's. The centring error runs over the whole step budget: a step never played after the marker was lost counts at the error with which it was lost.")));
+    out.push(Block::Table { header, rows });
+    if !m.open_loop.is_empty() {
+        let header: Vec<String> = [
+            "policy",
+            "accuracy",
+            &format!("accuracy within {eps}"),
+            "macro F1",
+            "macro AUC",
+            "mean regret, um",
+        ]
+        .map(String::from)
+        .to_vec();
+        let rows = m
+            .open_loop
+            .keys()
+            .map(|p| {
+                let c = block("open_loop", p, "classification");
+                let n = block("open_loop", p, "classification_near_optimal");
+                vec![
+                    p.clone(),
+                    cell(c.as_ref(), "accuracy", 1.0),
+                    cell(n.as_ref(), "accuracy", 1.0),
+                    cell(c.as_ref(), "f1_macro", 1.0),
+                    cell(c.as_ref(), "auc_macro", 1.0),
+                    cell(c.as_ref(), "regret_mm_mean", 1000.0),
+                ]
+            })
+            .collect();
+        out.push(Block::Para("Open loop on the render stage's test frames (the same frames for every policy); intervals resample its episodes.".into()));
+        out.push(Block::Table { header, rows });
+    }
+    out.push(Block::Para(SCOPE_NOTE.into()));
+    out.extend(paired_table(raw));
+    out
+}
+
+/// Each learned policy minus each baseline, paired over the same resampled test scenes.
+fn paired_table(raw: &Json) -> Vec<Block> {
+    let Some(paired) = raw.get("paired_differences").and_then(Json::as_object) else {
+        return Vec::new();
+    };
+    let mut rows = Vec::new();
+    for (learned, versus) in paired {
+        let Some(versus) = versus.as_object() else {
+            continue;
+        };
+        for (baseline, metrics_of) in versus {
+            let pick = |key: &str, what: &str, ci: &str| -> String {
+                let Some(x) = metrics_of.get(key) else {
+                    return "-".into();
+                };
+                let mut out = metrics::show(x.get(what).and_then(Json::as_f64));
+                if let Some([lo, hi]) = x
+                    .get(ci)
+                    .and_then(Json::as_array)
+                    .and_then(|a| Some([a.first()?.as_f64()?, a.get(1)?.as_f64()?]))
+                {
+                    out.push_str(&format!(
+                        " [{}, {}]",
+                        metrics::show(Some(lo)),
+                        metrics::show(Some(hi))
+                    ));
+                }
+                out
+            };
+            rows.push(vec![
+                format!("{learned} vs {baseline}"),
+                pick("centring_error_mm_budget_mean", "difference", "ci95"),
+                pick("centring_error_mm_budget_mean", "ratio", "ratio_ci95"),
+                pick("within_tolerance_fraction", "difference", "ci95"),
+                pick("in_view_fraction", "difference", "ci95"),
+            ]);
+        }
+    }
+    if rows.is_empty() {
+        return Vec::new();
+    }
+    vec![
+        Block::Para("Paired comparisons: each learned policy minus each baseline, both measured on the same resampled sets of test scenes (95% paired bootstrap intervals in brackets). An interval that excludes 0 (or 1, for the ratio) is a difference the test scenes resolve.".into()),
+        Block::Table {
+            header: [
+                "comparison",
+                "centring error difference, mm",
+                "centring error ratio",
+                "within tolerance difference",
+                "in view difference",
+            ]
+            .map(String::from)
+            .to_vec(),
+            rows,
+        },
+    ]
+}
+
+/// The near-optimal accuracy of every policy as epsilon grows from 0 to half a pixel: closed
+/// loop, and open loop where the file has it (one figure each, so colours stay distinct).
+pub(crate) fn epsilon_figures(m: &Metrics, raw: &Json) -> Result<Vec<Block>, ReportError> {
+    const TITLE: &str = "Accuracy against epsilon";
+    let curves = |root: &str| -> Vec<Series> {
+        let Some(obj) = raw.get(root).and_then(Json::as_object) else {
+            return Vec::new();
+        };
+        obj.iter()
+            .filter_map(|(p, x)| {
+                let c = x.get("near_optimal_accuracy_by_epsilon")?;
+                let e = c.get("epsilon_mm")?.as_array()?;
+                let a = c.get("accuracy")?.as_array()?;
+                let points: Vec<(f64, f64)> = e
+                    .iter()
+                    .zip(a)
+                    .filter_map(|(e, a)| Some((e.as_f64()? * 1000.0, a.as_f64()?)))
+                    .collect();
+                let kind = m.policies.get(p).map(|x| x.kind.as_str()).unwrap_or("");
+                (!points.is_empty()).then(|| Series {
+                    name: format!("{p} ({kind})"),
+                    points,
+                })
+            })
+            .collect()
+    };
+    let half_px_um = raw
+        .get("near_optimal")
+        .and_then(|n| n.get("half_pixel_mm"))
+        .and_then(Json::as_f64)
+        .map(|x| x * 1000.0);
+    let eps = epsilon_um(raw)
+        .map(|e| format!(" The run's epsilon is {e:.0} um."))
+        .unwrap_or_default();
+    let mut out = Vec::new();
+    for (root, file, mode, on) in [
+        (
+            "policies",
+            "fig_accuracy_vs_epsilon.png",
+            "closed loop",
+            "each policy's own closed-loop test steps",
+        ),
+        (
+            "open_loop",
+            "fig_accuracy_vs_epsilon_open_loop.png",
+            "open loop",
+            "the render stage's test frames, the same for every policy",
+        ),
+    ] {
+        let series = curves(root);
+        if series.is_empty() {
+            if root == "policies" {
+                out.push(missing(
+                    TITLE,
+                    "metrics.json has no near_optimal_accuracy_by_epsilon (an evaluate stage of an older fovea)",
+                ));
+            }
+            continue;
+        }
+        let axes = Axes {
+            title: format!("Share of moves within epsilon of the best move, {mode}"),
+            x: "epsilon, um (retina plane)".into(),
+            y: "accuracy".into(),
+            y_range: Some((0.0, 1.02 + 0.07 * series.len() as f64)),
+            y_names: Vec::new(),
+        };
+        out.push(figure(
+            file,
+            &format!("{TITLE}, {mode}"),
+            format!(
+                "For each policy, the share of its moves whose predicted distance (the oracle's one-step prediction) is within epsilon of the best move's, from epsilon 0 (the strict label, up to exact ties) to half a pixel at the retina plane ({} um), on {on}.{eps}",
+                metrics::show(half_px_um)
+            ),
+            plot::line_chart(&axes, &series, false),
+        )?);
+    }
+    Ok(out)
 }
