@@ -1,7 +1,9 @@
 //! Classification metrics of a policy's actions against the oracle's labels, as the paper
 //! reports them (section 4, Figs 10, 11, 15): confusion matrix, accuracy, precision / recall /
 //! F1 per action with their macro and support-weighted means, and one-vs-rest ROC curves and
-//! AUC scored by the policy's per-action scores.
+//! AUC scored by the policy's per-action margins (`evaluation::margins`: scale- and
+//! shift-invariant, unlike a softmax); and the same with the near-optimal rule
+//! ([`classify_near_optimal`]).
 //!
 //! Conventions follow scikit-learn's defaults, so numbers can be checked against it:
 //! - a precision or recall whose denominator is 0 is 0 (`zero_division=0`), and so is F1 when
@@ -9,7 +11,8 @@
 //! - macro means run over the actions that occur as a label or as a prediction (sklearn's
 //!   `labels=None`); weighted means weight each action by its support (label count);
 //! - ROC points are one per distinct score threshold (ties form one step), collinear points
-//!   dropped (`drop_intermediate=True`), starting at (0, 0); AUC is the trapezoidal area under
+//!   dropped as `roc_curve(drop_intermediate=True)` drops them (on the threshold points, before
+//!   (0, 0) is prepended), starting at (0, 0); AUC is the trapezoidal area under
 //!   the full curve, which equals the Mann-Whitney probability that a positive outscores a
 //!   negative with ties counted half. AUC is undefined (None) for an action that is always or
 //!   never the label.
@@ -46,6 +49,10 @@ pub(crate) struct Classification {
     pub f1_weighted: f64,
     /// Mean of the defined per-action AUCs; None if none is defined.
     pub auc_macro: Option<f64>,
+    /// Mean and 95th percentile of the chosen moves' one-step regret, mm (`evaluation::regret`);
+    /// None where the caller has no regrets.
+    pub regret_mm_mean: Option<f64>,
+    pub regret_mm_p95: Option<f64>,
     pub per_action: Vec<PerAction>,
     /// `confusion[label][action]`: frames with that oracle label on which that action was chosen.
     pub confusion: Vec<Vec<u64>>,
@@ -103,21 +110,29 @@ pub(crate) fn roc_curve(positive: &[bool], scores: &[f64]) -> Option<Roc> {
     if pos == 0 || neg == 0 {
         return None;
     }
-    let mut pts = vec![(0u64, 0u64)];
-    pts.extend(threshold_counts(positive, scores));
-    // Keep the ends and every point where the curve turns (sklearn's drop_intermediate).
-    let keep: Vec<(u64, u64)> = (0..pts.len())
-        .filter(|&i| {
-            if i == 0 || i + 1 == pts.len() {
-                return true;
-            }
-            let d2 = |f: fn(&(u64, u64)) -> u64| {
-                f(&pts[i + 1]) as i64 - 2 * f(&pts[i]) as i64 + f(&pts[i - 1]) as i64
-            };
-            d2(|p| p.0) != 0 || d2(|p| p.1) != 0
-        })
-        .map(|i| pts[i])
-        .collect();
+    // scikit-learn's `drop_intermediate`: among the threshold points (before the (0, 0) start
+    // is prepended, and only when there are more than two), keep the first, the last and every
+    // point where the curve turns. So the first threshold point stays even when it is collinear
+    // with (0, 0) and the next.
+    let pts = threshold_counts(positive, scores);
+    let mut keep: Vec<(u64, u64)> = vec![(0, 0)];
+    if pts.len() > 2 {
+        keep.extend(
+            (0..pts.len())
+                .filter(|&i| {
+                    if i == 0 || i + 1 == pts.len() {
+                        return true;
+                    }
+                    let d2 = |f: fn(&(u64, u64)) -> u64| {
+                        f(&pts[i + 1]) as i64 - 2 * f(&pts[i]) as i64 + f(&pts[i - 1]) as i64
+                    };
+                    d2(|p| p.0) != 0 || d2(|p| p.1) != 0
+                })
+                .map(|i| pts[i]),
+        );
+    } else {
+        keep.extend(pts);
+    }
     Some(Roc {
         fpr: keep.iter().map(|p| p.0 as f64 / neg as f64).collect(),
         tpr: keep.iter().map(|p| p.1 as f64 / pos as f64).collect(),
@@ -143,12 +158,73 @@ pub(crate) fn auc(positive: &[bool], scores: &[f64]) -> Option<f64> {
 }
 
 /// All the metrics of frames with oracle `labels`, chosen `actions` and per-action `scores`
-/// (each `n_actions` long). None for no frames.
+/// (each `n_actions` long; the margins of [`super::margins`]), with the ROC curves. None for no
+/// frames.
 pub(crate) fn classify(
     labels: &[usize],
     actions: &[usize],
     scores: &[Vec<f32>],
     n_actions: usize,
+) -> Option<Classification> {
+    classify_by(labels, actions, scores, n_actions, true, &|i, k| {
+        labels[i] == k
+    })
+}
+
+/// The metrics with the near-optimal rule: `near[i][k]` says whether action `k` was
+/// near-optimal on frame `i` (see `evaluation::regret`). A frame's label becomes the chosen
+/// action where that action was near-optimal, and stays the oracle's label otherwise; so
+/// accuracy is the share of near-optimal choices, action `k`'s precision the share of its
+/// choices that were near-optimal, and its recall the share of the frames it was credited on
+/// (chosen and near-optimal) or missed on (the oracle's label, and a move outside the
+/// near-optimal set chosen). One-vs-rest AUC ranks `scores` against membership of the
+/// near-optimal set (`near[i][k]`), not against the relabelled label. `roc` as in
+/// [`classify`]. None for no frames.
+pub(crate) fn classify_near_optimal(
+    labels: &[usize],
+    actions: &[usize],
+    scores: &[Vec<f32>],
+    near: &[Vec<bool>],
+    n_actions: usize,
+    with_roc: bool,
+) -> Option<Classification> {
+    let relabelled: Vec<usize> = labels
+        .iter()
+        .zip(actions)
+        .zip(near)
+        .map(|((&l, &a), n)| if n[a] { a } else { l })
+        .collect();
+    classify_by(
+        &relabelled,
+        actions,
+        scores,
+        n_actions,
+        with_roc,
+        &|i, k| near[i][k],
+    )
+}
+
+/// [`classify`] without the ROC curves (the bootstrap needs only the scalars).
+pub(crate) fn classify_scalars(
+    labels: &[usize],
+    actions: &[usize],
+    scores: &[Vec<f32>],
+    n_actions: usize,
+) -> Option<Classification> {
+    classify_by(labels, actions, scores, n_actions, false, &|i, k| {
+        labels[i] == k
+    })
+}
+
+/// The metrics of `labels` against `actions`, AUC and ROC of action `k` ranking `scores[.][k]`
+/// against the frames `i` with `positive(i, k)`.
+fn classify_by(
+    labels: &[usize],
+    actions: &[usize],
+    scores: &[Vec<f32>],
+    n_actions: usize,
+    with_roc: bool,
+    positive: &dyn Fn(usize, usize) -> bool,
 ) -> Option<Classification> {
     let n = labels.len();
     if n == 0 {
@@ -169,16 +245,16 @@ pub(crate) fn classify(
         } else {
             0.0
         };
-        let positive: Vec<bool> = labels.iter().map(|&l| l == k).collect();
+        let pos: Vec<bool> = (0..n).map(|i| positive(i, k)).collect();
         let s: Vec<f64> = scores.iter().map(|s| s[k] as f64).collect();
         per_action.push(PerAction {
             precision,
             recall,
             f1,
             support,
-            auc: auc(&positive, &s),
+            auc: auc(&pos, &s),
         });
-        roc.push(roc_curve(&positive, &s));
+        roc.push(if with_roc { roc_curve(&pos, &s) } else { None });
     }
     let present: Vec<usize> = (0..n_actions)
         .filter(|&k| {
@@ -207,10 +283,32 @@ pub(crate) fn classify(
         recall_weighted: weighted_of(|p| p.recall),
         f1_weighted: weighted_of(|p| p.f1),
         auc_macro: (!aucs.is_empty()).then(|| aucs.iter().sum::<f64>() / aucs.len() as f64),
+        regret_mm_mean: None,
+        regret_mm_p95: None,
         per_action,
         confusion: m,
         roc,
     })
+}
+
+#[cfg(test)]
+impl Classification {
+    /// The scalar metrics that get bootstrap intervals, by their `metrics.json` key: the
+    /// reference that `evaluation::blocks`' weighted bootstrap is tested against.
+    pub(crate) fn interval_metrics(&self) -> Vec<(&'static str, Option<f64>)> {
+        vec![
+            ("accuracy", Some(self.accuracy)),
+            ("precision_macro", Some(self.precision_macro)),
+            ("recall_macro", Some(self.recall_macro)),
+            ("f1_macro", Some(self.f1_macro)),
+            ("precision_weighted", Some(self.precision_weighted)),
+            ("recall_weighted", Some(self.recall_weighted)),
+            ("f1_weighted", Some(self.f1_weighted)),
+            ("auc_macro", self.auc_macro),
+            ("regret_mm_mean", self.regret_mm_mean),
+            ("regret_mm_p95", self.regret_mm_p95),
+        ]
+    }
 }
 
 #[cfg(test)]
@@ -231,6 +329,56 @@ mod tests {
         assert_eq!(roc.fpr, [0.0, 0.0, 0.5, 0.5, 1.0]);
         assert_eq!(roc.tpr, [0.0, 0.5, 0.5, 1.0, 1.0]);
         assert!(close(auc(&positive, &scores).unwrap(), 0.75));
+    }
+
+    #[test]
+    fn roc_points_match_sklearns_drop_intermediate() {
+        // Each case as scikit-learn 1.9.1 gives it, roc_curve(y, s) with drop_intermediate=True.
+        type Case<'a> = (&'a [bool], &'a [f64], &'a [f64], &'a [f64]);
+        let cases: [Case; 5] = [
+            // The first threshold point (0, 0.5) is collinear with (0, 0) and (0, 1) but kept:
+            // sklearn drops only among the threshold points, before prepending (0, 0).
+            (
+                &[true, true, false, false, false],
+                &[0.9, 0.8, 0.5, 0.4, 0.1],
+                &[0.0, 0.0, 0.0, 1.0],
+                &[0.0, 0.5, 1.0, 1.0],
+            ),
+            (
+                &[true, true, false, true, false],
+                &[0.9, 0.9, 0.5, 0.5, 0.1],
+                &[0.0, 0.0, 0.5, 1.0],
+                &[0.0, 2.0 / 3.0, 1.0, 1.0],
+            ),
+            // Two threshold points: nothing is dropped.
+            (
+                &[true, false, false],
+                &[0.7, 0.2, 0.2],
+                &[0.0, 0.0, 1.0],
+                &[0.0, 1.0, 1.0],
+            ),
+            // A straight run of negatives in the middle loses its inner points.
+            (
+                &[true, false, false, false, true, false],
+                &[0.9, 0.8, 0.7, 0.6, 0.5, 0.4],
+                &[0.0, 0.0, 0.75, 0.75, 1.0],
+                &[0.0, 0.5, 0.5, 1.0, 1.0],
+            ),
+            (
+                &[false, true, false, true],
+                &[0.1, 0.4, 0.35, 0.8],
+                &[0.0, 0.0, 0.0, 1.0],
+                &[0.0, 0.5, 1.0, 1.0],
+            ),
+        ];
+        for (positive, scores, fpr, tpr) in cases {
+            let roc = roc_curve(positive, scores).unwrap();
+            assert_eq!(
+                (roc.fpr.as_slice(), roc.tpr.as_slice()),
+                (fpr, tpr),
+                "{scores:?}"
+            );
+        }
     }
 
     #[test]

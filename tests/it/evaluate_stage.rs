@@ -66,6 +66,7 @@ sums = [sum(s) for s in d["scores"]]
 out = {"types": types, "rows": n,
        "max_sum_error": max(abs(s - 1.0) for s in sums),
        "score_lengths": sorted(set(len(s) for s in d["scores"])),
+       "margin_lengths": sorted(set(len(s) for s in d["margins"])),
        "policies": {}}
 for p in sorted(set(d["policy"])):
     for mode in ["closed_loop", "open_loop"]:
@@ -74,6 +75,12 @@ for p in sorted(set(d["policy"])):
             continue
         rec = {"frames": len(idx),
                "accuracy": sum(d["label"][i] == d["action"][i] for i in idx) / len(idx),
+               "regret_mm_mean": sum(d["regret_mm"][i] for i in idx) / len(idx),
+               "regret_mm_max": max(d["regret_mm"][i] for i in idx),
+               "regret_is_the_chosen_actions": all(
+                   d["regret_mm"][i] == d["action_regrets_mm"][i][d["action"][i]] for i in idx),
+               "near_optimal_accuracy": sum(
+                   d["regret_mm"][i] <= 0.01 + 1e-6 for i in idx) / len(idx),
                "q_values_null": all(d["q_values"][i] is None for i in idx)}
         if mode == "closed_loop":
             errs = [-d["reward"][i] for i in idx]
@@ -81,6 +88,41 @@ for p in sorted(set(d["policy"])):
             rec["terminated"] = sum(bool(d["terminated"][i]) for i in idx)
         out["policies"][p + "/" + mode] = rec
 print(json.dumps(out))
+"#;
+
+/// Recomputes every ROC curve, AUC and macro P/R/F1 of `metrics.json` with scikit-learn from
+/// `predictions.parquet` (labels and margins) and prints the mismatches as JSON.
+const SKLEARN: &str = r#"
+import json, sys
+import numpy as np, pyarrow.parquet as pq
+from sklearn.metrics import roc_curve, roc_auc_score, precision_recall_fscore_support
+d = pq.read_table(sys.argv[1]).to_pydict()
+m = json.load(open(sys.argv[2]))
+actions = m["actions"]
+bad, checked = [], 0
+for mode, root in [("closed_loop", "policies"), ("open_loop", "open_loop")]:
+    for p, block in m[root].items():
+        c = block["classification"]
+        idx = [i for i in range(len(d["policy"])) if d["policy"][i] == p and d["mode"][i] == mode]
+        y = np.array([d["label"][i] for i in idx]); a = np.array([d["action"][i] for i in idx])
+        s = np.array([d["margins"][i] for i in idx], dtype=np.float64)
+        for k, name in enumerate(actions):
+            pos = y == k
+            roc = c["roc"][name]
+            if pos.all() or not pos.any():
+                if roc is not None: bad.append([mode, p, name, "roc should be null"])
+                continue
+            fpr, tpr, _ = roc_curve(pos, s[:, k])
+            checked += 1
+            if len(fpr) != len(roc["fpr"]) or not (np.allclose(fpr, roc["fpr"]) and np.allclose(tpr, roc["tpr"])):
+                bad.append([mode, p, name, list(fpr), roc["fpr"], list(tpr), roc["tpr"]])
+            auc = roc_auc_score(pos, s[:, k])
+            if abs(auc - c["per_action"][name]["auc"]) > 1e-9:
+                bad.append([mode, p, name, "auc", auc, c["per_action"][name]["auc"]])
+        pr, rc, f1, _ = precision_recall_fscore_support(y, a, average="macro", zero_division=0)
+        for key, v in [("precision_macro", pr), ("recall_macro", rc), ("f1_macro", f1)]:
+            if abs(v - c[key]) > 1e-9: bad.append([mode, p, key, v, c[key]])
+print(json.dumps({"bad": bad, "checked": checked}))
 "#;
 
 fn metrics(root: &std::path::Path) -> (Value, String) {
@@ -197,8 +239,62 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
     assert_eq!(policies["random"]["classification"]["auc_macro"], 0.5);
     assert_eq!(policies["oracle"]["kind"], "oracle");
     assert_eq!(policies["servo"]["kind"], "visual_servo");
-    // The kinds with Q-values report an AUC from their softmax scores.
+    // The kinds with Q-values report an AUC from their margins.
     assert!(policies["dqn"]["classification"]["auc_macro"].is_number());
+    assert_eq!(m["near_optimal"]["epsilon_mm"], 0.01);
+    for (name, pm) in policies {
+        // The near-optimal block has every key of the strict one, and credits at least as much.
+        let (c, n) = (&pm["classification"], &pm["classification_near_optimal"]);
+        let keys = |v: &Value| v.as_object().unwrap().keys().cloned().collect::<Vec<_>>();
+        assert_eq!(keys(c), keys(n), "{name}");
+        assert!(n["accuracy"].as_f64() >= c["accuracy"].as_f64(), "{name}");
+        for key in ["accuracy", "f1_macro", "regret_mm_mean"] {
+            let ci = c["ci95"][key]
+                .as_array()
+                .unwrap_or_else(|| panic!("{name} {key}"));
+            let v = c[key].as_f64().unwrap();
+            let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+            assert!(
+                lo <= v + 1e-12 && v <= hi + 1e-12,
+                "{name} {key}: {v} {ci:?}"
+            );
+        }
+        let curve = &pm["near_optimal_accuracy_by_epsilon"];
+        let acc: Vec<f64> = curve["accuracy"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        assert_eq!(acc.len(), curve["epsilon_mm"].as_array().unwrap().len());
+        assert!(acc.windows(2).all(|w| w[0] <= w[1]), "{name}: {acc:?}");
+        // Over the whole budget, a lost episode can only raise the centring error.
+        let k = &pm["control"];
+        if k["episodes_lost"] == 0 {
+            assert!(close(
+                k["centring_error_mm_budget_mean"].as_f64().unwrap(),
+                k["centring_error_mm_mean"].as_f64().unwrap()
+            ));
+        }
+    }
+    // Each learned policy against each baseline, paired.
+    let paired = m["paired_differences"].as_object().unwrap();
+    assert_eq!(paired.keys().collect::<Vec<_>>(), ["dqn", "tabular"]);
+    let versus = paired["dqn"].as_object().unwrap();
+    assert_eq!(
+        versus.keys().collect::<Vec<_>>(),
+        ["oracle", "random", "servo"]
+    );
+    let d = &versus["oracle"]["within_tolerance_fraction"];
+    let expected = policies["dqn"]["control"]["within_tolerance_fraction"]
+        .as_f64()
+        .unwrap()
+        - policies["oracle"]["control"]["within_tolerance_fraction"]
+            .as_f64()
+            .unwrap();
+    assert!(close(d["difference"].as_f64().unwrap(), expected), "{d}");
+    assert_eq!(d["ci95"].as_array().unwrap().len(), 2);
+    assert!(versus["servo"]["centring_error_mm_budget_mean"]["ratio"].is_number());
 
     // Open loop: every test frame of the render stage, for every policy.
     let (test_rows, _) =
@@ -242,6 +338,9 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
         ("centring_error_mm", "double"),
         ("centring_error_px", "double"),
         ("in_view", "bool"),
+        ("margins", "list<item: float>"),
+        ("regret_mm", "double"),
+        ("action_regrets_mm", "list<item: double>"),
         ("reward", "double"),
         ("terminated", "bool"),
     ] {
@@ -249,6 +348,41 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
     }
     assert!(py["max_sum_error"].as_f64().unwrap() < 1e-5, "{py}");
     assert_eq!(py["score_lengths"], serde_json::json!([4]));
+    assert_eq!(py["margin_lengths"], serde_json::json!([4]));
+    // scikit-learn agrees on every ROC curve, AUC and macro P/R/F1 (FOVEA_PYTHON's venv has it;
+    // `make test` sets it).
+    match std::env::var_os("FOVEA_PYTHON") {
+        None => eprintln!(
+            "skipping the scikit-learn cross-check of ROC, AUC and P/R/F1: FOVEA_PYTHON is not set (make test sets it)"
+        ),
+        Some(python) => {
+            let script = a.join("sklearn_check.py");
+            std::fs::write(&script, SKLEARN).unwrap();
+            let out = Command::new(python)
+                .arg(&script)
+                .arg(a.join("datasets/evtiny/evaluate/predictions.parquet"))
+                .arg(a.join("datasets/evtiny/evaluate/metrics.json"))
+                .output()
+                .unwrap();
+            assert!(
+                out.status.success(),
+                "{}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            let check: Value = serde_json::from_slice(&out.stdout).unwrap();
+            assert_eq!(check["bad"], serde_json::json!([]), "{check}");
+            assert!(check["checked"].as_u64().unwrap() > 10, "{check}");
+        }
+    }
+    // The oracle's label is by definition a best move: no regret, closed or open loop (its
+    // label and the regret come from one prediction model).
+    for mode in ["closed_loop", "open_loop"] {
+        let max = py["policies"][format!("oracle/{mode}")]["regret_mm_max"]
+            .as_f64()
+            .unwrap();
+        assert!(max <= 1e-6, "{mode}: oracle regret {max}");
+    }
+
     let closed_frames: u64 = policies
         .values()
         .map(|p| p["classification"]["frames"].as_u64().unwrap())
@@ -278,6 +412,24 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
             "{name}: {rec} vs {k}"
         );
         assert_eq!(rec["terminated"], k["episodes_lost"], "{name}");
+        // Regret and the near-optimal block recomputed from the rows.
+        assert_eq!(rec["regret_is_the_chosen_actions"], true, "{name}");
+        assert!(
+            close(
+                rec["regret_mm_mean"].as_f64().unwrap(),
+                c["regret_mm_mean"].as_f64().unwrap()
+            ),
+            "{name}"
+        );
+        assert!(
+            close(
+                rec["near_optimal_accuracy"].as_f64().unwrap(),
+                pm["classification_near_optimal"]["accuracy"]
+                    .as_f64()
+                    .unwrap()
+            ),
+            "{name}"
+        );
         let has_q = name == "dqn" || name == "tabular";
         assert_eq!(rec["q_values_null"], !has_q, "{name}");
     }

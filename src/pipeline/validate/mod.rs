@@ -206,6 +206,7 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
         }
         if let StageConfig::Evaluate(e) = stage {
             cross::check_policies(e, &base, &mut out);
+            cross::check_epsilon(e, &config.stages, &base, &failed, &mut out);
         }
         if let StageConfig::Train(t) = stage {
             let sim = t.inputs.first().and_then(|i| match config.stages.get(i) {
