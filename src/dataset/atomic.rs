@@ -104,13 +104,38 @@ impl AtomicOutput {
             .map_err(|e| DatasetError::io(&self.path, "rename into place", e))?;
         self.committed = true;
         if let Some(parent) = self.path.parent().filter(|p| !p.as_os_str().is_empty()) {
-            // Best effort: persists the rename itself; not every platform can open folders.
-            if let Ok(dir) = File::open(parent) {
-                let _ = dir.sync_all();
-            }
+            // Persists the rename itself.
+            sync_dir(parent)?;
         }
         Ok(())
     }
+}
+
+/// Flushes a folder's entries (names created, renamed or removed in it) to disk, so that a
+/// rename survives a power cut. File systems that cannot sync a folder (they answer "invalid
+/// argument" or "unsupported") are taken to persist names themselves; any other failure is an
+/// error.
+pub(crate) fn sync_dir(dir: &Path) -> Result<(), DatasetError> {
+    let result = File::open(dir).and_then(|d| d.sync_all());
+    match result {
+        Err(e)
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::InvalidInput | std::io::ErrorKind::Unsupported
+            ) =>
+        {
+            Ok(())
+        }
+        other => other.map_err(|e| DatasetError::io(dir, "sync folder", e)),
+    }
+}
+
+/// Flushes a finished file's data to disk (for files a writer that does not sync made, such as
+/// a network's `.safetensors`).
+pub(crate) fn sync_file(path: &Path) -> Result<(), DatasetError> {
+    File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| DatasetError::io(path, "sync", e))
 }
 
 impl Drop for AtomicOutput {

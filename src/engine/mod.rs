@@ -299,6 +299,27 @@ fn guards(pipelines: &[Pipeline], opts: &RunOptions) -> Vec<PathBuf> {
     what
 }
 
+/// Finishes or undoes folder swaps that a kill or power cut interrupted (`store::StageDir`),
+/// before anything is decided: a folder rolled forward is then up to date by its manifest, and
+/// no stale `.<stage>.old` blocks the next commit. Under the run lock.
+fn recover_folders(pipelines: &[Pipeline], opts: &RunOptions) -> Result<(), EngineError> {
+    for p in pipelines {
+        let outputs = store::Outputs::new(&opts.root, &p.config.name);
+        for name in &p.order {
+            let Some(kind) = p.stage(name).map(|s| s.kind()) else {
+                continue;
+            };
+            if opts.shard.is_some() && !kind.shards() {
+                continue;
+            }
+            outputs
+                .recover(name, kind, opts.shard)
+                .map_err(StageError::from)?;
+        }
+    }
+    Ok(())
+}
+
 fn drive(pipelines: &[Pipeline], opts: &RunOptions, dry: bool) -> Result<RunReport, EngineError> {
     let mut selected = Vec::new();
     for p in pipelines {
@@ -309,6 +330,9 @@ fn drive(pipelines: &[Pipeline], opts: &RunOptions, dry: bool) -> Result<RunRepo
     } else {
         Some(runlock::acquire(&guards(pipelines, opts), opts.wait)?)
     };
+    if !dry {
+        recover_folders(pipelines, opts)?;
+    }
     // A shard knows only its own folders; the lock file is `fovea merge`'s to write.
     let lock = match (&opts.lock_path, opts.shard) {
         (Some(path), None) => LockFile::read(path)?,

@@ -18,7 +18,8 @@ mod stage_dir;
 pub use manifest::Manifest;
 pub(crate) use manifest::{hash_file, ShardInfo, MANIFEST};
 pub use shard::Shard;
-pub(crate) use stage_dir::StageDir;
+pub use stage_dir::FAULT_ABORT_IN_SWAP;
+pub(crate) use stage_dir::{Recovery, StageDir};
 
 use crate::pipeline::StageKind;
 use std::path::{Component, Path, PathBuf};
@@ -37,6 +38,9 @@ pub enum OutputError {
     Escapes { name: String },
     #[error("{path}: manifest is not valid: {message}")]
     BadManifest { path: PathBuf, message: String },
+    /// Syncing a file or folder to disk failed (the message names it).
+    #[error(transparent)]
+    Sync(#[from] crate::dataset::DatasetError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
@@ -139,6 +143,25 @@ impl Outputs {
             Some(s) => {
                 StageDir::begin_shard(&parent.join(plain_name(stage)?), &s.dir_name(), force)
             }
+        }
+    }
+
+    /// Finishes or undoes an interrupted folder swap of a stage of `kind` (this shard's folder,
+    /// in a sharded run), so that the engine sees the stage as the last commit left it. Call it
+    /// under the pipeline's run lock, before deciding what runs.
+    pub(crate) fn recover(
+        &self,
+        stage: &str,
+        kind: StageKind,
+        shard: Option<Shard>,
+    ) -> Result<Recovery, OutputError> {
+        if kind == StageKind::Report {
+            return stage_dir::recover(&self.root.join("reports"), plain_name(&self.pipeline)?);
+        }
+        let parent = self.root.join("datasets").join(plain_name(&self.pipeline)?);
+        match shard {
+            None => stage_dir::recover(&parent, stage),
+            Some(s) => stage_dir::recover(&parent.join(plain_name(stage)?), &s.dir_name()),
         }
     }
 

@@ -7,9 +7,136 @@
 //! run), never a stage folder that looks finished. An existing stage folder is replaced only if
 //! fovea made it (its manifest lists every file in it); anything else there is a user's data,
 //! and the stage refuses to touch it unless asked to with `--force`.
+//!
+//! The swap over an existing folder takes two renames (`<stage>` to `.<stage>.old`, then the
+//! partial folder to `<stage>`) and a removal, with the parent folder synced after each, and
+//! every file and folder of the partial one synced before the first. [`recover`] brings a
+//! folder back from a kill or power cut at any point of it: a partial folder whose manifest
+//! verifies is rolled forward if the stage folder is missing, else the old folder is put back;
+//! a stale old folder is removed. Every run (and [`StageDir::begin_in`]) recovers first, so an
+//! interrupted swap never blocks the next one.
 
 use super::{hash_file, io, plain_name, Manifest, OutputError, MANIFEST};
+use crate::dataset::atomic::{sync_dir, sync_file};
 use std::path::{Path, PathBuf};
+
+/// Fault injection for tests: when this environment variable names a point of the folder swap,
+/// [`StageDir::commit`] aborts the process there, as a kill or power cut would: `manifest`
+/// (manifest written, nothing renamed), `old` (the previous folder moved aside), `new` (the new
+/// folder in place, the old one still there), `remove` (the old folder partly removed).
+pub const FAULT_ABORT_IN_SWAP: &str = "FOVEA_FAULT_ABORT_IN_SWAP";
+
+fn fault_point(point: &str) {
+    if std::env::var_os(FAULT_ABORT_IN_SWAP).is_some_and(|v| v == point) {
+        eprintln!("{FAULT_ABORT_IN_SWAP}={point}: aborting in the folder swap");
+        std::process::abort();
+    }
+}
+
+/// `<parent>/.<name>.old`: where a commit parks the folder it replaces until the new one is in
+/// place.
+fn old_dir(parent: &Path, name: &str) -> PathBuf {
+    parent.join(format!(".{name}.old"))
+}
+
+/// The prefix of the partial folders of `<parent>/<name>`.
+fn partial_prefix(name: &str) -> String {
+    format!(".{name}.partial-")
+}
+
+/// What [`recover`] did to a folder.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub(crate) enum Recovery {
+    /// Nothing was interrupted.
+    Clean,
+    /// A finished partial folder (its manifest verifies) was moved into place.
+    RolledForward,
+    /// The swap had moved the previous folder aside but no finished partial folder was there:
+    /// the previous folder was put back.
+    RolledBack,
+    /// The new folder was in place; the old one left behind was removed.
+    RemovedStale,
+}
+
+/// Whether a partial folder is complete: its manifest reads and every file it lists has the
+/// recorded size and BLAKE3.
+fn verifies(dir: &Path) -> bool {
+    let Ok(m) = Manifest::read(dir) else {
+        return false;
+    };
+    m.files.iter().all(|(name, bytes)| {
+        let p = dir.join(name);
+        std::fs::metadata(&p).is_ok_and(|meta| meta.is_file() && meta.len() == *bytes)
+            && m.hashes
+                .get(name)
+                .is_some_and(|h| hash_file(&p).ok().as_ref() == Some(h))
+    })
+}
+
+/// Finishes or undoes a swap of `<parent>/<name>` that a kill or power cut interrupted (see the
+/// module doc), and removes the partial folders crashed runs left. Must run under the
+/// pipeline's run lock, like a commit: a partial folder is taken to belong to a dead run.
+pub(crate) fn recover(parent: &Path, name: &str) -> Result<Recovery, OutputError> {
+    let final_dir = parent.join(plain_name(name)?);
+    let old = old_dir(parent, name);
+    let prefix = partial_prefix(name);
+    let partials: Vec<PathBuf> = match std::fs::read_dir(parent) {
+        Ok(entries) => entries
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+            .map(|e| e.path())
+            .collect(),
+        Err(_) => Vec::new(),
+    };
+    let mut done = Recovery::Clean;
+    if !final_dir.exists() {
+        // The finished partial folder with the newest manifest.
+        let newest = partials.iter().filter(|p| verifies(p)).max_by_key(|p| {
+            std::fs::metadata(p.join(MANIFEST))
+                .and_then(|m| m.modified())
+                .unwrap_or(std::time::UNIX_EPOCH)
+        });
+        if let Some(newest) = newest {
+            std::fs::rename(newest, &final_dir).map_err(io(newest))?;
+            sync_dir(parent)?;
+            done = Recovery::RolledForward;
+        } else if old.exists() {
+            std::fs::rename(&old, &final_dir).map_err(io(&old))?;
+            sync_dir(parent)?;
+            done = Recovery::RolledBack;
+        }
+    }
+    let mut removed = false;
+    for p in partials.iter().filter(|p| p.exists()) {
+        std::fs::remove_dir_all(p).map_err(io(p))?;
+        removed = true;
+    }
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        removed = true;
+        if done == Recovery::Clean {
+            done = Recovery::RemovedStale;
+        }
+    }
+    if removed {
+        sync_dir(parent)?;
+    }
+    Ok(done)
+}
+
+/// Syncs every file and folder under `dir` (and `dir`), so that nothing a writer left in the
+/// page cache is lost once names point at it.
+fn sync_tree(dir: &Path) -> Result<(), OutputError> {
+    for e in std::fs::read_dir(dir).map_err(io(dir))?.flatten() {
+        let p = e.path();
+        if std::fs::metadata(&p).map_err(io(&p))?.is_dir() {
+            sync_tree(&p)?;
+        } else {
+            sync_file(&p)?;
+        }
+    }
+    Ok(sync_dir(dir)?)
+}
 
 /// The folder of one stage's outputs while it is being written.
 pub(crate) struct StageDir {
@@ -60,20 +187,13 @@ impl StageDir {
         force: bool,
     ) -> Result<StageDir, OutputError> {
         let final_dir = parent.join(plain_name(name)?);
+        // An interrupted swap first: a stale `.<name>.old` would make the next swap fail.
+        recover(parent, name)?;
         if final_dir.exists() && !force {
             check_owned(&final_dir)?;
         }
         std::fs::create_dir_all(parent).map_err(io(parent))?;
-        // Remove partial folders that crashed runs of this stage left behind.
-        let prefix = format!(".{name}.partial-");
-        if let Ok(entries) = std::fs::read_dir(parent) {
-            for e in entries.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&prefix) {
-                    let _ = std::fs::remove_dir_all(e.path());
-                }
-            }
-        }
-        let partial_dir = parent.join(format!("{prefix}{}", std::process::id()));
+        let partial_dir = parent.join(format!("{}{}", partial_prefix(name), std::process::id()));
         std::fs::create_dir_all(&partial_dir).map_err(io(&partial_dir))?;
         Ok(StageDir {
             final_dir,
@@ -100,22 +220,53 @@ impl StageDir {
             let p = self.partial_dir.join(n);
             manifest.hashes.insert(n.clone(), hash_file(&p)?);
         }
-        let mpath = self.partial_dir.join(MANIFEST);
-        let text =
-            serde_json::to_string_pretty(&manifest).map_err(|e| OutputError::BadManifest {
-                path: mpath.clone(),
-                message: e.to_string(),
-            })?;
-        std::fs::write(&mpath, text).map_err(io(&mpath))?;
+        // Data before names: every file (report pages, networks, ... written by code that does
+        // not sync) is on disk before the manifest says the folder is finished.
+        sync_tree(&self.partial_dir)?;
+        manifest.write(&self.partial_dir)?;
+        fault_point("manifest");
+        let parent = self
+            .final_dir
+            .parent()
+            .ok_or_else(|| OutputError::Escapes {
+                name: self.final_dir.display().to_string(),
+            })?
+            .to_path_buf();
+        let name = self
+            .final_dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         if self.final_dir.exists() {
-            let old = self.partial_dir.with_extension("old");
+            let old = old_dir(&parent, &name);
+            if old.exists() {
+                // Left by a crash after a swap; the stage folder is the newer one.
+                std::fs::remove_dir_all(&old).map_err(io(&old))?;
+            }
             std::fs::rename(&self.final_dir, &old).map_err(io(&self.final_dir))?;
-            std::fs::rename(&self.partial_dir, &self.final_dir).map_err(io(&self.partial_dir))?;
+            sync_dir(&parent)?;
+            fault_point("old");
+            if let Err(e) = std::fs::rename(&self.partial_dir, &self.final_dir) {
+                // Put the previous outputs back rather than leave the stage without a folder.
+                let _ = std::fs::rename(&old, &self.final_dir);
+                return Err(io(&self.partial_dir)(e));
+            }
+            self.committed = true;
+            sync_dir(&parent)?;
+            fault_point("new");
+            if std::env::var_os(FAULT_ABORT_IN_SWAP).is_some_and(|v| v == "remove") {
+                if let Some(e) = std::fs::read_dir(&old).map_err(io(&old))?.flatten().next() {
+                    let _ = std::fs::remove_file(e.path());
+                }
+                fault_point("remove");
+            }
             std::fs::remove_dir_all(&old).map_err(io(&old))?;
+            sync_dir(&parent)?;
         } else {
             std::fs::rename(&self.partial_dir, &self.final_dir).map_err(io(&self.partial_dir))?;
+            self.committed = true;
+            sync_dir(&parent)?;
         }
-        self.committed = true;
         Ok(self.final_dir.clone())
     }
 }
@@ -267,6 +418,65 @@ mod tests {
         let err = StageDir::begin_in(&parent, "p", false).err().unwrap();
         assert!(err.to_string().contains("figures/mine.png"), "{err}");
         let _ = std::fs::remove_dir_all(&root);
+    }
+
+    /// Commits `<parent>/s` holding one file `a.parquet` with `bytes`.
+    fn commit_s(parent: &Path, bytes: &[u8]) -> PathBuf {
+        let d = StageDir::begin_in(parent, "s", false).unwrap();
+        std::fs::write(d.file("a.parquet").unwrap(), bytes).unwrap();
+        d.commit(manifest()).unwrap()
+    }
+
+    /// A finished partial folder as a commit leaves it just before its renames.
+    fn finished_partial(parent: &Path, pid: u32, bytes: &[u8]) -> PathBuf {
+        let d = StageDir::begin_in(parent, "t", true).unwrap();
+        std::fs::write(d.file("a.parquet").unwrap(), bytes).unwrap();
+        let out = d.commit(manifest()).unwrap();
+        let partial = parent.join(format!(".s.partial-{pid}"));
+        std::fs::rename(&out, &partial).unwrap();
+        partial
+    }
+
+    #[test]
+    fn a_stale_old_folder_does_not_block_the_next_commit() {
+        // A kill after the new folder was swapped in, before the old one was removed.
+        let parent = tmp("stale-old").join("datasets/p");
+        let out = commit_s(&parent, b"one");
+        std::fs::create_dir_all(parent.join(".s.old")).unwrap();
+        std::fs::write(parent.join(".s.old/a.parquet"), b"zero").unwrap();
+        let out2 = commit_s(&parent, b"two");
+        assert_eq!(out2, out);
+        assert_eq!(std::fs::read(out.join("a.parquet")).unwrap(), b"two");
+        assert!(!parent.join(".s.old").exists());
+        let _ = std::fs::remove_dir_all(parent.parent().unwrap().parent().unwrap());
+    }
+
+    #[test]
+    fn an_interrupted_swap_is_rolled_forward_or_back() {
+        let parent = tmp("recover").join("datasets/p");
+        // Killed between the renames: the previous folder is aside, the new one finished.
+        commit_s(&parent, b"one");
+        let partial = finished_partial(&parent, 7, b"two");
+        std::fs::rename(parent.join("s"), parent.join(".s.old")).unwrap();
+        std::fs::create_dir_all(parent.join(".s.partial-8")).unwrap();
+        assert_eq!(recover(&parent, "s").unwrap(), Recovery::RolledForward);
+        assert_eq!(std::fs::read(parent.join("s/a.parquet")).unwrap(), b"two");
+        assert!(!partial.exists() && !parent.join(".s.old").exists());
+        assert!(!parent.join(".s.partial-8").exists(), "dead partials go");
+
+        // The same, but the new folder's file was lost (no fsync, power cut): put the old back.
+        let partial = finished_partial(&parent, 9, b"three");
+        std::fs::write(partial.join("a.parquet"), b"thr").unwrap();
+        std::fs::rename(parent.join("s"), parent.join(".s.old")).unwrap();
+        assert_eq!(recover(&parent, "s").unwrap(), Recovery::RolledBack);
+        assert_eq!(std::fs::read(parent.join("s/a.parquet")).unwrap(), b"two");
+        assert!(!partial.exists() && !parent.join(".s.old").exists());
+
+        // Killed during the old folder's removal.
+        std::fs::create_dir_all(parent.join(".s.old")).unwrap();
+        assert_eq!(recover(&parent, "s").unwrap(), Recovery::RemovedStale);
+        assert_eq!(recover(&parent, "s").unwrap(), Recovery::Clean);
+        let _ = std::fs::remove_dir_all(parent.parent().unwrap().parent().unwrap());
     }
 
     #[test]

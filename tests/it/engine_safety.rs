@@ -164,3 +164,75 @@ fn finished_stages_are_recognised_when_the_lock_file_was_not_updated() {
         "lock rebuilt"
     );
 }
+
+/// Every file under the stage folders of `out`, with its bytes, hidden names (partial and old
+/// folders) included so that a leftover shows up as a difference.
+fn tree(out: &Path) -> Vec<(String, Vec<u8>)> {
+    fn walk(dir: &Path, rel: &str, acc: &mut Vec<(String, Vec<u8>)>) {
+        let Ok(entries) = std::fs::read_dir(dir) else {
+            return;
+        };
+        for e in entries.flatten() {
+            let name = format!("{rel}/{}", e.file_name().to_string_lossy());
+            if e.path().is_dir() {
+                walk(&e.path(), &name, acc);
+            } else if !name.ends_with("fovea-stage.json") {
+                // Manifests record wall times; everything else is deterministic.
+                acc.push((name, std::fs::read(e.path()).unwrap()));
+            }
+        }
+    }
+    let mut acc = Vec::new();
+    walk(&out.join("datasets/safe"), "", &mut acc);
+    acc.sort();
+    acc
+}
+
+#[test]
+fn a_commit_killed_at_any_point_of_its_folder_swap_never_blocks_the_next_run() {
+    let (_dir, file, out) = setup("swap", 3, 4);
+    run_ok(&file, &out);
+    let clean = tree(&out);
+    // Each point of the swap over an existing folder (`store::StageDir::commit`), then kills
+    // at spread-out moments of a forced run: the next run succeeds with the same outputs.
+    let points = ["manifest", "old", "new", "remove"];
+    for point in points {
+        let o = fovea(&file, &out, &["--force"])
+            .env(fovea::store::FAULT_ABORT_IN_SWAP, point)
+            .output()
+            .unwrap();
+        assert!(!o.status.success(), "{point}: the hook aborts the run");
+        if point != "manifest" {
+            let aside = out.join("datasets/safe/.simulate.old");
+            assert!(aside.exists(), "{point}: the old folder is aside");
+        }
+        let again = run_ok(&file, &out);
+        assert!(
+            again.contains("simulate: up to date") && again.contains("render: up to date"),
+            "{point}: {again}"
+        );
+        assert!(
+            tree(&out) == clean,
+            "{point}: outputs differ or leftovers remain"
+        );
+    }
+    let start = Instant::now();
+    let o = fovea(&file, &out, &["--force"]).output().unwrap();
+    assert!(o.status.success());
+    let forced = start.elapsed();
+    for i in 0..12u32 {
+        let mut child = fovea(&file, &out, &["--force"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(forced * i / 12);
+        let _ = child.kill(); // SIGKILL: no clean-up code runs
+        let _ = child.wait();
+        run_ok(&file, &out);
+        assert!(
+            tree(&out) == clean,
+            "kill {i}: outputs differ or leftovers remain"
+        );
+    }
+}
