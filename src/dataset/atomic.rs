@@ -93,6 +93,7 @@ impl AtomicOutput {
         // file whose blocks never made it.
         file.sync_all()
             .map_err(|e| DatasetError::io(&self.temp, "sync", e))?;
+        note_synced(&self.temp);
         drop(file);
         // Checked again because another process may have created the output meanwhile.
         if !self.overwrite && self.path.exists() {
@@ -111,12 +112,26 @@ impl AtomicOutput {
     }
 }
 
+#[cfg(test)]
+thread_local! {
+    /// Every path this thread synced, in order: lets tests check what a commit makes durable
+    /// (a power cut cannot be simulated in a test).
+    pub(crate) static SYNCED: std::cell::RefCell<Vec<PathBuf>> =
+        const { std::cell::RefCell::new(Vec::new()) };
+}
+
+fn note_synced(_path: &Path) {
+    #[cfg(test)]
+    SYNCED.with(|s| s.borrow_mut().push(_path.to_path_buf()));
+}
+
 /// Flushes a folder's entries (names created, renamed or removed in it) to disk, so that a
 /// rename survives a power cut. File systems that cannot sync a folder (they answer "invalid
 /// argument" or "unsupported") are taken to persist names themselves; any other failure is an
 /// error.
 pub(crate) fn sync_dir(dir: &Path) -> Result<(), DatasetError> {
     let result = File::open(dir).and_then(|d| d.sync_all());
+    note_synced(dir);
     match result {
         Err(e)
             if matches!(
@@ -133,6 +148,7 @@ pub(crate) fn sync_dir(dir: &Path) -> Result<(), DatasetError> {
 /// Flushes a finished file's data to disk (for files a writer that does not sync made, such as
 /// a network's `.safetensors`).
 pub(crate) fn sync_file(path: &Path) -> Result<(), DatasetError> {
+    note_synced(path);
     File::open(path)
         .and_then(|f| f.sync_all())
         .map_err(|e| DatasetError::io(path, "sync", e))

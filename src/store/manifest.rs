@@ -72,17 +72,15 @@ impl Manifest {
         })
     }
 
-    /// Writes the manifest into `dir` atomically (temporary name, then rename).
+    /// Writes the manifest into `dir` atomically (temporary name, synced, renamed, folder
+    /// synced), so that after a power cut it is the old manifest or the new one, never empty.
     pub(crate) fn write(&self, dir: &Path) -> Result<(), OutputError> {
         let path = dir.join(MANIFEST);
         let text = serde_json::to_string_pretty(self).map_err(|e| OutputError::BadManifest {
             path: path.clone(),
             message: e.to_string(),
         })?;
-        crate::dataset::atomic::write_file(&path, text.as_bytes()).map_err(|e| OutputError::Io {
-            path: path.clone(),
-            source: std::io::Error::other(e.to_string()),
-        })
+        Ok(crate::dataset::atomic::write_file(&path, text.as_bytes())?)
     }
 }
 

@@ -38,9 +38,10 @@ pub enum OutputError {
     Escapes { name: String },
     #[error("{path}: manifest is not valid: {message}")]
     BadManifest { path: PathBuf, message: String },
-    /// Syncing a file or folder to disk failed (the message names it).
+    /// Writing a file atomically or syncing a file or folder to disk failed (the message names
+    /// it).
     #[error(transparent)]
-    Sync(#[from] crate::dataset::DatasetError),
+    File(#[from] crate::dataset::DatasetError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {

@@ -480,6 +480,53 @@ mod tests {
     }
 
     #[test]
+    fn a_commit_makes_every_file_and_name_durable_before_and_after_the_swap() {
+        use crate::dataset::atomic::SYNCED;
+        let root = tmp("durable");
+        let parent = root.join("reports");
+        StageDir::begin_in(&parent, "p", false)
+            .unwrap()
+            .commit(manifest())
+            .unwrap();
+        // Files written by code that does not sync them (the report's pages and figures).
+        let d = StageDir::begin_in(&parent, "p", false).unwrap();
+        let partial = d.partial().to_path_buf();
+        std::fs::create_dir_all(partial.join("figures")).unwrap();
+        std::fs::write(partial.join("figures/a.png"), b"png").unwrap();
+        std::fs::write(partial.join("report.md"), b"md").unwrap();
+        SYNCED.with(|s| s.borrow_mut().clear());
+        d.commit(manifest()).unwrap();
+        let synced = SYNCED.with(|s| s.borrow().clone());
+        let at = |p: &Path| synced.iter().position(|s| s == p);
+        let manifest_temp = crate::dataset::atomic::temp_path(&partial.join(MANIFEST));
+        let data = [
+            partial.join("figures/a.png"),
+            partial.join("report.md"),
+            partial.join("figures"),
+        ];
+        for p in &data {
+            assert!(
+                at(p) < at(&manifest_temp) && at(p).is_some(),
+                "{} synced before the manifest: {synced:?}",
+                p.display()
+            );
+        }
+        // The manifest's own rename, then each of the swap's two renames and the removal.
+        let after = &synced[at(&manifest_temp).unwrap()..];
+        assert_eq!(
+            after.iter().filter(|p| **p == partial).count(),
+            1,
+            "{synced:?}"
+        );
+        assert_eq!(
+            after.iter().filter(|p| **p == parent).count(),
+            3,
+            "{synced:?}"
+        );
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
     fn refuses_to_replace_a_folder_with_user_files() {
         let root = tmp("foreign");
         std::fs::create_dir_all(root.join("datasets/p/s")).unwrap();
