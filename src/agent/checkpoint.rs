@@ -11,13 +11,21 @@
 //! Layout: `datasets/<pipeline>/.<stage>.checkpoint-<episodes>/`, one folder per checkpoint.
 //! The state file `checkpoint.json` is written last and lists every other file with its size
 //! and BLAKE3 hash, so a folder without it (a crash while writing) or whose files do not match
-//! it is never resumed from. Older checkpoints are removed only after a newer one is complete,
-//! so some complete checkpoint survives a crash at any moment.
+//! it is never resumed from. Every file and the folder are synced before the state file is
+//! written, and the state file before older checkpoints are removed, so some complete
+//! checkpoint survives a crash or power cut at any moment.
+//!
+//! A complete checkpoint that cannot be used (its files do not match the state file, a network
+//! or replay file does not load: disk corruption, a power cut on a file system that reorders
+//! writes) must not stop training for good: it is set aside as
+//! `.<stage>.unusable-checkpoint-<episodes>/` with a warning, and the next older one is tried,
+//! else training starts afresh. [`Checkpoints::clear`] (a finished stage, `--force`) removes
+//! set-aside folders too.
 
 use super::log::TrainingLog;
 use super::replay::ReplayBuffer;
 use super::{Adam, NetConfig, QNet};
-use crate::dataset::atomic::write_file;
+use crate::dataset::atomic::{sync_dir, sync_file, write_file};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -59,6 +67,13 @@ fn hash_file(path: &Path) -> Result<(u64, String), CheckpointError> {
     let mut h = blake3::Hasher::new();
     let size = std::io::copy(&mut f, &mut h).map_err(io(path))?;
     Ok((size, h.finalize().to_hex().to_string()))
+}
+
+/// [`hash_file`], and the file's data flushed to disk (the networks' writer does not sync).
+fn hash_and_sync(path: &Path) -> Result<(u64, String), CheckpointError> {
+    let hashed = hash_file(path)?;
+    sync_file(path)?;
+    Ok(hashed)
 }
 
 /// Where the training loop stands.
@@ -188,9 +203,10 @@ impl Checkpoints {
         names.sort();
         for n in names {
             let p = folder.join(&n);
-            let (size, hash) = hash_file(&p)?;
+            let (size, hash) = hash_and_sync(&p)?;
             files.push((n, size, hash));
         }
+        sync_dir(&folder)?;
         let state = State {
             format: FORMAT,
             key: key.to_string(),
@@ -202,6 +218,8 @@ impl Checkpoints {
             message: e.to_string(),
         })?;
         write_file(&folder.join(STATE_FILE), &json)?;
+        // The folder's own name, before the older checkpoints go.
+        sync_dir(&self.parent)?;
         for (n, old) in self.folders()? {
             if n != counters.episodes_done {
                 std::fs::remove_dir_all(&old).map_err(io(&old))?;
@@ -210,54 +228,60 @@ impl Checkpoints {
         Ok(folder)
     }
 
-    /// The newest complete checkpoint, loaded if its key is `key`. Incomplete folders (no state
-    /// file: a crash while writing) are removed; a folder whose files do not match its state
-    /// file is an error (something else changed it).
+    /// Where an unusable checkpoint after `episodes` episodes is set aside.
+    fn set_aside_path(&self, episodes: u32) -> PathBuf {
+        self.parent
+            .join(format!(".{}.unusable-checkpoint-{episodes:08}", self.stage))
+    }
+
+    /// Set-aside folders of this stage.
+    fn set_aside_folders(&self) -> Result<Vec<PathBuf>, CheckpointError> {
+        let prefix = format!(".{}.unusable-checkpoint-", self.stage);
+        match std::fs::read_dir(&self.parent) {
+            Ok(entries) => Ok(entries
+                .flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+                .map(|e| e.path())
+                .collect()),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+            Err(e) => Err(io(&self.parent)(e)),
+        }
+    }
+
+    /// The newest usable checkpoint, loaded if its key is `key`. Incomplete folders (no state
+    /// file: a crash while writing) are removed; a complete one that cannot be used is set aside
+    /// with a warning through `warn` and the next older one tried (see the module doc).
     pub(crate) fn find(
         &self,
         key: &str,
         net: &NetConfig,
         capacity: usize,
         resolution: u32,
+        warn: &dyn Fn(&str),
     ) -> Result<Found, CheckpointError> {
-        for (_, folder) in self.folders()? {
+        for (episodes, folder) in self.folders()? {
             let state_path = folder.join(STATE_FILE);
             let Ok(text) = std::fs::read(&state_path) else {
                 std::fs::remove_dir_all(&folder).map_err(io(&folder))?;
                 continue;
             };
-            let invalid = |message: String| CheckpointError::Invalid {
-                path: folder.clone(),
-                message,
-            };
-            let state: State = serde_json::from_slice(&text).map_err(|e| invalid(e.to_string()))?;
-            if state.format != FORMAT || state.key != key {
-                return Ok(Found::Stale { folder });
-            }
-            for (name, size, hash) in &state.files {
-                let p = folder.join(name);
-                if hash_file(&p)? != (*size, hash.clone()) {
-                    return Err(invalid(format!("{name} does not match {STATE_FILE}")));
+            match load(&folder, &text, key, net, capacity, resolution) {
+                Ok(Some(resumed)) => return Ok(Found::Resumable(Box::new(resumed))),
+                Ok(None) => return Ok(Found::Stale { folder }),
+                Err(why) => {
+                    let aside = self.set_aside_path(episodes);
+                    if aside.exists() {
+                        std::fs::remove_dir_all(&aside).map_err(io(&aside))?;
+                    }
+                    std::fs::rename(&folder, &aside).map_err(io(&folder))?;
+                    sync_dir(&self.parent)?;
+                    warn(&format!(
+                        "warning: checkpoint after {episodes} episodes is unusable ({why}); set \
+                         aside as {} (removed when the stage finishes)",
+                        aside.display()
+                    ));
                 }
             }
-            let (online, opt) = QNet::load(net.clone(), &folder.join(ONLINE))?;
-            let opt = opt.ok_or_else(|| invalid(format!("{ONLINE} has no optimiser state")))?;
-            let (target, _) = QNet::load(net.clone(), &folder.join(TARGET))?;
-            let replay_path = folder.join(REPLAY);
-            let file = std::fs::File::open(&replay_path).map_err(io(&replay_path))?;
-            let mut r = std::io::BufReader::with_capacity(1 << 20, file);
-            let replay = ReplayBuffer::read_from(&mut r, capacity, resolution)
-                .map_err(|m| invalid(format!("{REPLAY}: {m}")))?;
-            let log = TrainingLog::read(&folder)?;
-            return Ok(Found::Resumable(Box::new(Resumed {
-                counters: state.counters,
-                online,
-                target,
-                opt,
-                replay,
-                log,
-                folder,
-            })));
         }
         Ok(Found::None)
     }
@@ -268,8 +292,56 @@ impl Checkpoints {
         for (_, f) in self.folders()? {
             std::fs::remove_dir_all(&f).map_err(io(&f))?;
         }
+        for f in self.set_aside_folders()? {
+            std::fs::remove_dir_all(&f).map_err(io(&f))?;
+        }
         Ok(())
     }
+}
+
+/// Loads the complete checkpoint in `folder` whose state file reads `state_text`: None if it
+/// was made for another key (or format), the reason if it cannot be used.
+fn load(
+    folder: &Path,
+    state_text: &[u8],
+    key: &str,
+    net: &NetConfig,
+    capacity: usize,
+    resolution: u32,
+) -> Result<Option<Resumed>, CheckpointError> {
+    let invalid = |message: String| CheckpointError::Invalid {
+        path: folder.to_path_buf(),
+        message,
+    };
+    let state: State =
+        serde_json::from_slice(state_text).map_err(|e| invalid(format!("{STATE_FILE}: {e}")))?;
+    if state.format != FORMAT || state.key != key {
+        return Ok(None);
+    }
+    for (name, size, hash) in &state.files {
+        let p = folder.join(name);
+        if hash_file(&p)? != (*size, hash.clone()) {
+            return Err(invalid(format!("{name} does not match {STATE_FILE}")));
+        }
+    }
+    let (online, opt) = QNet::load(net.clone(), &folder.join(ONLINE))?;
+    let opt = opt.ok_or_else(|| invalid(format!("{ONLINE} has no optimiser state")))?;
+    let (target, _) = QNet::load(net.clone(), &folder.join(TARGET))?;
+    let replay_path = folder.join(REPLAY);
+    let file = std::fs::File::open(&replay_path).map_err(io(&replay_path))?;
+    let mut r = std::io::BufReader::with_capacity(1 << 20, file);
+    let replay = ReplayBuffer::read_from(&mut r, capacity, resolution)
+        .map_err(|m| invalid(format!("{REPLAY}: {m}")))?;
+    let log = TrainingLog::read(folder)?;
+    Ok(Some(Resumed {
+        counters: state.counters,
+        online,
+        target,
+        opt,
+        replay,
+        log,
+        folder: folder.to_path_buf(),
+    }))
 }
 
 #[cfg(test)]
@@ -362,10 +434,22 @@ mod tests {
             episodes_done: 10,
             ..k
         };
-        c.save("key", k2, &online, &target, &opt, &replay, &log)
+        use crate::dataset::atomic::SYNCED;
+        SYNCED.with(|s| s.borrow_mut().clear());
+        let folder = c
+            .save("key", k2, &online, &target, &opt, &replay, &log)
             .unwrap();
+        // Every file is on disk before the state file names it, and the folder's name too.
+        let synced = SYNCED.with(|s| s.borrow().clone());
+        for f in [ONLINE, TARGET, REPLAY, "episodes.csv"] {
+            assert!(synced.contains(&folder.join(f)), "{f} synced: {synced:?}");
+        }
+        assert!(
+            synced.contains(&folder) && synced.contains(&dir),
+            "{synced:?}"
+        );
         assert_eq!(c.folders().unwrap().len(), 1);
-        let Found::Resumable(r) = c.find("key", &net(), 10, 8).unwrap() else {
+        let Found::Resumable(r) = c.find("key", &net(), 10, 8, &|_| {}).unwrap() else {
             panic!("not resumable")
         };
         assert_eq!(r.counters, k2);
@@ -379,17 +463,33 @@ mod tests {
         assert_eq!(r.log, log);
         // Another configuration's key is stale, never resumed.
         assert!(matches!(
-            c.find("other", &net(), 10, 8).unwrap(),
+            c.find("other", &net(), 10, 8, &|_| {}).unwrap(),
             Found::Stale { .. }
         ));
-        // A changed file is an error, not a silent resume.
+        // A changed file is never resumed: it is set aside with a warning.
         std::fs::write(r.folder.join("episodes.csv"), "x").unwrap();
-        assert!(matches!(
-            c.find("key", &net(), 10, 8),
-            Err(CheckpointError::Invalid { .. })
-        ));
+        let warned = std::cell::RefCell::new(Vec::new());
+        let found = c
+            .find("key", &net(), 10, 8, &|m| {
+                warned.borrow_mut().push(m.to_string())
+            })
+            .unwrap();
+        assert!(matches!(found, Found::None));
+        let warned = warned.into_inner();
+        assert!(
+            warned.len() == 1 && warned[0].contains("episodes.csv"),
+            "{warned:?}"
+        );
+        assert!(c.set_aside_path(10).exists() && !r.folder.exists());
         c.clear().unwrap();
-        assert!(matches!(c.find("key", &net(), 10, 8).unwrap(), Found::None));
+        assert!(
+            !c.set_aside_path(10).exists(),
+            "clear removes set-aside folders"
+        );
+        assert!(matches!(
+            c.find("key", &net(), 10, 8, &|_| {}).unwrap(),
+            Found::None
+        ));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -409,18 +509,96 @@ mod tests {
         let partial = dir.join(".dqn.checkpoint-00000008");
         std::fs::create_dir_all(&partial).unwrap();
         std::fs::write(partial.join(ONLINE), "half").unwrap();
-        let Found::Resumable(r) = c.find("key", &net(), 10, 8).unwrap() else {
+        let Found::Resumable(r) = c.find("key", &net(), 10, 8, &|_| {}).unwrap() else {
             panic!("the complete checkpoint should be found")
         };
         assert_eq!(r.counters, k);
         assert!(!partial.exists());
-        // A checkpoint for another network shape is refused with the tensor named.
+        // A checkpoint that does not load into the network is set aside, the tensor named.
         let other = NetConfig {
             dense: [5, 4],
             ..net()
         };
-        let err = c.find("key", &other, 10, 8).err().unwrap().to_string();
-        assert!(err.contains("shape"), "{err}");
+        let warned = std::cell::RefCell::new(String::new());
+        let found = c
+            .find("key", &other, 10, 8, &|m| warned.borrow_mut().push_str(m))
+            .unwrap();
+        assert!(matches!(found, Found::None));
+        assert!(warned.borrow().contains("shape"), "{}", warned.borrow());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Copies a checkpoint folder (flat) to `to`.
+    fn copy_folder(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+
+    #[test]
+    fn a_corrupt_checkpoint_is_set_aside_and_the_previous_one_resumed() {
+        let dir = scratch("corrupt");
+        let c = Checkpoints::new(&dir, "dqn");
+        let (online, target, opt, replay, log) = parts();
+        let k4 = Counters {
+            episodes_done: 4,
+            env_steps: 20,
+            grad_steps: 3,
+        };
+        let k8 = Counters {
+            episodes_done: 8,
+            ..k4
+        };
+        let f4 = c
+            .save("key", k4, &online, &target, &opt, &replay, &log)
+            .unwrap();
+        let kept = dir.join("kept");
+        copy_folder(&f4, &kept);
+        let f8 = c
+            .save("key", k8, &online, &target, &opt, &replay, &log)
+            .unwrap();
+        copy_folder(&kept, &f4); // as if a crash came before the older one was removed
+                                 // A power cut left the newest network half written (same length, other bytes).
+        let bytes = std::fs::read(f8.join(ONLINE)).unwrap();
+        std::fs::write(f8.join(ONLINE), vec![0u8; bytes.len()]).unwrap();
+        let warned = std::cell::RefCell::new(String::new());
+        let warn = |m: &str| warned.borrow_mut().push_str(m);
+        let Found::Resumable(r) = c.find("key", &net(), 10, 8, &warn).unwrap() else {
+            panic!("the previous checkpoint should be resumed")
+        };
+        assert_eq!(r.counters, k4);
+        assert!(
+            warned.borrow().contains("after 8 episodes"),
+            "{}",
+            warned.borrow()
+        );
+        assert!(warned.borrow().contains(ONLINE), "{}", warned.borrow());
+        assert!(!f8.exists() && c.set_aside_path(8).exists());
+        // A bad replay file in the only checkpoint, its state file agreeing: start afresh.
+        std::fs::write(f4.join(REPLAY), b"not a replay buffer").unwrap();
+        let state: State =
+            serde_json::from_slice(&std::fs::read(f4.join(STATE_FILE)).unwrap()).unwrap();
+        let files = state
+            .files
+            .iter()
+            .map(|(n, ..)| {
+                let (size, hash) = hash_file(&f4.join(n)).unwrap();
+                (n.clone(), size, hash)
+            })
+            .collect();
+        let state = State { files, ..state };
+        std::fs::write(f4.join(STATE_FILE), serde_json::to_vec(&state).unwrap()).unwrap();
+        let found = c.find("key", &net(), 10, 8, &warn).unwrap();
+        assert!(matches!(found, Found::None));
+        assert!(warned.borrow().contains(REPLAY), "{}", warned.borrow());
+        c.clear().unwrap();
+        assert_eq!(
+            std::fs::read_dir(&dir).unwrap().count(),
+            1,
+            "only kept/ is left"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -137,9 +137,15 @@ fn train_dqn(
     let ae = |e: crate::agent::AgentError| StageError::input(name, e);
     let ce = |e: CheckpointError| StageError::input(name, e);
     let checkpoints = checkpoints(ctx, name);
+    if ctx.force {
+        // `--force` means start over: a checkpoint is never resumed into a forced run.
+        checkpoints.clear().map_err(ce)?;
+    }
     let key = resume_key(ctx, name, cfg);
     let found = checkpoints
-        .find(&key, &net_cfg, cfg.buffer_size, ren.resolution)
+        .find(&key, &net_cfg, cfg.buffer_size, ren.resolution, &|m| {
+            progress.note(m)
+        })
         .map_err(ce)?;
     let mut dqn = match found {
         Found::Resumable(mut r) => {

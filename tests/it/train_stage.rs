@@ -198,3 +198,48 @@ fn an_interrupted_train_stage_resumes_from_its_checkpoint_to_the_same_model() {
         .collect();
     assert!(left.is_empty(), "{left:?}");
 }
+
+#[test]
+fn an_unusable_checkpoint_is_set_aside_and_force_starts_over() {
+    let dir = common::scratch("resume-corrupt");
+    let out = run_cli(&dir, true);
+    assert!(!out.status.success(), "the fault hook should abort the run");
+    let parent = dir.join("datasets/trresume");
+    let ckpt = parent.join(".dqn.checkpoint-00000004");
+    // A power cut left the network unreadable: training goes on from scratch, with a warning.
+    std::fs::write(ckpt.join("online.safetensors"), b"torn").unwrap();
+    let out = run_cli(&dir, false);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("unusable"), "{stderr}");
+    assert!(!stderr.contains("resuming from"), "{stderr}");
+    assert!(parent.join("dqn/model.safetensors").exists());
+
+    // `--force` never resumes: it clears the checkpoints first.
+    let file = dir.join("trresume.yaml");
+    let crash = std::process::Command::new(env!("CARGO_BIN_EXE_fovea"))
+        .args(["run", "--force"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&*dir)
+        .env(fovea::stage::train::FAULT_ABORT_AFTER_CHECKPOINT, "1")
+        .output()
+        .unwrap();
+    assert!(
+        !crash.status.success(),
+        "the fault hook should abort the run"
+    );
+    assert!(ckpt.join("checkpoint.json").exists());
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_fovea"))
+        .args(["run", "--force"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&*dir)
+        .env_remove(fovea::stage::train::FAULT_ABORT_AFTER_CHECKPOINT)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(!stderr.contains("resuming from"), "{stderr}");
+    assert!(!ckpt.exists());
+}
