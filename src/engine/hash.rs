@@ -1,10 +1,15 @@
 //! Content hashes of output files, cheap on re-runs.
 //!
-//! A file's BLAKE3 is remembered with its size and modification time in
-//! `<root>/.fovea-cache/hashes.json` (local to the machine, never committed). A file whose size
-//! and mtime match the remembered ones is taken to have the remembered hash; any other file is
-//! read and hashed again. So an unchanged multi-gigabyte dataset costs a `stat` per file, and an
-//! edited one is always caught by its content.
+//! A file's BLAKE3 is remembered with its size, modification time, inode and status-change time
+//! (ctime) in `<root>/.fovea-cache/hashes.json` (local to the machine, never committed), as git
+//! and DVC do. A file whose four match the remembered ones is taken to have the remembered
+//! hash; any other file is read and hashed again. So an unchanged multi-gigabyte dataset costs
+//! a `stat` per file. An edit is caught even when it keeps the size and restores the mtime
+//! (`touch -d`, `cp -p`, a tool that preserves times): writing a file, or setting its times,
+//! moves its ctime, which no unprivileged program can set back, and replacing it gives a new
+//! inode. What it cannot catch: an edit within the file system's timestamp granularity of the
+//! moment the hash was taken (a few milliseconds on Linux), a clock set back, or a file system
+//! that reports no ctime or inode. `fovea run --force` re-hashes by re-making.
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -16,7 +21,33 @@ use std::time::UNIX_EPOCH;
 struct Seen {
     bytes: u64,
     mtime_ns: u128,
+    /// Inode and ctime, ns (0 in caches written before they were recorded: such an entry never
+    /// matches a real file, so it is re-hashed once).
+    #[serde(default)]
+    inode: u64,
+    #[serde(default)]
+    ctime_ns: i128,
     blake3: String,
+}
+
+/// What a file's remembered hash is valid for: size (bytes), mtime (ns), inode, ctime (ns).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Stat {
+    bytes: u64,
+    mtime_ns: u128,
+    inode: u64,
+    ctime_ns: i128,
+}
+
+impl Seen {
+    fn stat(&self) -> Stat {
+        Stat {
+            bytes: self.bytes,
+            mtime_ns: self.mtime_ns,
+            inode: self.inode,
+            ctime_ns: self.ctime_ns,
+        }
+    }
 }
 
 /// The remembered hashes of one output root, safe to share between stage threads.
@@ -27,16 +58,31 @@ pub(crate) struct HashCache {
     dirty: Mutex<bool>,
 }
 
-/// Size and mtime of a file, or None if it is not there.
-fn stat(path: &Path) -> Option<(u64, u128)> {
+/// A file's [`Stat`], or None if it is not a file there.
+fn stat(path: &Path) -> Option<Stat> {
     let m = std::fs::metadata(path).ok()?;
-    let mtime = m
+    let mtime_ns = m
         .modified()
         .ok()?
         .duration_since(UNIX_EPOCH)
         .ok()?
         .as_nanos();
-    m.is_file().then_some((m.len(), mtime))
+    #[cfg(unix)]
+    let (inode, ctime_ns) = {
+        use std::os::unix::fs::MetadataExt;
+        (
+            m.ino(),
+            m.ctime() as i128 * 1_000_000_000 + m.ctime_nsec() as i128,
+        )
+    };
+    #[cfg(not(unix))]
+    let (inode, ctime_ns) = (0, 0);
+    m.is_file().then_some(Stat {
+        bytes: m.len(),
+        mtime_ns,
+        inode,
+        ctime_ns,
+    })
 }
 
 impl HashCache {
@@ -64,34 +110,36 @@ impl HashCache {
 
     /// The file's size and BLAKE3, or None if it is missing or unreadable.
     pub(crate) fn hash(&self, path: &Path) -> Option<(u64, String)> {
-        let (bytes, mtime_ns) = stat(path)?;
+        let now = stat(path)?;
         let key = self.rel(path);
         if let Ok(seen) = self.seen.lock() {
             if let Some(s) = seen.get(&key) {
-                if s.bytes == bytes && s.mtime_ns == mtime_ns {
-                    return Some((bytes, s.blake3.clone()));
+                if s.stat() == now {
+                    return Some((now.bytes, s.blake3.clone()));
                 }
             }
         }
         let blake3 = crate::store::hash_file(path).ok()?;
-        self.remember_stat(key, bytes, mtime_ns, &blake3);
-        Some((bytes, blake3))
+        self.remember_stat(key, now, &blake3);
+        Some((now.bytes, blake3))
     }
 
     /// Records a hash computed elsewhere (a stage's manifest) for the file as it is now.
     pub(crate) fn remember(&self, path: &Path, blake3: &str) {
-        if let Some((bytes, mtime_ns)) = stat(path) {
-            self.remember_stat(self.rel(path), bytes, mtime_ns, blake3);
+        if let Some(now) = stat(path) {
+            self.remember_stat(self.rel(path), now, blake3);
         }
     }
 
-    fn remember_stat(&self, key: String, bytes: u64, mtime_ns: u128, blake3: &str) {
+    fn remember_stat(&self, key: String, now: Stat, blake3: &str) {
         if let Ok(mut seen) = self.seen.lock() {
             seen.insert(
                 key,
                 Seen {
-                    bytes,
-                    mtime_ns,
+                    bytes: now.bytes,
+                    mtime_ns: now.mtime_ns,
+                    inode: now.inode,
+                    ctime_ns: now.ctime_ns,
                     blake3: blake3.to_string(),
                 },
             );
@@ -136,6 +184,52 @@ mod tests {
         std::fs::write(&f, b"aaab").unwrap();
         assert_ne!(again.hash(&f).unwrap().1, h1, "same size, new content");
         assert!(again.hash(&root.join("missing")).is_none());
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn a_same_size_edit_with_its_mtime_restored_is_caught() {
+        let root = std::env::temp_dir().join(format!("fovea-hash-mtime-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let f = root.join("a.bin");
+        std::fs::write(&f, b"aaaa").unwrap();
+        let mtime = std::fs::metadata(&f).unwrap().modified().unwrap();
+        let cache = HashCache::open(&root);
+        let (_, h1) = cache.hash(&f).unwrap();
+        // Past the file system's timestamp granularity (coarse clock ticks, a few ms).
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        std::fs::write(&f, b"aaab").unwrap();
+        std::fs::File::options()
+            .write(true)
+            .open(&f)
+            .unwrap()
+            .set_modified(mtime)
+            .unwrap();
+        assert_eq!(std::fs::metadata(&f).unwrap().modified().unwrap(), mtime);
+        assert_ne!(
+            cache.hash(&f).unwrap().1,
+            h1,
+            "edited in place, mtime restored"
+        );
+        let (_, h2) = cache.hash(&f).unwrap();
+
+        // Replaced by another file of the same size and mtime (a new inode).
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        let g = root.join("b.bin");
+        std::fs::write(&g, b"aaac").unwrap();
+        std::fs::File::options()
+            .write(true)
+            .open(&g)
+            .unwrap()
+            .set_modified(mtime)
+            .unwrap();
+        std::fs::rename(&g, &f).unwrap();
+        assert_ne!(
+            cache.hash(&f).unwrap().1,
+            h2,
+            "replaced, same size and mtime"
+        );
         let _ = std::fs::remove_dir_all(&root);
     }
 }
