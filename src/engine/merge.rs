@@ -41,6 +41,11 @@ fn err(s: String) -> EngineError {
 
 /// Merges the sharded stages of each pipeline.
 pub fn merge(pipelines: &[Pipeline], opts: &MergeOptions) -> Result<Vec<Merged>, EngineError> {
+    if opts.shards == Some(0) {
+        return Err(err(
+            "--shards 0: a sharded run has at least one shard (N >= 1)".into(),
+        ));
+    }
     let mut guarded: Vec<PathBuf> = pipelines
         .iter()
         .map(|p| store::Outputs::new(&opts.root, &p.config.name).datasets())
@@ -98,12 +103,26 @@ fn merge_stage(
         .stage(name)
         .ok_or_else(|| err(format!("{name}: no such stage")))?;
     let stage_dir = store::Outputs::new(&opts.root, &p.config.name).stage(name);
+    // Merging writes the stage folder's manifest: over an unsharded run's outputs it would
+    // disown their files.
+    let unsharded = match Manifest::read(&stage_dir) {
+        Ok(m) => m
+            .files
+            .iter()
+            .find(|(f, _)| !f.starts_with("shard="))
+            .map(|(f, _)| f.clone()),
+        Err(_) => None,
+    };
     // The shard folders present, by index.
     let mut found: BTreeMap<u32, (PathBuf, Manifest)> = BTreeMap::new();
+    let mut loose = unsharded.into_iter().collect::<Vec<_>>();
     if let Ok(entries) = std::fs::read_dir(&stage_dir) {
         for e in entries.flatten() {
             let n = e.file_name().to_string_lossy().into_owned();
             let Some(k) = n.strip_prefix("shard=").and_then(|k| k.parse::<u32>().ok()) else {
+                if !n.starts_with('.') && n != store::MANIFEST && !loose.contains(&n) {
+                    loose.push(n);
+                }
                 continue;
             };
             let m = Manifest::read(&e.path()).map_err(|e| {
@@ -114,15 +133,31 @@ fn merge_stage(
             found.insert(k, (e.path(), m));
         }
     }
-    let count = match (opts.shards, found.values().next()) {
-        (Some(n), _) => n,
-        (None, Some((_, m))) => m.shard.map(|s| s.count).unwrap_or(0),
-        (None, None) => {
+    if !loose.is_empty() {
+        loose.sort();
+        return Err(err(format!(
+            "{name}: {} holds an unsharded run's outputs ({}); merge joins only the shard=K \
+             folders of fovea run --shard K/N",
+            stage_dir.display(),
+            loose.join(", ")
+        )));
+    }
+    let count = match (opts.shards, found.iter().next()) {
+        (_, None) => {
             return Err(err(format!(
                 "{name}: no shards in {} (run fovea run --shard K/N first)",
                 stage_dir.display()
             )))
         }
+        (Some(n), _) => n,
+        (None, Some((k, (_, m)))) => match m.shard {
+            Some(s) if s.count > 0 => s.count,
+            _ => {
+                return Err(err(format!(
+                    "{name}: shard {k}'s manifest records no shard count"
+                )))
+            }
+        },
     };
     let missing: Vec<String> = (0..count)
         .filter(|k| !found.contains_key(k))
