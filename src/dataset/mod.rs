@@ -17,8 +17,7 @@ pub(crate) use error::DatasetError;
 pub use inspect::inspect;
 #[cfg(test)]
 pub(crate) use reader::read_meta;
-pub(crate) use reader::split_file_exists;
-pub use reader::{read_frames, read_states};
+pub use reader::{read_frames, read_frames_of, read_states, read_states_of};
 pub use record::*;
 pub(crate) use writer::StateWriter;
 #[cfg(test)]

@@ -18,74 +18,85 @@ use arrow::array::{
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
 use std::fs::File;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Reads every row of a states file (or the state part of a frames file) and its metadata.
-/// `path` may also name a split of a sharded stage (see [`shard_files`]).
+/// Every `action` and `oracle_action` is checked to index the file's action set
+/// (`fovea.action_names`): a file made elsewhere (`--only`, shards from other machines) must
+/// not reach code that indexes by them.
 pub fn read_states(path: &Path) -> Result<(Vec<StateRecord>, DatasetMeta), DatasetError> {
-    read_split(path, |p| {
-        read_table(p, &schema::state_columns::<StateRecord>(), blank_state)
-    })
+    let (rows, meta) = read_table(path, &schema::state_columns::<StateRecord>(), blank_state)?;
+    check_actions(path, rows.iter(), &meta)?;
+    Ok((rows, meta))
 }
 
-/// Reads every row of a frames file, images included, and its metadata. `path` may also name a
-/// split of a sharded stage (see [`shard_files`]).
+/// Reads every row of a frames file, images included, and its metadata; actions are checked
+/// as in [`read_states`].
 pub fn read_frames(path: &Path) -> Result<(Vec<FrameRecord>, DatasetMeta), DatasetError> {
-    read_split(path, |p| {
-        read_table(p, &schema::frame_columns(), || FrameRecord {
-            state: blank_state(),
-            png: Vec::new(),
-            resolution: 0,
-            pixels: PixelLabels::default(),
-            look: LookParams::default(),
-        })
-    })
+    let (rows, meta) = read_table(path, &schema::frame_columns(), || FrameRecord {
+        state: blank_state(),
+        png: Vec::new(),
+        resolution: 0,
+        pixels: PixelLabels::default(),
+        look: LookParams::default(),
+    })?;
+    check_actions(path, rows.iter().map(|f| &f.state), &meta)?;
+    Ok((rows, meta))
 }
 
-/// The files of a sharded stage (`fovea run --shard K/N`, then `fovea merge`) that stand in for
-/// `<stage>/<split>.parquet` when it does not exist: `<stage>/shard=K/<split>.parquet`, in
-/// shard order (so rows stay in episode order, shards being consecutive episode slices). Empty
-/// when `path` exists or there are no such shards. This is the Hive-style layout that Polars,
-/// DuckDB and Spark read as one dataset with a `shard` column.
-pub(crate) fn shard_files(path: &Path) -> Vec<std::path::PathBuf> {
-    let (Some(dir), Some(file)) = (path.parent(), path.file_name()) else {
-        return Vec::new();
-    };
-    if path.exists() {
-        return Vec::new();
-    }
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return Vec::new();
-    };
-    let mut shards: Vec<(u32, std::path::PathBuf)> = entries
-        .flatten()
-        .filter_map(|e| {
-            let name = e.file_name().to_string_lossy().into_owned();
-            let k: u32 = name.strip_prefix("shard=")?.parse().ok()?;
-            let f = e.path().join(file);
-            f.exists().then_some((k, f))
-        })
-        .collect();
-    shards.sort();
-    shards.into_iter().map(|(_, f)| f).collect()
+/// [`read_states`] of several files read as one: the split of a sharded stage, whose merged
+/// manifest lists its shard files in shard order (`store::split_files`; shards are consecutive
+/// episode slices, so rows stay in episode order).
+pub fn read_states_of(files: &[PathBuf]) -> Result<(Vec<StateRecord>, DatasetMeta), DatasetError> {
+    read_split(files, read_states)
 }
 
-/// Whether a split file exists, as one file or as shards (see [`shard_files`]).
-pub(crate) fn split_file_exists(path: &Path) -> bool {
-    path.exists() || !shard_files(path).is_empty()
+/// [`read_frames`] of several files read as one (see [`read_states_of`]).
+pub fn read_frames_of(files: &[PathBuf]) -> Result<(Vec<FrameRecord>, DatasetMeta), DatasetError> {
+    read_split(files, read_frames)
 }
 
-/// Reads one split file, or the shards standing in for it, concatenated in shard order; the
-/// shards must agree on their metadata, except `config_hash`: it records the whole pipeline a
-/// shard's run had, which may differ in stages after this one (`fovea merge` checks that the
-/// shards' own settings and inputs agree).
-fn read_split<R>(
+/// Checks that every action index in `states` (rows of `path`, in order) names one of the
+/// file's actions.
+fn check_actions<'a>(
     path: &Path,
+    states: impl Iterator<Item = &'a StateRecord>,
+    meta: &DatasetMeta,
+) -> Result<(), DatasetError> {
+    let n = meta.action_names.len();
+    for (row, s) in states.enumerate() {
+        let bad = [
+            ("action", s.action),
+            ("oracle_action", Some(s.oracle_action)),
+        ]
+        .into_iter()
+        .find(|(_, v)| v.is_some_and(|v| v as usize >= n));
+        if let Some((column, Some(v))) = bad {
+            return Err(DatasetError::column(
+                path,
+                column,
+                format!(
+                    "row {row} (from 0): {v} is not an action index; the file's action set has \
+                     {n} ({})",
+                    meta.action_names.join(", ")
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Reads the files, concatenated in order; they must agree on their metadata, except
+/// `config_hash`: it records the whole pipeline a shard's run had, which may differ in stages
+/// after this one (`fovea merge` checks that the shards' own settings and inputs agree).
+fn read_split<R>(
+    files: &[PathBuf],
     read: impl Fn(&Path) -> Result<(Vec<R>, DatasetMeta), DatasetError>,
 ) -> Result<(Vec<R>, DatasetMeta), DatasetError> {
-    let shards = shard_files(path);
-    let Some((first, rest)) = shards.split_first() else {
-        return read(path);
+    let Some((first, rest)) = files.split_first() else {
+        return Err(DatasetError::Empty {
+            path: PathBuf::from("(no files given)"),
+        });
     };
     let (mut rows, meta) = read(first)?;
     for p in rest {

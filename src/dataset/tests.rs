@@ -507,3 +507,30 @@ fn inspect_reports_schema_splits_episodes_and_action_balance() {
     let empty = scratch("inspect-empty");
     assert!(matches!(inspect(&empty), Err(DatasetError::Empty { .. })));
 }
+
+#[test]
+fn action_indices_outside_the_files_action_set_are_an_error_naming_file_row_and_value() {
+    let dir = scratch("actions");
+    let path = dir.join("test.parquet");
+    let mut rows = states(1, 4);
+    rows[2].oracle_action = 200;
+    write_states(&path, &rows, WriteOptions::default());
+    let err = read_states(&path).unwrap_err().to_string();
+    for part in ["test.parquet", "oracle_action", "row 2", "200", "has 5"] {
+        assert!(err.contains(part), "{part}: {err}");
+    }
+    let path = dir.join("train.parquet");
+    let mut rows = states(1, 4);
+    rows[1].action = Some(9);
+    write_states(&path, &rows, WriteOptions::default());
+    let err = read_states(&path).unwrap_err().to_string();
+    assert!(
+        err.contains("`action`") && err.contains("row 1") && err.contains(" 9 "),
+        "{err}"
+    );
+    // The indices that do name an action read back.
+    let path = dir.join("val.parquet");
+    rows[1].action = Some(4);
+    write_states(&path, &rows, WriteOptions::default());
+    assert_eq!(read_states(&path).unwrap().0.len(), rows.len());
+}

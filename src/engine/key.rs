@@ -156,6 +156,15 @@ pub(crate) fn verify(outputs: &Outputs, root: &Path, cache: &HashCache) -> Resul
             Some(_) => {}
         }
     }
+    // Readers read only the shards the manifest lists (`store::split_files`); one it does not
+    // list is output changed since it was recorded.
+    let stray = crate::store::unlisted_shards(&dir, outputs.files.keys().map(String::as_str));
+    if let Some(s) = stray.first() {
+        return Err(format!(
+            "{}/{s} is not in its recorded outputs (a --shard run after the merge?)",
+            outputs.dir
+        ));
+    }
     Ok(())
 }
 

@@ -17,7 +17,7 @@
 use super::{StageContext, StageError, StageSummary};
 use crate::agent::tabular::TabularQ;
 use crate::agent::{NetConfig, QNet};
-use crate::dataset::{atomic::write_file, read_frames, PixelLabels, Split, StateRecord};
+use crate::dataset::{atomic::write_file, PixelLabels, Split, StateRecord};
 use crate::env::Environment;
 use crate::evaluation::classification::classify;
 use crate::evaluation::control::{control_metrics, recentre_steps, EpisodeTrace, StateAfter};
@@ -257,9 +257,10 @@ fn open_loop_frames(
     ctx: &StageContext,
     name: &str,
     render_stage: &str,
+    actions: &ActionSet,
 ) -> Result<Option<OpenLoopFrames>, StageError> {
     let path = ctx.dataset_dir(render_stage).join("test.parquet");
-    if !crate::dataset::split_file_exists(&path) {
+    let Some(records) = ctx.read_frames(name, render_stage, Split::Test, actions)? else {
         return Err(StageError::input(
             name,
             format!(
@@ -267,8 +268,7 @@ fn open_loop_frames(
                 path.display()
             ),
         ));
-    }
-    let (records, _) = read_frames(&path)?;
+    };
     if records.is_empty() {
         return Ok(None);
     }
@@ -383,7 +383,7 @@ pub(crate) fn run(
     // Open loop on the render stage's test frames.
     let mut open_rows: Vec<Vec<PredictionRow>> = vec![Vec::new(); policies.len()];
     if cfg.open_loop {
-        if let Some(frames) = open_loop_frames(ctx, name, &render_stage)? {
+        if let Some(frames) = open_loop_frames(ctx, name, &render_stage, &scene.actions)? {
             for (p, policy) in policies.iter().enumerate() {
                 open_rows[p] = ctx
                     .pool

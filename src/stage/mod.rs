@@ -7,8 +7,10 @@ pub mod report;
 pub(crate) mod simulate;
 pub mod train;
 
+use crate::dataset::{DatasetMeta, FrameRecord, Split, StateRecord};
 use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
 use crate::pipeline::{Pipeline, StageKind};
+use crate::scene::ActionSet;
 use crate::store::{Manifest, OutputError, Outputs, Shard, StageDir};
 use std::path::PathBuf;
 
@@ -37,6 +39,60 @@ impl StageContext<'_> {
     /// The folder of a stage's dataset outputs (in a sharded run, this shard's folder).
     pub(crate) fn dataset_dir(&self, stage: &str) -> PathBuf {
         self.outputs().stage_or_shard(stage, self.shard)
+    }
+
+    /// Reads split `split` of dataset stage `input` for stage `stage` (this shard's, in a
+    /// sharded run; for a merged stage, exactly the shards its manifest lists): None when it
+    /// has no such split. The reader checks every action index against the file's action set;
+    /// this checks that set is `actions`, the one this pipeline's code indexes.
+    pub(crate) fn read_states(
+        &self,
+        stage: &str,
+        input: &str,
+        split: Split,
+        actions: &ActionSet,
+    ) -> Result<Option<Vec<StateRecord>>, StageError> {
+        self.read_split(stage, input, split, actions, crate::dataset::read_states_of)
+    }
+
+    /// [`StageContext::read_states`] for a frames file, images included.
+    pub(crate) fn read_frames(
+        &self,
+        stage: &str,
+        input: &str,
+        split: Split,
+        actions: &ActionSet,
+    ) -> Result<Option<Vec<FrameRecord>>, StageError> {
+        self.read_split(stage, input, split, actions, crate::dataset::read_frames_of)
+    }
+
+    fn read_split<R>(
+        &self,
+        stage: &str,
+        input: &str,
+        split: Split,
+        actions: &ActionSet,
+        read: impl Fn(&[PathBuf]) -> Result<(Vec<R>, DatasetMeta), crate::dataset::DatasetError>,
+    ) -> Result<Option<Vec<R>>, StageError> {
+        let dir = self.dataset_dir(input);
+        let files = crate::store::split_files(&dir, &format!("{}.parquet", split.name()))?;
+        if files.is_empty() {
+            return Ok(None);
+        }
+        let (rows, meta) = read(&files)?;
+        let expected = actions.names();
+        if meta.action_names != expected {
+            return Err(StageError::input(
+                stage,
+                format!(
+                    "{}: its action set ({}) is not this pipeline's ({})",
+                    files[0].display(),
+                    meta.action_names.join(", "),
+                    expected.join(", ")
+                ),
+            ));
+        }
+        Ok(Some(rows))
     }
 
     /// Starts writing a stage's dataset folder (this shard's, in a sharded run).
@@ -101,12 +157,8 @@ impl StageContext<'_> {
         ))
     }
 
-    pub(crate) fn meta(
-        &self,
-        stage: &str,
-        action_names: Vec<String>,
-    ) -> crate::dataset::DatasetMeta {
-        crate::dataset::DatasetMeta {
+    pub(crate) fn meta(&self, stage: &str, action_names: Vec<String>) -> DatasetMeta {
+        DatasetMeta {
             pipeline: self.pipeline.config.name.clone(),
             stage: stage.to_string(),
             seed: self.pipeline.config.seed,

@@ -5,7 +5,7 @@
 //! bounded (a chunk of frames at a time) and the files do not depend on the thread count.
 
 use super::{StageContext, StageError, StageSummary};
-use crate::dataset::{read_states, FrameRecord, FrameWriter, Split, StateRecord, WriteOptions};
+use crate::dataset::{FrameRecord, FrameWriter, Split, StateRecord, WriteOptions};
 use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
 use crate::pipeline::StageKind;
 use crate::progress::Progress;
@@ -127,10 +127,9 @@ pub(crate) fn run(
     };
     let in_dir = ctx.dataset_dir(&input);
     let mut splits = Vec::new();
+    let actions = ActionSet::from_config(&sim.microscope);
     for split in Split::ALL {
-        let path = in_dir.join(format!("{}.parquet", split.name()));
-        if crate::dataset::split_file_exists(&path) {
-            let (rows, _) = read_states(&path)?;
+        if let Some(rows) = ctx.read_states(name, &input, split, &actions)? {
             splits.push((split, episodes(rows)));
         }
     }

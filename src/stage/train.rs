@@ -16,7 +16,7 @@ use crate::agent::tabular::{
     self, Penalised, SceneStates, StateBins, TabularQ, TabularTrainConfig,
 };
 use crate::agent::NetConfig;
-use crate::dataset::{read_frames, Split};
+use crate::dataset::Split;
 use crate::pipeline::config::{AgentKind, RenderConfig, SimulateConfig, TrainConfig};
 use crate::pipeline::StageKind;
 use crate::progress::Progress;
@@ -58,12 +58,10 @@ pub(crate) fn run(
     let seed = ctx.pipeline.config.seed;
     let scene_seed = derive_seed(seed, "train-scenes", 0);
     let dir = ctx.outputs().begin_stage(name, None, ctx.force)?;
-    let ren_dir = ctx.dataset_dir(&render_stage);
+    let actions = ActionSet::from_config(&sim.microscope);
     let mut eval_sets = Vec::new();
     for split in [Split::Train, Split::Val] {
-        let path = ren_dir.join(format!("{}.parquet", split.name()));
-        if crate::dataset::split_file_exists(&path) {
-            let (rows, _) = read_frames(&path)?;
+        if let Some(rows) = ctx.read_frames(name, &render_stage, split, &actions)? {
             eval_sets.push(
                 eval_set(split, &rows, cfg.eval_frames).map_err(|e| StageError::input(name, e))?,
             );
@@ -169,8 +167,12 @@ fn train_dqn(
             }
             let mut dqn = Dqn::new(net_cfg, cfg, seed, ren.resolution).map_err(&ae)?;
             if cfg.offline_pretrain {
-                let path = ctx.dataset_dir(&cfg.inputs[1]).join("train.parquet");
-                let (rows, _) = read_frames(&path)?;
+                let actions = ActionSet::from_config(&sim.microscope);
+                let rows = ctx
+                    .read_frames(name, &cfg.inputs[1], Split::Train, &actions)?
+                    .ok_or_else(|| {
+                        StageError::input(name, format!("{} has no train split", cfg.inputs[1]))
+                    })?;
                 dqn.seed_from_frames(&rows).map_err(&ae)?;
             }
             dqn

@@ -62,6 +62,59 @@ pub(crate) fn plain_name(name: &str) -> Result<&str, OutputError> {
     }
 }
 
+/// The files that hold `<stage_dir>/<file>` (a split, such as `train.parquet`): that file, or,
+/// for a merged sharded stage, the `shard=K/<file>` files its manifest lists, in shard order
+/// (shards are consecutive episode slices, so rows stay in episode order). Exactly what the
+/// manifest lists: a shard folder it does not list (a stray `--shard` run) is never read, and
+/// the engine treats it as modified output. Empty when the stage has no such file.
+pub fn split_files(stage_dir: &Path, file: &str) -> Result<Vec<PathBuf>, OutputError> {
+    let whole = stage_dir.join(plain_name(file)?);
+    if whole.exists() {
+        return Ok(vec![whole]);
+    }
+    let m = match Manifest::read(stage_dir) {
+        Ok(m) => m,
+        Err(OutputError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+            return Ok(Vec::new())
+        }
+        Err(e) => return Err(e),
+    };
+    let mut shards: Vec<(u32, PathBuf)> = m
+        .files
+        .iter()
+        .filter_map(|(name, _)| {
+            let (dir, rest) = name.split_once('/')?;
+            let k: u32 = dir.strip_prefix("shard=")?.parse().ok()?;
+            (rest == file).then(|| (k, stage_dir.join(name)))
+        })
+        .collect();
+    shards.sort();
+    Ok(shards.into_iter().map(|(_, p)| p).collect())
+}
+
+/// The `shard=*` folders in `dir` that no file of `listed` (paths relative to `dir`) is in:
+/// a `--shard` run's output added after `fovea merge` recorded the stage.
+pub(crate) fn unlisted_shards<'a>(
+    dir: &Path,
+    listed: impl Iterator<Item = &'a str> + Clone,
+) -> Vec<String> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let mut out: Vec<String> = entries
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("shard="))
+        .filter(|n| {
+            !listed
+                .clone()
+                .any(|f| f.split_once('/').is_some_and(|(d, _)| d == n))
+        })
+        .collect();
+    out.sort();
+    out
+}
+
 /// Every path fovea reads or writes for one pipeline under one output root (`--out`, default the
 /// working directory).
 #[derive(Debug, Clone, PartialEq, Eq)]

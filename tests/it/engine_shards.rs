@@ -4,7 +4,8 @@
 
 use crate::common;
 
-use fovea::dataset::{read_frames, read_states};
+use fovea::dataset::{read_frames, read_frames_of, read_states, read_states_of};
+use fovea::store::split_files;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -91,12 +92,16 @@ fn the_union_of_the_shards_is_the_unsharded_run_and_later_stages_read_it() {
             !f(&parts, "simulate").exists(),
             "merged in place, as partitions"
         );
+        let listed = |stage: &str| {
+            let dir = parts.join(format!("datasets/sharded/{stage}"));
+            split_files(&dir, &format!("{split}.parquet")).unwrap()
+        };
         let (a, ma) = read_states(&f(&whole, "simulate")).unwrap();
-        let (b, mb) = read_states(&f(&parts, "simulate")).unwrap();
+        let (b, mb) = read_states_of(&listed("simulate")).unwrap();
         assert_eq!(a, b, "simulate {split}");
         assert_eq!(ma, mb);
         let (a, _) = read_frames(&f(&whole, "render")).unwrap();
-        let (b, _) = read_frames(&f(&parts, "render")).unwrap();
+        let (b, _) = read_frames_of(&listed("render")).unwrap();
         assert_eq!(a, b, "render {split}");
     }
 
@@ -164,6 +169,58 @@ fn merge_refuses_missing_or_inconsistent_shards() {
                 .contains("shard 0: datasets/sharded/simulate/shard=0/train.parquet was modified"),
         "{err}"
     );
+}
+
+#[test]
+fn a_shard_folder_the_merge_did_not_list_is_modified_output_and_never_read() {
+    let s = setup("stray");
+    let out = s.dir.join("out");
+    let until = ["--until", "render"];
+    ok("run", &s.file, &out, &["--shard", "0/2"]);
+    ok("run", &s.file, &out, &["--shard", "1/2"]);
+    ok("merge", &s.file, &out, &[]);
+    let sim = out.join("datasets/sharded/simulate");
+    let listed = split_files(&sim, "test.parquet").unwrap();
+    assert!(ok("status", &s.file, &out, &[]).contains("render: up to date"));
+    // A stray run of another layout adds shard=3 beside the merged shards.
+    ok("run", &s.file, &out, &["--shard", "3/4"]);
+    assert!(sim.join("shard=3/test.parquet").exists());
+    assert_eq!(
+        split_files(&sim, "test.parquet").unwrap(),
+        listed,
+        "read as listed"
+    );
+    let status = ok("status", &s.file, &out, &[]);
+    assert!(
+        status.contains("datasets/sharded/simulate/shard=3 is not in its recorded outputs"),
+        "{status}"
+    );
+    assert!(!status.contains("simulate: up to date"), "{status}");
+    // Re-making the stage would disown files fovea did not list: refused without --force.
+    let (success, _, err) = fovea("run", &s.file, &out, &until);
+    assert!(!success && err.contains("shard=3"), "{err}");
+}
+
+#[test]
+fn merge_refuses_zero_shards_and_an_unsharded_stage() {
+    let s = setup("unsharded");
+    let out = s.dir.join("out");
+    ok("run", &s.file, &out, &["--until", "render"]);
+    let manifest = out.join("datasets/sharded/simulate/fovea-stage.json");
+    let before = std::fs::read(&manifest).unwrap();
+    let (success, stdout, err) = fovea("merge", &s.file, &out, &["--shards", "0"]);
+    assert!(!success && err.contains("N >= 1"), "{stdout}{err}");
+    let (success, stdout, err) = fovea("merge", &s.file, &out, &[]);
+    assert!(
+        !success && err.contains("holds an unsharded run's outputs"),
+        "{stdout}{err}"
+    );
+    assert_eq!(
+        std::fs::read(&manifest).unwrap(),
+        before,
+        "manifest untouched"
+    );
+    assert!(ok("status", &s.file, &out, &[]).contains("render: up to date"));
 }
 
 const HIVE_SCRIPT: &str = r#"
