@@ -2,10 +2,10 @@
 //! equal, consecutive slices of the episodes of every simulate and render stage, in
 //! `<stage>/shard=K/` (a Hive-style partition); `fovea merge FILE` checks that all N shards are
 //! there and agree, and records the merged stages in the lock file, after which the rest of the
-//! pipeline runs as usual and readers see the shards as one dataset
-//! (`dataset::shard_files`). Episode `e` is the same in every layout (its randomness comes from
-//! the seed and `e`, its split from the full episode count), so the union of the shards is the
-//! unsharded run.
+//! pipeline runs as usual and readers see the shards as one dataset (`store::split_files`:
+//! exactly the shards the merged manifest lists). Episode `e` is the same in every layout (its
+//! randomness comes from the seed and `e`, its split from the full episode count), so the union
+//! of the shards is the unsharded run.
 
 use super::ShardInfo;
 
