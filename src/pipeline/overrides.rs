@@ -42,7 +42,14 @@ pub enum OverrideError {
         path: String,
         message: String,
     },
+    #[error("matrix: {count} variants, more than the {MAX_VARIANTS} a sweep may have")]
+    TooManyVariants { count: String },
 }
+
+/// The most variants a `matrix:` block may expand into: each variant is a whole pipeline held
+/// in memory and run, so a sweep beyond this is a typo (20 axes of 10 values overflowed the
+/// count; 9 axes tried to allocate 184 GB), refused before any variant is built.
+pub const MAX_VARIANTS: usize = 10_000;
 
 impl Setting {
     /// Parses `PATH=VALUE`; VALUE is YAML (`3e-4`, `[0.1, 0.3]`, `dqn`, `"7"`).
@@ -227,7 +234,24 @@ pub fn variants(pipeline: &Pipeline) -> Result<Vec<Variant>, OverrideError> {
     }
     let mut base = pipeline.config.clone();
     base.matrix.clear();
-    let total: usize = axes.iter().map(|(_, v)| v.len()).product();
+    // Checked: 20 axes of 10 values overflow a usize.
+    let exact = axes
+        .iter()
+        .try_fold(1usize, |n, (_, v)| n.checked_mul(v.len()));
+    let total = match exact {
+        Some(n) if n <= MAX_VARIANTS => n,
+        Some(n) => {
+            return Err(OverrideError::TooManyVariants {
+                count: n.to_string(),
+            })
+        }
+        None => {
+            let digits: f64 = axes.iter().map(|(_, v)| (v.len() as f64).log10()).sum();
+            return Err(OverrideError::TooManyVariants {
+                count: format!("about 1e{}", digits.floor()),
+            });
+        }
+    };
     let mut out: Vec<Variant> = Vec::with_capacity(total);
     for combo in 0..total {
         let mut rest = combo;
@@ -428,6 +452,20 @@ stages:
         assert!(msg.contains("resolution"), "lists the fields: {msg}");
         assert!(Setting::parse("stages.render.resolution").is_err());
         assert!(Setting::parse("=3").is_err());
+    }
+
+    #[test]
+    fn a_matrix_of_more_than_ten_thousand_variants_is_refused_without_overflow() {
+        let p = crate::pipeline::parse(BASE, "t.yaml").unwrap();
+        for (axes, count) in [(20, "about 1e20"), (9, "1000000000"), (5, "100000")] {
+            let mut big = p.clone();
+            for a in 0..axes {
+                let values = (0..10).map(|v| Value::from(v as u64)).collect();
+                big.config.matrix.insert(format!("stages.axis{a}"), values);
+            }
+            let err = variants(&big).err().expect("refused").to_string();
+            assert!(err.contains(count) && err.contains("10000"), "{err}");
+        }
     }
 
     #[test]
