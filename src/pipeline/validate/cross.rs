@@ -120,6 +120,36 @@ pub(super) fn check_simulate(
     }
 }
 
+/// The most bootstrap index draws an evaluate stage holds at once (`bootstrap_resamples` x
+/// `episodes`, 8 bytes each: 80 MB). One million resamples of 100 episodes ran past five
+/// minutes at 1.2 GB; this keeps the intervals' cost below the episodes' own.
+pub(crate) const MAX_BOOTSTRAP_DRAWS: u64 = 10_000_000;
+
+/// The bootstrap's size against the episodes it resamples (skipped when either field failed
+/// its own rule).
+pub(super) fn check_bootstrap(
+    e: &EvaluateConfig,
+    base: &FieldPath,
+    failed: &BTreeSet<FieldPath>,
+    out: &mut Vec<Issue>,
+) {
+    let resamples = base.key("bootstrap_resamples");
+    if failed.contains(&resamples) || failed.contains(&base.key("episodes")) {
+        return;
+    }
+    let draws = e.bootstrap_resamples as u64 * e.episodes as u64;
+    if draws > MAX_BOOTSTRAP_DRAWS {
+        out.push(Issue::value(
+            resamples,
+            format!(
+                "{} resamples of {} episodes hold {draws} episode draws, more than \
+                 {MAX_BOOTSTRAP_DRAWS}: lower bootstrap_resamples (or episodes)",
+                e.bootstrap_resamples, e.episodes
+            ),
+        ));
+    }
+}
+
 /// The policies of an evaluate stage, one by one: a safe name, a model exactly where one is
 /// needed, a gain only for the visual servo. Whether the model is the right kind of train stage
 /// is a graph check.

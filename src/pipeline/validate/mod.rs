@@ -206,6 +206,7 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
         }
         if let StageConfig::Evaluate(e) = stage {
             cross::check_policies(e, &base, &mut out);
+            cross::check_bootstrap(e, &base, &failed, &mut out);
         }
     }
     graph_checks::check_graph(config, &stages_path, &mut out);

@@ -226,3 +226,26 @@ fn oversized_counts_rates_and_names_are_rejected_before_any_work() {
     let (config, map) = parse(&MINIMAL.replacen("name: t\n", &format!("name: {ok}\n"), 1));
     assert_eq!(check(&config, &map), vec![]);
 }
+
+#[test]
+fn a_bootstrap_too_large_for_its_episodes_is_rejected_before_any_work() {
+    // One million resamples of 100 episodes ran past five minutes at 1.2 GB (issue 12).
+    let text = MINIMAL.replacen(
+        "    episodes: 2\n",
+        "    episodes: 100\n    bootstrap_resamples: 1000000\n",
+        1,
+    );
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    assert!(
+        issues
+            .iter()
+            .any(|i| i.path.to_string() == "stages.ev.bootstrap_resamples"
+                && i.message.contains("100000000 episode draws")),
+        "{issues:?}"
+    );
+    // The default (1000) with as many episodes is fine.
+    let text = MINIMAL.replacen("    episodes: 2\n", "    episodes: 100\n", 1);
+    let (config, map) = parse(&text);
+    assert_eq!(check(&config, &map), vec![]);
+}
