@@ -463,7 +463,10 @@ stages:
                 let values = (0..10).map(|v| Value::from(v as u64)).collect();
                 big.config.matrix.insert(format!("stages.axis{a}"), values);
             }
-            let err = variants(&big).err().expect("refused").to_string();
+            let Err(err) = variants(&big) else {
+                panic!("{axes} axes of 10 values must be refused")
+            };
+            let err = err.to_string();
             assert!(err.contains(count) && err.contains("10000"), "{err}");
         }
     }
