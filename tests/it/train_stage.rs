@@ -243,3 +243,63 @@ fn an_unusable_checkpoint_is_set_aside_and_force_starts_over() {
     assert!(!stderr.contains("resuming from"), "{stderr}");
     assert!(!ckpt.exists());
 }
+
+/// Rewrites `path` (a frames file) with `edit` applied to its rows and metadata.
+fn rewrite_frames(
+    path: &std::path::Path,
+    edit: impl Fn(&mut Vec<fovea::dataset::FrameRecord>, &mut fovea::dataset::DatasetMeta),
+) {
+    let (mut rows, mut meta) = fovea::dataset::read_frames(path).unwrap();
+    edit(&mut rows, &mut meta);
+    let opts = fovea::dataset::WriteOptions {
+        overwrite: true,
+        ..Default::default()
+    };
+    let mut w = fovea::dataset::FrameWriter::create(path, &meta, opts).unwrap();
+    for r in &rows {
+        w.push(r).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn an_action_index_outside_the_action_set_is_a_stage_error_naming_file_row_and_value() {
+    let dir = common::scratch("bad-action");
+    let file = dir.join("p.yaml");
+    std::fs::write(
+        &file,
+        "name: badact\nseed: 2\nstages:\n  simulate: {kind: simulate, episodes: 6, steps_per_episode: 4}\n  render: {kind: render, inputs: [simulate], resolution: 16}\n  tab: {kind: train, inputs: [simulate, render], agent: tabular, episodes: 2}\n",
+    )
+    .unwrap();
+    let run = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_fovea"))
+            .args(["--quiet", "run"])
+            .arg(&file)
+            .arg("--out")
+            .arg(&*dir)
+            .args(args)
+            .output()
+            .unwrap()
+    };
+    assert!(run(&["--until", "render"]).status.success());
+    let train = dir.join("datasets/badact/render/train.parquet");
+    let names = fovea::dataset::read_frames(&train).unwrap().1.action_names;
+    // A file made elsewhere (`--only` uses the outputs as they are) that declares ten actions
+    // and uses the tenth: not this pipeline's action set.
+    rewrite_frames(&train, |rows, meta| {
+        rows[1].state.action = Some(9);
+        meta.action_names = (0..10).map(|i| format!("a{i}")).collect();
+    });
+    let out = run(&["--only", "tab"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "an error, not a panic: {err}");
+    assert!(err.contains("is not this pipeline's"), "{err}");
+    // The same index in a file with this pipeline's actions (4 or 5): outside the set.
+    rewrite_frames(&train, |_, meta| meta.action_names.clone_from(&names));
+    let out = run(&["--only", "tab"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "an error, not a panic: {err}");
+    for part in ["render/train.parquet", "`action`", "row 1", " 9 "] {
+        assert!(err.contains(part), "{part}: {err}");
+    }
+}
