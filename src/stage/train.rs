@@ -17,7 +17,7 @@ use crate::agent::tabular::{
     self, Penalised, SceneStates, StateBins, TabularQ, TabularTrainConfig,
 };
 use crate::agent::{AdamConfig, NetConfig, QNet};
-use crate::dataset::{read_frames, Split};
+use crate::dataset::Split;
 use crate::pipeline::config::{
     AgentKind, PenaltySetting, RenderConfig, SimulateConfig, TrainConfig,
 };
@@ -61,12 +61,10 @@ pub(crate) fn run(
     let seed = ctx.pipeline.config.seed;
     let scene_seed = derive_seed(seed, "train-scenes", 0);
     let dir = ctx.outputs().begin_stage(name, None, ctx.force)?;
-    let ren_dir = ctx.dataset_dir(&render_stage);
+    let actions = ActionSet::from_config(&sim.microscope);
     let mut eval_sets = Vec::new();
     for split in [Split::Train, Split::Val] {
-        let path = ren_dir.join(format!("{}.parquet", split.name()));
-        if crate::dataset::split_file_exists(&path) {
-            let (rows, _) = read_frames(&path)?;
+        if let Some(rows) = ctx.read_frames(name, &render_stage, split, &actions)? {
             eval_sets.push(
                 eval_set(split, &rows, cfg.eval_frames).map_err(|e| StageError::input(name, e))?,
             );
@@ -162,9 +160,15 @@ fn train_dqn(
     let ae = |e: crate::agent::AgentError| StageError::input(name, e);
     let ce = |e: CheckpointError| StageError::input(name, e);
     let checkpoints = checkpoints(ctx, name);
+    if ctx.force {
+        // `--force` means start over: a checkpoint is never resumed into a forced run.
+        checkpoints.clear().map_err(ce)?;
+    }
     let key = resume_key(ctx, name, cfg);
     let found = checkpoints
-        .find(&key, &net_cfg, cfg.buffer_size, ren.resolution)
+        .find(&key, &net_cfg, cfg.buffer_size, ren.resolution, &|m| {
+            progress.note(m)
+        })
         .map_err(ce)?;
     let mut dqn = match found {
         Found::Resumable(mut r) => {
@@ -188,16 +192,24 @@ fn train_dqn(
             }
             let mut dqn = Dqn::new(net_cfg, cfg, shaping, seed, ren.resolution).map_err(&ae)?;
             if cfg.offline_pretrain {
-                let path = ctx.dataset_dir(&cfg.inputs[1]).join("train.parquet");
-                let (rows, _) = read_frames(&path)?;
+                let actions = ActionSet::from_config(&sim.microscope);
+                let rows = ctx
+                    .read_frames(name, &cfg.inputs[1], Split::Train, &actions)?
+                    .ok_or_else(|| {
+                        StageError::input(name, format!("{} has no train split", cfg.inputs[1]))
+                    })?;
                 dqn.seed_from_frames(&rows).map_err(&ae)?;
             }
             dqn
         }
     };
     if cfg.demonstrations.is_some() {
-        let path = ctx.dataset_dir(&cfg.inputs[1]).join("train.parquet");
-        let (rows, _) = read_frames(&path)?;
+        let actions = ActionSet::from_config(&sim.microscope);
+        let rows = ctx
+            .read_frames(name, &cfg.inputs[1], Split::Train, &actions)?
+            .ok_or_else(|| {
+                StageError::input(name, format!("{} has no train split", cfg.inputs[1]))
+            })?;
         let n = dqn.load_demonstrations(&rows).map_err(&ae)?;
         progress.note(&format!(
             "{n} demonstrations from the render stage's train split (DQfD margin loss)"
@@ -379,20 +391,20 @@ fn train_supervised(
     let actions = ActionSet::from_config(&sim.microscope).len();
     let net_cfg = NetConfig::for_stage(cfg, ren.resolution, actions);
     progress.note(&format!("network precision {}", net_cfg.precision.name()));
-    let ren_dir = ctx.dataset_dir(&cfg.inputs[1]);
+    let action_set = ActionSet::from_config(&sim.microscope);
     let split = |s: Split| -> Result<LabelledFrames, StageError> {
-        let path = ren_dir.join(format!("{}.parquet", s.name()));
-        if !crate::dataset::split_file_exists(&path) {
-            return Err(StageError::input(
-                name,
-                format!(
-                    "a supervised agent needs the render stage's {} split, and {} has none",
-                    s.name(),
-                    path.display()
-                ),
-            ));
-        }
-        let (rows, _) = read_frames(&path)?;
+        let rows = ctx
+            .read_frames(name, &cfg.inputs[1], s, &action_set)?
+            .ok_or_else(|| {
+                StageError::input(
+                    name,
+                    format!(
+                        "a supervised agent needs the render stage's {} split, and {} has none",
+                        s.name(),
+                        cfg.inputs[1]
+                    ),
+                )
+            })?;
         labelled_frames(name, &rows)
     };
     let (train, val) = (split(Split::Train)?, split(Split::Val)?);

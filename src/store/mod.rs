@@ -18,7 +18,8 @@ mod stage_dir;
 pub use manifest::Manifest;
 pub(crate) use manifest::{hash_file, ShardInfo, MANIFEST};
 pub use shard::Shard;
-pub(crate) use stage_dir::StageDir;
+pub use stage_dir::FAULT_ABORT_IN_SWAP;
+pub(crate) use stage_dir::{Recovery, StageDir};
 
 use crate::pipeline::StageKind;
 use std::path::{Component, Path, PathBuf};
@@ -37,6 +38,10 @@ pub enum OutputError {
     Escapes { name: String },
     #[error("{path}: manifest is not valid: {message}")]
     BadManifest { path: PathBuf, message: String },
+    /// Writing a file atomically or syncing a file or folder to disk failed (the message names
+    /// it).
+    #[error(transparent)]
+    File(#[from] crate::dataset::DatasetError),
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> OutputError + '_ {
@@ -55,6 +60,59 @@ pub(crate) fn plain_name(name: &str) -> Result<&str, OutputError> {
             name: name.to_string(),
         }),
     }
+}
+
+/// The files that hold `<stage_dir>/<file>` (a split, such as `train.parquet`): that file, or,
+/// for a merged sharded stage, the `shard=K/<file>` files its manifest lists, in shard order
+/// (shards are consecutive episode slices, so rows stay in episode order). Exactly what the
+/// manifest lists: a shard folder it does not list (a stray `--shard` run) is never read, and
+/// the engine treats it as modified output. Empty when the stage has no such file.
+pub fn split_files(stage_dir: &Path, file: &str) -> Result<Vec<PathBuf>, OutputError> {
+    let whole = stage_dir.join(plain_name(file)?);
+    if whole.exists() {
+        return Ok(vec![whole]);
+    }
+    let m = match Manifest::read(stage_dir) {
+        Ok(m) => m,
+        Err(OutputError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+            return Ok(Vec::new())
+        }
+        Err(e) => return Err(e),
+    };
+    let mut shards: Vec<(u32, PathBuf)> = m
+        .files
+        .iter()
+        .filter_map(|(name, _)| {
+            let (dir, rest) = name.split_once('/')?;
+            let k: u32 = dir.strip_prefix("shard=")?.parse().ok()?;
+            (rest == file).then(|| (k, stage_dir.join(name)))
+        })
+        .collect();
+    shards.sort();
+    Ok(shards.into_iter().map(|(_, p)| p).collect())
+}
+
+/// The `shard=*` folders in `dir` that no file of `listed` (paths relative to `dir`) is in:
+/// a `--shard` run's output added after `fovea merge` recorded the stage.
+pub(crate) fn unlisted_shards<'a>(
+    dir: &Path,
+    listed: impl Iterator<Item = &'a str> + Clone,
+) -> Vec<String> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Vec::new();
+    };
+    let mut out: Vec<String> = entries
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("shard="))
+        .filter(|n| {
+            !listed
+                .clone()
+                .any(|f| f.split_once('/').is_some_and(|(d, _)| d == n))
+        })
+        .collect();
+    out.sort();
+    out
 }
 
 /// Every path fovea reads or writes for one pipeline under one output root (`--out`, default the
@@ -139,6 +197,25 @@ impl Outputs {
             Some(s) => {
                 StageDir::begin_shard(&parent.join(plain_name(stage)?), &s.dir_name(), force)
             }
+        }
+    }
+
+    /// Finishes or undoes an interrupted folder swap of a stage of `kind` (this shard's folder,
+    /// in a sharded run), so that the engine sees the stage as the last commit left it. Call it
+    /// under the pipeline's run lock, before deciding what runs.
+    pub(crate) fn recover(
+        &self,
+        stage: &str,
+        kind: StageKind,
+        shard: Option<Shard>,
+    ) -> Result<Recovery, OutputError> {
+        if kind == StageKind::Report {
+            return stage_dir::recover(&self.root.join("reports"), plain_name(&self.pipeline)?);
+        }
+        let parent = self.root.join("datasets").join(plain_name(&self.pipeline)?);
+        match shard {
+            None => stage_dir::recover(&parent, stage),
+            Some(s) => stage_dir::recover(&parent.join(plain_name(stage)?), &s.dir_name()),
         }
     }
 

@@ -332,3 +332,26 @@ fn the_near_optimal_epsilon_is_finite_non_negative_and_below_the_action_step() {
         "{got:?}"
     );
 }
+
+#[test]
+fn a_bootstrap_too_large_for_its_episodes_is_rejected_before_any_work() {
+    // One million resamples of 100 episodes ran past five minutes at 1.2 GB (issue 12).
+    let text = MINIMAL.replacen(
+        "    episodes: 2\n",
+        "    episodes: 100\n    bootstrap_resamples: 1000000\n",
+        1,
+    );
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    assert!(
+        issues
+            .iter()
+            .any(|i| i.path.to_string() == "stages.ev.bootstrap_resamples"
+                && i.message.contains("100000000 episode draws")),
+        "{issues:?}"
+    );
+    // The default (1000) with as many episodes is fine.
+    let text = MINIMAL.replacen("    episodes: 2\n", "    episodes: 100\n", 1);
+    let (config, map) = parse(&text);
+    assert_eq!(check(&config, &map), vec![]);
+}
