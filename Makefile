@@ -4,7 +4,7 @@ export CARGO_TARGET_DIR ?= $(HOME)/.cache/fovea/target
 CARGO ?= cargo
 FOVEA = $(CARGO_TARGET_DIR)/debug/fovea
 
-.PHONY: pipeline test bench bench-net fmt lint build
+.PHONY: pipeline test bench bench-net results fmt lint build
 
 build:
 	$(CARGO) build --bin fovea
@@ -46,6 +46,14 @@ bench-net: build
 	    done; \
 	  done; \
 	done
+
+# The paper's configuration run to the end and published: docs/results/paper/ (metrics.json,
+# predictions.parquet, report.md, figures) and the table in docs/results.md, both written by
+# `fovea publish`. About 1.5-2 h on 2 cores (see pipelines/paper.yaml); resumes from its last
+# checkpoint if interrupted.
+results: build
+	$(FOVEA) run pipelines/paper.yaml
+	$(FOVEA) publish pipelines/paper.yaml --dest docs/results
 
 fmt:
 	$(CARGO) fmt

@@ -8,7 +8,7 @@
 # gives neither). Measured before the run (2026-12-15, bf16 on AMX, machine shared with builds):
 # acting ~13 ms per environment step, a 128 px batch-64 gradient step ~0.45 s, so ~75 min for
 # the train stage. The lost-marker penalty is `auto`: at gamma 0.9 the default microscope's
-# field stop (4.67 mm on the retina) needs at least 4.67 (1 - 0.9^50) / 0.1 = 46.6 mm, or
+# field stop (4.67 mm on the retina) needs at least 4.67 (1 - 0.9^50) / 0.1 = 46.4 mm, or
 # losing the marker near the edge would beat re-centring it.
 # pipelines/quick.yaml is the small default.
 name: paper
@@ -55,9 +55,24 @@ stages:
     episodes: 1000
     gamma: 0.5
     tabular: {bins_per_axis: 5, range_fraction: 0.5, learning_rate: 0.1}
+  # Not the paper's method: the Table 1 network trained with cross-entropy on the oracle's
+  # labels of the render stage's train frames (behaviour cloning), kept at its best val epoch:
+  # the reference line of what a frame-only learner reaches when told the answer.
+  supervised:
+    kind: train
+    inputs: [simulate, render]
+    agent: supervised
+    episodes: 20              # at most 20 epochs over the ~7,000 train frames
+    early_stopping_patience: 3
+    network:
+      channels: [32, 64, 128]
+      dense: [256, 128]
+      dropout: 0.5
+    learning_rate: 0.0003
+    batch_size: 64
   evaluate:
     kind: evaluate
-    inputs: [simulate, render, train, tabular]
+    inputs: [simulate, render, train, tabular, supervised]
     episodes: 30              # held-out closed-loop test scenes
     steps_per_episode: 100
     tolerance_mm: 0.5
@@ -65,6 +80,7 @@ stages:
     policies:
       dqn: {kind: dqn, model: train}
       tabular: {kind: tabular, model: tabular}
+      supervised: {kind: supervised, model: supervised}
       servo: {kind: visual_servo}
       random: {kind: random}
       oracle: {kind: oracle}

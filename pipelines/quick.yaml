@@ -83,11 +83,26 @@ stages:
     episodes: 2000            # ~30 s: a table learns from many cheap episodes (no rendering)
     gamma: 0.5
     tabular: {bins_per_axis: 11, range_fraction: 0.4, learning_rate: 0.1}
+  # Not the paper's method: the same network trained with cross-entropy on the oracle's labels
+  # of the render stage's train frames (behaviour cloning), kept at its best val epoch. It shows
+  # what a learner that sees one frame reaches when it is told the answer.
+  supervised:
+    kind: train
+    inputs: [simulate, render]
+    agent: supervised
+    episodes: 30              # at most 30 epochs over the 1,680 train frames
+    early_stopping_patience: 4
+    network:
+      channels: [16, 32, 64]
+      dense: [128, 64]
+      dropout: 0.1
+    learning_rate: 5.0e-4
+    batch_size: 64
   # Every policy on the same 12 held-out test scenes, closed loop; the agents also label the
   # render stage's test frames (open loop).
   evaluate:
     kind: evaluate
-    inputs: [simulate, render, dqn, tabular]
+    inputs: [simulate, render, dqn, tabular, supervised]
     episodes: 12
     steps_per_episode: 60
     tolerance_mm: 0.5
@@ -95,6 +110,7 @@ stages:
     policies:
       dqn: {kind: dqn, model: dqn}
       tabular: {kind: tabular, model: tabular}
+      supervised: {kind: supervised, model: supervised}
       servo: {kind: visual_servo}
       random: {kind: random}
       oracle: {kind: oracle}

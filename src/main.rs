@@ -88,6 +88,16 @@ enum Command {
         #[arg(long, value_enum, default_value = "table")]
         format: DiffFormat,
     },
+    /// Copy a finished run's results (metrics.json, predictions.parquet, report.md and its
+    /// figures) into DEST/<pipeline>/, replacing an earlier copy, and rewrite the results page
+    /// DEST.md from every run in DEST.
+    Publish {
+        file: PathBuf,
+        #[arg(long, default_value = ".")]
+        out: PathBuf,
+        #[arg(long, default_value = "docs/results")]
+        dest: PathBuf,
+    },
     /// Throughput benchmarks.
     Bench {
         #[command(subcommand)]
@@ -325,6 +335,12 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
         }
         Command::Inspect { path } => {
             print!("{}", fovea::dataset::inspect(&path)?);
+        }
+        Command::Publish { file, out, dest } => {
+            let pipeline = fovea::pipeline::load(&file)?;
+            let page = dest.with_extension("md");
+            let dir = fovea::report::publish::publish(&pipeline, &out, &dest, &page)?;
+            println!("published {} and {}", dir.display(), page.display());
         }
         Command::Diff {
             report_a,

@@ -22,6 +22,7 @@ pub(crate) mod markdown;
 pub(crate) mod metrics;
 pub(crate) mod plot;
 pub(crate) mod provenance;
+pub mod publish;
 pub mod sources;
 pub(crate) mod tables;
 

@@ -1,0 +1,320 @@
+//! `fovea publish`: a finished run's results copied into a folder meant to be committed
+//! (`<dest>/<pipeline>/`: `metrics.json`, `predictions.parquet`, `report.md` and its figures),
+//! and the one results table over every published run (`<dest>.md`, e.g. `docs/results.md`).
+//! The page is written from the copied `metrics.json` files alone, so it always says what the
+//! files beside it say; nothing in it is typed by hand.
+
+use super::{ReportError, MARKDOWN, METRICS, PREDICTIONS};
+use crate::dataset::atomic::write_file;
+use crate::pipeline::{Pipeline, StageKind};
+use crate::store::Outputs;
+use serde_json::Value as Json;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// The paper's claimed figures (Rajan & Vennila 2024, Fig. 11), label undefined there.
+const PAPER: [(&str, f64); 5] = [
+    ("accuracy", 0.95),
+    ("precision_macro", 0.97),
+    ("recall_macro", 0.96),
+    ("f1_macro", 0.965),
+    ("auc_macro", 0.95),
+];
+
+/// Policy kinds in the order the table shows them.
+const KIND_ORDER: [&str; 6] = [
+    "dqn",
+    "supervised",
+    "tabular",
+    "visual_servo",
+    "random",
+    "oracle",
+];
+
+/// Copies the results of `pipeline`'s report stage (outputs under `root`) into
+/// `dest/<pipeline>/`, replacing an earlier publication of the same pipeline, then rewrites the
+/// results page `page` from every `dest/*/metrics.json`. Returns the folder written.
+pub fn publish(
+    pipeline: &Pipeline,
+    root: &Path,
+    dest: &Path,
+    page: &Path,
+) -> Result<PathBuf, ReportError> {
+    let name = &pipeline.config.name;
+    let outputs = Outputs::new(root, name);
+    let report_dir = outputs.report();
+    let evaluate = pipeline
+        .config
+        .stages
+        .iter()
+        .find(|(_, s)| s.kind() == StageKind::Report)
+        .and_then(|(_, s)| s.inputs().first().cloned())
+        .ok_or_else(|| ReportError::Input {
+            path: report_dir.clone(),
+            message: format!("pipeline {name} has no report stage to publish"),
+        })?;
+    let predictions = outputs.stage(&evaluate).join(PREDICTIONS);
+    for needed in [
+        report_dir.join(MARKDOWN),
+        report_dir.join(METRICS),
+        predictions.clone(),
+    ] {
+        if !needed.is_file() {
+            return Err(ReportError::Input {
+                path: needed,
+                message: "missing: run the pipeline to its report stage first".into(),
+            });
+        }
+    }
+    // Build the new folder beside the old one, then swap, so a failure leaves the old one.
+    let target = dest.join(name);
+    let partial = dest.join(format!(".{name}.partial"));
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |e| ReportError::io(&p, e)
+    };
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(io(&partial))?;
+    }
+    std::fs::create_dir_all(partial.join("figures")).map_err(io(&partial))?;
+    let copy = |from: &Path, to: &Path| -> Result<(), ReportError> {
+        let bytes = std::fs::read(from).map_err(io(from))?;
+        write_file(to, &bytes)?;
+        Ok(())
+    };
+    copy(&report_dir.join(MARKDOWN), &partial.join(MARKDOWN))?;
+    copy(&report_dir.join(METRICS), &partial.join(METRICS))?;
+    copy(&predictions, &partial.join(PREDICTIONS))?;
+    let figures = report_dir.join("figures");
+    if figures.is_dir() {
+        let mut entries: Vec<PathBuf> = std::fs::read_dir(&figures)
+            .map_err(io(&figures))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file())
+            .collect();
+        entries.sort();
+        for f in entries {
+            if let Some(file) = f.file_name() {
+                copy(&f, &partial.join("figures").join(file))?;
+            }
+        }
+    }
+    if target.exists() {
+        std::fs::remove_dir_all(&target).map_err(io(&target))?;
+    }
+    std::fs::rename(&partial, &target).map_err(io(&target))?;
+    write_page(dest, page)?;
+    Ok(target)
+}
+
+/// Rewrites `page` from every `dest/*/metrics.json`, runs in name order.
+pub(crate) fn write_page(dest: &Path, page: &Path) -> Result<(), ReportError> {
+    let mut runs: Vec<(String, Json)> = Vec::new();
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(dest)
+        .map_err(|e| ReportError::io(dest, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join(METRICS).is_file())
+        .collect();
+    dirs.sort();
+    for d in dirs {
+        let path = d.join(METRICS);
+        let text = std::fs::read_to_string(&path).map_err(|e| ReportError::io(&path, e))?;
+        let json: Json = serde_json::from_str(&text).map_err(|e| ReportError::Input {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        let name = d
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        runs.push((name, json));
+    }
+    let rel = dest
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "results".into());
+    write_file(page, results_page(&runs, &rel).as_bytes())?;
+    Ok(())
+}
+
+fn num(v: Option<&Json>) -> Option<f64> {
+    v.and_then(Json::as_f64)
+}
+
+fn ci(block: &Json, key: &str) -> Option<[f64; 2]> {
+    let c = block.get("ci95")?.get(key)?.as_array()?;
+    Some([c.first()?.as_f64()?, c.get(1)?.as_f64()?])
+}
+
+fn cell(v: Option<f64>, ci: Option<[f64; 2]>, digits: usize) -> String {
+    match (v, ci) {
+        (Some(v), Some([lo, hi])) => format!("{v:.digits$} [{lo:.digits$}, {hi:.digits$}]"),
+        (Some(v), None) => format!("{v:.digits$}"),
+        _ => "n/a".into(),
+    }
+}
+
+/// One table row of a classification block plus the control figures.
+fn row(label: &str, class: &Json, control: Option<&Json>, open: Option<&Json>) -> String {
+    let c = |k: &str| cell(num(class.get(k)), ci(class, k), 3);
+    let (err, lost) = match control {
+        Some(ctl) => (
+            cell(
+                num(ctl.get("centring_error_mm_budget_mean")),
+                ci(ctl, "centring_error_mm_budget_mean"),
+                3,
+            ),
+            num(ctl.get("episodes_lost"))
+                .map(|v| format!("{v:.0}"))
+                .unwrap_or_else(|| "n/a".into()),
+        ),
+        None => ("n/a".into(), "n/a".into()),
+    };
+    let open = open
+        .map(|o| cell(num(o.get("accuracy")), ci(o, "accuracy"), 3))
+        .unwrap_or_else(|| "n/a".into());
+    format!(
+        "| {label} | {} | {} | {} | {} | {} | {open} | {err} | {lost} |\n",
+        c("accuracy"),
+        c("precision_macro"),
+        c("recall_macro"),
+        c("f1_macro"),
+        c("auc_macro"),
+    )
+}
+
+/// The results page: the paper's claim, then every published run's policies.
+pub(crate) fn results_page(runs: &[(String, Json)], folder: &str) -> String {
+    let mut s = String::new();
+    s.push_str("# Results\n\n");
+    s.push_str(
+        "Written by `fovea publish` (`make results`) from the `metrics.json` of each run in \
+         this folder's `",
+    );
+    let _ = write!(s, "{folder}/");
+    s.push_str(
+        "` subfolders; do not edit by hand. Each run's `report.md` defines every metric.\n\n\
+         Closed loop: every policy plays the same held-out test scenes; its classification is \
+         over the states it visited itself. Open loop: every policy labels the same render test \
+         split, the like-for-like comparison. Label: the oracle's action (the move that brings \
+         the field-of-view centre closest to the marker). Macro means are unweighted over the \
+         actions; AUC ranks each action's margin `q_k - max_{j!=k} q_j` one-vs-rest. Intervals \
+         are 95% episode-bootstrap intervals. Centring error: Eq. 8's distance over the whole \
+         step budget (a step never played after losing the marker counts at the distance where \
+         it was lost).\n\n",
+    );
+    s.push_str("| run, policy | accuracy | macro precision | macro recall | macro F1 | macro AUC | open-loop accuracy | centring error, mm | episodes lost |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|---|\n");
+    let paper: Vec<String> = PAPER.iter().map(|(_, v)| format!("{v:.3}")).collect();
+    let _ = writeln!(
+        s,
+        "| the paper (claimed; label, split and averaging not stated) | {} | n/a | n/a | n/a |",
+        paper.join(" | ")
+    );
+    for (run, m) in runs {
+        let Some(policies) = m.get("policies").and_then(Json::as_object) else {
+            continue;
+        };
+        let eps_um = num(m.get("near_optimal").and_then(|n| n.get("epsilon_mm"))).map(|e| e * 1e3);
+        let mut named: Vec<(&String, &Json)> = policies.iter().collect();
+        named.sort_by_key(|(n, p)| {
+            let kind = p.get("kind").and_then(Json::as_str).unwrap_or("");
+            (
+                KIND_ORDER
+                    .iter()
+                    .position(|k| *k == kind)
+                    .unwrap_or(KIND_ORDER.len()),
+                n.to_string(),
+            )
+        });
+        for (name, p) in named {
+            let open = m.get("open_loop").and_then(|o| o.get(name));
+            let control = p.get("control");
+            if let Some(class) = p.get("classification") {
+                let label = format!("{run}, {name} (strict)");
+                s.push_str(&row(
+                    &label,
+                    class,
+                    control,
+                    open.and_then(|o| o.get("classification")),
+                ));
+            }
+            let learned = matches!(
+                p.get("kind").and_then(Json::as_str),
+                Some("dqn" | "supervised")
+            );
+            if let (true, Some(class)) = (learned, p.get("classification_near_optimal")) {
+                let label = match eps_um {
+                    Some(e) => format!("{run}, {name} (near-optimal, eps = {e:.0} um)"),
+                    None => format!("{run}, {name} (near-optimal)"),
+                };
+                s.push_str(&row(
+                    &label,
+                    class,
+                    control,
+                    open.and_then(|o| o.get("classification_near_optimal")),
+                ));
+            }
+        }
+    }
+    s.push('\n');
+    for (run, m) in runs {
+        let _ = writeln!(
+            s,
+            "- `{folder}/{run}/`: pipeline {}, seed {}, fovea {}, {} test scenes of {} steps; \
+             [report]({folder}/{run}/report.md).",
+            m.get("pipeline").and_then(Json::as_str).unwrap_or("?"),
+            m.get("seed").map(|v| v.to_string()).unwrap_or_default(),
+            m.get("fovea_version").and_then(Json::as_str).unwrap_or("?"),
+            m.get("test_scenes")
+                .and_then(|t| t.get("episodes"))
+                .map(|v| v.to_string())
+                .unwrap_or_default(),
+            m.get("test_scenes")
+                .and_then(|t| t.get("steps_per_episode"))
+                .map(|v| v.to_string())
+                .unwrap_or_default(),
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn the_page_lists_the_paper_then_each_policy_with_intervals() {
+        let class = json!({"accuracy": 0.9, "precision_macro": 0.8, "recall_macro": 0.7,
+            "f1_macro": 0.75, "auc_macro": 0.99, "ci95": {"accuracy": [0.85, 0.95]}});
+        let m = json!({
+            "pipeline": "paper", "seed": 2024, "fovea_version": "0.1.0",
+            "test_scenes": {"episodes": 30, "steps_per_episode": 100},
+            "near_optimal": {"epsilon_mm": 0.01},
+            "policies": {
+                "oracle": {"kind": "oracle", "classification": class.clone()},
+                "dqn": {"kind": "dqn", "classification": class.clone(),
+                        "classification_near_optimal": class.clone(),
+                        "control": {"centring_error_mm_budget_mean": 0.3, "episodes_lost": 0,
+                                    "ci95": {"centring_error_mm_budget_mean": [0.25, 0.35]}}},
+            },
+            "open_loop": {"dqn": {"classification": {"accuracy": 0.8}}},
+        });
+        let page = results_page(&[("paper".into(), m)], "results");
+        let lines: Vec<&str> = page.lines().filter(|l| l.starts_with("| ")).collect();
+        assert!(lines[1].starts_with("| the paper (claimed"), "{page}");
+        assert!(lines[1].contains("0.950 | 0.970 | 0.960 | 0.965 | 0.950"));
+        // The DQN before the oracle, strict then near-optimal; the oracle gets no
+        // near-optimal row.
+        assert!(lines[2].starts_with("| paper, dqn (strict) | 0.900 [0.850, 0.950] | 0.800 |"));
+        assert!(
+            lines[2].ends_with("| 0.800 | 0.300 [0.250, 0.350] | 0 |"),
+            "{}",
+            lines[2]
+        );
+        assert!(lines[3].starts_with("| paper, dqn (near-optimal, eps = 10 um)"));
+        assert!(lines[4].starts_with("| paper, oracle (strict)"));
+        assert_eq!(lines.len(), 5);
+    }
+}
