@@ -36,6 +36,57 @@ pub(crate) struct Step {
     pub info: StepInfo,
 }
 
+/// The exact labels of one frame, as an outside agent sees them (the Python package's `info`,
+/// and what `evaluation::external` hands a policy that asks for labels). Offsets are the same
+/// as `predictions.parquet`'s: marker minus field-of-view centre in mm, marker minus image
+/// centre in px.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Labels {
+    pub episode: u32,
+    pub step: u32,
+    /// Time since the episode started, s.
+    pub time_s: f64,
+    /// Marker centre minus the optical axis' point in the retina plane, mm (x, y).
+    pub marker_offset_mm: [f64; 2],
+    /// Projected marker centre minus the image centre, px (u right, v down).
+    pub marker_offset_px: [f64; 2],
+    /// Eq. 8's distance, mm (the reward is its negative).
+    pub centring_error_mm: f64,
+    /// The marker centre images inside the field stop.
+    pub marker_visible: bool,
+    /// The oracle's action for this frame (an index into the action set).
+    pub oracle_action: u8,
+    /// Instrument tip, world frame, mm.
+    pub tip_mm: [f64; 3],
+    /// Distance from the tip to the retina sphere, mm (negative: through it).
+    pub tip_retina_distance_mm: f64,
+    /// The tip touched the retina during the step that led to this frame.
+    pub retina_contact: bool,
+}
+
+impl Labels {
+    /// The labels of a frame of side `resolution` px showing `state`, `pixels`.
+    pub(crate) fn of(state: &StateRecord, pixels: &PixelLabels, resolution: u32) -> Labels {
+        let c = resolution as f64 / 2.0;
+        Labels {
+            episode: state.episode,
+            step: state.step,
+            time_s: state.time_s,
+            marker_offset_mm: [
+                state.marker_mm[0] - state.fov_centre_mm[0],
+                state.marker_mm[1] - state.fov_centre_mm[1],
+            ],
+            marker_offset_px: [pixels.marker_u_px - c, pixels.marker_v_px - c],
+            centring_error_mm: state.centring_error_mm,
+            marker_visible: state.marker_visible,
+            oracle_action: state.oracle_action,
+            tip_mm: state.tip_mm,
+            tip_retina_distance_mm: state.tip_retina_distance_mm,
+            retina_contact: state.retina_contact,
+        }
+    }
+}
+
 /// The exact state behind the latest observation (for logs and evaluation, not the agent).
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Observed {

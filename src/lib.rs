@@ -8,6 +8,7 @@ pub mod engine;
 pub(crate) mod env;
 pub(crate) mod evaluation;
 pub(crate) mod geometry;
+pub mod gym;
 pub mod memory;
 pub mod nn;
 pub mod pipeline;

@@ -45,6 +45,9 @@ pub enum AgentError {
         expected: usize,
         resolution: usize,
     },
+    /// A policy decided outside fovea failed or answered with something that is not a decision.
+    #[error("{0}")]
+    External(String),
     #[error("checkpoint {path}: {message}")]
     Checkpoint { path: PathBuf, message: String },
     #[error("{path}: {source}")]

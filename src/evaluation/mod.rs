@@ -8,6 +8,8 @@
 //! - [`policy`]: the evaluated policies behind one interface (action, scores, Q-values).
 //! - [`predictions`]: the `predictions.parquet` rows and writer; [`metrics_json`]: the
 //!   `metrics.json` blocks and the definition of every key.
+//! - [`external`]: a policy decided outside fovea (the Python package's callables), and the
+//!   checks that turn its answers into decisions.
 //! - [`servo`]: the classical image-based visual-servoing baseline (marker detection from the
 //!   frame's pixels and the discretised proportional law).
 //!
@@ -15,6 +17,7 @@
 
 pub(crate) mod classification;
 pub(crate) mod control;
+pub(crate) mod external;
 pub(crate) mod metrics_json;
 pub(crate) mod policy;
 pub(crate) mod predictions;

@@ -10,7 +10,10 @@
 //!   was last seen; `fov_plus_x` before any).
 //! - `random`: nothing; uniformly random actions from a seeded stream; uniform scores.
 //! - `oracle`: the state's oracle label (`scene::oracle`); one-hot scores.
+//! - `external`: a policy decided outside fovea (the Python package's callables,
+//!   `evaluation::external`); its scores are its own, or one-hot on its action.
 
+use super::external::ExternalPolicy;
 use super::servo::{detect_marker, ServoLaw};
 use super::{one_hot, softmax, uniform};
 use crate::agent::explore::greedy;
@@ -29,16 +32,19 @@ pub(crate) enum Agent {
     VisualServo(ServoLaw),
     Random,
     Oracle,
+    External(std::sync::Arc<dyn ExternalPolicy>),
 }
 
 impl Agent {
-    pub(crate) fn kind(&self) -> PolicyKind {
+    /// The policy's kind as `metrics.json` names it: a pipeline's policy kind, or `external`.
+    pub(crate) fn kind_name(&self) -> &'static str {
         match self {
-            Agent::Dqn(_) => PolicyKind::Dqn,
-            Agent::Tabular(..) => PolicyKind::Tabular,
-            Agent::VisualServo(_) => PolicyKind::VisualServo,
-            Agent::Random => PolicyKind::Random,
-            Agent::Oracle => PolicyKind::Oracle,
+            Agent::Dqn(_) => PolicyKind::Dqn.name(),
+            Agent::Tabular(..) => PolicyKind::Tabular.name(),
+            Agent::VisualServo(_) => PolicyKind::VisualServo.name(),
+            Agent::Random => PolicyKind::Random.name(),
+            Agent::Oracle => PolicyKind::Oracle.name(),
+            Agent::External(_) => "external",
         }
     }
 }
@@ -93,7 +99,8 @@ fn from_q(q: Vec<f32>) -> Decision {
 }
 
 impl Agent {
-    /// Decides on one frame. Only the DQN can fail (a frame of the wrong size).
+    /// Decides on one frame. Only the DQN (a frame of the wrong size) and an external policy
+    /// (its own error, or an answer that is not a decision) can fail.
     pub(crate) fn decide(
         &self,
         actions: &ActionSet,
@@ -135,11 +142,13 @@ impl Agent {
                     q_values: None,
                 }
             }
+            Agent::External(p) => super::external::decide(p.as_ref(), actions, &[*view])?.remove(0),
         })
     }
 
-    /// Decisions on many frames of one episode in order: the DQN evaluates them in batches, the
-    /// others one by one (so the servo's memory follows the episode).
+    /// Decisions on many frames of one episode in order: the DQN and an external policy
+    /// evaluate them in batches, the others one by one (so the servo's memory follows the
+    /// episode).
     pub(crate) fn decide_all(
         &self,
         actions: &ActionSet,
@@ -152,6 +161,13 @@ impl Agent {
                 for chunk in views.chunks(64) {
                     let frames: Vec<&[u8]> = chunk.iter().map(|v| v.rgb).collect();
                     out.extend(net.q_values(&frames)?.into_iter().map(from_q));
+                }
+                Ok(out)
+            }
+            Agent::External(p) => {
+                let mut out = Vec::with_capacity(views.len());
+                for chunk in views.chunks(64) {
+                    out.extend(super::external::decide(p.as_ref(), actions, chunk)?);
                 }
                 Ok(out)
             }

@@ -45,9 +45,9 @@ use serde_json::{json, Map, Value};
 pub(crate) const SCENE_STREAM: &str = "evaluate-scenes";
 
 /// A named, loaded policy.
-struct Policy {
-    name: String,
-    agent: Agent,
+pub(crate) struct Policy {
+    pub name: String,
+    pub agent: Agent,
 }
 
 /// Loads every policy: trained agents from their train stage's folder.
@@ -336,10 +336,43 @@ pub(crate) fn run(
     name: &str,
     cfg: &EvaluateConfig,
 ) -> Result<StageSummary, StageError> {
-    let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
-    let seed = ctx.pipeline.config.seed;
+    let (sim, ren, _) = ctx.scene_inputs(name, &cfg.inputs)?;
     let policies = load_policies(ctx, name, cfg, sim, ren)?;
     let dir = ctx.outputs().begin_stage(name, None, ctx.force)?;
+    let progress = Progress::new(
+        name,
+        policies.len() as u64 * cfg.episodes as u64,
+        "episodes",
+        ctx.quiet,
+    );
+    let written = measure(ctx, name, cfg, &policies, &progress, |f| Ok(dir.file(f)?))?;
+    let wall_s = progress.elapsed_s();
+    progress.finish();
+    let out = dir.commit(ctx.manifest(name, StageKind::Evaluate, written, wall_s))?;
+    Ok(StageSummary {
+        stage: name.to_string(),
+        kind: StageKind::Evaluate,
+        dir: out,
+        rows: written,
+        wall_s,
+    })
+}
+
+/// Plays `policies` on the test scenes of evaluate stage `name`, labels the render stage's
+/// test frames with them, and writes `metrics.json` and `predictions.parquet` at the paths
+/// `file` gives for those names; returns the number of prediction rows. The stage's run and
+/// `gym::evaluate` (a policy from outside fovea) both measure through here, so they write the
+/// same files by the same code.
+pub(crate) fn measure(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &EvaluateConfig,
+    policies: &[Policy],
+    progress: &Progress,
+    file: impl Fn(&str) -> Result<std::path::PathBuf, StageError>,
+) -> Result<u64, StageError> {
+    let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
+    let seed = ctx.pipeline.config.seed;
     let scene = Scene {
         sim: SimulateConfig {
             steps_per_episode: cfg.steps_per_episode,
@@ -351,12 +384,6 @@ pub(crate) fn run(
         tolerance_mm: cfg.tolerance_mm,
     };
     let names = scene.actions.names();
-    let progress = Progress::new(
-        name,
-        policies.len() as u64 * cfg.episodes as u64,
-        "episodes",
-        ctx.quiet,
-    );
 
     // Closed loop: every (policy, episode) pair, in parallel, collected in order.
     let pairs: Vec<(usize, u32)> = (0..policies.len())
@@ -430,7 +457,7 @@ pub(crate) fn run(
         policies_json.insert(
             policy.name.clone(),
             json!({
-                "kind": policy.agent.kind().name(),
+                "kind": policy.agent.kind_name(),
                 "classification": classification_of(&closed, &names),
                 "classification_unambiguous": classification_of(&closed_clear, &names),
                 "control": control_json(&control, cfg.tolerance_mm, &ci),
@@ -473,7 +500,7 @@ pub(crate) fn run(
         "open_loop": open_json,
     });
     let text = serde_json::to_string_pretty(&metrics).map_err(|e| StageError::input(name, e))?;
-    write_file(&dir.file("metrics.json")?, format!("{text}\n").as_bytes())?;
+    write_file(&file("metrics.json")?, format!("{text}\n").as_bytes())?;
 
     let rows: Vec<PredictionRow> = closed_rows
         .into_iter()
@@ -481,18 +508,9 @@ pub(crate) fn run(
         .chain(open_rows.into_iter().flatten())
         .collect();
     let written = write_predictions(
-        &dir.file("predictions.parquet")?,
+        &file("predictions.parquet")?,
         &ctx.meta(name, names.clone()),
         &rows,
     )?;
-    let wall_s = progress.elapsed_s();
-    progress.finish();
-    let out = dir.commit(ctx.manifest(name, StageKind::Evaluate, written, wall_s))?;
-    Ok(StageSummary {
-        stage: name.to_string(),
-        kind: StageKind::Evaluate,
-        dir: out,
-        rows: written,
-        wall_s,
-    })
+    Ok(written)
 }

@@ -28,6 +28,11 @@ use crate::store::StageDir;
 /// the process right after writing its first checkpoint, as a crash or a kill would.
 pub const FAULT_ABORT_AFTER_CHECKPOINT: &str = "FOVEA_FAULT_ABORT_AFTER_CHECKPOINT";
 
+/// The seed stream of the online training scenes (episode `e` is the scene of
+/// `(derive_seed(seed, SCENE_STREAM, 0), e)`), disjoint from the datasets' and the evaluate
+/// stage's streams. `gym::Env` draws its train split from it too.
+pub(crate) const SCENE_STREAM: &str = "train-scenes";
+
 /// The checkpoints of train stage `name`, kept beside its output folder.
 fn checkpoints(ctx: &StageContext, name: &str) -> Checkpoints {
     Checkpoints::new(&ctx.outputs().datasets(), name)
@@ -56,7 +61,7 @@ pub(crate) fn run(
 ) -> Result<StageSummary, StageError> {
     let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
     let seed = ctx.pipeline.config.seed;
-    let scene_seed = derive_seed(seed, "train-scenes", 0);
+    let scene_seed = derive_seed(seed, SCENE_STREAM, 0);
     let dir = ctx.outputs().begin_stage(name, None, ctx.force)?;
     let ren_dir = ctx.dataset_dir(&render_stage);
     let mut eval_sets = Vec::new();

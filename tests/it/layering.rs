@@ -65,6 +65,20 @@ const ALLOWED: &[(&str, &[&str])] = &[
         "engine",
         &["dataset", "memory", "pipeline", "stage", "store"],
     ),
+    // The API for agents outside fovea (the Python package): the scene and the evaluate stage.
+    (
+        "gym",
+        &[
+            "dataset",
+            "env",
+            "evaluation",
+            "pipeline",
+            "progress",
+            "rng",
+            "scene",
+            "stage",
+        ],
+    ),
     (
         "bench",
         &[
