@@ -4,7 +4,7 @@ export CARGO_TARGET_DIR ?= $(HOME)/.cache/fovea/target
 CARGO ?= cargo
 FOVEA = $(CARGO_TARGET_DIR)/debug/fovea
 
-.PHONY: pipeline test bench bench-net fmt lint build
+.PHONY: pipeline test bench bench-net bench-env sb3 fmt lint build
 
 build:
 	$(CARGO) build --bin fovea
@@ -46,6 +46,24 @@ bench-net: build
 	    done; \
 	  done; \
 	done
+
+# Stable-Baselines3's DQN("CnnPolicy") trained on quick.yaml's scene for its DQN stage's step
+# budget, scored by fovea.evaluate, printed beside fovea's DQN when `make pipeline` has run. Its
+# own venv (PyPI's torch is the CUDA build, several GB; it runs on the CPU). SB3_ARGS passes
+# options to python/examples/sb3_dqn.py (e.g. SB3_ARGS="--steps 2000").
+SB3_VENV ?= $(HOME)/.cache/fovea/venv-sb3
+SB3_ARGS ?=
+sb3:
+	@test -x "$(SB3_VENV)/bin/python" || python3 -m venv "$(SB3_VENV)"
+	"$(SB3_VENV)/bin/python" -m pip install -q --disable-pip-version-check torch stable-baselines3 gymnasium maturin pyarrow
+	VIRTUAL_ENV="$(SB3_VENV)" "$(SB3_VENV)/bin/python" -m maturin develop --quiet --manifest-path python/Cargo.toml
+	"$(SB3_VENV)/bin/python" python/examples/sb3_dqn.py pipelines/quick.yaml $(SB3_ARGS)
+
+# Environment steps per second through the Python package (1 environment and 8 vectorised)
+# against the Rust environment alone, at 64 and 128 px (the test venv has the package).
+bench-env:
+	scripts/test-deps >/dev/null
+	"$(FOVEA_VENV)/bin/python" python/examples/bench_env.py pipelines/quick.yaml
 
 fmt:
 	$(CARGO) fmt

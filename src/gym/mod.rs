@@ -135,6 +135,8 @@ pub struct EnvSpec {
     penalty_mm: f64,
     threads: usize,
     stage: String,
+    /// The stage's episodes (a train stage's training episodes, an evaluate stage's scenes).
+    episodes: u32,
 }
 
 impl EnvSpec {
@@ -151,7 +153,7 @@ impl EnvSpec {
     ) -> Result<EnvSpec, GymError> {
         use crate::pipeline::StageKind;
         let seed = p.config.seed;
-        let (split, name, sim, ren, stream, steps, penalty_mm) = match split {
+        let (split, name, sim, ren, stream, steps, penalty_mm, episodes) = match split {
             "train" => {
                 let (name, s) = pick_stage(p, stage, StageKind::Train)?;
                 let StageConfig::Train(t) = s else {
@@ -172,6 +174,7 @@ impl EnvSpec {
                     stream,
                     sim.steps_per_episode,
                     penalty,
+                    t.episodes,
                 )
             }
             "test" => {
@@ -196,6 +199,7 @@ impl EnvSpec {
                     stream,
                     e.steps_per_episode,
                     0.0,
+                    e.episodes,
                 )
             }
             other => {
@@ -217,6 +221,7 @@ impl EnvSpec {
             penalty_mm,
             threads: p.config.threads,
             stage: name.to_string(),
+            episodes,
         })
     }
 
@@ -258,6 +263,12 @@ impl EnvSpec {
     /// The train or evaluate stage whose scene this is.
     pub fn stage(&self) -> &str {
         &self.stage
+    }
+
+    /// That stage's episodes: a train stage's training episodes (its environment-step budget
+    /// is `episodes * steps_per_episode`), an evaluate stage's test scenes.
+    pub fn episodes(&self) -> u32 {
+        self.episodes
     }
 
     fn check_action(&self, action: i64) -> Result<usize, GymError> {
@@ -495,6 +506,7 @@ stages:
         let p = pipeline();
         let spec = EnvSpec::new(&p, "test", None, false).unwrap();
         assert_eq!((spec.stage(), spec.steps_per_episode()), ("evaluate", 9));
+        assert_eq!(spec.episodes(), 2);
         let mut env = Env::new(std::sync::Arc::new(spec), 0, 1);
         let mut labels = env.reset(None).unwrap().labels;
         let mut n = 0;

@@ -15,6 +15,7 @@ mod engine_shards;
 mod evaluate_stage;
 mod layering;
 mod pipeline_errors;
+mod python_gym;
 mod python_interop;
 mod python_reads_pipeline;
 mod report_browser;
