@@ -78,7 +78,8 @@ class FoveaEnv(gym.Env):
     (the negative centring error after the action), less the train stage's lost-marker penalty
     on a terminating step when ``lost_marker_penalty`` is on. ``terminated``: the marker left
     the field stop; ``truncated``: the step limit. ``info`` holds the exact labels (marker
-    offset in mm and px, oracle action, tip, retina contact).
+    offset in mm and px, oracle action, tip, retina contact, and ``episode_index``: not
+    ``episode``, which Gymnasium's and SB3's episode statistics use).
 
     Episodes: ``reset(seed=k)`` plays episode ``k`` of the split's scene stream (the train
     stage's for ``split="train"``, never an evaluation scene; the evaluate stage's held-out

@@ -50,7 +50,9 @@ fn lock<T>(m: &Mutex<T>) -> PyResult<std::sync::MutexGuard<'_, T>> {
 /// The labels of one frame as a dict (vectors as tuples).
 fn labels_dict<'py>(py: Python<'py>, l: &Labels) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
-    d.set_item("episode", l.episode)?;
+    // Not "episode": Gymnasium's RecordEpisodeStatistics and SB3's Monitor put the episode's
+    // return and length under that key.
+    d.set_item("episode_index", l.episode)?;
     d.set_item("step", l.step)?;
     d.set_item("time_s", l.time_s)?;
     d.set_item("marker_offset_mm", l.marker_offset_mm)?;
@@ -67,6 +69,10 @@ fn labels_dict<'py>(py: Python<'py>, l: &Labels) -> PyResult<Bound<'py, PyDict>>
 /// The labels of many frames as one dict of lists (key -> one value per frame).
 fn labels_columns<'py>(py: Python<'py>, ls: &[&Labels]) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
+    d.set_item(
+        "episode_index",
+        PyList::new(py, ls.iter().map(|l| l.episode))?,
+    )?;
     macro_rules! column {
         ($($field:ident),*) => {$(
             d.set_item(
@@ -76,7 +82,6 @@ fn labels_columns<'py>(py: Python<'py>, ls: &[&Labels]) -> PyResult<Bound<'py, P
         )*};
     }
     column!(
-        episode,
         step,
         time_s,
         marker_offset_mm,

@@ -76,7 +76,7 @@ assert np.array_equal(env.render(), obs)
 open(out + "/python_frames.bin", "wb").write(b"".join(frames))
 # As raw little-endian f64: a decimal round trip through serde_json is not exact.
 open(out + "/python_rewards.bin", "wb").write(np.asarray(rewards, "<f8").tobytes())
-report.update(rewards=rewards, ends=ends, oracle=oracle, episode=info["episode"],
+report.update(rewards=rewards, ends=ends, oracle=oracle, episode=info["episode_index"],
               offset_mm=info["marker_offset_mm"].tolist(), actions=env.action_names)
 
 # A batch: environment i starts at episode first + i, as make_env(seed=first + i) does.
@@ -84,7 +84,7 @@ venv = fovea.make_vector_env(3, pipeline, seed=first)
 vobs, vinfo = venv.reset()
 report["vector_first_frames"] = [
     bool(np.array_equal(vobs[i], fovea.make_env(pipeline, seed=first + i).reset()[0])) for i in range(3)]
-report["vector_episodes"] = vinfo["episode"].tolist()
+report["vector_episodes"] = vinfo["episode_index"].tolist()
 vobs, vr, vterm, vtrunc, vinfo = venv.step(np.array(actions[:3]))
 report["vector_step"] = [vr.tolist()[0], bool(np.array_equal(vobs[0], np.frombuffer(frames[1], np.uint8).reshape(24, 24, 3)))]
 
