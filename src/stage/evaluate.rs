@@ -20,7 +20,7 @@ use crate::agent::{NetConfig, QNet};
 use crate::dataset::{atomic::write_file, PixelLabels, Split, StateRecord};
 use crate::env::Environment;
 use crate::evaluation::blocks::{
-    accuracy_by_epsilon, episode_groups, epsilon_grid, intervals, measure, Rule,
+    accuracy_by_epsilon, episode_groups, epsilon_grid, intervals, measure as measure_block, Rule,
 };
 use crate::evaluation::control::{control_metrics, recentre_steps, EpisodeTrace, StateAfter};
 use crate::evaluation::metrics_json::{
@@ -91,9 +91,9 @@ fn paired_json_of(a: &ControlSamples, b: &ControlSamples) -> Value {
 }
 
 /// A named, loaded policy.
-struct Policy {
-    name: String,
-    agent: Agent,
+pub(crate) struct Policy {
+    pub name: String,
+    pub agent: Agent,
 }
 
 /// Loads every policy: trained agents from their train stage's folder.
@@ -392,7 +392,7 @@ fn classification_of(
     rule: Rule,
     resamples: Option<&[Vec<usize>]>,
 ) -> Value {
-    let Some(c) = measure(rows, names.len(), rule, true) else {
+    let Some(c) = measure_block(rows, names.len(), rule, true) else {
         return Value::Null;
     };
     let mut block = classification_json(&c, names);
@@ -408,10 +408,43 @@ pub(crate) fn run(
     name: &str,
     cfg: &EvaluateConfig,
 ) -> Result<StageSummary, StageError> {
-    let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
-    let seed = ctx.pipeline.config.seed;
+    let (sim, ren, _) = ctx.scene_inputs(name, &cfg.inputs)?;
     let policies = load_policies(ctx, name, cfg, sim, ren)?;
     let dir = ctx.outputs().begin_stage(name, None, ctx.force)?;
+    let progress = Progress::new(
+        name,
+        policies.len() as u64 * cfg.episodes as u64,
+        "episodes",
+        ctx.quiet,
+    );
+    let written = measure(ctx, name, cfg, &policies, &progress, |f| Ok(dir.file(f)?))?;
+    let wall_s = progress.elapsed_s();
+    progress.finish();
+    let out = dir.commit(ctx.manifest(name, StageKind::Evaluate, written, wall_s))?;
+    Ok(StageSummary {
+        stage: name.to_string(),
+        kind: StageKind::Evaluate,
+        dir: out,
+        rows: written,
+        wall_s,
+    })
+}
+
+/// Plays `policies` on the test scenes of evaluate stage `name`, labels the render stage's
+/// test frames with them, and writes `metrics.json` and `predictions.parquet` at the paths
+/// `file` gives for those names; returns the number of prediction rows. The stage's run and
+/// `gym::evaluate` (a policy from outside fovea) both measure through here, so they write the
+/// same files by the same code.
+pub(crate) fn measure(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &EvaluateConfig,
+    policies: &[Policy],
+    progress: &Progress,
+    file: impl Fn(&str) -> Result<std::path::PathBuf, StageError>,
+) -> Result<u64, StageError> {
+    let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
+    let seed = ctx.pipeline.config.seed;
     let scene = Scene {
         sim: SimulateConfig {
             steps_per_episode: cfg.steps_per_episode,
@@ -423,12 +456,6 @@ pub(crate) fn run(
         tolerance_mm: cfg.tolerance_mm,
     };
     let names = scene.actions.names();
-    let progress = Progress::new(
-        name,
-        policies.len() as u64 * cfg.episodes as u64,
-        "episodes",
-        ctx.quiet,
-    );
 
     // Closed loop: every (policy, episode) pair, in parallel, collected in order.
     let pairs: Vec<(usize, u32)> = (0..policies.len())
@@ -536,7 +563,7 @@ pub(crate) fn run(
         policies_json.insert(
             policy.name.clone(),
             json!({
-                "kind": policy.agent.kind().name(),
+                "kind": policy.agent.kind_name(),
                 "classification": classification,
                 "classification_unambiguous": classification_of(&closed_clear, &names, strict, None),
                 "classification_near_optimal": near_optimal,
@@ -569,12 +596,12 @@ pub(crate) fn run(
     // Each learned policy against each baseline, on the same resampled scenes.
     let mut paired_json = Map::new();
     for (l, learned) in policies.iter().enumerate() {
-        if !learned.agent.kind().is_learned() {
+        if !learned.agent.is_learned() {
             continue;
         }
         let mut versus = Map::new();
         for (b, baseline) in policies.iter().enumerate() {
-            if baseline.agent.kind().is_learned() {
+            if baseline.agent.is_learned() {
                 continue;
             }
             versus.insert(
@@ -616,7 +643,7 @@ pub(crate) fn run(
         "paired_differences": paired_json,
     });
     let text = serde_json::to_string_pretty(&metrics).map_err(|e| StageError::input(name, e))?;
-    write_file(&dir.file("metrics.json")?, format!("{text}\n").as_bytes())?;
+    write_file(&file("metrics.json")?, format!("{text}\n").as_bytes())?;
 
     let rows: Vec<PredictionRow> = closed_rows
         .into_iter()
@@ -624,18 +651,9 @@ pub(crate) fn run(
         .chain(open_rows.into_iter().flatten())
         .collect();
     let written = write_predictions(
-        &dir.file("predictions.parquet")?,
+        &file("predictions.parquet")?,
         &ctx.meta(name, names.clone()),
         &rows,
     )?;
-    let wall_s = progress.elapsed_s();
-    progress.finish();
-    let out = dir.commit(ctx.manifest(name, StageKind::Evaluate, written, wall_s))?;
-    Ok(StageSummary {
-        stage: name.to_string(),
-        kind: StageKind::Evaluate,
-        dir: out,
-        rows: written,
-        wall_s,
-    })
+    Ok(written)
 }
