@@ -1,16 +1,23 @@
-# The small default pipeline, every stage: simulate and render 40 episodes of up to 60 control
-# steps (6 s of surgery each at 10 Hz) as 64x64 frames, train the CNN-DQN (160 episodes) and
-# tabular Q-learning, evaluate both beside visual servoing, random and the oracle on 12 held-out
-# scenes, write reports/quick/. `make pipeline` took 5 min 21 s after the build on a 2-core
-# machine (2026-12-13): the DQN's 160 episodes 318 s, the tabular agent 44 s alongside it,
-# every other stage under 2 s.
+# The small default pipeline, every stage: simulate and render 160 episodes of up to 60 control
+# steps (6 s of surgery each at 10 Hz) as 64x64 frames, train the CNN-DQN (160 episodes, with
+# the render stage's train split as DQfD demonstrations), tabular Q-learning and the supervised
+# baseline, evaluate them beside visual servoing, random and the oracle on 12 held-out scenes,
+# write reports/quick/. Measured 2026-12-15 on 2 cores shared with a paper run and a test build
+# (so slower than alone): DQN 806 s, supervised 360 s, tabular 93 s, running side by side; every
+# other stage under 5 s. Alone, `make pipeline` took 351 s before the supervised stage and the
+# larger datasets were added.
+#
+# What the demonstrations and the data did (seed 7, closed-loop strict accuracy on the test
+# scenes, open-loop on the render test split): plain DQN 0.833 (bf16, 40 episodes); DQfD with 40
+# episodes 0.933 / 0.926 (supervised 0.867 / 0.855); DQfD with 160 episodes 0.939 / 0.941
+# (supervised 0.961 / 0.961).
 name: quick
 seed: 7
 threads: 2
 stages:
   simulate:
     kind: simulate
-    episodes: 40
+    episodes: 160             # 112 train episodes: 6,720 labelled frames for the learners
     steps_per_episode: 60
     splits: {train: 0.7, val: 0.15, test: 0.15}
     control_hz: 10.0          # microscope control loop and frame rate, Hz
@@ -69,6 +76,10 @@ stages:
     loss: huber               # SB3's default; Eq. 12's MSE is `loss: mse`
     exploration: {initial: 1.0, final: 0.05, fraction: 0.3}   # Eq. 9, SB3-like
     lost_marker_penalty_mm: 10.0
+    # DQfD (Hester et al. 2018): the render train split's transitions as demonstrations, a
+    # quarter of every mini-batch, and a margin loss that makes the oracle's action win by
+    # 0.1 mm; lifted closed-loop accuracy from 0.833 to 0.933 at 40 episodes.
+    demonstrations: {share: 0.25, margin_mm: 0.1, weight: 1.0}
     eval_every: 20
     eval_frames: 512
     checkpoint_every: 40
@@ -90,7 +101,7 @@ stages:
     kind: train
     inputs: [simulate, render]
     agent: supervised
-    episodes: 30              # at most 30 epochs over the 1,680 train frames
+    episodes: 30              # at most 30 epochs over the 6,720 train frames
     early_stopping_patience: 4
     network:
       channels: [16, 32, 64]
