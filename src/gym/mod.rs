@@ -432,7 +432,7 @@ stages:
   simulate: {kind: simulate, episodes: 10, steps_per_episode: 6}
   render: {kind: render, inputs: [simulate], resolution: 16}
   learn: {kind: train, inputs: [simulate, render], agent: tabular, episodes: 3,
-          lost_marker_penalty_mm: 7.5}
+          lost_marker_penalty_mm: 50.0}
   evaluate:
     kind: evaluate
     inputs: [simulate, render]
@@ -535,7 +535,7 @@ stages:
         let text = PIPELINE.replace("steps_per_episode: 6", "steps_per_episode: 60");
         let p = crate::pipeline::parse(&text, "gymtiny.yaml").unwrap();
         let spec = EnvSpec::new(&p, "train", Some("learn"), true).unwrap();
-        assert_eq!(spec.penalty_mm(), 7.5);
+        assert_eq!(spec.penalty_mm(), 50.0);
         let plain = std::sync::Arc::new(EnvSpec::new(&p, "train", None, false).unwrap());
         let spec = std::sync::Arc::new(spec);
         // Push the field of view one way until the marker leaves it (or the limit ends it).
@@ -545,7 +545,7 @@ stages:
         loop {
             let (x, y) = (a.step(0).unwrap(), b.step(0).unwrap());
             let want = if x.terminated {
-                y.reward_mm - 7.5
+                y.reward_mm - 50.0
             } else {
                 y.reward_mm
             };
