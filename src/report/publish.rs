@@ -187,13 +187,13 @@ fn row(label: &str, class: &Json, control: Option<&Json>, open: Option<&Json>) -
 pub(crate) fn results_page(runs: &[(String, Json)], folder: &str) -> String {
     let mut s = String::new();
     s.push_str("# Results\n\n");
-    s.push_str(
+    let _ = write!(
+        s,
         "Written by `fovea publish` (`make results`) from the `metrics.json` of each run in \
-         this folder's `",
+         `{folder}/` beside this page; do not edit by hand. "
     );
-    let _ = write!(s, "{folder}/");
     s.push_str(
-        "` subfolders; do not edit by hand. Each run's `report.md` defines every metric.\n\n\
+        "Each run's `report.md` defines every metric.\n\n\
          Closed loop: every policy plays the same held-out test scenes; its classification is \
          over the states it visited itself. Open loop: every policy labels the same render test \
          split, the like-for-like comparison. Label: the oracle's action (the move that brings \
