@@ -62,7 +62,7 @@ stages:
     kind: train
     inputs: [simulate, render]
     agent: supervised
-    episodes: 20              # at most 20 epochs over the ~7,000 train frames
+    episodes: 10              # at most 10 epochs over the 7,140 train frames (~1 min each)
     early_stopping_patience: 3
     network:
       channels: [32, 64, 128]
