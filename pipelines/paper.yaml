@@ -7,7 +7,9 @@
 # steps (1000 episodes -> at most 50,000 steps and ~8,200 gradient steps of batch 64; Table 2
 # gives neither). Measured before the run (2026-12-15, bf16 on AMX, machine shared with builds):
 # acting ~13 ms per environment step, a 128 px batch-64 gradient step ~0.45 s, so ~75 min for
-# the train stage. The lost-marker penalty is `auto`: at gamma 0.9 the default microscope's
+# the train stage. The run itself (2026-12-15): the train stage took 7,496 s on 2 cores shared
+# with three builds for most of it (0.06 episodes/s then, 0.27 with the machine to itself at the
+# end, which is ~62 min for the whole stage). The lost-marker penalty is `auto`: at gamma 0.9 the default microscope's
 # field stop (4.67 mm on the retina) needs at least 4.67 (1 - 0.9^50) / 0.1 = 46.4 mm, or
 # losing the marker near the edge would beat re-centring it.
 # pipelines/quick.yaml is the small default.
