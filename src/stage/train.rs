@@ -164,6 +164,21 @@ fn train_dqn(
     progress.note(&penalty_note(cfg, sim));
     let ae = |e: crate::agent::AgentError| StageError::input(name, e);
     let ce = |e: CheckpointError| StageError::input(name, e);
+    // The render stage's train split, read once for offline seeding and demonstrations alike.
+    let train_split: std::cell::OnceCell<Vec<crate::dataset::FrameRecord>> =
+        std::cell::OnceCell::new();
+    let train_rows = || -> Result<&[crate::dataset::FrameRecord], StageError> {
+        if let Some(rows) = train_split.get() {
+            return Ok(rows);
+        }
+        let actions = ActionSet::from_config(&sim.microscope);
+        let rows = ctx
+            .read_frames(name, &cfg.inputs[1], Split::Train, &actions)?
+            .ok_or_else(|| {
+                StageError::input(name, format!("{} has no train split", cfg.inputs[1]))
+            })?;
+        Ok(train_split.get_or_init(|| rows))
+    };
     let checkpoints = checkpoints(ctx, name);
     if ctx.force {
         // `--force` means start over: a checkpoint is never resumed into a forced run.
@@ -197,25 +212,13 @@ fn train_dqn(
             }
             let mut dqn = Dqn::new(net_cfg, cfg, shaping, seed, ren.resolution).map_err(&ae)?;
             if cfg.offline_pretrain {
-                let actions = ActionSet::from_config(&sim.microscope);
-                let rows = ctx
-                    .read_frames(name, &cfg.inputs[1], Split::Train, &actions)?
-                    .ok_or_else(|| {
-                        StageError::input(name, format!("{} has no train split", cfg.inputs[1]))
-                    })?;
-                dqn.seed_from_frames(&rows).map_err(&ae)?;
+                dqn.seed_from_frames(train_rows()?).map_err(&ae)?;
             }
             dqn
         }
     };
     if cfg.demonstrations.is_some() {
-        let actions = ActionSet::from_config(&sim.microscope);
-        let rows = ctx
-            .read_frames(name, &cfg.inputs[1], Split::Train, &actions)?
-            .ok_or_else(|| {
-                StageError::input(name, format!("{} has no train split", cfg.inputs[1]))
-            })?;
-        let n = dqn.load_demonstrations(&rows).map_err(&ae)?;
+        let n = dqn.load_demonstrations(train_rows()?).map_err(&ae)?;
         progress.note(&format!(
             "{n} demonstrations from the render stage's train split (DQfD margin loss)"
         ));
