@@ -22,6 +22,7 @@
 //! else training starts afresh. [`Checkpoints::clear`] (a finished stage, `--force`) removes
 //! set-aside folders too.
 
+use super::dqn::{BestMark, BestWeights};
 use super::log::TrainingLog;
 use super::replay::ReplayBuffer;
 use super::{Adam, NetConfig, QNet};
@@ -34,6 +35,7 @@ pub(crate) const STATE_FILE: &str = "checkpoint.json";
 const ONLINE: &str = "online.safetensors";
 const TARGET: &str = "target.safetensors";
 const REPLAY: &str = "replay.bin";
+const BEST: &str = "best.safetensors";
 const FORMAT: u32 = 1;
 
 /// Why a checkpoint could not be written or read.
@@ -98,6 +100,9 @@ struct State {
     counters: Counters,
     /// Files of the folder with their sizes (bytes) and BLAKE3 hashes (hex).
     files: Vec<(String, u64, String)>,
+    /// `model_selection: best_val`: when the weights in `best.safetensors` were taken.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    best: Option<BestMark>,
 }
 
 /// Everything a resumed run continues from.
@@ -108,6 +113,7 @@ pub(crate) struct Resumed {
     pub opt: Adam,
     pub replay: ReplayBuffer,
     pub log: TrainingLog,
+    pub best: Option<BestWeights>,
     pub folder: PathBuf,
 }
 
@@ -174,6 +180,7 @@ impl Checkpoints {
         opt: &Adam,
         replay: &ReplayBuffer,
         log: &TrainingLog,
+        best: Option<&BestWeights>,
     ) -> Result<PathBuf, CheckpointError> {
         let folder = self
             .parent
@@ -184,6 +191,9 @@ impl Checkpoints {
         std::fs::create_dir_all(&folder).map_err(io(&folder))?;
         online.save(&folder.join(ONLINE), Some(opt))?;
         target.save(&folder.join(TARGET), None)?;
+        if let Some(b) = best {
+            b.net.save(&folder.join(BEST), None)?;
+        }
         // Streamed, not built in memory: the paper preset's buffer is ~2.5 GB of frames.
         let replay_path = folder.join(REPLAY);
         let file = std::fs::File::create(&replay_path).map_err(io(&replay_path))?;
@@ -212,6 +222,7 @@ impl Checkpoints {
             key: key.to_string(),
             counters,
             files,
+            best: best.map(|b| b.mark),
         };
         let json = serde_json::to_vec_pretty(&state).map_err(|e| CheckpointError::Invalid {
             path: folder.clone(),
@@ -333,6 +344,18 @@ fn load(
     let replay = ReplayBuffer::read_from(&mut r, capacity, resolution)
         .map_err(|m| invalid(format!("{REPLAY}: {m}")))?;
     let log = TrainingLog::read(folder)?;
+    let best = match state.best {
+        Some(mark) => {
+            if !state.files.iter().any(|(n, _, _)| n == BEST) {
+                return Err(invalid(format!(
+                    "{STATE_FILE} names best weights but no {BEST}"
+                )));
+            }
+            let (net, _) = QNet::load(net.clone(), &folder.join(BEST))?;
+            Some(BestWeights { mark, net })
+        }
+        None => None,
+    };
     Ok(Some(Resumed {
         counters: state.counters,
         online,
@@ -340,6 +363,7 @@ fn load(
         opt,
         replay,
         log,
+        best,
         folder: folder.to_path_buf(),
     }))
 }
@@ -419,6 +443,46 @@ mod tests {
     }
 
     #[test]
+    fn the_best_val_weights_round_trip_with_their_mark() {
+        let dir = scratch("best");
+        let c = Checkpoints::new(&dir, "dqn");
+        let (online, target, opt, replay, log) = parts();
+        let best = BestWeights {
+            mark: BestMark {
+                episodes_done: 4,
+                val_accuracy: 0.75,
+            },
+            net: QNet::new(net(), 3).unwrap(),
+        };
+        let k = Counters {
+            episodes_done: 6,
+            env_steps: 40,
+            grad_steps: 9,
+        };
+        c.save("key", k, &online, &target, &opt, &replay, &log, Some(&best))
+            .unwrap();
+        let Found::Resumable(r) = c.find("key", &net(), 10, 8, &|_| {}).unwrap() else {
+            panic!("not resumable")
+        };
+        let b = r.best.expect("best weights resumed");
+        assert_eq!(b.mark, best.mark);
+        assert_eq!(params(&b.net), params(&best.net));
+        assert_ne!(params(&b.net), params(&r.online));
+        // Without best weights the state file says so, and none come back.
+        let k2 = Counters {
+            episodes_done: 8,
+            ..k
+        };
+        c.save("key", k2, &online, &target, &opt, &replay, &log, None)
+            .unwrap();
+        let Found::Resumable(r) = c.find("key", &net(), 10, 8, &|_| {}).unwrap() else {
+            panic!("not resumable")
+        };
+        assert!(r.best.is_none());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
     fn a_checkpoint_round_trips_and_only_the_newest_is_kept() {
         let dir = scratch("roundtrip");
         let c = Checkpoints::new(&dir, "dqn");
@@ -428,7 +492,7 @@ mod tests {
             env_steps: 40,
             grad_steps: 9,
         };
-        c.save("key", k, &online, &target, &opt, &replay, &log)
+        c.save("key", k, &online, &target, &opt, &replay, &log, None)
             .unwrap();
         let k2 = Counters {
             episodes_done: 10,
@@ -437,7 +501,7 @@ mod tests {
         use crate::dataset::atomic::SYNCED;
         SYNCED.with(|s| s.borrow_mut().clear());
         let folder = c
-            .save("key", k2, &online, &target, &opt, &replay, &log)
+            .save("key", k2, &online, &target, &opt, &replay, &log, None)
             .unwrap();
         // Every file is on disk before the state file names it, and the folder's name too.
         let synced = SYNCED.with(|s| s.borrow().clone());
@@ -503,7 +567,7 @@ mod tests {
             env_steps: 1,
             grad_steps: 0,
         };
-        c.save("key", k, &online, &target, &opt, &replay, &log)
+        c.save("key", k, &online, &target, &opt, &replay, &log, None)
             .unwrap();
         // A crash while writing a later checkpoint: its folder has no state file.
         let partial = dir.join(".dqn.checkpoint-00000008");
@@ -552,12 +616,12 @@ mod tests {
             ..k4
         };
         let f4 = c
-            .save("key", k4, &online, &target, &opt, &replay, &log)
+            .save("key", k4, &online, &target, &opt, &replay, &log, None)
             .unwrap();
         let kept = dir.join("kept");
         copy_folder(&f4, &kept);
         let f8 = c
-            .save("key", k8, &online, &target, &opt, &replay, &log)
+            .save("key", k8, &online, &target, &opt, &replay, &log, None)
             .unwrap();
         copy_folder(&kept, &f4); // as if a crash came before the older one was removed
                                  // A power cut left the newest network half written (same length, other bytes).

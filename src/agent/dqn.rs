@@ -22,7 +22,9 @@ use super::{AdamConfig, Batch, NetConfig, QNet, Result, TdLoss};
 use crate::dataset::{FrameRecord, Split};
 use crate::env::Environment;
 use crate::nn::Adam;
-use crate::pipeline::config::{LossKind, RenderConfig, SimulateConfig, TrainConfig};
+use crate::pipeline::config::{
+    LossKind, ModelSelection, RenderConfig, SimulateConfig, TrainConfig,
+};
 use crate::render::decode_png;
 use crate::rng::{derive_seed, episode_rng, unit};
 use rand::RngExt;
@@ -150,6 +152,24 @@ pub(crate) struct Dqn<'c> {
     /// DQfD's demonstrations with the demonstrator's action (empty: none), kept apart from
     /// the replay ring so that they are never evicted.
     demos: Vec<(Transition, usize)>,
+    /// `model_selection: best_val`: the online network at its best val evaluation so far.
+    pub best: Option<BestWeights>,
+}
+
+/// The online network at the periodic evaluation with the highest val accuracy so far
+/// (`model_selection: best_val`), and when that was.
+pub(crate) struct BestWeights {
+    pub mark: BestMark,
+    pub net: QNet,
+}
+
+/// When the kept weights were taken and what they scored.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub(crate) struct BestMark {
+    /// Training episodes done when the weights were copied.
+    pub episodes_done: u32,
+    /// Their greedy accuracy against the oracle label on the val evaluation set.
+    pub val_accuracy: f64,
 }
 
 impl<'c> Dqn<'c> {
@@ -181,9 +201,11 @@ impl<'c> Dqn<'c> {
 
     /// The learner a checkpoint saved, to continue exactly where it stopped.
     pub(crate) fn resume(r: Resumed, cfg: &'c TrainConfig, shaping: Shaping, seed: u64) -> Self {
-        Self::assemble(
+        let mut dqn = Self::assemble(
             r.online, r.target, r.opt, r.replay, r.counters, cfg, shaping, seed,
-        )
+        );
+        dqn.best = r.best;
+        dqn
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -212,6 +234,7 @@ impl<'c> Dqn<'c> {
             loss,
             shaping,
             demos: Vec::new(),
+            best: None,
         }
     }
 
@@ -373,6 +396,47 @@ impl<'c> Dqn<'c> {
     /// and val losses (Figs 8 and 9) are the loss being minimised.
     pub(crate) fn evaluate(&self, set: &EvalSet) -> Result<(f64, Option<f64>)> {
         evaluate(&self.online, &self.target, set, &self.batch_rule())
+    }
+
+    /// Offers the val accuracy of the evaluation after `episodes_done` episodes to model
+    /// selection: with `best_val`, a strictly better one copies the online network. Returns
+    /// whether it did.
+    pub(crate) fn offer_val_accuracy(&mut self, episodes_done: u32, accuracy: f64) -> Result<bool> {
+        if self.cfg.model_selection != ModelSelection::BestVal
+            || self
+                .best
+                .as_ref()
+                .is_some_and(|b| b.mark.val_accuracy >= accuracy)
+        {
+            return Ok(false);
+        }
+        let mark = BestMark {
+            episodes_done,
+            val_accuracy: accuracy,
+        };
+        match &mut self.best {
+            Some(b) => {
+                b.net.copy_from(&self.online)?;
+                b.mark = mark;
+            }
+            None => {
+                self.best = Some(BestWeights {
+                    mark,
+                    net: self.online.duplicate()?,
+                })
+            }
+        }
+        Ok(true)
+    }
+
+    /// The weights that become the stage's model: the best val evaluation's under
+    /// `model_selection: best_val` (the online network if none was evaluated), else the online
+    /// network.
+    pub(crate) fn model(&self) -> (&QNet, Option<BestMark>) {
+        match &self.best {
+            Some(b) => (&b.net, Some(b.mark)),
+            None => (&self.online, None),
+        }
     }
 
     /// How a mini-batch is scored: discount, loss, Double DQN, clipping and shaping, as trained.
@@ -549,6 +613,66 @@ mod tests {
         s.apply(&mut a);
         s.apply(&mut b);
         assert_eq!((a.reward, b.reward), (-10.5, -0.5));
+    }
+
+    /// `best_val` keeps the online weights of the strictly best val evaluation (the earliest on
+    /// a tie) and `model()` returns them; `last` keeps nothing and returns the online network.
+    #[test]
+    fn best_val_keeps_the_weights_of_the_best_evaluation() {
+        let mut cfg: TrainConfig = serde_json::from_value(serde_json::json!({
+            "inputs": ["simulate", "render"],
+            "episodes": 4,
+            "model_selection": "best_val",
+        }))
+        .unwrap();
+        let net = NetConfig {
+            resolution: 16,
+            channels: [2, 2, 2],
+            dense: [4, 4],
+            actions: 4,
+            dropout: 0.0,
+            precision: crate::nn::Precision::Fp32,
+        };
+        let weights = |n: &QNet| -> Vec<f32> {
+            n.params()[0]
+                .as_tensor()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        let shaping = Shaping { penalty_mm: 10.0 };
+        let other = QNet::new(net.clone(), 9).unwrap();
+        {
+            let mut dqn = Dqn::new(net.clone(), &cfg, shaping, 1, 16).unwrap();
+            let first = weights(&dqn.online);
+            assert!(dqn.offer_val_accuracy(2, 0.5).unwrap());
+            dqn.online.copy_from(&other).unwrap();
+            // Not better (a tie, then worse): the first weights stay.
+            assert!(!dqn.offer_val_accuracy(4, 0.5).unwrap());
+            assert!(!dqn.offer_val_accuracy(6, 0.25).unwrap());
+            let (model, mark) = dqn.model();
+            assert_eq!(weights(model), first);
+            assert_eq!(
+                mark,
+                Some(BestMark {
+                    episodes_done: 2,
+                    val_accuracy: 0.5
+                })
+            );
+            // Better: the current weights are copied, not shared.
+            assert!(dqn.offer_val_accuracy(8, 0.75).unwrap());
+            dqn.online
+                .copy_from(&QNet::new(net.clone(), 5).unwrap())
+                .unwrap();
+            assert_eq!(weights(dqn.model().0), weights(&other));
+        }
+        cfg.model_selection = ModelSelection::Last;
+        let mut dqn = Dqn::new(net, &cfg, shaping, 1, 16).unwrap();
+        assert!(!dqn.offer_val_accuracy(2, 0.9).unwrap());
+        let (model, mark) = dqn.model();
+        assert!(mark.is_none());
+        assert_eq!(weights(model), weights(&dqn.online));
     }
 
     /// The logged loss is the training loss: the eval-set TD loss equals the loss the training

@@ -748,6 +748,20 @@ impl QNet {
         Ok(())
     }
 
+    /// A deep copy of this network (its own weights, the same shape and float type).
+    pub(crate) fn duplicate(&self) -> Result<QNet> {
+        let params = self
+            .params
+            .iter()
+            .map(|p| Var::from_tensor(&p.as_tensor().copy()?))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(QNet {
+            cfg: self.cfg.clone(),
+            dtype: self.dtype,
+            params,
+        })
+    }
+
     /// Polyak update `self <- tau * other + (1 - tau) * self`, in place (`tau` in [0, 1]).
     pub(crate) fn soft_update(&mut self, other: &QNet, tau: f64) -> Result<()> {
         self.check_same_shape(other)?;

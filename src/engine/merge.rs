@@ -280,6 +280,8 @@ fn merge_stage(
         linked_from: None,
         precision: None,
         lost_marker_penalty_mm: None,
+        model_after_episodes: None,
+        model_val_accuracy: None,
     };
     manifest
         .write(&stage_dir)

@@ -19,6 +19,10 @@ use std::collections::BTreeMap;
 pub struct PipelineConfig {
     /// Names the output folders `datasets/<name>/` and `reports/<name>/`.
     pub name: String,
+    /// What the experiment is, in a sentence or two (at most 1000 bytes): the results page
+    /// shows it beside the run. Not part of any stage's key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub description: Option<String>,
     /// Root of every random draw in the run.
     pub seed: u64,
     /// Worker threads for episode-parallel stages.
@@ -476,6 +480,12 @@ pub struct TrainConfig {
     /// (default 3).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub early_stopping_patience: Option<u32>,
+    /// `agent: dqn` only: which weights become the model. `last` (the default): the online
+    /// network after the last episode; `best_val`: the online network at the periodic
+    /// evaluation with the highest greedy accuracy on the render stage's val split (early
+    /// stopping on val; the test scenes are never looked at).
+    #[serde(default)]
+    pub model_selection: ModelSelection,
     /// Write a resumable checkpoint every this many episodes.
     #[serde(default = "d_checkpoint_every")]
     pub checkpoint_every: u32,
@@ -664,6 +674,32 @@ impl AgentKind {
             AgentKind::Dqn => "dqn",
             AgentKind::Tabular => "tabular",
             AgentKind::Supervised => "supervised",
+        }
+    }
+}
+
+/// Which of a DQN's weights the train stage keeps as its model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelSelection {
+    /// The online network after the last episode.
+    #[default]
+    Last,
+    /// The online network at the periodic evaluation (`eval_every`) with the highest greedy
+    /// accuracy against the oracle label on the val split; the earliest such on a tie.
+    BestVal,
+}
+
+impl ModelSelection {
+    pub(crate) fn is_last(&self) -> bool {
+        *self == ModelSelection::Last
+    }
+
+    /// The name written in YAML.
+    pub fn name(self) -> &'static str {
+        match self {
+            ModelSelection::Last => "last",
+            ModelSelection::BestVal => "best_val",
         }
     }
 }

@@ -126,6 +126,16 @@ pub(crate) fn blocks(
                 s.name
             ));
         }
+        if let Some(after) = m.get("model_after_episodes").and_then(Json::as_u64) {
+            let acc = m
+                .get("model_val_accuracy")
+                .and_then(Json::as_f64)
+                .map_or_else(String::new, |a| format!(", val accuracy {a:.3}"));
+            facts.push(format!(
+                "{}: model = the weights after {after} training episodes, the best of its periodic val evaluations{acc}",
+                s.name
+            ));
+        }
         for (name, bytes) in files {
             let hash = hash_file(&s.dir.join(&name))?;
             file_rows.push(vec![format!("{}/{name}", s.name), bytes.to_string(), hash]);

@@ -134,6 +134,8 @@ impl StageContext<'_> {
             linked_from: None,
             precision: None,
             lost_marker_penalty_mm: None,
+            model_after_episodes: None,
+            model_val_accuracy: None,
         }
     }
 

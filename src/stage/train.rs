@@ -8,7 +8,7 @@
 
 use super::{StageContext, StageError, StageSummary};
 use crate::agent::checkpoint::{CheckpointError, Checkpoints, Found};
-use crate::agent::dqn::{eval_set, Dqn, EvalSet, Scene, Shaping};
+use crate::agent::dqn::{eval_set, BestMark, Dqn, EvalSet, Scene, Shaping};
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
 use crate::agent::net::resolve_precision;
@@ -19,7 +19,7 @@ use crate::agent::tabular::{
 use crate::agent::{AdamConfig, NetConfig, QNet};
 use crate::dataset::Split;
 use crate::pipeline::config::{
-    AgentKind, PenaltySetting, RenderConfig, SimulateConfig, TrainConfig,
+    AgentKind, ModelSelection, PenaltySetting, RenderConfig, SimulateConfig, TrainConfig,
 };
 use crate::pipeline::StageKind;
 use crate::progress::Progress;
@@ -78,6 +78,7 @@ pub(crate) fn run(
     let schedule = EpsilonSchedule::of_stage(cfg, sim);
     let progress = Progress::new(name, cfg.episodes as u64, "episodes", ctx.quiet);
     let mut log = TrainingLog::default();
+    let mut selected = None;
     let rows = match cfg.agent {
         AgentKind::Dqn => {
             let scene = Scene {
@@ -86,7 +87,16 @@ pub(crate) fn run(
                 scene_seed,
             };
             train_dqn(
-                ctx, name, cfg, scene, &schedule, &eval_sets, &progress, &dir, &mut log,
+                ctx,
+                name,
+                cfg,
+                scene,
+                &schedule,
+                &eval_sets,
+                &progress,
+                &dir,
+                &mut log,
+                &mut selected,
             )?
         }
         AgentKind::Tabular => train_tabular(
@@ -106,6 +116,10 @@ pub(crate) fn run(
     }
     if cfg.agent != AgentKind::Supervised {
         manifest.lost_marker_penalty_mm = Some(cfg.lost_marker_penalty_mm(sim));
+    }
+    if let Some(mark) = selected {
+        manifest.model_after_episodes = Some(mark.episodes_done);
+        manifest.model_val_accuracy = Some(mark.val_accuracy);
     }
     let out = dir.commit(manifest)?;
     // The finished output supersedes any checkpoint.
@@ -144,6 +158,7 @@ fn train_dqn(
     progress: &Progress,
     dir: &StageDir,
     log: &mut TrainingLog,
+    selected: &mut Option<BestMark>,
 ) -> Result<u64, StageError> {
     let seed = ctx.pipeline.config.seed;
     let (sim, ren) = (scene.sim, scene.ren);
@@ -275,6 +290,14 @@ fn train_dqn(
                         accuracy_vs_oracle: accuracy,
                         loss: l,
                     });
+                    if set.split == Split::Val
+                        && dqn.offer_val_accuracy(done, accuracy).map_err(&ae)?
+                    {
+                        progress.note(&format!(
+                            "the best val accuracy so far: kept as the model (model_selection: {})",
+                            ModelSelection::BestVal.name()
+                        ));
+                    }
                 }
             }
         }
@@ -292,6 +315,7 @@ fn train_dqn(
                     &dqn.opt,
                     &dqn.replay,
                     log,
+                    dqn.best.as_ref(),
                 )
                 .map_err(ce)?;
             if std::env::var_os(FAULT_ABORT_AFTER_CHECKPOINT).is_some() {
@@ -302,9 +326,23 @@ fn train_dqn(
             }
         }
     }
-    dqn.online
-        .save(&dir.file("model.safetensors")?, Some(&dqn.opt))
-        .map_err(&ae)?;
+    match dqn.model() {
+        (_, None) => dqn
+            .online
+            .save(&dir.file("model.safetensors")?, Some(&dqn.opt))
+            .map_err(&ae)?,
+        (best, Some(mark)) => {
+            progress.note(&format!(
+                "model: the weights after {} episodes (val accuracy {:.1}%, the best of the \
+                 periodic evaluations)",
+                mark.episodes_done,
+                100.0 * mark.val_accuracy
+            ));
+            best.save(&dir.file("model.safetensors")?, None)
+                .map_err(&ae)?;
+            *selected = Some(mark);
+        }
+    }
     dqn.target
         .save(&dir.file("target.safetensors")?, None)
         .map_err(&ae)?;

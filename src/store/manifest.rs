@@ -55,6 +55,12 @@ pub struct Manifest {
     /// shows it.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lost_marker_penalty_mm: Option<f64>,
+    /// A DQN train stage with `model_selection: best_val`: the training episodes done when its
+    /// model's weights were taken, and their val accuracy. The report shows it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_after_episodes: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model_val_accuracy: Option<f64>,
 }
 
 /// One shard of a stage: the `index`-th of `count` equal slices of the episodes, which are

@@ -353,6 +353,8 @@ mod tests {
             linked_from: None,
             precision: None,
             lost_marker_penalty_mm: None,
+            model_after_episodes: None,
+            model_val_accuracy: None,
         }
     }
 

@@ -253,6 +253,20 @@ pub(super) fn check_penalty(
     }
 }
 
+/// A train stage's `model_selection` other than `last` on an agent that has no periodic
+/// evaluation to select from (tabular; supervised always keeps its best val epoch).
+pub(super) fn check_model_selection(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
+    if t.agent != AgentKind::Dqn && !t.model_selection.is_last() {
+        out.push(Issue::value(
+            base.key("model_selection"),
+            format!(
+                "expected no model_selection for the {} agent (it selects a DQN's weights)",
+                t.agent.name()
+            ),
+        ));
+    }
+}
+
 /// A train stage's `demonstrations` block: shares and weights in range, a DQN agent.
 pub(super) fn check_demonstrations(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
     let Some(d) = &t.demonstrations else {

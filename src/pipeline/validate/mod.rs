@@ -110,6 +110,9 @@ impl Issue {
     }
 }
 
+/// The longest `description` a pipeline may have: a sentence or two for the results page.
+const MAX_DESCRIPTION_BYTES: usize = 1000;
+
 /// Whether `s` can name a folder on every platform without quoting or escaping:
 /// `[A-Za-z0-9_-]+`.
 pub(crate) fn is_safe_name(s: &str) -> bool {
@@ -171,6 +174,19 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
         );
         out.push(Issue::value(name_path, message));
     }
+    if let Some(d) = config
+        .description
+        .as_deref()
+        .filter(|d| d.len() > MAX_DESCRIPTION_BYTES)
+    {
+        out.push(Issue::value(
+            FieldPath::root().key("description"),
+            format!(
+                "expected at most {MAX_DESCRIPTION_BYTES} bytes of text, got {}",
+                d.len()
+            ),
+        ));
+    }
     out.extend(rules::check(Scope::Top, &FieldPath::root(), &json, &got));
 
     let stages_path = FieldPath::root().key("stages");
@@ -218,6 +234,7 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
                 cross::check_penalty(t, sim, &base, &failed, &mut out);
             }
             cross::check_demonstrations(t, &base, &mut out);
+            cross::check_model_selection(t, &base, &mut out);
         }
     }
     graph_checks::check_graph(config, &stages_path, &mut out);

@@ -355,3 +355,52 @@ fn a_bootstrap_too_large_for_its_episodes_is_rejected_before_any_work() {
     let (config, map) = parse(&text);
     assert_eq!(check(&config, &map), vec![]);
 }
+
+#[test]
+fn model_selection_is_for_a_dqn_only() {
+    let dqn = MINIMAL.replace(
+        "    episodes: 3\n",
+        "    episodes: 3\n    model_selection: best_val\n",
+    );
+    let (config, map) = parse(&dqn);
+    assert_eq!(check(&config, &map), vec![]);
+    let tabular = MINIMAL.replace(
+        "    episodes: 3\n",
+        "    episodes: 3\n    agent: tabular\n    model_selection: best_val\n",
+    );
+    let (config, map) = parse(&tabular);
+    let issues = check(&config, &map);
+    assert!(
+        issues
+            .iter()
+            .any(|i| i.path.to_string() == "stages.tr.model_selection"
+                && i.message.contains("tabular")),
+        "{issues:?}"
+    );
+}
+
+#[test]
+fn a_description_is_free_text_of_at_most_1000_bytes() {
+    let ok = MINIMAL.replace(
+        "name: t\n",
+        "name: t\ndescription: The paper's scene, a better learner.\n",
+    );
+    let (config, map) = parse(&ok);
+    assert_eq!(
+        config.description.as_deref(),
+        Some("The paper's scene, a better learner.")
+    );
+    assert_eq!(check(&config, &map), vec![]);
+    let long = MINIMAL.replace(
+        "name: t\n",
+        &format!("name: t\ndescription: {}\n", "x".repeat(1001)),
+    );
+    let (config, map) = parse(&long);
+    let issues = check(&config, &map);
+    assert_eq!(issues.len(), 1, "{issues:?}");
+    assert_eq!(issues[0].path.to_string(), "description");
+    assert!(
+        issues[0].message.contains("at most 1000 bytes"),
+        "{issues:?}"
+    );
+}
