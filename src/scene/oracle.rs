@@ -5,6 +5,14 @@
 //! instrument's next random move). It returns the action with the smallest predicted distance
 //! between marker and field-of-view centre in the retina plane.
 //!
+//! The prediction starts from the current, measured field-of-view centre (what the frame
+//! shows), not from the set-point the arm's servos are still moving towards. A choice: it makes
+//! the label a function of the observation alone (one frame shows where the view is, not the
+//! arm's pending motion), which is what a policy that sees one frame can be scored against. The
+//! reward (Eq. 8) is measured after the servos have moved, so while the arm lags the label can
+//! differ from the reward-best move by the lag; the evaluation's one-step regret and its
+//! near-optimal set use this same prediction, so labels, regret and ties agree.
+//!
 //! Tie rule: distances within [`TIE_TOLERANCE_MM`] of the best count as ties, and the tie goes to
 //! the lowest action index (so +x before -x before +y before -y before stay). Ties are rare with
 //! continuous positions, but happen exactly on the diagonals (|dx| = |dy|).
