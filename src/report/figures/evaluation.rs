@@ -281,16 +281,19 @@ pub(crate) fn paper_table(m: &Metrics, primary: Option<&str>) -> Vec<Block> {
     ]
 }
 
-/// The project's acceptance bar for the quick preset, checked for the `primary` policy:
-/// accuracy, macro precision, recall, F1 and AUC at least 0.95, the marker in view on at least
-/// 99% of steps, and a mean centring error within 1.5 times the visual-servo controller's.
+/// The project's goal for its DQN, checked for the `primary` policy on the held-out test
+/// scenes: the paper's figures beaten (strict accuracy at least 0.96, macro precision, recall
+/// and F1 at least the paper's 0.97 / 0.96 / 0.96, macro AUC at least 0.99), near-optimal
+/// accuracy and macro F1 at least 0.98, open-loop accuracy within 0.02 of the supervised
+/// policy's, a centring error (whole budget) at most 1.05 times the oracle's, no episode lost
+/// and the marker in view on at least 99.9% of steps.
 pub(crate) fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<Block> {
     let Some(p) = primary else {
         return vec![];
     };
     let flat = metrics::flatten(raw);
-    let get = |policy: &str, key: &str| {
-        flat.get(&format!("policies.{policy}.{key}"))
+    let get = |root: &str, policy: &str, key: &str| {
+        flat.get(&format!("{root}.{policy}.{key}"))
             .copied()
             .flatten()
     };
@@ -300,55 +303,104 @@ pub(crate) fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<B
         None => "n/a".to_string(),
     };
     let mut rows = Vec::new();
-    for (key, name) in [
-        ("classification.accuracy", "accuracy"),
-        ("classification.precision_macro", "macro precision"),
-        ("classification.recall_macro", "macro recall"),
-        ("classification.f1_macro", "macro F1"),
-        ("classification.auc_macro", "macro AUC"),
-    ] {
-        let v = get(p, key);
+    let mut at_least = |name: &str, v: Option<f64>, min: f64, shown: String| {
         rows.push(vec![
             name.to_string(),
-            ">= 0.95".into(),
+            shown,
             metrics::show(v),
-            verdict(v.map(|v| v >= 0.95)),
+            verdict(v.map(|v| v >= min - 1e-12)),
         ]);
+    };
+    for (key, name, min) in [
+        ("classification.accuracy", "accuracy", 0.96),
+        ("classification.precision_macro", "macro precision", 0.97),
+        ("classification.recall_macro", "macro recall", 0.96),
+        ("classification.f1_macro", "macro F1", 0.96),
+        ("classification.auc_macro", "macro AUC", 0.99),
+        (
+            "classification_near_optimal.accuracy",
+            "near-optimal accuracy",
+            0.98,
+        ),
+        (
+            "classification_near_optimal.f1_macro",
+            "near-optimal macro F1",
+            0.98,
+        ),
+    ] {
+        at_least(name, get("policies", p, key), min, format!(">= {min:.2}"));
     }
-    let v = get(p, "control.in_view_fraction");
-    rows.push(vec![
-        "marker in view, share of steps".into(),
-        ">= 0.99".into(),
-        metrics::show(v),
-        verdict(v.map(|v| v >= 0.99)),
-    ]);
-    let servo = m
+    let supervised = m
         .policies
         .iter()
-        .find(|(_, x)| x.kind == "visual_servo")
+        .find(|(_, x)| x.kind == "supervised")
         .map(|(n, _)| n.as_str());
-    let mine = get(p, "control.centring_error_mm_mean");
-    match servo.and_then(|s| Some((s, get(s, "control.centring_error_mm_mean")?))) {
-        Some((s, theirs)) => rows.push(vec![
-            "mean centring error, mm".into(),
+    let open = get("open_loop", p, "classification.accuracy");
+    match supervised.and_then(|s| Some((s, get("open_loop", s, "classification.accuracy")?))) {
+        Some((s, theirs)) => at_least(
+            "open-loop accuracy (render test split)",
+            open,
+            theirs - 0.02,
             format!(
-                "<= 1.5 x {s}'s {} = {}",
+                ">= {s}'s {} - 0.02 = {}",
                 metrics::show(Some(theirs)),
-                metrics::show(Some(1.5 * theirs))
+                metrics::show(Some(theirs - 0.02))
             ),
-            metrics::show(mine),
-            verdict(mine.map(|v| v <= 1.5 * theirs)),
-        ]),
+        ),
         None => rows.push(vec![
-            "mean centring error, mm".into(),
-            "<= 1.5 x the visual-servo controller's".into(),
-            metrics::show(mine),
-            "n/a (no visual_servo policy evaluated)".into(),
+            "open-loop accuracy (render test split)".into(),
+            ">= the supervised policy's - 0.02".into(),
+            metrics::show(open),
+            "n/a (no supervised policy evaluated)".into(),
         ]),
     }
+    let oracle = m
+        .policies
+        .iter()
+        .find(|(_, x)| x.kind == "oracle")
+        .map(|(n, _)| n.as_str());
+    let key = "centring_error_mm_budget_mean";
+    let paired = oracle.and_then(|o| {
+        let d = raw.get("paired_differences")?.get(p)?.get(o)?.get(key)?;
+        Some((o, d.get("ratio")?.as_f64()?, d.get("ratio_ci95")))
+    });
+    match paired {
+        Some((o, ratio, ci)) => {
+            let ci = ci
+                .and_then(Json::as_array)
+                .and_then(|c| Some((c.first()?.as_f64()?, c.get(1)?.as_f64()?)))
+                .map_or_else(String::new, |(lo, hi)| format!(" [{lo:.3}, {hi:.3}]"));
+            rows.push(vec![
+                format!("centring error (whole budget) / {o}'s, paired"),
+                "<= 1.05".into(),
+                format!("{ratio:.3}{ci}"),
+                verdict(Some(ratio <= 1.05)),
+            ]);
+        }
+        None => rows.push(vec![
+            "centring error (whole budget) / the oracle's, paired".into(),
+            "<= 1.05".into(),
+            "n/a".into(),
+            "n/a (no oracle policy evaluated)".into(),
+        ]),
+    }
+    let lost = get("policies", p, "control.episodes_lost");
+    rows.push(vec![
+        "episodes lost".into(),
+        "0".into(),
+        metrics::show_as(lost, true),
+        verdict(lost.map(|v| v == 0.0)),
+    ]);
+    let v = get("policies", p, "control.in_view_fraction");
+    rows.push(vec![
+        "marker in view, share of steps".into(),
+        ">= 0.999".into(),
+        metrics::show(v),
+        verdict(v.map(|v| v >= 0.999)),
+    ]);
     vec![
-        Block::Heading(2, format!("Acceptance bar, {p}")),
-        Block::Para("The bar the project set for the quick preset, on the held-out test scenes (closed loop).".into()),
+        Block::Heading(2, format!("Goal, {p}")),
+        Block::Para("The bar the project set for its DQN: the paper's figures beaten on the held-out test scenes (closed loop unless said), near-optimal moves, reading the frame as well as the supervised policy, and control as good as the oracle's.".into()),
         Block::Table {
             header: ["criterion", "required", "measured", "met"].map(String::from).to_vec(),
             rows,
@@ -648,4 +700,59 @@ pub(crate) fn epsilon_figures(m: &Metrics, raw: &Json) -> Result<Vec<Block>, Rep
         )?);
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn classification(acc: f64, f1: f64) -> Json {
+        json!({"accuracy": acc, "precision_macro": 0.98, "recall_macro": 0.97,
+               "f1_macro": f1, "auc_macro": 0.995})
+    }
+
+    /// Each goal row compares the measured figure with its threshold: the open-loop one
+    /// against the supervised policy's, the centring one through the paired ratio.
+    #[test]
+    fn the_goal_table_checks_each_criterion_against_its_threshold() {
+        let raw = json!({
+            "actions": ["a", "b"],
+            "policies": {
+                "dqn": {"kind": "dqn",
+                        "classification": classification(0.961, 0.97),
+                        "classification_near_optimal": classification(0.979, 0.985),
+                        "control": {"episodes_lost": 0, "in_view_fraction": 1.0}},
+                "sup": {"kind": "supervised", "classification": classification(0.97, 0.97)},
+                "orc": {"kind": "oracle", "classification": classification(1.0, 1.0)},
+            },
+            "open_loop": {
+                "dqn": {"classification": classification(0.94, 0.9)},
+                "sup": {"classification": classification(0.965, 0.9)},
+            },
+            "paired_differences": {"dqn": {"orc": {"centring_error_mm_budget_mean":
+                {"difference": 0.01, "ratio": 1.06, "ratio_ci95": [1.01, 1.1]}}}},
+        });
+        let m = Metrics::parse(&raw).unwrap();
+        let blocks = bar_table(&m, &raw, Some("dqn"));
+        let Some(Block::Table { rows, .. }) =
+            blocks.iter().find(|b| matches!(b, Block::Table { .. }))
+        else {
+            panic!("no table: {blocks:?}")
+        };
+        let met = |name: &str| {
+            rows.iter()
+                .find(|r| r[0].starts_with(name))
+                .unwrap_or_else(|| panic!("no row {name}: {rows:?}"))[3]
+                .clone()
+        };
+        assert_eq!(met("accuracy"), "yes");
+        assert_eq!(met("near-optimal accuracy"), "no");
+        assert_eq!(met("near-optimal macro F1"), "yes");
+        // 0.94 < 0.965 - 0.02.
+        assert_eq!(met("open-loop accuracy"), "no");
+        assert_eq!(met("centring error"), "no");
+        assert_eq!(met("episodes lost"), "yes");
+        assert_eq!(met("marker in view"), "yes");
+    }
 }
