@@ -47,13 +47,17 @@ bench-net: build
 	  done; \
 	done
 
-# The paper's configuration run to the end and published: docs/results/paper/ (metrics.json,
-# predictions.parquet, report.md, figures) and the table in docs/results.md, both written by
-# `fovea publish`. About 1.5-2 h on 2 cores (see pipelines/paper.yaml); resumes from its last
-# checkpoint if interrupted.
+# The published results: each pipeline of $(RESULTS) run to the end and published by
+# `fovea publish` into docs/results/<pipeline>/ (metrics.json, predictions.parquet, report.md,
+# figures, run.json), and the one table over them all rewritten in docs/results.md. On 2 cores
+# quick takes minutes, paper about 1.5-2 h with bf16 on AMX, paper-plus about 1.5 h in fp32
+# (see their headers); a run resumes from its last checkpoint if interrupted.
+# `make results RESULTS=paper-plus` redoes one.
+RESULTS ?= quick paper paper-plus
 results: build
-	$(FOVEA) run pipelines/paper.yaml
-	$(FOVEA) publish pipelines/paper.yaml --dest docs/results
+	@for p in $(RESULTS); do \
+	  $(FOVEA) run pipelines/$$p.yaml && $(FOVEA) publish pipelines/$$p.yaml --dest docs/results || exit 1; \
+	done
 
 # Stable-Baselines3's DQN("CnnPolicy") trained on quick.yaml's scene for its DQN stage's step
 # budget, scored by fovea.evaluate, printed beside fovea's DQN when `make pipeline` has run. Its

@@ -14,6 +14,7 @@
 # losing the marker near the edge would beat re-centring it.
 # pipelines/quick.yaml is the small default.
 name: paper
+description: "The paper's configuration and recipe (Tables 1 and 2, Algorithm 1): the plain epsilon-greedy DQN."
 seed: 2024
 threads: 2
 stages:

@@ -12,6 +12,7 @@
 # episodes 0.933 / 0.926 (supervised 0.867 / 0.855); DQfD with 160 episodes 0.939 / 0.941
 # (supervised 0.961 / 0.961).
 name: quick
+description: "The small default pipeline: the paper's network at half width on 64 px frames, DQfD demonstrations, a short run."
 seed: 7
 threads: 2
 stages:

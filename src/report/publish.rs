@@ -85,6 +85,15 @@ pub fn publish(
     copy(&report_dir.join(MARKDOWN), &partial.join(MARKDOWN))?;
     copy(&report_dir.join(METRICS), &partial.join(METRICS))?;
     copy(&predictions, &partial.join(PREDICTIONS))?;
+    write_file(
+        &partial.join(RUN),
+        serde_json::to_string_pretty(&run_facts(pipeline, &outputs))
+            .map_err(|e| ReportError::Input {
+                path: partial.join(RUN),
+                message: e.to_string(),
+            })?
+            .as_bytes(),
+    )?;
     let figures = report_dir.join("figures");
     if figures.is_dir() {
         let mut entries: Vec<PathBuf> = std::fs::read_dir(&figures)
@@ -107,9 +116,47 @@ pub fn publish(
     Ok(target)
 }
 
+/// The published folder's file of facts about the run that `metrics.json` does not hold.
+const RUN: &str = "run.json";
+
+/// What the results page says of a run beside its figures: the pipeline's `description`, and
+/// each train stage's agent, network precision (as it ran: bf16 on AMX or fp32) and wall time,
+/// from the stage manifests (absent when a stage was not run).
+fn run_facts(pipeline: &Pipeline, outputs: &Outputs) -> Json {
+    let mut train = serde_json::Map::new();
+    for (name, stage) in &pipeline.config.stages {
+        let crate::pipeline::config::StageConfig::Train(t) = stage else {
+            continue;
+        };
+        let Ok(m) = crate::store::Manifest::read(&outputs.stage(name)) else {
+            continue;
+        };
+        train.insert(
+            name.clone(),
+            serde_json::json!({
+                "agent": t.agent.name(),
+                "precision": m.precision,
+                "wall_s": m.wall_s,
+            }),
+        );
+    }
+    serde_json::json!({
+        "description": pipeline.config.description,
+        "train": train,
+    })
+}
+
+/// One published run: its folder's name, `metrics.json` and `run.json` (older publications
+/// have none).
+pub(crate) struct Published {
+    pub name: String,
+    pub metrics: Json,
+    pub run: Option<Json>,
+}
+
 /// Rewrites `page` from every `dest/*/metrics.json`, runs in name order.
 pub(crate) fn write_page(dest: &Path, page: &Path) -> Result<(), ReportError> {
-    let mut runs: Vec<(String, Json)> = Vec::new();
+    let mut runs: Vec<Published> = Vec::new();
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(dest)
         .map_err(|e| ReportError::io(dest, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -127,7 +174,14 @@ pub(crate) fn write_page(dest: &Path, page: &Path) -> Result<(), ReportError> {
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        runs.push((name, json));
+        let run = std::fs::read_to_string(d.join(RUN))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok());
+        runs.push(Published {
+            name,
+            metrics: json,
+            run,
+        });
     }
     let rel = dest
         .file_name()
@@ -184,7 +238,7 @@ fn row(label: &str, class: &Json, control: Option<&Json>, open: Option<&Json>) -
 }
 
 /// The results page: the paper's claim, then every published run's policies.
-pub(crate) fn results_page(runs: &[(String, Json)], folder: &str) -> String {
+pub(crate) fn results_page(runs: &[Published], folder: &str) -> String {
     let mut s = String::new();
     s.push_str("# Results\n\n");
     let _ = write!(
@@ -201,7 +255,9 @@ pub(crate) fn results_page(runs: &[(String, Json)], folder: &str) -> String {
          actions; AUC ranks each action's margin `q_k - max_{j!=k} q_j` one-vs-rest. Intervals \
          are 95% episode-bootstrap intervals. Centring error: Eq. 8's distance over the whole \
          step budget (a step never played after losing the marker counts at the distance where \
-         it was lost).\n\n",
+         it was lost). A run is reproducible from its pipeline and seed on a machine with the \
+         same thread count and network precision (bf16 on Intel AMX, else fp32; listed under \
+         each run where its publication recorded it).\n\n",
     );
     s.push_str("| run, policy | accuracy | macro precision | macro recall | macro F1 | macro AUC | open-loop accuracy | centring error, mm | episodes lost |\n");
     s.push_str("|---|---|---|---|---|---|---|---|---|\n");
@@ -211,7 +267,12 @@ pub(crate) fn results_page(runs: &[(String, Json)], folder: &str) -> String {
         "| the paper (claimed; label, split and averaging not stated) | {} | n/a | n/a | n/a |",
         paper.join(" | ")
     );
-    for (run, m) in runs {
+    for Published {
+        name: run,
+        metrics: m,
+        ..
+    } in runs
+    {
         let Some(policies) = m.get("policies").and_then(Json::as_object) else {
             continue;
         };
@@ -258,11 +319,47 @@ pub(crate) fn results_page(runs: &[(String, Json)], folder: &str) -> String {
         }
     }
     s.push('\n');
-    for (run, m) in runs {
+    for Published {
+        name: run,
+        metrics: m,
+        run: facts,
+    } in runs
+    {
+        let about = facts
+            .as_ref()
+            .and_then(|f| f.get("description"))
+            .and_then(Json::as_str)
+            .map_or_else(String::new, |d| format!(" {d}"));
+        let trained: Vec<String> = facts
+            .as_ref()
+            .and_then(|f| f.get("train"))
+            .and_then(Json::as_object)
+            .map(|t| {
+                t.iter()
+                    .filter_map(|(stage, x)| {
+                        let agent = x.get("agent")?.as_str()?;
+                        if agent == "tabular" {
+                            return None;
+                        }
+                        let precision = x.get("precision").and_then(Json::as_str).unwrap_or("?");
+                        let wall = x
+                            .get("wall_s")
+                            .and_then(Json::as_f64)
+                            .map_or_else(String::new, |w| format!(", {:.0} min", w / 60.0));
+                        Some(format!("{stage} ({agent}, {precision}{wall})"))
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let trained = if trained.is_empty() {
+            String::new()
+        } else {
+            format!(" Trained: {}.", trained.join(", "))
+        };
         let _ = writeln!(
             s,
             "- `{folder}/{run}/`: pipeline {}, seed {}, fovea {}, {} test scenes of {} steps; \
-             [report]({folder}/{run}/report.md).",
+             [report]({folder}/{run}/report.md).{about}{trained}",
             m.get("pipeline").and_then(Json::as_str).unwrap_or("?"),
             m.get("seed").map(|v| v.to_string()).unwrap_or_default(),
             m.get("fovea_version").and_then(Json::as_str).unwrap_or("?"),
@@ -301,7 +398,21 @@ mod tests {
             },
             "open_loop": {"dqn": {"classification": {"accuracy": 0.8}}},
         });
-        let page = results_page(&[("paper".into(), m)], "results");
+        let run = json!({"description": "The paper's recipe.",
+                         "train": {"train": {"agent": "dqn", "precision": "bf16", "wall_s": 600.0},
+                                   "tabular": {"agent": "tabular", "precision": null}}});
+        let page = results_page(
+            &[Published {
+                name: "paper".into(),
+                metrics: m,
+                run: Some(run),
+            }],
+            "results",
+        );
+        assert!(
+            page.contains("[report](results/paper/report.md). The paper's recipe. Trained: train (dqn, bf16, 10 min)."),
+            "{page}"
+        );
         let lines: Vec<&str> = page.lines().filter(|l| l.starts_with("| ")).collect();
         assert!(lines[1].starts_with("| the paper (claimed"), "{page}");
         assert!(lines[1].contains("0.950 | 0.970 | 0.960 | 0.965 | 0.950"));
