@@ -9,11 +9,13 @@
 #   action win by 0.1 mm, and 1000 gradient steps on them alone before the first episode.
 # - Double DQN, and a learning rate that decays linearly to a fifth of 1e-4 by the last episode.
 # - Exploration from epsilon 0.5, not 1.0: the pre-trained network already acts sensibly.
-# - model_selection: best_val: the weights of the periodic evaluation (every 25 episodes, on
+# - model_selection: best_val: the weights of the periodic evaluation (every 20 episodes, on
 #   512 val frames) with the best greedy val accuracy become the model (early stopping on val;
 #   the test scenes are never looked at).
-# - 400 training episodes, not 1000: with the demonstrations it needs fewer, and on a CPU
-#   without AMX (fp32) the run stays near 80 minutes on 2 cores.
+# - 100 training episodes, not 1000: with the demonstrations it needs fewer (a first run of
+#   this file with 400 reached 94.5% greedy val accuracy after 25 episodes and 95.1% after 50),
+#   and on a CPU without AMX (fp32: about 1.2 s a gradient step on 2 cores) the 1000
+#   pre-training and ~830 online gradient steps take about 40 minutes.
 name: paper-plus
 description: "The paper's configuration (the same scenes, frames, Table 1 network and evaluation) with a better learner than the paper's: DQfD demonstrations with pre-training, Double DQN and best-val model selection. Not the paper's recipe."
 seed: 2024
@@ -33,7 +35,7 @@ stages:
     kind: train
     inputs: [simulate, render]
     agent: dqn
-    episodes: 400             # Table 2: 1000 epochs; see the header
+    episodes: 100             # Table 2: 1000 epochs; see the header
     episodes_per_round: 2
     network:
       channels: [32, 64, 128] # Table 1
@@ -53,7 +55,7 @@ stages:
     exploration: {initial: 0.5, final: 0.05, fraction: 0.3}
     demonstrations: {share: 0.5, margin_mm: 0.1, weight: 1.0, pretrain_steps: 1000}
     model_selection: best_val
-    eval_every: 25
+    eval_every: 20
     eval_frames: 512
     checkpoint_every: 100     # each checkpoint writes the ~1.5 GB replay buffer
   # The paper's simpler variant, tabular Q-learning (Eq. 10) on the binned marker offset.
