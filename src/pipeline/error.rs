@@ -17,6 +17,9 @@ pub enum ErrorKind {
     Value,
     /// The stage graph is broken: unknown input, cycle, wrong input kind.
     Graph,
+    /// The file is larger, or nested deeper, than a pipeline file may be (checked before it
+    /// is parsed, see `pipeline::bounds`).
+    Limit,
 }
 
 /// An error in a pipeline file, located at a line and column (both 1-based, columns counted in

@@ -2,6 +2,8 @@
 //! file, line, column and field path.
 //!
 //! Steps, each of which can stop with an error:
+//! 0. [`bounds::check`] refuses a file too large or nested too deep, before either parser
+//!    (both quadratic in the depth) sees it.
 //! 1. serde_yaml parses the text into a `serde_yaml::Value` (syntax errors keep its position),
 //!    and yaml-rust2's marked events give every node's position ([`positions`]).
 //! 2. The value is deserialised into [`PipelineConfig`] through serde_path_to_error, which
@@ -14,6 +16,7 @@
 //! Positions always come from the position map, looked up by field path, so every error is
 //! located the same way.
 
+use super::bounds;
 use super::config::{
     EvaluateConfig, PipelineConfig, RenderConfig, ReportConfig, SimulateConfig, StageConfig,
     TrainConfig,
@@ -35,6 +38,7 @@ pub(super) fn parse_document(
     text: &str,
     source_name: &str,
 ) -> Result<(Pipeline, PositionMap), Vec<ConfigError>> {
+    bounds::check(text, source_name).map_err(|e| vec![e])?;
     let walk = positions::walk(text);
     let value: Value = match serde_yaml::from_str(text) {
         Ok(v) => v,

@@ -6,6 +6,7 @@
 //! changed config through `load`; the entry points below join the two (a file's `matrix:` is
 //! checked by expanding it), so neither imports the other's caller.
 
+mod bounds;
 mod checked;
 pub mod config;
 pub(crate) mod error;
@@ -38,7 +39,7 @@ pub fn parse(text: &str, source_name: &str) -> Result<Pipeline, ConfigError> {
 /// Like [`load`], but reports every value and graph error (sorted by position). A file that
 /// does not parse or fit the schema yields one error, as there is no config to check further.
 pub(crate) fn load_all_errors(path: &Path) -> Result<Pipeline, Vec<ConfigError>> {
-    let text = std::fs::read_to_string(path).map_err(|e| vec![ConfigError::io(path, &e)])?;
+    let text = bounds::read(path).map_err(|e| vec![e])?;
     let mut pipeline = parse_all_errors(&text, &path.display().to_string())?;
     pipeline.source = path.to_path_buf();
     Ok(pipeline)
