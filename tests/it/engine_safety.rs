@@ -84,6 +84,45 @@ fn a_second_run_refuses_or_waits_while_one_holds_the_pipeline() {
     assert!(out.join("datasets/safe/render/fovea-stage.json").exists());
 }
 
+#[test]
+fn runs_with_different_tmpdirs_still_exclude_each_other() {
+    let (dir, file, out) = setup("tmpdir", 3, 4);
+    // The holder took its guard with this process's TMPDIR; the second run has another.
+    let held = fovea::engine::runlock::acquire(&[out.join("datasets/safe")], false).unwrap();
+    let other_tmp = dir.join("other-tmp");
+    std::fs::create_dir_all(&other_tmp).unwrap();
+    let o = fovea(&file, &out, &[])
+        .env("TMPDIR", &other_tmp)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "the second run ran: {err}");
+    assert!(err.contains("another fovea run"), "{err}");
+    assert!(
+        !out.join("datasets/safe/simulate").exists(),
+        "nothing written"
+    );
+    drop(held);
+}
+
+#[test]
+fn a_symlink_planted_at_the_run_lock_is_refused_and_its_target_untouched() {
+    let (dir, file, out) = setup("planted", 3, 4);
+    std::fs::create_dir_all(out.join("datasets")).unwrap();
+    let victim = dir.join("victim.txt");
+    std::fs::write(&victim, "not a pid").unwrap();
+    std::os::unix::fs::symlink(&victim, out.join("datasets/.safe.fovea-run.lock")).unwrap();
+    let o = fovea(&file, &out, &[]).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "it ran through the symlink: {err}");
+    assert!(err.contains("symbolic link"), "{err}");
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "not a pid");
+    assert!(
+        !out.join("datasets/safe/simulate").exists(),
+        "nothing written"
+    );
+}
+
 /// Every stage folder that exists is complete (has its manifest), no partial folder looks
 /// finished, and the lock file (if any) reads.
 fn assert_consistent(dir: &Path, out: &Path) {
