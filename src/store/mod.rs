@@ -92,6 +92,36 @@ pub fn split_files(stage_dir: &Path, file: &str) -> Result<Vec<PathBuf>, OutputE
     Ok(shards.into_iter().map(|(_, p)| p).collect())
 }
 
+/// The `.parquet` files of the stage folder `dir` as its manifest lists them, for `fovea
+/// inspect`: its own files, or a merged sharded stage's `shard=K/*.parquet`, in shard order
+/// then by name. Empty when `dir` has no manifest (a file, or a folder fovea did not write).
+pub fn dataset_files(dir: &Path) -> Result<Vec<PathBuf>, OutputError> {
+    if !dir.is_dir() {
+        return Ok(Vec::new());
+    }
+    let m = match Manifest::read(dir) {
+        Ok(m) => m,
+        Err(OutputError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+            return Ok(Vec::new())
+        }
+        Err(e) => return Err(e),
+    };
+    let mut files: Vec<(u32, &str)> = m
+        .files
+        .iter()
+        .filter(|(name, _)| name.ends_with(".parquet"))
+        .filter_map(|(name, _)| match name.split_once('/') {
+            None => Some((0, name.as_str())),
+            Some((d, rest)) if !rest.contains('/') => {
+                Some((d.strip_prefix("shard=")?.parse().ok()?, name.as_str()))
+            }
+            Some(_) => None,
+        })
+        .collect();
+    files.sort();
+    Ok(files.into_iter().map(|(_, n)| dir.join(n)).collect())
+}
+
 /// The `shard=*` folders in `dir` that no file of `listed` (paths relative to `dir`) is in:
 /// a `--shard` run's output added after `fovea merge` recorded the stage.
 pub(crate) fn unlisted_shards<'a>(
@@ -179,9 +209,15 @@ impl Outputs {
         self.report().join("matrix.csv")
     }
 
-    /// The machine-local hash cache (`<root>/.fovea-cache/hashes.json`).
-    pub(crate) fn hash_cache(root: &Path) -> PathBuf {
-        root.join(".fovea-cache").join("hashes.json")
+    /// The machine-local hash cache of one pipeline's files
+    /// (`<root>/.fovea-cache/hashes-<pipeline>.json`; `hashes.json` for files of none), one
+    /// file per pipeline so that pipelines sharing a root never overwrite each other's.
+    pub(crate) fn hash_cache(root: &Path, pipeline: Option<&str>) -> PathBuf {
+        let name = match pipeline {
+            Some(p) => format!("hashes-{p}.json"),
+            None => "hashes.json".to_string(),
+        };
+        root.join(".fovea-cache").join(name)
     }
 
     /// Starts writing a dataset stage's folder (this shard's, in a sharded run).
