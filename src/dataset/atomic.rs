@@ -1,18 +1,25 @@
-//! Write-then-rename outputs: a file is written as `<path>.tmp-<pid>` and renamed to `<path>`
-//! only once it is complete, so a crash, an error or a writer dropped without `finish()` never
-//! leaves a file under the final name that looks finished. The stage runner decides whether an
-//! output may be replaced; by default an existing output is refused.
+//! Write-then-rename outputs: a file is written as `<path>.tmp-<host>-<pid>-<nonce>` and renamed
+//! to `<path>` only once it is complete, so a crash, an error or a writer dropped without
+//! `finish()` never leaves a file under the final name that looks finished. The stage runner
+//! decides whether an output may be replaced; by default an existing output is refused.
+//!
+//! Temporary names carry the host name and a random nonce besides the pid ([`unique_tag`]):
+//! in containers many processes share a pid (often 1), and pods of one job may write into one
+//! shared folder. The temporary file is created with `O_EXCL` (`create_new`), so even a
+//! colliding name is never shared: the writer draws another.
 
 use super::DatasetError;
 use std::collections::HashSet;
 use std::ffi::OsString;
 use std::fs::{File, OpenOptions};
+use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Mutex, MutexGuard, PoisonError};
 
-/// Temporary paths currently open by a writer of this process. The temp name carries only the
-/// pid, so two writers of one process aimed at the same output would share it; this set turns
-/// that bug into an error instead of two writers interleaving bytes in one file.
+/// Final paths currently being written by a writer of this process: two writers of one process
+/// aimed at the same output are a bug, which this set turns into an error instead of a race
+/// for the rename.
 static LIVE: Mutex<Option<HashSet<PathBuf>>> = Mutex::new(None);
 
 fn live() -> MutexGuard<'static, Option<HashSet<PathBuf>>> {
@@ -20,10 +27,68 @@ fn live() -> MutexGuard<'static, Option<HashSet<PathBuf>>> {
     LIVE.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
-/// The temporary name of `path` for this process: `<path>.tmp-<pid>`.
+/// This machine's host name as a name part: letters, digits and `-` only (a `.` could make a
+/// temporary name look like a `.parquet` file), at most 32 characters; `host` if unknown.
+fn host_part() -> String {
+    let raw = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .ok()
+        .or_else(|| std::env::var("HOSTNAME").ok())
+        .unwrap_or_default();
+    let part: String = raw
+        .trim()
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '-'
+            }
+        })
+        .take(32)
+        .collect();
+    if part.is_empty() {
+        "host".to_string()
+    } else {
+        part
+    }
+}
+
+/// 64 random bits from the operating system (`/dev/urandom`). Not a data RNG: it only names
+/// temporary files and folders and never reaches an output, so the determinism rules do not
+/// apply. Without `/dev/urandom`, the time and a counter stand in; `O_EXCL` still keeps names
+/// apart.
+fn nonce() -> u64 {
+    static COUNTER: AtomicU64 = AtomicU64::new(0);
+    let mut bytes = [0u8; 8];
+    let from_os = File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes));
+    if from_os.is_ok() {
+        return u64::from_le_bytes(bytes);
+    }
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    let seed = format!(
+        "{nanos}-{}-{}",
+        std::process::id(),
+        COUNTER.fetch_add(1, Ordering::Relaxed)
+    );
+    let h = blake3::hash(seed.as_bytes());
+    let mut first = [0u8; 8];
+    first.copy_from_slice(&h.as_bytes()[..8]);
+    u64::from_le_bytes(first)
+}
+
+/// A name part no other writer, in this process, another one or on another machine, is
+/// expected to use: `<host>-<pid>-<nonce>` (nonce 16 hex digits). Callers still create what
+/// they name exclusively.
+pub(crate) fn unique_tag() -> String {
+    format!("{}-{}-{:016x}", host_part(), std::process::id(), nonce())
+}
+
+/// A fresh temporary name for `path`: `<path>.tmp-<host>-<pid>-<nonce>`.
 pub(crate) fn temp_path(path: &Path) -> PathBuf {
     let mut name = OsString::from(path.as_os_str());
-    name.push(format!(".tmp-{}", std::process::id()));
+    name.push(format!(".tmp-{}", unique_tag()));
     PathBuf::from(name)
 }
 
@@ -35,12 +100,13 @@ pub(crate) struct AtomicOutput {
     temp: PathBuf,
     overwrite: bool,
     committed: bool,
+    /// Whether `temp` is this writer's file (only then is it removed on drop).
+    created: bool,
 }
 
 impl AtomicOutput {
-    /// Checks that `path` may be written, creates its parent folder and opens the temporary
-    /// file. A leftover temp file of the same name can only come from a dead process that had
-    /// this pid (this process's own live writers are tracked), so it is truncated.
+    /// Checks that `path` may be written, creates its parent folder and creates a temporary
+    /// file under a fresh name, exclusively (`O_EXCL`; a name taken is drawn again).
     pub(crate) fn create(
         path: &Path,
         overwrite: bool,
@@ -54,25 +120,40 @@ impl AtomicOutput {
             std::fs::create_dir_all(parent)
                 .map_err(|e| DatasetError::io(parent, "create folder", e))?;
         }
-        let temp = temp_path(path);
-        if !live().get_or_insert_with(HashSet::new).insert(temp.clone()) {
+        if !live()
+            .get_or_insert_with(HashSet::new)
+            .insert(path.to_path_buf())
+        {
             return Err(DatasetError::Busy {
                 path: path.to_path_buf(),
             });
         }
         // From here on the guard exists, so every early return below unregisters the name.
-        let guard = AtomicOutput {
+        let mut guard = AtomicOutput {
             path: path.to_path_buf(),
-            temp,
+            temp: temp_path(path),
             overwrite,
             committed: false,
+            created: false,
         };
-        let file = OpenOptions::new()
-            .write(true)
-            .create(true)
-            .truncate(true)
-            .open(&guard.temp)
-            .map_err(|e| DatasetError::io(&guard.temp, "create temporary file", e))?;
+        let mut tries = 0;
+        let file = loop {
+            match OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(&guard.temp)
+            {
+                Ok(f) => break f,
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && tries < 8 => {
+                    tries += 1;
+                    guard.temp = temp_path(path);
+                }
+                Err(e) => {
+                    return Err(DatasetError::io(&guard.temp, "create temporary file", e));
+                }
+            }
+        };
+        guard.created = true;
         Ok((guard, file))
     }
 
@@ -156,12 +237,12 @@ pub(crate) fn sync_file(path: &Path) -> Result<(), DatasetError> {
 
 impl Drop for AtomicOutput {
     fn drop(&mut self) {
-        if !self.committed {
-            // Nothing to report to: the file may not exist if creation failed half-way.
+        if !self.committed && self.created {
+            // Nothing to report to.
             let _ = std::fs::remove_file(&self.temp);
         }
         if let Some(set) = live().as_mut() {
-            set.remove(&self.temp);
+            set.remove(&self.path);
         }
     }
 }
@@ -185,12 +266,44 @@ mod tests {
     }
 
     #[test]
-    fn temp_name_is_path_plus_pid() {
-        let t = temp_path(Path::new("/a/b/train.parquet"));
-        assert_eq!(
-            t,
-            PathBuf::from(format!("/a/b/train.parquet.tmp-{}", std::process::id()))
+    fn temp_names_carry_host_pid_and_a_nonce_and_differ_each_time() {
+        let a = temp_path(Path::new("/a/b/train.parquet"));
+        let b = temp_path(Path::new("/a/b/train.parquet"));
+        assert_ne!(a, b, "a fresh nonce each time");
+        let name = a.file_name().unwrap().to_string_lossy().into_owned();
+        let tag = name.strip_prefix("train.parquet.tmp-").unwrap();
+        let parts: Vec<&str> = tag.rsplitn(3, '-').collect();
+        assert_eq!(parts.len(), 3, "{name}");
+        assert_eq!(parts[0].len(), 16, "64-bit nonce: {name}");
+        assert_eq!(parts[1], std::process::id().to_string(), "{name}");
+        assert!(
+            !parts[2].is_empty() && !parts[2].contains('.'),
+            "host: {name}"
         );
+        assert_ne!(a.extension().unwrap(), "parquet");
+    }
+
+    #[test]
+    fn another_writer_with_the_same_pid_keeps_its_temporary_file() {
+        let dir = scratch("samepid");
+        let path = dir.join("x.parquet");
+        // What a writer in another container with this pid (and host name) is writing.
+        let pid_only = dir.join(format!("x.parquet.tmp-{}", std::process::id()));
+        let same_host = temp_path(&path);
+        for f in [&pid_only, &same_host] {
+            std::fs::write(f, b"theirs").unwrap();
+        }
+        let (out, file) = AtomicOutput::create(&path, false).unwrap();
+        assert!(out.temp() != pid_only && out.temp() != same_host);
+        drop(file);
+        drop(out);
+        let (out, mut file) = AtomicOutput::create(&path, false).unwrap();
+        file.write_all(b"mine").unwrap();
+        out.commit(file).unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), b"mine");
+        for f in [&pid_only, &same_host] {
+            assert_eq!(std::fs::read(f).unwrap(), b"theirs", "{}", f.display());
+        }
     }
 
     #[test]
@@ -216,7 +329,11 @@ mod tests {
         file.write_all(b"done").unwrap();
         out.commit(file).unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), b"done");
-        assert!(!temp_path(&path).exists());
+        assert_eq!(
+            std::fs::read_dir(path.parent().unwrap()).unwrap().count(),
+            1,
+            "no temp left"
+        );
 
         let err = AtomicOutput::create(&path, false).unwrap_err();
         assert!(matches!(err, DatasetError::AlreadyExists { .. }), "{err}");

@@ -259,7 +259,12 @@ fn dropped_writer_leaves_no_file() {
         w.push(r).unwrap();
     }
     // Row groups were written, so the temp file exists and is non-empty.
-    let temp = temp_path(&path);
+    let temp = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.to_string_lossy().contains(".tmp-"))
+        .unwrap();
     assert!(std::fs::metadata(&temp).unwrap().len() > 0);
     assert!(!path.exists());
     drop(w);

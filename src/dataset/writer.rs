@@ -69,7 +69,7 @@ pub(crate) struct StateWriter {
 }
 
 impl StateWriter {
-    /// Opens `<path>.tmp-<pid>` for writing; fails if `path` exists and `opts.overwrite` is false.
+    /// Opens `<path>.tmp-<host>-<pid>-<nonce>` for writing; fails if `path` exists and `opts.overwrite` is false.
     pub(crate) fn create(
         path: &Path,
         meta: &DatasetMeta,
@@ -97,7 +97,7 @@ pub struct FrameWriter {
 }
 
 impl FrameWriter {
-    /// Opens `<path>.tmp-<pid>` for writing; fails if `path` exists and `opts.overwrite` is false.
+    /// Opens `<path>.tmp-<host>-<pid>-<nonce>` for writing; fails if `path` exists and `opts.overwrite` is false.
     pub fn create(
         path: &Path,
         meta: &DatasetMeta,

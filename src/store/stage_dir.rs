@@ -1,10 +1,24 @@
 //! A stage folder while it is written, and how it avoids leaving half-written or clobbered
 //! outputs.
 //!
-//! A stage writes every file into a hidden partial folder `datasets/<pipeline>/.<stage>.partial-<pid>`
-//! and, when all are complete, writes its manifest (`fovea-stage.json`) and swaps the folder into
-//! place. A crash or Ctrl-C therefore leaves at most a hidden partial folder (removed by the next
-//! run), never a stage folder that looks finished. An existing stage folder is replaced only if
+//! A stage writes every file into a hidden partial folder
+//! `datasets/<pipeline>/.<stage>.partial-<host>-<pid>-<nonce>` and, when all are complete, writes
+//! its manifest (`fovea-stage.json`) and swaps the folder into place. A crash or Ctrl-C therefore
+//! leaves at most a hidden partial folder (removed by the next run), never a stage folder that
+//! looks finished.
+//!
+//! The partial folder's name carries the host name and a random nonce besides the pid
+//! (`dataset::atomic::unique_tag`), because containers share pids, and it is created
+//! exclusively. Its writer holds a `flock` on `<partial>.lock` beside it, taken before the folder
+//! is made and released (the file removed) only after the folder is swapped in or removed. So
+//! [`recover`] takes a partial folder to be dead, and rolls it forward or removes it, only if it
+//! can take that lock, or the folder has no lock file (a writer killed before it made one, or
+//! a fovea before this scheme); a folder whose writer lives, in this process, another one, or on
+//! another machine sharing the folder through a file system with working `flock`, is left alone.
+//! A lock file whose folder is gone (its writer killed between the two removals or the two
+//! creations) is removed if its lock is free; a writer checks after locking that its lock file
+//! is still the one at its name, and starts over with a new name if it is not, so that removal
+//! never leaves a live writer without its lock file. An existing stage folder is replaced only if
 //! fovea made it (its manifest lists every file in it); anything else there is a user's data,
 //! and the stage refuses to touch it unless asked to with `--force`.
 //!
@@ -17,7 +31,9 @@
 //! interrupted swap never blocks the next one.
 
 use super::{hash_file, io, plain_name, Manifest, OutputError, MANIFEST};
-use crate::dataset::atomic::{sync_dir, sync_file};
+use crate::dataset::atomic::{sync_dir, sync_file, unique_tag};
+use std::fs::{File, TryLockError};
+use std::os::unix::fs::OpenOptionsExt;
 use std::path::{Path, PathBuf};
 
 /// Fault injection for tests: when this environment variable names a point of the folder swap,
@@ -42,6 +58,88 @@ fn old_dir(parent: &Path, name: &str) -> PathBuf {
 /// The prefix of the partial folders of `<parent>/<name>`.
 fn partial_prefix(name: &str) -> String {
     format!(".{name}.partial-")
+}
+
+/// `<partial>.lock`: the file whose `flock` a partial folder's writer holds while it lives.
+fn owner_lock_path(partial: &Path) -> PathBuf {
+    let mut name = partial.as_os_str().to_owned();
+    name.push(".lock");
+    PathBuf::from(name)
+}
+
+/// Whether a partial folder's writer is still at work.
+enum Owner {
+    /// Its lock is held: leave the folder alone.
+    Alive,
+    /// Its lock was free (now held here, until the folder is gone) or it has no lock file.
+    Gone(Option<File>),
+}
+
+fn owner_of(partial: &Path) -> Owner {
+    let lock = owner_lock_path(partial);
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK)
+        .open(&lock);
+    match file {
+        Err(_) => Owner::Gone(None),
+        Ok(f) => match f.try_lock() {
+            Ok(()) => Owner::Gone(Some(f)),
+            Err(TryLockError::WouldBlock) => Owner::Alive,
+            // A file system without flock: nothing can be known of the owner, so the folder
+            // is taken to be dead, as before locks were used (the run lock still applies).
+            Err(TryLockError::Error(_)) => Owner::Gone(None),
+        },
+    }
+}
+
+/// Whether `path` still names the open file `file` (same device and inode).
+fn same_file(file: &File, path: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    match (file.metadata(), std::fs::symlink_metadata(path)) {
+        (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
+        _ => false,
+    }
+}
+
+/// A new partial folder for `<parent>/<name>` and the held lock of its writer: the lock file
+/// is created exclusively and locked first, then the folder is made (exclusively too); a name
+/// taken is drawn again.
+fn new_partial(parent: &Path, name: &str) -> Result<(PathBuf, File), OutputError> {
+    let mut tries = 0;
+    loop {
+        tries += 1;
+        let partial = parent.join(format!("{}{}", partial_prefix(name), unique_tag()));
+        let lock_path = owner_lock_path(&partial);
+        let taken = |e: &std::io::Error| e.kind() == std::io::ErrorKind::AlreadyExists;
+        let lock = match std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create_new(true)
+            .mode(0o600)
+            .custom_flags(libc::O_NOFOLLOW)
+            .open(&lock_path)
+        {
+            Ok(f) => f,
+            Err(e) if taken(&e) && tries < 8 => continue,
+            Err(e) => return Err(io(&lock_path)(e)),
+        };
+        lock.lock().map_err(io(&lock_path))?;
+        if !same_file(&lock, &lock_path) {
+            // A recover removed the file between its creation and the lock: draw again.
+            continue;
+        }
+        match std::fs::create_dir(&partial) {
+            Ok(()) => return Ok((partial, lock)),
+            Err(e) => {
+                let _ = std::fs::remove_file(&lock_path);
+                if !(taken(&e) && tries < 8) {
+                    return Err(io(&partial)(e));
+                }
+            }
+        }
+    }
 }
 
 /// What [`recover`] did to a folder.
@@ -74,20 +172,45 @@ fn verifies(dir: &Path) -> bool {
 }
 
 /// Finishes or undoes a swap of `<parent>/<name>` that a kill or power cut interrupted (see the
-/// module doc), and removes the partial folders crashed runs left. Must run under the
-/// pipeline's run lock, like a commit: a partial folder is taken to belong to a dead run.
+/// module doc), and removes the partial folders crashed runs left: those whose writer no
+/// longer holds its lock. Must run under the pipeline's run lock, like a commit.
 pub(crate) fn recover(parent: &Path, name: &str) -> Result<Recovery, OutputError> {
     let final_dir = parent.join(plain_name(name)?);
     let old = old_dir(parent, name);
     let prefix = partial_prefix(name);
-    let partials: Vec<PathBuf> = match std::fs::read_dir(parent) {
-        Ok(entries) => entries
-            .flatten()
-            .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
-            .map(|e| e.path())
-            .collect(),
-        Err(_) => Vec::new(),
-    };
+    let mut partials: Vec<PathBuf> = Vec::new();
+    // The locks of the dead writers' folders, held until those folders are gone.
+    let mut held: Vec<(PathBuf, File)> = Vec::new();
+    if let Ok(entries) = std::fs::read_dir(parent) {
+        for e in entries.flatten() {
+            let file_name = e.file_name().to_string_lossy().into_owned();
+            if !file_name.starts_with(&prefix) {
+                continue;
+            }
+            let p = e.path();
+            if !e.file_type().is_ok_and(|t| t.is_dir()) {
+                // A lock file whose folder is gone, if its lock is free (module doc).
+                if let Some(folder) = file_name.strip_suffix(".lock") {
+                    let folder = parent.join(folder);
+                    if !folder.exists() {
+                        if let Owner::Gone(Some(lock)) = owner_of(&folder) {
+                            held.push((p, lock));
+                        }
+                    }
+                }
+                continue;
+            }
+            match owner_of(&p) {
+                Owner::Alive => {}
+                Owner::Gone(lock) => {
+                    if let Some(lock) = lock {
+                        held.push((owner_lock_path(&p), lock));
+                    }
+                    partials.push(p);
+                }
+            }
+        }
+    }
     let mut done = Recovery::Clean;
     if !final_dir.exists() {
         // The finished partial folder with the newest manifest.
@@ -118,6 +241,9 @@ pub(crate) fn recover(parent: &Path, name: &str) -> Result<Recovery, OutputError
             done = Recovery::RemovedStale;
         }
     }
+    for (path, _lock) in held {
+        let _ = std::fs::remove_file(path);
+    }
     if removed {
         sync_dir(parent)?;
     }
@@ -142,6 +268,8 @@ fn sync_tree(dir: &Path) -> Result<(), OutputError> {
 pub(crate) struct StageDir {
     final_dir: PathBuf,
     partial_dir: PathBuf,
+    /// The writer's lock on `<partial>.lock` (module doc), held until the folder is gone.
+    owner: Option<File>,
     committed: bool,
 }
 
@@ -193,11 +321,11 @@ impl StageDir {
             check_owned(&final_dir)?;
         }
         std::fs::create_dir_all(parent).map_err(io(parent))?;
-        let partial_dir = parent.join(format!("{}{}", partial_prefix(name), std::process::id()));
-        std::fs::create_dir_all(&partial_dir).map_err(io(&partial_dir))?;
+        let (partial_dir, owner) = new_partial(parent, name)?;
         Ok(StageDir {
             final_dir,
             partial_dir,
+            owner: Some(owner),
             committed: false,
         })
     }
@@ -275,6 +403,10 @@ impl Drop for StageDir {
     fn drop(&mut self) {
         if !self.committed {
             let _ = std::fs::remove_dir_all(&self.partial_dir);
+        }
+        // The folder is gone (swapped in or removed): now the lock file may go.
+        if self.owner.take().is_some() {
+            let _ = std::fs::remove_file(owner_lock_path(&self.partial_dir));
         }
     }
 }
@@ -481,6 +613,63 @@ mod tests {
     }
 
     #[test]
+    fn partial_names_carry_host_pid_and_nonce_and_a_live_writers_folder_is_left_alone() {
+        let root = tmp("live");
+        let parent = root.join("datasets/p");
+        let first = StageDir::begin_in(&parent, "s", false).unwrap();
+        let second = StageDir::begin_in(&parent, "s", false).unwrap();
+        let name = first
+            .partial()
+            .file_name()
+            .unwrap()
+            .to_string_lossy()
+            .into_owned();
+        let tag = name.strip_prefix(".s.partial-").unwrap();
+        assert!(tag.contains(&format!("-{}-", std::process::id())), "{name}");
+        assert_ne!(first.partial(), second.partial());
+        // The second begin_in recovered the folder: the first writer's partial survived it.
+        assert!(first.partial().is_dir() && second.partial().is_dir());
+        assert_eq!(recover(&parent, "s").unwrap(), Recovery::Clean);
+        assert!(first.partial().is_dir(), "its writer holds the lock");
+        let (a, b) = (
+            first.partial().to_path_buf(),
+            second.partial().to_path_buf(),
+        );
+        drop(first);
+        assert!(!a.exists() && !owner_lock_path(&a).exists());
+        assert!(b.is_dir());
+        second.commit(manifest()).unwrap();
+        assert!(!owner_lock_path(&b).exists());
+        let left: Vec<String> = std::fs::read_dir(&parent)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        assert_eq!(left, vec!["s".to_string()]);
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn a_dead_writers_partial_folder_and_its_lock_file_are_removed() {
+        let root = tmp("dead");
+        let parent = root.join("datasets/p");
+        // Another pod's writer, with this pid, killed: its lock file is there but unlocked.
+        let theirs = parent.join(format!(
+            ".s.partial-pod-b-{}-00000000000000ff",
+            std::process::id()
+        ));
+        std::fs::create_dir_all(&theirs).unwrap();
+        std::fs::write(theirs.join("a.parquet"), b"half").unwrap();
+        std::fs::write(owner_lock_path(&theirs), b"").unwrap();
+        // And a lock file a writer killed between its two removals left behind.
+        let orphan = owner_lock_path(&parent.join(".s.partial-pod-c-1-0000000000000001"));
+        std::fs::write(&orphan, b"").unwrap();
+        assert_eq!(recover(&parent, "s").unwrap(), Recovery::Clean);
+        assert!(!theirs.exists() && !owner_lock_path(&theirs).exists());
+        assert!(!orphan.exists());
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
     fn a_commit_makes_every_file_and_name_durable_before_and_after_the_swap() {
         use crate::dataset::atomic::SYNCED;
         let root = tmp("durable");
@@ -499,7 +688,14 @@ mod tests {
         d.commit(manifest()).unwrap();
         let synced = SYNCED.with(|s| s.borrow().clone());
         let at = |p: &Path| synced.iter().position(|s| s == p);
-        let manifest_temp = crate::dataset::atomic::temp_path(&partial.join(MANIFEST));
+        let manifest_temp = synced
+            .iter()
+            .find(|p| {
+                p.parent() == Some(partial.as_path())
+                    && p.to_string_lossy().contains(&format!("{MANIFEST}.tmp-"))
+            })
+            .unwrap()
+            .clone();
         let data = [
             partial.join("figures/a.png"),
             partial.join("report.md"),
