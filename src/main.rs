@@ -334,7 +334,15 @@ fn run(cli: Cli) -> Result<(), Box<dyn std::error::Error>> {
             }
         }
         Command::Inspect { path } => {
-            print!("{}", fovea::dataset::inspect(&path)?);
+            // A stage folder is read as its manifest lists it (a merged sharded stage keeps
+            // its files in `shard=K/`); any other file or folder as it is.
+            let files = fovea::store::dataset_files(&path)?;
+            let summary = if files.is_empty() {
+                fovea::dataset::inspect(&path)?
+            } else {
+                fovea::dataset::inspect_files(&path, &files)?
+            };
+            print!("{summary}");
         }
         Command::Publish { file, out, dest } => {
             let pipeline = fovea::pipeline::load(&file)?;

@@ -1,11 +1,21 @@
 //! A human-readable summary of a dataset file or folder (`fovea inspect`), computed with Polars:
 //! schema, row counts, splits with their rows and episodes, the oracle's action balance and the
 //! file metadata. Image bytes are never loaded (the `image` column is left out of the read).
+//!
+//! This build of Polars has no `u8`, `u16` or `i8` series (each dtype feature rebuilds Polars),
+//! yet fovea's own files use `u8` (the evaluate stage's `predictions.parquet`). Columns of those
+//! types are read with arrow-rs and widened to `i32` for the statistics; the schema still shows
+//! their real type. A column of a type neither reads (none in fovea's files) is left out of the
+//! statistics, never an error.
 
 use super::schema::{keys, IMAGE};
 use super::DatasetError;
+use arrow::array::AsArray;
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::ProjectionMask;
 use polars::prelude::{
-    ArrowDataType, DataFrame, DataType, IdxSize, ParquetReader, PolarsError, SerReader,
+    ArrowDataType, DataFrame, DataType, IdxSize, NamedFrom, ParquetReader, PolarsError, SerReader,
+    Series,
 };
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -15,9 +25,19 @@ use std::path::{Path, PathBuf};
 /// Summarises `path`, a `.parquet` file or a folder whose `.parquet` files (not recursing) are
 /// taken together as one dataset, e.g. `datasets/<pipeline>/render/`.
 pub fn inspect(path: &Path) -> Result<String, DatasetError> {
-    let files = parquet_files(path)?;
+    inspect_files(path, &parquet_files(path)?)
+}
+
+/// Summarises `files` taken together as the dataset named `path` (for a merged sharded stage:
+/// the shard files its manifest lists, `store::dataset_files`).
+pub fn inspect_files(path: &Path, files: &[PathBuf]) -> Result<String, DatasetError> {
+    if files.is_empty() {
+        return Err(DatasetError::Empty {
+            path: path.to_path_buf(),
+        });
+    }
     let mut parts = Vec::with_capacity(files.len());
-    for f in &files {
+    for f in files {
         parts.push(FilePart::read(f)?);
     }
     Ok(report(path, &parts))
@@ -33,7 +53,7 @@ fn parquet_files(path: &Path) -> Result<Vec<PathBuf>, DatasetError> {
     for entry in std::fs::read_dir(path).map_err(|e| DatasetError::io(path, "list", e))? {
         let entry = entry.map_err(|e| DatasetError::io(path, "list", e))?;
         let p = entry.path();
-        // `<name>.parquet.tmp-<pid>` files are unfinished outputs and do not match.
+        // `<name>.parquet.tmp-<host>-<pid>-<nonce>` files are unfinished outputs and do not match.
         if p.extension().is_some_and(|e| e == "parquet") && p.is_file() {
             files.push(p);
         }
@@ -84,15 +104,27 @@ impl FilePart {
             .flatten()
             .map(|kv| (kv.key.clone(), kv.value.clone().unwrap_or_default()))
             .collect();
-        let columns: Vec<String> = schema
-            .iter()
-            .map(|(n, _)| n.clone())
-            .filter(|n| n != IMAGE)
-            .collect();
-        let frame = reader
+        let mut columns = Vec::new();
+        let mut small = Vec::new();
+        for (name, field) in arrow_schema.iter() {
+            match &field.dtype {
+                _ if name.as_str() == IMAGE => {}
+                ArrowDataType::UInt8 | ArrowDataType::UInt16 | ArrowDataType::Int8 => {
+                    small.push(name.to_string())
+                }
+                dtype if polars_reads(dtype) => columns.push(name.to_string()),
+                _ => {}
+            }
+        }
+        let mut frame = reader
             .with_columns(Some(columns))
             .finish()
             .map_err(polars_err)?;
+        for (name, values) in small_int_columns(path, &small)? {
+            frame
+                .with_column(Series::new(name.as_str().into(), values).into())
+                .map_err(polars_err)?;
+        }
         Ok(FilePart {
             path: path.to_path_buf(),
             bytes,
@@ -102,6 +134,67 @@ impl FilePart {
             frame,
         })
     }
+}
+
+/// Whether this build of Polars makes a series of `dtype` (see the module doc).
+fn polars_reads(dtype: &ArrowDataType) -> bool {
+    match dtype {
+        ArrowDataType::Boolean
+        | ArrowDataType::Int16
+        | ArrowDataType::Int32
+        | ArrowDataType::Int64
+        | ArrowDataType::UInt32
+        | ArrowDataType::UInt64
+        | ArrowDataType::Float32
+        | ArrowDataType::Float64
+        | ArrowDataType::Utf8
+        | ArrowDataType::LargeUtf8
+        | ArrowDataType::Utf8View
+        | ArrowDataType::Binary
+        | ArrowDataType::LargeBinary
+        | ArrowDataType::BinaryView => true,
+        ArrowDataType::List(f) | ArrowDataType::LargeList(f) => polars_reads(&f.dtype),
+        ArrowDataType::Struct(fields) => fields.iter().all(|f| polars_reads(&f.dtype)),
+        _ => false,
+    }
+}
+
+/// The `u8`, `u16` or `i8` columns `names` of the file at `path`, read with arrow-rs and
+/// widened to `i32` (missing values kept).
+fn small_int_columns(
+    path: &Path,
+    names: &[String],
+) -> Result<Vec<(String, Vec<Option<i32>>)>, DatasetError> {
+    if names.is_empty() {
+        return Ok(Vec::new());
+    }
+    let file = File::open(path).map_err(|e| DatasetError::io(path, "open", e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| DatasetError::parquet(path, e))?;
+    let arrow_schema = builder.schema().clone();
+    let roots: Vec<usize> = names
+        .iter()
+        .filter_map(|n| arrow_schema.index_of(n).ok())
+        .collect();
+    let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+    let reader = builder
+        .with_projection(mask)
+        .build()
+        .map_err(|e| DatasetError::parquet(path, e))?;
+    let mut out: Vec<(String, Vec<Option<i32>>)> =
+        names.iter().map(|n| (n.clone(), Vec::new())).collect();
+    for batch in reader {
+        let batch = batch.map_err(|e| DatasetError::arrow(path, e))?;
+        for (name, values) in out.iter_mut() {
+            let Some(column) = batch.column_by_name(name) else {
+                continue;
+            };
+            let wide = arrow::compute::cast(column, &arrow::datatypes::DataType::Int32)
+                .map_err(|e| DatasetError::arrow(path, e))?;
+            values.extend(wide.as_primitive::<arrow::datatypes::Int32Type>().iter());
+        }
+    }
+    Ok(out)
 }
 
 /// Polars' name of an Arrow type, spelling out struct fields (`struct{bytes: binary, ...}`)

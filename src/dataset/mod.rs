@@ -14,7 +14,7 @@ pub(crate) mod schema;
 pub(crate) mod writer;
 
 pub(crate) use error::DatasetError;
-pub use inspect::inspect;
+pub use inspect::{inspect, inspect_files};
 #[cfg(test)]
 pub(crate) use reader::read_meta;
 pub use reader::{read_frames, read_frames_of, read_states, read_states_of};

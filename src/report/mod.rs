@@ -60,6 +60,9 @@ pub enum ReportError {
     Log(#[from] crate::agent::log::LogError),
     #[error(transparent)]
     Dataset(#[from] crate::dataset::DatasetError),
+    /// A stage folder's manifest, read to find a sharded split's files.
+    #[error(transparent)]
+    Output(#[from] crate::store::OutputError),
     #[error("figure {figure}: {source}")]
     Plot {
         figure: String,
@@ -157,11 +160,15 @@ pub(crate) fn build(
     }
     .map(str::to_string);
 
-    let frames = match &sources.render {
-        Some(r) if r.dir.join("test.parquet").exists() => {
-            Some(crate::dataset::read_frames(&r.dir.join("test.parquet"))?)
-        }
-        _ => None,
+    // The test split as the render stage's manifest lists it (`shard=K/` files when sharded).
+    let test_files = match &sources.render {
+        Some(r) => crate::store::split_files(&r.dir, "test.parquet")?,
+        None => Vec::new(),
+    };
+    let frames = if test_files.is_empty() {
+        None
+    } else {
+        Some(crate::dataset::read_frames_of(&test_files)?)
     };
     if m.actions.is_empty() {
         if let Some((_, meta)) = &frames {
