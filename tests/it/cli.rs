@@ -108,3 +108,25 @@ fn a_closed_stdout_ends_the_run_quietly() {
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(!stderr.contains("Broken pipe"), "{stderr}");
 }
+
+#[test]
+fn status_into_a_closed_pipe_ends_quietly() {
+    let dir = temp_dir("status-pipe");
+    let file = dir.join("p.yaml");
+    std::fs::write(&file, GOOD).unwrap();
+    let (reader, writer) = std::io::pipe().expect("a pipe");
+    drop(reader);
+    let out = fovea()
+        .arg("status")
+        .arg(&file)
+        .arg("--out")
+        .arg(dir.join("out"))
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .expect("run fovea");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(!stderr.contains("Broken pipe"), "{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
