@@ -159,12 +159,12 @@ fn polars_reads(dtype: &ArrowDataType) -> bool {
     }
 }
 
+/// A column's name and its values widened to `i32` (None: a missing value).
+type WideColumn = (String, Vec<Option<i32>>);
+
 /// The `u8`, `u16` or `i8` columns `names` of the file at `path`, read with arrow-rs and
 /// widened to `i32` (missing values kept).
-fn small_int_columns(
-    path: &Path,
-    names: &[String],
-) -> Result<Vec<(String, Vec<Option<i32>>)>, DatasetError> {
+fn small_int_columns(path: &Path, names: &[String]) -> Result<Vec<WideColumn>, DatasetError> {
     if names.is_empty() {
         return Ok(Vec::new());
     }
@@ -181,8 +181,7 @@ fn small_int_columns(
         .with_projection(mask)
         .build()
         .map_err(|e| DatasetError::parquet(path, e))?;
-    let mut out: Vec<(String, Vec<Option<i32>>)> =
-        names.iter().map(|n| (n.clone(), Vec::new())).collect();
+    let mut out: Vec<WideColumn> = names.iter().map(|n| (n.clone(), Vec::new())).collect();
     for batch in reader {
         let batch = batch.map_err(|e| DatasetError::arrow(path, e))?;
         for (name, values) in out.iter_mut() {
