@@ -262,9 +262,13 @@ impl<'c> Dqn<'c> {
     }
 
     /// DQfD's pre-training phase: `pretrain_steps` gradient steps on the demonstrations
-    /// alone, once, before the first episode (a resumed run has done them). Returns the mean
-    /// TD and margin losses, `None` when no step was taken.
-    pub(crate) fn pretrain(&mut self) -> Result<Option<(f64, Option<f64>)>> {
+    /// alone, once, before the first episode (a resumed run has done them), calling `done`
+    /// with the count after each. Returns the mean TD and margin losses, `None` when no step
+    /// was taken.
+    pub(crate) fn pretrain(
+        &mut self,
+        done: &dyn Fn(u64, u64),
+    ) -> Result<Option<(f64, Option<f64>)>> {
         let steps = self
             .cfg
             .demonstrations
@@ -274,8 +278,9 @@ impl<'c> Dqn<'c> {
             return Ok(None);
         }
         let (mut td, mut margin, mut with_margin) = (0.0, 0.0, 0usize);
-        for _ in 0..steps {
+        for k in 0..steps {
             let stats = self.gradient_step()?;
+            done(k + 1, steps);
             td += stats.loss as f64;
             if let Some(m) = stats.margin_loss {
                 margin += m as f64;

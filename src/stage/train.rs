@@ -237,7 +237,20 @@ fn train_dqn(
         progress.note(&format!(
             "{n} demonstrations from the render stage's train split (DQfD margin loss)"
         ));
-        if let Some((td, margin)) = dqn.pretrain().map_err(&ae)? {
+        // A line every 10% of the pre-training steps, with rate and ETA (it can take many
+        // minutes at 128 px before the first episode moves the bar).
+        let start = std::time::Instant::now();
+        let report = |k: u64, of: u64| {
+            if k % (of / 10).max(1) == 0 || k == of {
+                let s = start.elapsed().as_secs_f64();
+                let rate = k as f64 / s.max(1e-9);
+                progress.note(&format!(
+                    "pre-training on the demonstrations: {k}/{of} gradient steps ({rate:.2} steps/s, ETA {:.0} s)",
+                    (of - k) as f64 / rate.max(1e-9)
+                ));
+            }
+        };
+        if let Some((td, margin)) = dqn.pretrain(&report).map_err(&ae)? {
             progress.note(&format!(
                 "pre-trained on the demonstrations: {} gradient steps, mean TD loss {td:.4}{}",
                 dqn.counters.grad_steps,
