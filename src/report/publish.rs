@@ -4,6 +4,7 @@
 //! The page is written from the copied `metrics.json` files alone, so it always says what the
 //! files beside it say; nothing in it is typed by hand.
 
+use super::figures::evaluation::PAPER;
 use super::{ReportError, MARKDOWN, METRICS, PREDICTIONS};
 use crate::dataset::atomic::write_file;
 use crate::pipeline::{Pipeline, StageKind};
@@ -11,15 +12,6 @@ use crate::store::Outputs;
 use serde_json::Value as Json;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-
-/// The paper's claimed figures (Rajan & Vennila 2024, Fig. 11), label undefined there.
-const PAPER: [(&str, f64); 5] = [
-    ("accuracy", 0.95),
-    ("precision_macro", 0.97),
-    ("recall_macro", 0.96),
-    ("f1_macro", 0.965),
-    ("auc_macro", 0.95),
-];
 
 /// Policy kinds in the order the table shows them.
 const KIND_ORDER: [&str; 6] = [
@@ -112,7 +104,7 @@ pub fn publish(
         std::fs::remove_dir_all(&target).map_err(io(&target))?;
     }
     std::fs::rename(&partial, &target).map_err(io(&target))?;
-    write_page(dest, page)?;
+    write_page(dest, page, pipeline.source.parent())?;
     Ok(target)
 }
 
@@ -155,7 +147,15 @@ pub(crate) struct Published {
 }
 
 /// Rewrites `page` from every `dest/*/metrics.json`, runs in name order.
-pub(crate) fn write_page(dest: &Path, page: &Path) -> Result<(), ReportError> {
+///
+/// A run published before `run.json` existed has none; its description is then taken from the
+/// pipeline file of the same name in `pipelines` (the folder of the pipeline being published),
+/// when there is one that loads.
+pub(crate) fn write_page(
+    dest: &Path,
+    page: &Path,
+    pipelines: Option<&Path>,
+) -> Result<(), ReportError> {
     let mut runs: Vec<Published> = Vec::new();
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(dest)
         .map_err(|e| ReportError::io(dest, e))?
@@ -176,7 +176,12 @@ pub(crate) fn write_page(dest: &Path, page: &Path) -> Result<(), ReportError> {
             .unwrap_or_default();
         let run = std::fs::read_to_string(d.join(RUN))
             .ok()
-            .and_then(|t| serde_json::from_str(&t).ok());
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .or_else(|| {
+                let file = pipelines?.join(format!("{name}.yaml"));
+                let description = crate::pipeline::load(&file).ok()?.config.description?;
+                Some(serde_json::json!({ "description": description }))
+            });
         runs.push(Published {
             name,
             metrics: json,
@@ -261,7 +266,7 @@ pub(crate) fn results_page(runs: &[Published], folder: &str) -> String {
     );
     s.push_str("| run, policy | accuracy | macro precision | macro recall | macro F1 | macro AUC | open-loop accuracy | centring error, mm | episodes lost |\n");
     s.push_str("|---|---|---|---|---|---|---|---|---|\n");
-    let paper: Vec<String> = PAPER.iter().map(|(_, v)| format!("{v:.3}")).collect();
+    let paper: Vec<String> = PAPER.iter().map(|(_, _, v)| format!("{v:.3}")).collect();
     let _ = writeln!(
         s,
         "| the paper (claimed; label, split and averaging not stated) | {} | n/a | n/a | n/a |",
@@ -345,7 +350,7 @@ pub(crate) fn results_page(runs: &[Published], folder: &str) -> String {
                         let wall = x
                             .get("wall_s")
                             .and_then(Json::as_f64)
-                            .map_or_else(String::new, |w| format!(", {:.0} min", w / 60.0));
+                            .map_or_else(String::new, |w| format!(", {:.0} min wall time", w / 60.0));
                         Some(format!("{stage} ({agent}, {precision}{wall})"))
                     })
                     .collect()
@@ -410,7 +415,7 @@ mod tests {
             "results",
         );
         assert!(
-            page.contains("[report](results/paper/report.md). The paper's recipe. Trained: train (dqn, bf16, 10 min)."),
+            page.contains("[report](results/paper/report.md). The paper's recipe. Trained: train (dqn, bf16, 10 min wall time)."),
             "{page}"
         );
         let lines: Vec<&str> = page.lines().filter(|l| l.starts_with("| ")).collect();

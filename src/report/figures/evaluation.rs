@@ -11,12 +11,13 @@ use super::{figure, missing};
 use serde_json::Value as Json;
 
 /// The paper's reported test figures (Rajan & Vennila 2024, section 4 and Fig. 11; AUC from
-/// Fig. 15): metric key, name, value.
+/// Fig. 15): metric key, name, value. Its F1 is 96% in the abstract and 96.5% in section 4;
+/// the larger is shown. The report and the results page both read this one table.
 pub(crate) const PAPER: [(&str, &str, f64); 5] = [
     ("accuracy", "accuracy", 0.95),
     ("precision_macro", "precision", 0.97),
     ("recall_macro", "recall", 0.96),
-    ("f1_macro", "F1", 0.96),
+    ("f1_macro", "F1", 0.965),
     ("auc_macro", "AUC", 0.95),
 ];
 
