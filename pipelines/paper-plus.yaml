@@ -14,8 +14,11 @@
 #   the test scenes are never looked at).
 # - 100 training episodes, not 1000: with the demonstrations it needs fewer (a first run of
 #   this file with 400 reached 94.5% greedy val accuracy after 25 episodes and 95.1% after 50),
-#   and on a CPU without AMX (fp32: about 1.2 s a gradient step on 2 cores) the 1000
-#   pre-training and ~830 online gradient steps take about 40 minutes.
+#   and on a CPU without AMX (fp32) the 1000 pre-training and ~830 online gradient steps take
+#   about half an hour. Measured 2026-12-18 on 2 cores (AMD EPYC, AVX2, no AMX: fp32): the train
+#   stage 1,706 s (pre-training ~14 min of it), the supervised stage 1,882 s while sharing the
+#   cores with the first run's train stage and builds, evaluate 43 s; simulate and render
+#   under 10 s.
 name: paper-plus
 description: "The paper's configuration (the same scenes, frames, Table 1 network and evaluation) with a better learner than the paper's: DQfD demonstrations with pre-training, Double DQN and best-val model selection. Not the paper's recipe."
 seed: 2024
