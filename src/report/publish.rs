@@ -350,7 +350,9 @@ pub(crate) fn results_page(runs: &[Published], folder: &str) -> String {
                         let wall = x
                             .get("wall_s")
                             .and_then(Json::as_f64)
-                            .map_or_else(String::new, |w| format!(", {:.0} min wall time", w / 60.0));
+                            .map_or_else(String::new, |w| {
+                                format!(", {:.0} min wall time", w / 60.0)
+                            });
                         Some(format!("{stage} ({agent}, {precision}{wall})"))
                     })
                     .collect()

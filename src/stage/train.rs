@@ -241,7 +241,7 @@ fn train_dqn(
         // minutes at 128 px before the first episode moves the bar).
         let start = std::time::Instant::now();
         let report = |k: u64, of: u64| {
-            if k % (of / 10).max(1) == 0 || k == of {
+            if k.is_multiple_of((of / 10).max(1)) || k == of {
                 let s = start.elapsed().as_secs_f64();
                 let rate = k as f64 / s.max(1e-9);
                 progress.note(&format!(
