@@ -1,11 +1,12 @@
 //! Checks that combine fields of one stage: the split arithmetic, the eye's wall against its
 //! radius, the marker against the shaft, the workspace against the retina, a train stage's
 //! lost-marker penalty against its discount and scene, each evaluated policy's model and gain
-//! against its kind, and the near-optimal epsilon against the action step of the scene an
-//! evaluate stage reads.
+//! against its kind, the near-optimal epsilon against the action step of the scene an
+//! evaluate stage reads, and a train stage's frames against the machine's memory.
 
 use super::super::config::{
-    AgentKind, EvaluateConfig, PenaltySetting, PolicyKind, SimulateConfig, StageConfig, TrainConfig,
+    AgentKind, EvaluateConfig, PenaltySetting, PolicyKind, RenderConfig, SimulateConfig,
+    StageConfig, TrainConfig,
 };
 use super::super::error::ErrorKind;
 use super::super::path::FieldPath;
@@ -250,6 +251,70 @@ pub(super) fn check_penalty(
             t.gamma
         );
         out.push(Issue::value(path, message));
+    }
+}
+
+/// The frames a train stage holds in memory at its peak, bytes (an estimate from the
+/// configuration alone, before any work): a DQN's replay buffer at its fullest (at most
+/// `buffer_size` transitions, and no more than the episodes can fill; consecutive transitions
+/// share their frame, so about one frame each) plus its demonstrations or offline seed (the
+/// render train split, every frame); the supervised agent's decoded train and val frames.
+/// A tabular agent holds no frames.
+pub(crate) fn train_frame_bytes(t: &TrainConfig, sim: &SimulateConfig, ren: &RenderConfig) -> u128 {
+    let frame = u128::from(ren.resolution) * u128::from(ren.resolution) * 3;
+    let steps = u128::from(sim.steps_per_episode);
+    let [train_eps, val_eps, _] = split_counts(sim.episodes, &sim.splits);
+    let train_frames = u128::from(train_eps) * steps;
+    let frames = match t.agent {
+        AgentKind::Tabular => 0,
+        AgentKind::Supervised => train_frames + u128::from(val_eps) * steps,
+        AgentKind::Dqn => {
+            let online = (u128::from(t.episodes) * steps).min(t.buffer_size as u128);
+            let demos = if t.demonstrations.is_some() || t.offline_pretrain {
+                train_frames
+            } else {
+                0
+            };
+            online + demos
+        }
+    };
+    frames * frame
+}
+
+/// A train stage whose frames ([`train_frame_bytes`]) would not fit in `memory_bytes` (this
+/// machine's physical memory, when known): refused before any work, naming the figures, since
+/// the run would otherwise die of memory hours in.
+pub(super) fn check_memory(
+    t: &TrainConfig,
+    sim: &SimulateConfig,
+    ren: &RenderConfig,
+    memory_bytes: Option<u64>,
+    base: &FieldPath,
+    out: &mut Vec<Issue>,
+) {
+    let Some(limit) = memory_bytes else {
+        return;
+    };
+    let need = train_frame_bytes(t, sim, ren);
+    if need > u128::from(limit) {
+        let gib = |b: u128| b as f64 / (1u64 << 30) as f64;
+        let field = if t.agent == AgentKind::Dqn {
+            "buffer_size"
+        } else {
+            "agent"
+        };
+        out.push(Issue::value(
+            base.key(field),
+            format!(
+                "expected frames that fit in this machine's {:.1} GiB of memory, got about {:.1} GiB \
+                 ({} agent at {} px: replay buffer, demonstrations or labelled frames); lower \
+                 buffer_size, the render resolution or the simulate episodes",
+                gib(u128::from(limit)),
+                gib(need),
+                t.agent.name(),
+                ren.resolution
+            ),
+        ));
     }
 }
 

@@ -110,6 +110,16 @@ impl Issue {
     }
 }
 
+/// This machine's physical memory (`MemTotal` in `/proc/meminfo`), bytes; `None` where it
+/// cannot be read (then the memory check is skipped, never guessed).
+fn machine_memory_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let mut parts = line["MemTotal:".len()..].split_whitespace();
+    let kb: u64 = parts.next()?.parse().ok()?;
+    (parts.next() == Some("kB")).then(|| kb.saturating_mul(1024))
+}
+
 /// The longest `description` a pipeline may have: a sentence or two for the results page.
 const MAX_DESCRIPTION_BYTES: usize = 1000;
 
@@ -232,6 +242,13 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
             });
             if let Some(sim) = sim {
                 cross::check_penalty(t, sim, &base, &failed, &mut out);
+                let ren = t.inputs.get(1).and_then(|i| match config.stages.get(i) {
+                    Some(StageConfig::Render(r)) => Some(r),
+                    _ => None, // reported by the graph checks
+                });
+                if let Some(ren) = ren {
+                    cross::check_memory(t, sim, ren, machine_memory_bytes(), &base, &mut out);
+                }
             }
             cross::check_demonstrations(t, &base, &mut out);
             cross::check_model_selection(t, &base, &mut out);

@@ -404,3 +404,47 @@ fn a_description_is_free_text_of_at_most_1000_bytes() {
         "{issues:?}"
     );
 }
+
+#[test]
+fn a_train_stage_whose_frames_exceed_the_memory_is_refused() {
+    let text = MINIMAL.replace(
+        "    episodes: 3\n",
+        "    episodes: 3\n    buffer_size: 100000\n",
+    );
+    let (config, _) = parse(&text);
+    let (StageConfig::Train(t), StageConfig::Simulate(sim), StageConfig::Render(ren)) = (
+        &config.stages["tr"],
+        &config.stages["sim"],
+        &config.stages["ren"],
+    ) else {
+        panic!("stages")
+    };
+    // 3 episodes of 5 steps fill 15 transitions of the 100,000 the buffer could hold.
+    let frame = (ren.resolution as u128).pow(2) * 3;
+    assert_eq!(cross::train_frame_bytes(t, sim, ren), 15 * frame);
+    let base = FieldPath::root().key("stages").key("tr");
+    let mut out = Vec::new();
+    cross::check_memory(t, sim, ren, Some(15 * frame as u64), &base, &mut out);
+    assert!(out.is_empty(), "{out:?}");
+    cross::check_memory(t, sim, ren, Some(15 * frame as u64 - 1), &base, &mut out);
+    assert_eq!(out.len(), 1);
+    assert_eq!(out[0].path.to_string(), "stages.tr.buffer_size");
+    assert!(out[0].message.contains("GiB of memory"), "{out:?}");
+    // Unknown memory: no check.
+    let mut none = Vec::new();
+    cross::check_memory(t, sim, ren, None, &base, &mut none);
+    assert!(none.is_empty());
+    // The paper preset at 128 px: 50,000 transitions' worth is capped by 1000 episodes of 50.
+    let paper = crate::pipeline::load(std::path::Path::new("pipelines/paper.yaml")).unwrap();
+    let (StageConfig::Train(t), StageConfig::Simulate(sim), StageConfig::Render(ren)) = (
+        &paper.config.stages["train"],
+        &paper.config.stages["simulate"],
+        &paper.config.stages["render"],
+    ) else {
+        panic!("paper stages")
+    };
+    assert_eq!(
+        cross::train_frame_bytes(t, sim, ren),
+        50_000 * 128 * 128 * 3
+    );
+}
