@@ -1,4 +1,6 @@
-# The learner ablation of the quick preset: pipelines/quick.yaml with the share of each DQN
+# The learner ablation of the quick preset (measured 2026-12-18, fp32: no winner, every cell
+# within 0.004 of 0.943 strict accuracy): pipelines/quick.yaml as it was before its DQfD
+# pre-training steps were added (pretrain_steps 0 here), with the share of each DQN
 # mini-batch drawn from the DQfD demonstrations (a quarter, as in quick.yaml, or half) crossed
 # with its model selection (the last weights, or those of the best val evaluation).
 # `fovea run pipelines/quick-ablation.yaml` prints the table of the four variants and writes

@@ -1,16 +1,17 @@
 # The small default pipeline, every stage: simulate and render 160 episodes of up to 60 control
 # steps (6 s of surgery each at 10 Hz) as 64x64 frames, train the CNN-DQN (160 episodes, with
-# the render stage's train split as DQfD demonstrations), tabular Q-learning and the supervised
-# baseline, evaluate them beside visual servoing, random and the oracle on 12 held-out scenes,
-# write reports/quick/. Measured 2026-12-15 on 2 cores shared with a paper run and a test build
-# (so slower than alone): DQN 806 s, supervised 360 s, tabular 93 s, running side by side; every
-# other stage under 5 s. Alone, `make pipeline` took 351 s before the supervised stage and the
-# larger datasets were added.
+# the render stage's train split as DQfD demonstrations and 500 pre-training steps on them),
+# tabular Q-learning and the supervised baseline, evaluate them beside visual servoing, random
+# and the oracle on 12 held-out scenes, write reports/quick/. Measured 2026-12-18 on 2 cores
+# (AMD EPYC, no AMX: fp32), the machine otherwise idle: `fovea run` 9 min 2 s wall, peak RSS
+# 600 MB; DQN 538 s, supervised 323 s and tabular 33 s side by side, every other stage under 3 s.
 #
-# What the demonstrations and the data did (seed 7, closed-loop strict accuracy on the test
-# scenes, open-loop on the render test split): plain DQN 0.833 (bf16, 40 episodes); DQfD with 40
-# episodes 0.933 / 0.926 (supervised 0.867 / 0.855); DQfD with 160 episodes 0.939 / 0.941
-# (supervised 0.961 / 0.961).
+# What the demonstrations did (seed 7, closed-loop strict accuracy on the test scenes / open loop
+# on the render test split). bf16 on AMX (2026-12-15): plain DQN 0.833 (40 episodes); DQfD 0.933 /
+# 0.926 (40 episodes); DQfD 0.939 / 0.941 (160 episodes). fp32 (2026-12-18, 160 episodes): DQfD
+# 0.943 / 0.936; half of each batch from the demonstrations, or the best-val weights, changed it
+# by under 0.005 (pipelines/quick-ablation.yaml); 500 pre-training steps 0.954 / 0.950
+# (supervised 0.964 / 0.962).
 name: quick
 description: "The small default pipeline: the paper's network at half width on 64 px frames, DQfD demonstrations, a short run."
 seed: 7
@@ -78,9 +79,9 @@ stages:
     exploration: {initial: 1.0, final: 0.05, fraction: 0.3}   # Eq. 9, SB3-like
     lost_marker_penalty_mm: 10.0
     # DQfD (Hester et al. 2018): the render train split's transitions as demonstrations, a
-    # quarter of every mini-batch, and a margin loss that makes the oracle's action win by
-    # 0.1 mm; lifted closed-loop accuracy from 0.833 to 0.933 at 40 episodes.
-    demonstrations: {share: 0.25, margin_mm: 0.1, weight: 1.0}
+    # quarter of every mini-batch, a margin loss that makes the oracle's action win by 0.1 mm,
+    # and 500 gradient steps on them alone first; see the header for what each part did.
+    demonstrations: {share: 0.25, margin_mm: 0.1, weight: 1.0, pretrain_steps: 500}
     eval_every: 20
     eval_frames: 512
     checkpoint_every: 40
