@@ -61,7 +61,8 @@ results: build
 
 # Stable-Baselines3's DQN("CnnPolicy") trained on quick.yaml's scene for its DQN stage's step
 # budget, scored by fovea.evaluate, printed beside fovea's DQN when `make pipeline` has run. Its
-# own venv (PyPI's torch is the CUDA build, several GB; it runs on the CPU). SB3_ARGS passes
+# own venv (PyPI's torch is the CUDA build, several GB; it runs on the CPU). Measured
+# 2026-12-18 on 2 cores: 9,600 steps trained in 127 s after a 5.6 GB venv install. SB3_ARGS passes
 # options to python/examples/sb3_dqn.py (e.g. SB3_ARGS="--steps 2000").
 SB3_VENV ?= $(HOME)/.cache/fovea/venv-sb3
 SB3_ARGS ?=
