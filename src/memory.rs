@@ -1,5 +1,6 @@
 //! The process's memory: its peak resident set, for stage manifests (the report's provenance),
-//! and the allocator the binary installs ([`HugePageAlloc`]).
+//! the machine's physical memory, for validation's check of a train stage's frames, and the
+//! allocator the binary installs ([`HugePageAlloc`]).
 //!
 //! Linux keeps the high-water mark of the resident set (`VmHWM` in `/proc/self/status`);
 //! writing `5` to `/proc/self/clear_refs` resets it to the current size. The engine resets it
@@ -18,13 +19,25 @@ pub(crate) fn peak_rss_bytes() -> Option<u64> {
     parse_vm_hwm(&status)
 }
 
+/// This machine's physical memory (`MemTotal` in `/proc/meminfo`), bytes; `None` where it
+/// cannot be read, never a guess.
+pub(crate) fn physical_memory_bytes() -> Option<u64> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    kb_field(&meminfo, "MemTotal:")
+}
+
 /// `VmHWM:  123456 kB` -> bytes.
 fn parse_vm_hwm(status: &str) -> Option<u64> {
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let mut parts = line["VmHWM:".len()..].split_whitespace();
+    kb_field(status, "VmHWM:")
+}
+
+/// The value of the `/proc` line `<key>  <n> kB`, in bytes.
+fn kb_field(text: &str, key: &str) -> Option<u64> {
+    let line = text.lines().find(|l| l.starts_with(key))?;
+    let mut parts = line[key.len()..].split_whitespace();
     let value: u64 = parts.next()?.parse().ok()?;
     match parts.next() {
-        Some("kB") => Some(value * 1024),
+        Some("kB") => value.checked_mul(1024),
         _ => None,
     }
 }

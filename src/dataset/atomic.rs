@@ -29,7 +29,13 @@ fn live() -> MutexGuard<'static, Option<HashSet<PathBuf>>> {
 
 /// This machine's host name as a name part: letters, digits and `-` only (a `.` could make a
 /// temporary name look like a `.parquet` file), at most 32 characters; `host` if unknown.
-fn host_part() -> String {
+/// Read once per process: every temporary file and partial folder is named with it.
+fn host_part() -> &'static str {
+    static HOST: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    HOST.get_or_init(read_host_part)
+}
+
+fn read_host_part() -> String {
     let raw = std::fs::read_to_string("/proc/sys/kernel/hostname")
         .ok()
         .or_else(|| std::env::var("HOSTNAME").ok())

@@ -694,14 +694,6 @@ impl ModelSelection {
     pub(crate) fn is_last(&self) -> bool {
         *self == ModelSelection::Last
     }
-
-    /// The name written in YAML.
-    pub fn name(self) -> &'static str {
-        match self {
-            ModelSelection::Last => "last",
-            ModelSelection::BestVal => "best_val",
-        }
-    }
 }
 
 /// The TD loss.

@@ -84,10 +84,15 @@ impl Metrics {
         if let Some(w) = wanted {
             return self.policies.contains_key(w).then_some(w);
         }
+        self.first_of_kind("dqn")
+            .or_else(|| self.policies.keys().next().map(String::as_str))
+    }
+
+    /// The first policy (by name) of `kind` (`dqn`, `supervised`, `oracle`, ...).
+    pub(crate) fn first_of_kind(&self, kind: &str) -> Option<&str> {
         self.policies
             .iter()
-            .find(|(_, p)| p.kind == "dqn")
-            .or_else(|| self.policies.iter().next())
+            .find(|(_, p)| p.kind == kind)
             .map(|(n, _)| n.as_str())
     }
 

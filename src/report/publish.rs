@@ -242,6 +242,37 @@ fn row(label: &str, class: &Json, control: Option<&Json>, open: Option<&Json>) -
     )
 }
 
+/// What the page says of a run after its figures, from its `run.json`: the description, then
+/// `Trained: <stage> (<agent>, <precision>, <n> min wall time), ...` for its networks.
+fn about_run(facts: &Json) -> String {
+    let mut s = facts
+        .get("description")
+        .and_then(Json::as_str)
+        .map_or_else(String::new, |d| format!(" {d}"));
+    let trained: Vec<String> = facts
+        .get("train")
+        .and_then(Json::as_object)
+        .into_iter()
+        .flatten()
+        .filter_map(|(stage, x)| {
+            let agent = x.get("agent")?.as_str()?;
+            if agent == "tabular" {
+                return None;
+            }
+            let precision = x.get("precision").and_then(Json::as_str).unwrap_or("?");
+            let wall = x
+                .get("wall_s")
+                .and_then(Json::as_f64)
+                .map_or_else(String::new, |w| format!(", {:.0} min wall time", w / 60.0));
+            Some(format!("{stage} ({agent}, {precision}{wall})"))
+        })
+        .collect();
+    if !trained.is_empty() {
+        let _ = write!(s, " Trained: {}.", trained.join(", "));
+    }
+    s
+}
+
 /// The results page: the paper's claim, then every published run's policies.
 pub(crate) fn results_page(runs: &[Published], folder: &str) -> String {
     let mut s = String::new();
@@ -330,43 +361,11 @@ pub(crate) fn results_page(runs: &[Published], folder: &str) -> String {
         run: facts,
     } in runs
     {
-        let about = facts
-            .as_ref()
-            .and_then(|f| f.get("description"))
-            .and_then(Json::as_str)
-            .map_or_else(String::new, |d| format!(" {d}"));
-        let trained: Vec<String> = facts
-            .as_ref()
-            .and_then(|f| f.get("train"))
-            .and_then(Json::as_object)
-            .map(|t| {
-                t.iter()
-                    .filter_map(|(stage, x)| {
-                        let agent = x.get("agent")?.as_str()?;
-                        if agent == "tabular" {
-                            return None;
-                        }
-                        let precision = x.get("precision").and_then(Json::as_str).unwrap_or("?");
-                        let wall = x
-                            .get("wall_s")
-                            .and_then(Json::as_f64)
-                            .map_or_else(String::new, |w| {
-                                format!(", {:.0} min wall time", w / 60.0)
-                            });
-                        Some(format!("{stage} ({agent}, {precision}{wall})"))
-                    })
-                    .collect()
-            })
-            .unwrap_or_default();
-        let trained = if trained.is_empty() {
-            String::new()
-        } else {
-            format!(" Trained: {}.", trained.join(", "))
-        };
+        let about = facts.as_ref().map_or_else(String::new, about_run);
         let _ = writeln!(
             s,
             "- `{folder}/{run}/`: pipeline {}, seed {}, fovea {}, {} test scenes of {} steps; \
-             [report]({folder}/{run}/report.md).{about}{trained}",
+             [report]({folder}/{run}/report.md).{about}",
             m.get("pipeline").and_then(Json::as_str).unwrap_or("?"),
             m.get("seed").map(|v| v.to_string()).unwrap_or_default(),
             m.get("fovea_version").and_then(Json::as_str).unwrap_or("?"),

@@ -19,7 +19,7 @@ use crate::agent::tabular::{
 use crate::agent::{AdamConfig, NetConfig, QNet};
 use crate::dataset::Split;
 use crate::pipeline::config::{
-    AgentKind, ModelSelection, PenaltySetting, RenderConfig, SimulateConfig, TrainConfig,
+    AgentKind, PenaltySetting, RenderConfig, SimulateConfig, TrainConfig,
 };
 use crate::pipeline::StageKind;
 use crate::progress::Progress;
@@ -306,10 +306,9 @@ fn train_dqn(
                     if set.split == Split::Val
                         && dqn.offer_val_accuracy(done, accuracy).map_err(&ae)?
                     {
-                        progress.note(&format!(
-                            "the best val accuracy so far: kept as the model (model_selection: {})",
-                            ModelSelection::BestVal.name()
-                        ));
+                        progress.note(
+                            "the best val accuracy so far: kept as the model (model_selection: best_val)",
+                        );
                     }
                 }
             }

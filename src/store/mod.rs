@@ -72,24 +72,36 @@ pub fn split_files(stage_dir: &Path, file: &str) -> Result<Vec<PathBuf>, OutputE
     if whole.exists() {
         return Ok(vec![whole]);
     }
-    let m = match Manifest::read(stage_dir) {
-        Ok(m) => m,
-        Err(OutputError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
-            return Ok(Vec::new())
-        }
-        Err(e) => return Err(e),
+    let Some(m) = manifest_if_any(stage_dir)? else {
+        return Ok(Vec::new());
     };
     let mut shards: Vec<(u32, PathBuf)> = m
         .files
         .iter()
         .filter_map(|(name, _)| {
-            let (dir, rest) = name.split_once('/')?;
-            let k: u32 = dir.strip_prefix("shard=")?.parse().ok()?;
+            let (k, rest) = in_shard(name)?;
             (rest == file).then(|| (k, stage_dir.join(name)))
         })
         .collect();
     shards.sort();
     Ok(shards.into_iter().map(|(_, p)| p).collect())
+}
+
+/// The manifest of `dir`, `None` when it has none (not a folder fovea wrote).
+fn manifest_if_any(dir: &Path) -> Result<Option<Manifest>, OutputError> {
+    match Manifest::read(dir) {
+        Ok(m) => Ok(Some(m)),
+        Err(OutputError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
+            Ok(None)
+        }
+        Err(e) => Err(e),
+    }
+}
+
+/// A manifest-listed name `shard=K/<file>` as `(K, <file>)`; `None` for any other name.
+fn in_shard(name: &str) -> Option<(u32, &str)> {
+    let (dir, rest) = name.split_once('/')?;
+    Some((dir.strip_prefix("shard=")?.parse().ok()?, rest))
 }
 
 /// The `.parquet` files of the stage folder `dir` as its manifest lists them, for `fovea
@@ -99,23 +111,19 @@ pub fn dataset_files(dir: &Path) -> Result<Vec<PathBuf>, OutputError> {
     if !dir.is_dir() {
         return Ok(Vec::new());
     }
-    let m = match Manifest::read(dir) {
-        Ok(m) => m,
-        Err(OutputError::Io { source, .. }) if source.kind() == std::io::ErrorKind::NotFound => {
-            return Ok(Vec::new())
-        }
-        Err(e) => return Err(e),
+    let Some(m) = manifest_if_any(dir)? else {
+        return Ok(Vec::new());
     };
     let mut files: Vec<(u32, &str)> = m
         .files
         .iter()
         .filter(|(name, _)| name.ends_with(".parquet"))
-        .filter_map(|(name, _)| match name.split_once('/') {
-            None => Some((0, name.as_str())),
-            Some((d, rest)) if !rest.contains('/') => {
-                Some((d.strip_prefix("shard=")?.parse().ok()?, name.as_str()))
+        .filter_map(|(name, _)| {
+            if !name.contains('/') {
+                return Some((0, name.as_str()));
             }
-            Some(_) => None,
+            let (k, rest) = in_shard(name)?;
+            (!rest.contains('/')).then_some((k, name.as_str()))
         })
         .collect();
     files.sort();

@@ -17,7 +17,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
     // The neural-network layer knows tensors and seeds, nothing of agents or scenes.
     ("nn", &["rng"]),
     // The pipeline file: schema, loading, checks.
-    ("pipeline", &["dataset"]),
+    ("pipeline", &["dataset", "memory"]),
     // The output store: paths, stage folders, manifests. It runs nothing.
     ("store", &["dataset", "pipeline"]),
     // The world: the scene, its image, the two joined for an online agent.

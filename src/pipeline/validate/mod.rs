@@ -110,16 +110,6 @@ impl Issue {
     }
 }
 
-/// This machine's physical memory (`MemTotal` in `/proc/meminfo`), bytes; `None` where it
-/// cannot be read (then the memory check is skipped, never guessed).
-fn machine_memory_bytes() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
-    let mut parts = line["MemTotal:".len()..].split_whitespace();
-    let kb: u64 = parts.next()?.parse().ok()?;
-    (parts.next() == Some("kB")).then(|| kb.saturating_mul(1024))
-}
-
 /// The longest `description` a pipeline may have: a sentence or two for the results page.
 const MAX_DESCRIPTION_BYTES: usize = 1000;
 
@@ -200,6 +190,8 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
     out.extend(rules::check(Scope::Top, &FieldPath::root(), &json, &got));
 
     let stages_path = FieldPath::root().key("stages");
+    // Read once for every train stage's memory check.
+    let memory = crate::memory::physical_memory_bytes();
     if config.stages.is_empty() {
         out.push(Issue::value(
             stages_path.clone(),
@@ -247,7 +239,7 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
                     _ => None, // reported by the graph checks
                 });
                 if let Some(ren) = ren {
-                    cross::check_memory(t, sim, ren, machine_memory_bytes(), &base, &mut out);
+                    cross::check_memory(t, sim, ren, memory, &base, &mut out);
                 }
             }
             cross::check_demonstrations(t, &base, &mut out);

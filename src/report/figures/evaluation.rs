@@ -331,11 +331,7 @@ pub(crate) fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<B
     ] {
         at_least(name, get("policies", p, key), min, format!(">= {min:.2}"));
     }
-    let supervised = m
-        .policies
-        .iter()
-        .find(|(_, x)| x.kind == "supervised")
-        .map(|(n, _)| n.as_str());
+    let supervised = m.first_of_kind("supervised");
     let open = get("open_loop", p, "classification.accuracy");
     match supervised.and_then(|s| Some((s, get("open_loop", s, "classification.accuracy")?))) {
         Some((s, theirs)) => at_least(
@@ -355,11 +351,7 @@ pub(crate) fn bar_table(m: &Metrics, raw: &Json, primary: Option<&str>) -> Vec<B
             "n/a (no supervised policy evaluated)".into(),
         ]),
     }
-    let oracle = m
-        .policies
-        .iter()
-        .find(|(_, x)| x.kind == "oracle")
-        .map(|(n, _)| n.as_str());
+    let oracle = m.first_of_kind("oracle");
     let key = "centring_error_mm_budget_mean";
     let paired = oracle.and_then(|o| {
         let d = raw.get("paired_differences")?.get(p)?.get(o)?.get(key)?;
