@@ -275,3 +275,82 @@ fn a_commit_killed_at_any_point_of_its_folder_swap_never_blocks_the_next_run() {
         );
     }
 }
+
+/// `pipeline` with a tiny DQN train stage after the render stage (no checkpoints: a forced
+/// stage starts over, so a killed forced run's checkpoints would be nobody's).
+fn pipeline_with_train() -> String {
+    pipeline(4, 10)
+        + "  train:
+    kind: train
+    inputs: [simulate, render]
+    episodes: 12
+    learning_starts: 20
+    batch_size: 8
+    target_update_every: 5
+    eval_every: 2
+    checkpoint_every: 1000
+    network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5}
+"
+}
+
+#[test]
+fn forced_render_and_train_killed_at_30_moments_never_block_the_next_run_or_change_outputs() {
+    let dir = common::scratch("engine-safety-kill30");
+    let file = dir.join("p.yaml");
+    std::fs::write(&file, pipeline_with_train()).unwrap();
+    let out = dir.join("out");
+    run_ok(&file, &out);
+    let clean = tree(&out);
+    assert!(
+        clean.iter().any(|(n, _)| n.starts_with("/train/")),
+        "the train stage wrote its folder"
+    );
+    let force = |stage: &str| format!("--force={stage}");
+    // How long each forced stage's run takes uninterrupted, to spread the kills over it.
+    let mut took = Vec::new();
+    for stage in ["render", "train"] {
+        let start = Instant::now();
+        let o = fovea(&file, &out, &[&force(stage)]).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        took.push((stage, start.elapsed()));
+        assert!(tree(&out) == clean, "forced {stage}: outputs differ");
+    }
+    let budget = Instant::now();
+    let mut interrupted = 0;
+    for i in 0..30u32 {
+        let (stage, d) = took[i as usize % 2];
+        // Moments spread over the run by the golden-ratio sequence (deterministic, no clock).
+        let at = d.mul_f64((0.5 + f64::from(i / 2) * 0.618_033_988_75).fract());
+        let mut child = fovea(&file, &out, &[&force(stage)])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        std::thread::sleep(at);
+        if child.try_wait().unwrap().is_none() {
+            interrupted += 1;
+        }
+        let _ = child.kill(); // SIGKILL: no clean-up code runs
+        let _ = child.wait();
+        let again = run_ok(&file, &out);
+        assert!(
+            again.contains("render: up to date") && again.contains("train: up to date"),
+            "kill {i} ({stage} at {at:?}): {again}"
+        );
+        assert!(
+            tree(&out) == clean,
+            "kill {i} ({stage} at {at:?}): outputs differ from an uninterrupted run's or \
+             leftovers remain"
+        );
+        assert!(
+            budget.elapsed() < Duration::from_secs(180),
+            "the kills ran past their bound"
+        );
+    }
+    // The moments fall inside the runs: most kills stop a run that was still going.
+    assert!(
+        interrupted >= 20,
+        "only {interrupted} of 30 kills hit a running run ({took:?})"
+    );
+    eprintln!("{interrupted} of 30 kills interrupted a run ({took:?})");
+}
