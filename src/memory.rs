@@ -52,9 +52,37 @@ fn kb_field(text: &str, key: &str) -> Option<u64> {
 /// step faulted every page in anew and the kernel zeroed it: measured with `perf` on a bf16
 /// training step of the paper's network, 28% of the time was the 4 KiB page-fault path, and
 /// with huge pages alone still 22% was the kernel zeroing them. Reusing the blocks removes
-/// both. The cache holds at most [`CACHE_BYTES`] in [`CACHE_SLOTS`] blocks, so a process keeps
-/// at most that much beyond what it uses; its peak resident memory is unchanged.
+/// both.
+///
+/// Blocks are kept only while a training loop holds a [`ReuseLargeBlocks`], and the cache is
+/// emptied when the last one ends; it holds at most [`CACHE_BYTES`] in [`CACHE_SLOTS`] blocks.
+/// Elsewhere a kept block is rarely asked for again: a Parquet writer's row-group buffers
+/// differ in size every time, and keeping them all took rendering 102,000 frames at 128 px to
+/// 2.0 GB of peak resident memory (0.48 GB without the cache).
 pub struct HugePageAlloc;
+
+/// How many [`ReuseLargeBlocks`] are alive.
+static REUSERS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+/// Held by a loop that frees and asks again for the same large blocks (a training loop): while
+/// one is alive, [`HugePageAlloc`] keeps freed large blocks for reuse. When the last one is
+/// dropped, the kept blocks go back to the kernel.
+pub(crate) struct ReuseLargeBlocks(());
+
+impl ReuseLargeBlocks {
+    pub(crate) fn start() -> Self {
+        REUSERS.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        ReuseLargeBlocks(())
+    }
+}
+
+impl Drop for ReuseLargeBlocks {
+    fn drop(&mut self) {
+        if REUSERS.fetch_sub(1, std::sync::atomic::Ordering::SeqCst) == 1 {
+            HugePageAlloc::release_all();
+        }
+    }
+}
 
 /// Blocks at least this large are rounded up to whole huge pages, hinted and cached.
 const LARGE: usize = 4 << 20;
@@ -94,8 +122,34 @@ impl HugePageAlloc {
         Some(p as *mut u8)
     }
 
-    /// Keeps a freed block for reuse; false when the cache is full (the caller frees it).
+    /// Gives every kept block back to the kernel.
+    fn release_all() {
+        let blocks = match CACHE.lock() {
+            Ok(mut c) => {
+                c.bytes = 0;
+                std::mem::replace(&mut c.blocks, [(0, 0); CACHE_SLOTS])
+            }
+            Err(_) => return,
+        };
+        for (size, p) in blocks {
+            if size == 0 {
+                continue;
+            }
+            if let Ok(layout) = std::alloc::Layout::from_size_align(size, HUGE_PAGE) {
+                use std::alloc::GlobalAlloc;
+                // SAFETY: each block was allocated by `System` with this layout (`large_layout`
+                // of its request) and, taken out of the cache under the lock, is no one's.
+                unsafe { std::alloc::System.dealloc(p as *mut u8, layout) };
+            }
+        }
+    }
+
+    /// Keeps a freed block for reuse; false when no training loop is running or the cache is
+    /// full (the caller frees it).
     fn keep(p: *mut u8, size: usize) -> bool {
+        if REUSERS.load(std::sync::atomic::Ordering::SeqCst) == 0 {
+            return false;
+        }
         let Ok(mut c) = CACHE.lock() else {
             return false;
         };
@@ -195,6 +249,8 @@ mod tests {
             large_layout(Layout::from_size_align(1 << 20, 8).unwrap()),
             None
         );
+        let cached = |size: usize| CACHE.lock().unwrap().blocks.iter().any(|&(s, _)| s == size);
+        let reuse = ReuseLargeBlocks::start();
         // SAFETY: a non-zero layout; the block is written within its size and freed once.
         unsafe {
             let p = a.alloc(l);
@@ -207,7 +263,17 @@ mod tests {
                 .iter()
                 .all(|&b| b == 0));
             a.dealloc(q, Layout::from_size_align(6 << 20, 64).unwrap());
+            assert!(cached(6 << 20), "kept while a training loop runs");
         }
+        drop(reuse);
+        // The last loop's end gives the kept blocks back; afterwards none are kept.
+        assert!(!cached(6 << 20));
+        // SAFETY: as above.
+        unsafe {
+            let p = a.alloc(l);
+            a.dealloc(p, l);
+        }
+        assert!(!cached(6 << 20), "kept with no training loop running");
     }
 
     #[test]

@@ -169,11 +169,15 @@ pub fn run(
                     opts.batch,
                 ),
                 _ => (
-                    timed(opts.warmup, opts.iters, || {
-                        let s = online.train_step(&target, &batch, &mut opt, &mut rng)?;
-                        std::hint::black_box(s);
-                        Ok(())
-                    })?,
+                    {
+                        // As in the train stage's loops (`memory::ReuseLargeBlocks`).
+                        let _reuse = crate::memory::ReuseLargeBlocks::start();
+                        timed(opts.warmup, opts.iters, || {
+                            let s = online.train_step(&target, &batch, &mut opt, &mut rng)?;
+                            std::hint::black_box(s);
+                            Ok(())
+                        })?
+                    },
                     opts.batch,
                 ),
             };

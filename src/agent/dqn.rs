@@ -86,24 +86,39 @@ pub(crate) struct EvalSet {
     pub transitions: Vec<Transition>,
 }
 
-/// Picks every k-th episode of `rows` so that at most `max` frames are kept.
-pub(crate) fn eval_set(
-    split: Split,
-    rows: &[FrameRecord],
+/// The rows (whole episodes, as ranges into `rows`) of an evaluation set of at most `max`
+/// frames: every k-th episode, k chosen so that the episodes spread over the whole split. Pure,
+/// on the states alone, so that only the chosen rows' images need be read.
+pub(crate) fn eval_episodes<T>(
+    rows: &[T],
+    episode: impl Fn(&T) -> u32,
     max: usize,
-) -> std::result::Result<EvalSet, String> {
-    let episodes = crate::dataset::episodes(rows, |r| r.state.episode);
+) -> Vec<std::ops::Range<usize>> {
     let stride = rows.len().div_ceil(max.max(1)).max(1);
+    let mut out = Vec::new();
+    let mut kept = 0;
+    for ep in crate::dataset::episode_ranges(rows, episode)
+        .into_iter()
+        .step_by(stride)
+    {
+        if kept + ep.len() > max && kept > 0 {
+            break;
+        }
+        kept += ep.len();
+        out.push(ep);
+    }
+    out
+}
+
+/// The evaluation set of every episode in `rows` (the rows [`eval_episodes`] picked).
+pub(crate) fn eval_set(split: Split, rows: &[FrameRecord]) -> std::result::Result<EvalSet, String> {
     let mut set = EvalSet {
         split,
         frames: Vec::new(),
         oracle: Vec::new(),
         transitions: Vec::new(),
     };
-    for ep in episodes.into_iter().step_by(stride) {
-        if set.frames.len() + ep.len() > max && !set.frames.is_empty() {
-            break;
-        }
+    for ep in crate::dataset::episodes(rows, |r| r.state.episode) {
         let frames: Vec<Frame> = ep
             .iter()
             .map(|r| decode_png(&r.png).map(Arc::from))
@@ -602,6 +617,21 @@ fn play(
 mod tests {
     use super::*;
     use std::sync::Arc;
+
+    #[test]
+    #[allow(clippy::single_range_in_vec_init)] // lists of row ranges, some of one range
+    fn eval_episodes_are_whole_spread_and_within_the_frame_budget() {
+        // 10 episodes of 5 rows (episode ids as rows).
+        let rows: Vec<u32> = (0..10).flat_map(|e| [e; 5]).collect();
+        let picked = |max| eval_episodes(&rows, |r| *r, max);
+        // 50 rows, at most 12: every 5th episode, both within the budget.
+        assert_eq!(picked(12), [0..5, 25..30]);
+        // A budget above the split keeps every episode.
+        assert_eq!(picked(100).len(), 10);
+        // The first episode is kept even when it alone exceeds the budget.
+        assert_eq!(picked(3), [0..5]);
+        assert!(eval_episodes(&[] as &[u32], |r| *r, 8).is_empty());
+    }
 
     #[test]
     fn shaping_penalises_only_terminating_transitions() {

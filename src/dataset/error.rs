@@ -70,6 +70,9 @@ pub enum DatasetError {
     /// A folder given to `inspect` holds no `.parquet` file.
     #[error("{path}: no .parquet files found")]
     Empty { path: PathBuf },
+    /// Rows asked of a file read in part that it does not have, or not in ascending order.
+    #[error("{path}: {message}")]
+    Rows { path: PathBuf, message: String },
 }
 
 impl DatasetError {

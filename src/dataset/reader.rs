@@ -16,8 +16,10 @@ use arrow::array::{
     UInt32Array, UInt64Array,
 };
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::arrow_reader::RowSelection;
 use parquet::arrow::ProjectionMask;
 use std::fs::File;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 /// Reads every row of a states file (or the state part of a frames file) and its metadata.
@@ -25,7 +27,12 @@ use std::path::{Path, PathBuf};
 /// (`fovea.action_names`): a file made elsewhere (`--only`, shards from other machines) must
 /// not reach code that indexes by them.
 pub fn read_states(path: &Path) -> Result<(Vec<StateRecord>, DatasetMeta), DatasetError> {
-    let (rows, meta) = read_table(path, &schema::state_columns::<StateRecord>(), blank_state)?;
+    let (rows, meta) = read_table(
+        path,
+        &schema::state_columns::<StateRecord>(),
+        blank_state,
+        None,
+    )?;
     check_actions(path, rows.iter(), &meta)?;
     Ok((rows, meta))
 }
@@ -33,15 +40,89 @@ pub fn read_states(path: &Path) -> Result<(Vec<StateRecord>, DatasetMeta), Datas
 /// Reads every row of a frames file, images included, and its metadata; actions are checked
 /// as in [`read_states`].
 pub fn read_frames(path: &Path) -> Result<(Vec<FrameRecord>, DatasetMeta), DatasetError> {
-    let (rows, meta) = read_table(path, &schema::frame_columns(), || FrameRecord {
-        state: blank_state(),
-        png: Vec::new(),
-        resolution: 0,
-        pixels: PixelLabels::default(),
-        look: LookParams::default(),
-    })?;
+    read_frame_rows(path, None)
+}
+
+/// [`read_frames`] of all rows, or of only the rows in `select` (ascending, non-overlapping
+/// ranges of row indices in the file; the pages of the other rows are skipped, not decoded).
+fn read_frame_rows(
+    path: &Path,
+    select: Option<&[Range<usize>]>,
+) -> Result<(Vec<FrameRecord>, DatasetMeta), DatasetError> {
+    let (rows, meta) = read_table(
+        path,
+        &schema::frame_columns(),
+        || FrameRecord {
+            state: blank_state(),
+            png: Vec::new(),
+            resolution: 0,
+            pixels: PixelLabels::default(),
+            look: LookParams::default(),
+        },
+        select,
+    )?;
     check_actions(path, rows.iter().map(|f| &f.state), &meta)?;
     Ok((rows, meta))
+}
+
+/// [`read_frames_of`] of only the rows in `ranges`: ascending, non-overlapping ranges of row
+/// indices into the files read as one (as [`read_states_of`] numbers its rows). This is how a
+/// stage takes a few frames of a large split (an evaluation set, thumbnails) without holding
+/// every image: pick the rows from the states, which read without the image column, then read
+/// the images of those rows only. A range past the last row, or out of order, is an error.
+pub(crate) fn read_frames_ranges_of(
+    files: &[PathBuf],
+    ranges: &[Range<usize>],
+) -> Result<(Vec<FrameRecord>, DatasetMeta), DatasetError> {
+    let first = files
+        .first()
+        .map_or_else(|| PathBuf::from("(no files given)"), Clone::clone);
+    if let Some(w) = ranges.windows(2).find(|w| w[1].start < w[0].end) {
+        return Err(DatasetError::Rows {
+            path: first,
+            message: format!(
+                "rows {:?} then {:?}: ranges must be ascending and apart",
+                w[0], w[1]
+            ),
+        });
+    }
+    let mut offset = 0usize;
+    let mut parts = Vec::with_capacity(files.len());
+    for p in files {
+        let n = row_count(p)?;
+        let local: Vec<Range<usize>> = ranges
+            .iter()
+            .filter_map(|r| {
+                let (s, e) = (r.start.max(offset), r.end.min(offset + n));
+                (s < e).then(|| s - offset..e - offset)
+            })
+            .collect();
+        parts.push((p.clone(), local));
+        offset += n;
+    }
+    if let Some(r) = ranges.iter().find(|r| r.end > offset) {
+        return Err(DatasetError::Rows {
+            path: first,
+            message: format!("rows {r:?} asked of a split of {offset} rows"),
+        });
+    }
+    let paths: Vec<PathBuf> = parts.iter().map(|(p, _)| p.clone()).collect();
+    let mut locals = parts.into_iter().map(|(_, l)| l);
+    read_split(&paths, |p| {
+        let local = locals.next().unwrap_or_default();
+        read_frame_rows(p, Some(&local))
+    })
+}
+
+/// The number of rows of a file, from its footer (no rows are read).
+fn row_count(path: &Path) -> Result<usize, DatasetError> {
+    let file = File::open(path).map_err(|e| DatasetError::io(path, "open", e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| DatasetError::parquet(path, e))?;
+    usize::try_from(builder.metadata().file_metadata().num_rows()).map_err(|_| DatasetError::Rows {
+        path: path.to_path_buf(),
+        message: "a negative row count in the footer".into(),
+    })
 }
 
 /// [`read_states`] of several files read as one: the split of a sharded stage, whose merged
@@ -91,7 +172,7 @@ fn check_actions<'a>(
 /// after this one (`fovea merge` checks that the shards' own settings and inputs agree).
 fn read_split<R>(
     files: &[PathBuf],
-    read: impl Fn(&Path) -> Result<(Vec<R>, DatasetMeta), DatasetError>,
+    mut read: impl FnMut(&Path) -> Result<(Vec<R>, DatasetMeta), DatasetError>,
 ) -> Result<(Vec<R>, DatasetMeta), DatasetError> {
     let Some((first, rest)) = files.split_first() else {
         return Err(DatasetError::Empty {
@@ -179,10 +260,12 @@ fn meta_of(
     Ok(meta)
 }
 
+/// Reads `columns` of every row of `path`, or of the rows in `select` (ascending local ranges).
 fn read_table<R>(
     path: &Path,
     columns: &[Column<R>],
     blank: impl Fn() -> R,
+    select: Option<&[Range<usize>]>,
 ) -> Result<(Vec<R>, DatasetMeta), DatasetError> {
     let file = File::open(path).map_err(|e| DatasetError::io(path, "open", e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
@@ -198,8 +281,21 @@ fn read_table<R>(
         roots.push(index);
     }
     let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
+    let mut builder = builder.with_projection(mask);
+    if let Some(select) = select {
+        let total = usize::try_from(builder.metadata().file_metadata().num_rows()).unwrap_or(0);
+        if let Some(r) = select.iter().find(|r| r.end > total) {
+            return Err(DatasetError::Rows {
+                path: path.to_path_buf(),
+                message: format!("rows {r:?} asked of a file of {total} rows"),
+            });
+        }
+        builder = builder.with_row_selection(RowSelection::from_consecutive_ranges(
+            select.iter().cloned(),
+            total,
+        ));
+    }
     let reader = builder
-        .with_projection(mask)
         .build()
         .map_err(|e| DatasetError::parquet(path, e))?;
 

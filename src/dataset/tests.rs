@@ -539,3 +539,43 @@ fn action_indices_outside_the_files_action_set_are_an_error_naming_file_row_and_
     write_states(&path, &rows, WriteOptions::default());
     assert_eq!(read_states(&path).unwrap().0.len(), rows.len());
 }
+
+#[test]
+#[allow(clippy::single_range_in_vec_init)] // lists of row ranges, some of one range
+fn frames_read_by_row_ranges_across_files_and_row_groups_equal_the_full_read_sliced() {
+    let dir = scratch("ranges");
+    let st = states(4, 5); // 4 episodes of 5 rows
+    let rows = frames(&st, 200);
+    // Two files (as two shards), each in row groups of 4 rows.
+    let opts = WriteOptions {
+        row_group_rows: 4,
+        ..WriteOptions::default()
+    };
+    let (a, b) = (dir.join("a.parquet"), dir.join("b.parquet"));
+    write_frames(&a, &rows[..10], opts);
+    write_frames(&b, &rows[10..], opts);
+    let files = [a, b];
+    let (all, meta) = read_frames_of(&files).unwrap();
+    assert_eq!(all.len(), 20);
+    let key = |f: &FrameRecord| (f.state.episode, f.state.step, f.png.clone());
+    for ranges in [
+        vec![],
+        vec![0..1],
+        vec![3..5, 8..13, 19..20],
+        vec![9..11],
+        vec![0..20],
+    ] {
+        let (got, m) = read_frames_ranges_of(&files, &ranges).unwrap();
+        assert_eq!(m, meta);
+        let want: Vec<_> = ranges
+            .iter()
+            .flat_map(|r| all[r.clone()].iter())
+            .map(key)
+            .collect();
+        assert_eq!(got.iter().map(key).collect::<Vec<_>>(), want, "{ranges:?}");
+    }
+    for bad in [vec![0..3, 2..4], vec![5..6, 1..2], vec![18..21]] {
+        let err = read_frames_ranges_of(&files, &bad).unwrap_err().to_string();
+        assert!(err.contains("rows"), "{bad:?}: {err}");
+    }
+}

@@ -165,10 +165,18 @@ pub(crate) fn build(
         Some(r) => crate::store::split_files(&r.dir, "test.parquet")?,
         None => Vec::new(),
     };
+    // The sample frames only: picked from the states (read without images), then read.
     let frames = if test_files.is_empty() {
         None
     } else {
-        Some(crate::dataset::read_frames_of(&test_files)?)
+        let (states, meta) = crate::dataset::read_states_of(&test_files)?;
+        let picks: Vec<std::ops::Range<usize>> =
+            figures::frames::spread(states.len(), cfg.sample_frames)
+                .into_iter()
+                .map(|i| i..i + 1)
+                .collect();
+        let (picked, _) = crate::dataset::read_frames_ranges_of(&test_files, &picks)?;
+        Some((picked, meta))
     };
     if m.actions.is_empty() {
         if let Some((_, meta)) = &frames {
@@ -238,7 +246,6 @@ pub(crate) fn build(
         match &frames {
             Some((f, _)) => blocks.extend(figures::frames::strip(
                 f,
-                cfg.sample_frames,
                 predictions.as_ref(),
                 primary.as_deref(),
                 &m.actions,

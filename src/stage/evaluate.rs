@@ -310,75 +310,78 @@ fn play(
     Ok((rows, trace))
 }
 
-/// Frames of the render stage's test split, decoded, grouped by episode in step order.
-struct OpenLoopFrames {
-    records: Vec<crate::dataset::FrameRecord>,
-    rgb: Vec<Vec<u8>>,
-}
-
+/// The render stage's test split, in file order (episodes in step order), images still PNG:
+/// each episode is decoded only while the policies label it.
 fn open_loop_frames(
     ctx: &StageContext,
     name: &str,
     render_stage: &str,
     actions: &ActionSet,
-) -> Result<Option<OpenLoopFrames>, StageError> {
+) -> Result<Vec<crate::dataset::FrameRecord>, StageError> {
     let path = ctx.dataset_dir(render_stage).join("test.parquet");
-    let Some(records) = ctx.read_frames(name, render_stage, Split::Test, actions)? else {
-        return Err(StageError::input(
-            name,
-            format!(
-                "{} is missing: run the render stage {render_stage} first",
-                path.display()
-            ),
-        ));
-    };
-    if records.is_empty() {
-        return Ok(None);
-    }
-    let rgb = ctx
-        .pool
-        .install(|| {
-            records
-                .par_iter()
-                .map(|r| decode_png(&r.png))
-                .collect::<Result<Vec<_>, _>>()
+    ctx.read_frames(name, render_stage, Split::Test, actions)?
+        .ok_or_else(|| {
+            StageError::input(
+                name,
+                format!(
+                    "{} is missing: run the render stage {render_stage} first",
+                    path.display()
+                ),
+            )
         })
-        .map_err(|e| StageError::input(name, format!("{}: {e}", path.display())))?;
-    Ok(Some(OpenLoopFrames { records, rgb }))
 }
 
-/// Every policy's decisions on the open-loop frames, episode by episode.
+/// Every policy's decisions on the open-loop frames (one row list per policy), episode by
+/// episode: an episode's frames are decoded once, labelled by every policy and dropped, so
+/// memory holds one episode's images, not the split's.
 fn label_frames(
-    frames: &OpenLoopFrames,
-    policy: &Policy,
+    ctx: &StageContext,
+    name: &str,
+    recs: &[crate::dataset::FrameRecord],
+    policies: &[Policy],
     actions: &ActionSet,
     pipeline_seed: u64,
-) -> crate::agent::Result<Vec<PredictionRow>> {
-    let mut rows = Vec::with_capacity(frames.records.len());
-    let recs = &frames.records;
+) -> Result<Vec<Vec<PredictionRow>>, StageError> {
+    let mut rows: Vec<Vec<PredictionRow>> = vec![Vec::with_capacity(recs.len()); policies.len()];
     for range in crate::dataset::episode_ranges(recs, |r| r.state.episode) {
         let ep = recs[range.start].state.episode;
-        let views: Vec<View> = range
-            .map(|i| View {
-                rgb: &frames.rgb[i],
-                resolution: recs[i].resolution,
-                state: &recs[i].state,
-                pixels: &recs[i].pixels,
+        let eps = &recs[range];
+        let rgb = ctx
+            .pool
+            .install(|| {
+                eps.par_iter()
+                    .map(|r| decode_png(&r.png))
+                    .collect::<Result<Vec<_>, _>>()
+            })
+            .map_err(|e| StageError::input(name, format!("test split, episode {ep}: {e}")))?;
+        let views: Vec<View> = eps
+            .iter()
+            .zip(&rgb)
+            .map(|(r, rgb)| View {
+                rgb,
+                resolution: r.resolution,
+                state: &r.state,
+                pixels: &r.pixels,
             })
             .collect();
-        let stream = format!("evaluate-random-open-loop-{}", policy.name);
-        let mut memory = Memory::new(episode_rng(pipeline_seed, &stream, ep as u64));
-        let decisions = policy.agent.decide_all(actions, &views, &mut memory)?;
-        for (v, d) in views.iter().zip(decisions) {
-            rows.push(row(
-                Mode::OpenLoop,
-                &policy.name,
-                actions,
-                v.state,
-                v.pixels,
-                v.resolution,
-                d,
-            ));
+        for (policy, out) in policies.iter().zip(rows.iter_mut()) {
+            let stream = format!("evaluate-random-open-loop-{}", policy.name);
+            let mut memory = Memory::new(episode_rng(pipeline_seed, &stream, ep as u64));
+            let decisions = ctx
+                .pool
+                .install(|| policy.agent.decide_all(actions, &views, &mut memory))
+                .map_err(|e| StageError::input(name, e))?;
+            for (v, d) in views.iter().zip(decisions) {
+                out.push(row(
+                    Mode::OpenLoop,
+                    &policy.name,
+                    actions,
+                    v.state,
+                    v.pixels,
+                    v.resolution,
+                    d,
+                ));
+            }
         }
     }
     Ok(rows)
@@ -482,13 +485,9 @@ pub(crate) fn measure(
     // Open loop on the render stage's test frames.
     let mut open_rows: Vec<Vec<PredictionRow>> = vec![Vec::new(); policies.len()];
     if cfg.open_loop {
-        if let Some(frames) = open_loop_frames(ctx, name, &render_stage, &scene.actions)? {
-            for (p, policy) in policies.iter().enumerate() {
-                open_rows[p] = ctx
-                    .pool
-                    .install(|| label_frames(&frames, policy, &scene.actions, seed))
-                    .map_err(|e| StageError::input(name, e))?;
-            }
+        let frames = open_loop_frames(ctx, name, &render_stage, &scene.actions)?;
+        if !frames.is_empty() {
+            open_rows = label_frames(ctx, name, &frames, policies, &scene.actions, seed)?;
         }
     }
 

@@ -66,6 +66,21 @@ impl StageContext<'_> {
         self.read_split(stage, input, split, actions, crate::dataset::read_frames_of)
     }
 
+    /// [`StageContext::read_frames`] of only the rows in `ranges` (ascending row ranges of the
+    /// split read as one: `dataset::read_frames_ranges_of`); the other rows' images are not read.
+    pub(crate) fn read_frame_ranges(
+        &self,
+        stage: &str,
+        input: &str,
+        split: Split,
+        actions: &ActionSet,
+        ranges: &[std::ops::Range<usize>],
+    ) -> Result<Option<Vec<FrameRecord>>, StageError> {
+        self.read_split(stage, input, split, actions, |files| {
+            crate::dataset::read_frames_ranges_of(files, ranges)
+        })
+    }
+
     fn read_split<R>(
         &self,
         stage: &str,

@@ -1,5 +1,6 @@
 //! The `simulate` stage: rolls out every episode with the behaviour policy, in parallel, and
-//! writes one trajectory file per split (`train.parquet`, `val.parquet`, `test.parquet`).
+//! writes one trajectory file per split (`train.parquet`, `val.parquet`, `test.parquet`),
+//! streaming: a chunk of episodes at a time.
 
 use super::{StageContext, StageError, StageSummary};
 use crate::dataset::{Split, StateRecord, StateWriter, WriteOptions};
@@ -11,26 +12,8 @@ use crate::scene::behaviour::record_episode;
 use crate::scene::ActionSet;
 use rayon::prelude::*;
 
-/// Rolls out all episodes of a simulate stage, in episode order (the thread count changes only
-/// the speed: each episode's randomness comes from the pipeline seed and its index).
-pub(crate) fn rollouts(
-    ctx: &StageContext,
-    cfg: &SimulateConfig,
-    progress: &Progress,
-) -> Vec<Vec<StateRecord>> {
-    let seed = ctx.pipeline.config.seed;
-    let counts = split_counts(cfg.episodes, &cfg.splits);
-    ctx.pool.install(|| {
-        ctx.episode_range(cfg.episodes)
-            .into_par_iter()
-            .map(|e| {
-                let rows = record_episode(cfg, seed, e, split_of(e, counts));
-                progress.inc(rows.len() as u64);
-                rows
-            })
-            .collect()
-    })
-}
+/// Episodes rolled out per parallel chunk, per worker thread: memory holds one chunk's states.
+const EPISODES_PER_CHUNK_PER_THREAD: usize = 16;
 
 pub(crate) fn run(
     ctx: &StageContext,
@@ -38,28 +21,51 @@ pub(crate) fn run(
     cfg: &SimulateConfig,
 ) -> Result<StageSummary, StageError> {
     let dir = ctx.begin_output(name)?;
-    let expected =
-        ctx.episode_range(cfg.episodes).len() as u64 * (cfg.steps_per_episode as u64 + 1);
+    let range = ctx.episode_range(cfg.episodes);
+    let expected = range.len() as u64 * (cfg.steps_per_episode as u64 + 1);
     let progress = Progress::new(name, expected, "steps", ctx.quiet);
-    let episodes = rollouts(ctx, cfg, &progress);
     let meta = ctx.meta(name, ActionSet::from_config(&cfg.microscope).names());
+    let seed = ctx.pipeline.config.seed;
+    let counts = split_counts(cfg.episodes, &cfg.splits);
+    // One writer per split, opened at its first episode; episodes are rolled out in parallel a
+    // chunk at a time and written in episode order, so the files do not depend on the thread
+    // count (each episode's randomness comes from the pipeline seed and its index).
+    let mut writers: Vec<Option<StateWriter>> = Split::ALL.iter().map(|_| None).collect();
+    let chunk = (ctx.pipeline.config.threads * EPISODES_PER_CHUNK_PER_THREAD).max(1) as u32;
     let mut rows = 0u64;
-    for split in Split::ALL {
-        let mut in_split = episodes
-            .iter()
-            .filter(|ep| ep.first().map(|r| r.split) == Some(split))
-            .peekable();
-        if in_split.peek().is_none() {
-            continue;
-        }
-        let path = dir.file(&format!("{}.parquet", split.name()))?;
-        let mut w = StateWriter::create(&path, &meta, WriteOptions::default())?;
-        for ep in in_split {
-            for r in ep {
+    let mut start = range.start;
+    while start < range.end {
+        let end = start.saturating_add(chunk).min(range.end);
+        let episodes: Vec<Vec<StateRecord>> = ctx.pool.install(|| {
+            (start..end)
+                .into_par_iter()
+                .map(|e| {
+                    let rows = record_episode(cfg, seed, e, split_of(e, counts));
+                    progress.inc(rows.len() as u64);
+                    rows
+                })
+                .collect()
+        });
+        for ep in episodes {
+            let Some(split) = ep.first().map(|r| r.split) else {
+                continue;
+            };
+            let slot = Split::ALL.iter().position(|s| *s == split).unwrap_or(0);
+            let w = match &mut writers[slot] {
+                Some(w) => w,
+                empty => {
+                    let path = dir.file(&format!("{}.parquet", split.name()))?;
+                    empty.insert(StateWriter::create(&path, &meta, WriteOptions::default())?)
+                }
+            };
+            for r in &ep {
                 w.push(r)?;
                 rows += 1;
             }
         }
+        start = end;
+    }
+    for w in writers.into_iter().flatten() {
         w.finish()?;
     }
     let wall_s = progress.elapsed_s();

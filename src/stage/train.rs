@@ -8,7 +8,7 @@
 
 use super::{StageContext, StageError, StageSummary};
 use crate::agent::checkpoint::{CheckpointError, Checkpoints, Found};
-use crate::agent::dqn::{eval_set, BestMark, Dqn, EvalSet, Scene, Shaping};
+use crate::agent::dqn::{eval_episodes, eval_set, BestMark, Dqn, EvalSet, Scene, Shaping};
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::{EpisodeRow, EvalRow, TrainingLog};
 use crate::agent::net::resolve_precision;
@@ -69,10 +69,13 @@ pub(crate) fn run(
     let actions = ActionSet::from_config(&sim.microscope);
     let mut eval_sets = Vec::new();
     for split in [Split::Train, Split::Val] {
-        if let Some(rows) = ctx.read_frames(name, &render_stage, split, &actions)? {
-            eval_sets.push(
-                eval_set(split, &rows, cfg.eval_frames).map_err(|e| StageError::input(name, e))?,
-            );
+        // The rows are picked from the states (read without images); only theirs are read.
+        if let Some(states) = ctx.read_states(name, &render_stage, split, &actions)? {
+            let picked = eval_episodes(&states, |s| s.episode, cfg.eval_frames);
+            let rows = ctx
+                .read_frame_ranges(name, &render_stage, split, &actions, &picked)?
+                .unwrap_or_default();
+            eval_sets.push(eval_set(split, &rows).map_err(|e| StageError::input(name, e))?);
         }
     }
     let schedule = EpsilonSchedule::of_stage(cfg, sim);
@@ -234,6 +237,8 @@ fn train_dqn(
     };
     if cfg.demonstrations.is_some() {
         let n = dqn.load_demonstrations(train_rows()?).map_err(&ae)?;
+        // The gradient steps below ask for the same large blocks step after step.
+        let _reuse = crate::memory::ReuseLargeBlocks::start();
         progress.note(&format!(
             "{n} demonstrations from the render stage's train split (DQfD margin loss)"
         ));
@@ -258,6 +263,9 @@ fn train_dqn(
             ));
         }
     }
+    // From here on, data is read only for checkpoints: the training steps' large blocks are
+    // worth keeping for the next step (`memory::HugePageAlloc`).
+    let _reuse = crate::memory::ReuseLargeBlocks::start();
     while dqn.counters.episodes_done < cfg.episodes {
         let first = dqn.counters.episodes_done;
         let round: Vec<u32> = (first..(first + cfg.episodes_per_round).min(cfg.episodes)).collect();
@@ -488,6 +496,7 @@ fn train_supervised(
         seed: derive_seed(seed, "supervised", 0),
     };
     let train_eval = eval_sets.iter().find(|s| s.split == Split::Train);
+    let _reuse = crate::memory::ReuseLargeBlocks::start();
     let epochs = supervised::train(
         &mut net,
         &mut best,

@@ -30,7 +30,9 @@ const ALLOWED: &[(&str, &[&str])] = &[
     // Learning and measuring.
     (
         "agent",
-        &["dataset", "env", "nn", "pipeline", "render", "rng", "scene"],
+        &[
+            "dataset", "env", "memory", "nn", "pipeline", "render", "rng", "scene",
+        ],
     ),
     (
         "evaluation",

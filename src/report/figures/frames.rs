@@ -28,19 +28,15 @@ pub(crate) fn spread(len: usize, n: usize) -> Vec<usize> {
     (0..n).map(|i| i * len / n).collect()
 }
 
-/// The strip for `n` frames of `frames` (the render stage's test split) and `policy`'s
-/// open-loop actions from `predictions`.
+/// The strip of `frames` (the test frames [`spread`] picked from the render stage's test
+/// split) and `policy`'s open-loop actions from `predictions`.
 pub(crate) fn strip(
     frames: &[FrameRecord],
-    n: usize,
     predictions: Option<&DataFrame>,
     policy: Option<&str>,
     actions: &[String],
 ) -> Result<Vec<Block>, ReportError> {
     const TITLE: &str = "Sample test frames";
-    if n == 0 {
-        return Ok(vec![]);
-    }
     if frames.is_empty() {
         return Ok(vec![missing(
             TITLE,
@@ -61,7 +57,7 @@ pub(crate) fn strip(
             }
         }
     }
-    let picks = spread(frames.len(), n);
+    let picks: Vec<usize> = (0..frames.len()).collect();
     let cols = picks.len().min(PER_ROW) as u32;
     let rows = picks.len().div_ceil(PER_ROW) as u32;
     let (w, h) = (GAP + cols * (TILE + GAP), GAP + rows * (TILE + BAND + GAP));
