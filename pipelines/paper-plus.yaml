@@ -7,17 +7,22 @@
 # - DQfD (Hester et al. 2018): the render stage's train split (the oracle's transitions) as
 #   demonstrations, half of every mini-batch, with a large-margin loss that makes the oracle's
 #   action win by 0.1 mm, and 1000 gradient steps on them alone before the first episode.
-# - Double DQN, and a learning rate that decays linearly to a fifth of 1e-4 by the last episode.
+# - Double DQN, and a learning rate of 3e-4 (the supervised stage's, which reached 97.5% val
+#   accuracy in 7 epochs) that decays linearly to a fifth of that by the last episode.
 # - Exploration from epsilon 0.5, not 1.0: the pre-trained network already acts sensibly.
-# - model_selection: best_val: the weights of the periodic evaluation (every 20 episodes, on
+# - model_selection: best_val: the weights of the periodic evaluation (every 10 episodes, on
 #   512 val frames) with the best greedy val accuracy become the model (early stopping on val;
 #   the test scenes are never looked at).
 # - 100 training episodes, not 1000: with the demonstrations it needs fewer (a first run of
-#   this file with 400 reached 94.5% greedy val accuracy after 25 episodes and 95.1% after 50),
-#   and on a CPU without AMX (fp32) the 1000 pre-training and ~830 online gradient steps take
-#   about half an hour. Measured 2026-12-18 on 2 cores (AMD EPYC, AVX2, no AMX: fp32): the train
-#   stage 1,706 s (pre-training ~14 min of it), the supervised stage 1,882 s while sharing the
-#   cores with the first run's train stage and builds, evaluate 43 s; simulate and render
+#   this file with 400 reached 94.5% greedy val accuracy after 25 episodes and 95.1% after 50).
+#
+# Variants run (fp32, 2 cores, AMD EPYC without AMX), chosen between by their best greedy val
+# accuracy, the model-selection rule above (512 val frames: one standard error is ~0.9 points):
+# - learning rate 1e-4, evaluations every 20 episodes (2026-12-18): best val 95.5%;
+# - the same with a 0.2 mm margin, every 10 episodes (2026-12-21): best val 95.9%;
+# - this file, learning rate 3e-4 (2026-12-21): best val 96.3%, after 60 episodes. Train stage
+#   2,150 s while sharing the cores with builds and tests (pre-training ~19 min of it), evaluate
+#   55 s, the supervised stage 1,882 s (2026-12-18, sharing the cores); simulate and render
 #   under 10 s.
 name: paper-plus
 description: "The paper's configuration (the same scenes, frames, Table 1 network and evaluation) with a better learner than the paper's: DQfD demonstrations with pre-training, Double DQN and best-val model selection. Not the paper's recipe."
@@ -46,7 +51,7 @@ stages:
       dropout: 0.5            # Table 2
     batch_size: 64            # Table 2
     gamma: 0.9
-    learning_rate: 0.0001
+    learning_rate: 0.0003
     learning_rate_final_fraction: 0.2
     double_dqn: true
     buffer_size: 50000        # ~2.5 GB of 128x128 frames
@@ -58,7 +63,7 @@ stages:
     exploration: {initial: 0.5, final: 0.05, fraction: 0.3}
     demonstrations: {share: 0.5, margin_mm: 0.1, weight: 1.0, pretrain_steps: 1000}
     model_selection: best_val
-    eval_every: 20
+    eval_every: 10
     eval_frames: 512
     checkpoint_every: 100     # each checkpoint writes the ~1.5 GB replay buffer
   # The paper's simpler variant, tabular Q-learning (Eq. 10) on the binned marker offset.
