@@ -43,11 +43,12 @@ pub fn read_frames(path: &Path) -> Result<(Vec<FrameRecord>, DatasetMeta), Datas
     read_frame_rows(path, None)
 }
 
-/// [`read_frames`] of all rows, or of only the rows in `select` (ascending, non-overlapping
-/// ranges of row indices in the file; the pages of the other rows are skipped, not decoded).
+/// [`read_frames`] of all rows, or of only the rows in `select`: ascending, non-overlapping
+/// ranges of row indices into the files read as one, of which this file's rows start at
+/// `*offset` (advanced past them here). The pages of the other rows are skipped, not decoded.
 fn read_frame_rows(
     path: &Path,
-    select: Option<&[Range<usize>]>,
+    select: Option<(&[Range<usize>], &mut usize)>,
 ) -> Result<(Vec<FrameRecord>, DatasetMeta), DatasetError> {
     let (rows, meta) = read_table(
         path,
@@ -74,12 +75,14 @@ pub(crate) fn read_frames_ranges_of(
     files: &[PathBuf],
     ranges: &[Range<usize>],
 ) -> Result<(Vec<FrameRecord>, DatasetMeta), DatasetError> {
-    let first = files
-        .first()
-        .map_or_else(|| PathBuf::from("(no files given)"), Clone::clone);
+    let first = || {
+        files
+            .first()
+            .map_or_else(|| PathBuf::from("(no files given)"), Clone::clone)
+    };
     if let Some(w) = ranges.windows(2).find(|w| w[1].start < w[0].end) {
         return Err(DatasetError::Rows {
-            path: first,
+            path: first(),
             message: format!(
                 "rows {:?} then {:?}: ranges must be ascending and apart",
                 w[0], w[1]
@@ -87,42 +90,14 @@ pub(crate) fn read_frames_ranges_of(
         });
     }
     let mut offset = 0usize;
-    let mut parts = Vec::with_capacity(files.len());
-    for p in files {
-        let n = row_count(p)?;
-        let local: Vec<Range<usize>> = ranges
-            .iter()
-            .filter_map(|r| {
-                let (s, e) = (r.start.max(offset), r.end.min(offset + n));
-                (s < e).then(|| s - offset..e - offset)
-            })
-            .collect();
-        parts.push((p.clone(), local));
-        offset += n;
-    }
+    let read = read_split(files, |p| read_frame_rows(p, Some((ranges, &mut offset))))?;
     if let Some(r) = ranges.iter().find(|r| r.end > offset) {
         return Err(DatasetError::Rows {
-            path: first,
+            path: first(),
             message: format!("rows {r:?} asked of a split of {offset} rows"),
         });
     }
-    let paths: Vec<PathBuf> = parts.iter().map(|(p, _)| p.clone()).collect();
-    let mut locals = parts.into_iter().map(|(_, l)| l);
-    read_split(&paths, |p| {
-        let local = locals.next().unwrap_or_default();
-        read_frame_rows(p, Some(&local))
-    })
-}
-
-/// The number of rows of a file, from its footer (no rows are read).
-fn row_count(path: &Path) -> Result<usize, DatasetError> {
-    let file = File::open(path).map_err(|e| DatasetError::io(path, "open", e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| DatasetError::parquet(path, e))?;
-    usize::try_from(builder.metadata().file_metadata().num_rows()).map_err(|_| DatasetError::Rows {
-        path: path.to_path_buf(),
-        message: "a negative row count in the footer".into(),
-    })
+    Ok(read)
 }
 
 /// [`read_states`] of several files read as one: the split of a sharded stage, whose merged
@@ -260,12 +235,13 @@ fn meta_of(
     Ok(meta)
 }
 
-/// Reads `columns` of every row of `path`, or of the rows in `select` (ascending local ranges).
+/// Reads `columns` of every row of `path`, or of the rows in `select` (see
+/// [`read_frame_rows`]: ranges over several files, this one's rows starting at the offset).
 fn read_table<R>(
     path: &Path,
     columns: &[Column<R>],
     blank: impl Fn() -> R,
-    select: Option<&[Range<usize>]>,
+    select: Option<(&[Range<usize>], &mut usize)>,
 ) -> Result<(Vec<R>, DatasetMeta), DatasetError> {
     let file = File::open(path).map_err(|e| DatasetError::io(path, "open", e))?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file)
@@ -282,18 +258,20 @@ fn read_table<R>(
     }
     let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
     let mut builder = builder.with_projection(mask);
-    if let Some(select) = select {
-        let total = usize::try_from(builder.metadata().file_metadata().num_rows()).unwrap_or(0);
-        if let Some(r) = select.iter().find(|r| r.end > total) {
-            return Err(DatasetError::Rows {
+    if let Some((ranges, offset)) = select {
+        let n = usize::try_from(builder.metadata().file_metadata().num_rows()).map_err(|_| {
+            DatasetError::Rows {
                 path: path.to_path_buf(),
-                message: format!("rows {r:?} asked of a file of {total} rows"),
-            });
-        }
-        builder = builder.with_row_selection(RowSelection::from_consecutive_ranges(
-            select.iter().cloned(),
-            total,
-        ));
+                message: "a negative row count in the footer".into(),
+            }
+        })?;
+        let start = *offset;
+        let local = ranges.iter().filter_map(|r| {
+            let (s, e) = (r.start.max(start), r.end.min(start + n));
+            (s < e).then(|| s - start..e - start)
+        });
+        builder = builder.with_row_selection(RowSelection::from_consecutive_ranges(local, n));
+        *offset += n;
     }
     let reader = builder
         .build()

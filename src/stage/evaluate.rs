@@ -333,26 +333,25 @@ fn open_loop_frames(
 
 /// Every policy's decisions on the open-loop frames (one row list per policy), episode by
 /// episode: an episode's frames are decoded once, labelled by every policy and dropped, so
-/// memory holds one episode's images, not the split's.
+/// memory holds one episode's images, not the split's. Runs on the caller's pool.
 fn label_frames(
-    ctx: &StageContext,
     name: &str,
     recs: &[crate::dataset::FrameRecord],
     policies: &[Policy],
     actions: &ActionSet,
     pipeline_seed: u64,
 ) -> Result<Vec<Vec<PredictionRow>>, StageError> {
-    let mut rows: Vec<Vec<PredictionRow>> = vec![Vec::with_capacity(recs.len()); policies.len()];
+    let mut rows: Vec<Vec<PredictionRow>> = policies
+        .iter()
+        .map(|_| Vec::with_capacity(recs.len()))
+        .collect();
     for range in crate::dataset::episode_ranges(recs, |r| r.state.episode) {
         let ep = recs[range.start].state.episode;
         let eps = &recs[range];
-        let rgb = ctx
-            .pool
-            .install(|| {
-                eps.par_iter()
-                    .map(|r| decode_png(&r.png))
-                    .collect::<Result<Vec<_>, _>>()
-            })
+        let rgb = eps
+            .par_iter()
+            .map(|r| decode_png(&r.png))
+            .collect::<Result<Vec<_>, _>>()
             .map_err(|e| StageError::input(name, format!("test split, episode {ep}: {e}")))?;
         let views: Vec<View> = eps
             .iter()
@@ -367,9 +366,9 @@ fn label_frames(
         for (policy, out) in policies.iter().zip(rows.iter_mut()) {
             let stream = format!("evaluate-random-open-loop-{}", policy.name);
             let mut memory = Memory::new(episode_rng(pipeline_seed, &stream, ep as u64));
-            let decisions = ctx
-                .pool
-                .install(|| policy.agent.decide_all(actions, &views, &mut memory))
+            let decisions = policy
+                .agent
+                .decide_all(actions, &views, &mut memory)
                 .map_err(|e| StageError::input(name, e))?;
             for (v, d) in views.iter().zip(decisions) {
                 out.push(row(
@@ -487,7 +486,9 @@ pub(crate) fn measure(
     if cfg.open_loop {
         let frames = open_loop_frames(ctx, name, &render_stage, &scene.actions)?;
         if !frames.is_empty() {
-            open_rows = label_frames(ctx, name, &frames, policies, &scene.actions, seed)?;
+            open_rows = ctx
+                .pool
+                .install(|| label_frames(name, &frames, policies, &scene.actions, seed))?;
         }
     }
 

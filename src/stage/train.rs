@@ -235,10 +235,14 @@ fn train_dqn(
             dqn
         }
     };
-    if cfg.demonstrations.is_some() {
-        let n = dqn.load_demonstrations(train_rows()?).map_err(&ae)?;
-        // The gradient steps below ask for the same large blocks step after step.
-        let _reuse = crate::memory::ReuseLargeBlocks::start();
+    let demonstrations = match cfg.demonstrations {
+        Some(_) => Some(dqn.load_demonstrations(train_rows()?).map_err(&ae)?),
+        None => None,
+    };
+    // From here on, data is read only for checkpoints: the gradient steps (pre-training and
+    // online) ask for the same large blocks step after step (`memory::HugePageAlloc`).
+    let _reuse = crate::memory::ReuseLargeBlocks::start();
+    if let Some(n) = demonstrations {
         progress.note(&format!(
             "{n} demonstrations from the render stage's train split (DQfD margin loss)"
         ));
@@ -263,9 +267,6 @@ fn train_dqn(
             ));
         }
     }
-    // From here on, data is read only for checkpoints: the training steps' large blocks are
-    // worth keeping for the next step (`memory::HugePageAlloc`).
-    let _reuse = crate::memory::ReuseLargeBlocks::start();
     while dqn.counters.episodes_done < cfg.episodes {
         let first = dqn.counters.episodes_done;
         let round: Vec<u32> = (first..(first + cfg.episodes_per_round).min(cfg.episodes)).collect();
