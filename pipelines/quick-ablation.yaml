@@ -1,15 +1,20 @@
-# The learner ablation of the quick preset (measured 2026-12-18, fp32: no winner, every cell
-# within 0.004 of 0.943 strict accuracy): pipelines/quick.yaml as it was before its DQfD
-# pre-training steps were added (pretrain_steps 0 here), with the share of each DQN
-# mini-batch drawn from the DQfD demonstrations (a quarter, as in quick.yaml, or half) crossed
-# with its model selection (the last weights, or those of the best val evaluation).
+# The learner ablation of the quick preset: pipelines/quick.yaml (DQfD with 500 pre-training
+# steps) with a dueling head (network.dueling, Wang et al. 2016) crossed with advantage
+# learning (advantage_learning: alpha, Bellemare et al. 2016), both widening or isolating the
+# small differences between the actions' values. The supervised and tabular stages are the
+# same in every variant and made once.
+#
+# An earlier ablation (2026-12-18, fp32, without pre-training): the share of each mini-batch
+# drawn from the demonstrations (a quarter or half) crossed with the model selection (last or
+# best val) found no winner, every cell within 0.004 of 0.943 closed-loop strict accuracy.
+#
 # `fovea run pipelines/quick-ablation.yaml` prints the table of the four variants and writes
 # reports/quick-ablation/matrix.csv; each variant's report is in reports/quick-ablation-*/.
 name: quick-ablation
 seed: 7
 matrix:
-  stages.dqn.demonstrations.share: [0.25, 0.5]
-  stages.dqn.model_selection: [last, best_val]
+  stages.dqn.network.dueling: [false, true]
+  stages.dqn.advantage_learning: [0.0, 0.9]
 threads: 2
 stages:
   simulate:
@@ -74,9 +79,9 @@ stages:
     exploration: {initial: 1.0, final: 0.05, fraction: 0.3}   # Eq. 9, SB3-like
     lost_marker_penalty_mm: 10.0
     # DQfD (Hester et al. 2018): the render train split's transitions as demonstrations, a
-    # quarter of every mini-batch, and a margin loss that makes the oracle's action win by
-    # 0.1 mm; lifted closed-loop accuracy from 0.833 to 0.933 at 40 episodes.
-    demonstrations: {share: 0.25, margin_mm: 0.1, weight: 1.0}
+    # quarter of every mini-batch, a margin loss that makes the oracle's action win by 0.1 mm,
+    # and 500 gradient steps on them alone first; see the header for what each part did.
+    demonstrations: {share: 0.25, margin_mm: 0.1, weight: 1.0, pretrain_steps: 500}
     eval_every: 20
     eval_frames: 512
     checkpoint_every: 40

@@ -143,6 +143,7 @@ pub fn run(
             gamma: 0.99,
             loss: TdLoss::Huber,
             double_dqn: false,
+            advantage_learning: 0.0,
             // The reference step (torch_reference.py) does not clip.
             max_grad_norm: None,
             expert: Vec::new(),

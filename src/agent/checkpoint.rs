@@ -391,6 +391,7 @@ mod tests {
             actions: 4,
             dropout: 0.0,
             precision: Default::default(),
+            dueling: false,
         }
     }
 

@@ -465,6 +465,7 @@ impl<'c> Dqn<'c> {
             gamma: self.cfg.gamma as f32,
             loss: self.loss,
             double_dqn: self.cfg.double_dqn,
+            advantage_learning: self.cfg.advantage_learning as f32,
             max_grad_norm: Some(self.cfg.max_grad_norm),
             shaping: self.shaping,
         }
@@ -478,6 +479,7 @@ pub(crate) struct BatchRule {
     pub gamma: f32,
     pub loss: TdLoss,
     pub double_dqn: bool,
+    pub advantage_learning: f32,
     pub max_grad_norm: Option<f64>,
     pub shaping: Shaping,
 }
@@ -494,6 +496,7 @@ impl BatchRule {
             gamma: self.gamma,
             loss: self.loss,
             double_dqn: self.double_dqn,
+            advantage_learning: self.advantage_learning,
             max_grad_norm: self.max_grad_norm,
             expert: Vec::new(),
             margin: None,
@@ -667,6 +670,7 @@ mod tests {
             actions: 4,
             dropout: 0.0,
             precision: crate::nn::Precision::Fp32,
+            dueling: false,
         };
         let weights = |n: &QNet| -> Vec<f32> {
             n.params()[0]
@@ -723,6 +727,7 @@ mod tests {
             actions: 4,
             dropout: 0.0,
             precision: crate::nn::Precision::Fp32,
+            dueling: false,
         };
         let mut online = QNet::new(cfg.clone(), 1).unwrap();
         let target = QNet::new(cfg.clone(), 2).unwrap();
@@ -752,6 +757,7 @@ mod tests {
             gamma: 0.9,
             loss: TdLoss::Huber,
             double_dqn: true,
+            advantage_learning: 0.0,
             max_grad_norm: None,
             shaping: Shaping { penalty_mm: 10.0 },
         };

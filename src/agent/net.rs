@@ -61,6 +61,13 @@ pub struct NetConfig {
     /// never resumed in the other precision.
     #[serde(default)]
     pub precision: Precision,
+    /// A dueling head (Wang et al. 2016): the output layer gives one advantage per action and
+    /// a state value `V`, and `Q = V + A - mean(A)`. The state's value, which dominates Q and
+    /// changes little between neighbouring frames, gets a stream of its own, so the advantages
+    /// (micrometres apart near the centre) are learnt from every transition. Off: the paper's
+    /// linear head.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub dueling: bool,
 }
 
 impl NetConfig {
@@ -78,6 +85,7 @@ impl NetConfig {
             actions,
             dropout: cfg.network.dropout,
             precision: resolve_precision(cfg.network.precision),
+            dueling: cfg.network.dueling,
         }
     }
 
@@ -90,6 +98,7 @@ impl NetConfig {
             actions,
             dropout: 0.5,
             precision: Precision::Fp32,
+            dueling: false,
         }
     }
 
@@ -147,6 +156,12 @@ impl NetConfig {
         (0..k).fold(self.resolution, |s, _| s / 2)
     }
 
+    /// Width of the output layer: one value per action, and the state value with a dueling
+    /// head.
+    fn head_width(&self) -> usize {
+        self.actions + usize::from(self.dueling)
+    }
+
     /// Length of the flattened features fed to the first dense layer.
     pub(crate) fn flat_features(&self) -> usize {
         let s = self.side_after(3);
@@ -190,7 +205,7 @@ impl NetConfig {
         out.push(LayerInfo::new(
             "output",
             vec![self.actions],
-            fin * self.actions + self.actions,
+            fin * self.head_width() + self.head_width(),
         ));
         out
     }
@@ -218,7 +233,7 @@ impl NetConfig {
             cin = c;
         }
         let mut fin = self.flat_features();
-        let outs = [self.dense[0], self.dense[1], self.actions];
+        let outs = [self.dense[0], self.dense[1], self.head_width()];
         for (k, &f) in outs.iter().enumerate() {
             let name = if k < 2 {
                 format!("dense{}", k + 1)
@@ -294,6 +309,8 @@ pub(crate) struct Batch<'a> {
     pub loss: TdLoss,
     /// Double DQN: the online network picks the next action, the target network values it.
     pub double_dqn: bool,
+    /// Advantage learning's `alpha` (0: plain Q-learning); see [`advantage_learning`].
+    pub advantage_learning: f32,
     /// Rescale the whole gradient to at most this global L2 norm before the Adam update
     /// (`torch.nn.utils.clip_grad_norm_`); `None` leaves it as it is.
     pub max_grad_norm: Option<f64>,
@@ -515,6 +532,9 @@ impl QNet {
                 h = h.mul(mask)?;
             }
         }
+        if self.cfg.dueling {
+            h = dueling_q(&h, self.cfg.actions)?;
+        }
         Ok(h)
     }
 
@@ -689,14 +709,25 @@ impl QNet {
         } else {
             q_next.clone()
         };
-        Ok(td_targets(
+        let mut y = td_targets(
             &q_next,
             &chooser,
             self.cfg.actions,
             &batch.rewards,
             &batch.dones,
             batch.gamma,
-        ))
+        );
+        if batch.advantage_learning != 0.0 {
+            let q_state = target.q_flat(&batch.states)?;
+            advantage_learning(
+                &mut y,
+                &q_state,
+                self.cfg.actions,
+                &batch.actions,
+                batch.advantage_learning,
+            );
+        }
+        Ok(y)
     }
 
     /// The mean TD loss of `batch` in eval mode (no dropout, no update): what
@@ -992,6 +1023,36 @@ pub(crate) fn td_targets(
             r as f64 + gamma as f64 * bootstrap
         })
         .collect()
+}
+
+/// The dueling head's Q-values (Wang et al. 2016, Eq. 9): `head` is `[N, actions + 1]`, the
+/// advantages then the state value; `Q = V + A - mean_a(A)`. Subtracting the mean makes V and
+/// A identifiable (any constant could move between them otherwise).
+pub(crate) fn dueling_q(head: &Tensor, actions: usize) -> Result<Tensor> {
+    let adv = head.narrow(1, 0, actions)?;
+    let value = head.narrow(1, actions, 1)?;
+    Ok(adv
+        .broadcast_sub(&adv.mean_keepdim(1)?)?
+        .broadcast_add(&value)?)
+}
+
+/// Advantage learning (Bellemare et al. 2016, Eq. 6): lowers each TD target `y[i]` by
+/// `alpha * (max_b q_state[i, b] - q_state[i, a_i])`, `q_state` being the target network's values
+/// of the transition's own state and `a_i` its action. The greedy action's target is unchanged;
+/// every other action's falls by `alpha` times its current gap, so the learnt gaps grow by up to
+/// `1 / (1 - alpha)` while the greedy action's value (and so the policy's) stays Q-learning's.
+pub(crate) fn advantage_learning(
+    y: &mut [f64],
+    q_state: &[f32],
+    actions: usize,
+    taken: &[usize],
+    alpha: f32,
+) {
+    for (i, (y, &a)) in y.iter_mut().zip(taken).enumerate() {
+        let row = &q_state[i * actions..(i + 1) * actions];
+        let gap = row[argmax(row)] as f64 - row[a] as f64;
+        *y -= alpha as f64 * gap;
+    }
 }
 
 /// Index of the first maximum (NaN never wins).

@@ -153,6 +153,7 @@ mod tests {
             actions: 2,
             dropout: 0.0,
             precision: crate::nn::Precision::Fp32,
+            dueling: false,
         };
         let set = |n: usize, offset: u64| {
             let mut rng = episode_rng(9, "supervised-test", offset);

@@ -2,7 +2,7 @@
 //! stock-candle reference, finite-difference gradients in f64, the training step, target
 //! updates and checkpoints. All nets but the 128x128 shape check are tiny.
 
-use super::net::td_targets;
+use super::net::{advantage_learning, td_targets};
 use super::*;
 use candle_core::{DType, Device, Tensor};
 use rand::Rng;
@@ -30,6 +30,7 @@ fn tiny(resolution: usize) -> NetConfig {
         actions: 3,
         dropout: 0.5,
         precision: Default::default(),
+        dueling: false,
     }
 }
 
@@ -163,6 +164,36 @@ fn paper_network_matches_table_1() {
 }
 
 #[test]
+fn a_dueling_head_adds_the_state_value_output_and_centres_the_advantages() {
+    let cfg = NetConfig {
+        dueling: true,
+        ..NetConfig::paper(4)
+    };
+    // One more output (the state value) on the 128-wide last hidden layer.
+    assert_eq!(cfg.param_count(), 8_515_524 + 128 + 1);
+    assert_eq!(cfg.layers().last().unwrap().params, 516 + 129);
+    let head = Tensor::from_vec(
+        vec![
+            1.0f32, 2.0, 3.0, 6.0, 10.0, /* */ 0.0, 0.0, 0.0, 4.0, -1.0,
+        ],
+        (2, 5),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let q = values(&super::net::dueling_q(&head, 4).unwrap());
+    // Row 1: mean advantage 3, value 10; row 2: mean 1, value -1.
+    assert_eq!(q, vec![8.0, 9.0, 10.0, 13.0, -2.0, -2.0, -2.0, 2.0]);
+    let tiny_dueling = NetConfig {
+        dueling: true,
+        ..tiny(8)
+    };
+    let net = QNet::new(tiny_dueling.clone(), 1).unwrap();
+    let q = net.q_values(&refs(&frames(&tiny_dueling, 2, 3))).unwrap();
+    assert_eq!(q.len(), 2);
+    assert_eq!(q[0].len(), 3);
+}
+
+#[test]
 fn presets_keep_the_shape() {
     let p64 = NetConfig::preset64(4);
     assert_eq!(p64.param_count(), 2_224_068); // torch_reference.py --resolution 64
@@ -282,6 +313,7 @@ fn f32_kernels_match_the_candle_reference() {
         actions: 3,
         dropout: 0.5,
         precision: Default::default(),
+        dueling: false,
     };
     check_against_reference(&cfg, DType::F32, 9, 2e-4);
     check_against_reference(&cfg, DType::F32, 1, 2e-4);
@@ -297,7 +329,18 @@ fn f32_kernels_match_the_candle_reference() {
 /// respect to every parameter, in f64, against the analytic gradient.
 #[test]
 fn whole_network_gradient_matches_finite_differences() {
-    let cfg = tiny(10);
+    gradient_matches_finite_differences(tiny(10));
+}
+
+#[test]
+fn dueling_network_gradient_matches_finite_differences() {
+    gradient_matches_finite_differences(NetConfig {
+        dueling: true,
+        ..tiny(10)
+    });
+}
+
+fn gradient_matches_finite_differences(cfg: NetConfig) {
     let net = QNet::with_dtype(cfg.clone(), 3, DType::F64).unwrap();
     let f = frames(&cfg, 3, 2);
     let x = net.frames_tensor(&refs(&f)).unwrap();
@@ -372,6 +415,7 @@ fn batch<'a>(states: &'a [Vec<u8>], next: &'a [Vec<u8>], actions: usize) -> Batc
         gamma: 0.9,
         loss: TdLoss::Huber,
         double_dqn: false,
+        advantage_learning: 0.0,
         max_grad_norm: None,
         expert: Vec::new(),
         margin: None,
@@ -517,6 +561,61 @@ fn td_targets_bootstrap_unless_terminated() {
     assert_eq!(dqn, vec![1.0 + 0.5 * 5.0, -1.0 + 0.5 * 4.0]);
     let double = td_targets(&q_next, &online, 3, &r, &[false, true], 0.5);
     assert_eq!(double, vec![1.0 + 0.5 * 1.0, -1.0]);
+}
+
+#[test]
+fn advantage_learning_lowers_the_targets_of_non_greedy_actions_by_alpha_times_their_gap() {
+    let q_state = [1.0, 5.0, 2.0, /* */ 3.0, 0.0, 4.0];
+    let mut y = vec![10.0, 10.0];
+    // The first transition took its state's greedy action: unchanged.
+    advantage_learning(&mut y, &q_state, 3, &[1, 1], 0.5);
+    assert_eq!(y, vec![10.0, 10.0 - 0.5 * (4.0 - 0.0)]);
+    let mut z = vec![10.0, 10.0];
+    advantage_learning(&mut z, &q_state, 3, &[0, 2], 0.0);
+    assert_eq!(z, vec![10.0, 10.0]);
+}
+
+#[test]
+fn advantage_learning_reaches_the_trained_and_the_logged_loss() {
+    let cfg = tiny(8);
+    let s = frames(&cfg, 6, 40);
+    let ns = frames(&cfg, 6, 41);
+    let plain = batch(&s, &ns, cfg.actions);
+    let mut al = plain.clone();
+    al.advantage_learning = 0.9;
+    al.loss = TdLoss::Mse;
+    let online = QNet::new(cfg.clone(), 1).unwrap();
+    let target = QNet::new(cfg.clone(), 2).unwrap();
+    // The logged loss recomputed by hand from the plain targets and the target network's gaps.
+    let flat = |net: &QNet, f: &[Vec<u8>]| -> Vec<f32> { net.q_values(&refs(f)).unwrap().concat() };
+    let q_next = flat(&target, &ns);
+    let mut y = td_targets(&q_next, &q_next, 3, &al.rewards, &al.dones, al.gamma);
+    let q_state = flat(&target, &s);
+    advantage_learning(&mut y, &q_state, 3, &al.actions, 0.9);
+    let q = flat(&online, &s);
+    let want = y
+        .iter()
+        .zip(&al.actions)
+        .enumerate()
+        .map(|(i, (y, &a))| (q[i * 3 + a] as f64 - y).powi(2))
+        .sum::<f64>()
+        / 6.0;
+    let got = online.td_loss(&target, &al).unwrap();
+    assert!((got - want).abs() < 1e-5 * want.max(1.0), "{got} vs {want}");
+    let mut mse = plain.clone();
+    mse.loss = TdLoss::Mse;
+    assert_ne!(online.td_loss(&target, &mse).unwrap(), got);
+    // The training step uses the same targets: from the same weights and dropout draws, its
+    // loss differs from the plain step's.
+    let mut a = online.duplicate().unwrap();
+    let mut b = online.duplicate().unwrap();
+    let mut oa = a.adam(AdamConfig::default()).unwrap();
+    let mut ob = b.adam(AdamConfig::default()).unwrap();
+    let mut ra = crate::rng::episode_rng(1, "agent-test-train", 0);
+    let mut rb = crate::rng::episode_rng(1, "agent-test-train", 0);
+    let la = a.train_step(&target, &al, &mut oa, &mut ra).unwrap().loss;
+    let lb = b.train_step(&target, &mse, &mut ob, &mut rb).unwrap().loss;
+    assert!(la.is_finite() && la != lb);
 }
 
 #[test]
@@ -676,6 +775,7 @@ fn bf16_network_matches_fp32_within_bf16_tolerance() {
         actions: 4,
         dropout: 0.0,
         precision: crate::nn::Precision::Fp32,
+        dueling: false,
     };
     let cfg16 = NetConfig {
         precision: crate::nn::Precision::Bf16,

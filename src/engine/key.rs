@@ -51,8 +51,9 @@ pub(crate) fn expected(
 ) -> Expected {
     let config = pipeline.stage(stage);
     let kind = config.map(|c| c.kind().name()).unwrap_or("").to_string();
-    let params =
+    let mut params =
         serde_json::to_value(config.map(crate::stage::resolved_config)).unwrap_or(Value::Null);
+    crate::pipeline::config::drop_options_left_off(&mut params);
     let seed = pipeline.config.seed;
     let fovea_version = env!("CARGO_PKG_VERSION").to_string();
     let mut h = blake3::Hasher::new();
@@ -192,6 +193,34 @@ mod tests {
         let other = if here == "bf16" { "fp32" } else { "bf16" };
         assert_eq!(key(&base), key(&with(here)), "auto is keyed as {here}");
         assert_ne!(key(&base), key(&with(other)));
+    }
+
+    #[test]
+    fn learner_options_added_later_are_keyed_only_when_set() {
+        use crate::pipeline::overrides::{apply, Setting};
+        let quick = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/quick.yaml");
+        let base = crate::pipeline::load(&quick).unwrap();
+        let with = |s: &[&str]| {
+            let s: Vec<Setting> = s.iter().map(|s| Setting::parse(s).unwrap()).collect();
+            apply(&base, &s).unwrap()
+        };
+        let key = |p: &Pipeline| expected(p, "dqn", BTreeMap::new());
+        let off = with(&[
+            "stages.dqn.advantage_learning=0",
+            "stages.dqn.network.dueling=false",
+        ]);
+        assert_eq!(key(&base).key, key(&off).key);
+        let params = key(&base).params;
+        assert!(params.get("advantage_learning").is_none(), "{params}");
+        assert!(params["network"].get("dueling").is_none(), "{params}");
+        for set in [
+            "stages.dqn.advantage_learning=0.5",
+            "stages.dqn.network.dueling=true",
+        ] {
+            let on = key(&with(&[set]));
+            assert_ne!(key(&base).key, on.key, "{set}");
+            assert!(key_change(&entry(&key(&base)), &on, "dqn").is_some());
+        }
     }
 
     fn pipeline(lr: &str) -> Pipeline {

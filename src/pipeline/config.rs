@@ -446,6 +446,13 @@ pub struct TrainConfig {
     /// Double DQN: the online network picks the next action, the target network values it.
     #[serde(default)]
     pub double_dqn: bool,
+    /// Advantage learning (Bellemare et al. 2016, "Increasing the action gap"): every TD target
+    /// is lowered by `alpha * (max_b Q_target(s, b) - Q_target(s, a))`, which leaves the best
+    /// action's target as it is and lowers the others', widening the gap between the greedy
+    /// action and the rest (the moves near the centre differ by micrometres). `alpha` in
+    /// [0, 1); 0, the default, is plain Q-learning. DQN only.
+    #[serde(default)]
+    pub advantage_learning: f64,
     #[serde(default)]
     pub loss: LossKind,
     /// Gradient-norm clipping: each update's gradient is rescaled to at most this global L2
@@ -491,6 +498,29 @@ pub struct TrainConfig {
     pub checkpoint_every: u32,
     #[serde(default)]
     pub tabular: TabularConfig,
+}
+
+/// Removes from a stage's serialised parameters (`serde_json`, as the engine keys them) the
+/// train options added after stage keys were first recorded, while each has the value that
+/// behaves exactly as before it existed: `advantage_learning: 0` and `network.dueling: false`.
+/// Adding an option thus left every stage made before it, and every committed lock file, up to
+/// date; set, it is keyed like any other parameter. A new option with such an off value is
+/// listed here.
+pub(crate) fn drop_options_left_off(params: &mut serde_json::Value) {
+    let Some(m) = params.as_object_mut() else {
+        return;
+    };
+    if m.get("kind").and_then(|k| k.as_str()) != Some("train") {
+        return;
+    }
+    if m.get("advantage_learning").and_then(|v| v.as_f64()) == Some(0.0) {
+        m.remove("advantage_learning");
+    }
+    if let Some(n) = m.get_mut("network").and_then(|n| n.as_object_mut()) {
+        if n.get("dueling") == Some(&serde_json::Value::Bool(false)) {
+            n.remove("dueling");
+        }
+    }
 }
 
 fn d_round() -> u32 {
@@ -722,6 +752,9 @@ pub struct NetworkConfig {
     /// the CPU has AMX-BF16, fp32 otherwise). The engine keys the stage on the resolved value,
     /// which the manifest, the checkpoint and the report record.
     pub precision: Precision,
+    /// A dueling head (Wang et al. 2016): `Q = V + A - mean(A)` from one more output (the state
+    /// value `V`), 129 more parameters on Table 1's network. Off (the default): the paper's head.
+    pub dueling: bool,
 }
 
 /// `network.precision` as written: a concrete precision or `auto`.
@@ -747,6 +780,7 @@ impl Default for NetworkConfig {
             dense: [256, 128],
             dropout: 0.5,
             precision: Precision::Auto,
+            dueling: false,
         }
     }
 }

@@ -332,6 +332,20 @@ pub(super) fn check_model_selection(t: &TrainConfig, base: &FieldPath, out: &mut
     }
 }
 
+/// A train stage's `advantage_learning` on an agent without TD targets (tabular keeps Eq. 10
+/// as the paper states it; supervised has no targets). Its range is a field rule.
+pub(super) fn check_advantage_learning(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
+    if t.agent != AgentKind::Dqn && t.advantage_learning != 0.0 {
+        out.push(Issue::value(
+            base.key("advantage_learning"),
+            format!(
+                "expected no advantage_learning for the {} agent (it changes a DQN's TD targets)",
+                t.agent.name()
+            ),
+        ));
+    }
+}
+
 /// A train stage's `demonstrations` block: shares and weights in range, a DQN agent.
 pub(super) fn check_demonstrations(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
     let Some(d) = &t.demonstrations else {

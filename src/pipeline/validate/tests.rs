@@ -380,6 +380,33 @@ fn model_selection_is_for_a_dqn_only() {
 }
 
 #[test]
+fn advantage_learning_is_in_zero_to_one_and_for_a_dqn_only() {
+    let with =
+        |extra: &str| MINIMAL.replace("    episodes: 3\n", &format!("    episodes: 3\n{extra}"));
+    let (config, map) = parse(&with("    advantage_learning: 0.9\n"));
+    assert_eq!(check(&config, &map), vec![]);
+    for bad in ["1.0", "-0.1"] {
+        let (config, map) = parse(&with(&format!("    advantage_learning: {bad}\n")));
+        let issues = check(&config, &map);
+        assert!(
+            issues
+                .iter()
+                .any(|i| i.path.to_string() == "stages.tr.advantage_learning"),
+            "{bad}: {issues:?}"
+        );
+    }
+    let (config, map) = parse(&with("    agent: tabular\n    advantage_learning: 0.5\n"));
+    let issues = check(&config, &map);
+    assert!(
+        issues
+            .iter()
+            .any(|i| i.path.to_string() == "stages.tr.advantage_learning"
+                && i.message.contains("tabular")),
+        "{issues:?}"
+    );
+}
+
+#[test]
 fn a_description_is_free_text_of_at_most_1000_bytes() {
     let ok = MINIMAL.replace(
         "name: t\n",
