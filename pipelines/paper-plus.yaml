@@ -6,7 +6,8 @@
 # evaluation to the next over its 1000 episodes, and ended at 0.90 closed loop):
 # - DQfD (Hester et al. 2018): the render stage's train split (the oracle's transitions) as
 #   demonstrations, half of every mini-batch, with a large-margin loss that makes the oracle's
-#   action win by 0.1 mm, and 1000 gradient steps on them alone before the first episode.
+#   action win by 0.1 mm, weighted 3 beside the TD loss, and 2000 gradient steps on them alone
+#   before the first episode (about 18 passes over them).
 # - Double DQN, and a learning rate of 3e-4 (the supervised stage's, which reached 97.5% val
 #   accuracy in 7 epochs) that decays linearly to a fifth of that by the last episode.
 # - Exploration from epsilon 0.5, not 1.0: the pre-trained network already acts sensibly.
@@ -20,10 +21,14 @@
 # accuracy, the model-selection rule above (512 val frames: one standard error is ~0.9 points):
 # - learning rate 1e-4, evaluations every 20 episodes (2026-12-18): best val 95.5%;
 # - the same with a 0.2 mm margin, every 10 episodes (2026-12-21): best val 95.9%;
-# - this file, learning rate 3e-4 (2026-12-21): best val 96.3%, after 60 episodes. Train stage
-#   2,150 s while sharing the cores with builds and tests (pre-training ~19 min of it), evaluate
-#   55 s, the supervised stage 1,882 s (2026-12-18, sharing the cores); simulate and render
-#   under 10 s.
+# - learning rate 3e-4 (2026-12-21): best val 96.3%, after 60 episodes (train stage 2,150 s);
+# - this file, the margin loss weighted 3 (was 1) and 2000 pre-training steps (was 1000)
+#   (2026-12-22): 96.3% after pre-training alone, best val 97.3% after 70 episodes. Train stage
+#   5,736 s while sharing the 2 cores with two other trainings and builds (its pre-training
+#   ran at 0.89 steps/s beside one build, 0.65 beside a second training), evaluate 60 s, the
+#   supervised stage 1,882 s (2026-12-18, sharing the cores); simulate and render under 10 s.
+# - A fifth variant, the margin loss weighted 10, was stopped unfinished once this one had
+#   been chosen; it is not a result.
 name: paper-plus
 description: "The paper's configuration (the same scenes, frames, Table 1 network and evaluation) with a better learner than the paper's: DQfD demonstrations with pre-training, Double DQN and best-val model selection. Not the paper's recipe."
 seed: 2024
@@ -61,7 +66,7 @@ stages:
     loss: huber
     lost_marker_penalty_mm: auto
     exploration: {initial: 0.5, final: 0.05, fraction: 0.3}
-    demonstrations: {share: 0.5, margin_mm: 0.1, weight: 1.0, pretrain_steps: 1000}
+    demonstrations: {share: 0.5, margin_mm: 0.1, weight: 3.0, pretrain_steps: 2000}
     model_selection: best_val
     eval_every: 10
     eval_frames: 512
