@@ -4,6 +4,19 @@
 # small differences between the actions' values. The supervised and tabular stages are the
 # same in every variant and made once.
 #
+# Measured 2026-12-22 (seed 7, fp32, 2 cores shared with a paper-plus training): DQN closed-loop
+# strict accuracy on the 12 test scenes [95% episode-bootstrap interval], near-optimal
+# (10 um), open loop on the render test split, greedy val accuracy of the model (the last
+# weights), centring error / the oracle's (none lost a marker):
+#   alpha 0,   linear head:  0.954 [0.929, 0.972]  0.979  0.950  val 0.951  0.996
+#   alpha 0,   dueling:      0.961 [0.939, 0.978]  0.979  0.955  val 0.951  0.989
+#   alpha 0.9, linear head:  0.954 [0.936, 0.971]  0.974  0.959  val 0.949  1.010
+#   alpha 0.9, dueling:      0.944 [0.925, 0.961]  0.971  0.958  val 0.941  0.982
+# (supervised 0.964 closed loop, 0.962 open loop). The first row is quick.yaml, and equals its
+# published result. The differences (at most 0.017) lie inside each variant's interval, and
+# the val accuracy that would choose between them does not separate them either, so
+# quick.yaml keeps its linear head and plain targets.
+#
 # An earlier ablation (2026-12-18, fp32, without pre-training): the share of each mini-batch
 # drawn from the demonstrations (a quarter or half) crossed with the model selection (last or
 # best val) found no winner, every cell within 0.004 of 0.943 closed-loop strict accuracy.
