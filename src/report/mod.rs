@@ -89,42 +89,50 @@ pub(crate) struct Built {
     pub figures: usize,
 }
 
-/// The headline numbers of the shown policy.
+/// The headline numbers of the shown policy, each as `what: value`. The regret is shown in
+/// micrometres: a good policy's is a fraction of a micrometre, which three decimals of a
+/// millimetre would show as 0.000.
 fn at_a_glance(raw: &Json, policy: &str) -> Vec<String> {
     let flat = metrics::flatten(raw);
     let ints = metrics::integer_keys(raw);
     let full = |k: &str| format!("policies.{policy}.{k}");
     let mut out = Vec::new();
-    for (key, what) in [
+    for (key, what, scale) in [
         (
             "classification.accuracy",
             "accuracy against the oracle label",
+            1.0,
         ),
         (
             "classification_near_optimal.accuracy",
             "accuracy with near-optimal moves counted correct",
+            1.0,
         ),
-        ("classification.f1_macro", "macro F1"),
-        ("classification.auc_macro", "macro AUC"),
+        ("classification.f1_macro", "macro F1", 1.0),
+        ("classification.auc_macro", "macro AUC", 1.0),
         (
             "classification.regret_mm_mean",
-            "mean one-step regret of the chosen moves, mm",
+            "mean one-step regret of the chosen moves, um",
+            1000.0,
         ),
         (
             "control.in_view_fraction",
             "share of steps with the marker in view",
+            1.0,
         ),
         (
             "control.centring_error_mm_budget_mean",
             "mean centring error over the whole step budget, mm",
+            1.0,
         ),
         (
             "control.episodes_lost",
             "test episodes in which the marker was lost",
+            1.0,
         ),
     ] {
         if let Some(v) = flat.get(&full(key)).copied().flatten() {
-            let shown = metrics::show_as(Some(v), ints.contains(&full(key)));
+            let shown = metrics::show_as(Some(v * scale), ints.contains(&full(key)));
             out.push(format!("{what}: {shown}"));
         }
     }
@@ -315,4 +323,27 @@ pub(crate) fn write_files(built: &Built, dir: &Path) -> Result<(), ReportError> 
         std::fs::write(&path, bytes).map_err(|e| ReportError::io(&path, e))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod glance_tests {
+    use super::*;
+
+    #[test]
+    fn the_glance_shows_the_regret_in_micrometres_and_counts_as_integers() {
+        let raw = serde_json::json!({
+            "policies": {"dqn": {
+                "classification": {"accuracy": 0.973, "regret_mm_mean": 0.0003},
+                "control": {"episodes_lost": 0},
+            }}
+        });
+        assert_eq!(
+            at_a_glance(&raw, "dqn"),
+            vec![
+                "accuracy against the oracle label: 0.973",
+                "mean one-step regret of the chosen moves, um: 0.300",
+                "test episodes in which the marker was lost: 0",
+            ]
+        );
+    }
 }
