@@ -2,9 +2,10 @@
 //! final figures each of its stages measured.
 //!
 //! A stage's figures are read from the summary files it wrote, whatever its kind:
-//! `metrics.json` (a flat object; its numbers are taken), `eval.csv` and `metrics.csv` (for
-//! each combination of the text columns, such as `split`, the last row's numbers, `episode`
-//! and `step` left out). Nothing is computed here: every number is one a stage wrote.
+//! `metrics.json` (its top-level numbers, and an evaluate stage's headline figures of each
+//! policy, [`HEADLINE`]), `eval.csv` and `metrics.csv` (for each combination of the text
+//! columns, such as `split`, the last row's numbers, `episode` and `step` left out). Nothing is
+//! computed here: every number is one a stage wrote.
 
 use crate::dataset::csv::{CsvTable, CsvWriter};
 use crate::pipeline::overrides::{flow, Variant};
@@ -16,6 +17,49 @@ const SUMMARY_FILES: [&str; 3] = ["metrics.json", "eval.csv", "metrics.csv"];
 
 /// Columns that count rows rather than measure anything.
 const INDEX_COLUMNS: [&str; 3] = ["episode", "step", "round"];
+
+/// An evaluate stage's figures per policy that a sweep is usually run to compare: column
+/// `<stage>.<policy>.<name>` is `policies.<policy>.<path>` of its `metrics.json` (or, for the
+/// open-loop one, `open_loop.<policy>.<path>`).
+const HEADLINE: [(&str, &str, &[&str]); 6] = [
+    ("accuracy", "policies", &["classification", "accuracy"]),
+    ("f1_macro", "policies", &["classification", "f1_macro"]),
+    (
+        "near_optimal_accuracy",
+        "policies",
+        &["classification_near_optimal", "accuracy"],
+    ),
+    (
+        "centring_error_mm",
+        "policies",
+        &["control", "centring_error_mm_budget_mean"],
+    ),
+    ("episodes_lost", "policies", &["control", "episodes_lost"]),
+    (
+        "open_loop_accuracy",
+        "open_loop",
+        &["classification", "accuracy"],
+    ),
+];
+
+/// [`HEADLINE`]'s figures of every policy in an evaluate stage's `metrics.json` object `m`.
+fn headline_figures(
+    stage: &str,
+    m: &serde_json::Map<String, serde_json::Value>,
+    out: &mut BTreeMap<String, String>,
+) {
+    for (name, block, path) in HEADLINE {
+        let Some(serde_json::Value::Object(policies)) = m.get(block) else {
+            continue;
+        };
+        for (policy, v) in policies {
+            let leaf = path.iter().try_fold(v, |v, k| v.get(k));
+            if let Some(x) = leaf.filter(|x| x.is_number()) {
+                out.insert(format!("{stage}.{policy}.{name}"), x.to_string());
+            }
+        }
+    }
+}
 
 /// The table: header and rows of cells.
 #[derive(Debug, Clone, PartialEq)]
@@ -33,6 +77,7 @@ pub(crate) fn stage_figures(stage: &str, dir: &Path) -> BTreeMap<String, String>
         };
         if file.ends_with(".json") {
             if let Ok(serde_json::Value::Object(m)) = serde_json::from_str(&text) {
+                headline_figures(stage, &m, &mut out);
                 for (k, v) in m {
                     if v.is_number() {
                         out.insert(format!("{stage}.{k}"), v.to_string());
@@ -173,6 +218,41 @@ impl Table {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_evaluate_stage_gives_each_policys_headline_figures() {
+        let m = serde_json::json!({
+            "seed": 7,
+            "policies": {
+                "dqn": {
+                    "classification": {"accuracy": 0.95, "f1_macro": 0.94},
+                    "classification_near_optimal": {"accuracy": 0.98},
+                    "control": {"centring_error_mm_budget_mean": 0.27, "episodes_lost": 0},
+                },
+                "servo": {"classification": {"accuracy": 0.7}},
+            },
+            "open_loop": {"dqn": {"classification": {"accuracy": 0.93}}},
+        });
+        let dir = std::env::temp_dir().join(format!("fovea-table-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("metrics.json"), m.to_string()).unwrap();
+        let out = stage_figures("evaluate", &dir);
+        std::fs::remove_dir_all(&dir).unwrap();
+        let want: BTreeMap<String, String> = [
+            ("evaluate.dqn.accuracy", "0.95"),
+            ("evaluate.dqn.centring_error_mm", "0.27"),
+            ("evaluate.dqn.episodes_lost", "0"),
+            ("evaluate.dqn.f1_macro", "0.94"),
+            ("evaluate.dqn.near_optimal_accuracy", "0.98"),
+            ("evaluate.dqn.open_loop_accuracy", "0.93"),
+            ("evaluate.seed", "7"),
+            ("evaluate.servo.accuracy", "0.7"),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+        assert_eq!(out, want);
+    }
 
     #[test]
     fn takes_the_last_row_per_text_group() {
