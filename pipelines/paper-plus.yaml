@@ -27,8 +27,10 @@
 #   5,736 s while sharing the 2 cores with two other trainings and builds (its pre-training
 #   ran at 0.89 steps/s beside one build, 0.65 beside a second training), evaluate 60 s, the
 #   supervised stage 1,882 s (2026-12-18, sharing the cores); simulate and render under 10 s.
-# - A fifth variant, the margin loss weighted 10, was stopped unfinished once this one had
-#   been chosen; it is not a result.
+# - A fifth variant, the margin loss weighted 10, started beside this one, was stopped
+#   unfinished (400 of 2000 pre-training steps) when this one's run had finished and its test
+#   figures met the goals: the search stopped on a test result, though the choice between the
+#   finished variants is by val. It is not a result.
 name: paper-plus
 description: "The paper's configuration (the same scenes, frames, Table 1 network and evaluation) with a better learner than the paper's: DQfD demonstrations with pre-training, Double DQN and best-val model selection. Not the paper's recipe."
 seed: 2024
