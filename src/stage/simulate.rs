@@ -11,6 +11,7 @@ use crate::progress::Progress;
 use crate::scene::behaviour::record_episode;
 use crate::scene::ActionSet;
 use rayon::prelude::*;
+use std::collections::btree_map::{BTreeMap, Entry};
 
 /// Episodes rolled out per parallel chunk, per worker thread: memory holds one chunk's states.
 const EPISODES_PER_CHUNK_PER_THREAD: usize = 16;
@@ -30,7 +31,7 @@ pub(crate) fn run(
     // One writer per split, opened at its first episode; episodes are rolled out in parallel a
     // chunk at a time and written in episode order, so the files do not depend on the thread
     // count (each episode's randomness comes from the pipeline seed and its index).
-    let mut writers: Vec<Option<StateWriter>> = Split::ALL.iter().map(|_| None).collect();
+    let mut writers: BTreeMap<Split, StateWriter> = BTreeMap::new();
     let chunk = (ctx.pipeline.config.threads * EPISODES_PER_CHUNK_PER_THREAD).max(1) as u32;
     let mut rows = 0u64;
     let mut start = range.start;
@@ -50,12 +51,11 @@ pub(crate) fn run(
             let Some(split) = ep.first().map(|r| r.split) else {
                 continue;
             };
-            let slot = Split::ALL.iter().position(|s| *s == split).unwrap_or(0);
-            let w = match &mut writers[slot] {
-                Some(w) => w,
-                empty => {
+            let w = match writers.entry(split) {
+                Entry::Occupied(w) => w.into_mut(),
+                Entry::Vacant(slot) => {
                     let path = dir.file(&format!("{}.parquet", split.name()))?;
-                    empty.insert(StateWriter::create(&path, &meta, WriteOptions::default())?)
+                    slot.insert(StateWriter::create(&path, &meta, WriteOptions::default())?)
                 }
             };
             for r in &ep {
@@ -65,7 +65,7 @@ pub(crate) fn run(
         }
         start = end;
     }
-    for w in writers.into_iter().flatten() {
+    for w in writers.into_values() {
         w.finish()?;
     }
     let wall_s = progress.elapsed_s();

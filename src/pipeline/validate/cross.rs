@@ -318,30 +318,30 @@ pub(super) fn check_memory(
     }
 }
 
-/// A train stage's `model_selection` other than `last` on an agent that has no periodic
-/// evaluation to select from (tabular; supervised always keeps its best val epoch).
-pub(super) fn check_model_selection(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
-    if t.agent != AgentKind::Dqn && !t.model_selection.is_last() {
-        out.push(Issue::value(
-            base.key("model_selection"),
-            format!(
-                "expected no model_selection for the {} agent (it selects a DQN's weights)",
-                t.agent.name()
-            ),
-        ));
+/// A train stage's options that only a DQN uses, set on another agent: `model_selection`
+/// other than `last` (tabular has no periodic evaluation to select from; supervised always
+/// keeps its best val epoch) and `advantage_learning` (tabular keeps Eq. 10 as the paper states
+/// it; supervised has no TD targets). The option's range is a field rule.
+pub(super) fn check_dqn_only(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
+    if t.agent == AgentKind::Dqn {
+        return;
     }
-}
-
-/// A train stage's `advantage_learning` on an agent without TD targets (tabular keeps Eq. 10
-/// as the paper states it; supervised has no targets). Its range is a field rule.
-pub(super) fn check_advantage_learning(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
-    if t.agent != AgentKind::Dqn && t.advantage_learning != 0.0 {
+    let set = [
+        (
+            "model_selection",
+            !t.model_selection.is_last(),
+            "it selects a DQN's weights",
+        ),
+        (
+            "advantage_learning",
+            t.advantage_learning != 0.0,
+            "it changes a DQN's TD targets",
+        ),
+    ];
+    for (key, _, why) in set.into_iter().filter(|o| o.1) {
         out.push(Issue::value(
-            base.key("advantage_learning"),
-            format!(
-                "expected no advantage_learning for the {} agent (it changes a DQN's TD targets)",
-                t.agent.name()
-            ),
+            base.key(key),
+            format!("expected no {key} for the {} agent ({why})", t.agent.name()),
         ));
     }
 }

@@ -356,52 +356,43 @@ fn a_bootstrap_too_large_for_its_episodes_is_rejected_before_any_work() {
     assert_eq!(check(&config, &map), vec![]);
 }
 
+/// The issues of [`MINIMAL`] with `extra` lines added to its train stage `tr`.
+fn train_issues(extra: &str) -> Vec<Issue> {
+    let text = MINIMAL.replace("    episodes: 3\n", &format!("    episodes: 3\n{extra}"));
+    let (config, map) = parse(&text);
+    check(&config, &map)
+}
+
+/// Whether an issue at `path` says `words`.
+fn has_issue(issues: &[Issue], path: &str, words: &str) -> bool {
+    issues
+        .iter()
+        .any(|i| i.path.to_string() == path && i.message.contains(words))
+}
+
 #[test]
 fn model_selection_is_for_a_dqn_only() {
-    let dqn = MINIMAL.replace(
-        "    episodes: 3\n",
-        "    episodes: 3\n    model_selection: best_val\n",
-    );
-    let (config, map) = parse(&dqn);
-    assert_eq!(check(&config, &map), vec![]);
-    let tabular = MINIMAL.replace(
-        "    episodes: 3\n",
-        "    episodes: 3\n    agent: tabular\n    model_selection: best_val\n",
-    );
-    let (config, map) = parse(&tabular);
-    let issues = check(&config, &map);
+    assert_eq!(train_issues("    model_selection: best_val\n"), vec![]);
+    let issues = train_issues("    agent: tabular\n    model_selection: best_val\n");
     assert!(
-        issues
-            .iter()
-            .any(|i| i.path.to_string() == "stages.tr.model_selection"
-                && i.message.contains("tabular")),
+        has_issue(&issues, "stages.tr.model_selection", "tabular"),
         "{issues:?}"
     );
 }
 
 #[test]
 fn advantage_learning_is_in_zero_to_one_and_for_a_dqn_only() {
-    let with =
-        |extra: &str| MINIMAL.replace("    episodes: 3\n", &format!("    episodes: 3\n{extra}"));
-    let (config, map) = parse(&with("    advantage_learning: 0.9\n"));
-    assert_eq!(check(&config, &map), vec![]);
+    assert_eq!(train_issues("    advantage_learning: 0.9\n"), vec![]);
     for bad in ["1.0", "-0.1"] {
-        let (config, map) = parse(&with(&format!("    advantage_learning: {bad}\n")));
-        let issues = check(&config, &map);
+        let issues = train_issues(&format!("    advantage_learning: {bad}\n"));
         assert!(
-            issues
-                .iter()
-                .any(|i| i.path.to_string() == "stages.tr.advantage_learning"),
+            has_issue(&issues, "stages.tr.advantage_learning", ""),
             "{bad}: {issues:?}"
         );
     }
-    let (config, map) = parse(&with("    agent: tabular\n    advantage_learning: 0.5\n"));
-    let issues = check(&config, &map);
+    let issues = train_issues("    agent: tabular\n    advantage_learning: 0.5\n");
     assert!(
-        issues
-            .iter()
-            .any(|i| i.path.to_string() == "stages.tr.advantage_learning"
-                && i.message.contains("tabular")),
+        has_issue(&issues, "stages.tr.advantage_learning", "tabular"),
         "{issues:?}"
     );
 }

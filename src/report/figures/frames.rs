@@ -57,9 +57,8 @@ pub(crate) fn strip(
             }
         }
     }
-    let picks: Vec<usize> = (0..frames.len()).collect();
-    let cols = picks.len().min(PER_ROW) as u32;
-    let rows = picks.len().div_ceil(PER_ROW) as u32;
+    let cols = frames.len().min(PER_ROW) as u32;
+    let rows = frames.len().div_ceil(PER_ROW) as u32;
     let (w, h) = (GAP + cols * (TILE + GAP), GAP + rows * (TILE + BAND + GAP));
     let name = |i: i64| {
         actions
@@ -70,14 +69,13 @@ pub(crate) fn strip(
     let png = plot::canvas(w, h, |root| {
         let err = |e: String| plot::PlotError(e);
         root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-        for (k, &i) in picks.iter().enumerate() {
-            let f = &frames[i];
+        for (k, f) in frames.iter().enumerate() {
             let (x0, y0) = (
                 (GAP + (k % PER_ROW) as u32 * (TILE + GAP)) as i32,
                 (GAP + (k / PER_ROW) as u32 * (TILE + BAND + GAP)) as i32,
             );
             let Some((side, rgb)) = decode(&f.png) else {
-                return Err(err(format!("test frame {i} is not a square RGB PNG")));
+                return Err(err(format!("test frame {k} is not a square RGB PNG")));
             };
             let s = TILE as f64 / side as f64;
             // Nearest-neighbour enlargement, pixel by pixel.
@@ -162,7 +160,7 @@ pub(crate) fn strip(
     Ok(vec![figure(
         "frames_strip.png",
         TITLE,
-        format!("{} frames spread evenly over the render stage's test split, enlarged; yellow: the marker ellipse from the frame's pixel labels; cross: the field-of-view centre; below: the oracle label and the action {who} chose on the frame (open loop; green when it matches the label).", picks.len()),
+        format!("{} frames spread evenly over the render stage's test split, enlarged; yellow: the marker ellipse from the frame's pixel labels; cross: the field-of-view centre; below: the oracle label and the action {who} chose on the frame (open loop; green when it matches the label).", frames.len()),
         png,
     )?])
 }
