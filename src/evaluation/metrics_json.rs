@@ -4,6 +4,9 @@
 
 use super::classification::Classification;
 use super::control::ControlMetrics;
+use super::marker::Localisation;
+use super::servo::Calibration;
+use super::stats::{mean, percentile};
 use serde_json::{json, Map, Value};
 
 /// The sentence defining the label every classification metric compares against.
@@ -57,6 +60,22 @@ pub(crate) const DEFINITIONS: &[(&str, &str)] = &[
     ("paired_differences", "For each learned policy (dqn, tabular) and each baseline (visual_servo, random, oracle): the learned policy's control metric minus the baseline's (difference), and for the centring errors their ratio, each with a 95% paired bootstrap interval: both measured on the same resampled test scenes."),
     ("difference", "A paired difference: the learned policy's metric minus the baseline's, on all test scenes."),
     ("ratio", "A paired ratio: the learned policy's metric divided by the baseline's, on all test scenes."),
+    ("marker_localisation", "Present when a visual_servo policy is evaluated: how well its marker detector (the centre of the ellipse fitted to the marker's rim in the frame's pixels) locates the marker on the render stage's test frames in which the marker is in view, against the exact label (the projected marker centre)."),
+    ("split", "The dataset file a block was measured on."),
+    ("frames_in_view", "Frames of the split with the marker centre imaged inside the field stop: the frames the detector is measured on."),
+    ("located_fraction", "Share of the frames with the marker in view on which the detector found it at all."),
+    ("ellipse_fitted_fraction", "Share of the frames on which it was found whose rim ellipse was fitted (the others fall back to the excess-green centroid)."),
+    ("error_px", "The distance between the detector's estimate (the ellipse centre, or the centroid where no ellipse was fitted) and the exact label, px, over the frames on which it was found: mean, median (p50), 95th percentile (p95, linear interpolation) and max."),
+    ("centroid_error_px", "The same for the plain excess-green centroid of the marker's pixels (the first guess, which the shaft's occlusion of the disc biases), px."),
+    ("p50", "The median (50th percentile, linear interpolation)."),
+    ("p95", "The 95th percentile (linear interpolation)."),
+    ("mean", "The arithmetic mean."),
+    ("max", "The largest value."),
+    ("servo_calibration", "Present when a visual_servo policy is evaluated: the affine map from the located marker's image offset from the image centre (px) to its offset from the field-of-view centre in the retina plane (mm) that the servo's law uses, fitted by least squares on the render stage's train split (never a test frame); null when that split has fewer than 10 usable frames, and the law is then the nominal one (working distance / focal length)."),
+    ("mm_per_px", "The map's linear part: rows x and y (mm), columns u and v (px)."),
+    ("offset_mm", "The map's constant part, mm."),
+    ("calibration_frames", "Frames the map was fitted on: those of the split with the marker in view and located."),
+    ("residual_mm_rms", "Root-mean-square distance between the fitted and the true retina-plane offsets over those frames, mm."),
 ];
 
 /// The definitions as a JSON object.
@@ -108,6 +127,43 @@ pub(crate) fn classification_json(c: &Classification, action_names: &[String]) -
         "confusion": c.confusion,
         "roc": roc,
     })
+}
+
+/// `{mean, p50, p95, max}` of some values (each null when there are none).
+fn summary_json(values: &[f64]) -> Value {
+    json!({
+        "mean": mean(values),
+        "p50": percentile(values, 50.0),
+        "p95": percentile(values, 95.0),
+        "max": values.iter().cloned().reduce(f64::max),
+    })
+}
+
+/// The `marker_localisation` block, measured on `split`.
+pub(crate) fn localisation_json(l: &Localisation, split: &str) -> Value {
+    let share = |a: usize, b: usize| (b > 0).then(|| a as f64 / b as f64);
+    json!({
+        "split": split,
+        "frames_in_view": l.frames,
+        "located_fraction": share(l.located, l.frames),
+        "ellipse_fitted_fraction": share(l.fitted, l.located),
+        "error_px": summary_json(&l.error_px),
+        "centroid_error_px": summary_json(&l.centroid_error_px),
+    })
+}
+
+/// The `servo_calibration` block, fitted on `split`; null without a calibration.
+pub(crate) fn calibration_json(c: Option<&Calibration>, split: &str) -> Value {
+    match c {
+        None => Value::Null,
+        Some(c) => json!({
+            "split": split,
+            "calibration_frames": c.frames,
+            "mm_per_px": c.mm_per_px,
+            "offset_mm": c.offset_mm,
+            "residual_mm_rms": c.residual_mm_rms,
+        }),
+    }
 }
 
 /// A `ci95` map: `{metric key: [low, high] or null}`.
@@ -171,6 +227,19 @@ mod tests {
         let mut keys: Vec<&String> = cj.as_object().unwrap().keys().collect();
         keys.extend(kj.as_object().unwrap().keys());
         keys.extend(cj["per_action"]["a"].as_object().unwrap().keys());
+        let mut l = Localisation::default();
+        l.add(None, [0.0, 0.0]);
+        let lj = localisation_json(&l, "render/test.parquet");
+        keys.extend(lj.as_object().unwrap().keys());
+        keys.extend(lj["error_px"].as_object().unwrap().keys());
+        let samples: Vec<([f64; 2], [f64; 2])> = (0..12)
+            .map(|k| ([(k % 4) as f64, (k / 4) as f64], [0.0, 0.0]))
+            .collect();
+        let cal = Calibration::fit(&samples).unwrap();
+        let calj = calibration_json(Some(&cal), "render/train.parquet");
+        keys.extend(calj.as_object().unwrap().keys());
+        assert_eq!(calibration_json(None, "x"), Value::Null);
+        assert_eq!(lj["error_px"]["mean"], Value::Null);
         for k in keys {
             assert!(defs.get(k).is_some(), "{k} has no definition");
         }

@@ -15,8 +15,9 @@
 //!   `metrics.json` blocks and the definition of every key.
 //! - [`external`]: a policy decided outside fovea (the Python package's callables), and the
 //!   checks that turn its answers into decisions.
-//! - [`servo`]: the classical image-based visual-servoing baseline (marker detection from the
-//!   frame's pixels and the discretised proportional law).
+//! - [`marker`]: locating the marker from a frame's pixels (the centre of its rim's ellipse);
+//!   [`servo`]: the classical image-based visual-servoing baseline's discretised proportional
+//!   law and its calibration.
 //!
 //! Everything here is deterministic given its inputs (the bootstrap given its RNG).
 
@@ -24,6 +25,7 @@ pub(crate) mod blocks;
 pub(crate) mod classification;
 pub(crate) mod control;
 pub(crate) mod external;
+pub(crate) mod marker;
 pub(crate) mod metrics_json;
 pub(crate) mod policy;
 pub(crate) mod predictions;

@@ -9,7 +9,7 @@
 //!   one trained on the labels, fits here unchanged: margins of its outputs.)
 //! - `tabular`: the marker's exact image offset from the labels, binned as in training
 //!   (`agent::tabular`); greedy on its Q-table row; softmax scores, the row's margins.
-//! - `visual_servo`: the frame's pixels (`evaluation::servo`); scores are one-hot on its action.
+//! - `visual_servo`: the frame's pixels (`evaluation::marker`, `evaluation::servo`); scores are one-hot on its action.
 //!   When no marker is detected it repeats its previous action (keeps moving where the marker
 //!   was last seen; `fov_plus_x` before any).
 //! - `random`: nothing; uniformly random actions from a seeded stream; uniform scores.
@@ -21,7 +21,8 @@
 //! the others; 0 everywhere for uniform scores), which rank frames as the scores do.
 
 use super::external::ExternalPolicy;
-use super::servo::{detect_marker, ServoLaw};
+use super::marker::locate_marker;
+use super::servo::ServoLaw;
 use super::{margins, one_hot, softmax, uniform};
 use crate::agent::explore::greedy;
 use crate::agent::tabular::{StateBins, TabularQ};
@@ -38,7 +39,8 @@ pub(crate) enum Agent {
     /// The supervised baseline's network (same shape as the DQN's), greedy on its outputs.
     Supervised(QNet),
     Tabular(TabularQ, StateBins),
-    VisualServo(ServoLaw),
+    /// The servo's law, and the calibration it was built from (None: the nominal law).
+    VisualServo(ServoLaw, Option<super::servo::Calibration>),
     Random,
     Oracle,
     External(std::sync::Arc<dyn ExternalPolicy>),
@@ -51,7 +53,7 @@ impl Agent {
             Agent::Dqn(_) => PolicyKind::Dqn.name(),
             Agent::Supervised(_) => PolicyKind::Supervised.name(),
             Agent::Tabular(..) => PolicyKind::Tabular.name(),
-            Agent::VisualServo(_) => PolicyKind::VisualServo.name(),
+            Agent::VisualServo(..) => PolicyKind::VisualServo.name(),
             Agent::Random => PolicyKind::Random.name(),
             Agent::Oracle => PolicyKind::Oracle.name(),
             Agent::External(_) => "external",
@@ -65,7 +67,7 @@ impl Agent {
             Agent::Dqn(_) => PolicyKind::Dqn.is_learned(),
             Agent::Supervised(_) => PolicyKind::Supervised.is_learned(),
             Agent::Tabular(..) => PolicyKind::Tabular.is_learned(),
-            Agent::VisualServo(_) => PolicyKind::VisualServo.is_learned(),
+            Agent::VisualServo(..) => PolicyKind::VisualServo.is_learned(),
             Agent::Random => PolicyKind::Random.is_learned(),
             Agent::Oracle => PolicyKind::Oracle.is_learned(),
             Agent::External(_) => true,
@@ -155,8 +157,8 @@ impl Agent {
                 let s = bins.state(view.pixels, view.state.marker_visible, view.resolution);
                 from_q(q.q_values(s).iter().map(|&x| x as f32).collect())
             }
-            Agent::VisualServo(law) => {
-                let action = match detect_marker(view.rgb, view.resolution) {
+            Agent::VisualServo(law, _) => {
+                let action = match locate_marker(view.rgb, view.resolution).map(|f| f.centre()) {
                     Some([u, v]) => {
                         let c = view.resolution as f64 / 2.0;
                         law.action(actions, [u - c, v - c])

@@ -1,93 +1,84 @@
 //! The classical baseline: image-based visual servoing (IBVS) on the marker, discretised to the
-//! action set.
-//!
-//! Detection works on the frame's pixels only, never on the labels: the marker is the one light
-//! green thing in a microscope image of a red-orange fundus (`render::instrument::MARKER_RGB`),
-//! so a pixel belongs to it when its green channel exceeds its red and exceeds its blue by the
-//! factor [`GREEN_OVER_BLUE`], and is at least [`MIN_GREEN`] bright (the field stop's black
-//! surround and dark, noisy vessels stay out). Two tests because the light's colour temperature
-//! tints everything: under warm light the marker turns yellowish (green barely above red) while
-//! the steel shaft's blue drops, under cool light the shaft's green nears its red but its blue
-//! exceeds its green; the fundus is red in every light. The marker's albedo has green 1.6 times
-//! red and blue where the shaft's has about 1, so no light moves the shaft into both tests. The marker's image position is the centroid of those pixels,
-//! each weighted by its excess green (`g - max(r, b)`), so anti-aliased rim pixels count
-//! partially; pixel `(i, j)` sits at its centre `(i + 0.5, j + 0.5)`.
+//! action set. The marker is located from the frame's pixels only (`evaluation::marker`: the
+//! centre of its rim's ellipse), never from the labels.
 //!
 //! Control law: IBVS drives the feature error `e = (u - c_u, v - c_v)` (marker minus image
 //! centre, px) to zero with the proportional law `v_c = -lambda L^+ e`. For a microscope
 //! looking straight down and translating parallel to the retina plane, the interaction matrix
-//! of a point is `L = -(f / Z) R`, where `f` is the focal length in px, `Z` the working distance
+//! of a point is `L = -(f / Z) R`, where `f` is the focal length in px, `Z` the point's depth
 //! and `R` maps the camera's image axes onto the world's x/y; so the commanded field-of-view
-//! displacement in the retina plane is `lambda * (Z / f) * R e` mm per control step. That
-//! continuous command is discretised to the action whose displacement is nearest to it (ties to
-//! the lowest index). With the paper's four moves this picks the axis of the larger offset, so
-//! the gain matters only once a `stay` action is enabled (it then sets the deadband).
+//! displacement in the retina plane is `lambda * (Z / f) * R e` mm per control step: `lambda`
+//! times the marker's offset from the field-of-view centre, as the image shows it. That
+//! continuous command is discretised to the action whose displacement is nearest to it (ties
+//! to the lowest index). With the paper's four moves this picks the axis of the larger offset,
+//! so the gain matters only once a `stay` action is enabled (it then sets the deadband); at
+//! `lambda = 1` the nearest action is the one that brings the view closest to the estimated
+//! marker, the oracle's rule applied to the estimate.
+//!
+//! Calibration: the nominal map `(Z / f) R` takes `Z` as the working distance, but the marker
+//! rides above the retina (so its depth is less) and the detector keeps a small bias. So the
+//! evaluate stage fits the map instead, as an affine least-squares map from the located image
+//! offset (px) to the marker's offset from the field-of-view centre in the retina plane (mm),
+//! on the render stage's train split only ([`Calibration::fit`]): hand-eye calibration from
+//! frames whose true offsets are known, as one would calibrate a real microscope on a target.
 
 use crate::geometry::CameraPose;
 use crate::geometry::Point3;
 use crate::scene::ActionSet;
+use nalgebra::{Matrix3, Vector3};
 
-/// A marker pixel's green exceeds its blue by this factor (and its red at all).
-pub(crate) const GREEN_OVER_BLUE: f64 = 1.15;
-/// A marker pixel's green is at least this bright (8-bit grey levels).
-pub(crate) const MIN_GREEN: u8 = 24;
-
-/// The marker's image position `(u, v)` px in a `resolution` x `resolution` RGB frame (top row
-/// first), or None if no pixel looks like the marker.
-pub(crate) fn detect_marker(rgb: &[u8], resolution: u32) -> Option<[f64; 2]> {
-    let n = resolution as usize;
-    let (mut wsum, mut usum, mut vsum) = (0.0f64, 0.0f64, 0.0f64);
-    for (i, px) in rgb.chunks_exact(3).take(n * n).enumerate() {
-        let (r, g, b) = (px[0] as f64, px[1] as f64, px[2] as f64);
-        if px[1] < MIN_GREEN || g <= r || g < GREEN_OVER_BLUE * b {
-            continue;
-        }
-        let w = g - r.max(b);
-        let (u, v) = ((i % n) as f64 + 0.5, (i / n) as f64 + 0.5);
-        wsum += w;
-        usum += w * u;
-        vsum += w * v;
-    }
-    (wsum > 0.0).then(|| [usum / wsum, vsum / wsum])
-}
-
-/// The proportional IBVS law for one microscope: its pixel scale and image orientation.
+/// The proportional IBVS law for one microscope: the map from the marker's image offset to
+/// its offset from the field-of-view centre in the retina plane, and the gain.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub(crate) struct ServoLaw {
     /// lambda: the share of the measured offset commanded per control step.
     pub gain: f64,
-    /// Retina-plane millimetres per image pixel at the working distance: `Z / f`.
-    pub mm_per_px: f64,
-    /// World (x, y) direction of the image's +u and +v axes at the home pose.
-    pub u_axis: [f64; 2],
-    pub v_axis: [f64; 2],
+    /// Retina-plane offset (x, y) mm per image offset (u, v) px: rows x and y, columns u and v.
+    pub mm_per_px: [[f64; 2]; 2],
+    /// Retina-plane offset at zero image offset, mm (0 for the nominal law).
+    pub offset_mm: [f64; 2],
 }
 
 impl ServoLaw {
-    /// The law for a microscope at its home pose (looking straight down) with focal length
-    /// `focal_px` at `working_distance_mm` from the retina plane.
+    /// The nominal law for a microscope at its home pose (looking straight down) with focal
+    /// length `focal_px` at `working_distance_mm` from the retina plane.
     pub(crate) fn new(gain: f64, focal_px: f64, working_distance_mm: f64) -> Self {
         let rot = CameraPose::looking_down(Point3::origin())
             .world_from_camera
             .rotation;
         let u = rot * crate::geometry::Vec3::x();
         let v = rot * crate::geometry::Vec3::y();
+        let k = working_distance_mm / focal_px;
         ServoLaw {
             gain,
-            mm_per_px: working_distance_mm / focal_px,
-            u_axis: [u.x, u.y],
-            v_axis: [v.x, v.y],
+            mm_per_px: [[k * u.x, k * v.x], [k * u.y, k * v.y]],
+            offset_mm: [0.0, 0.0],
         }
     }
 
-    /// The commanded field-of-view displacement in the retina plane, mm, for the marker at
-    /// image offset `e` px from the image centre.
-    pub(crate) fn command_mm(&self, e: [f64; 2]) -> [f64; 2] {
-        let k = self.gain * self.mm_per_px;
+    /// The law with a calibrated map.
+    pub(crate) fn calibrated(gain: f64, c: &Calibration) -> Self {
+        ServoLaw {
+            gain,
+            mm_per_px: c.mm_per_px,
+            offset_mm: c.offset_mm,
+        }
+    }
+
+    /// The estimated marker offset from the field-of-view centre in the retina plane, mm, for
+    /// the marker at image offset `e` px from the image centre.
+    pub(crate) fn offset_mm(&self, e: [f64; 2]) -> [f64; 2] {
+        let m = &self.mm_per_px;
         [
-            k * (e[0] * self.u_axis[0] + e[1] * self.v_axis[0]),
-            k * (e[0] * self.u_axis[1] + e[1] * self.v_axis[1]),
+            m[0][0] * e[0] + m[0][1] * e[1] + self.offset_mm[0],
+            m[1][0] * e[0] + m[1][1] * e[1] + self.offset_mm[1],
         ]
+    }
+
+    /// The commanded field-of-view displacement in the retina plane, mm.
+    pub(crate) fn command_mm(&self, e: [f64; 2]) -> [f64; 2] {
+        let o = self.offset_mm(e);
+        [self.gain * o[0], self.gain * o[1]]
     }
 
     /// The action nearest to the commanded displacement (ties to the lowest index).
@@ -104,31 +95,71 @@ impl ServoLaw {
     }
 }
 
+/// The servo's calibration: the affine map from the located image offset to the retina-plane
+/// offset, fitted by least squares, and how well it fits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Calibration {
+    /// As [`ServoLaw::mm_per_px`].
+    pub mm_per_px: [[f64; 2]; 2],
+    /// As [`ServoLaw::offset_mm`].
+    pub offset_mm: [f64; 2],
+    /// Frames fitted.
+    pub frames: usize,
+    /// Root-mean-square distance between the fitted and the true offsets over those frames, mm.
+    pub residual_mm_rms: f64,
+}
+
+/// Fewest frames a calibration is fitted from.
+pub(crate) const MIN_CALIBRATION_FRAMES: usize = 10;
+
+impl Calibration {
+    /// Fits the map to `(image offset px, retina-plane offset mm)` pairs; None with fewer than
+    /// [`MIN_CALIBRATION_FRAMES`] pairs or when the image offsets do not span two directions.
+    pub(crate) fn fit(samples: &[([f64; 2], [f64; 2])]) -> Option<Calibration> {
+        if samples.len() < MIN_CALIBRATION_FRAMES {
+            return None;
+        }
+        // Normal equations of [u, v, 1] -> x and -> y (one 3x3 system, two right-hand sides).
+        let mut ata = Matrix3::<f64>::zeros();
+        let (mut bx, mut by) = (Vector3::<f64>::zeros(), Vector3::<f64>::zeros());
+        for (e, o) in samples {
+            let row = Vector3::new(e[0], e[1], 1.0);
+            ata += row * row.transpose();
+            bx += row * o[0];
+            by += row * o[1];
+        }
+        // Refuse a map the samples cannot pin down (all image offsets on one line).
+        let scale = ata.diagonal().max();
+        if !(scale.is_finite() && ata.determinant().abs() > 1e-12 * scale.powi(3)) {
+            return None;
+        }
+        let lu = ata.lu();
+        let (px, py) = (lu.solve(&bx)?, lu.solve(&by)?);
+        let mut c = Calibration {
+            mm_per_px: [[px[0], px[1]], [py[0], py[1]]],
+            offset_mm: [px[2], py[2]],
+            frames: samples.len(),
+            residual_mm_rms: 0.0,
+        };
+        let law = ServoLaw::calibrated(1.0, &c);
+        let sq: f64 = samples
+            .iter()
+            .map(|(e, o)| {
+                let f = law.offset_mm(*e);
+                (f[0] - o[0]).powi(2) + (f[1] - o[1]).powi(2)
+            })
+            .sum();
+        c.residual_mm_rms = (sq / samples.len() as f64).sqrt();
+        c.residual_mm_rms.is_finite().then_some(c)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::dataset::Split;
     use crate::env::Environment;
     use crate::pipeline::config::*;
-
-    #[test]
-    fn detects_a_painted_marker_at_its_centroid() {
-        let n = 8u32;
-        let mut rgb = vec![0u8; (n * n * 3) as usize];
-        for (i, px) in rgb.chunks_exact_mut(3).enumerate() {
-            px.copy_from_slice(&[120, 40, 20]); // fundus-like red
-            let (u, v) = (i % 8, i / 8);
-            if (u == 2 || u == 3) && v == 5 {
-                px.copy_from_slice(&[100, 160, 100]);
-            }
-        }
-        let [u, v] = detect_marker(&rgb, n).unwrap();
-        assert!(
-            (u - 3.0).abs() < 1e-12 && (v - 5.5).abs() < 1e-12,
-            "({u}, {v})"
-        );
-        assert_eq!(detect_marker(&[0; 8 * 8 * 3], 8), None);
-    }
 
     #[test]
     fn law_moves_the_view_towards_the_marker() {
@@ -148,51 +179,118 @@ mod tests {
     }
 
     #[test]
-    fn detection_finds_the_rendered_marker_and_agrees_with_the_oracle() {
+    fn calibration_recovers_an_affine_map_and_refuses_a_line() {
+        let truth = ServoLaw {
+            gain: 1.0,
+            mm_per_px: [[0.021, -0.002], [0.001, -0.019]],
+            offset_mm: [0.004, -0.003],
+        };
+        let samples: Vec<([f64; 2], [f64; 2])> = (0..30)
+            .map(|k| {
+                let e = [(k % 7) as f64 * 3.0 - 9.0, (k / 7) as f64 * 4.0 - 8.0];
+                (e, truth.offset_mm(e))
+            })
+            .collect();
+        let c = Calibration::fit(&samples).unwrap();
+        let law = ServoLaw::calibrated(1.0, &c);
+        for (a, b) in law
+            .mm_per_px
+            .iter()
+            .flatten()
+            .zip(truth.mm_per_px.iter().flatten())
+        {
+            assert!((a - b).abs() < 1e-12, "{:?}", law.mm_per_px);
+        }
+        assert!((law.offset_mm[0] - 0.004).abs() < 1e-12);
+        assert!(c.residual_mm_rms < 1e-12 && c.frames == 30);
+        let line: Vec<([f64; 2], [f64; 2])> = (0..30)
+            .map(|k| ([k as f64, 2.0 * k as f64], [0.0, 0.0]))
+            .collect();
+        assert_eq!(Calibration::fit(&line), None);
+        assert_eq!(
+            Calibration::fit(&samples[..MIN_CALIBRATION_FRAMES - 1]),
+            None
+        );
+    }
+
+    /// `(located image offset px, true retina-plane offset mm, oracle label)` of the frames of a
+    /// few episodes of `split` in which the marker is in view.
+    fn frames(
+        sim: &SimulateConfig,
+        render: &RenderConfig,
+        split: Split,
+    ) -> Vec<([f64; 2], [f64; 2], usize)> {
+        let c = render.resolution as f64 / 2.0;
+        let mut out = Vec::new();
+        for episode in 0..3 {
+            let mut env = Environment::new(sim, render, 11);
+            env.reset(episode, split);
+            // Drive away from the centre with one action, then back with another.
+            for t in 0..20 {
+                let s = env.step(if t < 6 { 2 } else { 0 });
+                if !s.info.state.marker_visible || s.terminated || s.truncated {
+                    break;
+                }
+                let st = &s.info.state;
+                let found =
+                    super::super::marker::locate_marker(&s.observation.rgb, render.resolution)
+                        .expect("a visible marker is located")
+                        .centre();
+                out.push((
+                    [found[0] - c, found[1] - c],
+                    [
+                        st.marker_mm[0] - st.fov_centre_mm[0],
+                        st.marker_mm[1] - st.fov_centre_mm[1],
+                    ],
+                    st.oracle_action as usize,
+                ));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_servo_mostly_agrees_with_the_oracle_nominal_or_calibrated() {
         let sim = SimulateConfig::with_defaults(1, 30);
+        let actions = ActionSet::from_config(&sim.microscope);
         for resolution in [24u32, 64] {
             let render = RenderConfig {
                 row_group_rows: 64,
                 ..RenderConfig::with_defaults(vec!["simulate".into()], resolution)
             };
             let k = crate::render::pinhole(&render, &sim.microscope);
-            let law = ServoLaw::new(1.0, k.focal_px, sim.microscope.working_distance_mm);
-            let actions = ActionSet::from_config(&sim.microscope);
-            let (mut worst, mut agree, mut total) = (0.0f64, 0, 0);
-            for episode in 0..3 {
-                let mut env = Environment::new(&sim, &render, 11);
-                env.reset(episode, Split::Test);
-                // Drive away from the centre with one action, then follow the servo's choice.
-                for t in 0..20 {
-                    let s = env.step(if t < 6 { 2 } else { 0 });
-                    if !s.info.state.marker_visible || s.terminated || s.truncated {
-                        break;
-                    }
-                    let p = s.info.pixels;
-                    let found = detect_marker(&s.observation.rgb, resolution)
-                        .expect("a visible marker is detected");
-                    let err = ((found[0] - p.ellipse_u_px).powi(2)
-                        + (found[1] - p.ellipse_v_px).powi(2))
-                    .sqrt();
-                    // In units of the marker's image radius.
-                    worst = worst.max(err / (0.5 * p.ellipse_major_px));
-                    let c = resolution as f64 / 2.0;
-                    let a = law.action(&actions, [found[0] - c, found[1] - c]);
-                    total += 1;
-                    agree += usize::from(a == s.info.state.oracle_action as usize);
-                }
+            let nominal = ServoLaw::new(1.0, k.focal_px, sim.microscope.working_distance_mm);
+            let train: Vec<_> = frames(&sim, &render, Split::Train)
+                .into_iter()
+                .map(|(e, o, _)| (e, o))
+                .collect();
+            let c = Calibration::fit(&train).expect("enough train frames");
+            // The fitted map is near the nominal one (the marker rides above the retina, so
+            // its scale is a little smaller), and fits the offsets to well under a pixel.
+            let px_mm = sim.microscope.working_distance_mm / k.focal_px;
+            assert!(c.residual_mm_rms < 0.5 * px_mm, "{c:?}");
+            for (a, b) in c
+                .mm_per_px
+                .iter()
+                .flatten()
+                .zip(nominal.mm_per_px.iter().flatten())
+            {
+                assert!((a - b).abs() < 0.2 * px_mm, "{c:?} vs {nominal:?}");
             }
-            // Inside the marker's image (the shaft above the disc hides part of it, which pulls
-            // the centroid of the visible part off the ellipse centre), and mostly the oracle's
-            // choice (they differ near the diagonals, where perspective and noise tip the balance).
-            assert!(
-                worst < 0.5,
-                "{resolution} px: detection off by {worst} marker radii"
-            );
-            assert!(
-                agree as f64 >= 0.8 * total as f64,
-                "{resolution} px: servo agrees with the oracle on {agree} of {total}"
-            );
+            let calibrated = ServoLaw::calibrated(1.0, &c);
+            let test = frames(&sim, &render, Split::Test);
+            for law in [nominal, calibrated] {
+                let agree = test
+                    .iter()
+                    .filter(|(e, _, label)| law.action(&actions, *e) == *label)
+                    .count();
+                // They differ near the diagonals, where a fraction of a pixel tips the balance.
+                assert!(
+                    agree as f64 >= 0.85 * test.len() as f64,
+                    "{resolution} px: servo agrees with the oracle on {agree} of {}",
+                    test.len()
+                );
+            }
         }
     }
 }

@@ -31,7 +31,6 @@ pub(crate) struct Ellipse {
 
 impl Ellipse {
     /// The conic's value at `(u, v)`: negative inside, zero on the rim, positive outside.
-    #[cfg(test)]
     pub(crate) fn conic_value(&self, u: f64, v: f64) -> f64 {
         let x = Vector3::new(u, v, 1.0);
         x.dot(&(self.conic * x))
@@ -41,8 +40,7 @@ impl Ellipse {
     /// order estimate `f / |grad f|`, exact on the rim and accurate to a fraction of a pixel
     /// within a pixel or two of it, which is all anti-aliasing needs. Further inside it is
     /// only indicative, but stays negative; at the exact centre, where the gradient vanishes,
-    /// it returns `-semi_minor`.
-    #[cfg(test)]
+    /// it returns `-semi_minor`. (The Sampson distance, by which `ellipse_fit` weighs points.)
     pub(crate) fn inside_distance_px(&self, u: f64, v: f64) -> f64 {
         let c = &self.conic;
         let f = self.conic_value(u, v);
@@ -115,7 +113,7 @@ fn plane_basis(n: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
 }
 
 /// Ellipse parameters of a symmetric conic matrix; `None` unless it is a real ellipse.
-fn from_conic(conic: &Matrix3<f64>) -> Option<Ellipse> {
+pub(crate) fn from_conic(conic: &Matrix3<f64>) -> Option<Ellipse> {
     let sym = (conic + conic.transpose()) * 0.5;
     let (p, q, s) = (sym[(0, 0)], sym[(0, 1)], sym[(1, 1)]);
     let scale = (p * p + 2.0 * q * q + s * s).sqrt();

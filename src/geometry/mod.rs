@@ -1,5 +1,6 @@
 //! Pure geometry of the surgical scene: the microscope's pinhole camera, the projection of the
-//! circular marker to its image ellipse, and the retina plane on which Eq. 8 measures distance.
+//! circular marker to its image ellipse (and the fit of an ellipse to points on its rim), and
+//! the retina plane on which Eq. 8 measures distance.
 //!
 //! Everything here is a pure function of its arguments (no simulator, no RNG), in millimetres
 //! and radians, so it is unit-tested on its own. Scalars are `f64`; rapier's `f32` appears only
@@ -7,6 +8,7 @@
 
 pub(crate) mod camera;
 pub(crate) mod ellipse;
+pub(crate) mod ellipse_fit;
 
 pub(crate) use camera::{CameraPose, Pinhole};
 pub(crate) use ellipse::{project_disc, Ellipse};

@@ -5,6 +5,7 @@
 //! files beside it say; nothing in it is typed by hand.
 
 use super::figures::evaluation::PAPER;
+use super::metrics::show;
 use super::{ReportError, MARKDOWN, METRICS, PREDICTIONS};
 use crate::dataset::atomic::write_file;
 use crate::pipeline::{Pipeline, StageKind};
@@ -273,6 +274,44 @@ fn about_run(facts: &Json) -> String {
     s
 }
 
+/// What the page says of a run's visual servo, from its `metrics.json`: how well its detector
+/// located the marker and what its law was calibrated on, or, for a run published before the
+/// detector fitted the marker's ellipse (no `marker_localisation`), that it used the earlier
+/// one. Empty when the run has no visual servo.
+fn about_servo(m: &Json) -> String {
+    let has_servo = m
+        .get("policies")
+        .and_then(Json::as_object)
+        .is_some_and(|p| {
+            p.values()
+                .any(|x| x.get("kind").and_then(Json::as_str) == Some("visual_servo"))
+        });
+    if !has_servo {
+        return String::new();
+    }
+    let Some(l) = m.get("marker_localisation") else {
+        return " Its visual servo was measured with the earlier detector (the centroid of the \
+                marker's pixels, which the shaft biases, and the nominal uncalibrated law): no \
+                marker localisation is recorded."
+            .into();
+    };
+    let px = |k: &str| num(l.get(k).and_then(|e| e.get("mean")));
+    let mut s = format!(
+        " Its visual servo located the marker {} px from the exact label on average (ellipse \
+         fit; the pixels' centroid: {} px)",
+        show(px("error_px")),
+        show(px("centroid_error_px")),
+    );
+    match m.get("servo_calibration").filter(|c| !c.is_null()) {
+        Some(c) => {
+            let n = num(c.get("calibration_frames")).map_or("?".into(), |n| format!("{n:.0}"));
+            let _ = write!(s, ", with its law calibrated on {n} train-split frames.");
+        }
+        None => s.push_str(", with the nominal law (no calibration)."),
+    }
+    s
+}
+
 /// The results page: the paper's claim, then every published run's policies.
 pub(crate) fn results_page(runs: &[Published], folder: &str) -> String {
     let mut s = String::new();
@@ -361,7 +400,7 @@ pub(crate) fn results_page(runs: &[Published], folder: &str) -> String {
         run: facts,
     } in runs
     {
-        let about = facts.as_ref().map_or_else(String::new, about_run);
+        let about = facts.as_ref().map_or_else(String::new, about_run) + &about_servo(m);
         let _ = writeln!(
             s,
             "- `{folder}/{run}/`: pipeline {}, seed {}, fovea {}, {} test scenes of {} steps; \
@@ -433,5 +472,26 @@ mod tests {
         assert!(lines[3].starts_with("| paper, dqn (near-optimal, eps = 10 um)"));
         assert!(lines[4].starts_with("| paper, oracle (strict)"));
         assert_eq!(lines.len(), 5);
+    }
+
+    #[test]
+    fn the_page_says_how_each_runs_servo_located_the_marker() {
+        let servo = json!({"servo": {"kind": "visual_servo"}});
+        assert_eq!(
+            about_servo(&json!({"policies": {"o": {"kind": "oracle"}}})),
+            ""
+        );
+        assert!(about_servo(&json!({"policies": servo})).contains("earlier detector"));
+        let m = json!({
+            "policies": servo,
+            "marker_localisation": {"error_px": {"mean": 0.1}, "centroid_error_px": {"mean": 1.78}},
+            "servo_calibration": {"calibration_frames": 7140},
+        });
+        assert_eq!(
+            about_servo(&m),
+            " Its visual servo located the marker 0.100 px from the exact label on average \
+             (ellipse fit; the pixels' centroid: 1.780 px), with its law calibrated on 7140 \
+             train-split frames."
+        );
     }
 }

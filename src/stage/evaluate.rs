@@ -23,13 +23,15 @@ use crate::evaluation::blocks::{
     accuracy_by_epsilon, episode_groups, epsilon_grid, intervals, measure as measure_block, Rule,
 };
 use crate::evaluation::control::{control_metrics, recentre_steps, EpisodeTrace, StateAfter};
+use crate::evaluation::marker::{locate_marker, Localisation};
 use crate::evaluation::metrics_json::{
-    ci95_json, classification_json, control_json, definitions, LABEL,
+    calibration_json, ci95_json, classification_json, control_json, definitions, localisation_json,
+    LABEL,
 };
 use crate::evaluation::policy::{Agent, Decision, Memory, View};
 use crate::evaluation::predictions::{write_predictions, Mode, PredictionRow};
 use crate::evaluation::regret::{predicted_distances_mm, regrets_mm};
-use crate::evaluation::servo::ServoLaw;
+use crate::evaluation::servo::{Calibration, ServoLaw};
 use crate::evaluation::stats::{interval95, paired, resamples};
 use crate::evaluation::unambiguous;
 use crate::nn::Precision;
@@ -103,8 +105,12 @@ fn load_policies(
     cfg: &EvaluateConfig,
     sim: &SimulateConfig,
     ren: &RenderConfig,
+    render_stage: &str,
 ) -> Result<Vec<Policy>, StageError> {
-    let actions = ActionSet::from_config(&sim.microscope).len();
+    let action_set = ActionSet::from_config(&sim.microscope);
+    let actions = action_set.len();
+    // The servo's calibration, fitted once for every visual_servo policy.
+    let mut calibration: Option<Option<Calibration>> = None;
     let stages = &ctx.pipeline.config.stages;
     let mut out = Vec::new();
     for (policy, p) in &cfg.policies {
@@ -165,11 +171,23 @@ fn load_policies(
                 }
                 Agent::Tabular(q, bins)
             }
-            PolicyKind::VisualServo => Agent::VisualServo(ServoLaw::new(
-                p.gain.unwrap_or(1.0),
-                pinhole(ren, &sim.microscope).focal_px,
-                sim.microscope.working_distance_mm,
-            )),
+            PolicyKind::VisualServo => {
+                if calibration.is_none() {
+                    calibration = Some(servo_calibration(ctx, name, render_stage, &action_set)?);
+                }
+                let gain = p.gain.unwrap_or(1.0);
+                match calibration.flatten() {
+                    Some(c) => Agent::VisualServo(ServoLaw::calibrated(gain, &c), Some(c)),
+                    None => Agent::VisualServo(
+                        ServoLaw::new(
+                            gain,
+                            pinhole(ren, &sim.microscope).focal_px,
+                            sim.microscope.working_distance_mm,
+                        ),
+                        None,
+                    ),
+                }
+            }
             PolicyKind::Random => Agent::Random,
             PolicyKind::Oracle => Agent::Oracle,
         };
@@ -179,6 +197,57 @@ fn load_policies(
         });
     }
     Ok(out)
+}
+
+/// Rows of the render train split decoded at a time for the servo's calibration (bounds the
+/// memory it holds).
+const CALIBRATION_CHUNK_ROWS: usize = 1024;
+
+/// The visual servo's calibration (`evaluation::servo`), fitted on every frame of the render
+/// stage's train split with the marker in view and located; None when there is no train split
+/// or too few such frames.
+fn servo_calibration(
+    ctx: &StageContext,
+    name: &str,
+    render_stage: &str,
+    actions: &ActionSet,
+) -> Result<Option<Calibration>, StageError> {
+    let Some(states) = ctx.read_states(name, render_stage, Split::Train, actions)? else {
+        return Ok(None);
+    };
+    let mut samples = Vec::new();
+    for start in (0..states.len()).step_by(CALIBRATION_CHUNK_ROWS) {
+        let end = (start + CALIBRATION_CHUNK_ROWS).min(states.len());
+        if !states[start..end].iter().any(|s| s.marker_visible) {
+            continue;
+        }
+        let chunk = start..end;
+        let rows = std::slice::from_ref(&chunk);
+        let recs = ctx
+            .read_frame_ranges(name, render_stage, Split::Train, actions, rows)?
+            .unwrap_or_default();
+        let found = ctx.pool.install(|| {
+            recs.par_iter()
+                .filter(|r| r.state.marker_visible)
+                .map(|r| {
+                    let rgb = decode_png(&r.png).map_err(|e| {
+                        StageError::input(
+                            name,
+                            format!("train split, episode {}: {e}", r.state.episode),
+                        )
+                    })?;
+                    let c = 0.5 * r.resolution as f64;
+                    Ok(locate_marker(&rgb, r.resolution).map(|f| {
+                        let [u, v] = f.centre();
+                        let (m, o) = (r.state.marker_mm, r.state.fov_centre_mm);
+                        ([u - c, v - c], [m[0] - o[0], m[1] - o[1]])
+                    }))
+                })
+                .collect::<Result<Vec<_>, StageError>>()
+        })?;
+        samples.extend(found.into_iter().flatten());
+    }
+    Ok(Calibration::fit(&samples))
 }
 
 /// Distance of the marker's projected centre from the image centre, px.
@@ -333,18 +402,21 @@ fn open_loop_frames(
 
 /// Every policy's decisions on the open-loop frames (one row list per policy), episode by
 /// episode: an episode's frames are decoded once, labelled by every policy and dropped, so
-/// memory holds one episode's images, not the split's. Runs on the caller's pool.
+/// memory holds one episode's images, not the split's. With `localise`, also how well the
+/// visual servo's detector locates the marker on them. Runs on the caller's pool.
 fn label_frames(
     name: &str,
     recs: &[crate::dataset::FrameRecord],
     policies: &[Policy],
     actions: &ActionSet,
     pipeline_seed: u64,
-) -> Result<Vec<Vec<PredictionRow>>, StageError> {
+    localise: bool,
+) -> Result<(Vec<Vec<PredictionRow>>, Localisation), StageError> {
     let mut rows: Vec<Vec<PredictionRow>> = policies
         .iter()
         .map(|_| Vec::with_capacity(recs.len()))
         .collect();
+    let mut localisation = Localisation::default();
     for range in crate::dataset::episode_ranges(recs, |r| r.state.episode) {
         let ep = recs[range.start].state.episode;
         let eps = &recs[range];
@@ -363,6 +435,22 @@ fn label_frames(
                 pixels: &r.pixels,
             })
             .collect();
+        if localise {
+            let fixes: Vec<_> = views
+                .par_iter()
+                .map(|v| {
+                    v.state
+                        .marker_visible
+                        .then(|| locate_marker(v.rgb, v.resolution))
+                })
+                .collect();
+            for (v, fix) in views.iter().zip(fixes) {
+                if let Some(fix) = fix {
+                    let label = [v.pixels.marker_u_px, v.pixels.marker_v_px];
+                    localisation.add(fix.as_ref(), label);
+                }
+            }
+        }
         for (policy, out) in policies.iter().zip(rows.iter_mut()) {
             let stream = format!("evaluate-random-open-loop-{}", policy.name);
             let mut memory = Memory::new(episode_rng(pipeline_seed, &stream, ep as u64));
@@ -383,7 +471,7 @@ fn label_frames(
             }
         }
     }
-    Ok(rows)
+    Ok((rows, localisation))
 }
 
 /// The classification block of some rows under `rule`, with its 95% intervals when
@@ -410,8 +498,8 @@ pub(crate) fn run(
     name: &str,
     cfg: &EvaluateConfig,
 ) -> Result<StageSummary, StageError> {
-    let (sim, ren, _) = ctx.scene_inputs(name, &cfg.inputs)?;
-    let policies = load_policies(ctx, name, cfg, sim, ren)?;
+    let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
+    let policies = load_policies(ctx, name, cfg, sim, ren, &render_stage)?;
     let dir = ctx.outputs().begin_stage(name, None, ctx.force)?;
     let progress = Progress::new(
         name,
@@ -483,12 +571,20 @@ pub(crate) fn measure(
 
     // Open loop on the render stage's test frames.
     let mut open_rows: Vec<Vec<PredictionRow>> = vec![Vec::new(); policies.len()];
+    let calibration = policies.iter().find_map(|p| match &p.agent {
+        Agent::VisualServo(_, c) => Some(*c),
+        _ => None,
+    });
+    let mut localisation = None;
     if cfg.open_loop {
         let frames = open_loop_frames(ctx, name, &render_stage, &scene.actions)?;
         if !frames.is_empty() {
-            open_rows = ctx
-                .pool
-                .install(|| label_frames(name, &frames, policies, &scene.actions, seed))?;
+            let localise = calibration.is_some();
+            let (rows, l) = ctx.pool.install(|| {
+                label_frames(name, &frames, policies, &scene.actions, seed, localise)
+            })?;
+            open_rows = rows;
+            localisation = localise.then_some(l);
         }
     }
 
@@ -613,7 +709,7 @@ pub(crate) fn measure(
             paired_json.insert(learned.name.clone(), Value::Object(versus));
         }
     }
-    let metrics = json!({
+    let mut metrics = json!({
         "fovea_version": env!("CARGO_PKG_VERSION"),
         "pipeline": ctx.pipeline.config.name,
         "stage": name,
@@ -642,6 +738,18 @@ pub(crate) fn measure(
         "open_loop": open_json,
         "paired_differences": paired_json,
     });
+    // The visual servo's detector and calibration, when one is evaluated.
+    if let (Some(c), Some(map)) = (calibration, metrics.as_object_mut()) {
+        let train = format!("{render_stage}/train.parquet");
+        map.insert(
+            "servo_calibration".into(),
+            calibration_json(c.as_ref(), &train),
+        );
+        if let Some(l) = &localisation {
+            let test = format!("{render_stage}/test.parquet");
+            map.insert("marker_localisation".into(), localisation_json(l, &test));
+        }
+    }
     let text = serde_json::to_string_pretty(&metrics).map_err(|e| StageError::input(name, e))?;
     write_file(&file("metrics.json")?, format!("{text}\n").as_bytes())?;
 

@@ -1,11 +1,13 @@
 //! The report's figures, by family: training curves and distributions (`training`), test-set
-//! classification (`evaluation`), closed-loop behaviour on the test scenes (`behaviour`) and
-//! the strip of sample test frames (`frames`). Each returns blocks: a drawn figure, or a note
+//! classification (`evaluation`), closed-loop behaviour on the test scenes (`behaviour`), the
+//! visual-servo baseline's detector and calibration (`servo`) and the strip of sample test
+//! frames (`frames`). Each returns blocks: a drawn figure, or a note
 //! saying which input was missing (never a figure made up to fill the gap).
 
 pub(crate) mod behaviour;
 pub(crate) mod evaluation;
 pub(crate) mod frames;
+pub(crate) mod servo;
 pub(crate) mod training;
 
 use super::doc::{Block, Figure};
