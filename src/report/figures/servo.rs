@@ -54,16 +54,20 @@ pub(crate) fn servo_section(raw: &Json) -> Vec<Block> {
                     .and_then(Json::as_f64)
                     .map(|x| x * 1000.0)
             };
+            let line = |i: usize| {
+                format!(
+                    "{} u {} v {} um",
+                    show(m(i, 0)),
+                    term(m(i, 1)),
+                    term(o(i))
+                )
+            };
             out.push(Block::Para(format!(
-                "Calibration on {} ({} frames): x = {} u + {} v + {} um, y = {} u + {} v + {} um (u, v: the marker's image offset from the image centre, px); residual {} um RMS.",
+                "Calibration on {} ({} frames): x = {}, y = {} (u, v: the marker's image offset from the image centre, px); residual {} um RMS.",
                 c.get("split").and_then(Json::as_str).unwrap_or("the train split"),
                 show_count(c.get("calibration_frames").and_then(Json::as_f64)),
-                show(m(0, 0)),
-                show(m(0, 1)),
-                show(o(0)),
-                show(m(1, 0)),
-                show(m(1, 1)),
-                show(o(1)),
+                line(0),
+                line(1),
                 show(c.get("residual_mm_rms").and_then(Json::as_f64).map(|x| x * 1000.0)),
             )));
         }
@@ -71,6 +75,14 @@ pub(crate) fn servo_section(raw: &Json) -> Vec<Block> {
         None => {}
     }
     out
+}
+
+/// A sum's next term: `+ x` or `- |x|`.
+fn term(v: Option<f64>) -> String {
+    match v {
+        Some(x) if x < 0.0 => format!("- {}", show(Some(-x))),
+        _ => format!("+ {}", show(v)),
+    }
 }
 
 fn show_count(v: Option<f64>) -> String {
@@ -98,7 +110,7 @@ mod tests {
             },
             "servo_calibration": {
                 "split": "render/train.parquet", "calibration_frames": 500,
-                "mm_per_px": [[0.0213, 0.0], [0.0, -0.0213]], "offset_mm": [0.001, 0.0],
+                "mm_per_px": [[0.0213, 0.0], [0.0001, -0.0213]], "offset_mm": [0.001, -0.002],
                 "residual_mm_rms": 0.002,
             },
         });
@@ -107,6 +119,7 @@ mod tests {
         assert!(text.contains("100.0%") && text.contains("90.0%"), "{text}");
         assert!(text.contains("0.100") && text.contains("1.700"), "{text}");
         assert!(text.contains("x = 21.300 u + 0.000 v + 1.000 um"), "{text}");
+        assert!(text.contains("y = 0.100 u - 21.300 v - 2.000 um"), "{text}");
         assert!(
             text.contains("500 frames") && text.contains("2.000 um RMS"),
             "{text}"
