@@ -140,6 +140,7 @@ pub fn run(
             rewards,
             next_states: next_states.iter().map(Vec::as_slice).collect(),
             dones: vec![false; opts.batch],
+            steps: Vec::new(),
             gamma: 0.99,
             loss: TdLoss::Huber,
             double_dqn: false,

@@ -410,6 +410,7 @@ mod tests {
                     reward: -0.5 * i as f64,
                     next_state: n.clone(),
                     terminated: i == 3,
+                    steps: 1,
                 })
                 .unwrap();
             s = n;

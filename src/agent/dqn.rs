@@ -17,6 +17,7 @@
 use super::checkpoint::{Counters, Resumed};
 use super::explore::{greedy, EpsilonSchedule};
 use super::log::StepRow;
+use super::n_step::n_step_returns;
 use super::replay::{Frame, ReplayBuffer, Transition};
 use super::{AdamConfig, Batch, NetConfig, QNet, Result, TdLoss};
 use crate::dataset::{FrameRecord, Split};
@@ -133,6 +134,7 @@ pub(crate) fn eval_set(split: Split, rows: &[FrameRecord]) -> std::result::Resul
                     reward: rew,
                     next_state: next.clone(),
                     terminated: r.state.terminated,
+                    steps: 1,
                 });
             }
             set.oracle.push(r.state.oracle_action as usize);
@@ -257,9 +259,21 @@ impl<'c> Dqn<'c> {
     /// like online ones.
     pub(crate) fn seed_from_frames(&mut self, rows: &[FrameRecord]) -> Result<usize> {
         let shaping = self.shaping;
-        Ok(self
-            .replay
-            .extend_from_frames(rows, &|t| shaping.apply(t))?)
+        if self.cfg.n_step <= 1 {
+            return Ok(self
+                .replay
+                .extend_from_frames(rows, &|t| shaping.apply(t))?);
+        }
+        // n-step returns look forward only, so the last `capacity` transitions make theirs
+        // from one another.
+        let (total, kept) =
+            self.replay
+                .transitions_from_frames(rows, self.replay.capacity(), &|_| {})?;
+        let one_step = kept.into_iter().map(|(t, _)| t).collect();
+        for t in self.batch_rule().returns(one_step) {
+            self.replay.push(t)?;
+        }
+        Ok(total)
     }
 
     /// Loads DQfD's demonstrations (the render stage's train split), shaped like online
@@ -269,10 +283,17 @@ impl<'c> Dqn<'c> {
         if self.cfg.demonstrations.is_none() {
             return Ok(0);
         }
-        let shaping = self.shaping;
-        self.demos = self
+        let (one_step, labels): (Vec<Transition>, Vec<usize>) = self
             .replay
-            .demonstrations_from_frames(rows, &|t| shaping.apply(t))?;
+            .demonstrations_from_frames(rows, &|_| {})?
+            .into_iter()
+            .unzip();
+        self.demos = self
+            .batch_rule()
+            .returns(one_step)
+            .into_iter()
+            .zip(labels)
+            .collect();
         Ok(self.demos.len())
     }
 
@@ -392,8 +413,7 @@ impl<'c> Dqn<'c> {
         let cfg = self.cfg;
         let mut losses = Vec::new();
         let mut qs = played.max_q;
-        for mut t in played.transitions {
-            self.shaping.apply(&mut t);
+        for t in self.batch_rule().returns(played.transitions) {
             self.replay.push(t)?;
             self.counters.env_steps += 1;
             let steps = self.counters.env_steps;
@@ -468,6 +488,7 @@ impl<'c> Dqn<'c> {
             advantage_learning: self.cfg.advantage_learning as f32,
             max_grad_norm: Some(self.cfg.max_grad_norm),
             shaping: self.shaping,
+            n_step: self.cfg.n_step,
         }
     }
 }
@@ -482,9 +503,23 @@ pub(crate) struct BatchRule {
     pub advantage_learning: f32,
     pub max_grad_norm: Option<f64>,
     pub shaping: Shaping,
+    /// n-step returns (`agent::n_step`; 1: one-step).
+    pub n_step: u32,
 }
 
 impl BatchRule {
+    /// The transitions a learner stores for one-step transitions `ts` played or recorded in
+    /// order: each shaped, then turned into n-step ones (unchanged for `n_step` 1).
+    pub(crate) fn returns(&self, mut ts: Vec<Transition>) -> Vec<Transition> {
+        for t in &mut ts {
+            self.shaping.apply(t);
+        }
+        if self.n_step <= 1 {
+            return ts;
+        }
+        n_step_returns(&ts, self.n_step, self.gamma as f64)
+    }
+
     /// The batch of `ts`, whose rewards are already shaped (replay-buffer transitions).
     pub(crate) fn batch<'a>(&self, ts: &[&'a Transition]) -> Batch<'a> {
         Batch {
@@ -493,6 +528,7 @@ impl BatchRule {
             rewards: ts.iter().map(|t| t.reward as f32).collect(),
             next_states: ts.iter().map(|t| &t.next_state[..]).collect(),
             dones: ts.iter().map(|t| t.terminated).collect(),
+            steps: ts.iter().map(|t| t.steps).collect(),
             gamma: self.gamma,
             loss: self.loss,
             double_dqn: self.double_dqn,
@@ -505,7 +541,7 @@ impl BatchRule {
 }
 
 /// See [`Dqn::evaluate`]. The set's transitions carry the datasets' plain Eq. 8 reward; they
-/// are shaped here as replay transitions are.
+/// are shaped (and made n-step) here as replay transitions are.
 pub(crate) fn evaluate(
     online: &QNet,
     target: &QNet,
@@ -527,16 +563,9 @@ pub(crate) fn evaluate(
         return Ok((accuracy, None));
     }
     let mut total = 0.0;
-    for chunk in set.transitions.chunks(64) {
-        let shaped: Vec<Transition> = chunk
-            .iter()
-            .map(|t| {
-                let mut t = t.clone();
-                rule.shaping.apply(&mut t);
-                t
-            })
-            .collect();
-        let refs: Vec<&Transition> = shaped.iter().collect();
+    let stored = rule.returns(set.transitions.clone());
+    for chunk in stored.chunks(64) {
+        let refs: Vec<&Transition> = chunk.iter().collect();
         total += online.td_loss(target, &rule.batch(&refs))? * chunk.len() as f64;
     }
     Ok((accuracy, Some(total / set.transitions.len() as f64)))
@@ -605,6 +634,7 @@ fn play(
             reward: s.reward,
             next_state: next.clone(),
             terminated: s.terminated,
+            steps: 1,
         });
         frame = next;
         t += 1;
@@ -645,6 +675,7 @@ mod tests {
             reward: -0.5,
             next_state: f.clone(),
             terminated,
+            steps: 1,
         };
         let s = Shaping { penalty_mm: 10.0 };
         let (mut a, mut b) = (t(true), t(false));
@@ -729,7 +760,7 @@ mod tests {
             precision: crate::nn::Precision::Fp32,
             dueling: false,
         };
-        let mut online = QNet::new(cfg.clone(), 1).unwrap();
+        let online = QNet::new(cfg.clone(), 1).unwrap();
         let target = QNet::new(cfg.clone(), 2).unwrap();
         let frame = |k: u8| -> Frame {
             Arc::from(
@@ -738,13 +769,16 @@ mod tests {
                     .collect::<Vec<u8>>(),
             )
         };
-        let transitions: Vec<Transition> = (0..6u8)
+        // One episode over shared frames, so n-step returns chain through it.
+        let frames: Vec<Frame> = (1..=7u8).map(frame).collect();
+        let transitions: Vec<Transition> = (0..6usize)
             .map(|k| Transition {
-                state: frame(k + 1),
-                action: k as usize % 4,
+                state: frames[k].clone(),
+                action: k % 4,
                 reward: -0.1 * k as f64,
-                next_state: frame(k + 2),
+                next_state: frames[k + 1].clone(),
                 terminated: k == 5,
+                steps: 1,
             })
             .collect();
         let set = EvalSet {
@@ -753,34 +787,36 @@ mod tests {
             oracle: vec![0; transitions.len()],
             transitions: transitions.clone(),
         };
-        let rule = BatchRule {
-            gamma: 0.9,
-            loss: TdLoss::Huber,
-            double_dqn: true,
-            advantage_learning: 0.0,
-            max_grad_norm: None,
-            shaping: Shaping { penalty_mm: 10.0 },
-        };
-        let (_, logged) = evaluate(&online, &target, &set, &rule).unwrap();
-        let shaped: Vec<Transition> = transitions
-            .iter()
-            .map(|t| {
-                let mut t = t.clone();
-                rule.shaping.apply(&mut t);
-                t
-            })
-            .collect();
-        let refs: Vec<&Transition> = shaped.iter().collect();
-        let mut opt = online.adam(AdamConfig::default()).unwrap();
-        let mut rng = episode_rng(3, "test", 0);
-        let trained = online
-            .train_step(&target, &rule.batch(&refs), &mut opt, &mut rng)
-            .unwrap()
-            .loss as f64;
-        let logged = logged.unwrap();
-        assert!(
-            (logged - trained).abs() <= 1e-5 * trained.abs().max(1.0),
-            "logged {logged} vs training {trained}"
-        );
+        let mut logged_by_n = Vec::new();
+        for n_step in [1, 3] {
+            let rule = BatchRule {
+                gamma: 0.9,
+                loss: TdLoss::Huber,
+                double_dqn: true,
+                advantage_learning: 0.0,
+                max_grad_norm: None,
+                shaping: Shaping { penalty_mm: 10.0 },
+                n_step,
+            };
+            let (_, logged) = evaluate(&online, &target, &set, &rule).unwrap();
+            let stored = rule.returns(transitions.clone());
+            assert_eq!(stored[0].steps, n_step);
+            let refs: Vec<&Transition> = stored.iter().collect();
+            let mut trial = QNet::new(cfg.clone(), 1).unwrap();
+            trial.copy_from(&online).unwrap();
+            let mut opt = trial.adam(AdamConfig::default()).unwrap();
+            let mut rng = episode_rng(3, "test", 0);
+            let trained = trial
+                .train_step(&target, &rule.batch(&refs), &mut opt, &mut rng)
+                .unwrap()
+                .loss as f64;
+            let logged = logged.unwrap();
+            assert!(
+                (logged - trained).abs() <= 1e-5 * trained.abs().max(1.0),
+                "n_step {n_step}: logged {logged} vs training {trained}"
+            );
+            logged_by_n.push(logged);
+        }
+        assert_ne!(logged_by_n[0], logged_by_n[1]);
     }
 }

@@ -1,6 +1,6 @@
 //! The learning agents: the paper's CNN Q-network (three conv/ReLU/max-pool blocks, two dense
 //! layers with dropout, one Q-value per action) built from the layers of [`crate::nn`], the
-//! replay buffer, exploration schedules, tabular Q-learning, training logs and checkpoints.
+//! replay buffer (and n-step returns for it), exploration schedules, tabular Q-learning, training logs and checkpoints.
 //!
 //! * [`QNet`]: construction from a [`NetConfig`] and a seed, eval-mode [`QNet::q_values`], the
 //!   DQN [`QNet::train_step`], target-network [`QNet::copy_from`] / [`QNet::soft_update`], and
@@ -15,6 +15,7 @@ pub(crate) mod checkpoint;
 pub(crate) mod dqn;
 pub(crate) mod explore;
 pub mod log;
+pub(crate) mod n_step;
 pub(crate) mod net;
 pub(crate) mod replay;
 pub(crate) mod supervised;

@@ -304,6 +304,9 @@ pub(crate) struct Batch<'a> {
     pub rewards: Vec<f32>,
     pub next_states: Vec<&'a [u8]>,
     pub dones: Vec<bool>,
+    /// Per transition, the rewards its reward sums (`Transition::steps`; 1 for one-step): the
+    /// bootstrap is discounted by `gamma^steps`. Empty: all one-step.
+    pub steps: Vec<u32>,
     /// Discount factor.
     pub gamma: f32,
     pub loss: TdLoss,
@@ -355,6 +358,15 @@ impl Batch<'_> {
                 "{n} states but {} actions, {} rewards, {} next states, {} dones",
                 lens[0], lens[1], lens[2], lens[3]
             )));
+        }
+        if !self.steps.is_empty() && self.steps.len() != n {
+            return Err(AgentError::Batch(format!(
+                "{n} states but {} step counts",
+                self.steps.len()
+            )));
+        }
+        if self.steps.contains(&0) {
+            return Err(AgentError::Batch("a transition sums 0 rewards".into()));
         }
         if let Some(a) = self.actions.iter().find(|&&a| a >= cfg.actions) {
             return Err(AgentError::Batch(format!(
@@ -715,6 +727,7 @@ impl QNet {
             self.cfg.actions,
             &batch.rewards,
             &batch.dones,
+            &batch.steps,
             batch.gamma,
         );
         if batch.advantage_learning != 0.0 {
@@ -999,14 +1012,16 @@ fn margin_loss(q: &Tensor, expert: &[Option<usize>], m: MarginLoss) -> Result<Op
     Ok(Some(best.sub(&taken)?.mul(&mask)?.sum_all()?))
 }
 
-/// TD targets `r + gamma * (1 - done) * q_next[argmax chooser]`, per transition: `chooser` is
-/// `q_next` itself for DQN and the online network's next-state values for Double DQN.
+/// TD targets `r + gamma^k * (1 - done) * q_next[argmax chooser]`, per transition: `chooser` is
+/// `q_next` itself for DQN and the online network's next-state values for Double DQN, `k` the
+/// transition's `steps` (1 where `steps` is empty).
 pub(crate) fn td_targets(
     q_next: &[f32],
     chooser: &[f32],
     actions: usize,
     rewards: &[f32],
     dones: &[bool],
+    steps: &[u32],
     gamma: f32,
 ) -> Vec<f64> {
     rewards
@@ -1014,13 +1029,14 @@ pub(crate) fn td_targets(
         .zip(dones)
         .enumerate()
         .map(|(i, (&r, &done))| {
+            let k = steps.get(i).map_or(1, |&k| k as i32);
             let best = argmax(&chooser[i * actions..(i + 1) * actions]);
             let bootstrap = if done {
                 0.0
             } else {
                 q_next[i * actions + best] as f64
             };
-            r as f64 + gamma as f64 * bootstrap
+            r as f64 + (gamma as f64).powi(k) * bootstrap
         })
         .collect()
 }

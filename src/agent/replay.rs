@@ -76,7 +76,14 @@ pub(crate) struct Transition {
     pub next_state: Frame,
     /// The action ended the episode (marker lost): the target is `reward` alone.
     pub terminated: bool,
+    /// Rewards summed in `reward` (`agent::n_step`): 1 for a one-step transition; the target
+    /// bootstraps from `next_state` with `gamma^steps`. At most [`MAX_STEPS`].
+    pub steps: u32,
 }
+
+/// The most rewards one stored transition may sum (the checkpoint keeps `steps - 1` in the 7
+/// bits beside the terminated flag; `n_step` is validated to at most 10).
+pub(crate) const MAX_STEPS: u32 = 128;
 
 /// A bounded FIFO of transitions: when full, a push evicts the oldest.
 #[derive(Debug, Clone)]
@@ -115,7 +122,6 @@ impl ReplayBuffer {
         self.items.is_empty()
     }
 
-    #[cfg(test)]
     pub(crate) fn capacity(&self) -> usize {
         self.capacity
     }
@@ -141,11 +147,13 @@ impl ReplayBuffer {
     ///     let step = env.step(a);
     ///     let s2: Frame = step.observation.rgb.into();
     ///     buffer.push(Transition { state: s, action: a, reward: step.reward,
-    ///                              next_state: s2.clone(), terminated: step.terminated })?;
+    ///                              next_state: s2.clone(), terminated: step.terminated,
+    ///                              steps: 1 })?;
     ///     s = s2;
     /// }
     /// ```
     pub(crate) fn push(&mut self, t: Transition) -> Result<(), ReplayError> {
+        debug_assert!((1..=MAX_STEPS).contains(&t.steps));
         self.check_frame(&t.state)?;
         self.check_frame(&t.next_state)?;
         if self.items.len() == self.capacity {
@@ -240,7 +248,7 @@ impl ReplayBuffer {
 
     /// The last `keep` transitions of `rows` with their states' oracle labels, and the number
     /// the rows contain.
-    fn transitions_from_frames(
+    pub(crate) fn transitions_from_frames(
         &self,
         rows: &[FrameRecord],
         keep: usize,
@@ -299,6 +307,7 @@ impl ReplayBuffer {
                     reward,
                     next_state: next_state.clone(),
                     terminated,
+                    steps: 1,
                 };
                 shape(&mut t);
                 out.push((t, rows[i].state.oracle_action as usize));
@@ -348,7 +357,9 @@ impl ReplayBuffer {
     /// shared), then the transitions oldest first, so [`ReplayBuffer::read_from`] rebuilds an
     /// identical buffer (same order, same sampling). Little-endian binary: magic, resolution
     /// (u32), capacity (u64), frame count (u64), transition count (u64), the frames, then per
-    /// transition `state (u32), action (u32), reward (f64), next_state (u32), terminated (u8)`.
+    /// transition `state (u32), action (u32), reward (f64), next_state (u32), flags (u8)`; flags:
+    /// bit 0 terminated, bits 1-7 `steps - 1` (so a file written before n-step returns reads as
+    /// one-step transitions).
     pub(crate) fn write_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
         let mut index: std::collections::HashMap<*const u8, u32> = Default::default();
         let mut frames: Vec<&[u8]> = Vec::new();
@@ -371,7 +382,8 @@ impl ReplayBuffer {
             w.write_all(&(t.action as u32).to_le_bytes())?;
             w.write_all(&t.reward.to_le_bytes())?;
             w.write_all(&n.to_le_bytes())?;
-            w.write_all(&[t.terminated as u8])?;
+            let steps = t.steps.clamp(1, MAX_STEPS) - 1;
+            w.write_all(&[t.terminated as u8 | (steps as u8) << 1])?;
         }
         Ok(())
     }
@@ -437,7 +449,8 @@ impl ReplayBuffer {
                 action,
                 reward,
                 next_state,
-                terminated: t[0] != 0,
+                terminated: t[0] & 1 != 0,
+                steps: (t[0] >> 1) as u32 + 1,
             });
         }
         Ok(buf)
@@ -469,6 +482,7 @@ mod tests {
                     reward: -(i as f64),
                     next_state: s2.clone(),
                     terminated: false,
+                    steps: 1,
                 })
                 .unwrap();
             s = s2;
@@ -486,6 +500,7 @@ mod tests {
             reward: 0.0,
             next_state: frame(201),
             terminated: false,
+            steps: 1,
         })
         .unwrap();
         assert!(weak.upgrade().is_some());
@@ -533,6 +548,7 @@ mod tests {
                 reward: 0.0,
                 next_state: vec![0u8; 47].into(),
                 terminated: true,
+                steps: 1,
             })
             .unwrap_err();
         assert!(
@@ -789,6 +805,19 @@ mod tests {
         assert_eq!(
             b.sample(9, &mut r1).unwrap(),
             back.sample(9, &mut r2).unwrap()
+        );
+        // n-step transitions keep their step count beside the terminated flag.
+        let mut n = ReplayBuffer::new(5, RES).unwrap();
+        chain(&mut n, 3);
+        n.items[0].steps = 3;
+        n.items[1].steps = MAX_STEPS;
+        n.items[1].terminated = true;
+        let mut nb = Vec::new();
+        n.write_to(&mut nb).unwrap();
+        let back = ReplayBuffer::read_from(&mut nb.as_slice(), 5, RES).unwrap();
+        assert_eq!(
+            back.iter().collect::<Vec<_>>(),
+            n.iter().collect::<Vec<_>>()
         );
         // Another configuration, a truncated file or foreign bytes are refused.
         assert!(ReplayBuffer::read_from(&mut bytes.as_slice(), 6, RES).is_err());

@@ -412,6 +412,7 @@ fn batch<'a>(states: &'a [Vec<u8>], next: &'a [Vec<u8>], actions: usize) -> Batc
             .collect(),
         next_states: refs(next),
         dones: (0..n).map(|i| i % 4 == 3).collect(),
+        steps: Vec::new(),
         gamma: 0.9,
         loss: TdLoss::Huber,
         double_dqn: false,
@@ -557,10 +558,13 @@ fn td_targets_bootstrap_unless_terminated() {
     let q_next = [1.0, 5.0, 2.0, /* */ 3.0, 0.0, 4.0];
     let online = [9.0, 0.0, 0.0, /* */ 0.0, 9.0, 0.0];
     let r = [1.0, -1.0];
-    let dqn = td_targets(&q_next, &q_next, 3, &r, &[false, false], 0.5);
+    let dqn = td_targets(&q_next, &q_next, 3, &r, &[false, false], &[], 0.5);
     assert_eq!(dqn, vec![1.0 + 0.5 * 5.0, -1.0 + 0.5 * 4.0]);
-    let double = td_targets(&q_next, &online, 3, &r, &[false, true], 0.5);
+    let double = td_targets(&q_next, &online, 3, &r, &[false, true], &[], 0.5);
     assert_eq!(double, vec![1.0 + 0.5 * 1.0, -1.0]);
+    // An n-step transition bootstraps with gamma^steps; steps 1 is the one-step target.
+    let n = td_targets(&q_next, &q_next, 3, &r, &[false, false], &[3, 1], 0.5);
+    assert_eq!(n, vec![1.0 + 0.125 * 5.0, -1.0 + 0.5 * 4.0]);
 }
 
 #[test]
@@ -589,7 +593,15 @@ fn advantage_learning_reaches_the_trained_and_the_logged_loss() {
     // The logged loss recomputed by hand from the plain targets and the target network's gaps.
     let flat = |net: &QNet, f: &[Vec<u8>]| -> Vec<f32> { net.q_values(&refs(f)).unwrap().concat() };
     let q_next = flat(&target, &ns);
-    let mut y = td_targets(&q_next, &q_next, 3, &al.rewards, &al.dones, al.gamma);
+    let mut y = td_targets(
+        &q_next,
+        &q_next,
+        3,
+        &al.rewards,
+        &al.dones,
+        &al.steps,
+        al.gamma,
+    );
     let q_state = flat(&target, &s);
     advantage_learning(&mut y, &q_state, 3, &al.actions, 0.9);
     let q = flat(&online, &s);

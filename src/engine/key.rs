@@ -207,14 +207,17 @@ mod tests {
         let key = |p: &Pipeline| expected(p, "dqn", BTreeMap::new());
         let off = with(&[
             "stages.dqn.advantage_learning=0",
+            "stages.dqn.n_step=1",
             "stages.dqn.network.dueling=false",
         ]);
         assert_eq!(key(&base).key, key(&off).key);
         let params = key(&base).params;
         assert!(params.get("advantage_learning").is_none(), "{params}");
+        assert!(params.get("n_step").is_none(), "{params}");
         assert!(params["network"].get("dueling").is_none(), "{params}");
         for set in [
             "stages.dqn.advantage_learning=0.5",
+            "stages.dqn.n_step=3",
             "stages.dqn.network.dueling=true",
         ] {
             let on = key(&with(&[set]));

@@ -453,6 +453,14 @@ pub struct TrainConfig {
     /// [0, 1); 0, the default, is plain Q-learning. DQN only.
     #[serde(default)]
     pub advantage_learning: f64,
+    /// n-step returns (Sutton 1988; one of Rainbow's parts, Hessel et al. 2018): each stored
+    /// transition's reward sums the next `n_step` shaped rewards, discounted, and its target
+    /// bootstraps from the state `n_step` steps on with `gamma^n_step` (fewer steps where the
+    /// episode ends first; none past a loss of the marker). Rewards reach the values of the
+    /// states that earned them in fewer updates, at the price of some off-policy bias. 1, the
+    /// default, is the paper's one-step target. 1 to 10; DQN only.
+    #[serde(default = "d_n_step")]
+    pub n_step: u32,
     #[serde(default)]
     pub loss: LossKind,
     /// Gradient-norm clipping: each update's gradient is rescaled to at most this global L2
@@ -502,7 +510,8 @@ pub struct TrainConfig {
 
 /// Removes from a stage's serialised parameters (`serde_json`, as the engine keys them) the
 /// train options added after stage keys were first recorded, while each has the value that
-/// behaves exactly as before it existed: `advantage_learning: 0` and `network.dueling: false`.
+/// behaves exactly as before it existed: `advantage_learning: 0`, `n_step: 1` and
+/// `network.dueling: false`.
 /// Adding an option thus left every stage made before it, and every committed lock file, up to
 /// date; set, it is keyed like any other parameter. A new option with such an off value is
 /// listed here.
@@ -516,6 +525,9 @@ pub(crate) fn drop_options_left_off(params: &mut serde_json::Value) {
     if m.get("advantage_learning").and_then(|v| v.as_f64()) == Some(0.0) {
         m.remove("advantage_learning");
     }
+    if m.get("n_step").and_then(|v| v.as_u64()) == Some(1) {
+        m.remove("n_step");
+    }
     if let Some(n) = m.get_mut("network").and_then(|n| n.as_object_mut()) {
         if n.get("dueling") == Some(&serde_json::Value::Bool(false)) {
             n.remove("dueling");
@@ -523,6 +535,9 @@ pub(crate) fn drop_options_left_off(params: &mut serde_json::Value) {
     }
 }
 
+fn d_n_step() -> u32 {
+    1
+}
 fn d_round() -> u32 {
     2
 }

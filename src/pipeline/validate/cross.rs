@@ -320,8 +320,8 @@ pub(super) fn check_memory(
 
 /// A train stage's options that only a DQN uses, set on another agent: `model_selection`
 /// other than `last` (tabular has no periodic evaluation to select from; supervised always
-/// keeps its best val epoch) and `advantage_learning` (tabular keeps Eq. 10 as the paper states
-/// it; supervised has no TD targets). The option's range is a field rule.
+/// keeps its best val epoch), `advantage_learning` and `n_step` (tabular keeps Eq. 10 as the
+/// paper states it; supervised has no TD targets). The option's range is a field rule.
 pub(super) fn check_dqn_only(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
     if t.agent == AgentKind::Dqn {
         return;
@@ -337,6 +337,7 @@ pub(super) fn check_dqn_only(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Is
             t.advantage_learning != 0.0,
             "it changes a DQN's TD targets",
         ),
+        ("n_step", t.n_step != 1, "it changes a DQN's TD targets"),
     ];
     for (key, _, why) in set.into_iter().filter(|o| o.1) {
         out.push(Issue::value(

@@ -186,6 +186,7 @@ pub(crate) const RULES: &[FieldRule] = &[
     int(Train, "target_update_every", 1, None),
     num(Train, "tau", Excl(0.0), Incl(1.0)),
     num(Train, "advantage_learning", Incl(0.0), Excl(1.0)),
+    int(Train, "n_step", 1, Some(10)),
     num(Train, "max_grad_norm", Excl(0.0), Free),
     rule(
         Train,

@@ -381,6 +381,23 @@ fn model_selection_is_for_a_dqn_only() {
 }
 
 #[test]
+fn n_step_is_one_to_ten_and_for_a_dqn_only() {
+    assert_eq!(train_issues("    n_step: 3\n"), vec![]);
+    for bad in ["0", "11"] {
+        let issues = train_issues(&format!("    n_step: {bad}\n"));
+        assert!(
+            has_issue(&issues, "stages.tr.n_step", ""),
+            "{bad}: {issues:?}"
+        );
+    }
+    let issues = train_issues("    agent: supervised\n    n_step: 3\n");
+    assert!(
+        has_issue(&issues, "stages.tr.n_step", "supervised"),
+        "{issues:?}"
+    );
+}
+
+#[test]
 fn advantage_learning_is_in_zero_to_one_and_for_a_dqn_only() {
     assert_eq!(train_issues("    advantage_learning: 0.9\n"), vec![]);
     for bad in ["1.0", "-0.1"] {
