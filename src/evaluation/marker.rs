@@ -33,6 +33,7 @@
 //! by the mean localisation error against the exact labels (the projected marker centre),
 //! never on a test split.
 
+use super::stats::percentile;
 use crate::geometry::ellipse_fit::{fit_ellipse_robust, RobustFit};
 use crate::geometry::Ellipse;
 
@@ -187,10 +188,15 @@ fn global_level(
             }
         }
     }
-    if outside.len() < 5 || inside.is_empty() {
+    if outside.len() < 5 {
         return None;
     }
-    Some(0.5 * (median(&mut inside) + median(&mut outside)))
+    Some(0.5 * (median(&inside)? + median(&outside)?))
+}
+
+/// The median (the mean of the middle two of an even count); None for no values.
+fn median(values: &[f64]) -> Option<f64> {
+    percentile(values, 50.0)
 }
 
 /// Greenness at image point `(u, v)` px by bilinear interpolation between pixel centres; None
@@ -249,11 +255,10 @@ fn rim_points(s: &[f64], n: usize, centroid: [f64; 2], radius: f64, level: f64) 
         let inside = profile[back..=k0].iter().cloned().fold(f64::MIN, f64::max);
         let far = (k0 + 1 + steps(OUTSIDE_FAR_PX)).min(profile.len());
         let near = (k0 + 1 + steps(OUTSIDE_NEAR_PX)).min(far);
-        let mut beyond = profile[near..far].to_vec();
-        if beyond.is_empty() {
+        let Some(outside) = median(&profile[near..far]) else {
             continue;
-        }
-        let local = 0.5 * (inside + median(&mut beyond));
+        };
+        let local = 0.5 * (inside + outside);
         let window = back..k0 + steps(INSIDE_WINDOW_PX);
         if let Some((_, at)) = last_fall(&profile, window, local) {
             let r = at * RAY_STEP_PX;
@@ -261,17 +266,6 @@ fn rim_points(s: &[f64], n: usize, centroid: [f64; 2], radius: f64, level: f64) 
         }
     }
     points
-}
-
-/// The median (mean of the middle two for an even count). Reorders `values`; not empty.
-fn median(values: &mut [f64]) -> f64 {
-    values.sort_by(f64::total_cmp);
-    let m = values.len() / 2;
-    if values.len() % 2 == 1 {
-        values[m]
-    } else {
-        0.5 * (values[m - 1] + values[m])
-    }
 }
 
 #[cfg(test)]
