@@ -1,14 +1,17 @@
 //! The checked pipeline: its resolved configuration, where it came from, the order its stages
 //! run in, and the content hashes that caching and provenance use.
 
-use super::config::{PipelineConfig, StageConfig};
+use super::config::{drop_options_left_off, PipelineConfig, StageConfig};
 use super::ConfigError;
 use std::path::{Path, PathBuf};
 
 /// Version tags of the hashed serialisations: bump when the canonical form changes, so that
 /// old hashes stop matching instead of matching something else.
-const CONFIG_HASH_DOMAIN: &[u8] = b"fovea.pipeline-config.v1\n";
-const STAGE_HASH_DOMAIN: &[u8] = b"fovea.stage-config.v1\n";
+/// v2: JSON objects with sorted keys, and the train options left off dropped (as stage keys
+/// drop them, `config::drop_options_left_off`), so adding an option does not change the hash of
+/// a pipeline that leaves it off.
+const CONFIG_HASH_DOMAIN: &[u8] = b"fovea.pipeline-config.v2\n";
+const STAGE_HASH_DOMAIN: &[u8] = b"fovea.stage-config.v2\n";
 
 /// A checked pipeline: its resolved config (defaults filled in), where it came from, and the
 /// order its stages run in.
@@ -32,14 +35,19 @@ impl Pipeline {
         super::parse(text, source_name)
     }
 
-    /// Hex BLAKE3 of the resolved config's canonical JSON (struct fields in declaration order,
-    /// stages sorted by name, defaults filled in): the same settings give the same hash however
-    /// the YAML is formatted, commented or ordered, and whether a default is written or not.
+    /// Hex BLAKE3 of the resolved config's canonical JSON (keys sorted, defaults filled in, the
+    /// train options left off dropped): the same settings give the same hash however the YAML
+    /// is formatted, commented or ordered, whether a default is written or not, and whichever
+    /// later fovea added an option the pipeline leaves off.
     /// `threads` is left out: it changes how fast outputs are made, never what they are.
     pub(crate) fn config_hash(&self) -> String {
         let mut c = self.config.clone();
         c.threads = 0;
-        hash_json(CONFIG_HASH_DOMAIN, &c)
+        let mut v = canonical(&c);
+        if let Some(stages) = v.get_mut("stages").and_then(|s| s.as_object_mut()) {
+            stages.values_mut().for_each(drop_options_left_off);
+        }
+        hash_json(CONFIG_HASH_DOMAIN, &v)
     }
 
     /// Hex BLAKE3 of one stage's resolved config (its kind, inputs and parameters). It covers
@@ -47,7 +55,9 @@ impl Pipeline {
     /// stage's output must combine it with those. A name that is no stage hashes as an absent
     /// stage (JSON null), which matches no real stage's hash.
     pub(crate) fn stage_hash(&self, name: &str) -> String {
-        hash_json(STAGE_HASH_DOMAIN, &self.config.stages.get(name))
+        let mut v = canonical(&self.config.stages.get(name));
+        drop_options_left_off(&mut v);
+        hash_json(STAGE_HASH_DOMAIN, &v)
     }
 
     /// The stage called `name`.
@@ -73,6 +83,12 @@ impl Pipeline {
     }
 }
 
+/// The JSON value of `value` (objects keyed in sorted order: `serde_json`'s map); null if it
+/// does not serialise, which these types always do (string map keys only).
+fn canonical<T: serde::Serialize>(value: &T) -> serde_json::Value {
+    serde_json::to_value(value).unwrap_or(serde_json::Value::Null)
+}
+
 fn hash_json<T: serde::Serialize>(domain: &[u8], value: &T) -> String {
     let mut hasher = blake3::Hasher::new();
     hasher.update(domain);
@@ -82,4 +98,42 @@ fn hash_json<T: serde::Serialize>(domain: &[u8], value: &T) -> String {
         unreachable!("pipeline config failed to serialise to JSON: {e}");
     }
     hasher.finalize().to_hex().to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_left_off_leave_both_hashes_as_they_were() {
+        let quick = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/quick.yaml");
+        let p = Pipeline::load(&quick).unwrap();
+        // The hash a fovea without the options would have given: the same JSON without them.
+        let mut c = p.config.clone();
+        c.threads = 0;
+        let mut v = serde_json::to_value(&c).unwrap();
+        let stages = v["stages"].as_object_mut().unwrap();
+        for s in stages.values_mut() {
+            let s = s.as_object_mut().unwrap();
+            if s["kind"] == "train" {
+                assert!(s.remove("n_step").is_some() && s.remove("advantage_learning").is_some());
+                let net = s
+                    .get_mut("network")
+                    .and_then(|n| n.as_object_mut())
+                    .unwrap();
+                assert!(net.remove("dueling").is_some());
+            }
+        }
+        assert_eq!(hash_json(CONFIG_HASH_DOMAIN, &v), p.config_hash());
+        let dqn = v["stages"]["dqn"].clone();
+        assert_eq!(hash_json(STAGE_HASH_DOMAIN, &dqn), p.stage_hash("dqn"));
+        // Set, an option is hashed like any other setting.
+        let mut on = p.clone();
+        if let Some(StageConfig::Train(t)) = on.config.stages.get_mut("dqn") {
+            t.n_step = 3;
+        }
+        assert_ne!(on.config_hash(), p.config_hash());
+        assert_ne!(on.stage_hash("dqn"), p.stage_hash("dqn"));
+        assert_eq!(on.stage_hash("simulate"), p.stage_hash("simulate"));
+    }
 }
