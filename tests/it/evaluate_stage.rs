@@ -308,6 +308,37 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
     );
     assert_eq!(open["oracle"]["classification"]["accuracy"], 1.0);
 
+    // The servo's detector is measured on the test frames with the marker in view, and its law
+    // calibrated on the train split's.
+    let loc = &m["marker_localisation"];
+    let in_view = test_rows.iter().filter(|r| r.state.marker_visible).count();
+    assert_eq!(
+        loc["frames_in_view"].as_u64(),
+        Some(in_view as u64),
+        "{loc}"
+    );
+    assert_eq!(loc["split"], "render/test.parquet");
+    let located = loc["located_fraction"].as_f64().unwrap();
+    assert!(located > 0.5 && located <= 1.0, "{loc}");
+    for key in ["error_px", "centroid_error_px"] {
+        let e = &loc[key];
+        let f = |q: &str| e[q].as_f64().unwrap();
+        assert!(
+            f("mean") <= f("max") && f("p50") <= f("p95") && f("p95") <= f("max"),
+            "{key}: {e}"
+        );
+    }
+    let cal = &m["servo_calibration"];
+    let (train_rows, _) =
+        fovea::dataset::read_states(&a.join("datasets/evtiny/render/train.parquet")).unwrap();
+    let visible = train_rows.iter().filter(|r| r.marker_visible).count() as u64;
+    let fitted = cal["calibration_frames"].as_u64().unwrap();
+    assert!(fitted > 0 && fitted <= visible, "{cal} of {visible}");
+    assert!(
+        cal["residual_mm_rms"].as_f64().unwrap().is_finite(),
+        "{cal}"
+    );
+
     // pyarrow reads what a researcher would: the columns, scores summing to 1, and enough to
     // recompute the metrics.
     let script = a.join("read.py");
