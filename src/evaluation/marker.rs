@@ -97,8 +97,12 @@ pub(crate) struct Localisation {
 }
 
 impl Localisation {
-    /// Adds one frame with the marker in view: what was found (if anything) and the label.
+    /// Adds one frame with the marker in view: what was found (if anything) and the label. A
+    /// frame whose label is not finite (only a corrupt dataset has one) is not counted.
     pub(crate) fn add(&mut self, fix: Option<&MarkerFix>, label_px: [f64; 2]) {
+        if !label_px.iter().all(|x| x.is_finite()) {
+            return;
+        }
         let dist =
             |p: [f64; 2]| ((p[0] - label_px[0]).powi(2) + (p[1] - label_px[1]).powi(2)).sqrt();
         self.frames += 1;
@@ -311,6 +315,7 @@ mod tests {
         };
         l.add(Some(&fix), [0.0, 0.0]);
         l.add(None, [1.0, 1.0]);
+        l.add(Some(&fix), [f64::NAN, 0.0]);
         assert_eq!((l.frames, l.located, l.fitted), (2, 1, 0));
         assert_eq!(
             (l.error_px.clone(), l.centroid_error_px.clone()),

@@ -113,16 +113,19 @@ pub(crate) struct Calibration {
 pub(crate) const MIN_CALIBRATION_FRAMES: usize = 10;
 
 impl Calibration {
-    /// Fits the map to `(image offset px, retina-plane offset mm)` pairs; None with fewer than
+    /// Fits the map to `(image offset px, retina-plane offset mm)` pairs (a pair with a
+    /// non-finite value, which only a corrupt dataset holds, is left out); None with fewer than
     /// [`MIN_CALIBRATION_FRAMES`] pairs or when the image offsets do not span two directions.
     pub(crate) fn fit(samples: &[([f64; 2], [f64; 2])]) -> Option<Calibration> {
+        let finite = |(e, o): &&([f64; 2], [f64; 2])| e.iter().chain(o).all(|x| x.is_finite());
+        let samples: Vec<([f64; 2], [f64; 2])> = samples.iter().filter(finite).copied().collect();
         if samples.len() < MIN_CALIBRATION_FRAMES {
             return None;
         }
         // Normal equations of [u, v, 1] -> x and -> y (one 3x3 system, two right-hand sides).
         let mut ata = Matrix3::<f64>::zeros();
         let (mut bx, mut by) = (Vector3::<f64>::zeros(), Vector3::<f64>::zeros());
-        for (e, o) in samples {
+        for (e, o) in &samples {
             let row = Vector3::new(e[0], e[1], 1.0);
             ata += row * row.transpose();
             bx += row * o[0];
@@ -207,6 +210,11 @@ mod tests {
             .map(|k| ([k as f64, 2.0 * k as f64], [0.0, 0.0]))
             .collect();
         assert_eq!(Calibration::fit(&line), None);
+        // A corrupt pair is left out, not fitted.
+        let mut corrupt = samples.clone();
+        corrupt.push(([f64::NAN, 0.0], [0.0, 0.0]));
+        corrupt.push(([1.0, 2.0], [f64::INFINITY, 0.0]));
+        assert_eq!(Calibration::fit(&corrupt), Some(c));
         assert_eq!(
             Calibration::fit(&samples[..MIN_CALIBRATION_FRAMES - 1]),
             None
