@@ -3,6 +3,17 @@
 # shaped rewards and bootstraps with gamma^n). The supervised and tabular stages are the same
 # in every variant and made once.
 #
+# Measured 2026-12-22 (seed 7, fp32, 2 cores; the trainings ran two at a time beside builds):
+# DQN closed-loop strict accuracy on the 12 test scenes [95% episode-bootstrap interval],
+# near-optimal (10 um), open loop on the render test split [interval], greedy val accuracy of
+# the model (the last weights), centring error / the oracle's (none lost a marker):
+#   n_step 1:  0.954 [0.929, 0.972]  0.979  0.950 [0.938, 0.962]  val 0.951  0.996
+#   n_step 3:  0.953 [0.932, 0.972]  0.975  0.959 [0.947, 0.969]  val 0.943  0.984
+#   n_step 5:  0.949 [0.926, 0.968]  0.971  0.954 [0.941, 0.966]  val 0.947  0.989
+# The first row is quick.yaml and equals its published result; n_step 3 equals a separate run
+# of quick.yaml with -S stages.dqn.n_step=3. The differences lie inside each variant's
+# interval, and val, which would choose, ranks one-step targets first, so quick.yaml keeps them.
+#
 # `fovea run pipelines/quick-n-step.yaml` prints the table of the variants and writes
 # reports/quick-n-step/matrix.csv; each variant's report is in reports/quick-n-step-*/.
 name: quick-n-step

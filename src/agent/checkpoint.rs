@@ -341,7 +341,7 @@ fn load(
     let replay_path = folder.join(REPLAY);
     let file = std::fs::File::open(&replay_path).map_err(io(&replay_path))?;
     let mut r = std::io::BufReader::with_capacity(1 << 20, file);
-    let replay = ReplayBuffer::read_from(&mut r, capacity, resolution)
+    let replay = ReplayBuffer::read_from(&mut r, capacity, resolution, net.previous_action)
         .map_err(|m| invalid(format!("{REPLAY}: {m}")))?;
     let log = TrainingLog::read(folder)?;
     let best = match state.best {
@@ -392,6 +392,7 @@ mod tests {
             dropout: 0.0,
             precision: Default::default(),
             dueling: false,
+            previous_action: false,
         }
     }
 

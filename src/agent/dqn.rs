@@ -18,6 +18,7 @@ use super::checkpoint::{Counters, Resumed};
 use super::explore::{greedy, EpsilonSchedule};
 use super::log::StepRow;
 use super::n_step::n_step_returns;
+use super::observation::observation;
 use super::replay::{Frame, ReplayBuffer, Transition};
 use super::{AdamConfig, Batch, NetConfig, QNet, Result, TdLoss};
 use crate::dataset::{FrameRecord, Split};
@@ -111,8 +112,14 @@ pub(crate) fn eval_episodes<T>(
     out
 }
 
-/// The evaluation set of every episode in `rows` (the rows [`eval_episodes`] picked).
-pub(crate) fn eval_set(split: Split, rows: &[FrameRecord]) -> std::result::Result<EvalSet, String> {
+/// The evaluation set of every episode in `rows` (the rows [`eval_episodes`] picked), its
+/// frames as a network that does (`previous_action`) or does not take the previous action
+/// reads them.
+pub(crate) fn eval_set(
+    split: Split,
+    rows: &[FrameRecord],
+    previous_action: bool,
+) -> std::result::Result<EvalSet, String> {
     let mut set = EvalSet {
         split,
         frames: Vec::new(),
@@ -122,7 +129,12 @@ pub(crate) fn eval_set(split: Split, rows: &[FrameRecord]) -> std::result::Resul
     for ep in crate::dataset::episodes(rows, |r| r.state.episode) {
         let frames: Vec<Frame> = ep
             .iter()
-            .map(|r| decode_png(&r.png).map(Arc::from))
+            .enumerate()
+            .map(|(i, r)| {
+                let before = i.checked_sub(1).map(|b| &ep[b].state);
+                let previous = super::observation::previous_action(before, &r.state);
+                decode_png(&r.png).map(|rgb| Arc::from(observation(rgb, previous, previous_action)))
+            })
             .collect::<std::result::Result<_, _>>()?;
         for (i, r) in ep.iter().enumerate() {
             if let (Some(a), Some(rew), Some(next)) =
@@ -198,6 +210,7 @@ impl<'c> Dqn<'c> {
         seed: u64,
         resolution: u32,
     ) -> Result<Self> {
+        let net_previous_action = net.previous_action;
         let online = QNet::new(net.clone(), derive_seed(seed, "net-init", 0))?;
         let mut target = QNet::new(net, derive_seed(seed, "net-init", 0))?;
         target.copy_from(&online)?;
@@ -205,7 +218,8 @@ impl<'c> Dqn<'c> {
             lr: cfg.learning_rate,
             ..AdamConfig::default()
         })?;
-        let replay = ReplayBuffer::new(cfg.buffer_size, resolution)?;
+        let replay =
+            ReplayBuffer::with_previous_action(cfg.buffer_size, resolution, net_previous_action)?;
         let counters = Counters {
             episodes_done: 0,
             env_steps: 0,
@@ -585,7 +599,9 @@ fn play(
     let mut env = Environment::new(scene.sim, scene.ren, scene.scene_seed);
     let n_actions = env.actions().len();
     let mut rng = episode_rng(explore_seed, "train-explore", episode as u64);
-    let mut frame: Frame = Arc::from(env.reset(episode, Split::Train).rgb);
+    let with_previous = net.config().previous_action;
+    let first = env.reset(episode, Split::Train).rgb;
+    let mut frame: Frame = Arc::from(observation(first, None, with_previous));
     let half = scene.ren.resolution as f64 / 2.0;
     let mut out = Played {
         episode,
@@ -626,7 +642,7 @@ fn play(
                 epsilon: eps,
             });
         }
-        let next: Frame = Arc::from(s.observation.rgb);
+        let next: Frame = Arc::from(observation(s.observation.rgb, Some(action), with_previous));
         out.reward_sum += s.reward;
         out.transitions.push(Transition {
             state: frame,
@@ -702,6 +718,7 @@ mod tests {
             dropout: 0.0,
             precision: crate::nn::Precision::Fp32,
             dueling: false,
+            previous_action: false,
         };
         let weights = |n: &QNet| -> Vec<f32> {
             n.params()[0]
@@ -759,6 +776,7 @@ mod tests {
             dropout: 0.0,
             precision: crate::nn::Precision::Fp32,
             dueling: false,
+            previous_action: false,
         };
         let online = QNet::new(cfg.clone(), 1).unwrap();
         let target = QNet::new(cfg.clone(), 2).unwrap();

@@ -17,6 +17,7 @@ pub(crate) mod explore;
 pub mod log;
 pub(crate) mod n_step;
 pub(crate) mod net;
+pub(crate) mod observation;
 pub(crate) mod replay;
 pub(crate) mod supervised;
 pub(crate) mod tabular;

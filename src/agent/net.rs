@@ -68,7 +68,18 @@ pub struct NetConfig {
     /// linear head.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub dueling: bool,
+    /// The previous action as an input: a one-hot vector of the action taken before this
+    /// frame (all zeros at an episode's first frame) joins the flattened features before the
+    /// first dense layer. The arm lags its commands, so one frame does not show the motion
+    /// still pending; this tells the network which command it is. An input frame then carries
+    /// one more byte after its pixels: the previous action's index, or [`NO_PREVIOUS_ACTION`]
+    /// (`agent::observation`). Off: the paper's pixels-only input.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub previous_action: bool,
 }
+
+/// The byte of an input frame with no previous action (an episode's first frame).
+pub(crate) const NO_PREVIOUS_ACTION: u8 = u8::MAX;
 
 impl NetConfig {
     /// The network a train stage trains (and an evaluate stage loads): its `network` block on
@@ -86,6 +97,7 @@ impl NetConfig {
             dropout: cfg.network.dropout,
             precision: resolve_precision(cfg.network.precision),
             dueling: cfg.network.dueling,
+            previous_action: cfg.network.previous_action,
         }
     }
 
@@ -99,6 +111,7 @@ impl NetConfig {
             dropout: 0.5,
             precision: Precision::Fp32,
             dueling: false,
+            previous_action: false,
         }
     }
 
@@ -146,9 +159,26 @@ impl NetConfig {
         }
     }
 
-    /// Bytes of one input frame (`resolution^2 * 3`, RGB).
+    /// Bytes of one input frame: `resolution^2 * 3` RGB, and one more with the previous
+    /// action as an input.
     pub(crate) fn frame_len(&self) -> usize {
+        self.pixel_len() + usize::from(self.previous_action)
+    }
+
+    /// Bytes of one frame's pixels (`resolution^2 * 3`, RGB).
+    pub(crate) fn pixel_len(&self) -> usize {
         self.resolution * self.resolution * 3
+    }
+
+    /// Width of the first dense layer's input: the flattened features, and the previous
+    /// action's one-hot when it is an input.
+    fn dense_input(&self) -> usize {
+        self.flat_features()
+            + if self.previous_action {
+                self.actions
+            } else {
+                0
+            }
     }
 
     /// Spatial side after the `k`-th pooling (floor division, as PyTorch).
@@ -192,7 +222,14 @@ impl NetConfig {
             cin = c;
         }
         out.push(LayerInfo::new("flatten", vec![self.flat_features()], 0));
-        let mut fin = self.flat_features();
+        if self.previous_action {
+            out.push(LayerInfo::new(
+                "previous_action",
+                vec![self.dense_input()],
+                0,
+            ));
+        }
+        let mut fin = self.dense_input();
         for (k, &f) in self.dense.iter().enumerate() {
             out.push(LayerInfo::new(
                 format!("dense{}", k + 1),
@@ -232,7 +269,7 @@ impl NetConfig {
             ));
             cin = c;
         }
-        let mut fin = self.flat_features();
+        let mut fin = self.dense_input();
         let outs = [self.dense[0], self.dense[1], self.head_width()];
         for (k, &f) in outs.iter().enumerate() {
             let name = if k < 2 {
@@ -465,6 +502,11 @@ impl QNet {
         Ok(Self { cfg, dtype, params })
     }
 
+    /// The network's shape (and whether it takes the previous action).
+    pub(crate) fn config(&self) -> &NetConfig {
+        &self.cfg
+    }
+
     /// Number of scalar parameters (8,515,524 for [`NetConfig::paper`] with 4 actions).
     pub fn param_count(&self) -> usize {
         self.params.iter().map(|p| p.elem_count()).sum()
@@ -499,7 +541,7 @@ impl QNet {
                     resolution: self.cfg.resolution,
                 });
             }
-            bytes.extend_from_slice(f);
+            bytes.extend_from_slice(&f[..self.cfg.pixel_len()]);
         }
         let r = self.cfg.resolution;
         Ok(Tensor::from_vec(
@@ -509,10 +551,60 @@ impl QNet {
         )?)
     }
 
-    /// The network on `x` (`[N, H, W, 3]` u8). With `train`, the graph is recorded for the
-    /// backward and `masks` (one `[N, width]` tensor per hidden dense layer, already scaled by
-    /// 1 / (1 - p); empty for no dropout) are applied; without it this is inference.
-    pub(crate) fn forward(&self, x: &Tensor, train: bool, masks: &[Tensor]) -> Result<Tensor> {
+    /// The previous actions of `frames` (their last byte) as a one-hot `[N, actions]` tensor,
+    /// all zeros for [`NO_PREVIOUS_ACTION`]; None when the previous action is not an input. The
+    /// frames' sizes are [`QNet::frames_tensor`]'s to check.
+    pub(crate) fn previous_tensor(&self, frames: &[&[u8]]) -> Result<Option<Tensor>> {
+        if !self.cfg.previous_action {
+            return Ok(None);
+        }
+        let a = self.cfg.actions;
+        let mut onehot = vec![0.0f32; frames.len() * a];
+        for (i, f) in frames.iter().enumerate() {
+            match f.get(self.cfg.pixel_len()).copied() {
+                Some(NO_PREVIOUS_ACTION) => {}
+                Some(k) if (k as usize) < a => onehot[i * a + k as usize] = 1.0,
+                found => {
+                    return Err(AgentError::Batch(format!(
+                        "frame {i}: previous action {found:?} out of range (network has {a})"
+                    )))
+                }
+            }
+        }
+        Ok(Some(
+            Tensor::from_vec(onehot, (frames.len(), a), &Device::Cpu)?.to_dtype(self.dtype)?,
+        ))
+    }
+
+    /// The network's inputs for `frames`: the pixels and, when it is an input, the previous
+    /// action.
+    pub(crate) fn inputs(&self, frames: &[&[u8]]) -> Result<(Tensor, Option<Tensor>)> {
+        let x = self.frames_tensor(frames)?;
+        Ok((x, self.previous_tensor(frames)?))
+    }
+
+    /// The network on `x` (`[N, H, W, 3]` u8) and, when it is an input, `previous` (the
+    /// previous actions' one-hot, [`QNet::previous_tensor`]). With `train`, the graph is
+    /// recorded for the backward and `masks` (one `[N, width]` tensor per hidden dense layer,
+    /// already scaled by 1 / (1 - p); empty for no dropout) are applied; without it this is
+    /// inference.
+    pub(crate) fn forward(
+        &self,
+        x: &Tensor,
+        previous: Option<&Tensor>,
+        train: bool,
+        masks: &[Tensor],
+    ) -> Result<Tensor> {
+        if previous.is_some() != self.cfg.previous_action {
+            return Err(AgentError::Config(format!(
+                "the network {} the previous action as an input",
+                if self.cfg.previous_action {
+                    "takes"
+                } else {
+                    "does not take"
+                }
+            )));
+        }
         let p = |i: usize| self.params[i].as_tensor();
         let mut h = x.clone();
         for l in 0..3 {
@@ -524,6 +616,9 @@ impl QNet {
         }
         let n = h.dim(0)?;
         h = h.reshape((n, self.cfg.flat_features()))?;
+        if let Some(prev) = previous {
+            h = Tensor::cat(&[&h, &prev.to_dtype(h.dtype())?], 1)?;
+        }
         for l in 0..3 {
             let (w, b) = (p(6 + 2 * l), p(7 + 2 * l));
             // The Q-value head (l = 2) stays fp32: its outputs are the action values.
@@ -555,8 +650,8 @@ impl QNet {
         if frames.is_empty() {
             return Ok(Vec::new());
         }
-        let x = self.frames_tensor(frames)?;
-        let q = self.forward(&x, false, &[])?;
+        let (x, prev) = self.inputs(frames)?;
+        let q = self.forward(&x, prev.as_ref(), false, &[])?;
         Ok(q.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
     }
 
@@ -598,13 +693,14 @@ impl QNet {
     pub(crate) fn loss_graph(
         &self,
         x: &Tensor,
+        previous: Option<&Tensor>,
         actions: &[usize],
         y: &[f64],
         masks: &[Tensor],
         loss: TdLoss,
     ) -> Result<(Tensor, Tensor)> {
         let (n, a) = (actions.len(), self.cfg.actions);
-        let q = self.forward(x, true, masks)?;
+        let q = self.forward(x, previous, true, masks)?;
         let mut onehot = vec![0.0f64; n * a];
         for (i, &act) in actions.iter().enumerate() {
             onehot[i * a + act] = 1.0;
@@ -645,9 +741,9 @@ impl QNet {
         batch.validate(&self.cfg)?;
         let (n, a) = (batch.len(), self.cfg.actions);
         let y = self.targets(target, batch)?;
-        let x = self.frames_tensor(&batch.states)?;
+        let (x, prev) = self.inputs(&batch.states)?;
         let masks = self.dropout_masks(n, rng)?;
-        let (td, q) = self.loss_graph(&x, &batch.actions, &y, &masks, batch.loss)?;
+        let (td, q) = self.loss_graph(&x, prev.as_ref(), &batch.actions, &y, &masks, batch.loss)?;
         let margin = match batch.margin {
             Some(m) => margin_loss(&q, &batch.expert, m)?,
             None => None,
@@ -694,9 +790,9 @@ impl QNet {
                 self.cfg.actions
             )));
         }
-        let x = self.frames_tensor(frames)?;
+        let (x, prev) = self.inputs(frames)?;
         let masks = self.dropout_masks(frames.len(), rng)?;
-        let logits = self.forward(&x, true, &masks)?;
+        let logits = self.forward(&x, prev.as_ref(), true, &masks)?;
         let loss = cross_entropy(&logits, labels)?;
         let grads = loss.backward()?;
         opt.step(&self.params, &grads, max_grad_norm)?;
@@ -705,8 +801,8 @@ impl QNet {
 
     /// The mean cross-entropy of `frames` against `labels` in eval mode (no dropout, no update).
     pub(crate) fn cross_entropy_loss(&self, frames: &[&[u8]], labels: &[usize]) -> Result<f64> {
-        let x = self.frames_tensor(frames)?;
-        let logits = self.forward(&x, false, &[])?;
+        let (x, prev) = self.inputs(frames)?;
+        let logits = self.forward(&x, prev.as_ref(), false, &[])?;
         Ok(cross_entropy(&logits, labels)?
             .to_dtype(DType::F64)?
             .to_scalar::<f64>()?)

@@ -11,6 +11,7 @@
 //! truncated transition (step limit) still bootstraps from `s'` in Eq. 12, so truncation is not
 //! stored at all.
 
+use super::observation::{observation, previous_action};
 use crate::dataset::FrameRecord;
 use crate::render::{decode_rgb, DecodeError};
 use crate::rng::FoveaRng;
@@ -91,13 +92,26 @@ pub(crate) struct ReplayBuffer {
     capacity: usize,
     resolution: u32,
     frame_len: usize,
+    /// Frames carry the previous action's byte after their pixels.
+    previous_action: bool,
     items: VecDeque<Transition>,
 }
 
 impl ReplayBuffer {
     /// An empty buffer for `capacity` transitions of `resolution`-pixel square RGB frames.
     /// Storage grows with use, not up front.
+    #[cfg(test)]
     pub(crate) fn new(capacity: usize, resolution: u32) -> Result<Self, ReplayError> {
+        Self::with_previous_action(capacity, resolution, false)
+    }
+
+    /// [`ReplayBuffer::new`] for a network that does (`previous_action`) or does not take the
+    /// previous action: its frames carry one more byte (`agent::observation`).
+    pub(crate) fn with_previous_action(
+        capacity: usize,
+        resolution: u32,
+        previous_action: bool,
+    ) -> Result<Self, ReplayError> {
         if capacity == 0 {
             return Err(ReplayError::ZeroCapacity);
         }
@@ -108,7 +122,8 @@ impl ReplayBuffer {
         Ok(ReplayBuffer {
             capacity,
             resolution,
-            frame_len: side * side * 3,
+            frame_len: side * side * 3 + usize::from(previous_action),
+            previous_action,
             items: VecDeque::new(),
         })
     }
@@ -288,7 +303,11 @@ impl ReplayBuffer {
             use rayon::prelude::*;
             needed
                 .par_iter()
-                .map(|&i| self.decode_row(&rows[i]).map(|f| (i, f)))
+                .map(|&i| {
+                    let before = i.checked_sub(1).map(|b| &rows[b].state);
+                    let previous = previous_action(before, &rows[i].state);
+                    self.decode_row(&rows[i], previous).map(|f| (i, f))
+                })
                 .collect()
         };
         let mut frames: std::collections::HashMap<usize, Frame> =
@@ -316,7 +335,8 @@ impl ReplayBuffer {
         Ok((total, out))
     }
 
-    fn decode_row(&self, row: &FrameRecord) -> Result<Frame, ReplayError> {
+    /// Row `row`'s frame as the network reads it (`previous`: the action taken before it).
+    fn decode_row(&self, row: &FrameRecord, previous: Option<usize>) -> Result<Frame, ReplayError> {
         let (episode, step) = (row.state.episode, row.state.step);
         let rgb = decode_rgb(&row.png)
             .map_err(|e| match e {
@@ -332,8 +352,9 @@ impl ReplayBuffer {
                 },
             })?
             .rgb;
-        self.check_frame(&rgb)?;
-        Ok(rgb.into())
+        let obs = observation(rgb, previous, self.previous_action);
+        self.check_frame(&obs)?;
+        Ok(obs.into())
     }
 }
 
@@ -389,11 +410,13 @@ impl ReplayBuffer {
     }
 
     /// Reads what [`ReplayBuffer::write_to`] wrote. The stored resolution and capacity must equal
-    /// the expected ones (a buffer of another configuration is refused).
+    /// the expected ones (a buffer of another configuration is refused); `previous_action` is
+    /// whether its frames carry that byte (the checkpoint's key fixes it).
     pub(crate) fn read_from(
         r: &mut impl std::io::Read,
         capacity: usize,
         resolution: u32,
+        previous_action: bool,
     ) -> Result<Self, String> {
         let mut b8 = [0u8; 8];
         let mut b4 = [0u8; 4];
@@ -420,7 +443,8 @@ impl ReplayBuffer {
                 "replay file claims {n_items} transitions and {n_frames} frames for capacity {capacity}"
             ));
         }
-        let mut buf = ReplayBuffer::new(capacity, resolution).map_err(|e| e.to_string())?;
+        let mut buf = ReplayBuffer::with_previous_action(capacity, resolution, previous_action)
+            .map_err(|e| e.to_string())?;
         let mut frames: Vec<Frame> = Vec::with_capacity(n_frames);
         for _ in 0..n_frames {
             let mut f = vec![0u8; buf.frame_len];
@@ -654,6 +678,30 @@ mod tests {
     }
 
     #[test]
+    fn offline_frames_carry_the_previous_action_for_a_network_that_takes_it() {
+        let rows = dataset();
+        let mut b = ReplayBuffer::with_previous_action(10, RES, true).unwrap();
+        assert_eq!(b.extend_from_frames(&rows, &|_| {}).unwrap(), 5);
+        let px = (RES * RES * 3) as usize;
+        let none = crate::agent::net::NO_PREVIOUS_ACTION;
+        assert!(b
+            .iter()
+            .all(|t| t.state.len() == px + 1 && t.next_state.len() == px + 1));
+        // Each state's byte is the action before it (none at an episode's start), and each next
+        // state's is the transition's own action.
+        let got: Vec<(u8, usize, u8)> = b
+            .iter()
+            .map(|t| (t.state[px], t.action, t.next_state[px]))
+            .collect();
+        assert_eq!(
+            got,
+            [(none, 1, 1), (1, 2, 2), (2, 3, 3), (none, 0, 0), (0, 1, 1)]
+        );
+        // The frames are still shared along each episode.
+        assert_eq!(b.distinct_frames(), 7);
+    }
+
+    #[test]
     fn offline_transitions_get_the_learners_reward_shaping() {
         // Offline seeding used to push terminated transitions without the lost-marker penalty.
         let rows = dataset();
@@ -794,7 +842,7 @@ mod tests {
         chain(&mut b, 7); // wraps: the oldest two are evicted
         let mut bytes = Vec::new();
         b.write_to(&mut bytes).unwrap();
-        let back = ReplayBuffer::read_from(&mut bytes.as_slice(), 5, RES).unwrap();
+        let back = ReplayBuffer::read_from(&mut bytes.as_slice(), 5, RES, false).unwrap();
         assert_eq!(
             back.iter().collect::<Vec<_>>(),
             b.iter().collect::<Vec<_>>()
@@ -814,14 +862,14 @@ mod tests {
         n.items[1].terminated = true;
         let mut nb = Vec::new();
         n.write_to(&mut nb).unwrap();
-        let back = ReplayBuffer::read_from(&mut nb.as_slice(), 5, RES).unwrap();
+        let back = ReplayBuffer::read_from(&mut nb.as_slice(), 5, RES, false).unwrap();
         assert_eq!(
             back.iter().collect::<Vec<_>>(),
             n.iter().collect::<Vec<_>>()
         );
         // Another configuration, a truncated file or foreign bytes are refused.
-        assert!(ReplayBuffer::read_from(&mut bytes.as_slice(), 6, RES).is_err());
-        assert!(ReplayBuffer::read_from(&mut &bytes[..bytes.len() - 3], 5, RES).is_err());
-        assert!(ReplayBuffer::read_from(&mut &b"not a replay"[..], 5, RES).is_err());
+        assert!(ReplayBuffer::read_from(&mut bytes.as_slice(), 6, RES, false).is_err());
+        assert!(ReplayBuffer::read_from(&mut &bytes[..bytes.len() - 3], 5, RES, false).is_err());
+        assert!(ReplayBuffer::read_from(&mut &b"not a replay"[..], 5, RES, false).is_err());
     }
 }

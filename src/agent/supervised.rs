@@ -154,6 +154,7 @@ mod tests {
             dropout: 0.0,
             precision: crate::nn::Precision::Fp32,
             dueling: false,
+            previous_action: false,
         };
         let set = |n: usize, offset: u64| {
             let mut rng = episode_rng(9, "supervised-test", offset);

@@ -7,13 +7,18 @@ use super::*;
 use candle_core::{DType, Device, Tensor};
 use rand::Rng;
 
+/// `n` random frames as `cfg` reads them; with the previous action as an input, frame `i`'s
+/// previous action is `i % (actions + 1)`, the last value standing for none.
 fn frames(cfg: &NetConfig, n: usize, seed: u64) -> Vec<Vec<u8>> {
     let mut rng = crate::rng::episode_rng(seed, "agent-test-frames", 0);
     (0..n)
-        .map(|_| {
-            (0..cfg.frame_len())
+        .map(|i| {
+            let rgb = (0..cfg.pixel_len())
                 .map(|_| (rng.next_u32() >> 24) as u8)
-                .collect()
+                .collect();
+            let k = i % (cfg.actions + 1);
+            let previous = (k < cfg.actions).then_some(k);
+            crate::agent::observation::observation(rgb, previous, cfg.previous_action)
         })
         .collect()
 }
@@ -31,6 +36,7 @@ fn tiny(resolution: usize) -> NetConfig {
         dropout: 0.5,
         precision: Default::default(),
         dueling: false,
+        previous_action: false,
     }
 }
 
@@ -167,6 +173,7 @@ fn paper_network_matches_table_1() {
 fn a_dueling_head_adds_the_state_value_output_and_centres_the_advantages() {
     let cfg = NetConfig {
         dueling: true,
+        previous_action: false,
         ..NetConfig::paper(4)
     };
     // One more output (the state value) on the 128-wide last hidden layer.
@@ -185,6 +192,7 @@ fn a_dueling_head_adds_the_state_value_output_and_centres_the_advantages() {
     assert_eq!(q, vec![8.0, 9.0, 10.0, 13.0, -2.0, -2.0, -2.0, 2.0]);
     let tiny_dueling = NetConfig {
         dueling: true,
+        previous_action: false,
         ..tiny(8)
     };
     let net = QNet::new(tiny_dueling.clone(), 1).unwrap();
@@ -238,7 +246,7 @@ fn check_against_reference(cfg: &NetConfig, dtype: DType, n: usize, tol: f64) {
     let y: Vec<f64> = (0..n).map(|i| [2.0, -0.3, 0.05][i % 3]).collect();
 
     let (loss, q) = net
-        .loss_graph(&x, &actions, &y, &masks, TdLoss::Huber)
+        .loss_graph(&x, None, &actions, &y, &masks, TdLoss::Huber)
         .unwrap();
     let q_ref = reference_forward(&net, &x, &masks, &mut Vec::new());
     let (qv, qr) = (values(&q), values(&q_ref));
@@ -314,6 +322,7 @@ fn f32_kernels_match_the_candle_reference() {
         dropout: 0.5,
         precision: Default::default(),
         dueling: false,
+        previous_action: false,
     };
     check_against_reference(&cfg, DType::F32, 9, 2e-4);
     check_against_reference(&cfg, DType::F32, 1, 2e-4);
@@ -336,14 +345,65 @@ fn whole_network_gradient_matches_finite_differences() {
 fn dueling_network_gradient_matches_finite_differences() {
     gradient_matches_finite_differences(NetConfig {
         dueling: true,
+        previous_action: false,
         ..tiny(10)
     });
+}
+
+#[test]
+fn previous_action_network_gradient_matches_finite_differences() {
+    gradient_matches_finite_differences(NetConfig {
+        previous_action: true,
+        ..tiny(10)
+    });
+}
+
+#[test]
+fn the_previous_action_is_an_input_of_one_byte_after_the_pixels() {
+    let cfg = NetConfig {
+        previous_action: true,
+        ..tiny(16)
+    };
+    // Table 1's network gains one weight per action and first dense unit.
+    let paper = NetConfig {
+        previous_action: true,
+        ..NetConfig::paper(4)
+    };
+    assert_eq!(paper.param_count(), 8_515_524 + 4 * 256);
+    assert_eq!(
+        QNet::new(paper, 1).unwrap().param_count(),
+        8_515_524 + 4 * 256
+    );
+    let net = QNet::new(cfg.clone(), 4).unwrap();
+    let pixels = frames(&tiny(16), 1, 5).remove(0);
+    let with = |b: u8| {
+        let mut f = pixels.clone();
+        f.push(b);
+        f
+    };
+    let q = |f: &[u8]| net.q_values(&[f]).unwrap().remove(0);
+    // The byte changes the values: each action differs from none and from the others.
+    let none = q(&with(super::net::NO_PREVIOUS_ACTION));
+    let by_action: Vec<Vec<f32>> = (0..3u8).map(|a| q(&with(a))).collect();
+    for (a, v) in by_action.iter().enumerate() {
+        assert_ne!(v, &none, "{a}");
+    }
+    assert_ne!(by_action[0], by_action[1]);
+    // A frame without the byte, or with an action the network does not have, is refused.
+    assert!(net.q_values(&[&pixels]).is_err());
+    assert!(net.q_values(&[&with(3)]).is_err());
+    // A pixels-only network refuses the byte.
+    assert!(QNet::new(tiny(16), 4)
+        .unwrap()
+        .q_values(&[&with(0)])
+        .is_err());
 }
 
 fn gradient_matches_finite_differences(cfg: NetConfig) {
     let net = QNet::with_dtype(cfg.clone(), 3, DType::F64).unwrap();
     let f = frames(&cfg, 3, 2);
-    let x = net.frames_tensor(&refs(&f)).unwrap();
+    let (x, prev) = net.inputs(&refs(&f)).unwrap();
+    let prev = prev.as_ref();
     let mut rng = crate::rng::episode_rng(9, "agent-test-dropout", 0);
     let masks = net.dropout_masks(3, &mut rng).unwrap();
     let actions = [0usize, 2, 1];
@@ -352,13 +412,15 @@ fn gradient_matches_finite_differences(cfg: NetConfig) {
     let mut worst: f64 = 0.0;
     for kind in [TdLoss::Huber, TdLoss::Mse] {
         let loss_of = |net: &QNet| -> f64 {
-            net.loss_graph(&x, &actions, &y, &masks, kind)
+            net.loss_graph(&x, prev, &actions, &y, &masks, kind)
                 .unwrap()
                 .0
                 .to_scalar::<f64>()
                 .unwrap()
         };
-        let (loss, _) = net.loss_graph(&x, &actions, &y, &masks, kind).unwrap();
+        let (loss, _) = net
+            .loss_graph(&x, prev, &actions, &y, &masks, kind)
+            .unwrap();
         let grads = loss.backward().unwrap();
         for (name, p) in net.param_names().iter().zip(net.params()) {
             let analytic = values(grads.get(p.as_tensor()).unwrap());
@@ -788,6 +850,7 @@ fn bf16_network_matches_fp32_within_bf16_tolerance() {
         dropout: 0.0,
         precision: crate::nn::Precision::Fp32,
         dueling: false,
+        previous_action: false,
     };
     let cfg16 = NetConfig {
         precision: crate::nn::Precision::Bf16,

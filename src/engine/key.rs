@@ -209,16 +209,22 @@ mod tests {
             "stages.dqn.advantage_learning=0",
             "stages.dqn.n_step=1",
             "stages.dqn.network.dueling=false",
+            "stages.dqn.network.previous_action=false",
         ]);
         assert_eq!(key(&base).key, key(&off).key);
         let params = key(&base).params;
         assert!(params.get("advantage_learning").is_none(), "{params}");
         assert!(params.get("n_step").is_none(), "{params}");
         assert!(params["network"].get("dueling").is_none(), "{params}");
+        assert!(
+            params["network"].get("previous_action").is_none(),
+            "{params}"
+        );
         for set in [
             "stages.dqn.advantage_learning=0.5",
             "stages.dqn.n_step=3",
             "stages.dqn.network.dueling=true",
+            "stages.dqn.network.previous_action=true",
         ] {
             let on = key(&with(&[set]));
             assert_ne!(key(&base).key, on.key, "{set}");

@@ -4,7 +4,8 @@
 //! which a change of reward units cannot reorder).
 //!
 //! What each policy looks at and what its scores and margins are:
-//! - `dqn`: the frame's pixels; greedy on the Q-network's Q-values; scores are their softmax,
+//! - `dqn`: the frame's pixels (and the previous action, for a network that takes it); greedy
+//!   on the Q-network's Q-values; scores are their softmax,
 //!   margins the Q-values' margins. (Any network loaded as a `QNet` and acted on greedily, e.g.
 //!   one trained on the labels, fits here unchanged: margins of its outputs.)
 //! - `tabular`: the marker's exact image offset from the labels, binned as in training
@@ -25,6 +26,7 @@ use super::marker::locate_marker;
 use super::servo::ServoLaw;
 use super::{margins, one_hot, softmax, uniform};
 use crate::agent::explore::greedy;
+use crate::agent::observation::observation;
 use crate::agent::tabular::{StateBins, TabularQ};
 use crate::agent::QNet;
 use crate::dataset::{PixelLabels, StateRecord};
@@ -84,6 +86,25 @@ pub(crate) struct View<'a> {
     pub resolution: u32,
     pub state: &'a StateRecord,
     pub pixels: &'a PixelLabels,
+    /// The action taken just before this frame in its episode (none at the first frame): what a
+    /// network with the previous action as an input reads beside the pixels.
+    pub previous_action: Option<usize>,
+}
+
+/// The frames of `views` as `net` reads them (`agent::observation`): the pixels as they are, or
+/// copies with the previous action's byte for a network that takes it.
+fn net_inputs<'a>(net: &QNet, views: &'a [View]) -> Vec<std::borrow::Cow<'a, [u8]>> {
+    let with = net.config().previous_action;
+    views
+        .iter()
+        .map(|v| {
+            if with {
+                std::borrow::Cow::Owned(observation(v.rgb.to_vec(), v.previous_action, true))
+            } else {
+                std::borrow::Cow::Borrowed(v.rgb)
+            }
+        })
+        .collect()
 }
 
 /// A policy's choice on one frame.
@@ -151,7 +172,8 @@ impl Agent {
         let n = actions.len();
         Ok(match self {
             Agent::Dqn(net) | Agent::Supervised(net) => {
-                from_q(net.q_values(&[view.rgb])?.remove(0))
+                let input = net_inputs(net, std::slice::from_ref(view));
+                from_q(net.q_values(&[&input[0]])?.remove(0))
             }
             Agent::Tabular(q, bins) => {
                 let s = bins.state(view.pixels, view.state.marker_visible, view.resolution);
@@ -190,7 +212,8 @@ impl Agent {
             Agent::Dqn(net) | Agent::Supervised(net) => {
                 let mut out = Vec::with_capacity(views.len());
                 for chunk in views.chunks(64) {
-                    let frames: Vec<&[u8]> = chunk.iter().map(|v| v.rgb).collect();
+                    let inputs = net_inputs(net, chunk);
+                    let frames: Vec<&[u8]> = inputs.iter().map(|f| &f[..]).collect();
                     out.extend(net.q_values(&frames)?.into_iter().map(from_q));
                 }
                 Ok(out)

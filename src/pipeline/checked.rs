@@ -122,6 +122,7 @@ mod tests {
                     .and_then(|n| n.as_object_mut())
                     .unwrap();
                 assert!(net.remove("dueling").is_some());
+                assert!(net.remove("previous_action").is_some());
             }
         }
         assert_eq!(hash_json(CONFIG_HASH_DOMAIN, &v), p.config_hash());

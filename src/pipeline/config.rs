@@ -510,8 +510,8 @@ pub struct TrainConfig {
 
 /// Removes from a stage's serialised parameters (`serde_json`, as the engine keys them) the
 /// train options added after stage keys were first recorded, while each has the value that
-/// behaves exactly as before it existed: `advantage_learning: 0`, `n_step: 1` and
-/// `network.dueling: false`.
+/// behaves exactly as before it existed: `advantage_learning: 0`, `n_step: 1`,
+/// `network.dueling: false` and `network.previous_action: false`.
 /// Adding an option thus left every stage made before it, and every committed lock file, up to
 /// date; set, it is keyed like any other parameter. A new option with such an off value is
 /// listed here.
@@ -529,8 +529,10 @@ pub(crate) fn drop_options_left_off(params: &mut serde_json::Value) {
         m.remove("n_step");
     }
     if let Some(n) = m.get_mut("network").and_then(|n| n.as_object_mut()) {
-        if n.get("dueling") == Some(&serde_json::Value::Bool(false)) {
-            n.remove("dueling");
+        for option in ["dueling", "previous_action"] {
+            if n.get(option) == Some(&serde_json::Value::Bool(false)) {
+                n.remove(option);
+            }
         }
     }
 }
@@ -770,6 +772,12 @@ pub struct NetworkConfig {
     /// A dueling head (Wang et al. 2016): `Q = V + A - mean(A)` from one more output (the state
     /// value `V`), 129 more parameters on Table 1's network. Off (the default): the paper's head.
     pub dueling: bool,
+    /// The previous action as an input: its one-hot vector (zeros at an episode's first frame)
+    /// joins the flattened features before the first dense layer (`actions x dense[0]` more
+    /// weights: 1,024 on Table 1's network). The arm lags its commands, so one frame does not
+    /// show the motion still pending. Off (the default): the paper's pixels-only input. For the
+    /// agents with a network (dqn, supervised).
+    pub previous_action: bool,
 }
 
 /// `network.precision` as written: a concrete precision or `auto`.
@@ -796,6 +804,7 @@ impl Default for NetworkConfig {
             dropout: 0.5,
             precision: Precision::Auto,
             dueling: false,
+            previous_action: false,
         }
     }
 }

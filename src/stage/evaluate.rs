@@ -322,6 +322,7 @@ fn play(
     let mut rows = Vec::new();
     let mut states = Vec::new();
     let mut moves = Vec::new();
+    let mut previous_action = None;
     let mut last_move = env.last_quick_move_s();
     let duration = scene.sim.instrument.quick_move_duration_s;
     let lost = loop {
@@ -330,8 +331,10 @@ fn play(
             resolution: res,
             state: &state,
             pixels: &pixels,
+            previous_action,
         };
         let d = policy.agent.decide(&scene.actions, &view, &mut memory)?;
+        previous_action = Some(d.action);
         let s = env.step(d.action);
         let mut r = row(
             Mode::ClosedLoop,
@@ -428,11 +431,16 @@ fn label_frames(
         let views: Vec<View> = eps
             .iter()
             .zip(&rgb)
-            .map(|(r, rgb)| View {
+            .enumerate()
+            .map(|(i, (r, rgb))| View {
                 rgb,
                 resolution: r.resolution,
                 state: &r.state,
                 pixels: &r.pixels,
+                previous_action: crate::agent::observation::previous_action(
+                    i.checked_sub(1).map(|b| &eps[b].state),
+                    &r.state,
+                ),
             })
             .collect();
         if localise {

@@ -75,7 +75,10 @@ pub(crate) fn run(
             let rows = ctx
                 .read_frame_ranges(name, &render_stage, split, &actions, &picked)?
                 .unwrap_or_default();
-            eval_sets.push(eval_set(split, &rows).map_err(|e| StageError::input(name, e))?);
+            let with_previous = cfg.network.previous_action;
+            eval_sets.push(
+                eval_set(split, &rows, with_previous).map_err(|e| StageError::input(name, e))?,
+            );
         }
     }
     let schedule = EpsilonSchedule::of_stage(cfg, sim);
@@ -420,20 +423,25 @@ fn train_tabular(
     Ok(steps)
 }
 
-/// Labelled frames of one render split: every frame with the oracle's label.
+/// Labelled frames of one render split: every frame with the oracle's label, as a network that
+/// does (`previous_action`) or does not take the previous action reads it.
 fn labelled_frames(
     name: &str,
     rows: &[crate::dataset::FrameRecord],
+    previous_action: bool,
 ) -> Result<LabelledFrames, StageError> {
+    use crate::agent::observation::{observation, previous_action as before};
     let mut out = LabelledFrames::default();
-    for r in rows {
+    for (i, r) in rows.iter().enumerate() {
         let rgb = crate::render::decode_png(&r.png).map_err(|e| {
             StageError::input(
                 name,
                 format!("episode {} step {}: {e}", r.state.episode, r.state.step),
             )
         })?;
-        out.frames.push(rgb.into());
+        let previous = before(i.checked_sub(1).map(|b| &rows[b].state), &r.state);
+        out.frames
+            .push(observation(rgb, previous, previous_action).into());
         out.labels.push(r.state.oracle_action as usize);
     }
     Ok(out)
@@ -472,7 +480,7 @@ fn train_supervised(
                     ),
                 )
             })?;
-        labelled_frames(name, &rows)
+        labelled_frames(name, &rows, cfg.network.previous_action)
     };
     let (train, val) = (split(Split::Train)?, split(Split::Val)?);
     progress.note(&format!(

@@ -134,6 +134,43 @@ fn close(a: f64, b: f64) -> bool {
     (a - b).abs() < 1e-9
 }
 
+/// A DQN that reads the previous action beside the pixels trains, saves and is evaluated (its
+/// network has the extra input weights; closed and open loop both feed it the action before
+/// each frame).
+#[test]
+fn a_dqn_with_the_previous_action_as_an_input_trains_and_is_evaluated() {
+    let a = common::scratch("evaluate-previous-action");
+    let text = PIPELINE.replace(
+        "network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5}",
+        "network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5, previous_action: true}",
+    );
+    assert_ne!(text, PIPELINE);
+    let p = parse(&text, "evtiny.yaml").unwrap();
+    run_pipeline(&p, &a, true, false).unwrap();
+    let (m, _) = metrics(&a);
+    let dqn = &m["policies"]["dqn"]["classification"];
+    assert!(dqn["frames"].as_u64().unwrap() > 0, "{dqn}");
+    assert!(m["open_loop"]["dqn"]["classification"]["accuracy"].is_number());
+    let model = a.join("datasets/evtiny/dqn/model.safetensors");
+    let cfg = fovea::agent::NetConfig {
+        resolution: 24,
+        channels: [4, 8, 8],
+        dense: [16, 8],
+        actions: 4,
+        dropout: 0.5,
+        precision: Default::default(),
+        dueling: false,
+        previous_action: true,
+    };
+    let (net, _) = fovea::agent::QNet::load(cfg.clone(), &model).unwrap();
+    assert_eq!(net.param_count(), cfg.param_count());
+    let pixels_only = fovea::agent::NetConfig {
+        previous_action: false,
+        ..cfg
+    };
+    assert!(fovea::agent::QNet::load(pixels_only, &model).is_err());
+}
+
 #[test]
 fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducible() {
     let a = common::scratch("evaluate-a");

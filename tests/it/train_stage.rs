@@ -69,6 +69,7 @@ fn both_agents_train_log_and_save_and_the_seed_fixes_the_model() {
         dropout: 0.5,
         precision: Default::default(),
         dueling: false,
+        previous_action: false,
     };
     let (net, adam) = QNet::load(cfg.clone(), &dqn.join("model.safetensors")).unwrap();
     assert!(

@@ -347,6 +347,26 @@ pub(super) fn check_dqn_only(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Is
     }
 }
 
+/// A tabular train stage has no network, so the network options that change it (a dueling
+/// head, the previous action as an input) would be silently ignored: they are refused.
+pub(super) fn check_network_options(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
+    if t.agent != AgentKind::Tabular {
+        return;
+    }
+    let net = base.key("network");
+    for (key, set) in [
+        ("dueling", t.network.dueling),
+        ("previous_action", t.network.previous_action),
+    ] {
+        if set {
+            out.push(Issue::value(
+                net.key(key),
+                format!("expected no network.{key} for the tabular agent (it has no network)"),
+            ));
+        }
+    }
+}
+
 /// A train stage's `demonstrations` block: shares and weights in range, a DQN agent.
 pub(super) fn check_demonstrations(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
     let Some(d) = &t.demonstrations else {

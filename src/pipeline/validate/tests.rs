@@ -381,6 +381,24 @@ fn model_selection_is_for_a_dqn_only() {
 }
 
 #[test]
+fn network_options_are_for_the_agents_with_a_network() {
+    let on = "    network: {previous_action: true, dueling: true}\n";
+    assert_eq!(train_issues(on), vec![]);
+    let supervised = train_issues(&format!("    agent: supervised\n{on}"));
+    assert!(
+        !supervised
+            .iter()
+            .any(|i| i.path.to_string().contains("network")),
+        "{supervised:?}"
+    );
+    let issues = train_issues(&format!("    agent: tabular\n{on}"));
+    for key in ["dueling", "previous_action"] {
+        let path = format!("stages.tr.network.{key}");
+        assert!(has_issue(&issues, &path, "tabular"), "{key}: {issues:?}");
+    }
+}
+
+#[test]
 fn n_step_is_one_to_ten_and_for_a_dqn_only() {
     assert_eq!(train_issues("    n_step: 3\n"), vec![]);
     for bad in ["0", "11"] {
