@@ -40,7 +40,8 @@ pub enum AgentError {
     #[error("invalid training batch: {0}")]
     Batch(String),
     #[error(
-        "frame {index} has {found} bytes, expected {expected} ({resolution}x{resolution} RGB)"
+        "frame {index} has {found} bytes, expected {expected} ({resolution}x{resolution} RGB, \
+         and one for the previous action where the network takes it)"
     )]
     Frame {
         index: usize,

@@ -19,8 +19,9 @@ use rand::RngExt;
 use std::collections::VecDeque;
 use std::sync::Arc;
 
-/// One observation's RGB bytes, `resolution * resolution * 3`, top row first, shared between
-/// the transitions that start and end at it.
+/// One observation as the network reads it (`agent::observation`): its RGB bytes,
+/// `resolution * resolution * 3`, top row first (and the previous action's byte for a network
+/// that takes it), shared between the transitions that start and end at it.
 pub(crate) type Frame = Arc<[u8]>;
 
 /// Why a transition or a dataset cannot go into the buffer.
