@@ -131,8 +131,7 @@ pub(crate) fn eval_set(
             .iter()
             .enumerate()
             .map(|(i, r)| {
-                let before = i.checked_sub(1).map(|b| &ep[b].state);
-                let previous = super::observation::previous_action(before, &r.state);
+                let previous = super::observation::previous_action(ep, i);
                 decode_png(&r.png).map(|rgb| Arc::from(observation(rgb, previous, previous_action)))
             })
             .collect::<std::result::Result<_, _>>()?;
@@ -210,7 +209,6 @@ impl<'c> Dqn<'c> {
         seed: u64,
         resolution: u32,
     ) -> Result<Self> {
-        let net_previous_action = net.previous_action;
         let online = QNet::new(net.clone(), derive_seed(seed, "net-init", 0))?;
         let mut target = QNet::new(net, derive_seed(seed, "net-init", 0))?;
         target.copy_from(&online)?;
@@ -218,8 +216,9 @@ impl<'c> Dqn<'c> {
             lr: cfg.learning_rate,
             ..AdamConfig::default()
         })?;
+        let previous_action = online.config().previous_action;
         let replay =
-            ReplayBuffer::with_previous_action(cfg.buffer_size, resolution, net_previous_action)?;
+            ReplayBuffer::with_previous_action(cfg.buffer_size, resolution, previous_action)?;
         let counters = Counters {
             episodes_done: 0,
             env_steps: 0,
@@ -272,22 +271,10 @@ impl<'c> Dqn<'c> {
     /// Seeds the replay buffer with a dataset's recorded transitions (demonstrations), shaped
     /// like online ones.
     pub(crate) fn seed_from_frames(&mut self, rows: &[FrameRecord]) -> Result<usize> {
-        let shaping = self.shaping;
-        if self.cfg.n_step <= 1 {
-            return Ok(self
-                .replay
-                .extend_from_frames(rows, &|t| shaping.apply(t))?);
-        }
-        // n-step returns look forward only, so the last `capacity` transitions make theirs
-        // from one another.
-        let (total, kept) =
-            self.replay
-                .transitions_from_frames(rows, self.replay.capacity(), &|_| {})?;
-        let one_step = kept.into_iter().map(|(t, _)| t).collect();
-        for t in self.batch_rule().returns(one_step) {
-            self.replay.push(t)?;
-        }
-        Ok(total)
+        let rule = self.batch_rule();
+        Ok(self
+            .replay
+            .extend_from_frames(rows, &|ts| rule.returns(ts))?)
     }
 
     /// Loads DQfD's demonstrations (the render stage's train split), shaped like online
@@ -297,17 +284,10 @@ impl<'c> Dqn<'c> {
         if self.cfg.demonstrations.is_none() {
             return Ok(0);
         }
-        let (one_step, labels): (Vec<Transition>, Vec<usize>) = self
-            .replay
-            .demonstrations_from_frames(rows, &|_| {})?
-            .into_iter()
-            .unzip();
+        let rule = self.batch_rule();
         self.demos = self
-            .batch_rule()
-            .returns(one_step)
-            .into_iter()
-            .zip(labels)
-            .collect();
+            .replay
+            .demonstrations_from_frames(rows, &|ts| rule.returns(ts))?;
         Ok(self.demos.len())
     }
 

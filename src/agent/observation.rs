@@ -6,7 +6,7 @@
 //! same everywhere.
 
 use super::net::NO_PREVIOUS_ACTION;
-use crate::dataset::StateRecord;
+use crate::dataset::FrameRecord;
 
 /// `rgb` as the input of a network that does (`with_previous`) or does not take the previous
 /// action.
@@ -21,10 +21,10 @@ pub(crate) fn observation(
     rgb
 }
 
-/// The action taken just before the state `this` of a recorded episode, whose preceding row is
-/// `before`: that row's action when it is the previous step of the same episode, else none.
-pub(crate) fn previous_action(before: Option<&StateRecord>, this: &StateRecord) -> Option<usize> {
-    let b = before?;
+/// The action taken just before row `i` of recorded `rows` (in episode and step order): row
+/// `i - 1`'s action when it is the previous step of the same episode, else none.
+pub(crate) fn previous_action(rows: &[FrameRecord], i: usize) -> Option<usize> {
+    let (b, this) = (&rows[i.checked_sub(1)?].state, &rows.get(i)?.state);
     preceding((b.episode, b.step, b.action), (this.episode, this.step))
 }
 

@@ -83,6 +83,11 @@ pub(crate) struct Transition {
     pub steps: u32,
 }
 
+/// What a learner makes of the one-step transitions read from a dataset before it keeps them
+/// (its reward shaping and n-step returns, `dqn::BatchRule::returns`): one transition out per
+/// transition in, in order.
+pub(crate) type Prepare<'a> = &'a dyn Fn(Vec<Transition>) -> Vec<Transition>;
+
 /// The most rewards one stored transition may sum (the checkpoint keeps `steps - 1` in the 7
 /// bits beside the terminated flag; `n_step` is validated to at most 10).
 pub(crate) const MAX_STEPS: u32 = 128;
@@ -138,6 +143,7 @@ impl ReplayBuffer {
         self.items.is_empty()
     }
 
+    #[cfg(test)]
     pub(crate) fn capacity(&self) -> usize {
         self.capacity
     }
@@ -233,14 +239,16 @@ impl ReplayBuffer {
     /// terminated)`; rows without an action (an episode's last observation) give none. Only the
     /// frames of transitions that survive the capacity are decoded, and consecutive transitions
     /// share their common frame. Returns the number of transitions the rows contain (more than
-    /// were kept when they exceed the capacity). `shape` is the learner's reward shaping, applied
-    /// to each transition before it is stored. On error the buffer is unchanged.
+    /// were kept when they exceed the capacity). `prepare` turns the kept one-step transitions
+    /// into the learner's (shaped, n-step) before they are stored: n-step returns look forward
+    /// only, so the last `capacity` transitions make theirs from one another. On error the
+    /// buffer is unchanged.
     pub(crate) fn extend_from_frames(
         &mut self,
         rows: &[FrameRecord],
-        shape: &dyn Fn(&mut Transition),
+        prepare: Prepare,
     ) -> Result<usize, ReplayError> {
-        let (total, kept) = self.transitions_from_frames(rows, self.capacity, shape)?;
+        let (total, kept) = self.transitions_from_frames(rows, self.capacity, prepare)?;
         for (t, _) in kept {
             if self.items.len() == self.capacity {
                 self.items.pop_front();
@@ -257,18 +265,18 @@ impl ReplayBuffer {
     pub(crate) fn demonstrations_from_frames(
         &self,
         rows: &[FrameRecord],
-        shape: &dyn Fn(&mut Transition),
+        prepare: Prepare,
     ) -> Result<Vec<(Transition, usize)>, ReplayError> {
-        Ok(self.transitions_from_frames(rows, rows.len(), shape)?.1)
+        Ok(self.transitions_from_frames(rows, rows.len(), prepare)?.1)
     }
 
-    /// The last `keep` transitions of `rows` with their states' oracle labels, and the number
-    /// the rows contain.
-    pub(crate) fn transitions_from_frames(
+    /// The last `keep` transitions of `rows`, prepared, with their states' oracle labels, and
+    /// the number the rows contain.
+    fn transitions_from_frames(
         &self,
         rows: &[FrameRecord],
         keep: usize,
-        shape: &dyn Fn(&mut Transition),
+        prepare: Prepare,
     ) -> Result<(usize, Vec<(Transition, usize)>), ReplayError> {
         // Validate the whole structure before decoding anything.
         let mut starts = Vec::new();
@@ -305,9 +313,8 @@ impl ReplayBuffer {
             needed
                 .par_iter()
                 .map(|&i| {
-                    let before = i.checked_sub(1).map(|b| &rows[b].state);
-                    let previous = previous_action(before, &rows[i].state);
-                    self.decode_row(&rows[i], previous).map(|f| (i, f))
+                    self.decode_row(&rows[i], previous_action(rows, i))
+                        .map(|f| (i, f))
                 })
                 .collect()
         };
@@ -317,23 +324,24 @@ impl ReplayBuffer {
             let (i, f) = d?;
             frames.insert(i, f);
         }
-        let mut out = Vec::with_capacity(kept.len());
+        let (mut one_step, mut labels) = (Vec::with_capacity(kept.len()), Vec::new());
         for &(i, action, reward, terminated) in kept {
             // Both present: every index in `kept` and its successor was decoded above.
             if let (Some(state), Some(next_state)) = (frames.get(&i), frames.get(&(i + 1))) {
-                let mut t = Transition {
+                one_step.push(Transition {
                     state: state.clone(),
                     action,
                     reward,
                     next_state: next_state.clone(),
                     terminated,
                     steps: 1,
-                };
-                shape(&mut t);
-                out.push((t, rows[i].state.oracle_action as usize));
+                });
+                labels.push(rows[i].state.oracle_action as usize);
             }
         }
-        Ok((total, out))
+        let prepared = prepare(one_step);
+        debug_assert_eq!(prepared.len(), labels.len());
+        Ok((total, prepared.into_iter().zip(labels).collect()))
     }
 
     /// Row `row`'s frame as the network reads it (`previous`: the action taken before it).
@@ -682,7 +690,7 @@ mod tests {
     fn offline_frames_carry_the_previous_action_for_a_network_that_takes_it() {
         let rows = dataset();
         let mut b = ReplayBuffer::with_previous_action(10, RES, true).unwrap();
-        assert_eq!(b.extend_from_frames(&rows, &|_| {}).unwrap(), 5);
+        assert_eq!(b.extend_from_frames(&rows, &|ts| ts).unwrap(), 5);
         let px = (RES * RES * 3) as usize;
         let none = crate::agent::net::NO_PREVIOUS_ACTION;
         assert!(b
@@ -707,11 +715,14 @@ mod tests {
         // Offline seeding used to push terminated transitions without the lost-marker penalty.
         let rows = dataset();
         let mut plain = ReplayBuffer::new(100, RES).unwrap();
-        plain.extend_from_frames(&rows, &|_| {}).unwrap();
+        plain.extend_from_frames(&rows, &|ts| ts).unwrap();
         let shaping = crate::agent::dqn::Shaping { penalty_mm: 10.0 };
         let mut shaped = ReplayBuffer::new(100, RES).unwrap();
         shaped
-            .extend_from_frames(&rows, &|t| shaping.apply(t))
+            .extend_from_frames(&rows, &|mut ts| {
+                ts.iter_mut().for_each(|t| shaping.apply(t));
+                ts
+            })
             .unwrap();
         assert!(plain.iter().any(|t| t.terminated));
         for (a, b) in plain.iter().zip(shaped.iter()) {
@@ -728,7 +739,7 @@ mod tests {
     fn frames_dataset_rebuilds_transitions() {
         let rows = dataset();
         let mut b = ReplayBuffer::new(100, RES).unwrap();
-        assert_eq!(b.extend_from_frames(&rows, &|_| {}).unwrap(), 5);
+        assert_eq!(b.extend_from_frames(&rows, &|ts| ts).unwrap(), 5);
         assert_eq!(b.len(), 5);
         let got: Vec<(u8, u8, usize, u8, u8, bool)> = b
             .iter()
@@ -763,16 +774,16 @@ mod tests {
     fn frames_dataset_over_capacity_keeps_the_newest() {
         let rows = dataset();
         let mut full = ReplayBuffer::new(100, RES).unwrap();
-        full.extend_from_frames(&rows, &|_| {}).unwrap();
+        full.extend_from_frames(&rows, &|ts| ts).unwrap();
         let mut small = ReplayBuffer::new(2, RES).unwrap();
         chain(&mut small, 2); // old content, evicted
-        assert_eq!(small.extend_from_frames(&rows, &|_| {}).unwrap(), 5);
+        assert_eq!(small.extend_from_frames(&rows, &|ts| ts).unwrap(), 5);
         let tail: Vec<&Transition> = full.iter().skip(3).collect();
         assert_eq!(small.iter().collect::<Vec<_>>(), tail);
         // Fewer new transitions than the capacity: older content is evicted oldest first.
         let mut mixed = ReplayBuffer::new(4, RES).unwrap();
         chain(&mut mixed, 3);
-        mixed.extend_from_frames(&rows[4..], &|_| {}).unwrap();
+        mixed.extend_from_frames(&rows[4..], &|ts| ts).unwrap();
         assert_eq!(mixed.len(), 4);
         assert_eq!(mixed.get(0).unwrap().reward, -1.0);
         assert!(mixed.get(3).unwrap().terminated);
@@ -783,7 +794,7 @@ mod tests {
         let mut b = ReplayBuffer::new(10, RES).unwrap();
         let mut rows = dataset();
         rows.remove(3); // episode 0's last row
-        let err = b.extend_from_frames(&rows, &|_| {}).unwrap_err();
+        let err = b.extend_from_frames(&rows, &|ts| ts).unwrap_err();
         assert!(
             matches!(
                 err,
@@ -797,29 +808,29 @@ mod tests {
         );
         let mut rows = dataset();
         rows.swap(0, 1);
-        assert!(b.extend_from_frames(&rows, &|_| {}).is_err());
+        assert!(b.extend_from_frames(&rows, &|ts| ts).is_err());
         let mut rows = dataset();
         rows[1].state.reward = None;
         assert!(matches!(
-            b.extend_from_frames(&rows, &|_| {}),
+            b.extend_from_frames(&rows, &|ts| ts),
             Err(ReplayError::MissingReward { .. })
         ));
         let mut rows = dataset();
         rows[2].png.truncate(20);
         assert!(matches!(
-            b.extend_from_frames(&rows, &|_| {}),
+            b.extend_from_frames(&rows, &|ts| ts),
             Err(ReplayError::Png { step: 2, .. })
         ));
         let mut rows = dataset();
         rows[2].png = encode_png(&[0u8; 75], 5).unwrap();
         assert!(matches!(
-            b.extend_from_frames(&rows, &|_| {}),
+            b.extend_from_frames(&rows, &|ts| ts),
             Err(ReplayError::FrameSize { actual: 75, .. })
         ));
         let mut rows = dataset();
         rows[2].png = grey_png();
         assert!(matches!(
-            b.extend_from_frames(&rows, &|_| {}),
+            b.extend_from_frames(&rows, &|ts| ts),
             Err(ReplayError::PngFormat { step: 2, .. })
         ));
         assert!(b.is_empty());

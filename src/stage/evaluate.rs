@@ -110,7 +110,15 @@ fn load_policies(
     let action_set = ActionSet::from_config(&sim.microscope);
     let actions = action_set.len();
     // The servo's calibration, fitted once for every visual_servo policy.
-    let mut calibration: Option<Option<Calibration>> = None;
+    let servo = cfg
+        .policies
+        .values()
+        .any(|p| p.kind == PolicyKind::VisualServo);
+    let calibration = if servo {
+        servo_calibration(ctx, name, render_stage, &action_set)?
+    } else {
+        None
+    };
     let stages = &ctx.pipeline.config.stages;
     let mut out = Vec::new();
     for (policy, p) in &cfg.policies {
@@ -172,11 +180,8 @@ fn load_policies(
                 Agent::Tabular(q, bins)
             }
             PolicyKind::VisualServo => {
-                if calibration.is_none() {
-                    calibration = Some(servo_calibration(ctx, name, render_stage, &action_set)?);
-                }
                 let gain = p.gain.unwrap_or(1.0);
-                match calibration.flatten() {
+                match calibration {
                     Some(c) => Agent::VisualServo(ServoLaw::calibrated(gain, &c), Some(c)),
                     None => Agent::VisualServo(
                         ServoLaw::new(
@@ -437,10 +442,7 @@ fn label_frames(
                 resolution: r.resolution,
                 state: &r.state,
                 pixels: &r.pixels,
-                previous_action: crate::agent::observation::previous_action(
-                    i.checked_sub(1).map(|b| &eps[b].state),
-                    &r.state,
-                ),
+                previous_action: crate::agent::observation::previous_action(eps, i),
             })
             .collect();
         if localise {

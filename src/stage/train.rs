@@ -430,7 +430,7 @@ fn labelled_frames(
     rows: &[crate::dataset::FrameRecord],
     previous_action: bool,
 ) -> Result<LabelledFrames, StageError> {
-    use crate::agent::observation::{observation, previous_action as before};
+    use crate::agent::observation::{observation, previous_action as previous_action_of};
     let mut out = LabelledFrames::default();
     for (i, r) in rows.iter().enumerate() {
         let rgb = crate::render::decode_png(&r.png).map_err(|e| {
@@ -439,7 +439,7 @@ fn labelled_frames(
                 format!("episode {} step {}: {e}", r.state.episode, r.state.step),
             )
         })?;
-        let previous = before(i.checked_sub(1).map(|b| &rows[b].state), &r.state);
+        let previous = previous_action_of(rows, i);
         out.frames
             .push(observation(rgb, previous, previous_action).into());
         out.labels.push(r.state.oracle_action as usize);

@@ -318,50 +318,52 @@ pub(super) fn check_memory(
     }
 }
 
-/// A train stage's options that only a DQN uses, set on another agent: `model_selection`
-/// other than `last` (tabular has no periodic evaluation to select from; supervised always
-/// keeps its best val epoch), `advantage_learning` and `n_step` (tabular keeps Eq. 10 as the
-/// paper states it; supervised has no TD targets). The option's range is a field rule.
-pub(super) fn check_dqn_only(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
-    if t.agent == AgentKind::Dqn {
-        return;
-    }
-    let set = [
+/// A train stage's options set on an agent that does not use them. Only a DQN uses
+/// `model_selection` other than `last` (tabular has no periodic evaluation to select from;
+/// supervised always keeps its best val epoch), `advantage_learning` and `n_step` (tabular keeps
+/// Eq. 10 as the paper states it; supervised has no TD targets). Tabular has no network, so the
+/// network options (a dueling head, the previous action as an input) would be silently ignored
+/// there. Each option's range is a field rule.
+pub(super) fn check_agent_options(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
+    let dqn = t.agent == AgentKind::Dqn;
+    let network = t.agent != AgentKind::Tabular;
+    let (selects, targets, no_net) = (
+        "it selects a DQN's weights",
+        "it changes a DQN's TD targets",
+        "it has no network",
+    );
+    let options: [(&[&str], bool, bool, &str); 5] = [
         (
-            "model_selection",
+            &["model_selection"],
             !t.model_selection.is_last(),
-            "it selects a DQN's weights",
+            dqn,
+            selects,
         ),
         (
-            "advantage_learning",
+            &["advantage_learning"],
             t.advantage_learning != 0.0,
-            "it changes a DQN's TD targets",
+            dqn,
+            targets,
         ),
-        ("n_step", t.n_step != 1, "it changes a DQN's TD targets"),
+        (&["n_step"], t.n_step != 1, dqn, targets),
+        (&["network", "dueling"], t.network.dueling, network, no_net),
+        (
+            &["network", "previous_action"],
+            t.network.previous_action,
+            network,
+            no_net,
+        ),
     ];
-    for (key, _, why) in set.into_iter().filter(|o| o.1) {
-        out.push(Issue::value(
-            base.key(key),
-            format!("expected no {key} for the {} agent ({why})", t.agent.name()),
-        ));
-    }
-}
-
-/// A tabular train stage has no network, so the network options that change it (a dueling
-/// head, the previous action as an input) would be silently ignored: they are refused.
-pub(super) fn check_network_options(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
-    if t.agent != AgentKind::Tabular {
-        return;
-    }
-    let net = base.key("network");
-    for (key, set) in [
-        ("dueling", t.network.dueling),
-        ("previous_action", t.network.previous_action),
-    ] {
-        if set {
+    for (keys, set, used, why) in options {
+        if set && !used {
+            let path = keys.iter().fold(base.clone(), |p, k| p.key(k));
             out.push(Issue::value(
-                net.key(key),
-                format!("expected no network.{key} for the tabular agent (it has no network)"),
+                path,
+                format!(
+                    "expected no {} for the {} agent ({why})",
+                    keys.join("."),
+                    t.agent.name()
+                ),
             ));
         }
     }

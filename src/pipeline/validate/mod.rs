@@ -243,8 +243,7 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
                 }
             }
             cross::check_demonstrations(t, &base, &mut out);
-            cross::check_dqn_only(t, &base, &mut out);
-            cross::check_network_options(t, &base, &mut out);
+            cross::check_agent_options(t, &base, &mut out);
         }
     }
     graph_checks::check_graph(config, &stages_path, &mut out);
