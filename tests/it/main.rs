@@ -13,6 +13,7 @@ mod engine_parallel;
 mod engine_safety;
 mod engine_shards;
 mod evaluate_stage;
+mod function_length;
 mod inspect_outputs;
 mod layering;
 mod pipeline_errors;
