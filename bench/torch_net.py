@@ -1,6 +1,6 @@
-# A copy of the shared reference (shared/bench/torch_reference.py) with the widths of the
-# network as options (--channels, --dense), so that quick.yaml's narrower network is compared
-# too; with the default widths it is the reference itself. Used by `make bench-net`.
+# The PyTorch reference for `fovea bench net`, with the widths of the network as options
+# (--channels, --dense), so that quick.yaml's narrower network is compared too; the defaults
+# are the paper's widths. Used by `make bench-net`.
 """PyTorch reference for fovea's training-step benchmark.
 
 Builds the paper's CNN (three 3x3 'same' convolutions with 32/64/128 filters, each followed by
@@ -15,7 +15,7 @@ Each case prints one JSON line:
    "threads": T, "params": P, "median_ms": ..., "min_ms": ..., "max_ms": ..., "n": N}
 
 Set-up (once, a few GB):  python3 -m venv .venv-bench && .venv-bench/bin/pip install torch
-Run:  .venv-bench/bin/python ../shared/bench/torch_reference.py --resolution 128 --threads 2
+Run:  .venv-bench/bin/python bench/torch_net.py --resolution 128 --threads 2
 """
 import argparse
 import json

@@ -158,7 +158,7 @@ enum BenchCommand {
         steps: u32,
     },
     /// Q-network timings (inference, batch forward, DQN training step), one JSON line per case
-    /// with the keys of shared/bench/torch_reference.py.
+    /// with the keys of bench/torch_net.py.
     Net {
         #[arg(long, default_value_t = 128)]
         resolution: usize,

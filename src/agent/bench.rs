@@ -1,5 +1,5 @@
 //! `fovea bench net`: times the Q-network on the CPU with the cases, inputs and JSON keys of
-//! `shared/bench/torch_reference.py`, so the two can be run back to back and compared line by
+//! `bench/torch_net.py` (PyTorch), so the two can be run back to back and compared line by
 //! line:
 //!
 //! * `infer_b1`: eval-mode forward of one frame and its greedy action (5x the iterations);

@@ -5,7 +5,7 @@
 //! * [`QNet`]: construction from a [`NetConfig`] and a seed, eval-mode [`QNet::q_values`], the
 //!   DQN [`QNet::train_step`], target-network [`QNet::copy_from`] / [`QNet::soft_update`], and
 //!   safetensors [`QNet::save`] / [`QNet::load`] of weights plus [`Adam`] state.
-//! * [`bench`]: `fovea bench net`, timing the same cases as `shared/bench/torch_reference.py`.
+//! * [`bench`]: `fovea bench net`, timing the same cases as `bench/torch_net.py`.
 //!
 //! All randomness (initial weights, dropout masks) comes from `crate::rng`, so a seed and a
 //! thread count fix a run bit for bit.

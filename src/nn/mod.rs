@@ -3,7 +3,7 @@
 //!
 //! Why not candle-nn: its CPU convolution backward is 10-100x slower than it needs to be, its
 //! `max_pool2d` backward is wrong, its optimisers make ~10 tensor passes per parameter and its
-//! initialisers draw from an unseedable RNG (`shared/crates.md`).
+//! initialisers draw from an unseedable RNG (the project's crate notes).
 //!
 //! * [`conv`]: 3x3 'same' convolution + bias + ReLU + 2x2 max-pool as one op, NHWC.
 //! * [`dense`]: `y = x W + b` (+ ReLU) as one op.

@@ -2,11 +2,11 @@
 //!
 //! candle-nn's optimisers express the update as ~10 tensor ops per parameter, each a full pass
 //! over memory with a fresh allocation; for the paper network's 8.5 M parameters that took
-//! 0.2 s per step on two cores (shared/crates.md), four times PyTorch's. Here the parameter is updated in place (candle's
-//! `InplaceOp2`, so the `Var` keeps its storage) while the moments live in plain vectors, and
-//! the arithmetic follows `torch.optim.Adam` (no weight decay, no amsgrad) operation for
-//! operation, so the two match to float rounding. On AVX-512 CPUs the same operations run 16
-//! lanes at a time, with bit-identical results.
+//! 0.2 s per step on two cores (the project's crate notes), four times PyTorch's. Here the
+//! parameter is updated in place (candle's `InplaceOp2`, so the `Var` keeps its storage) while
+//! the moments live in plain vectors, and the arithmetic follows `torch.optim.Adam` (no weight
+//! decay, no amsgrad) operation for operation, so the two match to float rounding. On AVX-512
+//! CPUs the same operations run 16 lanes at a time, with bit-identical results.
 
 use super::kernels::avx512;
 use super::storage::slice;

@@ -3,7 +3,7 @@
 //! that is its adjoint, and a checked wrapper around the `gemm` crate.
 //!
 //! Why by hand: candle 0.11's CPU convolution backward (its `conv_transpose2d`) runs at
-//! 3.5-20 GFLOP/s and its `max_pool2d` backward is wrong (see `shared/crates.md`). Writing each
+//! 3.5-20 GFLOP/s and its `max_pool2d` backward is wrong (the project's crate notes). Writing each
 //! convolution as im2col + one large matrix product keeps almost all the arithmetic inside
 //! `gemm`'s optimised kernels, and NHWC makes every im2col copy a contiguous run of
 //! `3 * channels` values (the three horizontal taps of one kernel row), so the copies are
