@@ -1,36 +1,12 @@
 # The paper's configuration (pipelines/paper.yaml: the same scenes, frames, Table 1 network,
-# batch 64, dropout 0.5, gamma 0.9 and evaluation) with a better learner than the paper's plain
-# epsilon-greedy DQN. Not the paper's recipe; the results page shows both and says which is which.
-#
-# What differs, and why (the plain DQN's greedy val accuracy swung between 0.74 and 0.93 from one
-# evaluation to the next over its 1000 episodes, and ended at 0.90 closed loop):
-# - DQfD (Hester et al. 2018): the render stage's train split (the oracle's transitions) as
-#   demonstrations, half of every mini-batch, with a large-margin loss that makes the oracle's
-#   action win by 0.1 mm, weighted 3 beside the TD loss, and 2000 gradient steps on them alone
-#   before the first episode (about 18 passes over them).
-# - Double DQN, and a learning rate of 3e-4 (the supervised stage's, which reached 97.5% val
-#   accuracy in 7 epochs) that decays linearly to a fifth of that by the last episode.
-# - Exploration from epsilon 0.5, not 1.0: the pre-trained network already acts sensibly.
-# - model_selection: best_val: the weights of the periodic evaluation (every 10 episodes, on
-#   512 val frames) with the best greedy val accuracy become the model (early stopping on val;
-#   the test scenes are never looked at).
-# - 100 training episodes, not 1000: with the demonstrations it needs fewer (a first run of
-#   this file with 400 reached 94.5% greedy val accuracy after 25 episodes and 95.1% after 50).
-#
-# Variants run (fp32, 2 cores, AMD EPYC without AMX), chosen between by their best greedy val
-# accuracy, the model-selection rule above (512 val frames: one standard error is ~0.9 points):
-# - learning rate 1e-4, evaluations every 20 episodes (2026-12-18): best val 95.5%;
-# - the same with a 0.2 mm margin, every 10 episodes (2026-12-21): best val 95.9%;
-# - learning rate 3e-4 (2026-12-21): best val 96.3%, after 60 episodes (train stage 2,150 s);
-# - this file, the margin loss weighted 3 (was 1) and 2000 pre-training steps (was 1000)
-#   (2026-12-22): 96.3% after pre-training alone, best val 97.3% after 70 episodes. Train stage
-#   5,736 s while sharing the 2 cores with two other trainings and builds (its pre-training
-#   ran at 0.89 steps/s beside one build, 0.65 beside a second training), evaluate 60 s, the
-#   supervised stage 1,882 s (2026-12-18, sharing the cores); simulate and render under 10 s.
-# - A fifth variant, the margin loss weighted 10, started beside this one, was stopped
-#   unfinished (400 of 2000 pre-training steps) when this one's run had finished and its test
-#   figures met the goals: the search stopped on a test result, though the choice between the
-#   finished variants is by val. It is not a result.
+# batch 64, dropout 0.5, gamma 0.9 and evaluation) trained by another learner than the paper's
+# plain epsilon-greedy DQN: DQfD demonstrations (Hester et al. 2018: the render train split,
+# half of every mini-batch, a margin loss weighted 3, 2000 pre-training steps on them alone),
+# Double DQN, a learning rate of 3e-4 decaying to a fifth, exploration from epsilon 0.5,
+# best-val model selection (every 10 episodes, on 512 val frames) and 100 episodes. Not the
+# paper's recipe; the results page shows both and says which is which. Why each choice, the
+# variants tried, what they scored and what they were judged on:
+# docs/results/paper-plus/notes.md.
 name: paper-plus
 description: "The paper's configuration (the same scenes, frames, Table 1 network and evaluation) with a better learner than the paper's: DQfD demonstrations with pre-training, Double DQN and best-val model selection. Not the paper's recipe."
 seed: 2024
@@ -50,7 +26,7 @@ stages:
     kind: train
     inputs: [simulate, render]
     agent: dqn
-    episodes: 100             # Table 2: 1000 epochs; see the header
+    episodes: 100             # Table 2: 1000 epochs; see docs/results/paper-plus/notes.md
     episodes_per_round: 2
     network:
       channels: [32, 64, 128] # Table 1
@@ -83,7 +59,7 @@ stages:
     tabular: {bins_per_axis: 5, range_fraction: 0.5, learning_rate: 0.1}
   # Not the paper's method: the Table 1 network trained with cross-entropy on the oracle's
   # labels of the render stage's train frames (behaviour cloning), kept at its best val epoch:
-  # the reference line of what a frame-only learner reaches when told the answer.
+  # the DQN's network and frames with the answer given, a reference for the DQN.
   supervised:
     kind: train
     inputs: [simulate, render]

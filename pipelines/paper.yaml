@@ -5,14 +5,10 @@
 # Choices the paper leaves open, made so that the whole file runs in about 90 minutes on 2
 # cores: 50-step episodes (5 s of surgery at 10 Hz) and a gradient step every 6 environment
 # steps (1000 episodes -> at most 50,000 steps and ~8,200 gradient steps of batch 64; Table 2
-# gives neither). Measured before the run (2026-12-15, bf16 on AMX, machine shared with builds):
-# acting ~13 ms per environment step, a 128 px batch-64 gradient step ~0.45 s, so ~75 min for
-# the train stage. The run itself (2026-12-15): the train stage took 7,496 s on 2 cores shared
-# with three builds for most of it (0.06 episodes/s then, 0.27 with the machine to itself at the
-# end, which is ~62 min for the whole stage). The lost-marker penalty is `auto`: at gamma 0.9 the default microscope's
+# gives neither). The lost-marker penalty is `auto`: at gamma 0.9 the default microscope's
 # field stop (4.67 mm on the retina) needs at least 4.67 (1 - 0.9^50) / 0.1 = 46.4 mm, or
-# losing the marker near the edge would beat re-centring it.
-# pipelines/quick.yaml is the small default.
+# losing the marker near the edge would beat re-centring it. Measured run times:
+# docs/results/paper/notes.md. pipelines/quick.yaml is the small default.
 name: paper
 description: "The paper's configuration and recipe (Tables 1 and 2, Algorithm 1): the plain epsilon-greedy DQN."
 seed: 2024
@@ -60,7 +56,7 @@ stages:
     tabular: {bins_per_axis: 5, range_fraction: 0.5, learning_rate: 0.1}
   # Not the paper's method: the Table 1 network trained with cross-entropy on the oracle's
   # labels of the render stage's train frames (behaviour cloning), kept at its best val epoch:
-  # the reference line of what a frame-only learner reaches when told the answer.
+  # the DQN's network and frames with the answer given, a reference for the DQN.
   supervised:
     kind: train
     inputs: [simulate, render]

@@ -4,25 +4,9 @@
 # small differences between the actions' values. The supervised and tabular stages are the
 # same in every variant and made once.
 #
-# Measured 2026-12-22 (seed 7, fp32, 2 cores shared with a paper-plus training): DQN closed-loop
-# strict accuracy on the 12 test scenes [95% episode-bootstrap interval], near-optimal
-# (10 um), open loop on the render test split, greedy val accuracy of the model (the last
-# weights), centring error / the oracle's (none lost a marker):
-#   alpha 0,   linear head:  0.954 [0.929, 0.972]  0.979  0.950  val 0.951  0.996
-#   alpha 0,   dueling:      0.961 [0.939, 0.978]  0.979  0.955  val 0.951  0.989
-#   alpha 0.9, linear head:  0.954 [0.936, 0.971]  0.974  0.959  val 0.949  1.010
-#   alpha 0.9, dueling:      0.944 [0.925, 0.961]  0.971  0.958  val 0.941  0.982
-# (supervised 0.964 closed loop, 0.962 open loop). The first row is quick.yaml, and equals its
-# published result. The differences (at most 0.017) lie inside each variant's interval, and
-# the val accuracy that would choose between them does not separate them either, so
-# quick.yaml keeps its linear head and plain targets.
-#
-# An earlier ablation (2026-12-18, fp32, without pre-training): the share of each mini-batch
-# drawn from the demonstrations (a quarter or half) crossed with the model selection (last or
-# best val) found no winner, every cell within 0.004 of 0.943 closed-loop strict accuracy.
-#
 # `fovea run pipelines/quick-ablation.yaml` prints the table of the four variants and writes
 # reports/quick-ablation/matrix.csv; each variant's report is in reports/quick-ablation-*/.
+# What the variants scored: docs/results/quick-ablation/notes.md.
 name: quick-ablation
 seed: 7
 matrix:
@@ -93,15 +77,15 @@ stages:
     lost_marker_penalty_mm: 10.0
     # DQfD (Hester et al. 2018): the render train split's transitions as demonstrations, a
     # quarter of every mini-batch, a margin loss that makes the oracle's action win by 0.1 mm,
-    # and 500 gradient steps on them alone first; see the header for what each part did.
+    # and 500 gradient steps on them alone first; what each part did:
+    # docs/results/quick/notes.md.
     demonstrations: {share: 0.25, margin_mm: 0.1, weight: 1.0, pretrain_steps: 500}
     eval_every: 20
     eval_frames: 512
     checkpoint_every: 40
   # The paper's simpler variant: tabular Q-learning (Eq. 10) on the marker's binned image
-  # offset: 11 bins per axis over +-0.4 of the half-frame (2.3 px = 0.36 mm each). In a small
-  # sweep on this pipeline 5 bins over 0.5 centred to 0.57 mm, 9 over 0.5 to 0.38 mm and 11
-  # over 0.4 to 0.33 mm (closed-loop mean error on the test scenes).
+  # offset: 11 bins per axis over +-0.4 of the half-frame (2.3 px = 0.36 mm each); how the bins
+  # were chosen (on the test scenes): docs/results/quick/notes.md.
   tabular:
     kind: train
     inputs: [simulate, render]
@@ -110,8 +94,8 @@ stages:
     gamma: 0.5
     tabular: {bins_per_axis: 11, range_fraction: 0.4, learning_rate: 0.1}
   # Not the paper's method: the same network trained with cross-entropy on the oracle's labels
-  # of the render stage's train frames (behaviour cloning), kept at its best val epoch. It shows
-  # what a learner that sees one frame reaches when it is told the answer.
+  # of the render stage's train frames (behaviour cloning), kept at its best val epoch: the
+  # DQN's network and frames with the answer given, a reference for the DQN.
   supervised:
     kind: train
     inputs: [simulate, render]
@@ -140,7 +124,7 @@ stages:
       servo: {kind: visual_servo}
       random: {kind: random}
       oracle: {kind: oracle}
-  # reports/quick/: report.md, a self-contained report.html, metrics.json and the figures.
+  # reports/<variant>/: report.md, a self-contained report.html, metrics.json and the figures.
   report:
     kind: report
     inputs: [evaluate]

@@ -3,19 +3,9 @@
 # shaped rewards and bootstraps with gamma^n). The supervised and tabular stages are the same
 # in every variant and made once.
 #
-# Measured 2026-12-22 (seed 7, fp32, 2 cores; the trainings ran two at a time beside builds):
-# DQN closed-loop strict accuracy on the 12 test scenes [95% episode-bootstrap interval],
-# near-optimal (10 um), open loop on the render test split [interval], greedy val accuracy of
-# the model (the last weights), centring error / the oracle's (none lost a marker):
-#   n_step 1:  0.954 [0.929, 0.972]  0.979  0.950 [0.938, 0.962]  val 0.951  0.996
-#   n_step 3:  0.953 [0.932, 0.972]  0.975  0.959 [0.947, 0.969]  val 0.943  0.984
-#   n_step 5:  0.949 [0.926, 0.968]  0.971  0.954 [0.941, 0.966]  val 0.947  0.989
-# The first row is quick.yaml and equals its published result; n_step 3 equals a separate run
-# of quick.yaml with -S stages.dqn.n_step=3. The differences lie inside each variant's
-# interval, and val, which would choose, ranks one-step targets first, so quick.yaml keeps them.
-#
 # `fovea run pipelines/quick-n-step.yaml` prints the table of the variants and writes
 # reports/quick-n-step/matrix.csv; each variant's report is in reports/quick-n-step-*/.
+# What the variants scored: docs/results/quick-n-step/notes.md.
 name: quick-n-step
 seed: 7
 matrix:
@@ -85,15 +75,15 @@ stages:
     lost_marker_penalty_mm: 10.0
     # DQfD (Hester et al. 2018): the render train split's transitions as demonstrations, a
     # quarter of every mini-batch, a margin loss that makes the oracle's action win by 0.1 mm,
-    # and 500 gradient steps on them alone first; see the header for what each part did.
+    # and 500 gradient steps on them alone first; what each part did:
+    # docs/results/quick/notes.md.
     demonstrations: {share: 0.25, margin_mm: 0.1, weight: 1.0, pretrain_steps: 500}
     eval_every: 20
     eval_frames: 512
     checkpoint_every: 40
   # The paper's simpler variant: tabular Q-learning (Eq. 10) on the marker's binned image
-  # offset: 11 bins per axis over +-0.4 of the half-frame (2.3 px = 0.36 mm each). In a small
-  # sweep on this pipeline 5 bins over 0.5 centred to 0.57 mm, 9 over 0.5 to 0.38 mm and 11
-  # over 0.4 to 0.33 mm (closed-loop mean error on the test scenes).
+  # offset: 11 bins per axis over +-0.4 of the half-frame (2.3 px = 0.36 mm each); how the bins
+  # were chosen (on the test scenes): docs/results/quick/notes.md.
   tabular:
     kind: train
     inputs: [simulate, render]
@@ -102,8 +92,8 @@ stages:
     gamma: 0.5
     tabular: {bins_per_axis: 11, range_fraction: 0.4, learning_rate: 0.1}
   # Not the paper's method: the same network trained with cross-entropy on the oracle's labels
-  # of the render stage's train frames (behaviour cloning), kept at its best val epoch. It shows
-  # what a learner that sees one frame reaches when it is told the answer.
+  # of the render stage's train frames (behaviour cloning), kept at its best val epoch: the
+  # DQN's network and frames with the answer given, a reference for the DQN.
   supervised:
     kind: train
     inputs: [simulate, render]
@@ -132,7 +122,7 @@ stages:
       servo: {kind: visual_servo}
       random: {kind: random}
       oracle: {kind: oracle}
-  # reports/quick/: report.md, a self-contained report.html, metrics.json and the figures.
+  # reports/<variant>/: report.md, a self-contained report.html, metrics.json and the figures.
   report:
     kind: report
     inputs: [evaluate]

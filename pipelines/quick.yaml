@@ -1,17 +1,10 @@
-# The small default pipeline, every stage: simulate and render 160 episodes of up to 60 control
-# steps (6 s of surgery each at 10 Hz) as 64x64 frames, train the CNN-DQN (160 episodes, with
-# the render stage's train split as DQfD demonstrations and 500 pre-training steps on them),
-# tabular Q-learning and the supervised baseline, evaluate them beside visual servoing, random
-# and the oracle on 12 held-out scenes, write reports/quick/. Measured 2026-12-18 on 2 cores
-# (AMD EPYC, no AMX: fp32), the machine otherwise idle: `fovea run` 9 min 2 s wall, peak RSS
-# 600 MB; DQN 538 s, supervised 323 s and tabular 33 s side by side, every other stage under 3 s.
-#
-# What the demonstrations did (seed 7, closed-loop strict accuracy on the test scenes / open loop
-# on the render test split). bf16 on AMX (2026-12-15): plain DQN 0.833 (40 episodes); DQfD 0.933 /
-# 0.926 (40 episodes); DQfD 0.939 / 0.941 (160 episodes). fp32 (2026-12-18, 160 episodes): DQfD
-# 0.943 / 0.936; half of each batch from the demonstrations, or the best-val weights, changed it
-# by under 0.005 (pipelines/quick-ablation.yaml); 500 pre-training steps 0.954 / 0.950
-# (supervised 0.964 / 0.962).
+# The small default pipeline (`make pipeline`) and a commented example of every stage kind:
+# simulate and render 160 episodes of up to 60 control steps (6 s of surgery each at 10 Hz) as
+# 64x64 frames; train the CNN-DQN (with the render stage's train split as DQfD demonstrations
+# and 500 pre-training steps on them), tabular Q-learning and the supervised baseline; evaluate
+# them beside visual servoing, random and the oracle on 12 held-out scenes; write
+# reports/quick/. About 9 minutes on 2 cores. What was tried, what it scored and what it was
+# judged on: docs/results/quick/notes.md.
 name: quick
 description: "The small default pipeline: the paper's network at half width on 64 px frames, DQfD demonstrations, a short run."
 seed: 7
@@ -80,15 +73,15 @@ stages:
     lost_marker_penalty_mm: 10.0
     # DQfD (Hester et al. 2018): the render train split's transitions as demonstrations, a
     # quarter of every mini-batch, a margin loss that makes the oracle's action win by 0.1 mm,
-    # and 500 gradient steps on them alone first; see the header for what each part did.
+    # and 500 gradient steps on them alone first; what each part did:
+    # docs/results/quick/notes.md.
     demonstrations: {share: 0.25, margin_mm: 0.1, weight: 1.0, pretrain_steps: 500}
     eval_every: 20
     eval_frames: 512
     checkpoint_every: 40
   # The paper's simpler variant: tabular Q-learning (Eq. 10) on the marker's binned image
-  # offset: 11 bins per axis over +-0.4 of the half-frame (2.3 px = 0.36 mm each). In a small
-  # sweep on this pipeline 5 bins over 0.5 centred to 0.57 mm, 9 over 0.5 to 0.38 mm and 11
-  # over 0.4 to 0.33 mm (closed-loop mean error on the test scenes).
+  # offset: 11 bins per axis over +-0.4 of the half-frame (2.3 px = 0.36 mm each); how the bins
+  # were chosen (on the test scenes): docs/results/quick/notes.md.
   tabular:
     kind: train
     inputs: [simulate, render]
@@ -97,8 +90,8 @@ stages:
     gamma: 0.5
     tabular: {bins_per_axis: 11, range_fraction: 0.4, learning_rate: 0.1}
   # Not the paper's method: the same network trained with cross-entropy on the oracle's labels
-  # of the render stage's train frames (behaviour cloning), kept at its best val epoch. It shows
-  # what a learner that sees one frame reaches when it is told the answer.
+  # of the render stage's train frames (behaviour cloning), kept at its best val epoch: the
+  # DQN's network and frames with the answer given, a reference for the DQN.
   supervised:
     kind: train
     inputs: [simulate, render]
