@@ -15,25 +15,20 @@ fn temp_dir(tag: &str) -> PathBuf {
     d
 }
 
-const GOOD: &str = "name: clitest
-seed: 3
-stages:
-  simulate:
-    kind: simulate
-    episodes: 3
-    steps_per_episode: 5
-    splits: {train: 0.34, val: 0.33, test: 0.33}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 24
-";
+/// A dataset pipeline that runs in a second.
+fn good() -> String {
+    crate::common::tiny("frames", &["name=clitest", "seed=3"])
+}
 
 #[test]
 fn a_bad_value_is_reported_with_its_position_and_nothing_runs() {
     let dir = temp_dir("bad");
     let file = dir.join("bad.yaml");
-    std::fs::write(&file, GOOD.replace("resolution: 24", "resolution: big")).unwrap();
+    let bad = crate::common::tiny(
+        "frames",
+        &["name=clitest", "seed=3", "stages.render.resolution=big"],
+    );
+    std::fs::write(&file, &bad).unwrap();
     for cmd in ["validate", "run"] {
         let mut c = fovea();
         c.arg(cmd);
@@ -43,7 +38,11 @@ fn a_bad_value_is_reported_with_its_position_and_nothing_runs() {
         let out = c.arg(&file).output().unwrap();
         assert!(!out.status.success());
         let err = String::from_utf8_lossy(&out.stderr);
-        let expected = format!("{}:12:17: stages.render.resolution:", file.display());
+        let expected = format!(
+            "{}:{}: stages.render.resolution:",
+            file.display(),
+            crate::common::position_of(&bad, "big")
+        );
         assert!(err.contains(&expected), "{cmd}: {err}");
     }
     assert!(
@@ -56,7 +55,7 @@ fn a_bad_value_is_reported_with_its_position_and_nothing_runs() {
 fn validate_run_and_inspect_a_good_pipeline() {
     let dir = temp_dir("good");
     let file = dir.join("good.yaml");
-    std::fs::write(&file, GOOD).unwrap();
+    std::fs::write(&file, good()).unwrap();
     let v = fovea().arg("validate").arg(&file).output().unwrap();
     assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stderr));
     let r = fovea()
@@ -113,7 +112,7 @@ fn a_closed_stdout_ends_the_run_quietly() {
 fn status_into_a_closed_pipe_ends_quietly() {
     let dir = temp_dir("status-pipe");
     let file = dir.join("p.yaml");
-    std::fs::write(&file, GOOD).unwrap();
+    std::fs::write(&file, good()).unwrap();
     let (reader, writer) = std::io::pipe().expect("a pipe");
     drop(reader);
     let out = fovea()

@@ -85,3 +85,69 @@ fn test_deps_python() -> PathBuf {
     assert!(ok, "{} lacks {PYTHON_PACKAGES:?}", python.display());
     python
 }
+
+/// A test pipeline as YAML text: `tests/it/fixtures/<fixture>.yaml` with `settings` applied in
+/// order, so a test states only what differs from a shared fixture. A setting is `PATH=VALUE`
+/// as `fovea run -S` takes it (parsed by `fovea::pipeline::overrides::Setting`, so the value is
+/// YAML: `3`, `[0.1, 0.3]`, `{kind: random}`), set on the file's own YAML rather than on the
+/// resolved configuration, so it may add a field or a whole stage; `PATH=~` removes the field
+/// (the others keep their order).
+/// With no settings the fixture's text comes back as written (its line numbers are asserted by
+/// the tests of error positions); otherwise the edited document is written out by serde_yaml.
+pub fn tiny(fixture: &str, settings: &[&str]) -> String {
+    let path = repo_root().join(format!("tests/it/fixtures/{fixture}.yaml"));
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()));
+    if settings.is_empty() {
+        return text;
+    }
+    let mut doc: serde_yaml::Value =
+        serde_yaml::from_str(&text).unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()));
+    for arg in settings {
+        let s = fovea::pipeline::overrides::Setting::parse(arg)
+            .unwrap_or_else(|e| panic!("fixture {fixture}: {e}"));
+        set(&mut doc, &s.path, s.value, arg);
+    }
+    serde_yaml::to_string(&doc).expect("a YAML document writes out")
+}
+
+/// Sets (or, for a null value, removes) the field at the dotted `path`, creating the mappings
+/// on the way; a path through something other than a mapping is a mistake in the test.
+fn set(doc: &mut serde_yaml::Value, path: &str, value: serde_yaml::Value, arg: &str) {
+    let (parents, last) = match path.rsplit_once('.') {
+        Some((parents, last)) => (parents.split('.').collect::<Vec<_>>(), last),
+        None => (Vec::new(), path),
+    };
+    let mut node = doc;
+    for key in parents {
+        let map = node
+            .as_mapping_mut()
+            .unwrap_or_else(|| panic!("{arg}: {key} is not inside a mapping"));
+        node = map
+            .entry(key.into())
+            .or_insert_with(|| serde_yaml::Value::Mapping(Default::default()));
+    }
+    let map = node
+        .as_mapping_mut()
+        .unwrap_or_else(|| panic!("{arg}: {last} is not inside a mapping"));
+    if value.is_null() {
+        assert!(
+            map.shift_remove(last).is_some(),
+            "{arg}: no field {last} to remove"
+        );
+    } else {
+        map.insert(last.into(), value);
+    }
+}
+
+/// The 1-based `line:column` where `needle` first occurs in `text`: where an error about the
+/// value written there must point.
+pub fn position_of(text: &str, needle: &str) -> String {
+    let at = text
+        .find(needle)
+        .unwrap_or_else(|| panic!("{needle:?} not in:\n{text}"));
+    let before = &text[..at];
+    let line = before.matches('\n').count() + 1;
+    let column = at - before.rfind('\n').map_or(0, |n| n + 1) + 1;
+    format!("{line}:{column}")
+}

@@ -7,23 +7,18 @@ use fovea::pipeline::parse;
 use std::path::{Path, PathBuf};
 
 fn tiny(threads: usize) -> String {
-    format!(
-        r#"
-name: tiny
-seed: 42
-threads: {threads}
-stages:
-  simulate:
-    kind: simulate
-    episodes: 5
-    steps_per_episode: 8
-    splits: {{train: 0.6, val: 0.2, test: 0.2}}
-    eye: {{motion_mm: 0.05}}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 32
-"#
+    crate::common::tiny(
+        "frames",
+        &[
+            "name=tiny",
+            "seed=42",
+            &format!("threads={threads}"),
+            "stages.simulate.episodes=5",
+            "stages.simulate.steps_per_episode=8",
+            "stages.simulate.splits={train: 0.6, val: 0.2, test: 0.2}",
+            "stages.simulate.eye={motion_mm: 0.05}",
+            "stages.render.resolution=32",
+        ],
     )
 }
 

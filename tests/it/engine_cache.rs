@@ -7,19 +7,10 @@ use crate::common;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-const PIPELINE: &str = "name: cache
-seed: 5
-stages:
-  simulate:
-    kind: simulate
-    episodes: 3
-    steps_per_episode: 5
-    splits: {train: 0.34, val: 0.33, test: 0.33}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 24
-";
+/// The frames fixture as `cache`.
+fn pipeline() -> String {
+    common::tiny("frames", &["name=cache"])
+}
 
 struct Case {
     dir: common::Scratch,
@@ -76,7 +67,7 @@ fn mtime(p: &Path) -> std::time::SystemTime {
 
 #[test]
 fn a_second_run_skips_everything_and_a_change_reruns_only_what_it_touches() {
-    let c = Case::new("skip", PIPELINE);
+    let c = Case::new("skip", &pipeline());
     let first = c.ok("run", &[]);
     assert!(first.contains("simulate: not run before"), "{first}");
     assert!(first.contains("render (render): 18 rows"), "{first}");
@@ -101,7 +92,7 @@ fn a_second_run_skips_everything_and_a_change_reruns_only_what_it_touches() {
         &c.file,
         format!(
             "# a comment\n{}",
-            PIPELINE.replace(
+            pipeline().replace(
                 "  render:",
                 "    physics_substeps: 8 # the default\n    control_hz: 10.0\n  render:"
             )
@@ -113,7 +104,7 @@ fn a_second_run_skips_everything_and_a_change_reruns_only_what_it_touches() {
     // A render parameter: render reruns with the reason, simulate stays.
     std::fs::write(
         &c.file,
-        PIPELINE.replace("resolution: 24", "resolution: 16"),
+        pipeline().replace("resolution: 24", "resolution: 16"),
     )
     .unwrap();
     let status = c.ok("status", &[]);
@@ -133,7 +124,7 @@ fn a_second_run_skips_everything_and_a_change_reruns_only_what_it_touches() {
     // A simulate parameter: both rerun, render because its input changed.
     std::fs::write(
         &c.file,
-        PIPELINE
+        pipeline()
             .replace("resolution: 24", "resolution: 16")
             .replace("steps_per_episode: 5", "steps_per_episode: 6"),
     )
@@ -153,7 +144,7 @@ fn a_second_run_skips_everything_and_a_change_reruns_only_what_it_touches() {
 
 #[test]
 fn a_modified_or_missing_output_is_noticed_by_content() {
-    let c = Case::new("modified", PIPELINE);
+    let c = Case::new("modified", &pipeline());
     c.ok("run", &[]);
     let f = c.data("simulate/val.parquet");
     let mut bytes = std::fs::read(&f).unwrap();
@@ -185,7 +176,7 @@ fn a_modified_or_missing_output_is_noticed_by_content() {
 
 #[test]
 fn partial_runs_select_and_force_stages() {
-    let c = Case::new("partial", PIPELINE);
+    let c = Case::new("partial", &pipeline());
     let until = c.ok("run", &["--until", "simulate"]);
     assert!(until.contains("simulate (simulate)"), "{until}");
     assert!(until.contains("render: not selected"), "{until}");
@@ -216,7 +207,7 @@ fn partial_runs_select_and_force_stages() {
     assert!(from.contains("render: forced"), "{from}");
 
     // --only a stage whose input has never been made: a clear error, nothing written.
-    let fresh = Case::new("partial-fresh", PIPELINE);
+    let fresh = Case::new("partial-fresh", &pipeline());
     let (ok, _, err) = fresh.fovea("run", &["--only", "render"]);
     assert!(!ok, "must refuse");
     assert!(
@@ -228,7 +219,7 @@ fn partial_runs_select_and_force_stages() {
 
 #[test]
 fn overrides_are_type_checked_and_recorded() {
-    let c = Case::new("set", PIPELINE);
+    let c = Case::new("set", &pipeline());
     let (ok, _, err) = c.fovea("run", &["-S", "stages.render.resolution=big"]);
     assert!(!ok);
     assert!(

@@ -5,37 +5,30 @@ use crate::common;
 
 use std::process::Command;
 
-const PIPELINE: &str = "name: sweep
-seed: 3
-threads: 2
-stages:
-  simulate:
-    kind: simulate
-    episodes: 6
-    steps_per_episode: 10
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 24
-  dqn:
-    kind: train
-    inputs: [simulate, render]
-    episodes: 4
-    learning_starts: 20
-    batch_size: 8
-    target_update_every: 5
-    eval_every: 2
-    network: {channels: [4, 4, 4], dense: [8, 8], dropout: 0.0}
-matrix:
-  seed: [3, 4]
-  stages.dqn.learning_rate: [0.001, 0.01]
-";
+/// The evaluate fixture's DQN alone (4-channel layers, evaluated every two episodes), swept
+/// over two seeds and two learning rates.
+fn pipeline(learning_rates: &str) -> String {
+    common::tiny(
+        "evtiny",
+        &[
+            "name=sweep",
+            "seed=3",
+            "stages.simulate.splits=~",
+            "stages.simulate.instrument=~",
+            "stages.dqn.eval_every=2",
+            "stages.dqn.network={channels: [4, 4, 4], dense: [8, 8], dropout: 0.0}",
+            "stages.tab=~",
+            "stages.evaluate=~",
+            &format!("matrix={{seed: [3, 4], stages.dqn.learning_rate: {learning_rates}}}"),
+        ],
+    )
+}
 
 #[test]
 fn variants_have_their_own_outputs_and_a_comparison_table() {
     let dir = common::scratch("engine-matrix");
     let file = dir.join("sweep.yaml");
-    std::fs::write(&file, PIPELINE).unwrap();
+    std::fs::write(&file, pipeline("[0.001, 0.01]")).unwrap();
     let out = dir.join("out");
     let run = || {
         let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
@@ -145,7 +138,8 @@ fn variants_have_their_own_outputs_and_a_comparison_table() {
 fn a_bad_matrix_is_reported_before_any_work() {
     let dir = common::scratch("engine-matrix-bad");
     let file = dir.join("bad.yaml");
-    std::fs::write(&file, PIPELINE.replace("[0.001, 0.01]", "[0.001, fast]")).unwrap();
+    let bad = pipeline("[0.001, fast]");
+    std::fs::write(&file, &bad).unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
         .args(["--quiet", "run"])
         .arg(&file)
@@ -157,8 +151,9 @@ fn a_bad_matrix_is_reported_before_any_work() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains(&format!(
-            "{}:24:37: matrix.stages.dqn.learning_rate[1]: stages.dqn.learning_rate: expected",
-            file.display()
+            "{}:{}: matrix.stages.dqn.learning_rate[1]: stages.dqn.learning_rate: expected",
+            file.display(),
+            common::position_of(&bad, "fast")
         )),
         "{err}"
     );

@@ -7,32 +7,7 @@ use fovea::engine::{run, RunOptions};
 use fovea::pipeline::parse;
 
 fn two_branches(threads: usize) -> String {
-    format!(
-        "name: branches
-seed: 9
-threads: {threads}
-stages:
-  sim_a:
-    kind: simulate
-    episodes: 3
-    steps_per_episode: 6
-    splits: {{train: 0.34, val: 0.33, test: 0.33}}
-  sim_b:
-    kind: simulate
-    episodes: 4
-    steps_per_episode: 5
-    splits: {{train: 0.5, val: 0.25, test: 0.25}}
-    eye: {{motion_mm: 0.05}}
-  ren_a:
-    kind: render
-    inputs: [sim_a]
-    resolution: 24
-  ren_b:
-    kind: render
-    inputs: [sim_b]
-    resolution: 16
-"
-    )
+    common::tiny("branches", &[&format!("threads={threads}")])
 }
 
 #[test]

@@ -9,21 +9,25 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn pipeline(episodes: u32, steps: u32) -> String {
-    format!(
-        "name: safe
-seed: 11
-stages:
-  simulate:
-    kind: simulate
-    episodes: {episodes}
-    steps_per_episode: {steps}
-    splits: {{train: 0.5, val: 0.25, test: 0.25}}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 32
-"
-    )
+    pipeline_with(episodes, steps, &[])
+}
+
+/// The frames fixture as `safe`, with `extra` settings.
+fn pipeline_with(episodes: u32, steps: u32, extra: &[&str]) -> String {
+    let (episodes, steps) = (
+        format!("stages.simulate.episodes={episodes}"),
+        format!("stages.simulate.steps_per_episode={steps}"),
+    );
+    let mut settings = vec![
+        "name=safe",
+        "seed=11",
+        episodes.as_str(),
+        steps.as_str(),
+        "stages.simulate.splits={train: 0.5, val: 0.25, test: 0.25}",
+        "stages.render.resolution=32",
+    ];
+    settings.extend_from_slice(extra);
+    common::tiny("frames", &settings)
 }
 
 fn fovea(file: &Path, out: &Path, args: &[&str]) -> Command {
@@ -279,18 +283,15 @@ fn a_commit_killed_at_any_point_of_its_folder_swap_never_blocks_the_next_run() {
 /// `pipeline` with a tiny DQN train stage after the render stage (no checkpoints: a forced
 /// stage starts over, so a killed forced run's checkpoints would be nobody's).
 fn pipeline_with_train() -> String {
-    pipeline(4, 10)
-        + "  train:
-    kind: train
-    inputs: [simulate, render]
-    episodes: 12
-    learning_starts: 20
-    batch_size: 8
-    target_update_every: 5
-    eval_every: 2
-    checkpoint_every: 1000
-    network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5}
-"
+    pipeline_with(
+        4,
+        10,
+        &[
+            "stages.train={kind: train, inputs: [simulate, render], episodes: 12, \
+           learning_starts: 20, batch_size: 8, target_update_every: 5, eval_every: 2, \
+           checkpoint_every: 1000, network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5}}",
+        ],
+    )
 }
 
 #[test]

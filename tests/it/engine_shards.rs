@@ -9,29 +9,24 @@ use fovea::store::split_files;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-const PIPELINE: &str = "name: sharded
-seed: 21
-threads: 2
-stages:
-  simulate:
-    kind: simulate
-    episodes: 7
-    steps_per_episode: 6
-    splits: {train: 0.6, val: 0.2, test: 0.2}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 16
-  dqn:
-    kind: train
-    inputs: [simulate, render]
-    episodes: 2
-    learning_starts: 8
-    batch_size: 4
-    target_update_every: 5
-    eval_every: 1
-    network: {channels: [2, 2, 2], dense: [4, 4], dropout: 0.0}
-";
+/// Seven episodes (so three shards are uneven) and a DQN of two episodes.
+fn pipeline() -> String {
+    common::tiny(
+        "frames",
+        &[
+            "name=sharded",
+            "seed=21",
+            "threads=2",
+            "stages.simulate.episodes=7",
+            "stages.simulate.steps_per_episode=6",
+            "stages.simulate.splits={train: 0.6, val: 0.2, test: 0.2}",
+            "stages.render.resolution=16",
+            "stages.dqn={kind: train, inputs: [simulate, render], episodes: 2, learning_starts: 8, \
+             batch_size: 4, target_update_every: 5, eval_every: 1, \
+             network: {channels: [2, 2, 2], dense: [4, 4], dropout: 0.0}}",
+        ],
+    )
+}
 
 fn fovea(cmd: &str, file: &Path, out: &Path, args: &[&str]) -> (bool, String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
@@ -63,7 +58,7 @@ struct Setup {
 fn setup(tag: &str) -> Setup {
     let dir = common::scratch(&format!("engine-shards-{tag}"));
     let file = dir.join("s.yaml");
-    std::fs::write(&file, PIPELINE).unwrap();
+    std::fs::write(&file, pipeline()).unwrap();
     Setup { dir, file }
 }
 

@@ -11,50 +11,6 @@ use fovea::pipeline::parse;
 use serde_json::Value;
 use std::process::Command;
 
-const PIPELINE: &str = r#"
-name: evtiny
-seed: 4
-threads: 2
-stages:
-  simulate:
-    kind: simulate
-    episodes: 6
-    steps_per_episode: 10
-    splits: {train: 0.5, val: 0.17, test: 0.33}
-    instrument: {quick_move_rate_hz: 1.5}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 24
-  dqn:
-    kind: train
-    inputs: [simulate, render]
-    episodes: 4
-    learning_starts: 20
-    batch_size: 8
-    target_update_every: 5
-    eval_every: 4
-    network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5}
-  tab:
-    kind: train
-    inputs: [simulate, render]
-    agent: tabular
-    episodes: 20
-  evaluate:
-    kind: evaluate
-    inputs: [simulate, render, dqn, tab]
-    episodes: 3
-    steps_per_episode: 12
-    tolerance_mm: 0.5
-    bootstrap_resamples: 50
-    policies:
-      dqn: {kind: dqn, model: dqn}
-      tabular: {kind: tabular, model: tab}
-      servo: {kind: visual_servo}
-      random: {kind: random}
-      oracle: {kind: oracle}
-"#;
-
 const SCRIPT: &str = r#"
 import json, sys
 import pyarrow.parquet as pq
@@ -140,11 +96,7 @@ fn close(a: f64, b: f64) -> bool {
 #[test]
 fn a_dqn_with_the_previous_action_as_an_input_trains_and_is_evaluated() {
     let a = common::scratch("evaluate-previous-action");
-    let text = PIPELINE.replace(
-        "network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5}",
-        "network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5, previous_action: true}",
-    );
-    assert_ne!(text, PIPELINE);
+    let text = common::tiny("evtiny", &["stages.dqn.network.previous_action=true"]);
     let p = parse(&text, "evtiny.yaml").unwrap();
     run_pipeline(&p, &a, true, false).unwrap();
     let (m, _) = metrics(&a);
@@ -175,7 +127,7 @@ fn a_dqn_with_the_previous_action_as_an_input_trains_and_is_evaluated() {
 fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducible() {
     let a = common::scratch("evaluate-a");
     let b = common::scratch("evaluate-b");
-    let p = parse(PIPELINE, "evtiny.yaml").unwrap();
+    let p = parse(&common::tiny("evtiny", &[]), "evtiny.yaml").unwrap();
     run_pipeline(&p, &a, true, false).unwrap();
     run_pipeline(&p, &b, true, false).unwrap();
     let (m, text_a) = metrics(&a);
@@ -505,26 +457,28 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
 
 #[test]
 fn a_policy_mistake_is_reported_at_its_line() {
-    let bad = PIPELINE.replace("random: {kind: random}", "random: {kind: random, gain: 2}");
+    let bad = common::tiny("evtiny", &[])
+        .replace("random: {kind: random}", "random: {kind: random, gain: 2}");
     let e = parse(&bad, "evtiny.yaml").unwrap_err().to_string();
     assert!(
-        e.starts_with("evtiny.yaml:41:36: stages.evaluate.policies.random.gain: "),
+        e.starts_with("evtiny.yaml:42:36: stages.evaluate.policies.random.gain: "),
         "{e}"
     );
-    let bad = PIPELINE.replace("model: tab}", "model: tabb}");
+    let bad = common::tiny("evtiny", &[]).replace("model: tab}", "model: tabb}");
     let e = parse(&bad, "evtiny.yaml").unwrap_err().to_string();
     assert!(
         e.contains("stages.evaluate.policies.tabular.model: ")
             && e.contains("not one of this stage's train inputs"),
         "{e}"
     );
-    let bad = PIPELINE.replace("tolerance_mm: 0.5", "tolerance_mm: -1");
+    let bad = common::tiny("evtiny", &[]).replace("tolerance_mm: 0.5", "tolerance_mm: -1");
     let e = parse(&bad, "evtiny.yaml").unwrap_err().to_string();
     assert!(
-        e.starts_with("evtiny.yaml:35:19: stages.evaluate.tolerance_mm: expected a number > 0"),
+        e.starts_with("evtiny.yaml:36:19: stages.evaluate.tolerance_mm: expected a number > 0"),
         "{e}"
     );
-    let bad = PIPELINE.replace("servo: {kind: visual_servo}", "servo: {kind: servo}");
+    let bad =
+        common::tiny("evtiny", &[]).replace("servo: {kind: visual_servo}", "servo: {kind: servo}");
     let e = parse(&bad, "evtiny.yaml").unwrap_err().to_string();
     assert!(e.contains("stages.evaluate.policies.servo"), "{e}");
 }

@@ -7,33 +7,23 @@ use crate::common;
 use std::path::Path;
 use std::process::Command;
 
-const PIPELINE: &str = "name: insp
-seed: 5
-threads: 2
-stages:
-  simulate:
-    kind: simulate
-    episodes: 4
-    steps_per_episode: 5
-    splits: {train: 0.5, val: 0.25, test: 0.25}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 16
-  evaluate:
-    kind: evaluate
-    inputs: [simulate, render]
-    episodes: 2
-    steps_per_episode: 4
-    bootstrap_resamples: 10
-    policies:
-      random: {kind: random}
-      oracle: {kind: oracle}
-  report:
-    kind: report
-    inputs: [evaluate]
-    sample_frames: 2
-";
+/// The frames fixture with an evaluate stage of the two label-free policies and a report.
+fn pipeline() -> String {
+    common::tiny(
+        "frames",
+        &[
+            "name=insp",
+            "threads=2",
+            "stages.simulate.episodes=4",
+            "stages.simulate.splits={train: 0.5, val: 0.25, test: 0.25}",
+            "stages.render.resolution=16",
+            "stages.evaluate={kind: evaluate, inputs: [simulate, render], episodes: 2, \
+             steps_per_episode: 4, bootstrap_resamples: 10, \
+             policies: {random: {kind: random}, oracle: {kind: oracle}}}",
+            "stages.report={kind: report, inputs: [evaluate], sample_frames: 2}",
+        ],
+    )
+}
 
 fn fovea(args: &[&str], file: &Path, out: &Path) -> String {
     let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
@@ -69,7 +59,7 @@ fn inspect(path: &Path) -> Result<String, String> {
 fn inspect_and_the_report_read_evaluate_output_and_merged_shards() {
     let dir = common::scratch("inspect-outputs");
     let file = dir.join("p.yaml");
-    std::fs::write(&file, PIPELINE).unwrap();
+    std::fs::write(&file, pipeline()).unwrap();
     let out = dir.join("out");
     for k in 0..2 {
         fovea(&["run", "--shard", &format!("{k}/2")], &file, &out);

@@ -13,35 +13,25 @@ use serde_json::Value;
 use std::process::Command;
 use std::sync::Arc;
 
-const PIPELINE: &str = r#"
-name: pytiny
-seed: 11
-threads: 2
-stages:
-  simulate:
-    kind: simulate
-    episodes: 8
-    steps_per_episode: 8
-    splits: {train: 0.5, val: 0.25, test: 0.25}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 24
-  learn:
-    kind: train
-    inputs: [simulate, render]
-    agent: tabular
-    episodes: 3
-  evaluate:
-    kind: evaluate
-    inputs: [simulate, render]
-    episodes: 3
-    steps_per_episode: 10
-    bootstrap_resamples: 20
-    policies:
-      oracle: {kind: oracle}
-      random: {kind: random}
-"#;
+/// The frames fixture with a tabular train stage and an evaluate stage of the label-free
+/// policies.
+fn pipeline() -> String {
+    common::tiny(
+        "frames",
+        &[
+            "name=pytiny",
+            "seed=11",
+            "threads=2",
+            "stages.simulate.episodes=8",
+            "stages.simulate.steps_per_episode=8",
+            "stages.simulate.splits={train: 0.5, val: 0.25, test: 0.25}",
+            "stages.learn={kind: train, inputs: [simulate, render], agent: tabular, episodes: 3}",
+            "stages.evaluate={kind: evaluate, inputs: [simulate, render], episodes: 3, \
+             steps_per_episode: 10, bootstrap_resamples: 20, \
+             policies: {oracle: {kind: oracle}, random: {kind: random}}}",
+        ],
+    )
+}
 
 /// The actions both sides play from episode `FIRST`'s first frame.
 const ACTIONS: [i64; 7] = [0, 2, 1, 3, 3, 0, 2];
@@ -154,7 +144,7 @@ fn read_json(path: &std::path::Path) -> Value {
 fn the_python_package_is_fovea_seen_from_gymnasium() {
     let dir = common::scratch("python-gym");
     let file = dir.join("pytiny.yaml");
-    std::fs::write(&file, PIPELINE).unwrap();
+    std::fs::write(&file, pipeline()).unwrap();
     let p = fovea::gym::load_pipeline(&file, &[]).unwrap();
     run_pipeline(&p, &dir, true, false).unwrap();
 

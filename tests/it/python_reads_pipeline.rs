@@ -10,22 +10,6 @@ use fovea::pipeline::parse;
 use fovea::stage::render::render_episode;
 use std::process::Command;
 
-const PIPELINE: &str = r#"
-name: pyview
-seed: 5
-threads: 2
-stages:
-  simulate:
-    kind: simulate
-    episodes: 4
-    steps_per_episode: 6
-    splits: {train: 0.5, val: 0.25, test: 0.25}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 40
-"#;
-
 const SCRIPT: &str = r#"
 import io, json, sys
 import numpy as np
@@ -50,7 +34,18 @@ print(json.dumps({"actions": json.loads(meta["fovea.action_names"]), "rows": row
 #[test]
 fn python_reads_the_frames_and_labels_fovea_rendered() {
     let root = common::scratch("pyview");
-    let p = parse(PIPELINE, "pyview.yaml").unwrap();
+    let text = common::tiny(
+        "frames",
+        &[
+            "name=pyview",
+            "threads=2",
+            "stages.simulate.episodes=4",
+            "stages.simulate.steps_per_episode=6",
+            "stages.simulate.splits={train: 0.5, val: 0.25, test: 0.25}",
+            "stages.render.resolution=40",
+        ],
+    );
+    let p = parse(&text, "pyview.yaml").unwrap();
     run_pipeline(&p, &root, true, false).unwrap();
     let (StageConfig::Simulate(sim), StageConfig::Render(ren)) =
         (&p.config.stages["simulate"], &p.config.stages["render"])

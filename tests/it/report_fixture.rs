@@ -8,52 +8,23 @@ use fovea::report::sources::Sources;
 use fovea::stage::{StageContext, StageSummary};
 use std::path::Path;
 
-pub const PIPELINE: &str = r#"
-name: rtiny
-seed: 5
-threads: 2
-stages:
-  simulate:
-    kind: simulate
-    episodes: 8
-    steps_per_episode: 10
-    splits: {train: 0.5, val: 0.25, test: 0.25}
-    instrument: {quick_move_rate_hz: 1.5}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 24
-  dqn:
-    kind: train
-    inputs: [simulate, render]
-    episodes: 4
-    learning_starts: 20
-    batch_size: 8
-    target_update_every: 5
-    eval_every: 2
-    network: {channels: [4, 4, 4], dense: [8, 8], dropout: 0.0}
-  tab:
-    kind: train
-    inputs: [simulate, render]
-    agent: tabular
-    episodes: 12
-    eval_every: 4
-  evaluate:
-    kind: evaluate
-    inputs: [simulate, render, dqn, tab]
-    episodes: 3
-    steps_per_episode: 12
-    bootstrap_resamples: 50
-    policies:
-      dqn: {kind: dqn, model: dqn}
-      tabular: {kind: tabular, model: tab}
-      servo: {kind: visual_servo}
-      random: {kind: random}
-      oracle: {kind: oracle}
-"#;
-
+/// The evaluate fixture with more episodes, a DQN of 4-channel layers evaluated every two
+/// episodes, and the tabular agent's evaluations on.
 pub fn pipeline() -> Pipeline {
-    parse(PIPELINE, "rtiny.yaml").unwrap()
+    let text = crate::common::tiny(
+        "evtiny",
+        &[
+            "name=rtiny",
+            "seed=5",
+            "stages.simulate.episodes=8",
+            "stages.simulate.splits={train: 0.5, val: 0.25, test: 0.25}",
+            "stages.dqn.eval_every=2",
+            "stages.dqn.network={channels: [4, 4, 4], dense: [8, 8], dropout: 0.0}",
+            "stages.tab.episodes=12",
+            "stages.tab.eval_every=4",
+        ],
+    );
+    parse(&text, "rtiny.yaml").unwrap()
 }
 
 /// Runs the tiny pipeline under `root`, then the report stage.

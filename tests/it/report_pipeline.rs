@@ -10,59 +10,15 @@ use fovea::engine::run_pipeline;
 use fovea::pipeline::parse;
 use fovea::report::doc::without_timing;
 
-const PIPELINE: &str = r#"
-name: evtiny
-seed: 4
-threads: 2
-stages:
-  simulate:
-    kind: simulate
-    episodes: 6
-    steps_per_episode: 10
-    splits: {train: 0.5, val: 0.17, test: 0.33}
-    instrument: {quick_move_rate_hz: 1.5}
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 24
-  dqn:
-    kind: train
-    inputs: [simulate, render]
-    episodes: 4
-    learning_starts: 20
-    batch_size: 8
-    target_update_every: 5
-    eval_every: 4
-    network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5}
-  tab:
-    kind: train
-    inputs: [simulate, render]
-    agent: tabular
-    episodes: 20
-  evaluate:
-    kind: evaluate
-    inputs: [simulate, render, dqn, tab]
-    episodes: 3
-    steps_per_episode: 12
-    tolerance_mm: 0.5
-    bootstrap_resamples: 50
-    policies:
-      dqn: {kind: dqn, model: dqn}
-      tabular: {kind: tabular, model: tab}
-      servo: {kind: visual_servo}
-      random: {kind: random}
-      oracle: {kind: oracle}
-  report:
-    kind: report
-    inputs: [evaluate]
-    sample_frames: 8
-"#;
-
 #[test]
 fn the_same_pipeline_twice_gives_the_same_report() {
     let a = common::scratch("report-pipeline-a");
     let b = common::scratch("report-pipeline-b");
-    let p = parse(PIPELINE, "evtiny.yaml").unwrap();
+    let text = common::tiny(
+        "evtiny",
+        &["stages.report={kind: report, inputs: [evaluate], sample_frames: 8}"],
+    );
+    let p = parse(&text, "evtiny.yaml").unwrap();
     run_pipeline(&p, &a, true, false).unwrap();
     run_pipeline(&p, &b, true, false).unwrap();
     let (ra, rb) = (a.join("reports/evtiny"), b.join("reports/evtiny"));

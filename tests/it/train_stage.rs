@@ -9,40 +9,30 @@ use fovea::agent::{NetConfig, QNet};
 use fovea::engine::run_pipeline;
 use fovea::pipeline::parse;
 
-const PIPELINE: &str = r#"
-name: trtiny
-seed: 3
-threads: 2
-stages:
-  simulate:
-    kind: simulate
-    episodes: 6
-    steps_per_episode: 12
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 24
-  dqn:
-    kind: train
-    inputs: [simulate, render]
-    episodes: 6
-    learning_starts: 30
-    batch_size: 8
-    target_update_every: 5
-    eval_every: 3
-    network: {channels: [4, 8, 8], dense: [16, 8], dropout: 0.5}
-  tab:
-    kind: train
-    inputs: [simulate, render]
-    agent: tabular
-    episodes: 20
-"#;
+/// The evaluate fixture's two agents without the evaluate stage: longer episodes, a DQN that
+/// learns from step 30 and is evaluated every three episodes.
+fn pipeline() -> String {
+    common::tiny(
+        "evtiny",
+        &[
+            "name=trtiny",
+            "seed=3",
+            "stages.simulate.steps_per_episode=12",
+            "stages.simulate.splits=~",
+            "stages.simulate.instrument=~",
+            "stages.dqn.episodes=6",
+            "stages.dqn.learning_starts=30",
+            "stages.dqn.eval_every=3",
+            "stages.evaluate=~",
+        ],
+    )
+}
 
 #[test]
 fn both_agents_train_log_and_save_and_the_seed_fixes_the_model() {
     let a = common::scratch("train-a");
     let b = common::scratch("train-b");
-    let p = parse(PIPELINE, "trtiny.yaml").unwrap();
+    let p = parse(&pipeline(), "trtiny.yaml").unwrap();
     run_pipeline(&p, &a, true, false).unwrap();
     run_pipeline(&p, &b, true, false).unwrap();
 
@@ -95,36 +85,27 @@ fn both_agents_train_log_and_save_and_the_seed_fixes_the_model() {
     assert!(a.join("datasets/trtiny/tab/q_table.json").exists());
 }
 
-const RESUMABLE: &str = r#"
-name: trresume
-seed: 5
-threads: 2
-stages:
-  simulate:
-    kind: simulate
-    episodes: 6
-    steps_per_episode: 10
-  render:
-    kind: render
-    inputs: [simulate]
-    resolution: 16
-  dqn:
-    kind: train
-    inputs: [simulate, render]
-    episodes: 8
-    episodes_per_round: 2
-    checkpoint_every: 4
-    learning_starts: 10
-    batch_size: 8
-    train_every: 2
-    target_update_every: 3
-    eval_every: 4
-    network: {channels: [2, 4, 4], dense: [8, 8], dropout: 0.5}
-"#;
+/// A DQN of eight episodes that checkpoints after four.
+fn resumable() -> String {
+    common::tiny(
+        "frames",
+        &[
+            "name=trresume",
+            "stages.simulate.episodes=6",
+            "stages.simulate.steps_per_episode=10",
+            "stages.simulate.splits=~",
+            "stages.render.resolution=16",
+            "stages.dqn={kind: train, inputs: [simulate, render], episodes: 8, \
+             episodes_per_round: 2, checkpoint_every: 4, learning_starts: 10, batch_size: 8, \
+             train_every: 2, target_update_every: 3, eval_every: 4, \
+             network: {channels: [2, 4, 4], dense: [8, 8], dropout: 0.5}}",
+        ],
+    )
+}
 
 fn run_cli(dir: &std::path::Path, abort_after_checkpoint: bool) -> std::process::Output {
     let file = dir.join("trresume.yaml");
-    std::fs::write(&file, RESUMABLE).unwrap();
+    std::fs::write(&file, resumable()).unwrap();
     let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_fovea"));
     c.arg("run").arg(&file).arg("--out").arg(dir);
     c.env_remove(fovea::stage::train::FAULT_ABORT_AFTER_CHECKPOINT);
@@ -268,11 +249,19 @@ fn rewrite_frames(
 fn an_action_index_outside_the_action_set_is_a_stage_error_naming_file_row_and_value() {
     let dir = common::scratch("bad-action");
     let file = dir.join("p.yaml");
-    std::fs::write(
-        &file,
-        "name: badact\nseed: 2\nstages:\n  simulate: {kind: simulate, episodes: 6, steps_per_episode: 4}\n  render: {kind: render, inputs: [simulate], resolution: 16}\n  tab: {kind: train, inputs: [simulate, render], agent: tabular, episodes: 2}\n",
-    )
-    .unwrap();
+    let text = common::tiny(
+        "frames",
+        &[
+            "name=badact",
+            "seed=2",
+            "stages.simulate.episodes=6",
+            "stages.simulate.steps_per_episode=4",
+            "stages.simulate.splits=~",
+            "stages.render.resolution=16",
+            "stages.tab={kind: train, inputs: [simulate, render], agent: tabular, episodes: 2}",
+        ],
+    );
+    std::fs::write(&file, text).unwrap();
     let run = |args: &[&str]| {
         std::process::Command::new(env!("CARGO_BIN_EXE_fovea"))
             .args(["--quiet", "run"])
