@@ -10,9 +10,10 @@
 //! Frames are random bytes from our RNG (the reference uses uniform floats; the work is the
 //! same), rewards are -U(0, 1), no transition is terminal, actions are `i % actions`.
 
-use super::net::{Batch, NetConfig, QNet, TdLoss};
+use super::net::{Batch, NetConfig, QNet};
 use super::{AdamConfig, AgentError, Result};
 use crate::nn::Precision;
+use crate::pipeline::config::LossKind;
 use rand::Rng;
 use std::time::Instant;
 
@@ -142,7 +143,7 @@ pub fn run(
             dones: vec![false; opts.batch],
             steps: Vec::new(),
             gamma: 0.99,
-            loss: TdLoss::Huber,
+            loss: LossKind::Huber,
             double_dqn: false,
             advantage_learning: 0.0,
             // The reference step (torch_reference.py) does not clip.

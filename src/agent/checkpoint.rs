@@ -433,7 +433,7 @@ mod tests {
     }
 
     fn params(n: &QNet) -> Vec<Vec<f32>> {
-        n.params()
+        n.parameters()
             .iter()
             .map(|p| {
                 p.as_tensor()

@@ -701,7 +701,7 @@ mod tests {
             previous_action: false,
         };
         let weights = |n: &QNet| -> Vec<f32> {
-            n.params()[0]
+            n.parameters()[0]
                 .as_tensor()
                 .flatten_all()
                 .unwrap()

@@ -21,12 +21,8 @@ pub(crate) mod observation;
 pub(crate) mod replay;
 pub(crate) mod supervised;
 pub(crate) mod tabular;
-#[cfg(test)]
-mod tests;
 
 pub(crate) use crate::nn::{Adam, AdamConfig};
-#[cfg(test)]
-pub(crate) use net::StepStats;
 pub(crate) use net::{Batch, TdLoss};
 pub use net::{NetConfig, QNet};
 

@@ -76,7 +76,10 @@ impl Adam {
         })
     }
 
-    /// Rebuilds saved state (see `QNet::load`).
+    /// Rebuilds saved state (see `QNet::load`). The moments must be usable: one second moment
+    /// per first, of the same length, every value finite and every second moment at least 0 (a
+    /// sum of squares). A NaN moment would turn its parameter into NaN at the first update, and
+    /// a negative second moment its square root into NaN.
     pub(crate) fn from_parts(
         config: AdamConfig,
         step: u64,
@@ -84,6 +87,23 @@ impl Adam {
         v: Vec<Vec<f32>>,
     ) -> Result<Self> {
         config.validate()?;
+        if m.len() != v.len() || m.iter().zip(&v).any(|(m, v)| m.len() != v.len()) {
+            return Err(NnError::Config(
+                "Adam's first and second moments differ in shape".into(),
+            ));
+        }
+        for (k, (m, v)) in m.iter().zip(&v).enumerate() {
+            if let Some(x) = m.iter().find(|x| !x.is_finite()) {
+                return Err(NnError::Config(format!(
+                    "Adam's first moment of parameter {k} holds {x}"
+                )));
+            }
+            if let Some(x) = v.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
+                return Err(NnError::Config(format!(
+                    "Adam's second moment of parameter {k} holds {x}"
+                )));
+            }
+        }
         Ok(Self { config, step, m, v })
     }
 
@@ -115,7 +135,7 @@ impl Adam {
     /// global norm before clipping.
     pub(crate) fn step(
         &mut self,
-        params: &[Var],
+        params: &[&Var],
         grads: &GradStore,
         max_grad_norm: Option<f64>,
     ) -> Result<f64> {
@@ -165,7 +185,7 @@ impl Adam {
 }
 
 /// The L2 norm of all gradients of `params` together, accumulated in f64.
-fn global_norm(params: &[Var], grads: &GradStore) -> Result<f64> {
+fn global_norm(params: &[&Var], grads: &GradStore) -> Result<f64> {
     let mut sum = 0.0f64;
     for p in params {
         if let Some(g) = grads.get(p.as_tensor()) {
@@ -379,5 +399,29 @@ mod tests {
         };
         assert!(Adam::with_sizes(bad, &[3]).is_err());
         assert!(Adam::with_sizes(AdamConfig::default(), &[3]).is_ok());
+    }
+
+    #[test]
+    fn saved_state_with_unusable_moments_is_refused() {
+        let parts = |m: f32, v: f32| {
+            Adam::from_parts(
+                AdamConfig::default(),
+                3,
+                vec![vec![0.0, 0.1], vec![m]],
+                vec![vec![0.0, 0.2], vec![v]],
+            )
+        };
+        assert!(parts(0.5, 0.25).is_ok());
+        for (m, v) in [
+            (f32::NAN, 0.25),
+            (f32::INFINITY, 0.25),
+            (0.5, f32::NAN),
+            (0.5, -1.0),
+        ] {
+            let e = parts(m, v).unwrap_err().to_string();
+            assert!(e.contains("moment of parameter 1"), "{m} {v}: {e}");
+        }
+        let ragged = Adam::from_parts(AdamConfig::default(), 1, vec![vec![0.0]], vec![vec![]]);
+        assert!(ragged.is_err());
     }
 }

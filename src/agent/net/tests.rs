@@ -1,15 +1,18 @@
 //! Tests of the whole network: Table 1 shapes and parameter count, the fused kernels against a
-//! stock-candle reference, finite-difference gradients in f64, the training step, target
-//! updates and checkpoints. All nets but the 128x128 shape check are tiny.
+//! stock-candle reference, finite-difference gradients in f64, the training step and target
+//! updates; and the fixtures (frames, tiny networks, batches) the other files' tests share.
+//! All nets but the 128x128 shape check are tiny.
 
-use super::net::{advantage_learning, td_targets};
+use super::forward::dueling_q;
+use super::loss::{advantage_learning, td_targets};
 use super::*;
+use crate::agent::AdamConfig;
 use candle_core::{DType, Device, Tensor};
 use rand::Rng;
 
 /// `n` random frames as `cfg` reads them; with the previous action as an input, frame `i`'s
 /// previous action is `i % (actions + 1)`, the last value standing for none.
-fn frames(cfg: &NetConfig, n: usize, seed: u64) -> Vec<Vec<u8>> {
+pub(super) fn frames(cfg: &NetConfig, n: usize, seed: u64) -> Vec<Vec<u8>> {
     let mut rng = crate::rng::episode_rng(seed, "agent-test-frames", 0);
     (0..n)
         .map(|i| {
@@ -23,11 +26,11 @@ fn frames(cfg: &NetConfig, n: usize, seed: u64) -> Vec<Vec<u8>> {
         .collect()
 }
 
-fn refs(f: &[Vec<u8>]) -> Vec<&[u8]> {
+pub(super) fn refs(f: &[Vec<u8>]) -> Vec<&[u8]> {
     f.iter().map(Vec::as_slice).collect()
 }
 
-fn tiny(resolution: usize) -> NetConfig {
+pub(super) fn tiny(resolution: usize) -> NetConfig {
     NetConfig {
         resolution,
         channels: [2, 3, 4],
@@ -40,7 +43,7 @@ fn tiny(resolution: usize) -> NetConfig {
     }
 }
 
-fn values(t: &Tensor) -> Vec<f64> {
+pub(super) fn values(t: &Tensor) -> Vec<f64> {
     t.to_dtype(DType::F64)
         .unwrap()
         .flatten_all()
@@ -57,7 +60,7 @@ fn reference_forward(
     masks: &[Tensor],
     shapes: &mut Vec<(String, Vec<usize>)>,
 ) -> Tensor {
-    let p = |i: usize| net.params()[i].as_tensor().clone();
+    let p = |i: usize| net.parameters()[i].as_tensor().clone();
     let dtype = p(0).dtype();
     let n = frames.dim(0).unwrap();
     let hwc = |t: &Tensor| {
@@ -187,7 +190,7 @@ fn a_dueling_head_adds_the_state_value_output_and_centres_the_advantages() {
         &Device::Cpu,
     )
     .unwrap();
-    let q = values(&super::net::dueling_q(&head, 4).unwrap());
+    let q = values(&dueling_q(&head, 4).unwrap());
     // Row 1: mean advantage 3, value 10; row 2: mean 1, value -1.
     assert_eq!(q, vec![8.0, 9.0, 10.0, 13.0, -2.0, -2.0, -2.0, 2.0]);
     let tiny_dueling = NetConfig {
@@ -283,7 +286,7 @@ fn check_against_reference(cfg: &NetConfig, dtype: DType, n: usize, tol: f64) {
         .mean_all()
         .unwrap();
     let ref_grads = ref_loss.backward().unwrap();
-    for (name, p) in net.param_names().iter().zip(net.params()) {
+    for (name, p) in net.param_names().iter().zip(net.parameters()) {
         let g = values(grads.get(p.as_tensor()).unwrap());
         let r = values(ref_grads.get(p.as_tensor()).unwrap());
         let scale = r.iter().map(|v| v.abs()).fold(1e-12, f64::max);
@@ -383,7 +386,7 @@ fn the_previous_action_is_an_input_of_one_byte_after_the_pixels() {
     };
     let q = |f: &[u8]| net.q_values(&[f]).unwrap().remove(0);
     // The byte changes the values: each action differs from none and from the others.
-    let none = q(&with(super::net::NO_PREVIOUS_ACTION));
+    let none = q(&with(NO_PREVIOUS_ACTION));
     let by_action: Vec<Vec<f32>> = (0..3u8).map(|a| q(&with(a))).collect();
     for (a, v) in by_action.iter().enumerate() {
         assert_ne!(v, &none, "{a}");
@@ -422,7 +425,7 @@ fn gradient_matches_finite_differences(cfg: NetConfig) {
             .loss_graph(&x, prev, &actions, &y, &masks, kind)
             .unwrap();
         let grads = loss.backward().unwrap();
-        for (name, p) in net.param_names().iter().zip(net.params()) {
+        for (name, p) in net.param_names().iter().zip(net.parameters()) {
             let analytic = values(grads.get(p.as_tensor()).unwrap());
             let base = values(p.as_tensor());
             let mut numeric = vec![0.0; base.len()];
@@ -464,7 +467,7 @@ fn gradient_matches_finite_differences(cfg: NetConfig) {
     eprintln!("finite-difference check: worst relative error {worst:e}");
 }
 
-fn batch<'a>(states: &'a [Vec<u8>], next: &'a [Vec<u8>], actions: usize) -> Batch<'a> {
+pub(super) fn batch<'a>(states: &'a [Vec<u8>], next: &'a [Vec<u8>], actions: usize) -> Batch<'a> {
     let n = states.len();
     Batch {
         states: refs(states),
@@ -485,8 +488,8 @@ fn batch<'a>(states: &'a [Vec<u8>], next: &'a [Vec<u8>], actions: usize) -> Batc
     }
 }
 
-fn flat_params(net: &QNet) -> Vec<f64> {
-    net.params()
+pub(super) fn flat_params(net: &QNet) -> Vec<f64> {
+    net.parameters()
         .iter()
         .flat_map(|p| values(p.as_tensor()))
         .collect()
@@ -616,32 +619,6 @@ fn double_dqn_mse_and_dropout_steps_run() {
 }
 
 #[test]
-fn td_targets_bootstrap_unless_terminated() {
-    let q_next = [1.0, 5.0, 2.0, /* */ 3.0, 0.0, 4.0];
-    let online = [9.0, 0.0, 0.0, /* */ 0.0, 9.0, 0.0];
-    let r = [1.0, -1.0];
-    let dqn = td_targets(&q_next, &q_next, 3, &r, &[false, false], &[], 0.5);
-    assert_eq!(dqn, vec![1.0 + 0.5 * 5.0, -1.0 + 0.5 * 4.0]);
-    let double = td_targets(&q_next, &online, 3, &r, &[false, true], &[], 0.5);
-    assert_eq!(double, vec![1.0 + 0.5 * 1.0, -1.0]);
-    // An n-step transition bootstraps with gamma^steps; steps 1 is the one-step target.
-    let n = td_targets(&q_next, &q_next, 3, &r, &[false, false], &[3, 1], 0.5);
-    assert_eq!(n, vec![1.0 + 0.125 * 5.0, -1.0 + 0.5 * 4.0]);
-}
-
-#[test]
-fn advantage_learning_lowers_the_targets_of_non_greedy_actions_by_alpha_times_their_gap() {
-    let q_state = [1.0, 5.0, 2.0, /* */ 3.0, 0.0, 4.0];
-    let mut y = vec![10.0, 10.0];
-    // The first transition took its state's greedy action: unchanged.
-    advantage_learning(&mut y, &q_state, 3, &[1, 1], 0.5);
-    assert_eq!(y, vec![10.0, 10.0 - 0.5 * (4.0 - 0.0)]);
-    let mut z = vec![10.0, 10.0];
-    advantage_learning(&mut z, &q_state, 3, &[0, 2], 0.0);
-    assert_eq!(z, vec![10.0, 10.0]);
-}
-
-#[test]
 fn advantage_learning_reaches_the_trained_and_the_logged_loss() {
     let cfg = tiny(8);
     let s = frames(&cfg, 6, 40);
@@ -757,78 +734,6 @@ fn copy_and_soft_update() {
     )
     .unwrap();
     assert!(target.copy_from(&other).is_err());
-}
-
-#[test]
-fn checkpoint_round_trip_resumes_training_exactly() {
-    let cfg = NetConfig {
-        dropout: 0.5,
-        ..tiny(8)
-    };
-    let dir = std::env::temp_dir().join(format!("fovea-agent-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("net.safetensors");
-    let s = frames(&cfg, 4, 50);
-    let ns = frames(&cfg, 4, 51);
-    let b = batch(&s, &ns, cfg.actions);
-
-    let mut online = QNet::new(cfg.clone(), 1).unwrap();
-    let mut target = QNet::new(cfg.clone(), 1).unwrap();
-    target.copy_from(&online).unwrap();
-    let mut opt = online
-        .adam(AdamConfig {
-            lr: 1e-3,
-            ..AdamConfig::default()
-        })
-        .unwrap();
-    let mut rng = crate::rng::episode_rng(1, "agent-test-train", 0);
-    online.train_step(&target, &b, &mut opt, &mut rng).unwrap();
-    online.save(&path, Some(&opt)).unwrap();
-    let mut rng_resumed = rng.clone();
-
-    let (mut loaded, opt_loaded) = QNet::load(cfg.clone(), &path).unwrap();
-    let mut opt_loaded = opt_loaded.unwrap();
-    assert_eq!(opt_loaded.steps(), 1);
-    assert_eq!(opt_loaded.config(), opt.config());
-    assert_eq!(flat_params(&loaded), flat_params(&online));
-
-    let a = online.train_step(&target, &b, &mut opt, &mut rng).unwrap();
-    let c = loaded
-        .train_step(&target, &b, &mut opt_loaded, &mut rng_resumed)
-        .unwrap();
-    assert_eq!(a, c);
-    assert_eq!(flat_params(&loaded), flat_params(&online));
-
-    // Weights only: no Adam state comes back.
-    online.save(&path, None).unwrap();
-    assert!(QNet::load(cfg.clone(), &path).unwrap().1.is_none());
-
-    // Another configuration is refused, naming the tensor and both shapes.
-    let err = QNet::load(
-        NetConfig {
-            actions: 5,
-            ..cfg.clone()
-        },
-        &path,
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(
-        err.contains("output.weight") && err.contains("[4, 3]") && err.contains("[4, 5]"),
-        "{err}"
-    );
-    let err = QNet::load(
-        NetConfig {
-            resolution: 16,
-            ..cfg.clone()
-        },
-        &path,
-    )
-    .unwrap_err()
-    .to_string();
-    assert!(err.contains("dense1.weight"), "{err}");
-    assert!(QNet::load(cfg, &dir.join("missing.safetensors")).is_err());
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Mixed precision against fp32 on the same initial weights. Each bf16 operand carries a
