@@ -15,6 +15,7 @@ mod engine_shards;
 mod evaluate_stage;
 mod inspect_outputs;
 mod layering;
+mod model_integrity;
 mod pipeline_errors;
 mod python_gym;
 mod python_interop;
