@@ -16,6 +16,7 @@ mod evaluate_stage;
 mod function_length;
 mod inspect_outputs;
 mod layering;
+mod model_integrity;
 mod pipeline_errors;
 mod python_gym;
 mod python_interop;
