@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 /// Which label a block compares the chosen actions against.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) enum Rule {
+pub(crate) enum LabelRule {
     /// The oracle's label.
     Strict,
     /// A move within this many mm of the best move's predicted distance counts as correct
@@ -24,16 +24,16 @@ pub(crate) enum Rule {
 pub(crate) fn measure(
     rows: &[&PredictionRow],
     n_actions: usize,
-    rule: Rule,
+    rule: LabelRule,
     with_roc: bool,
 ) -> Option<Classification> {
     let labels: Vec<usize> = rows.iter().map(|r| r.label as usize).collect();
     let chosen: Vec<usize> = rows.iter().map(|r| r.action as usize).collect();
     let margins: Vec<Vec<f32>> = rows.iter().map(|r| r.margins.clone()).collect();
     let mut c = match rule {
-        Rule::Strict if with_roc => classify(&labels, &chosen, &margins, n_actions),
-        Rule::Strict => classify_scalars(&labels, &chosen, &margins, n_actions),
-        Rule::NearOptimal { epsilon_mm } => {
+        LabelRule::Strict if with_roc => classify(&labels, &chosen, &margins, n_actions),
+        LabelRule::Strict => classify_scalars(&labels, &chosen, &margins, n_actions),
+        LabelRule::NearOptimal { epsilon_mm } => {
             let near: Vec<Vec<bool>> = rows
                 .iter()
                 .map(|r| {
@@ -87,20 +87,22 @@ struct Prepared {
 }
 
 impl Prepared {
-    fn new(groups: &[Vec<&PredictionRow>], n_actions: usize, rule: Rule) -> Prepared {
+    fn new(groups: &[Vec<&PredictionRow>], n_actions: usize, rule: LabelRule) -> Prepared {
         let rows: Vec<(usize, &PredictionRow)> = groups
             .iter()
             .enumerate()
             .flat_map(|(g, rows)| rows.iter().map(move |r| (g, *r)))
             .collect();
         let near = |r: &PredictionRow, k: usize| match rule {
-            Rule::Strict => r.label as usize == k,
-            Rule::NearOptimal { epsilon_mm } => near_optimal(r.action_regrets_mm[k], epsilon_mm),
+            LabelRule::Strict => r.label as usize == k,
+            LabelRule::NearOptimal { epsilon_mm } => {
+                near_optimal(r.action_regrets_mm[k], epsilon_mm)
+            }
         };
         let labels = rows
             .iter()
             .map(|(_, r)| match rule {
-                Rule::NearOptimal { .. } if near(r, r.action as usize) => r.action as usize,
+                LabelRule::NearOptimal { .. } if near(r, r.action as usize) => r.action as usize,
                 _ => r.label as usize,
             })
             .collect();
@@ -242,7 +244,7 @@ pub(crate) fn intervals(
     groups: &[Vec<&PredictionRow>],
     resamples: &[Vec<usize>],
     n_actions: usize,
-    rule: Rule,
+    rule: LabelRule,
 ) -> Vec<(&'static str, Option<[f64; 2]>)> {
     let prepared = Prepared::new(groups, n_actions, rule);
     let per: Vec<Vec<(&'static str, Option<f64>)>> = resamples
@@ -346,9 +348,9 @@ mod tests {
             row(1, 3, 3, [0.2, 0.3, 0.4, 0.0]),
         ];
         let refs: Vec<&PredictionRow> = rows.iter().collect();
-        let strict = measure(&refs, 4, Rule::Strict, true).unwrap();
+        let strict = measure(&refs, 4, LabelRule::Strict, true).unwrap();
         assert!((strict.accuracy - 1.0 / 3.0).abs() < 1e-12);
-        let near = measure(&refs, 4, Rule::NearOptimal { epsilon_mm: 0.01 }, true).unwrap();
+        let near = measure(&refs, 4, LabelRule::NearOptimal { epsilon_mm: 0.01 }, true).unwrap();
         assert!((near.accuracy - 2.0 / 3.0).abs() < 1e-12);
         // Relabelled: [2, 0, 3] against chosen [2, 1, 3].
         assert_eq!(near.confusion[2][2], 1);
@@ -369,7 +371,7 @@ mod tests {
         assert!((near.regret_mm_mean.unwrap() - 0.605 / 3.0).abs() < 1e-12);
         assert_eq!(strict.regret_mm_mean, near.regret_mm_mean);
         // At epsilon 0 only ties count: the strict accuracy here.
-        let zero = measure(&refs, 4, Rule::NearOptimal { epsilon_mm: 0.0 }, false).unwrap();
+        let zero = measure(&refs, 4, LabelRule::NearOptimal { epsilon_mm: 0.0 }, false).unwrap();
         assert_eq!(zero.accuracy, strict.accuracy);
         assert_eq!(
             accuracy_by_epsilon(&refs, &[0.0, 0.01, 0.7]),
@@ -403,7 +405,10 @@ mod tests {
         }
         let refs: Vec<&PredictionRow> = rows.iter().collect();
         let groups = episode_groups(&refs);
-        for rule in [Rule::Strict, Rule::NearOptimal { epsilon_mm: 0.01 }] {
+        for rule in [
+            LabelRule::Strict,
+            LabelRule::NearOptimal { epsilon_mm: 0.01 },
+        ] {
             let prepared = Prepared::new(&groups, 4, rule);
             let w: Vec<u64> = prepared.group.iter().map(|&g| [1, 0, 2][g]).collect();
             let joined: Vec<&PredictionRow> = groups[0]
@@ -438,7 +443,7 @@ mod tests {
             &groups,
             &[vec![0, 0], vec![1, 1], vec![0, 1]],
             4,
-            Rule::Strict,
+            LabelRule::Strict,
         );
         let acc = ci
             .iter()

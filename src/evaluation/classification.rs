@@ -17,8 +17,8 @@
 //!   negative with ties counted half. AUC is undefined (None) for an action that is always or
 //!   never the label.
 
-/// Per-action figures.
-#[derive(Debug, Clone, PartialEq)]
+/// Per-action figures (field names are `metrics.json` keys).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub(crate) struct PerAction {
     pub precision: f64,
     pub recall: f64,
@@ -30,7 +30,7 @@ pub(crate) struct PerAction {
 }
 
 /// A ROC curve: false- and true-positive rates at decreasing thresholds, from (0, 0) to (1, 1).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub(crate) struct Roc {
     pub fpr: Vec<f64>,
     pub tpr: Vec<f64>,
@@ -292,28 +292,27 @@ fn classify_by(
 }
 
 #[cfg(test)]
-impl Classification {
-    /// The scalar metrics that get bootstrap intervals, by their `metrics.json` key: the
-    /// reference that `evaluation::blocks`' weighted bootstrap is tested against.
-    pub(crate) fn interval_metrics(&self) -> Vec<(&'static str, Option<f64>)> {
-        vec![
-            ("accuracy", Some(self.accuracy)),
-            ("precision_macro", Some(self.precision_macro)),
-            ("recall_macro", Some(self.recall_macro)),
-            ("f1_macro", Some(self.f1_macro)),
-            ("precision_weighted", Some(self.precision_weighted)),
-            ("recall_weighted", Some(self.recall_weighted)),
-            ("f1_weighted", Some(self.f1_weighted)),
-            ("auc_macro", self.auc_macro),
-            ("regret_mm_mean", self.regret_mm_mean),
-            ("regret_mm_p95", self.regret_mm_p95),
-        ]
-    }
-}
-
-#[cfg(test)]
 mod tests {
     use super::*;
+
+    impl Classification {
+        /// The scalar metrics that get bootstrap intervals, by their `metrics.json` key: the
+        /// reference that `evaluation::blocks`' weighted bootstrap is tested against.
+        pub(crate) fn interval_metrics(&self) -> Vec<(&'static str, Option<f64>)> {
+            vec![
+                ("accuracy", Some(self.accuracy)),
+                ("precision_macro", Some(self.precision_macro)),
+                ("recall_macro", Some(self.recall_macro)),
+                ("f1_macro", Some(self.f1_macro)),
+                ("precision_weighted", Some(self.precision_weighted)),
+                ("recall_weighted", Some(self.recall_weighted)),
+                ("f1_weighted", Some(self.f1_weighted)),
+                ("auc_macro", self.auc_macro),
+                ("regret_mm_mean", self.regret_mm_mean),
+                ("regret_mm_p95", self.regret_mm_p95),
+            ]
+        }
+    }
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() < 1e-12

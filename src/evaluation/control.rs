@@ -49,8 +49,8 @@ pub(crate) struct EpisodeTrace {
     pub recentres: Vec<Option<u32>>,
 }
 
-/// The control metrics of a set of episodes.
-#[derive(Debug, Clone, PartialEq)]
+/// The control metrics of a set of episodes (field names are `metrics.json` keys).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub(crate) struct ControlMetrics {
     pub episodes: u64,
     /// Step budget of all episodes together.

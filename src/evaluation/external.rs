@@ -3,8 +3,8 @@
 //! before it reaches the scene, so a wrong action is an error naming it, never an index out of
 //! range in the simulation.
 
+use super::decision::{Decision, View};
 use super::one_hot;
-use super::policy::{Decision, View};
 use crate::env::Labels;
 use crate::scene::ActionSet;
 
@@ -83,13 +83,7 @@ pub(crate) fn checked(answer: ExternalDecision, actions: &ActionSet) -> Result<D
         None => one_hot(action, n),
         Some(s) => normalised(&s, n)?,
     };
-    let s64: Vec<f64> = scores.iter().map(|&x| x as f64).collect();
-    Ok(Decision {
-        action,
-        margins: super::margins(&s64),
-        scores,
-        q_values: None,
-    })
+    Ok(Decision::from_scores(action, scores))
 }
 
 /// `scores` scaled to sum to 1, or why they cannot be.

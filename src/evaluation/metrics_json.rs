@@ -1,13 +1,9 @@
-//! The JSON form of the metrics (`metrics.json`), and the one-sentence definition of every key,
-//! which the file carries under `definitions` so that a report can quote them. The key names
-//! are a contract with the report stage and other tools: do not rename them.
+//! `metrics.json` as text: the typed [`Metrics`] serialised, and the one-sentence definition of
+//! every key, which the file carries under `definitions` so that a report can quote them. The
+//! key names are a contract with the report stage and other tools: do not rename them.
 
-use super::classification::Classification;
-use super::control::ControlMetrics;
-use super::marker::Localisation;
-use super::servo::Calibration;
-use super::stats::{mean, percentile};
-use serde_json::{json, Map, Value};
+use super::metrics::Metrics;
+use serde::{Serialize, Serializer};
 
 /// The sentence defining the label every classification metric compares against.
 pub(crate) const LABEL: &str =
@@ -78,130 +74,21 @@ pub(crate) const DEFINITIONS: &[(&str, &str)] = &[
     ("residual_mm_rms", "Root-mean-square distance between the fitted and the true retina-plane offsets over those frames, mm."),
 ];
 
-/// The definitions as a JSON object.
-pub(crate) fn definitions() -> Value {
-    let map: Map<String, Value> = DEFINITIONS
-        .iter()
-        .map(|(k, v)| (k.to_string(), Value::String(v.to_string())))
-        .collect();
-    Value::Object(map)
-}
+/// The definitions, serialised as `{key: definition}`.
+#[derive(Debug, Clone, Copy, Default)]
+pub(crate) struct Definitions;
 
-/// A classification block, per-action entries keyed by action name.
-pub(crate) fn classification_json(c: &Classification, action_names: &[String]) -> Value {
-    let mut per_action = Map::new();
-    let mut roc = Map::new();
-    for (k, name) in action_names.iter().enumerate() {
-        let p = &c.per_action[k];
-        per_action.insert(
-            name.clone(),
-            json!({
-                "precision": p.precision,
-                "recall": p.recall,
-                "f1": p.f1,
-                "support": p.support,
-                "auc": p.auc,
-            }),
-        );
-        roc.insert(
-            name.clone(),
-            match &c.roc[k] {
-                Some(r) => json!({"fpr": r.fpr, "tpr": r.tpr}),
-                None => Value::Null,
-            },
-        );
-    }
-    json!({
-        "frames": c.frames,
-        "accuracy": c.accuracy,
-        "precision_macro": c.precision_macro,
-        "recall_macro": c.recall_macro,
-        "f1_macro": c.f1_macro,
-        "precision_weighted": c.precision_weighted,
-        "recall_weighted": c.recall_weighted,
-        "f1_weighted": c.f1_weighted,
-        "auc_macro": c.auc_macro,
-        "regret_mm_mean": c.regret_mm_mean,
-        "regret_mm_p95": c.regret_mm_p95,
-        "per_action": per_action,
-        "confusion": c.confusion,
-        "roc": roc,
-    })
-}
-
-/// `{mean, p50, p95, max}` of some values (each null when there are none).
-fn summary_json(values: &[f64]) -> Value {
-    json!({
-        "mean": mean(values),
-        "p50": percentile(values, 50.0),
-        "p95": percentile(values, 95.0),
-        "max": values.iter().cloned().reduce(f64::max),
-    })
-}
-
-/// The `marker_localisation` block, measured on `split`.
-pub(crate) fn localisation_json(l: &Localisation, split: &str) -> Value {
-    let share = |a: usize, b: usize| (b > 0).then(|| a as f64 / b as f64);
-    json!({
-        "split": split,
-        "frames_in_view": l.frames,
-        "located_fraction": share(l.located, l.frames),
-        "ellipse_fitted_fraction": share(l.fitted, l.located),
-        "error_px": summary_json(&l.error_px),
-        "centroid_error_px": summary_json(&l.centroid_error_px),
-    })
-}
-
-/// The `servo_calibration` block, fitted on `split`; null without a calibration.
-pub(crate) fn calibration_json(c: Option<&Calibration>, split: &str) -> Value {
-    match c {
-        None => Value::Null,
-        Some(c) => json!({
-            "split": split,
-            "calibration_frames": c.frames,
-            "mm_per_px": c.mm_per_px,
-            "offset_mm": c.offset_mm,
-            "residual_mm_rms": c.residual_mm_rms,
-        }),
+impl Serialize for Definitions {
+    fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_map(DEFINITIONS.iter().map(|(k, v)| (k, v)))
     }
 }
 
-/// A `ci95` map: `{metric key: [low, high] or null}`.
-pub(crate) fn ci95_json(ci95: &[(&'static str, Option<[f64; 2]>)]) -> Value {
-    Value::Object(
-        ci95.iter()
-            .map(|(k, v)| (k.to_string(), json!(v)))
-            .collect(),
-    )
-}
-
-/// A control block with its bootstrap intervals (`ci95`, by metric key).
-pub(crate) fn control_json(
-    m: &ControlMetrics,
-    tolerance_mm: f64,
-    ci95: &[(&'static str, Option<[f64; 2]>)],
-) -> Value {
-    let ci = ci95_json(ci95);
-    json!({
-        "episodes": m.episodes,
-        "steps": m.steps,
-        "steps_played": m.steps_played,
-        "in_view_fraction": m.in_view_fraction,
-        "within_tolerance_fraction": m.within_tolerance_fraction,
-        "tolerance_mm": tolerance_mm,
-        "centring_error_mm_mean": m.centring_error_mm_mean,
-        "centring_error_mm_p95": m.centring_error_mm_p95,
-        "centring_error_mm_budget_mean": m.centring_error_mm_budget_mean,
-        "centring_error_mm_budget_p95": m.centring_error_mm_budget_p95,
-        "centring_error_px_mean": m.centring_error_px_mean,
-        "centring_error_px_p95": m.centring_error_px_p95,
-        "episodes_lost": m.episodes_lost,
-        "quick_moves": m.quick_moves,
-        "quick_moves_recentred": m.quick_moves_recentred,
-        "recentre_steps_mean": m.recentre_steps_mean,
-        "retina_contacts": m.retina_contacts,
-        "ci95": ci,
-    })
+/// The text of `metrics.json`: keys sorted at every level (through `serde_json::Value`, whose
+/// map keeps its keys in order), pretty-printed, with a final newline.
+pub(crate) fn text(metrics: &Metrics) -> Result<String, serde_json::Error> {
+    let value = serde_json::to_value(metrics)?;
+    Ok(format!("{}\n", serde_json::to_string_pretty(&value)?))
 }
 
 #[cfg(test)]
@@ -209,6 +96,22 @@ mod tests {
     use super::*;
     use crate::evaluation::classification::classify;
     use crate::evaluation::control::{control_metrics, EpisodeTrace};
+    use crate::evaluation::marker::Localisation;
+    use crate::evaluation::metrics::{
+        CalibrationBlock, ClassificationBlock, ControlBlock, Intervals, LocalisationBlock,
+    };
+    use crate::evaluation::servo::Calibration;
+    use serde_json::{json, Value};
+
+    /// Every key of `v`, at every depth below objects (not inside arrays).
+    fn keys(v: &Value, out: &mut Vec<String>) {
+        if let Value::Object(m) = v {
+            for (k, x) in m {
+                out.push(k.clone());
+                keys(x, out);
+            }
+        }
+    }
 
     #[test]
     fn every_emitted_key_is_defined() {
@@ -221,30 +124,38 @@ mod tests {
             recentres: vec![],
         };
         let m = control_metrics(&[&e], 0.5);
-        let defs = definitions();
-        let cj = classification_json(&c, &names);
-        let kj = control_json(&m, 0.5, &[]);
-        let mut keys: Vec<&String> = cj.as_object().unwrap().keys().collect();
-        keys.extend(kj.as_object().unwrap().keys());
-        keys.extend(cj["per_action"]["a"].as_object().unwrap().keys());
+        let cj = serde_json::to_value(ClassificationBlock::new(c, &names)).unwrap();
+        let kj = serde_json::to_value(ControlBlock {
+            metrics: m,
+            tolerance_mm: 0.5,
+            ci95: Intervals::default(),
+        })
+        .unwrap();
         let mut l = Localisation::default();
         l.add(None, [0.0, 0.0]);
-        let lj = localisation_json(&l, "render/test.parquet");
-        keys.extend(lj.as_object().unwrap().keys());
-        keys.extend(lj["error_px"].as_object().unwrap().keys());
+        let lj =
+            serde_json::to_value(LocalisationBlock::new(&l, "render/test.parquet".into())).unwrap();
         let samples: Vec<([f64; 2], [f64; 2])> = (0..12)
             .map(|k| ([(k % 4) as f64, (k / 4) as f64], [0.0, 0.0]))
             .collect();
         let cal = Calibration::fit(&samples).unwrap();
-        let calj = calibration_json(Some(&cal), "render/train.parquet");
-        keys.extend(calj.as_object().unwrap().keys());
-        assert_eq!(calibration_json(None, "x"), Value::Null);
-        assert_eq!(lj["error_px"]["mean"], Value::Null);
-        for k in keys {
+        let calj = serde_json::to_value(CalibrationBlock::new(&cal, "render/train.parquet".into()))
+            .unwrap();
+        let mut all = Vec::new();
+        for v in [&cj, &kj, &lj, &calj] {
+            keys(v, &mut all);
+        }
+        let defs = serde_json::to_value(Definitions).unwrap();
+        // Action names key the per-action maps; `roc` defines its curves' fpr and tpr.
+        let named = |k: &&String| !names.contains(k) && !["fpr", "tpr"].contains(&k.as_str());
+        for k in all.iter().filter(named) {
             assert!(defs.get(k).is_some(), "{k} has no definition");
         }
-        // Undefined values are JSON null, never a made-up number.
+        assert_eq!(lj["error_px"]["mean"], Value::Null);
+        // Undefined values are JSON null, never a made-up number; no ci95 without resamples.
         assert_eq!(kj["centring_error_mm_mean"], Value::Null);
         assert_eq!(cj["accuracy"], json!(0.5));
+        assert!(cj.get("ci95").is_none());
+        assert_eq!(kj["ci95"], json!({}));
     }
 }

@@ -1,5 +1,12 @@
-//! Measuring policies: pure metric functions for the evaluate stage (`stage::evaluate`).
+//! Measuring policies: the evaluation loop and the pure metric functions it measures with.
 //!
+//! - [`run`]: [`Evaluation`], the loop: every policy plays the held-out test scenes in closed
+//!   loop and labels the render stage's test frames open loop; it returns the typed metrics and
+//!   the prediction rows and writes `metrics.json` and `predictions.parquet`. [`scoring`]
+//!   assembles the metrics (the seeded bootstrap, the blocks, the paired differences);
+//!   [`metrics`] is their typed shape; [`metrics_json`] serialises it and defines every key.
+//! - [`load`]: the policies from the train stages' models and the servo's calibration;
+//!   [`error`]: [`EvaluationError`].
 //! - [`classification`]: the paper's per-frame metrics of chosen actions against the oracle's
 //!   labels (confusion, accuracy, precision / recall / F1, one-vs-rest ROC and AUC), strict and
 //!   near-optimal.
@@ -10,11 +17,11 @@
 //! - [`control`]: closed-loop control metrics over episodes (centring error, time in view and
 //!   within tolerance, lost episodes, re-centring after quick moves, retina contacts).
 //! - [`stats`]: means, percentiles and the seeded episode bootstrap for 95% intervals.
-//! - [`policy`]: the evaluated policies behind one interface (action, scores, Q-values).
-//! - [`predictions`]: the `predictions.parquet` rows and writer; [`metrics_json`]: the
-//!   `metrics.json` blocks and the definition of every key.
-//! - [`external`]: a policy decided outside fovea (the Python package's callables), and the
-//!   checks that turn its answers into decisions.
+//! - [`decision`]: what a policy is shown and what it answers; [`policy`]: the evaluated
+//!   policies behind one interface (action, scores, Q-values); [`external`]: a policy decided
+//!   outside fovea (the Python package's callables), and the checks that turn its answers into
+//!   decisions.
+//! - [`predictions`]: the `predictions.parquet` rows and writer.
 //! - [`marker`]: locating the marker from a frame's pixels (the centre of its rim's ellipse);
 //!   [`servo`]: the classical image-based visual-servoing baseline's discretised proportional
 //!   law and its calibration.
@@ -24,14 +31,23 @@
 pub(crate) mod blocks;
 pub(crate) mod classification;
 pub(crate) mod control;
+pub(crate) mod decision;
+pub(crate) mod error;
 pub(crate) mod external;
+pub(crate) mod load;
 pub(crate) mod marker;
+pub(crate) mod metrics;
 pub(crate) mod metrics_json;
 pub(crate) mod policy;
 pub(crate) mod predictions;
 pub(crate) mod regret;
+pub(crate) mod run;
+pub(crate) mod scoring;
 pub(crate) mod servo;
 pub(crate) mod stats;
+
+pub use error::EvaluationError;
+pub(crate) use run::{Evaluation, SCENE_STREAM};
 
 /// Softmax of `values` as f32 scores that sum to 1 (computed in f64 after subtracting the
 /// maximum, so large Q-values cannot overflow). Non-finite inputs give uniform scores.

@@ -21,19 +21,26 @@
 //! For the last three the margins are those of the scores (1 for the chosen action and -1 for
 //! the others; 0 everywhere for uniform scores), which rank frames as the scores do.
 
+use super::decision::{Decision, View};
 use super::external::ExternalPolicy;
 use super::marker::locate_marker;
-use super::servo::ServoLaw;
+use super::servo::{Calibration, ServoLaw};
 use super::{margins, one_hot, softmax, uniform};
 use crate::agent::explore::greedy;
 use crate::agent::observation::observation;
 use crate::agent::tabular::{StateBins, TabularQ};
 use crate::agent::QNet;
-use crate::dataset::{PixelLabels, StateRecord};
 use crate::pipeline::config::PolicyKind;
 use crate::rng::FoveaRng;
 use crate::scene::ActionSet;
 use rand::RngExt;
+
+/// A named, loaded policy: what an evaluation plays.
+pub(crate) struct Policy {
+    /// The name `metrics.json` and `predictions.parquet` give it.
+    pub name: String,
+    pub agent: Agent,
+}
 
 /// A loaded, ready policy.
 pub(crate) enum Agent {
@@ -42,7 +49,7 @@ pub(crate) enum Agent {
     Supervised(QNet),
     Tabular(TabularQ, StateBins),
     /// The servo's law, and the calibration it was built from (None: the nominal law).
-    VisualServo(ServoLaw, Option<super::servo::Calibration>),
+    VisualServo(ServoLaw, Option<Calibration>),
     Random,
     Oracle,
     External(std::sync::Arc<dyn ExternalPolicy>),
@@ -77,20 +84,6 @@ impl Agent {
     }
 }
 
-/// What one frame shows: its pixels (for the policies that see) and its exact state and labels
-/// (for the oracle and the tabular agent, and for measuring).
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct View<'a> {
-    /// RGB, `resolution` x `resolution` x 3 bytes, top row first.
-    pub rgb: &'a [u8],
-    pub resolution: u32,
-    pub state: &'a StateRecord,
-    pub pixels: &'a PixelLabels,
-    /// The action taken just before this frame in its episode (none at the first frame): what a
-    /// network with the previous action as an input reads beside the pixels.
-    pub previous_action: Option<usize>,
-}
-
 /// The frames of `views` as `net` reads them (`agent::observation`): the pixels as they are, or
 /// copies with the previous action's byte for a network that takes it.
 fn net_inputs<'a>(net: &QNet, views: &'a [View]) -> Vec<std::borrow::Cow<'a, [u8]>> {
@@ -105,19 +98,6 @@ fn net_inputs<'a>(net: &QNet, views: &'a [View]) -> Vec<std::borrow::Cow<'a, [u8
             }
         })
         .collect()
-}
-
-/// A policy's choice on one frame.
-#[derive(Debug, Clone, PartialEq)]
-pub(crate) struct Decision {
-    pub action: usize,
-    /// One per action, summing to 1.
-    pub scores: Vec<f32>,
-    /// One per action: what AUC ranks frames by (`evaluation::margins` of the Q-values, or of
-    /// the scores for the policies without Q-values).
-    pub margins: Vec<f32>,
-    /// The raw Q-values, for the policies that have them.
-    pub q_values: Option<Vec<f32>>,
 }
 
 /// What a policy carries from frame to frame within an episode.
@@ -149,17 +129,6 @@ fn from_q(q: Vec<f32>) -> Decision {
     }
 }
 
-/// The decision of a policy that has scores but no Q-values.
-fn from_scores(action: usize, scores: Vec<f32>) -> Decision {
-    let s64: Vec<f64> = scores.iter().map(|&x| x as f64).collect();
-    Decision {
-        action,
-        margins: margins(&s64),
-        scores,
-        q_values: None,
-    }
-}
-
 impl Agent {
     /// Decides on one frame. Only the DQN (a frame of the wrong size) and an external policy
     /// (its own error, or an answer that is not a decision) can fail.
@@ -188,12 +157,14 @@ impl Agent {
                     None => memory.last_action,
                 };
                 memory.last_action = action;
-                from_scores(action, one_hot(action, n))
+                Decision::from_scores(action, one_hot(action, n))
             }
-            Agent::Random => from_scores(memory.rng.random_range(0..n as u64) as usize, uniform(n)),
+            Agent::Random => {
+                Decision::from_scores(memory.rng.random_range(0..n as u64) as usize, uniform(n))
+            }
             Agent::Oracle => {
                 let action = view.state.oracle_action as usize;
-                from_scores(action, one_hot(action, n))
+                Decision::from_scores(action, one_hot(action, n))
             }
             Agent::External(p) => super::external::decide(p.as_ref(), actions, &[*view])?.remove(0),
         })
@@ -268,12 +239,5 @@ mod tests {
         assert_eq!(auc_of(&scaled, &labels), Some(base));
         assert_eq!(auc_of(&shifted, &labels), Some(base));
         assert_eq!(auc_of(&shrunk, &labels), Some(base));
-    }
-
-    #[test]
-    fn policies_without_q_values_rank_by_their_scores() {
-        let d = from_scores(2, one_hot(2, 4));
-        assert_eq!(d.margins, [-1.0, -1.0, 1.0, -1.0]);
-        assert_eq!(from_scores(0, uniform(3)).margins, [0.0; 3]);
     }
 }

@@ -44,17 +44,6 @@ pub(crate) fn resamples(n: usize, count: usize, rng: &mut FoveaRng) -> Vec<Vec<u
         .collect()
 }
 
-/// The 95% percentile-bootstrap interval `[2.5th, 97.5th percentile]` of `stat` over the
-/// resamples. Resamples on which the statistic is undefined (None) are left out; None when it
-/// is undefined on all of them.
-#[cfg(test)]
-pub(crate) fn bootstrap_ci(
-    resamples: &[Vec<usize>],
-    stat: impl Fn(&[usize]) -> Option<f64>,
-) -> Option<[f64; 2]> {
-    interval95(resamples.iter().map(|r| stat(r)))
-}
-
 /// `[2.5th, 97.5th percentile]` of the defined, finite values of a statistic over bootstrap
 /// resamples; None when there is none.
 pub(crate) fn interval95(values: impl IntoIterator<Item = Option<f64>>) -> Option<[f64; 2]> {
@@ -97,6 +86,16 @@ pub(crate) fn paired(
 mod tests {
     use super::*;
     use crate::rng::episode_rng;
+
+    /// The 95% percentile-bootstrap interval `[2.5th, 97.5th percentile]` of `stat` over the
+    /// resamples. Resamples on which the statistic is undefined (None) are left out; None when it
+    /// is undefined on all of them.
+    fn bootstrap_ci(
+        resamples: &[Vec<usize>],
+        stat: impl Fn(&[usize]) -> Option<f64>,
+    ) -> Option<[f64; 2]> {
+        interval95(resamples.iter().map(|r| stat(r)))
+    }
 
     #[test]
     fn percentiles_match_numpy() {

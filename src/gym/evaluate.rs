@@ -1,17 +1,19 @@
 //! An outside policy scored on equal terms with fovea's: it plays exactly the evaluate stage's
 //! held-out test scenes and labels the render stage's test split, through the stage's own
-//! `stage::evaluate::measure`, so its `metrics.json` and `predictions.parquet` have the same
-//! keys, columns and definitions (any metric the stage gains, this gains) and `fovea diff`
+//! [`crate::evaluation::Evaluation`], so its `metrics.json` and `predictions.parquet` have the
+//! same keys, columns and definitions (any metric the stage gains, this gains) and `fovea diff`
 //! compares it with the stage's policies.
 
-use super::{pick_stage, GymError};
+use super::{pick_stage, scene_of, GymError};
+use crate::dataset::{read_frames_of, DatasetMeta, FrameRecord};
 use crate::evaluation::external::ExternalPolicy;
-use crate::evaluation::policy::Agent;
+use crate::evaluation::policy::{Agent, Policy};
+use crate::evaluation::{Evaluation, EvaluationError};
 use crate::pipeline::config::StageConfig;
 use crate::pipeline::{Pipeline, StageKind};
 use crate::progress::Progress;
-use crate::stage::evaluate::{measure, Policy};
-use crate::stage::StageContext;
+use crate::scene::ActionSet;
+use crate::store::{split_files, Outputs};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -54,32 +56,80 @@ pub fn evaluate(
     let StageConfig::Evaluate(cfg) = cfg else {
         unreachable!("pick_stage returns a stage of the kind asked for")
     };
+    let (sim, ren) = scene_of(p, stage, &cfg.inputs)?;
+    // scene_of found the render stage second among the inputs.
+    let render_stage = &cfg.inputs[1];
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(p.config.threads)
         .build()
         .map_err(|e| GymError::Invalid(format!("cannot start the worker threads: {e}")))?;
-    let ctx = StageContext {
-        pipeline: p,
-        root: root.to_path_buf(),
-        quiet: true,
-        force: false,
-        pool: &pool,
-        key: None,
-        shard: None,
-    };
     std::fs::create_dir_all(out)
         .map_err(|e| GymError::Invalid(format!("cannot create {}: {e}", out.display())))?;
+    let actions = ActionSet::from_config(&sim.microscope);
+    let test_frames = match cfg.open_loop {
+        true => test_split(p, root, render_stage, &actions)?,
+        false => Vec::new(),
+    };
     let policies = [Policy {
         name: name.to_string(),
         agent: Agent::External(policy),
     }];
+    let evaluation = Evaluation {
+        pipeline: p,
+        stage,
+        cfg,
+        sim,
+        ren,
+        render_stage,
+        pool: &pool,
+    };
     let progress = Progress::new(stage, cfg.episodes as u64, "episodes", true);
-    let rows = measure(&ctx, stage, cfg, &policies, &progress, |f| Ok(out.join(f)))?;
+    let evaluated = evaluation.run(&policies, &test_frames, &|| progress.inc(1))?;
     progress.finish();
+    let meta = DatasetMeta {
+        pipeline: p.config.name.clone(),
+        stage: stage.to_string(),
+        seed: p.config.seed,
+        config_hash: p.config_hash(),
+        fovea_version: env!("CARGO_PKG_VERSION").to_string(),
+        action_names: actions.names(),
+    };
+    let (metrics, predictions) = (out.join("metrics.json"), out.join("predictions.parquet"));
+    let rows = evaluated.write(&metrics, &predictions, &meta)?;
     Ok(Evaluated {
         stage: stage.to_string(),
-        metrics: out.join("metrics.json"),
-        predictions: out.join("predictions.parquet"),
+        metrics,
+        predictions,
         rows,
     })
+}
+
+/// The test split of render stage `render_stage` under output root `root` (a merged stage's
+/// shards as its manifest lists them), checked to hold this pipeline's action set.
+fn test_split(
+    p: &Pipeline,
+    root: &Path,
+    render_stage: &str,
+    actions: &ActionSet,
+) -> Result<Vec<FrameRecord>, GymError> {
+    let dir = Outputs::new(root, &p.config.name).stage(render_stage);
+    let files = split_files(&dir, "test.parquet")?;
+    if files.is_empty() {
+        return Err(EvaluationError::MissingTestSplit {
+            path: dir.join("test.parquet"),
+            render_stage: render_stage.to_string(),
+        }
+        .into());
+    }
+    let (frames, meta) = read_frames_of(&files)?;
+    let expected = actions.names();
+    if meta.action_names != expected {
+        return Err(GymError::Invalid(format!(
+            "{}: its action set ({}) is not this pipeline's ({})",
+            files[0].display(),
+            meta.action_names.join(", "),
+            expected.join(", ")
+        )));
+    }
+    Ok(frames)
 }

@@ -5,12 +5,12 @@
 //! - [`EnvSpec`] picks a pipeline's scene for a split: `train` is a train stage's scene drawn
 //!   from the train stream (`stage::train::SCENE_STREAM`), the very scenes fovea's own agents
 //!   train on and never an evaluation scene; `test` is the evaluate stage's held-out scenes
-//!   (`stage::evaluate::SCENE_STREAM`) with its step limit.
+//!   (`evaluation::SCENE_STREAM`) with its step limit.
 //! - [`Env`] is one environment with Gymnasium's contract (reset, step -> reward in mm,
 //!   terminated, truncated, exact labels); [`batch::Batch`] steps N of them on a rayon pool.
 //! - [`evaluate::evaluate`] plays an [`ExternalPolicy`] on the evaluate stage's test scenes and
-//!   frames through the stage's own code, writing the same `metrics.json` and
-//!   `predictions.parquet`.
+//!   frames through the stage's own code (`evaluation::Evaluation`), writing the same
+//!   `metrics.json` and `predictions.parquet`.
 //!
 //! Bad input (an unknown override, a wrong split or stage, an action outside the action set,
 //! stepping an ended episode) is a [`GymError`] with fovea's message, never a panic.
@@ -38,7 +38,12 @@ pub enum GymError {
     #[error(transparent)]
     Override(#[from] OverrideError),
     #[error(transparent)]
-    Stage(#[from] crate::stage::StageError),
+    Evaluation(#[from] crate::evaluation::EvaluationError),
+    /// The render stage's test split could not be found or read.
+    #[error(transparent)]
+    Output(#[from] crate::store::OutputError),
+    #[error(transparent)]
+    Dataset(#[from] crate::dataset::DatasetError),
     /// An argument that names nothing in the pipeline, or a call out of order.
     #[error("{0}")]
     Invalid(String),
@@ -190,7 +195,7 @@ impl EnvSpec {
                     ));
                 }
                 let (sim, ren) = scene_of(p, name, &e.inputs)?;
-                let stream = crate::stage::evaluate::SCENE_STREAM;
+                let stream = crate::evaluation::SCENE_STREAM;
                 (
                     Split::Test,
                     name,

@@ -200,6 +200,12 @@ pub enum StageError {
     Report(#[from] crate::report::ReportError),
     #[error("stage {stage}: {message}")]
     Input { stage: String, message: String },
+    #[error("stage {stage}: {source}")]
+    Evaluation {
+        stage: String,
+        #[source]
+        source: Box<crate::evaluation::EvaluationError>,
+    },
     #[error("could not start {threads} worker threads: {message}")]
     Threads { threads: usize, message: String },
 }

@@ -79,6 +79,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "rng",
             "scene",
             "stage",
+            "store",
         ],
     ),
     (
