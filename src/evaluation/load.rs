@@ -9,7 +9,6 @@ use super::servo::{Calibration, ServoLaw};
 use crate::agent::tabular::TabularQ;
 use crate::agent::{NetConfig, QNet};
 use crate::dataset::{FrameRecord, Split};
-use crate::nn::Precision;
 use crate::pipeline::config::{PolicyKind, RenderConfig, SimulateConfig, TrainConfig};
 use crate::render::{decode_png, pinhole};
 use rayon::prelude::*;
@@ -22,24 +21,16 @@ pub(crate) struct TrainedModel<'a> {
     pub train: &'a TrainConfig,
     /// The train stage's folder.
     pub dir: PathBuf,
-    /// The precision the network was trained in (its manifest says which), if recorded: the
-    /// model runs in it.
-    pub precision: Option<Precision>,
 }
 
-/// Policy `policy` of `kind` (dqn or supervised): the network of `model`, for frames of
-/// `resolution` and the scene's `actions`.
+/// Policy `policy` of `kind` (dqn or supervised): the network of `model`, of shape and
+/// precision `cfg` (the stage's: the train stage's network in the precision it trained in).
 pub(crate) fn network(
     policy: &str,
     kind: PolicyKind,
     model: &TrainedModel,
-    resolution: u32,
-    actions: usize,
+    cfg: NetConfig,
 ) -> Result<Agent, EvaluationError> {
-    let mut cfg = NetConfig::for_stage(model.train, resolution, actions);
-    if let Some(p) = model.precision {
-        cfg.precision = p;
-    }
     let path = model.dir.join("model.safetensors");
     let (net, _) = QNet::load(cfg, &path).map_err(|e| EvaluationError::Model {
         policy: policy.to_string(),

@@ -5,6 +5,7 @@
 //! `datasets/README.md`).
 
 use super::{StageContext, StageError, StageSummary};
+use crate::agent::NetConfig;
 use crate::dataset::{FrameRecord, Split};
 use crate::evaluation::load::{self, TrainedModel};
 use crate::evaluation::policy::{Agent, Policy};
@@ -96,7 +97,8 @@ fn load_policies(
         let agent = match p.kind {
             PolicyKind::Dqn | PolicyKind::Supervised => {
                 let model = trained_model(ctx, name, policy, p)?;
-                load::network(policy, p.kind, &model, ren.resolution, actions)
+                let net = net_config(&model, ren.resolution, actions);
+                load::network(policy, p.kind, &model, net)
             }
             PolicyKind::Tabular => {
                 load::tabular(policy, &trained_model(ctx, name, policy, p)?, actions)
@@ -113,8 +115,8 @@ fn load_policies(
     Ok(out)
 }
 
-/// The model of learned policy `policy` of stage `name`: the train stage it names, that
-/// stage's folder, and the precision it trained in.
+/// The model of learned policy `policy` of stage `name`: the train stage it names and that
+/// stage's folder.
 fn trained_model<'p>(
     ctx: &StageContext<'p>,
     name: &str,
@@ -128,18 +130,26 @@ fn trained_model<'p>(
             format!("policy {policy}: model {m:?} is not a train stage"),
         ));
     };
-    let dir = ctx.dataset_dir(m);
-    // The model runs in the precision it was trained in (its manifest says which).
-    let precision = Manifest::read(&dir)
-        .ok()
-        .and_then(|m| m.precision)
-        .and_then(|p| Precision::from_name(&p));
     Ok(TrainedModel {
         stage: m.to_string(),
         train,
-        dir,
-        precision,
+        dir: ctx.dataset_dir(m),
     })
+}
+
+/// The network of `model` for frames of `resolution` and `actions` actions: its train stage's
+/// network, in the precision it was trained in.
+fn net_config(model: &TrainedModel, resolution: u32, actions: usize) -> NetConfig {
+    let mut net_cfg = NetConfig::for_stage(model.train, resolution, actions);
+    // The model runs in the precision it was trained in (its manifest says which).
+    let trained = Manifest::read(&model.dir)
+        .ok()
+        .and_then(|m| m.precision)
+        .and_then(|p| Precision::from_name(&p));
+    if let Some(p) = trained {
+        net_cfg.precision = p;
+    }
+    net_cfg
 }
 
 /// Rows of the render train split decoded at a time for the servo's calibration (bounds the
