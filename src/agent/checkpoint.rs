@@ -22,9 +22,9 @@
 //! else training starts afresh. [`Checkpoints::clear`] (a finished stage, `--force`) removes
 //! set-aside folders too.
 
-use super::dqn::{BestMark, BestWeights};
 use super::log::TrainingLog;
 use super::replay::ReplayBuffer;
+use super::run_state::{BestMark, BestWeights, Counters, Resumed};
 use super::{Adam, NetConfig, QNet};
 use crate::dataset::atomic::{sync_dir, sync_file, write_file};
 use serde::{Deserialize, Serialize};
@@ -78,19 +78,6 @@ fn hash_and_sync(path: &Path) -> Result<(u64, String), CheckpointError> {
     Ok(hashed)
 }
 
-/// Where the training loop stands.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub(crate) struct Counters {
-    /// Training episodes completed (the next one to play has this index).
-    pub episodes_done: u32,
-    /// Environment steps taken (transitions pushed), including offline pre-training ones only
-    /// if they were counted by the loop (they are not: they enter the buffer directly).
-    pub env_steps: u64,
-    /// Gradient steps taken.
-    pub grad_steps: u64,
-}
-
 #[derive(Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct State {
@@ -103,18 +90,6 @@ struct State {
     /// `model_selection: best_val`: when the weights in `best.safetensors` were taken.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     best: Option<BestMark>,
-}
-
-/// Everything a resumed run continues from.
-pub(crate) struct Resumed {
-    pub counters: Counters,
-    pub online: QNet,
-    pub target: QNet,
-    pub opt: Adam,
-    pub replay: ReplayBuffer,
-    pub log: TrainingLog,
-    pub best: Option<BestWeights>,
-    pub folder: PathBuf,
 }
 
 /// What looking for a checkpoint found.

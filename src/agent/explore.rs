@@ -16,7 +16,6 @@ use serde::{Deserialize, Serialize};
 
 /// Why a schedule's parameters are unusable.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[cfg(test)]
 pub(crate) enum ExploreError {
     #[error("{name} = {value} must lie in [0, 1]")]
     NotAProbability { name: &'static str, value: f64 },
@@ -51,7 +50,6 @@ pub(crate) enum EpsilonSchedule {
     },
 }
 
-#[cfg(test)]
 fn probability(name: &'static str, value: f64) -> Result<(), ExploreError> {
     if (0.0..=1.0).contains(&value) {
         Ok(())
@@ -61,32 +59,24 @@ fn probability(name: &'static str, value: f64) -> Result<(), ExploreError> {
 }
 
 impl EpsilonSchedule {
-    /// A train stage's schedule (Eq. 9, linear over its total step budget), for either agent.
+    /// A train stage's schedule (Eq. 9, linear over its total step budget), for either agent,
+    /// checked ([`EpsilonSchedule::validate`]): a caller that skipped the pipeline's rules
+    /// meets the same bounds.
     pub(crate) fn of_stage(
         cfg: &crate::pipeline::config::TrainConfig,
         sim: &crate::pipeline::config::SimulateConfig,
-    ) -> Self {
-        EpsilonSchedule::Linear {
+    ) -> Result<Self, ExploreError> {
+        let schedule = EpsilonSchedule::Linear {
             initial_eps: cfg.exploration.initial,
             final_eps: cfg.exploration.final_,
             fraction: cfg.exploration.fraction,
             total_steps: cfg.episodes as u64 * sim.steps_per_episode as u64,
-        }
-    }
-
-    /// Stable-Baselines3's DQN defaults (1.0 to 0.05 over the first 10% of `total_steps`).
-    #[cfg(test)]
-    pub(crate) fn sb3_default(total_steps: u64) -> Self {
-        EpsilonSchedule::Linear {
-            initial_eps: 1.0,
-            final_eps: 0.05,
-            fraction: 0.1,
-            total_steps,
-        }
+        };
+        schedule.validate()?;
+        Ok(schedule)
     }
 
     /// Checks the parameters (NaN fails every range check).
-    #[cfg(test)]
     pub(crate) fn validate(&self) -> Result<(), ExploreError> {
         match *self {
             EpsilonSchedule::Constant { epsilon } => probability("epsilon", epsilon),
@@ -192,6 +182,16 @@ mod tests {
     use super::*;
     use crate::rng::episode_rng;
 
+    /// Stable-Baselines3's DQN defaults (1.0 to 0.05 over the first 10% of `total_steps`).
+    fn sb3_default(total_steps: u64) -> EpsilonSchedule {
+        EpsilonSchedule::Linear {
+            initial_eps: 1.0,
+            final_eps: 0.05,
+            fraction: 0.1,
+            total_steps,
+        }
+    }
+
     #[test]
     fn linear_schedule_matches_sb3() {
         let s = EpsilonSchedule::Linear {
@@ -210,7 +210,7 @@ mod tests {
         // Monotone non-increasing.
         let e: Vec<f64> = (0..1000).map(|t| s.epsilon(t, 0)).collect();
         assert!(e.windows(2).all(|w| w[1] <= w[0] + 1e-15));
-        let d = EpsilonSchedule::sb3_default(10_000);
+        let d = sb3_default(10_000);
         assert!((d.epsilon(500, 0) - (1.0 - 0.5 * 0.95)).abs() < 1e-12);
         assert_eq!(d.epsilon(1001, 0), 0.05);
     }
@@ -269,7 +269,7 @@ mod tests {
             "kind: linear\ninitial_eps: 1.0\nfinal_eps: 0.05\nfraction: 0.1\ntotal_steps: 100\n",
         )
         .unwrap();
-        assert_eq!(s, EpsilonSchedule::sb3_default(100));
+        assert_eq!(s, sb3_default(100));
         let back: EpsilonSchedule =
             serde_yaml::from_str(&serde_yaml::to_string(&s).unwrap()).unwrap();
         assert_eq!(back, s);

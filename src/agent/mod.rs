@@ -19,10 +19,13 @@ pub(crate) mod n_step;
 pub(crate) mod net;
 pub(crate) mod observation;
 pub(crate) mod replay;
+pub(crate) mod run_state;
 pub(crate) mod supervised;
 pub(crate) mod tabular;
 #[cfg(test)]
 mod tests;
+pub(crate) mod training;
+pub(crate) mod training_scene;
 
 pub(crate) use crate::nn::{Adam, AdamConfig};
 #[cfg(test)]

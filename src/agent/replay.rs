@@ -143,11 +143,6 @@ impl ReplayBuffer {
         self.items.is_empty()
     }
 
-    #[cfg(test)]
-    pub(crate) fn capacity(&self) -> usize {
-        self.capacity
-    }
-
     fn check_frame(&self, f: &[u8]) -> Result<(), ReplayError> {
         if f.len() == self.frame_len {
             Ok(())
@@ -195,26 +190,6 @@ impl ReplayBuffer {
     #[cfg(test)]
     pub(crate) fn get(&self, i: usize) -> Option<&Transition> {
         self.items.get(i)
-    }
-
-    /// Number of distinct frame allocations the buffer holds (for memory accounting: with
-    /// shared frames an unbroken run of `n` transitions holds `n + 1`).
-    #[cfg(test)]
-    pub(crate) fn distinct_frames(&self) -> usize {
-        let mut ptrs: Vec<*const u8> = self
-            .items
-            .iter()
-            .flat_map(|t| [t.state.as_ptr(), t.next_state.as_ptr()])
-            .collect();
-        ptrs.sort_unstable();
-        ptrs.dedup();
-        ptrs.len()
-    }
-
-    /// Bytes of frame data held (distinct frames times frame size).
-    #[cfg(test)]
-    pub(crate) fn frame_bytes(&self) -> usize {
-        self.distinct_frames() * self.frame_len
     }
 
     /// A mini-batch of `batch` transitions drawn uniformly with replacement (DQN's usual rule).
@@ -493,6 +468,24 @@ impl ReplayBuffer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Number of distinct frame allocations `b` holds (for memory accounting: with shared
+    /// frames an unbroken run of `n` transitions holds `n + 1`).
+    fn distinct_frames(b: &ReplayBuffer) -> usize {
+        let mut ptrs: Vec<*const u8> = b
+            .items
+            .iter()
+            .flat_map(|t| [t.state.as_ptr(), t.next_state.as_ptr()])
+            .collect();
+        ptrs.sort_unstable();
+        ptrs.dedup();
+        ptrs.len()
+    }
+
+    /// Bytes of frame data `b` holds (distinct frames times frame size).
+    fn frame_bytes(b: &ReplayBuffer) -> usize {
+        distinct_frames(b) * b.frame_len
+    }
     use crate::dataset::{LookParams, PixelLabels, SceneParams, Split, StateRecord};
     use crate::render::encode_png;
     use crate::rng::episode_rng;
@@ -538,7 +531,7 @@ mod tests {
         .unwrap();
         assert!(weak.upgrade().is_some());
         chain(&mut b, 5);
-        assert_eq!((b.len(), b.capacity()), (3, 3));
+        assert_eq!((b.len(), b.capacity), (3, 3));
         let rewards: Vec<f64> = b.iter().map(|t| t.reward).collect();
         assert_eq!(
             rewards,
@@ -553,14 +546,14 @@ mod tests {
     fn consecutive_transitions_share_one_frame() {
         let mut b = ReplayBuffer::new(100, RES).unwrap();
         chain(&mut b, 10);
-        assert_eq!(b.distinct_frames(), 11);
-        assert_eq!(b.frame_bytes(), 11 * 48);
+        assert_eq!(distinct_frames(&b), 11);
+        assert_eq!(frame_bytes(&b), 11 * 48);
         let (t0, t1) = (b.get(0).unwrap(), b.get(1).unwrap());
         assert!(Arc::ptr_eq(&t0.next_state, &t1.state));
         // Once full, still one frame per transition plus one.
         let mut small = ReplayBuffer::new(4, RES).unwrap();
         chain(&mut small, 10);
-        assert_eq!(small.distinct_frames(), 5);
+        assert_eq!(distinct_frames(&small), 5);
     }
 
     #[test]
@@ -707,7 +700,7 @@ mod tests {
             [(none, 1, 1), (1, 2, 2), (2, 3, 3), (none, 0, 0), (0, 1, 1)]
         );
         // The frames are still shared along each episode.
-        assert_eq!(b.distinct_frames(), 7);
+        assert_eq!(distinct_frames(&b), 7);
     }
 
     #[test]
@@ -767,7 +760,7 @@ mod tests {
         assert_eq!(b.get(4).unwrap().reward, -1.0 - 0.1 - 0.01);
         assert!(b.iter().all(|t| t.state[2] == 77 && t.state.len() == 48));
         // One frame per row: episode 0 has 4 rows, episode 1 has 3.
-        assert_eq!(b.distinct_frames(), 7);
+        assert_eq!(distinct_frames(&b), 7);
     }
 
     #[test]
@@ -859,7 +852,7 @@ mod tests {
             back.iter().collect::<Vec<_>>(),
             b.iter().collect::<Vec<_>>()
         );
-        assert_eq!(back.distinct_frames(), b.distinct_frames());
+        assert_eq!(distinct_frames(&back), distinct_frames(&b));
         let mut r1 = crate::rng::episode_rng(1, "replay-io", 0);
         let mut r2 = crate::rng::episode_rng(1, "replay-io", 0);
         assert_eq!(

@@ -6,10 +6,17 @@
 //! Every draw (the epoch's shuffle, the dropout masks) comes from the seed and the epoch or
 //! step index, so a seed and a thread count fix the result.
 
+use super::dqn::EvalSet;
 use super::explore::greedy;
+use super::log::{EvalRow, TrainingLog};
+use super::observation::{observation, previous_action as previous_action_of};
 use super::replay::Frame;
-use super::{Adam, AgentError, QNet, Result};
-use crate::rng::episode_rng;
+use super::training::TrainingHooks;
+use super::{Adam, AdamConfig, AgentError, NetConfig, QNet, Result};
+use crate::dataset::{FrameRecord, Split};
+use crate::nn::Precision;
+use crate::pipeline::config::TrainConfig;
+use crate::rng::{derive_seed, episode_rng};
 use rand::RngExt;
 
 /// Frames with the oracle's label of each.
@@ -20,6 +27,24 @@ pub(crate) struct LabelledFrames {
 }
 
 impl LabelledFrames {
+    /// Every frame of one render split's `rows` with the oracle's label, as a network that does
+    /// (`previous_action`) or does not take the previous action reads it.
+    pub(crate) fn of_rows(
+        rows: &[FrameRecord],
+        previous_action: bool,
+    ) -> std::result::Result<Self, String> {
+        let mut out = LabelledFrames::default();
+        for (i, r) in rows.iter().enumerate() {
+            let rgb = crate::render::decode_png(&r.png)
+                .map_err(|e| format!("episode {} step {}: {e}", r.state.episode, r.state.step))?;
+            let previous = previous_action_of(rows, i);
+            out.frames
+                .push(observation(rgb, previous, previous_action).into());
+            out.labels.push(r.state.oracle_action as usize);
+        }
+        Ok(out)
+    }
+
     fn views(&self, idx: &[usize]) -> (Vec<&[u8]>, Vec<usize>) {
         (
             idx.iter().map(|&i| &self.frames[i][..]).collect(),
@@ -134,6 +159,134 @@ pub(crate) fn train(
         }
     }
     Ok(epochs)
+}
+
+/// The supervised baseline's training run, as the train stage sets it up: cross-entropy on the
+/// render stage's train-split labels, at most `episodes` epochs, early-stopped on the val
+/// split; the best epoch's weights are the model.
+pub(crate) struct Trainer<'a> {
+    pub cfg: &'a TrainConfig,
+    /// Side of the frames, pixels, and the number of actions.
+    pub resolution: u32,
+    pub actions: usize,
+    pub train: LabelledFrames,
+    pub val: LabelledFrames,
+    /// The DQN's evaluation sets: the train split's is scored after each epoch, so the logs of
+    /// both learners use the same frames.
+    pub eval_sets: &'a [EvalSet],
+    /// The pipeline's seed.
+    pub seed: u64,
+}
+
+/// What a finished supervised run leaves for the stage to write.
+pub(crate) struct Trained {
+    /// The best epoch's weights.
+    pub model: QNet,
+    pub log: TrainingLog,
+    /// Epochs run (the stage's rows).
+    pub epochs: u64,
+    /// The precision the network ran in (`auto` resolved).
+    pub precision: Precision,
+}
+
+impl Trainer<'_> {
+    /// Runs the whole training, noting progress through `hooks`.
+    pub(crate) fn run(&self, hooks: &impl TrainingHooks) -> Result<Trained> {
+        let cfg = self.cfg;
+        let net_cfg = NetConfig::for_stage(cfg, self.resolution, self.actions);
+        let precision = net_cfg.precision;
+        hooks.note(&format!("network precision {}", precision.name()));
+        hooks.note(&format!(
+            "{} train frames, {} val frames (oracle labels)",
+            self.train.frames.len(),
+            self.val.frames.len()
+        ));
+        let init = derive_seed(self.seed, "net-init", 0);
+        let mut net = QNet::new(net_cfg.clone(), init)?;
+        let mut best = QNet::new(net_cfg, init)?;
+        let mut opt = net.adam(AdamConfig {
+            lr: cfg.learning_rate,
+            ..AdamConfig::default()
+        })?;
+        let run = SupervisedRun {
+            max_epochs: cfg.episodes,
+            patience: cfg.early_stopping_patience.unwrap_or(3),
+            batch_size: cfg.batch_size,
+            max_grad_norm: Some(cfg.max_grad_norm),
+            seed: derive_seed(self.seed, "supervised", 0),
+        };
+        let train_eval = self.eval_sets.iter().find(|s| s.split == Split::Train);
+        let mut log = TrainingLog::default();
+        let _reuse = crate::memory::ReuseLargeBlocks::start();
+        let epochs = train(
+            &mut net,
+            &mut best,
+            &mut opt,
+            &self.train,
+            &self.val,
+            run,
+            &mut |e, net| {
+                hooks.advance(1);
+                log_epoch(&mut log, train_eval, e, net)?;
+                hooks.note(&format!(
+                    "epoch {}: train cross-entropy {:.4}, val accuracy {:.1}%, val cross-entropy {:.4}",
+                    e.epoch,
+                    e.train_loss,
+                    100.0 * e.val_accuracy,
+                    e.val_loss
+                ));
+                Ok(())
+            },
+        )?;
+        let kept = epochs.iter().fold(None::<&Epoch>, |b, e| match b {
+            Some(b) if b.val_accuracy >= e.val_accuracy => Some(b),
+            _ => Some(e),
+        });
+        if let Some(b) = kept {
+            hooks.note(&format!(
+                "kept epoch {} of {} (val accuracy {:.1}%)",
+                b.epoch,
+                epochs.len(),
+                100.0 * b.val_accuracy
+            ));
+        }
+        Ok(Trained {
+            model: best,
+            log,
+            epochs: epochs.len() as u64,
+            precision,
+        })
+    }
+}
+
+/// Logs epoch `e`: the train evaluation set's accuracy and cross-entropy (the frames the DQN's
+/// log uses) and the val split's.
+fn log_epoch(
+    log: &mut TrainingLog,
+    train_eval: Option<&EvalSet>,
+    e: &Epoch,
+    net: &QNet,
+) -> Result<()> {
+    if let Some(set) = train_eval {
+        let sub = LabelledFrames {
+            frames: set.frames.clone(),
+            labels: set.oracle.clone(),
+        };
+        let (accuracy, loss) = sub.score(net)?;
+        log.evals.push(EvalRow {
+            episode: e.epoch - 1,
+            split: Split::Train,
+            accuracy_vs_oracle: accuracy,
+            loss: Some(loss),
+        });
+    }
+    log.evals.push(EvalRow {
+        episode: e.epoch - 1,
+        split: Split::Val,
+        accuracy_vs_oracle: e.val_accuracy,
+        loss: Some(e.val_loss),
+    });
+    Ok(())
 }
 
 #[cfg(test)]

@@ -278,10 +278,7 @@ fn merge_stage(
         peak_rss_bytes: peak,
         shard: None,
         linked_from: None,
-        precision: None,
-        lost_marker_penalty_mm: None,
-        model_after_episodes: None,
-        model_val_accuracy: None,
+        train: Default::default(),
     };
     manifest
         .write(&stage_dir)

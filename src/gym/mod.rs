@@ -3,7 +3,7 @@
 //! binding holds no logic of its own.
 //!
 //! - [`EnvSpec`] picks a pipeline's scene for a split: `train` is a train stage's scene drawn
-//!   from the train stream (`stage::train::SCENE_STREAM`), the very scenes fovea's own agents
+//!   from the train stream (`agent::training_scene::SCENE_STREAM`), the very scenes fovea's own agents
 //!   train on and never an evaluation scene; `test` is the evaluate stage's held-out scenes
 //!   (`stage::evaluate::SCENE_STREAM`) with its step limit.
 //! - [`Env`] is one environment with Gymnasium's contract (reset, step -> reward in mm,
@@ -165,7 +165,7 @@ impl EnvSpec {
                 } else {
                     0.0
                 };
-                let stream = crate::stage::train::SCENE_STREAM;
+                let stream = crate::agent::training_scene::SCENE_STREAM;
                 (
                     Split::Train,
                     name,
@@ -469,7 +469,7 @@ stages:
         let mut reference = Environment::new(
             &sim,
             &ren,
-            derive_seed(5, crate::stage::train::SCENE_STREAM, 0),
+            derive_seed(5, crate::agent::training_scene::SCENE_STREAM, 0),
         );
         assert_eq!(first.rgb, reference.reset(3, Split::Train).rgb);
         for a in [0, 2, 1, 3] {

@@ -1,6 +1,6 @@
 //! The limits of a value, and the named limits that the rules table shares with constructors
 //! in other modules (`agent::tabular::StateBins`, `agent::tabular::TabularQ`,
-//! `agent::net::NetConfig`), so that a pipeline file and a programmatic caller meet one bound
+//! `agent::net::NetConfig`, the discount `GAMMA`), so that a pipeline file and a programmatic caller meet one bound
 //! and one wording of it.
 //!
 //! A limit used only by the pipeline's checks is written inline in the rules table
@@ -39,6 +39,13 @@ pub(crate) const RESOLUTION_PX: Rule = Rule::Int {
 
 /// Dropout probability after each dense layer of the Q-network: 1 would drop every unit.
 pub(crate) const NETWORK_DROPOUT: Rule = Rule::Num {
+    low: Incl(0.0),
+    high: Excl(1.0),
+};
+
+/// The discount of a train stage's returns (Eq. 10, the DQN's TD targets): 1 would make an
+/// episode that never ends worth an infinite sum.
+pub(crate) const GAMMA: Rule = Rule::Num {
     low: Incl(0.0),
     high: Excl(1.0),
 };
@@ -231,5 +238,6 @@ mod tests {
         assert!(!TABULAR_BINS_PER_AXIS.allows_int(0));
         assert!(NETWORK_DROPOUT.allows_num(0.0) && !NETWORK_DROPOUT.allows_num(1.0));
         assert!(!TABULAR_LEARNING_RATE.allows_num(f64::NAN));
+        assert!(GAMMA.allows_num(0.0) && GAMMA.allows_num(0.99) && !GAMMA.allows_num(1.0));
     }
 }

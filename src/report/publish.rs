@@ -128,7 +128,7 @@ fn run_facts(pipeline: &Pipeline, outputs: &Outputs) -> Json {
             name.clone(),
             serde_json::json!({
                 "agent": t.agent.name(),
-                "precision": m.precision,
+                "precision": m.train.precision,
                 "wall_s": m.wall_s,
             }),
         );

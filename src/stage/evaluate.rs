@@ -34,7 +34,6 @@ use crate::evaluation::regret::{predicted_distances_mm, regrets_mm};
 use crate::evaluation::servo::{Calibration, ServoLaw};
 use crate::evaluation::stats::{interval95, paired, resamples};
 use crate::evaluation::unambiguous;
-use crate::nn::Precision;
 use crate::pipeline::config::{
     EvaluateConfig, PolicyKind, RenderConfig, SimulateConfig, StageConfig,
 };
@@ -137,10 +136,7 @@ fn load_policies(
                 let (m, t, dir) = model()?;
                 // The model runs in the precision it was trained in (its manifest says which).
                 let mut net_cfg = NetConfig::for_stage(t, ren.resolution, actions);
-                let trained = Manifest::read(&dir)
-                    .ok()
-                    .and_then(|m| m.precision)
-                    .and_then(|p| Precision::from_name(&p));
+                let trained = Manifest::read(&dir).ok().and_then(|m| m.train.precision);
                 if let Some(p) = trained {
                     net_cfg.precision = p;
                 }

@@ -147,10 +147,7 @@ impl StageContext<'_> {
             peak_rss_bytes: crate::memory::peak_rss_bytes(),
             shard: self.shard.map(|s| s.info(self.pipeline.episodes_of(stage))),
             linked_from: None,
-            precision: None,
-            lost_marker_penalty_mm: None,
-            model_after_episodes: None,
-            model_val_accuracy: None,
+            train: Default::default(),
         }
     }
 

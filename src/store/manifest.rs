@@ -3,6 +3,7 @@
 //! file in it.
 
 use super::OutputError;
+use crate::nn::Precision;
 use crate::pipeline::StageKind;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -47,12 +48,22 @@ pub struct Manifest {
     /// files' metadata then names the variant that made them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub linked_from: Option<String>,
-    /// A train stage's network precision as it ran (`fp32` or `bf16`): the evaluate stage runs
-    /// the model in it, the report shows it.
+    /// What only a train stage records (empty for every other kind); its keys sit at the top
+    /// level of the JSON, as they always have.
+    #[serde(flatten, default)]
+    pub train: TrainRecord,
+}
+
+/// What a train stage's manifest adds: how the stage trained, as the evaluate stage and the
+/// report need it.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainRecord {
+    /// The network's precision as it ran (`auto` resolved; written `fp32` or `bf16`): the
+    /// evaluate stage runs the model in it, the report shows it. None for tabular.
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub precision: Option<String>,
-    /// A train stage's lost-marker penalty as it trained, mm (`auto` resolved): the report
-    /// shows it.
+    pub precision: Option<Precision>,
+    /// The lost-marker penalty as it trained, mm (`auto` resolved): the report shows it. None
+    /// for supervised.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lost_marker_penalty_mm: Option<f64>,
     /// A DQN train stage with `model_selection: best_val`: the training episodes done when its

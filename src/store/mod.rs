@@ -15,8 +15,8 @@ mod manifest;
 mod shard;
 mod stage_dir;
 
-pub use manifest::Manifest;
 pub(crate) use manifest::{hash_file, ShardInfo, MANIFEST};
+pub use manifest::{Manifest, TrainRecord};
 pub use shard::Shard;
 pub use stage_dir::FAULT_ABORT_IN_SWAP;
 pub(crate) use stage_dir::{Recovery, StageDir};

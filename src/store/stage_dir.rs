@@ -483,10 +483,7 @@ mod tests {
             peak_rss_bytes: None,
             shard: None,
             linked_from: None,
-            precision: None,
-            lost_marker_penalty_mm: None,
-            model_after_episodes: None,
-            model_val_accuracy: None,
+            train: Default::default(),
         }
     }
 

@@ -19,7 +19,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
     // The pipeline file: schema, loading, checks.
     ("pipeline", &["dataset", "memory"]),
     // The output store: paths, stage folders, manifests. It runs nothing.
-    ("store", &["dataset", "pipeline"]),
+    ("store", &["dataset", "nn", "pipeline"]),
     // The world: the scene, its image, the two joined for an online agent.
     ("scene", &["dataset", "geometry", "pipeline", "rng"]),
     (

@@ -16,25 +16,20 @@
 //! * [`table`]: the Q-table, its update and its JSON file ([`TabularQ`]).
 //! * [`train`]: the discrete-state environment, the surgical scene seen through the bins, and the
 //!   training loop with the lost-marker penalty.
-//! * `agreement` (tests only): how often the greedy table agrees with the oracle.
+//! * [`trainer`]: the train stage's whole run ([`Trainer`]).
 
-#[cfg(test)]
-pub(crate) mod agreement;
 pub(crate) mod bins;
 pub(crate) mod table;
 #[cfg(test)]
 mod tests;
 pub(crate) mod train;
+pub(crate) mod trainer;
 
-#[cfg(test)]
-pub(crate) use agreement::{clearly_off_centre, oracle_agreement};
 pub(crate) use bins::StateBins;
 pub(crate) use table::TabularQ;
-#[cfg(test)]
-pub(crate) use train::{check_training, DiscreteEnv, DiscreteStep};
 pub(crate) use train::{train, Penalised, SceneStates, TabularTrainConfig};
+pub(crate) use trainer::Trainer;
 
-#[cfg(test)]
 use super::explore::ExploreError;
 use crate::dataset::DatasetError;
 use std::path::PathBuf;
@@ -66,18 +61,7 @@ pub(crate) enum TabularError {
     #[error("{path}: {message}")]
     Contents { path: PathBuf, message: String },
     #[error("exploration schedule: {0}")]
-    #[cfg(test)]
     Schedule(#[from] ExploreError),
-    #[error(
-        "environment has {env_states} states and {env_actions} actions, table {states} x {actions}"
-    )]
-    #[cfg(test)]
-    Shape {
-        env_states: usize,
-        env_actions: usize,
-        states: usize,
-        actions: usize,
-    },
 }
 
 fn param(

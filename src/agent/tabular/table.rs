@@ -2,10 +2,8 @@
 
 use super::{param, StateBins, TabularError};
 use crate::agent::explore::choose;
-#[cfg(test)]
-use crate::agent::explore::greedy;
 use crate::dataset::atomic::write_file;
-use crate::pipeline::limits::TABULAR_LEARNING_RATE;
+use crate::pipeline::limits::{GAMMA, TABULAR_LEARNING_RATE};
 use crate::rng::FoveaRng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -21,8 +19,8 @@ pub(crate) struct TabularQ {
 }
 
 impl TabularQ {
-    /// A zero table. `alpha` (Eq. 10's learning rate) as `pipeline::limits::TABULAR_LEARNING_RATE`
-    /// allows, `gamma` in [0, 1].
+    /// A zero table. `alpha` (Eq. 10's learning rate) and `gamma` as
+    /// `pipeline::limits::TABULAR_LEARNING_RATE` and `pipeline::limits::GAMMA` allow.
     pub(crate) fn new(
         n_states: usize,
         n_actions: usize,
@@ -50,8 +48,8 @@ impl TabularQ {
         param(
             "gamma",
             gamma,
-            (0.0..=1.0).contains(&gamma),
-            "must lie in [0, 1]",
+            GAMMA.allows_num(gamma),
+            format!("must be {}", GAMMA.describe()),
         )?;
         let len = n_states.checked_mul(n_actions).ok_or(TabularError::Param {
             name: "n_states * n_actions",
@@ -82,12 +80,6 @@ impl TabularQ {
             .iter()
             .copied()
             .fold(f64::NEG_INFINITY, f64::max)
-    }
-
-    /// The greedy action in `s`, ties to the lowest index.
-    #[cfg(test)]
-    pub(crate) fn greedy(&self, s: usize) -> usize {
-        greedy(self.q_values(s))
     }
 
     /// Eq. 9 in state `s`: `(action, explored)`.

@@ -1,10 +1,15 @@
 //! Tests of tabular Q-learning.
 
+mod agreement;
+
+use super::train::{DiscreteEnv, DiscreteStep};
 use super::*;
+use crate::agent::explore::greedy;
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::EpisodeRow;
 use crate::dataset::{PixelLabels, Split, StateRecord};
 use crate::pipeline::config::*;
+use agreement::{clearly_off_centre, oracle_agreement};
 
 #[test]
 fn bins_map_offsets_to_states() {
@@ -52,12 +57,14 @@ fn update_bootstraps_on_truncation_but_not_termination() {
     let td = q.update(1, 1, -1.0, 2, true);
     assert!((td + 1.0).abs() < 1e-12);
     assert!((q.q_values(1)[1] + 0.5).abs() < 1e-12);
-    assert_eq!(q.greedy(2), 1);
-    assert_eq!(q.greedy(1), 0);
+    assert_eq!(greedy(q.q_values(2)), 1);
+    assert_eq!(greedy(q.q_values(1)), 0);
     assert_eq!(q.max_q(2), 10.0);
     assert!(TabularQ::new(0, 2, 0.5, 0.9).is_err());
     assert!(TabularQ::new(2, 2, 0.0, 0.9).is_err());
     assert!(TabularQ::new(2, 2, 0.5, 1.1).is_err());
+    // The rules' bound: gamma 1 would sum an endless episode without discount.
+    assert!(TabularQ::new(2, 2, 0.5, 1.0).is_err());
 }
 
 /// A chain 0..N-1: action 1 moves right, action 0 left (wall at 0). Entering N-1 pays 1 and
@@ -135,7 +142,7 @@ fn chain_converges_to_the_known_optimum() {
             (got[0] - left).abs() < 1e-3,
             "Q({s}, left) {got:?} vs {left}"
         );
-        assert_eq!(q.greedy(s), 1);
+        assert_eq!(greedy(q.q_values(s)), 1);
     }
     // The terminal state is never updated.
     assert_eq!(q.q_values(n - 1), &[0.0, 0.0]);
@@ -147,22 +154,13 @@ fn chain_converges_to_the_known_optimum() {
         t: 0,
     };
     let mut q2 = TabularQ::new(n, 2, 0.5, gamma).unwrap();
-    check_training(&env2, &q2, &cfg).unwrap();
     assert_eq!(train(&mut env2, &mut q2, &cfg), logs);
-    // A table of the wrong shape, or a bad schedule, is reported.
-    let wrong = TabularQ::new(n + 1, 2, 0.5, gamma).unwrap();
-    assert!(matches!(
-        check_training(&env2, &wrong, &cfg),
-        Err(TabularError::Shape { .. })
-    ));
-    let bad = TabularTrainConfig {
-        schedule: EpsilonSchedule::Constant { epsilon: 2.0 },
-        ..cfg
-    };
-    assert!(matches!(
-        check_training(&env2, &q2, &bad),
-        Err(TabularError::Schedule(_))
-    ));
+    // A table of the wrong shape is a caller bug: training refuses it.
+    let mut wrong = TabularQ::new(n + 1, 2, 0.5, gamma).unwrap();
+    let refused = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        train(&mut env2, &mut wrong, &cfg)
+    }));
+    assert!(refused.is_err());
     assert_eq!(q2, q);
 }
 
@@ -215,7 +213,7 @@ fn scene_states_start_where_the_environment_does() {
     let s0 = env.reset(2);
     // The scene starts with the marker centred (paper 3.4): the centre bin.
     assert_eq!(s0, 12);
-    let rec = env.current().unwrap().clone();
+    let rec = env.current.as_ref().unwrap().clone();
     assert_eq!((rec.episode, rec.step), (2, 0));
     // A run that moves the view away loses the centre bin.
     let mut last = s0;

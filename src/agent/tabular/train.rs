@@ -1,8 +1,6 @@
 //! Training the table online: the discrete-state environment it sees, the surgical scene
 //! through [`StateBins`], the lost-marker penalty, and the loop.
 
-#[cfg(test)]
-use super::TabularError;
 use super::{StateBins, TabularQ};
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::EpisodeRow;
@@ -37,7 +35,8 @@ pub(crate) struct SceneStates {
     render: RenderConfig,
     bins: StateBins,
     split: Split,
-    current: Option<StateRecord>,
+    /// The state record of the current observation (it carries the oracle's action).
+    pub(super) current: Option<StateRecord>,
 }
 
 impl SceneStates {
@@ -56,12 +55,6 @@ impl SceneStates {
             split,
             current: None,
         }
-    }
-
-    /// The full state record of the current observation (it carries the oracle's action).
-    #[cfg(test)]
-    pub(crate) fn current(&self) -> Option<&StateRecord> {
-        self.current.as_ref()
     }
 }
 
@@ -115,31 +108,11 @@ pub(crate) struct TabularTrainConfig {
     pub max_steps_per_episode: u32,
 }
 
-/// Checks a training run before [`train`]: the schedule's parameters, and that the table's
-/// shape matches the environment's.
-#[cfg(test)]
-pub(crate) fn check_training(
-    env: &impl DiscreteEnv,
-    q: &TabularQ,
-    cfg: &TabularTrainConfig,
-) -> Result<(), TabularError> {
-    cfg.schedule.validate()?;
-    if (env.n_states(), env.n_actions()) != (q.n_states, q.n_actions) {
-        return Err(TabularError::Shape {
-            env_states: env.n_states(),
-            env_actions: env.n_actions(),
-            states: q.n_states,
-            actions: q.n_actions,
-        });
-    }
-    Ok(())
-}
-
 /// Online Q-learning (Eq. 10 after every step, epsilon-greedy Eq. 9) for `cfg.episodes`
 /// episodes. Returns one log row per episode: `mean_loss` is the mean squared TD error,
 /// `mean_max_q` the mean of `max_a Q(s, a)` over the states acted from, `epsilon` the value at
 /// the episode's first step. Panics if the table's shape differs from the environment's (a
-/// caller bug; `check_training` (tests only) reports it, and the schedule's validity, as an error).
+/// caller bug).
 pub(crate) fn train(
     env: &mut impl DiscreteEnv,
     q: &mut TabularQ,

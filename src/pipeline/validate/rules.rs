@@ -177,7 +177,7 @@ pub(crate) const RULES: &[FieldRule] = &[
     range(Render, "optics.focus_height_mm", Free, Free),
     int(Train, "episodes", 1, None),
     int(Train, "episodes_per_round", 1, Some(256)),
-    num(Train, "gamma", Incl(0.0), Excl(1.0)),
+    rule(Train, "gamma", limits::GAMMA),
     num(Train, "learning_rate", Excl(0.0), Incl(1.0)),
     num(Train, "learning_rate_final_fraction", Excl(0.0), Incl(1.0)),
     int(Train, "batch_size", 1, Some(4096)),

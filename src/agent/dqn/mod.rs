@@ -1,8 +1,7 @@
 //! The DQN learner (paper Algorithm 1): acting epsilon-greedily in the live scene, the replay
 //! buffer, gradient steps on the online network against the target network, target updates,
-//! and the periodic greedy evaluation on labelled frames. The train stage around it reads and
-//! writes files, checkpoints and progress; everything that decides what the network learns is
-//! here.
+//! and the periodic greedy evaluation on labelled frames. Everything that decides what the
+//! network learns is here; the train stage around it reads the inputs and writes the files.
 //!
 //! Rounds: the episodes of a round are played in parallel with the same frozen online network
 //! ([`Dqn::play`]); their transitions then enter the replay buffer in episode order and the
@@ -13,20 +12,26 @@
 //!
 //! Reward shaping (the lost-marker penalty) is applied in one place, [`Shaping::apply`], to
 //! online and offline transitions alike.
+//!
+//! The whole learning run around the learner (resuming, demonstrations, the rounds, the
+//! evaluation and checkpoint cadence, the model choice) is [`Trainer`].
 
-use super::checkpoint::{Counters, Resumed};
+mod trainer;
+
+pub(crate) use trainer::Trainer;
+
 use super::explore::{greedy, EpsilonSchedule};
 use super::log::StepRow;
 use super::n_step::n_step_returns;
 use super::observation::observation;
 use super::replay::{Frame, ReplayBuffer, Transition};
+use super::run_state::{BestMark, BestWeights, Counters, Resumed};
+use super::training_scene::TrainingScene;
 use super::{AdamConfig, Batch, NetConfig, QNet, Result, TdLoss};
 use crate::dataset::{FrameRecord, Split};
 use crate::env::Environment;
 use crate::nn::Adam;
-use crate::pipeline::config::{
-    LossKind, ModelSelection, RenderConfig, SimulateConfig, TrainConfig,
-};
+use crate::pipeline::config::{LossKind, ModelSelection, TrainConfig};
 use crate::render::decode_png;
 use crate::rng::{derive_seed, episode_rng, unit};
 use rand::RngExt;
@@ -48,15 +53,6 @@ impl Shaping {
             t.reward -= self.penalty_mm;
         }
     }
-}
-
-/// The scene the learner plays in: the simulate and render configurations and the scene seed
-/// of the training stream (`train-scenes`, disjoint from every dataset and evaluation scene).
-#[derive(Clone, Copy)]
-pub(crate) struct Scene<'a> {
-    pub sim: &'a SimulateConfig,
-    pub ren: &'a RenderConfig,
-    pub scene_seed: u64,
 }
 
 /// What one played episode produced.
@@ -182,22 +178,6 @@ pub(crate) struct Dqn<'c> {
     demos: Vec<(Transition, usize)>,
     /// `model_selection: best_val`: the online network at its best val evaluation so far.
     pub best: Option<BestWeights>,
-}
-
-/// The online network at the periodic evaluation with the highest val accuracy so far
-/// (`model_selection: best_val`), and when that was.
-pub(crate) struct BestWeights {
-    pub mark: BestMark,
-    pub net: QNet,
-}
-
-/// When the kept weights were taken and what they scored.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub(crate) struct BestMark {
-    /// Training episodes done when the weights were copied.
-    pub episodes_done: u32,
-    /// Their greedy accuracy against the oracle label on the val evaluation set.
-    pub val_accuracy: f64,
 }
 
 impl<'c> Dqn<'c> {
@@ -373,6 +353,11 @@ impl<'c> Dqn<'c> {
         Ok(stats)
     }
 
+    /// Counts the `episodes` of the round just learnt from as done.
+    pub(crate) fn end_round(&mut self, episodes: u32) {
+        self.counters.episodes_done += episodes;
+    }
+
     /// Sets the learning rate of the round that starts now.
     pub(crate) fn start_round(&mut self) -> Result<()> {
         let lr = learning_rate(self.cfg, self.counters.episodes_done);
@@ -384,7 +369,7 @@ impl<'c> Dqn<'c> {
     /// episode ends. Results are in `episodes` order.
     pub(crate) fn play(
         &self,
-        scene: Scene<'_>,
+        scene: TrainingScene<'_>,
         schedule: &EpsilonSchedule,
         episodes: &[u32],
         done: &(dyn Fn() + Sync),
@@ -569,7 +554,7 @@ pub(crate) fn evaluate(
 /// global step `step0`. The network is only run on greedy steps.
 fn play(
     net: &QNet,
-    scene: Scene<'_>,
+    scene: TrainingScene<'_>,
     explore_seed: u64,
     episode: u32,
     index_in_run: u32,
