@@ -71,6 +71,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
     (
         "gym",
         &[
+            "agent",
             "dataset",
             "env",
             "evaluation",
