@@ -375,7 +375,7 @@ mod tests {
         let online = QNet::new(net(), 1).unwrap();
         let target = QNet::new(net(), 2).unwrap();
         let opt = online.adam(AdamConfig::default()).unwrap();
-        let mut replay = ReplayBuffer::new(10, 8).unwrap();
+        let mut replay = ReplayBuffer::with_previous_action(10, 8, false).unwrap();
         let mut s: Frame = Arc::from(vec![1u8; 192]);
         for i in 0..4u8 {
             let n: Frame = Arc::from(vec![i + 2; 192]);
@@ -498,10 +498,13 @@ mod tests {
         assert_eq!(params(&r.online), params(&online));
         assert_eq!(params(&r.target), params(&target));
         assert_eq!(r.opt.steps(), opt.steps());
-        assert_eq!(
-            r.replay.iter().collect::<Vec<_>>(),
-            replay.iter().collect::<Vec<_>>()
-        );
+        // The same transitions in the same order: the same bytes on disk.
+        let bytes = |b: &ReplayBuffer| {
+            let mut out = Vec::new();
+            b.write_to(&mut out).unwrap();
+            out
+        };
+        assert_eq!(bytes(&r.replay), bytes(&replay));
         assert_eq!(r.log, log);
         // Another configuration's key is stale, never resumed.
         assert!(matches!(

@@ -28,8 +28,6 @@ pub(crate) mod training;
 pub(crate) mod training_scene;
 
 pub(crate) use crate::nn::{Adam, AdamConfig};
-#[cfg(test)]
-pub(crate) use net::StepStats;
 pub(crate) use net::{Batch, TdLoss};
 pub use net::{NetConfig, QNet};
 

@@ -104,15 +104,10 @@ pub(crate) struct ReplayBuffer {
 }
 
 impl ReplayBuffer {
-    /// An empty buffer for `capacity` transitions of `resolution`-pixel square RGB frames.
-    /// Storage grows with use, not up front.
-    #[cfg(test)]
-    pub(crate) fn new(capacity: usize, resolution: u32) -> Result<Self, ReplayError> {
-        Self::with_previous_action(capacity, resolution, false)
-    }
-
-    /// [`ReplayBuffer::new`] for a network that does (`previous_action`) or does not take the
-    /// previous action: its frames carry one more byte (`agent::observation`).
+    /// An empty buffer for `capacity` transitions of `resolution`-pixel square RGB frames, for
+    /// a network that does (`previous_action`) or does not take the previous action: its
+    /// frames carry one more byte (`agent::observation`). Storage grows with use, not up
+    /// front.
     pub(crate) fn with_previous_action(
         capacity: usize,
         resolution: u32,
@@ -132,11 +127,6 @@ impl ReplayBuffer {
             previous_action,
             items: VecDeque::new(),
         })
-    }
-
-    #[cfg(test)]
-    pub(crate) fn len(&self) -> usize {
-        self.items.len()
     }
 
     pub(crate) fn is_empty(&self) -> bool {
@@ -178,18 +168,6 @@ impl ReplayBuffer {
         }
         self.items.push_back(t);
         Ok(())
-    }
-
-    /// The stored transitions, oldest first.
-    #[cfg(test)]
-    pub(crate) fn iter(&self) -> impl Iterator<Item = &Transition> {
-        self.items.iter()
-    }
-
-    /// The `i`-th stored transition, oldest first.
-    #[cfg(test)]
-    pub(crate) fn get(&self, i: usize) -> Option<&Transition> {
-        self.items.get(i)
     }
 
     /// A mini-batch of `batch` transitions drawn uniformly with replacement (DQN's usual rule).
@@ -517,7 +495,7 @@ mod tests {
 
     #[test]
     fn ring_evicts_oldest_first_and_frees_their_frames() {
-        let mut b = ReplayBuffer::new(3, RES).unwrap();
+        let mut b = ReplayBuffer::with_previous_action(3, RES, false).unwrap();
         let first = frame(200);
         let weak = Arc::downgrade(&first);
         b.push(Transition {
@@ -531,27 +509,27 @@ mod tests {
         .unwrap();
         assert!(weak.upgrade().is_some());
         chain(&mut b, 5);
-        assert_eq!((b.len(), b.capacity), (3, 3));
-        let rewards: Vec<f64> = b.iter().map(|t| t.reward).collect();
+        assert_eq!((b.items.len(), b.capacity), (3, 3));
+        let rewards: Vec<f64> = b.items.iter().map(|t| t.reward).collect();
         assert_eq!(
             rewards,
             vec![-2.0, -3.0, -4.0],
             "the last three remain, in order"
         );
         assert!(weak.upgrade().is_none(), "an evicted frame is freed");
-        assert_eq!(b.get(0).unwrap().state[0], 2);
+        assert_eq!(b.items.front().unwrap().state[0], 2);
     }
 
     #[test]
     fn consecutive_transitions_share_one_frame() {
-        let mut b = ReplayBuffer::new(100, RES).unwrap();
+        let mut b = ReplayBuffer::with_previous_action(100, RES, false).unwrap();
         chain(&mut b, 10);
         assert_eq!(distinct_frames(&b), 11);
         assert_eq!(frame_bytes(&b), 11 * 48);
-        let (t0, t1) = (b.get(0).unwrap(), b.get(1).unwrap());
+        let (t0, t1) = (b.items.front().unwrap(), b.items.get(1).unwrap());
         assert!(Arc::ptr_eq(&t0.next_state, &t1.state));
         // Once full, still one frame per transition plus one.
-        let mut small = ReplayBuffer::new(4, RES).unwrap();
+        let mut small = ReplayBuffer::with_previous_action(4, RES, false).unwrap();
         chain(&mut small, 10);
         assert_eq!(distinct_frames(&small), 5);
     }
@@ -559,14 +537,14 @@ mod tests {
     #[test]
     fn wrong_sizes_are_errors() {
         assert!(matches!(
-            ReplayBuffer::new(0, RES),
+            ReplayBuffer::with_previous_action(0, RES, false),
             Err(ReplayError::ZeroCapacity)
         ));
         assert!(matches!(
-            ReplayBuffer::new(5, 0),
+            ReplayBuffer::with_previous_action(5, 0, false),
             Err(ReplayError::ZeroResolution)
         ));
-        let mut b = ReplayBuffer::new(5, RES).unwrap();
+        let mut b = ReplayBuffer::with_previous_action(5, RES, false).unwrap();
         let err = b
             .push(Transition {
                 state: frame(1),
@@ -595,7 +573,7 @@ mod tests {
 
     #[test]
     fn sampling_is_uniform_with_replacement_and_seeded() {
-        let mut b = ReplayBuffer::new(8, RES).unwrap();
+        let mut b = ReplayBuffer::with_previous_action(8, RES, false).unwrap();
         chain(&mut b, 8);
         let mut rng = episode_rng(5, "replay-test", 0);
         let draws = b.sample(16_000, &mut rng).unwrap();
@@ -687,11 +665,13 @@ mod tests {
         let px = (RES * RES * 3) as usize;
         let none = crate::agent::net::NO_PREVIOUS_ACTION;
         assert!(b
+            .items
             .iter()
             .all(|t| t.state.len() == px + 1 && t.next_state.len() == px + 1));
         // Each state's byte is the action before it (none at an episode's start), and each next
         // state's is the transition's own action.
         let got: Vec<(u8, usize, u8)> = b
+            .items
             .iter()
             .map(|t| (t.state[px], t.action, t.next_state[px]))
             .collect();
@@ -707,18 +687,18 @@ mod tests {
     fn offline_transitions_get_the_learners_reward_shaping() {
         // Offline seeding used to push terminated transitions without the lost-marker penalty.
         let rows = dataset();
-        let mut plain = ReplayBuffer::new(100, RES).unwrap();
+        let mut plain = ReplayBuffer::with_previous_action(100, RES, false).unwrap();
         plain.extend_from_frames(&rows, &|ts| ts).unwrap();
         let shaping = crate::agent::dqn::Shaping { penalty_mm: 10.0 };
-        let mut shaped = ReplayBuffer::new(100, RES).unwrap();
+        let mut shaped = ReplayBuffer::with_previous_action(100, RES, false).unwrap();
         shaped
             .extend_from_frames(&rows, &|mut ts| {
                 ts.iter_mut().for_each(|t| shaping.apply(t));
                 ts
             })
             .unwrap();
-        assert!(plain.iter().any(|t| t.terminated));
-        for (a, b) in plain.iter().zip(shaped.iter()) {
+        assert!(plain.items.iter().any(|t| t.terminated));
+        for (a, b) in plain.items.iter().zip(shaped.items.iter()) {
             let want = if a.terminated {
                 a.reward - 10.0
             } else {
@@ -731,10 +711,11 @@ mod tests {
     #[test]
     fn frames_dataset_rebuilds_transitions() {
         let rows = dataset();
-        let mut b = ReplayBuffer::new(100, RES).unwrap();
+        let mut b = ReplayBuffer::with_previous_action(100, RES, false).unwrap();
         assert_eq!(b.extend_from_frames(&rows, &|ts| ts).unwrap(), 5);
-        assert_eq!(b.len(), 5);
+        assert_eq!(b.items.len(), 5);
         let got: Vec<(u8, u8, usize, u8, u8, bool)> = b
+            .items
             .iter()
             .map(|t| {
                 (
@@ -757,8 +738,11 @@ mod tests {
                 (1, 1, 1, 1, 2, true),
             ]
         );
-        assert_eq!(b.get(4).unwrap().reward, -1.0 - 0.1 - 0.01);
-        assert!(b.iter().all(|t| t.state[2] == 77 && t.state.len() == 48));
+        assert_eq!(b.items.get(4).unwrap().reward, -1.0 - 0.1 - 0.01);
+        assert!(b
+            .items
+            .iter()
+            .all(|t| t.state[2] == 77 && t.state.len() == 48));
         // One frame per row: episode 0 has 4 rows, episode 1 has 3.
         assert_eq!(distinct_frames(&b), 7);
     }
@@ -766,25 +750,25 @@ mod tests {
     #[test]
     fn frames_dataset_over_capacity_keeps_the_newest() {
         let rows = dataset();
-        let mut full = ReplayBuffer::new(100, RES).unwrap();
+        let mut full = ReplayBuffer::with_previous_action(100, RES, false).unwrap();
         full.extend_from_frames(&rows, &|ts| ts).unwrap();
-        let mut small = ReplayBuffer::new(2, RES).unwrap();
+        let mut small = ReplayBuffer::with_previous_action(2, RES, false).unwrap();
         chain(&mut small, 2); // old content, evicted
         assert_eq!(small.extend_from_frames(&rows, &|ts| ts).unwrap(), 5);
-        let tail: Vec<&Transition> = full.iter().skip(3).collect();
-        assert_eq!(small.iter().collect::<Vec<_>>(), tail);
+        let tail: Vec<&Transition> = full.items.iter().skip(3).collect();
+        assert_eq!(small.items.iter().collect::<Vec<_>>(), tail);
         // Fewer new transitions than the capacity: older content is evicted oldest first.
-        let mut mixed = ReplayBuffer::new(4, RES).unwrap();
+        let mut mixed = ReplayBuffer::with_previous_action(4, RES, false).unwrap();
         chain(&mut mixed, 3);
         mixed.extend_from_frames(&rows[4..], &|ts| ts).unwrap();
-        assert_eq!(mixed.len(), 4);
-        assert_eq!(mixed.get(0).unwrap().reward, -1.0);
-        assert!(mixed.get(3).unwrap().terminated);
+        assert_eq!(mixed.items.len(), 4);
+        assert_eq!(mixed.items.front().unwrap().reward, -1.0);
+        assert!(mixed.items.get(3).unwrap().terminated);
     }
 
     #[test]
     fn malformed_datasets_are_rejected_without_changes() {
-        let mut b = ReplayBuffer::new(10, RES).unwrap();
+        let mut b = ReplayBuffer::with_previous_action(10, RES, false).unwrap();
         let mut rows = dataset();
         rows.remove(3); // episode 0's last row
         let err = b.extend_from_frames(&rows, &|ts| ts).unwrap_err();
@@ -843,14 +827,14 @@ mod tests {
 
     #[test]
     fn a_saved_buffer_reads_back_identical_with_frames_still_shared() {
-        let mut b = ReplayBuffer::new(5, RES).unwrap();
+        let mut b = ReplayBuffer::with_previous_action(5, RES, false).unwrap();
         chain(&mut b, 7); // wraps: the oldest two are evicted
         let mut bytes = Vec::new();
         b.write_to(&mut bytes).unwrap();
         let back = ReplayBuffer::read_from(&mut bytes.as_slice(), 5, RES, false).unwrap();
         assert_eq!(
-            back.iter().collect::<Vec<_>>(),
-            b.iter().collect::<Vec<_>>()
+            back.items.iter().collect::<Vec<_>>(),
+            b.items.iter().collect::<Vec<_>>()
         );
         assert_eq!(distinct_frames(&back), distinct_frames(&b));
         let mut r1 = crate::rng::episode_rng(1, "replay-io", 0);
@@ -860,7 +844,7 @@ mod tests {
             back.sample(9, &mut r2).unwrap()
         );
         // n-step transitions keep their step count beside the terminated flag.
-        let mut n = ReplayBuffer::new(5, RES).unwrap();
+        let mut n = ReplayBuffer::with_previous_action(5, RES, false).unwrap();
         chain(&mut n, 3);
         n.items[0].steps = 3;
         n.items[1].steps = MAX_STEPS;
@@ -869,8 +853,8 @@ mod tests {
         n.write_to(&mut nb).unwrap();
         let back = ReplayBuffer::read_from(&mut nb.as_slice(), 5, RES, false).unwrap();
         assert_eq!(
-            back.iter().collect::<Vec<_>>(),
-            n.iter().collect::<Vec<_>>()
+            back.items.iter().collect::<Vec<_>>(),
+            n.items.iter().collect::<Vec<_>>()
         );
         // Another configuration, a truncated file or foreign bytes are refused.
         assert!(ReplayBuffer::read_from(&mut bytes.as_slice(), 6, RES, false).is_err());

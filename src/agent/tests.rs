@@ -512,7 +512,7 @@ fn training_step_is_deterministic_and_learns() {
             })
             .unwrap();
         let mut rng = crate::rng::episode_rng(1, "agent-test-train", 0);
-        let stats: Vec<StepStats> = (0..steps)
+        let stats: Vec<crate::agent::net::StepStats> = (0..steps)
             .map(|_| online.train_step(&target, &b, &mut opt, &mut rng).unwrap())
             .collect();
         (stats, flat_params(&online), flat_params(&target))

@@ -28,17 +28,6 @@ impl StateBins {
         Ok(b)
     }
 
-    /// Bins spanning the circular field stop (radius `field_stop_fraction * resolution / 2`
-    /// px), the whole region where the marker can be seen.
-    #[cfg(test)]
-    pub(crate) fn covering_field_stop(
-        bins_per_axis: u32,
-        resolution: u32,
-        field_stop_fraction: f64,
-    ) -> Result<Self, TabularError> {
-        Self::new(bins_per_axis, field_stop_fraction * resolution as f64 / 2.0)
-    }
-
     pub(crate) fn validate(&self) -> Result<(), TabularError> {
         param(
             "bins_per_axis",
@@ -101,17 +90,5 @@ impl StateBins {
         resolution: u32,
     ) -> usize {
         self.state(pixels, s.marker_visible, resolution)
-    }
-
-    /// The offset at the centre of a grid state's bin, px; `None` for "lost" or out of range.
-    #[cfg(test)]
-    pub(crate) fn bin_centre(&self, state: usize) -> Option<[f64; 2]> {
-        let b = self.bins_per_axis as usize;
-        if state >= b * b {
-            return None;
-        }
-        let w = 2.0 * self.range_px / b as f64;
-        let centre = |i: usize| -self.range_px + (i as f64 + 0.5) * w;
-        Some([centre(state % b), centre(state / b)])
     }
 }

@@ -11,6 +11,27 @@ use crate::dataset::{PixelLabels, Split, StateRecord};
 use crate::pipeline::config::*;
 use agreement::{clearly_off_centre, oracle_agreement};
 
+/// Bins spanning the circular field stop (radius `field_stop_fraction * resolution / 2` px),
+/// the whole region where the marker can be seen.
+fn covering_field_stop(
+    bins_per_axis: u32,
+    resolution: u32,
+    field_stop_fraction: f64,
+) -> Result<StateBins, TabularError> {
+    StateBins::new(bins_per_axis, field_stop_fraction * resolution as f64 / 2.0)
+}
+
+/// The offset at the centre of grid state `state`'s bin, px; `None` for "lost" or out of range.
+fn bin_centre(b: &StateBins, state: usize) -> Option<[f64; 2]> {
+    let n = b.bins_per_axis as usize;
+    if state >= n * n {
+        return None;
+    }
+    let w = 2.0 * b.range_px / n as f64;
+    let centre = |i: usize| -b.range_px + (i as f64 + 0.5) * w;
+    Some([centre(state % n), centre(state / n)])
+}
+
 #[test]
 fn bins_map_offsets_to_states() {
     let b = StateBins::new(3, 6.0).unwrap();
@@ -33,14 +54,14 @@ fn bins_map_offsets_to_states() {
     };
     assert_eq!(b.state(&px, true, 32), 5);
     assert_eq!(b.state(&px, false, 32), 9);
-    assert_eq!(b.bin_centre(5), Some([4.0, 0.0]));
-    assert_eq!(b.bin_centre(0), Some([-4.0, -4.0]));
-    assert_eq!(b.bin_centre(9), None);
+    assert_eq!(bin_centre(&b, 5), Some([4.0, 0.0]));
+    assert_eq!(bin_centre(&b, 0), Some([-4.0, -4.0]));
+    assert_eq!(bin_centre(&b, 9), None);
     for s in 0..9 {
-        let [u, v] = b.bin_centre(s).unwrap();
+        let [u, v] = bin_centre(&b, s).unwrap();
         assert_eq!(b.state_of_offset(u, v), s);
     }
-    let f = StateBins::covering_field_stop(5, 64, 0.95).unwrap();
+    let f = covering_field_stop(5, 64, 0.95).unwrap();
     assert!((f.range_px - 30.4).abs() < 1e-12);
     assert!(StateBins::new(0, 1.0).is_err());
     assert!(StateBins::new(3, 0.0).is_err());
@@ -207,7 +228,7 @@ fn scene(steps: u32, resolution: u32) -> (SimulateConfig, RenderConfig) {
 #[test]
 fn scene_states_start_where_the_environment_does() {
     let (sim, render) = scene(5, 16);
-    let bins = StateBins::covering_field_stop(5, 16, sim.microscope.field_stop_fraction).unwrap();
+    let bins = covering_field_stop(5, 16, sim.microscope.field_stop_fraction).unwrap();
     let mut env = SceneStates::new(&sim, &render, 3, bins, Split::Train);
     assert_eq!((env.n_states(), env.n_actions()), (26, 4));
     let s0 = env.reset(2);
@@ -235,7 +256,7 @@ fn scene_states_start_where_the_environment_does() {
 #[test]
 fn learns_to_centre_the_real_scene() {
     let (sim, render) = scene(30, 8);
-    let bins = StateBins::covering_field_stop(5, 8, sim.microscope.field_stop_fraction).unwrap();
+    let bins = covering_field_stop(5, 8, sim.microscope.field_stop_fraction).unwrap();
     let mut env = SceneStates::new(&sim, &render, 21, bins, Split::Train);
     let mut q = TabularQ::new(bins.n_states(), env.n_actions(), 0.1, 0.5).unwrap();
     let cfg = TabularTrainConfig {
