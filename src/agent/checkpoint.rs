@@ -22,9 +22,9 @@
 //! else training starts afresh. [`Checkpoints::clear`] (a finished stage, `--force`) removes
 //! set-aside folders too.
 
-use super::dqn::{BestMark, BestWeights};
 use super::log::TrainingLog;
 use super::replay::ReplayBuffer;
+use super::run_state::{BestMark, BestWeights, Counters, Resumed};
 use super::{Adam, NetConfig, QNet};
 use crate::dataset::atomic::{sync_dir, sync_file, write_file};
 use serde::{Deserialize, Serialize};
@@ -78,19 +78,6 @@ fn hash_and_sync(path: &Path) -> Result<(u64, String), CheckpointError> {
     Ok(hashed)
 }
 
-/// Where the training loop stands.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub(crate) struct Counters {
-    /// Training episodes completed (the next one to play has this index).
-    pub episodes_done: u32,
-    /// Environment steps taken (transitions pushed), including offline pre-training ones only
-    /// if they were counted by the loop (they are not: they enter the buffer directly).
-    pub env_steps: u64,
-    /// Gradient steps taken.
-    pub grad_steps: u64,
-}
-
 #[derive(Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct State {
@@ -103,18 +90,6 @@ struct State {
     /// `model_selection: best_val`: when the weights in `best.safetensors` were taken.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     best: Option<BestMark>,
-}
-
-/// Everything a resumed run continues from.
-pub(crate) struct Resumed {
-    pub counters: Counters,
-    pub online: QNet,
-    pub target: QNet,
-    pub opt: Adam,
-    pub replay: ReplayBuffer,
-    pub log: TrainingLog,
-    pub best: Option<BestWeights>,
-    pub folder: PathBuf,
 }
 
 /// What looking for a checkpoint found.
@@ -400,7 +375,7 @@ mod tests {
         let online = QNet::new(net(), 1).unwrap();
         let target = QNet::new(net(), 2).unwrap();
         let opt = online.adam(AdamConfig::default()).unwrap();
-        let mut replay = ReplayBuffer::new(10, 8).unwrap();
+        let mut replay = ReplayBuffer::with_previous_action(10, 8, false).unwrap();
         let mut s: Frame = Arc::from(vec![1u8; 192]);
         for i in 0..4u8 {
             let n: Frame = Arc::from(vec![i + 2; 192]);
@@ -523,10 +498,13 @@ mod tests {
         assert_eq!(params(&r.online), params(&online));
         assert_eq!(params(&r.target), params(&target));
         assert_eq!(r.opt.steps(), opt.steps());
-        assert_eq!(
-            r.replay.iter().collect::<Vec<_>>(),
-            replay.iter().collect::<Vec<_>>()
-        );
+        // The same transitions in the same order: the same bytes on disk.
+        let bytes = |b: &ReplayBuffer| {
+            let mut out = Vec::new();
+            b.write_to(&mut out).unwrap();
+            out
+        };
+        assert_eq!(bytes(&r.replay), bytes(&replay));
         assert_eq!(r.log, log);
         // Another configuration's key is stale, never resumed.
         assert!(matches!(

@@ -11,7 +11,6 @@ use crate::evaluation::load::{self, TrainedModel};
 use crate::evaluation::policy::{Agent, Policy};
 use crate::evaluation::servo::Calibration;
 use crate::evaluation::{Evaluation, EvaluationError};
-use crate::nn::Precision;
 use crate::pipeline::config::{
     EvaluateConfig, PolicyConfig, PolicyKind, RenderConfig, SimulateConfig, StageConfig,
 };
@@ -144,8 +143,7 @@ fn net_config(model: &TrainedModel, resolution: u32, actions: usize) -> NetConfi
     // The model runs in the precision it was trained in (its manifest says which).
     let trained = Manifest::read(&model.dir)
         .ok()
-        .and_then(|m| m.precision)
-        .and_then(|p| Precision::from_name(&p));
+        .and_then(|m| m.train.precision);
     if let Some(p) = trained {
         net_cfg.precision = p;
     }

@@ -1,10 +1,36 @@
 //! Tests of tabular Q-learning.
 
+mod agreement;
+
+use super::train::{DiscreteEnv, DiscreteStep};
 use super::*;
+use crate::agent::explore::greedy;
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::EpisodeRow;
 use crate::dataset::{PixelLabels, Split, StateRecord};
 use crate::pipeline::config::*;
+use agreement::{clearly_off_centre, oracle_agreement};
+
+/// Bins spanning the circular field stop (radius `field_stop_fraction * resolution / 2` px),
+/// the whole region where the marker can be seen.
+fn covering_field_stop(
+    bins_per_axis: u32,
+    resolution: u32,
+    field_stop_fraction: f64,
+) -> Result<StateBins, TabularError> {
+    StateBins::new(bins_per_axis, field_stop_fraction * resolution as f64 / 2.0)
+}
+
+/// The offset at the centre of grid state `state`'s bin, px; `None` for "lost" or out of range.
+fn bin_centre(b: &StateBins, state: usize) -> Option<[f64; 2]> {
+    let n = b.bins_per_axis as usize;
+    if state >= n * n {
+        return None;
+    }
+    let w = 2.0 * b.range_px / n as f64;
+    let centre = |i: usize| -b.range_px + (i as f64 + 0.5) * w;
+    Some([centre(state % n), centre(state / n)])
+}
 
 #[test]
 fn bins_map_offsets_to_states() {
@@ -28,14 +54,14 @@ fn bins_map_offsets_to_states() {
     };
     assert_eq!(b.state(&px, true, 32), 5);
     assert_eq!(b.state(&px, false, 32), 9);
-    assert_eq!(b.bin_centre(5), Some([4.0, 0.0]));
-    assert_eq!(b.bin_centre(0), Some([-4.0, -4.0]));
-    assert_eq!(b.bin_centre(9), None);
+    assert_eq!(bin_centre(&b, 5), Some([4.0, 0.0]));
+    assert_eq!(bin_centre(&b, 0), Some([-4.0, -4.0]));
+    assert_eq!(bin_centre(&b, 9), None);
     for s in 0..9 {
-        let [u, v] = b.bin_centre(s).unwrap();
+        let [u, v] = bin_centre(&b, s).unwrap();
         assert_eq!(b.state_of_offset(u, v), s);
     }
-    let f = StateBins::covering_field_stop(5, 64, 0.95).unwrap();
+    let f = covering_field_stop(5, 64, 0.95).unwrap();
     assert!((f.range_px - 30.4).abs() < 1e-12);
     assert!(StateBins::new(0, 1.0).is_err());
     assert!(StateBins::new(3, 0.0).is_err());
@@ -52,12 +78,14 @@ fn update_bootstraps_on_truncation_but_not_termination() {
     let td = q.update(1, 1, -1.0, 2, true);
     assert!((td + 1.0).abs() < 1e-12);
     assert!((q.q_values(1)[1] + 0.5).abs() < 1e-12);
-    assert_eq!(q.greedy(2), 1);
-    assert_eq!(q.greedy(1), 0);
+    assert_eq!(greedy(q.q_values(2)), 1);
+    assert_eq!(greedy(q.q_values(1)), 0);
     assert_eq!(q.max_q(2), 10.0);
     assert!(TabularQ::new(0, 2, 0.5, 0.9).is_err());
     assert!(TabularQ::new(2, 2, 0.0, 0.9).is_err());
     assert!(TabularQ::new(2, 2, 0.5, 1.1).is_err());
+    // The rules' bound: gamma 1 would sum an endless episode without discount.
+    assert!(TabularQ::new(2, 2, 0.5, 1.0).is_err());
 }
 
 /// A chain 0..N-1: action 1 moves right, action 0 left (wall at 0). Entering N-1 pays 1 and
@@ -135,7 +163,7 @@ fn chain_converges_to_the_known_optimum() {
             (got[0] - left).abs() < 1e-3,
             "Q({s}, left) {got:?} vs {left}"
         );
-        assert_eq!(q.greedy(s), 1);
+        assert_eq!(greedy(q.q_values(s)), 1);
     }
     // The terminal state is never updated.
     assert_eq!(q.q_values(n - 1), &[0.0, 0.0]);
@@ -147,22 +175,13 @@ fn chain_converges_to_the_known_optimum() {
         t: 0,
     };
     let mut q2 = TabularQ::new(n, 2, 0.5, gamma).unwrap();
-    check_training(&env2, &q2, &cfg).unwrap();
     assert_eq!(train(&mut env2, &mut q2, &cfg), logs);
-    // A table of the wrong shape, or a bad schedule, is reported.
-    let wrong = TabularQ::new(n + 1, 2, 0.5, gamma).unwrap();
-    assert!(matches!(
-        check_training(&env2, &wrong, &cfg),
-        Err(TabularError::Shape { .. })
-    ));
-    let bad = TabularTrainConfig {
-        schedule: EpsilonSchedule::Constant { epsilon: 2.0 },
-        ..cfg
-    };
-    assert!(matches!(
-        check_training(&env2, &q2, &bad),
-        Err(TabularError::Schedule(_))
-    ));
+    // A table of the wrong shape is a caller bug: training refuses it.
+    let mut wrong = TabularQ::new(n + 1, 2, 0.5, gamma).unwrap();
+    let refused = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        train(&mut env2, &mut wrong, &cfg)
+    }));
+    assert!(refused.is_err());
     assert_eq!(q2, q);
 }
 
@@ -209,13 +228,13 @@ fn scene(steps: u32, resolution: u32) -> (SimulateConfig, RenderConfig) {
 #[test]
 fn scene_states_start_where_the_environment_does() {
     let (sim, render) = scene(5, 16);
-    let bins = StateBins::covering_field_stop(5, 16, sim.microscope.field_stop_fraction).unwrap();
+    let bins = covering_field_stop(5, 16, sim.microscope.field_stop_fraction).unwrap();
     let mut env = SceneStates::new(&sim, &render, 3, bins, Split::Train);
     assert_eq!((env.n_states(), env.n_actions()), (26, 4));
     let s0 = env.reset(2);
     // The scene starts with the marker centred (paper 3.4): the centre bin.
     assert_eq!(s0, 12);
-    let rec = env.current().unwrap().clone();
+    let rec = env.current.as_ref().unwrap().clone();
     assert_eq!((rec.episode, rec.step), (2, 0));
     // A run that moves the view away loses the centre bin.
     let mut last = s0;
@@ -237,7 +256,7 @@ fn scene_states_start_where_the_environment_does() {
 #[test]
 fn learns_to_centre_the_real_scene() {
     let (sim, render) = scene(30, 8);
-    let bins = StateBins::covering_field_stop(5, 8, sim.microscope.field_stop_fraction).unwrap();
+    let bins = covering_field_stop(5, 8, sim.microscope.field_stop_fraction).unwrap();
     let mut env = SceneStates::new(&sim, &render, 21, bins, Split::Train);
     let mut q = TabularQ::new(bins.n_states(), env.n_actions(), 0.1, 0.5).unwrap();
     let cfg = TabularTrainConfig {
