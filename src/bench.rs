@@ -5,9 +5,9 @@
 
 use crate::dataset::{DatasetMeta, FrameWriter, Split, WriteOptions};
 use crate::pipeline::config::{RenderConfig, SimulateConfig};
+use crate::render::episode::{render_episode, render_ordered};
 use crate::scene::behaviour::record_episode;
 use crate::scene::ActionSet;
-use crate::stage::render::{render_episode, render_ordered};
 use std::time::Instant;
 
 /// One measured case.

@@ -13,7 +13,7 @@ pub mod memory;
 pub mod nn;
 pub mod pipeline;
 pub(crate) mod progress;
-pub(crate) mod render;
+pub mod render;
 pub mod report;
 pub(crate) mod rng;
 pub(crate) mod scene;

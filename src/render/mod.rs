@@ -25,6 +25,7 @@
 //! look is drawn and the fundus tiles a frame needs are painted once. See the `timing` test.
 
 mod conic;
+pub mod episode;
 pub(crate) mod field_stop;
 pub(crate) mod fundus;
 pub(crate) mod instrument;
@@ -69,6 +70,11 @@ pub enum RenderError {
     Png(#[from] ::png::EncodingError),
     #[error("frame buffer holds {actual} bytes, a square RGB frame of that side needs {expected}")]
     BufferSize { expected: usize, actual: usize },
+    /// Writing rendered frames to their Parquet file failed.
+    #[error(transparent)]
+    Write(#[from] crate::dataset::DatasetError),
+    #[error("the thread writing rendered frames panicked")]
+    WriterPanicked,
 }
 
 /// One rendered frame.

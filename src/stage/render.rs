@@ -1,103 +1,20 @@
 //! The `render` stage: renders a microscope frame for every state of a simulate stage's
 //! episodes and writes the labelled datasets (`train.parquet`, `val.parquet`, `test.parquet`).
 //!
-//! Episodes are rendered in parallel in chunks and written in episode order, so memory stays
-//! bounded (a chunk of frames at a time) and the files do not depend on the thread count.
+//! Episodes are rendered in parallel in chunks and written in episode order
+//! (`render::episode`), so memory stays bounded (a chunk of frames at a time) and the files do
+//! not depend on the thread count.
 
 use super::{StageContext, StageError, StageSummary};
-use crate::dataset::{FrameRecord, FrameWriter, Split, StateRecord, WriteOptions};
-use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
+use crate::dataset::{FrameWriter, Split, StateRecord, WriteOptions};
+use crate::pipeline::config::{RenderConfig, StageConfig};
 use crate::pipeline::StageKind;
 use crate::progress::Progress;
-use crate::render::{encode_png, Renderer};
-use crate::rng::derive_seed;
-use crate::scene::episode::snapshot_from_record;
+use crate::render::episode::{render_episode, render_ordered};
 use crate::scene::ActionSet;
-use rayon::prelude::*;
 
 /// Episodes rendered per parallel chunk, per worker thread.
 const EPISODES_PER_CHUNK_PER_THREAD: usize = 4;
-
-/// Renders one episode's states into frames.
-pub fn render_episode(
-    sim: &SimulateConfig,
-    cfg: &RenderConfig,
-    seed: u64,
-    states: &[StateRecord],
-) -> Result<Vec<FrameRecord>, StageError> {
-    let Some(first) = states.first() else {
-        return Ok(Vec::new());
-    };
-    let mut renderer = Renderer::new(
-        cfg,
-        &sim.microscope,
-        derive_seed(seed, "render", first.episode as u64),
-    );
-    states
-        .iter()
-        .map(|s| {
-            let snap = snapshot_from_record(sim, s);
-            let frame = renderer.render(&snap);
-            Ok(FrameRecord {
-                state: s.clone(),
-                png: encode_png(&frame.rgb, cfg.resolution)?,
-                resolution: cfg.resolution,
-                pixels: frame.pixels,
-                look: frame.look,
-            })
-        })
-        .collect()
-}
-
-/// Produces episodes `0..n` in parallel on `pool`, `chunk` at a time, and writes their frames in
-/// episode order on a separate writer thread while the next chunk renders. The order (and so
-/// the file) does not depend on the thread count; memory holds at most three chunks.
-/// Returns the number of frames written.
-pub(crate) fn render_ordered<F>(
-    pool: &rayon::ThreadPool,
-    n: usize,
-    chunk: usize,
-    mut writer: FrameWriter,
-    produce: F,
-) -> Result<u64, StageError>
-where
-    F: Fn(usize) -> Result<Vec<FrameRecord>, StageError> + Sync,
-{
-    type Chunk = Vec<Result<Vec<FrameRecord>, StageError>>;
-    std::thread::scope(|scope| {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Chunk>(1);
-        let handle = scope.spawn(move || -> Result<u64, StageError> {
-            let mut rows = 0u64;
-            for group in rx {
-                for ep in group {
-                    for f in ep? {
-                        writer.push(&f)?;
-                        rows += 1;
-                    }
-                }
-            }
-            writer.finish()?;
-            Ok(rows)
-        });
-        let mut start = 0;
-        while start < n {
-            let end = (start + chunk.max(1)).min(n);
-            let group: Chunk =
-                pool.install(|| (start..end).into_par_iter().map(&produce).collect());
-            if tx.send(group).is_err() {
-                break; // the writer failed; its error is returned below
-            }
-            start = end;
-        }
-        drop(tx);
-        handle.join().unwrap_or_else(|_| {
-            Err(StageError::Input {
-                stage: "render".into(),
-                message: "the writer thread panicked".into(),
-            })
-        })
-    })
-}
 
 /// Splits rows (in file order) into episodes.
 fn episodes(mut rows: Vec<StateRecord>) -> Vec<Vec<StateRecord>> {

@@ -7,7 +7,7 @@ use fovea::dataset::read_states;
 use fovea::engine::run_pipeline;
 use fovea::pipeline::config::StageConfig;
 use fovea::pipeline::parse;
-use fovea::stage::render::render_episode;
+use fovea::render::episode::render_episode;
 use std::process::Command;
 
 const PIPELINE: &str = r#"
