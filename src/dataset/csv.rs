@@ -284,12 +284,6 @@ impl CsvTable {
 }
 
 impl<'a> Row<'a> {
-    /// The line the record starts on, from 1 (the header's).
-    #[cfg(test)]
-    pub(crate) fn line(&self) -> usize {
-        self.line
-    }
-
     /// The field at `at` as text (the row has the header's width).
     pub(crate) fn text(&self, at: usize) -> &'a str {
         self.fields.get(at).map_or("", String::as_str)
@@ -322,6 +316,13 @@ impl<'a> Row<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    impl Row<'_> {
+        /// The line the record starts on, from 1 (the header's).
+        fn line(&self) -> usize {
+            self.line
+        }
+    }
 
     #[test]
     fn writes_display_text_with_quotes_only_where_needed() {

@@ -16,13 +16,9 @@ pub(crate) mod writer;
 pub(crate) use error::DatasetError;
 pub use inspect::{inspect, inspect_files};
 pub(crate) use reader::read_frames_ranges_of;
-#[cfg(test)]
-pub(crate) use reader::read_meta;
 pub use reader::{read_frames, read_frames_of, read_states, read_states_of};
 pub use record::*;
 pub(crate) use writer::StateWriter;
-#[cfg(test)]
-pub(crate) use writer::WriteSummary;
 pub use writer::{FrameWriter, WriteOptions};
 
 #[cfg(test)]

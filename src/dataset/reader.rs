@@ -173,15 +173,6 @@ fn read_split<R>(
     Ok((rows, meta))
 }
 
-/// Reads the `fovea.*` metadata of a file without reading its rows.
-#[cfg(test)]
-pub(crate) fn read_meta(path: &Path) -> Result<DatasetMeta, DatasetError> {
-    let file = File::open(path).map_err(|e| DatasetError::io(path, "open", e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| DatasetError::parquet(path, e))?;
-    meta_of(path, &builder)
-}
-
 /// A row whose every field is overwritten by the columns (all columns are required).
 fn blank_state() -> StateRecord {
     StateRecord {
@@ -214,7 +205,7 @@ fn blank_state() -> StateRecord {
     }
 }
 
-fn meta_of(
+pub(super) fn meta_of(
     path: &Path,
     builder: &ParquetRecordBatchReaderBuilder<File>,
 ) -> Result<DatasetMeta, DatasetError> {

@@ -2,6 +2,7 @@
 
 use super::atomic::temp_path;
 use super::schema::{self, keys, Access};
+use super::writer::WriteSummary;
 use super::*;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::basic::Compression;
@@ -184,6 +185,14 @@ fn write_frames(path: &Path, rows: &[FrameRecord], opts: WriteOptions) -> WriteS
 fn parquet_meta(path: &Path) -> Arc<ParquetMetaData> {
     let b = ParquetRecordBatchReaderBuilder::try_new(File::open(path).unwrap()).unwrap();
     b.metadata().clone()
+}
+
+/// Reads the `fovea.*` metadata of a file without reading its rows.
+fn read_meta(path: &Path) -> Result<DatasetMeta, DatasetError> {
+    let file = File::open(path).map_err(|e| DatasetError::io(path, "open", e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| DatasetError::parquet(path, e))?;
+    super::reader::meta_of(path, &builder)
 }
 
 #[test]
