@@ -99,7 +99,7 @@ impl Engine<'_> {
                 },
             );
         }
-        let outputs = Outputs {
+        let outputs = OutputRecord {
             dir: self.rel(&summary.dir),
             files,
         };
@@ -108,6 +108,9 @@ impl Engine<'_> {
         Ok((p.config.name.clone(), summary, digest))
     }
 }
+
+/// What running (or linking) one job gave: its pipeline, summary and output digest.
+type Outcome = Result<(String, StageSummary, String), EngineError>;
 
 /// Decides every stage whose inputs are settled, runs those that need it together, and
 /// repeats until every stage is settled.
@@ -119,20 +122,7 @@ pub(super) fn waves(
     pool: &rayon::ThreadPool,
 ) -> Result<(), EngineError> {
     loop {
-        let ready: Vec<&Node> = nodes
-            .iter()
-            .filter(|n| !done.contains_key(&(n.p, n.name.clone())))
-            .filter(|n| {
-                engine.pipelines[n.p]
-                    .stage(&n.name)
-                    .map(|s| {
-                        s.inputs()
-                            .iter()
-                            .all(|i| done.contains_key(&(n.p, i.clone())))
-                    })
-                    .unwrap_or(true)
-            })
-            .collect();
+        let ready = ready(engine, nodes, done);
         if ready.is_empty() {
             return Ok(());
         }
@@ -153,60 +143,9 @@ pub(super) fn waves(
                 .map(|j| format!("{}/{}", engine.pipelines[j.node.p].config.name, j.node.name))
                 .collect(),
         );
-        type Outcome = Result<(String, StageSummary, String), EngineError>;
-        let results: Vec<Mutex<Option<Outcome>>> = jobs.iter().map(|_| Mutex::new(None)).collect();
-        pool.scope(|s| {
-            for (job, slot) in jobs.iter().zip(&results) {
-                if job.link.is_some() {
-                    continue;
-                }
-                s.spawn(move |_| {
-                    let r = engine.execute(job, pool);
-                    if let Ok(mut made) = engine.made.lock() {
-                        let k = (job.node.name.clone(), job.expected.key.clone());
-                        match &r {
-                            Ok((_, summary, _)) => made.insert(k, Made::Dir(summary.dir.clone())),
-                            Err(_) => made.remove(&k),
-                        };
-                    }
-                    if let Ok(mut slot) = slot.lock() {
-                        *slot = Some(r);
-                    }
-                });
-            }
-        });
-        // Then the stages identical to one just made (or made before): linked, in order.
-        for (job, slot) in jobs.iter().zip(&results) {
-            let Some(link) = &job.link else { continue };
-            let k = (job.node.name.clone(), job.expected.key.clone());
-            let from = match link {
-                Made::Dir(d) => Some(d.clone()),
-                Made::Pending(_) => {
-                    match engine.made.lock().ok().and_then(|m| m.get(&k).cloned()) {
-                        Some(Made::Dir(d)) => Some(d),
-                        _ => None,
-                    }
-                }
-            };
-            let r = match from {
-                Some(d) => engine.link(job, &d),
-                None => Err(EngineError::Io(format!(
-                    "{}: the identical stage it links to failed",
-                    job.node.name
-                ))),
-            };
-            if let Ok(mut slot) = slot.lock() {
-                *slot = Some(r);
-            }
-        }
+        let results = run_wave(engine, &jobs, pool);
         let mut first_error = None;
-        for (job, slot) in jobs.iter().zip(results) {
-            let r = slot.into_inner().ok().flatten().unwrap_or_else(|| {
-                Err(EngineError::Io(format!(
-                    "{}: did not finish",
-                    job.node.name
-                )))
-            });
+        for (job, r) in jobs.iter().zip(results) {
             match r {
                 Ok((pipeline, summary, digest)) => {
                     done.insert((job.node.p, job.node.name.clone()), Done::Digest(digest));
@@ -221,5 +160,91 @@ pub(super) fn waves(
         if let Some(e) = first_error {
             return Err(e);
         }
+    }
+}
+
+/// The stages not yet settled whose inputs all are.
+fn ready<'n>(
+    engine: &Engine,
+    nodes: &'n [Node],
+    done: &BTreeMap<(usize, String), Done>,
+) -> Vec<&'n Node> {
+    nodes
+        .iter()
+        .filter(|n| !done.contains_key(&(n.p, n.name.clone())))
+        .filter(|n| {
+            engine.pipelines[n.p]
+                .stage(&n.name)
+                .map(|s| {
+                    s.inputs()
+                        .iter()
+                        .all(|i| done.contains_key(&(n.p, i.clone())))
+                })
+                .unwrap_or(true)
+        })
+        .collect()
+}
+
+/// Runs one wave's jobs at the same time on `pool`, then links the stages identical to one
+/// just made (or made before), in order. One outcome per job, in the jobs' order.
+fn run_wave(engine: &Engine, jobs: &[Job], pool: &rayon::ThreadPool) -> Vec<Outcome> {
+    let results: Vec<Mutex<Option<Outcome>>> = jobs.iter().map(|_| Mutex::new(None)).collect();
+    pool.scope(|s| {
+        for (job, slot) in jobs.iter().zip(&results) {
+            if job.link.is_some() {
+                continue;
+            }
+            s.spawn(move |_| {
+                let r = engine.execute(job, pool);
+                if let Ok(mut made) = engine.made.lock() {
+                    let k = (job.node.name.clone(), job.expected.key.clone());
+                    match &r {
+                        Ok((_, summary, _)) => made.insert(k, Made::Dir(summary.dir.clone())),
+                        Err(_) => made.remove(&k),
+                    };
+                }
+                if let Ok(mut slot) = slot.lock() {
+                    *slot = Some(r);
+                }
+            });
+        }
+    });
+    for (job, slot) in jobs.iter().zip(&results) {
+        if let Some(link) = &job.link {
+            let r = link_job(engine, job, link);
+            if let Ok(mut slot) = slot.lock() {
+                *slot = Some(r);
+            }
+        }
+    }
+    jobs.iter()
+        .zip(results)
+        .map(|(job, slot)| {
+            slot.into_inner().ok().flatten().unwrap_or_else(|| {
+                Err(EngineError::Io(format!(
+                    "{}: did not finish",
+                    job.node.name
+                )))
+            })
+        })
+        .collect()
+}
+
+/// Links a job's stage to the identical one it names, once that one is made.
+fn link_job(engine: &Engine, job: &Job, link: &Made) -> Outcome {
+    let k = (job.node.name.clone(), job.expected.key.clone());
+    let from = match link {
+        Made::Dir(d) => Some(d.clone()),
+        Made::Pending(_) => match engine.made.lock().ok().and_then(|m| m.get(&k).cloned()) {
+            Some(Made::Dir(d)) => Some(d),
+            _ => None,
+        },
+    };
+    match from {
+        Some(d) => engine.link(job, &d),
+        None => Err(EngineError::Io(format!(
+            "{}: the identical stage it links to failed",
+            job.node.name
+        ))),
     }
 }

@@ -9,7 +9,7 @@
 //! file's, and whose recorded outputs are present and unchanged, is up to date.
 
 use super::hash::HashCache;
-use super::lock::{LockEntry, Outputs};
+use super::lock::{LockEntry, OutputRecord};
 use crate::pipeline::Pipeline;
 use serde_json::Value;
 use std::collections::BTreeMap;
@@ -30,7 +30,7 @@ pub(crate) struct Expected {
 
 impl Expected {
     /// The lock entry recording a stage made from this with `outputs`.
-    pub(crate) fn entry(&self, outputs: Outputs) -> LockEntry {
+    pub(crate) fn entry(&self, outputs: OutputRecord) -> LockEntry {
         LockEntry {
             kind: self.kind.clone(),
             key: self.key.clone(),
@@ -142,7 +142,7 @@ fn diff(old: &Value, new: &Value, path: &str, out: &mut Vec<String>) {
 
 /// Checks that the recorded outputs are all present with the recorded content; the reason
 /// otherwise.
-pub(crate) fn verify(outputs: &Outputs, root: &Path, cache: &HashCache) -> Result<(), String> {
+pub(crate) fn verify(outputs: &OutputRecord, root: &Path, cache: &HashCache) -> Result<(), String> {
     let dir = root.join(&outputs.dir);
     if outputs.files.is_empty() {
         return Err(format!("{} records no files", outputs.dir));
@@ -243,7 +243,7 @@ mod tests {
     }
 
     fn entry(e: &Expected) -> LockEntry {
-        e.entry(Outputs {
+        e.entry(OutputRecord {
             dir: "d".into(),
             files: BTreeMap::new(),
         })

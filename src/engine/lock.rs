@@ -31,13 +31,15 @@ pub struct LockEntry {
     pub params: serde_json::Value,
     /// Digest of each input stage's outputs it was made from.
     pub inputs: BTreeMap<String, String>,
-    pub outputs: Outputs,
+    pub outputs: OutputRecord,
 }
 
-/// A stage's files: the folder (relative to the output root) and each file in it.
+/// The record of a stage's files as the lock file keeps it: the folder (relative to the output
+/// root) and each file in it with its size and hash. (Not `store::Outputs`, which says where
+/// outputs go; this says what a made stage's folder held.)
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct Outputs {
+pub struct OutputRecord {
     pub dir: String,
     pub files: BTreeMap<String, FileRecord>,
 }
@@ -67,7 +69,7 @@ pub fn lock_path_for(pipeline_file: &Path) -> PathBuf {
     pipeline_file.with_file_name(format!("{stem}.lock.yaml"))
 }
 
-impl Outputs {
+impl OutputRecord {
     /// One digest of all the files (names and contents): what a consumer's key includes.
     pub(crate) fn digest(&self) -> String {
         let mut h = blake3::Hasher::new();

@@ -9,9 +9,9 @@
 
 use super::hash::HashCache;
 use super::key;
-use super::lock::{FileRecord, LockFile, Outputs};
+use super::lock::{FileRecord, LockFile, OutputRecord};
 use super::{runlock, EngineError};
-use crate::pipeline::Pipeline;
+use crate::pipeline::{Pipeline, StageKind};
 use crate::store::{self, Manifest, Shard};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -56,25 +56,13 @@ pub fn merge(pipelines: &[Pipeline], opts: &MergeOptions) -> Result<Vec<Merged>,
     let cache = HashCache::open(&opts.root);
     let mut merged = Vec::new();
     for p in pipelines {
-        // Per stage: the digest of each shard's outputs (for its consumers' keys) and of the
-        // merged outputs.
-        let mut shard_digests: BTreeMap<String, Vec<String>> = BTreeMap::new();
-        let mut merged_digests: BTreeMap<String, String> = BTreeMap::new();
+        let mut digests = Digests::default();
         for name in &p.order {
             let Some(stage) = p.stage(name) else { continue };
             if !stage.kind().shards() {
                 continue;
             }
-            let m = merge_stage(
-                p,
-                name,
-                opts,
-                &cache,
-                &mut lock,
-                &mut shard_digests,
-                &mut merged_digests,
-            )?;
-            merged.push(m);
+            merged.push(merge_stage(p, name, opts, &cache, &mut lock, &mut digests)?);
         }
     }
     lock.write(&opts.lock_path)?;
@@ -89,34 +77,130 @@ fn rel(root: &Path, dir: &Path) -> String {
         .into_owned()
 }
 
-#[allow(clippy::too_many_arguments)]
+/// Per stage merged so far: the digest of each shard's outputs (for its consumers' shard keys)
+/// and of the merged outputs (for its consumers' merged keys).
+#[derive(Default)]
+struct Digests {
+    shards: BTreeMap<String, Vec<String>>,
+    merged: BTreeMap<String, String>,
+}
+
+/// Checks the shards of one stage and records the merged stage (manifest and lock entry).
 fn merge_stage(
     p: &Pipeline,
     name: &str,
     opts: &MergeOptions,
     cache: &HashCache,
     lock: &mut LockFile,
-    shard_digests: &mut BTreeMap<String, Vec<String>>,
-    merged_digests: &mut BTreeMap<String, String>,
+    digests: &mut Digests,
 ) -> Result<Merged, EngineError> {
     let stage = p
         .stage(name)
         .ok_or_else(|| err(format!("{name}: no such stage")))?;
     let stage_dir = store::Outputs::new(&opts.root, &p.config.name).stage(name);
-    // Merging writes the stage folder's manifest: over an unsharded run's outputs it would
-    // disown their files.
-    let unsharded = match Manifest::read(&stage_dir) {
+    let found = shard_folders(name, &stage_dir)?;
+    let count = shard_count(name, &stage_dir, &found, opts.shards)?;
+    let episodes = p.episodes_of(name);
+    let mut files = BTreeMap::new();
+    let mut shard_digests = Vec::new();
+    let mut totals = Totals::default();
+    for (k, (dir, m)) in &found {
+        let shard = Shard { index: *k, count };
+        if m.shard != Some(shard.info(episodes)) {
+            return Err(err(format!(
+                "{name}: shard {k} holds {:?}, expected episodes {:?} of a run in {count} shards",
+                m.shard,
+                shard.episodes(episodes)
+            )));
+        }
+        let inputs = input_digests(stage.inputs(), |i| {
+            digests.shards.get(i).and_then(|d| d.get(*k as usize))
+        });
+        if m.key.as_deref() != Some(key::expected(p, name, inputs).key.as_str()) {
+            return Err(err(format!(
+                "{name}: shard {k} was made from other settings or inputs than this pipeline's \
+                 (rerun it with the same file, -S settings and fovea version)"
+            )));
+        }
+        let outputs = OutputRecord {
+            dir: rel(&opts.root, dir),
+            files: recorded_files(m),
+        };
+        key::verify(&outputs, &opts.root, cache)
+            .map_err(|why| err(format!("{name}: shard {k}: {why}")))?;
+        for (file, f) in &outputs.files {
+            files.insert(format!("shard={k}/{file}"), f.clone());
+        }
+        shard_digests.push(outputs.digest());
+        totals.add(m);
+    }
+    digests.shards.insert(name.to_string(), shard_digests);
+    let inputs = input_digests(stage.inputs(), |i| digests.merged.get(i));
+    let expected = key::expected(p, name, inputs);
+    let outputs = OutputRecord {
+        dir: rel(&opts.root, &stage_dir),
+        files,
+    };
+    digests.merged.insert(name.to_string(), outputs.digest());
+    merged_manifest(p, name, stage.kind(), &outputs, &totals, &expected.key)
+        .write(&stage_dir)
+        .map_err(|e| err(format!("{name}: {e}")))?;
+    lock.set(&p.config.name, name, expected.entry(outputs));
+    Ok(Merged {
+        pipeline: p.config.name.clone(),
+        stage: name.to_string(),
+        shards: count,
+        rows: totals.rows,
+    })
+}
+
+/// Each input's digest as `digest` finds it (empty when it has none).
+fn input_digests<'a>(
+    inputs: &[String],
+    digest: impl Fn(&str) -> Option<&'a String>,
+) -> BTreeMap<String, String> {
+    inputs
+        .iter()
+        .map(|i| (i.clone(), digest(i).cloned().unwrap_or_default()))
+        .collect()
+}
+
+/// The files a manifest lists, with their recorded sizes and hashes.
+fn recorded_files(m: &Manifest) -> BTreeMap<String, FileRecord> {
+    m.files
+        .iter()
+        .map(|(file, bytes)| {
+            let blake3 = m.hashes.get(file).cloned().unwrap_or_default();
+            (
+                file.clone(),
+                FileRecord {
+                    bytes: *bytes,
+                    blake3,
+                },
+            )
+        })
+        .collect()
+}
+
+/// The `shard=K` folders of a stage folder, by index, each with its manifest. Refuses a folder
+/// that holds an unsharded run's outputs: merging writes the stage folder's manifest, which
+/// would disown their files.
+fn shard_folders(
+    name: &str,
+    stage_dir: &Path,
+) -> Result<BTreeMap<u32, (PathBuf, Manifest)>, EngineError> {
+    let mut loose: Vec<String> = match Manifest::read(stage_dir) {
         Ok(m) => m
             .files
             .iter()
             .find(|(f, _)| !f.starts_with("shard="))
-            .map(|(f, _)| f.clone()),
-        Err(_) => None,
+            .map(|(f, _)| f.clone())
+            .into_iter()
+            .collect(),
+        Err(_) => Vec::new(),
     };
-    // The shard folders present, by index.
-    let mut found: BTreeMap<u32, (PathBuf, Manifest)> = BTreeMap::new();
-    let mut loose = unsharded.into_iter().collect::<Vec<_>>();
-    if let Ok(entries) = std::fs::read_dir(&stage_dir) {
+    let mut found = BTreeMap::new();
+    if let Ok(entries) = std::fs::read_dir(stage_dir) {
         for e in entries.flatten() {
             let n = e.file_name().to_string_lossy().into_owned();
             let Some(k) = n.strip_prefix("shard=").and_then(|k| k.parse::<u32>().ok()) else {
@@ -142,7 +226,18 @@ fn merge_stage(
             loose.join(", ")
         )));
     }
-    let count = match (opts.shards, found.iter().next()) {
+    Ok(found)
+}
+
+/// The shard count: `expected` (`--shards`) or as the first shard records it; every shard
+/// `0..count` must be there, and none beyond.
+fn shard_count(
+    name: &str,
+    stage_dir: &Path,
+    found: &BTreeMap<u32, (PathBuf, Manifest)>,
+    expected: Option<u32>,
+) -> Result<u32, EngineError> {
+    let count = match (expected, found.iter().next()) {
         (_, None) => {
             return Err(err(format!(
                 "{name}: no shards in {} (run fovea run --shard K/N first)",
@@ -175,90 +270,38 @@ fn merge_stage(
             "{name}: shard {extra} does not belong to a run in {count} shards"
         )));
     }
-    let episodes = p.episodes_of(name);
-    let mut files = BTreeMap::new();
-    let mut digests = Vec::new();
-    let mut rows = 0u64;
-    let mut wall_s = 0.0;
-    let mut peak = None;
-    for (k, (dir, m)) in &found {
-        let shard = Shard { index: *k, count };
-        if m.shard != Some(shard.info(episodes)) {
-            return Err(err(format!(
-                "{name}: shard {k} holds {:?}, expected episodes {:?} of a run in {count} shards",
-                m.shard,
-                shard.episodes(episodes)
-            )));
-        }
-        let inputs: BTreeMap<String, String> = stage
-            .inputs()
-            .iter()
-            .map(|i| {
-                let d = shard_digests
-                    .get(i)
-                    .and_then(|d| d.get(*k as usize))
-                    .cloned()
-                    .unwrap_or_default();
-                (i.clone(), d)
-            })
-            .collect();
-        let expected = key::expected(p, name, inputs);
-        if m.key.as_deref() != Some(expected.key.as_str()) {
-            return Err(err(format!(
-                "{name}: shard {k} was made from other settings or inputs than this pipeline's \
-                 (rerun it with the same file, -S settings and fovea version)"
-            )));
-        }
-        let mut shard_files = BTreeMap::new();
-        for (file, bytes) in &m.files {
-            let blake3 = m.hashes.get(file).cloned().unwrap_or_default();
-            shard_files.insert(
-                file.clone(),
-                FileRecord {
-                    bytes: *bytes,
-                    blake3: blake3.clone(),
-                },
-            );
-            files.insert(
-                format!("shard={k}/{file}"),
-                FileRecord {
-                    bytes: *bytes,
-                    blake3,
-                },
-            );
-        }
-        let outputs = Outputs {
-            dir: rel(&opts.root, dir),
-            files: shard_files,
-        };
-        key::verify(&outputs, &opts.root, cache)
-            .map_err(|why| err(format!("{name}: shard {k}: {why}")))?;
-        digests.push(outputs.digest());
-        rows += m.rows;
-        wall_s += m.wall_s;
-        peak = peak.max(m.peak_rss_bytes);
+    Ok(count)
+}
+
+/// What the shards' manifests add up to.
+#[derive(Default)]
+struct Totals {
+    rows: u64,
+    wall_s: f64,
+    peak_rss_bytes: Option<u64>,
+}
+
+impl Totals {
+    fn add(&mut self, m: &Manifest) {
+        self.rows += m.rows;
+        self.wall_s += m.wall_s;
+        self.peak_rss_bytes = self.peak_rss_bytes.max(m.peak_rss_bytes);
     }
-    shard_digests.insert(name.to_string(), digests);
-    let inputs: BTreeMap<String, String> = stage
-        .inputs()
-        .iter()
-        .map(|i| {
-            (
-                i.clone(),
-                merged_digests.get(i).cloned().unwrap_or_default(),
-            )
-        })
-        .collect();
-    let expected = key::expected(p, name, inputs);
-    let outputs = Outputs {
-        dir: rel(&opts.root, &stage_dir),
-        files,
-    };
-    merged_digests.insert(name.to_string(), outputs.digest());
-    let manifest = Manifest {
+}
+
+/// The merged stage folder's manifest: every shard's files as `shard=K/<file>`.
+fn merged_manifest(
+    p: &Pipeline,
+    name: &str,
+    kind: StageKind,
+    outputs: &OutputRecord,
+    totals: &Totals,
+    key: &str,
+) -> Manifest {
+    Manifest {
         pipeline: p.config.name.clone(),
         stage: name.to_string(),
-        kind: stage.kind(),
+        kind,
         config_hash: p.config_hash(),
         stage_hash: p.stage_hash(name),
         fovea_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -267,30 +310,20 @@ fn merge_stage(
             .iter()
             .map(|(n, f)| (n.clone(), f.bytes))
             .collect(),
-        rows,
-        wall_s,
-        key: Some(expected.key.clone()),
+        rows: totals.rows,
+        wall_s: totals.wall_s,
+        key: Some(key.to_string()),
         hashes: outputs
             .files
             .iter()
             .map(|(n, f)| (n.clone(), f.blake3.clone()))
             .collect(),
-        peak_rss_bytes: peak,
+        peak_rss_bytes: totals.peak_rss_bytes,
         shard: None,
         linked_from: None,
         precision: None,
         lost_marker_penalty_mm: None,
         model_after_episodes: None,
         model_val_accuracy: None,
-    };
-    manifest
-        .write(&stage_dir)
-        .map_err(|e| err(format!("{name}: {e}")))?;
-    lock.set(&p.config.name, name, expected.entry(outputs));
-    Ok(Merged {
-        pipeline: p.config.name.clone(),
-        stage: name.to_string(),
-        shards: count,
-        rows,
-    })
+    }
 }

@@ -36,7 +36,7 @@ use crate::stage::{StageContext, StageError, StageSummary};
 use crate::store::{self, Manifest, Shard};
 use hash::HashCache;
 use key::Expected;
-use lock::{FileRecord, LockEntry, LockError, LockFile, Outputs};
+use lock::{FileRecord, LockEntry, LockError, LockFile, OutputRecord};
 use runlock::RunLockError;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};

@@ -37,7 +37,7 @@ impl Engine<'_> {
     }
 
     /// The outputs a finished stage folder's manifest lists, if every file is there unchanged.
-    pub(super) fn manifest_outputs(&self, dir: &Path) -> Option<(Manifest, Outputs)> {
+    pub(super) fn manifest_outputs(&self, dir: &Path) -> Option<(Manifest, OutputRecord)> {
         let m = Manifest::read(dir).ok()?;
         let mut files = BTreeMap::new();
         for (name, bytes) in &m.files {
@@ -50,7 +50,7 @@ impl Engine<'_> {
                 },
             );
         }
-        let outputs = Outputs {
+        let outputs = OutputRecord {
             dir: self.rel(dir),
             files,
         };
@@ -58,14 +58,27 @@ impl Engine<'_> {
         Some((m, outputs))
     }
 
+    /// Whether `--force` names this stage (or every stage).
+    fn forced(&self, stage: &str) -> bool {
+        match &self.opts.force {
+            Force::All => true,
+            Force::Stage(s) => s == stage,
+            Force::None => false,
+        }
+    }
+
     /// Whether the stage's outputs are what `expected` asks for: Ok with the entry to record
-    /// (and whether it was recovered from a manifest), or the reason it is stale.
+    /// (and whether it was recovered from a manifest), or the reason it is stale. Without a
+    /// lock file (outside a shard) nothing is cached: every stage runs.
     pub(super) fn current(
         &self,
         p: &Pipeline,
         stage: &str,
         expected: &Expected,
     ) -> Result<(LockEntry, bool), String> {
+        if self.opts.lock_path.is_none() && self.opts.shard.is_none() {
+            return Err("runs every stage (no lock file)".into());
+        }
         let recorded = if self.opts.shard.is_some() {
             None
         } else {
@@ -136,7 +149,7 @@ impl Engine<'_> {
                         None => return Done::Missing,
                     }
                 }
-                let outputs = Outputs {
+                let outputs = OutputRecord {
                     dir: self.rel(&dir),
                     files,
                 };
@@ -171,6 +184,20 @@ impl Engine<'_> {
         Ok(())
     }
 
+    /// Records (and, verbose, prints) the decision for one stage.
+    fn say(&self, p: &Pipeline, stage: &str, action: Action, report: &mut RunReport) {
+        let d = Decision {
+            pipeline: p.config.name.clone(),
+            stage: stage.to_string(),
+            action,
+            qualified: self.qualified(),
+        };
+        if self.opts.verbose {
+            println!("{d}");
+        }
+        report.decisions.push(d);
+    }
+
     /// Decides one stage: Ok(None) when settled without running, Ok(Some(job)) to run it.
     pub(super) fn decide(
         &self,
@@ -183,75 +210,32 @@ impl Engine<'_> {
         let Some(stage) = p.stage(name) else {
             return Ok(None);
         };
-        let mut say = |action: Action| {
-            let d = Decision {
-                pipeline: p.config.name.clone(),
-                stage: name.clone(),
-                action,
-                qualified: self.qualified(),
-            };
-            if self.opts.verbose {
-                println!("{d}");
-            }
-            report.decisions.push(d);
-        };
         let key_of = (node.p, name.clone());
         if self.opts.shard.is_some() && !stage.kind().shards() {
-            say(Action::Skipped(
-                "does not shard: run it after fovea merge".into(),
-            ));
+            let why = "does not shard: run it after fovea merge".into();
+            self.say(p, name, Action::Skipped(why), report);
             done.insert(key_of, Done::Missing);
             return Ok(None);
         }
         let selected = self.selected[node.p].contains(name);
-        let mut inputs = BTreeMap::new();
-        for i in stage.inputs() {
-            match done.get(&(node.p, i.clone())) {
-                Some(Done::Digest(d)) => {
-                    inputs.insert(i.clone(), d.clone());
-                }
-                Some(Done::Stale) => {
-                    say(Action::Run(format!("input {i} is stale")));
-                    done.insert(key_of, Done::Stale);
-                    return Ok(None);
-                }
-                _ if !selected => {
-                    say(Action::NotSelected);
-                    done.insert(key_of, Done::Missing);
-                    return Ok(None);
-                }
-                _ if self.dry => {
-                    say(Action::Run(format!("input {i} has no outputs")));
-                    done.insert(key_of, Done::Stale);
-                    return Ok(None);
-                }
-                _ => {
-                    return Err(EngineError::MissingInput {
-                        stage: name.clone(),
-                        input: i.clone(),
-                    })
-                }
+        let inputs = match self.inputs_of(node, stage.inputs(), selected, done)? {
+            Inputs::Ready(inputs) => inputs,
+            Inputs::Settled(action, state) => {
+                self.say(p, name, action, report);
+                done.insert(key_of, state);
+                return Ok(None);
             }
-        }
+        };
         if !selected {
-            say(Action::NotSelected);
+            self.say(p, name, Action::NotSelected, report);
             done.insert(key_of, self.existing_digest(p, name));
             return Ok(None);
         }
         let expected = key::expected(p, name, inputs);
-        let forced = match &self.opts.force {
-            Force::All => true,
-            Force::Stage(s) => s == name,
-            Force::None => false,
-        };
-        let current = if self.opts.lock_path.is_some() || self.opts.shard.is_some() {
-            self.current(p, name, &expected)
-        } else {
-            Err("runs every stage (no lock file)".into())
-        };
-        match current {
+        let forced = self.forced(name);
+        let why = match self.current(p, name, &expected) {
             Ok((entry, recovered)) if !forced => {
-                say(Action::UpToDate);
+                self.say(p, name, Action::UpToDate, report);
                 done.insert(key_of, Done::Digest(entry.outputs.digest()));
                 if let Ok(mut made) = self.made.lock() {
                     made.entry((name.clone(), expected.key.clone()))
@@ -260,48 +244,103 @@ impl Engine<'_> {
                 if recovered {
                     self.record(p, name, entry)?;
                 }
-                Ok(None)
+                return Ok(None);
             }
-            other => {
-                let mut why = match other {
-                    _ if forced => "forced".to_string(),
-                    Err(why) => why,
-                    Ok(_) => "forced".to_string(),
+            Err(why) if !forced => why,
+            _ => "forced".to_string(),
+        };
+        let linkable = !self.dry && !forced && self.opts.shard.is_none() && stage.kind().linkable();
+        let (why, link) = if linkable {
+            self.link_or_claim(p, name, &expected, why)
+        } else {
+            (why, None)
+        };
+        self.say(p, name, Action::Run(why), report);
+        if self.dry {
+            done.insert(key_of, Done::Stale);
+            return Ok(None);
+        }
+        Ok(Some(Job {
+            node: node.clone(),
+            expected,
+            forced,
+            link,
+        }))
+    }
+
+    /// The digests of a stage's inputs, or how the stage is settled without them: stale after a
+    /// stale input, not selected, or (status) without outputs to read. An input a selected stage
+    /// needs that has no outputs is an error.
+    fn inputs_of(
+        &self,
+        node: &Node,
+        inputs: &[String],
+        selected: bool,
+        done: &BTreeMap<(usize, String), Done>,
+    ) -> Result<Inputs, EngineError> {
+        let mut digests = BTreeMap::new();
+        for i in inputs {
+            match done.get(&(node.p, i.clone())) {
+                Some(Done::Digest(d)) => {
+                    digests.insert(i.clone(), d.clone());
+                }
+                Some(Done::Stale) => {
+                    let why = format!("input {i} is stale");
+                    return Ok(Inputs::Settled(Action::Run(why), Done::Stale));
+                }
+                _ if !selected => return Ok(Inputs::Settled(Action::NotSelected, Done::Missing)),
+                _ if self.dry => {
+                    let why = format!("input {i} has no outputs");
+                    return Ok(Inputs::Settled(Action::Run(why), Done::Stale));
+                }
+                _ => {
+                    return Err(EngineError::MissingInput {
+                        stage: node.name.clone(),
+                        input: i.clone(),
+                    })
+                }
+            }
+        }
+        Ok(Inputs::Ready(digests))
+    }
+
+    /// In a sweep, a stage identical (same name and key) to one made or being made in this
+    /// call is linked to it (`why` says so); otherwise this stage claims the key, so that later
+    /// identical stages link to it.
+    fn link_or_claim(
+        &self,
+        p: &Pipeline,
+        name: &str,
+        expected: &Expected,
+        why: String,
+    ) -> (String, Option<Made>) {
+        let Ok(mut made) = self.made.lock() else {
+            return (why, None);
+        };
+        let key = (name.to_string(), expected.key.clone());
+        match made.get(&key) {
+            Some(m) => {
+                let from = match m {
+                    Made::Dir(d) => self.rel(d),
+                    Made::Pending(l) => l.clone(),
                 };
-                let mut link = None;
-                if !self.dry && !forced && self.opts.shard.is_none() && stage.kind().linkable() {
-                    if let Ok(mut made) = self.made.lock() {
-                        let label = format!("{}/{name}", p.config.name);
-                        match made.get(&(name.clone(), expected.key.clone())) {
-                            Some(m) => {
-                                let from = match m {
-                                    Made::Dir(d) => self.rel(d),
-                                    Made::Pending(l) => l.clone(),
-                                };
-                                why = format!("{why}; identical to {from}: linked");
-                                link = Some(m.clone());
-                            }
-                            None => {
-                                made.insert(
-                                    (name.clone(), expected.key.clone()),
-                                    Made::Pending(label),
-                                );
-                            }
-                        }
-                    }
-                }
-                say(Action::Run(why));
-                if self.dry {
-                    done.insert(key_of, Done::Stale);
-                    return Ok(None);
-                }
-                Ok(Some(Job {
-                    node: node.clone(),
-                    expected,
-                    forced,
-                    link,
-                }))
+                (
+                    format!("{why}; identical to {from}: linked"),
+                    Some(m.clone()),
+                )
+            }
+            None => {
+                made.insert(key, Made::Pending(format!("{}/{name}", p.config.name)));
+                (why, None)
             }
         }
     }
+}
+
+/// A stage's inputs as [`Engine::decide`] finds them.
+enum Inputs {
+    /// Every input has outputs, with these digests.
+    Ready(BTreeMap<String, String>),
+    /// The stage is settled without running: this decision, this state.
+    Settled(Action, Done),
 }

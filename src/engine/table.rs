@@ -3,7 +3,7 @@
 //!
 //! A stage's figures are read from the summary files it wrote, whatever its kind:
 //! `metrics.json` (its top-level numbers, and an evaluate stage's headline figures of each
-//! policy, [`HEADLINE`]), `eval.csv` and `metrics.csv` (for each combination of the text
+//! policy, [`HEADLINE`]) and a train stage's `eval.csv` (for each combination of the text
 //! columns, such as `split`, the last row's numbers, `episode` and `step` left out). Nothing is
 //! computed here: every number is one a stage wrote.
 
@@ -13,10 +13,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 /// Files of a stage folder that hold its figures.
-const SUMMARY_FILES: [&str; 3] = ["metrics.json", "eval.csv", "metrics.csv"];
+const SUMMARY_FILES: [&str; 2] = ["metrics.json", "eval.csv"];
 
 /// Columns that count rows rather than measure anything.
-const INDEX_COLUMNS: [&str; 3] = ["episode", "step", "round"];
+const INDEX_COLUMNS: [&str; 2] = ["episode", "step"];
 
 /// An evaluate stage's figures per policy that a sweep is usually run to compare: column
 /// `<stage>.<policy>.<name>` is `policies.<policy>.<path>` of its `metrics.json` (or, for the
