@@ -118,6 +118,9 @@ struct PublishArgs {
     out: PathBuf,
     #[arg(long, default_value = "docs/results")]
     dest: PathBuf,
+    /// If a run of this pipeline is going on, wait for it instead of refusing.
+    #[arg(long)]
+    wait: bool,
 }
 
 /// `-S PATH=VALUE` overrides.
@@ -392,9 +395,15 @@ fn inspect(path: &Path) -> CliResult {
 
 fn publish(args: PublishArgs) -> CliResult {
     let pipeline = fovea::pipeline::load(&args.file)?;
-    let page = args.dest.with_extension("md");
-    let dir = fovea::report::publish::publish(&pipeline, &args.out, &args.dest, &page)?;
-    println!("published {} and {}", dir.display(), page.display());
+    let opts = fovea::engine::publish::PublishOptions {
+        root: args.out,
+        lock_path: fovea::engine::lock::lock_path_for(&args.file),
+        page: args.dest.with_extension("md"),
+        dest: args.dest,
+        wait: args.wait,
+    };
+    let dir = fovea::engine::publish::publish(&pipeline, &opts)?;
+    println!("published {} and {}", dir.display(), opts.page.display());
     Ok(())
 }
 

@@ -140,8 +140,8 @@ fn diff(old: &Value, new: &Value, path: &str, out: &mut Vec<String>) {
     }
 }
 
-/// Checks that the recorded outputs are all present with the recorded content; the reason
-/// otherwise.
+/// Checks that the recorded outputs are all present with the recorded content, and that the
+/// folder holds nothing else; the reason otherwise.
 pub(crate) fn verify(outputs: &OutputRecord, root: &Path, cache: &HashCache) -> Result<(), String> {
     let dir = root.join(&outputs.dir);
     if outputs.files.is_empty() {
@@ -157,12 +157,20 @@ pub(crate) fn verify(outputs: &OutputRecord, root: &Path, cache: &HashCache) -> 
             Some(_) => {}
         }
     }
-    // Readers read only the shards the manifest lists (`store::split_files`); one it does not
-    // list is output changed since it was recorded.
-    let stray = crate::store::unlisted_shards(&dir, outputs.files.keys().map(String::as_str));
-    if let Some(s) = stray.first() {
+    // Readers read only the files the manifest lists (`store::split_files`); any other file in
+    // the folder (a copied-in split, a `--shard` run after the merge) is output changed since
+    // it was recorded.
+    let listed: Vec<&str> = outputs.files.keys().map(String::as_str).collect();
+    let unlisted = crate::store::unlisted_files(&dir, &listed)
+        .map_err(|e| format!("{} cannot be listed: {e}", outputs.dir))?;
+    if let Some(f) = unlisted.first() {
+        let hint = if f.starts_with("shard=") {
+            " (a --shard run after the merge?)"
+        } else {
+            ""
+        };
         return Err(format!(
-            "{}/{s} is not in its recorded outputs (a --shard run after the merge?)",
+            "{}/{f} is not in its recorded outputs{hint}",
             outputs.dir
         ));
     }

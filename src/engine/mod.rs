@@ -12,6 +12,8 @@
 //!   oversubscribed); a stage reads only finished inputs, so results do not depend on timing.
 //! - **Shards** ([`crate::store::Shard`], [`merge`]): `--shard K/N` makes a slice of the
 //!   dataset stages.
+//! - **Publishing** ([`publish`]): a run's results copied out only when they are current, under
+//!   the run lock.
 //! - **Safety** ([`runlock`]): one run per pipeline at a time. Outputs are swapped in whole
 //!   (`crate::store`), the lock file is rewritten atomically after each stage, and a stage
 //!   folder whose manifest carries the expected key counts as finished even if a kill came
@@ -21,6 +23,7 @@ pub(crate) mod hash;
 pub(crate) mod key;
 pub mod lock;
 pub mod merge;
+pub mod publish;
 pub mod runlock;
 pub mod table;
 
@@ -168,6 +171,10 @@ pub enum EngineError {
     MissingInput { stage: String, input: String },
     #[error("merge: {0}")]
     Merge(String),
+    #[error("publish: {0}; nothing was published")]
+    Unpublishable(String),
+    #[error(transparent)]
+    Report(#[from] crate::report::ReportError),
     #[error("{0}")]
     Io(String),
 }

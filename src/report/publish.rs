@@ -2,14 +2,15 @@
 //! (`<dest>/<pipeline>/`: `metrics.json`, `predictions.parquet`, `report.md` and its figures),
 //! and the one results table over every published run (`<dest>.md`, e.g. `docs/results.md`).
 //! The page is written from the copied `metrics.json` files alone, so it always says what the
-//! files beside it say; nothing in it is typed by hand.
+//! files beside it say; nothing in it is typed by hand. A publication's `notes.md` is the one
+//! file written by hand, and a new publication keeps it.
 
 use super::figures::evaluation::PAPER;
 use super::metrics::show;
 use super::{ReportError, MARKDOWN, METRICS, PREDICTIONS};
 use crate::dataset::atomic::write_file;
 use crate::pipeline::{Pipeline, StageKind};
-use crate::store::Outputs;
+use crate::store::{Manifest, Outputs};
 use serde_json::Value as Json;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -24,9 +25,20 @@ const KIND_ORDER: [&str; 6] = [
     "oracle",
 ];
 
+/// The file a publication keeps from the folder it replaces: notes written there by hand.
+const NOTES: &str = "notes.md";
+
 /// Copies the results of `pipeline`'s report stage (outputs under `root`) into
-/// `dest/<pipeline>/`, replacing an earlier publication of the same pipeline, then rewrites the
-/// results page `page` from every `dest/*/metrics.json`. Returns the folder written.
+/// `dest/<pipeline>/`, replacing an earlier publication of the same pipeline (its `notes.md`,
+/// written by hand, is kept), then rewrites the results page `page` from every
+/// `dest/*/metrics.json`. Returns the folder written.
+///
+/// Every file published is one its stage's manifest lists, with the recorded hash (checked on
+/// the bytes copied), and all come from one run: the report's `metrics.json` is the evaluate
+/// stage's (same hash), and `predictions.parquet` is listed by that same evaluate manifest,
+/// whose stage hash `metrics.json` names. Whether that run is the pipeline's current one, and
+/// keeping other runs out while copying, is the caller's (`engine::publish`). The folder is
+/// built beside the old one and swapped in, so a failure leaves the old publication.
 pub fn publish(
     pipeline: &Pipeline,
     root: &Path,
@@ -35,6 +47,63 @@ pub fn publish(
 ) -> Result<PathBuf, ReportError> {
     let name = &pipeline.config.name;
     let outputs = Outputs::new(root, name);
+    let files = published_files(pipeline, &outputs)?;
+    let target = dest.join(name);
+    let partial = dest.join(format!(".{name}.partial"));
+    let old = dest.join(format!(".{name}.old"));
+    recover_swap(&target, &old)?;
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(|e| ReportError::io(&partial, e))?;
+    }
+    std::fs::create_dir_all(partial.join("figures")).map_err(|e| ReportError::io(&partial, e))?;
+    for f in &files {
+        let bytes = f.read()?;
+        write_file(&partial.join(&f.name), &bytes)?;
+    }
+    let run = serde_json::to_string_pretty(&run_facts(pipeline, &outputs)).map_err(|e| {
+        ReportError::Input {
+            path: partial.join(RUN),
+            message: e.to_string(),
+        }
+    })?;
+    write_file(&partial.join(RUN), run.as_bytes())?;
+    let notes = target.join(NOTES);
+    if notes.is_file() {
+        let bytes = std::fs::read(&notes).map_err(|e| ReportError::io(&notes, e))?;
+        write_file(&partial.join(NOTES), &bytes)?;
+    }
+    swap_in(&partial, &target, &old)?;
+    write_page(dest, page, pipeline.source.parent())?;
+    Ok(target)
+}
+
+/// One file to publish: where it is, its name in the publication, and the BLAKE3 its stage's
+/// manifest recorded.
+struct Source {
+    path: PathBuf,
+    name: String,
+    blake3: String,
+}
+
+impl Source {
+    /// The file's bytes, refused unless they are the ones its manifest recorded.
+    fn read(&self) -> Result<Vec<u8>, ReportError> {
+        let bytes = std::fs::read(&self.path).map_err(|e| ReportError::io(&self.path, e))?;
+        if blake3::hash(&bytes).to_hex().as_str() != self.blake3 {
+            return Err(ReportError::Input {
+                path: self.path.clone(),
+                message: "changed since its stage recorded it: run the pipeline again".into(),
+            });
+        }
+        Ok(bytes)
+    }
+}
+
+/// The files of one run to publish (`report.md`, `metrics.json`, the figures, the evaluate
+/// stage's `predictions.parquet`), each as its stage's manifest lists it; refused unless they
+/// all come from one evaluate run (see [`publish`]).
+fn published_files(pipeline: &Pipeline, outputs: &Outputs) -> Result<Vec<Source>, ReportError> {
+    let name = &pipeline.config.name;
     let report_dir = outputs.report();
     let evaluate = pipeline
         .config
@@ -46,67 +115,97 @@ pub fn publish(
             path: report_dir.clone(),
             message: format!("pipeline {name} has no report stage to publish"),
         })?;
-    let predictions = outputs.stage(&evaluate).join(PREDICTIONS);
-    for needed in [
-        report_dir.join(MARKDOWN),
-        report_dir.join(METRICS),
-        predictions.clone(),
-    ] {
-        if !needed.is_file() {
-            return Err(ReportError::Input {
-                path: needed,
+    let eval_dir = outputs.stage(&evaluate);
+    let report = finished(&report_dir)?;
+    let eval = finished(&eval_dir)?;
+    let listed = |m: &Manifest, dir: &Path, file: &str| -> Result<Source, ReportError> {
+        let blake3 = m
+            .hashes
+            .get(file)
+            .cloned()
+            .ok_or_else(|| ReportError::Input {
+                path: dir.join(file),
                 message: "missing: run the pipeline to its report stage first".into(),
-            });
+            })?;
+        Ok(Source {
+            path: dir.join(file),
+            name: file.to_string(),
+            blake3,
+        })
+    };
+    let metrics = listed(&report, &report_dir, METRICS)?;
+    let mixed = |message: String| {
+        ReportError::Input {
+        path: report_dir.join(METRICS),
+        message: format!("{message}: the report and the evaluate stage are of different runs (run the pipeline to its report stage)"),
+    }
+    };
+    if listed(&eval, &eval_dir, METRICS)?.blake3 != metrics.blake3 {
+        return Err(mixed(format!("not the {evaluate} stage's {METRICS}")));
+    }
+    let metrics_json: Json =
+        serde_json::from_slice(&metrics.read()?).map_err(|e| ReportError::Input {
+            path: metrics.path.clone(),
+            message: format!("not JSON: {e}"),
+        })?;
+    if metrics_json.get("stage_hash").and_then(Json::as_str) != Some(eval.stage_hash.as_str()) {
+        return Err(mixed(format!(
+            "its stage_hash is not the {evaluate} stage's"
+        )));
+    }
+    let mut files = vec![
+        listed(&report, &report_dir, MARKDOWN)?,
+        metrics,
+        listed(&eval, &eval_dir, PREDICTIONS)?,
+    ];
+    for (file, _) in &report.files {
+        let is_figure = file
+            .strip_prefix("figures/")
+            .is_some_and(|f| !f.contains('/'));
+        if is_figure {
+            files.push(listed(&report, &report_dir, file)?);
         }
     }
-    // Build the new folder beside the old one, then swap, so a failure leaves the old one.
-    let target = dest.join(name);
-    let partial = dest.join(format!(".{name}.partial"));
-    let io = |p: &Path| {
-        let p = p.to_path_buf();
-        move |e| ReportError::io(&p, e)
-    };
-    if partial.exists() {
-        std::fs::remove_dir_all(&partial).map_err(io(&partial))?;
-    }
-    std::fs::create_dir_all(partial.join("figures")).map_err(io(&partial))?;
-    let copy = |from: &Path, to: &Path| -> Result<(), ReportError> {
-        let bytes = std::fs::read(from).map_err(io(from))?;
-        write_file(to, &bytes)?;
-        Ok(())
-    };
-    copy(&report_dir.join(MARKDOWN), &partial.join(MARKDOWN))?;
-    copy(&report_dir.join(METRICS), &partial.join(METRICS))?;
-    copy(&predictions, &partial.join(PREDICTIONS))?;
-    write_file(
-        &partial.join(RUN),
-        serde_json::to_string_pretty(&run_facts(pipeline, &outputs))
-            .map_err(|e| ReportError::Input {
-                path: partial.join(RUN),
-                message: e.to_string(),
-            })?
-            .as_bytes(),
-    )?;
-    let figures = report_dir.join("figures");
-    if figures.is_dir() {
-        let mut entries: Vec<PathBuf> = std::fs::read_dir(&figures)
-            .map_err(io(&figures))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file())
-            .collect();
-        entries.sort();
-        for f in entries {
-            if let Some(file) = f.file_name() {
-                copy(&f, &partial.join("figures").join(file))?;
-            }
-        }
+    Ok(files)
+}
+
+/// The manifest of a finished stage folder, or why there is nothing to publish.
+fn finished(dir: &Path) -> Result<Manifest, ReportError> {
+    Manifest::read(dir).map_err(|e| ReportError::Input {
+        path: dir.to_path_buf(),
+        message: format!("not a finished stage ({e}): run the pipeline to its report stage first"),
+    })
+}
+
+/// Puts back a publication that a kill in [`swap_in`] left parked at `old`, or removes a stale
+/// parked one.
+fn recover_swap(target: &Path, old: &Path) -> Result<(), ReportError> {
+    if !old.exists() {
+        return Ok(());
     }
     if target.exists() {
-        std::fs::remove_dir_all(&target).map_err(io(&target))?;
+        std::fs::remove_dir_all(old).map_err(|e| ReportError::io(old, e))
+    } else {
+        std::fs::rename(old, target).map_err(|e| ReportError::io(old, e))
     }
-    std::fs::rename(&partial, &target).map_err(io(&target))?;
-    write_page(dest, page, pipeline.source.parent())?;
-    Ok(target)
+}
+
+/// Moves the finished folder `partial` to `target`: the earlier publication is parked at
+/// `old` (renamed, so `target` is never a half-written folder), then removed.
+fn swap_in(partial: &Path, target: &Path, old: &Path) -> Result<(), ReportError> {
+    let parent = target.parent().unwrap_or(Path::new("."));
+    if target.exists() {
+        std::fs::rename(target, old).map_err(|e| ReportError::io(target, e))?;
+        if let Err(e) = std::fs::rename(partial, target) {
+            // Put the earlier publication back rather than leave none.
+            let _ = std::fs::rename(old, target);
+            return Err(ReportError::io(partial, e));
+        }
+        std::fs::remove_dir_all(old).map_err(|e| ReportError::io(old, e))?;
+    } else {
+        std::fs::rename(partial, target).map_err(|e| ReportError::io(target, e))?;
+    }
+    Ok(crate::dataset::atomic::sync_dir(parent)?)
 }
 
 /// The published folder's file of facts about the run that `metrics.json` does not hold.
@@ -161,6 +260,11 @@ pub(crate) fn write_page(
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(dest)
         .map_err(|e| ReportError::io(dest, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
+        // Not a publication being built or replaced (`.<name>.partial`, `.<name>.old`).
+        .filter(|p| {
+            !p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+        })
         .filter(|p| p.join(METRICS).is_file())
         .collect();
     dirs.sort();

@@ -62,19 +62,22 @@ pub(crate) fn plain_name(name: &str) -> Result<&str, OutputError> {
     }
 }
 
-/// The files that hold `<stage_dir>/<file>` (a split, such as `train.parquet`): that file, or,
-/// for a merged sharded stage, the `shard=K/<file>` files its manifest lists, in shard order
-/// (shards are consecutive episode slices, so rows stay in episode order). Exactly what the
-/// manifest lists: a shard folder it does not list (a stray `--shard` run) is never read, and
-/// the engine treats it as modified output. Empty when the stage has no such file.
+/// The files that hold `<stage_dir>/<file>` (a split, such as `train.parquet`), exactly as the
+/// stage folder's manifest lists them: that file, or, for a merged sharded stage, the
+/// `shard=K/<file>` files, in shard order (shards are consecutive episode slices, so rows stay
+/// in episode order). Nothing the manifest does not list is ever read: a file copied into the
+/// folder, or a shard folder of a stray `--shard` run, is not part of the stage (and the engine
+/// takes the stage to be modified, `unlisted_files`). The files' hashes are the engine's to
+/// check: it verifies every recorded file of a stage before a stage that reads it runs. Empty
+/// when the stage has no such file, or the folder no manifest (not a finished stage).
 pub fn split_files(stage_dir: &Path, file: &str) -> Result<Vec<PathBuf>, OutputError> {
-    let whole = stage_dir.join(plain_name(file)?);
-    if whole.exists() {
-        return Ok(vec![whole]);
-    }
+    let file = plain_name(file)?;
     let Some(m) = manifest_if_any(stage_dir)? else {
         return Ok(Vec::new());
     };
+    if m.files.iter().any(|(name, _)| name == file) {
+        return Ok(vec![stage_dir.join(file)]);
+    }
     let mut shards: Vec<(u32, PathBuf)> = m
         .files
         .iter()
@@ -130,27 +133,41 @@ pub fn dataset_files(dir: &Path) -> Result<Vec<PathBuf>, OutputError> {
     Ok(files.into_iter().map(|(_, n)| dir.join(n)).collect())
 }
 
-/// The `shard=*` folders in `dir` that no file of `listed` (paths relative to `dir`) is in:
-/// a `--shard` run's output added after `fovea merge` recorded the stage.
-pub(crate) fn unlisted_shards<'a>(
-    dir: &Path,
-    listed: impl Iterator<Item = &'a str> + Clone,
-) -> Vec<String> {
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return Vec::new();
-    };
-    let mut out: Vec<String> = entries
-        .flatten()
-        .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n.starts_with("shard="))
-        .filter(|n| {
-            !listed
-                .clone()
-                .any(|f| f.split_once('/').is_some_and(|(d, _)| d == n))
-        })
+/// The files under the stage folder `dir` (sub-folders included, as `/`-separated paths
+/// relative to it) that `listed` does not account for: what fovea did not write there, or wrote
+/// for another run (a `--shard` run's folder added after `fovea merge` recorded the stage).
+/// Besides the listed files a stage folder holds only its manifest, each listed shard folder's
+/// own manifest, and the hidden folders of a shard's swap (partial folders with their lock
+/// files, a parked `.shard=K.old`).
+/// A shard folder nothing in it is listed from is named as the folder (`shard=3`).
+pub(crate) fn unlisted_files(dir: &Path, listed: &[&str]) -> Result<Vec<String>, OutputError> {
+    let shard_dirs: Vec<&str> = listed
+        .iter()
+        .filter_map(|f| f.split_once('/').map(|(d, _)| d))
+        .filter(|d| d.starts_with("shard="))
         .collect();
-    out.sort();
-    out
+    let mut out = Vec::new();
+    for (name, _) in stage_dir::files_under(dir)? {
+        let (top, rest) = name.split_once('/').unwrap_or((name.as_str(), ""));
+        // A shard's folder swap in progress, or the one a kill interrupted (`StageDir`).
+        let partial = top.starts_with('.') && (top.contains(".partial-") || top.ends_with(".old"));
+        let shard_manifest = rest == MANIFEST && shard_dirs.contains(&top);
+        if name == MANIFEST || partial || shard_manifest || listed.contains(&name.as_str()) {
+            continue;
+        }
+        // A whole shard folder nothing lists is named as the folder.
+        let stray_shard =
+            !rest.is_empty() && top.starts_with("shard=") && !shard_dirs.contains(&top);
+        let item = if stray_shard {
+            top.to_string()
+        } else {
+            name.clone()
+        };
+        if out.last() != Some(&item) {
+            out.push(item);
+        }
+    }
+    Ok(out)
 }
 
 /// Every path fovea reads or writes for one pipeline under one output root (`--out`, default the

@@ -30,7 +30,7 @@
 //! a stale old folder is removed. Every run (and [`StageDir::begin_in`]) recovers first, so an
 //! interrupted swap never blocks the next one.
 
-use super::{hash_file, io, plain_name, Manifest, OutputError, MANIFEST};
+use super::{hash_file, io, plain_name, unlisted_files, Manifest, OutputError, MANIFEST};
 use crate::dataset::atomic::{sync_dir, sync_file, unique_tag};
 use std::fs::{File, TryLockError};
 use std::os::unix::fs::OpenOptionsExt;
@@ -413,7 +413,7 @@ impl Drop for StageDir {
 
 /// Every file under `dir` (sub-folders included, e.g. a report's `figures/`), as its path
 /// relative to `dir` with `/` separators and its size in bytes, sorted by path.
-fn files_under(dir: &Path) -> Result<Vec<(String, u64)>, OutputError> {
+pub(super) fn files_under(dir: &Path) -> Result<Vec<(String, u64)>, OutputError> {
     fn walk(dir: &Path, prefix: &str, out: &mut Vec<(String, u64)>) -> Result<(), OutputError> {
         for e in std::fs::read_dir(dir).map_err(io(dir))?.flatten() {
             let name = format!("{prefix}{}", e.file_name().to_string_lossy());
@@ -434,27 +434,17 @@ fn files_under(dir: &Path) -> Result<Vec<(String, u64)>, OutputError> {
 }
 
 /// Refuses a folder unless fovea's manifest accounts for every file in it (and in its
-/// sub-folders).
+/// sub-folders: a merged sharded stage lists `shard=K/<file>`, a report `figures/<file>`).
 fn check_owned(dir: &Path) -> Result<(), OutputError> {
-    // Paths relative to the folder, sub-folders included (a merged sharded stage lists
-    // `shard=K/<file>`, a report `figures/<file>`).
     let listed: Vec<String> = match Manifest::read(dir) {
         Ok(m) => m.files.into_iter().map(|(n, _)| n).collect(),
         Err(_) => Vec::new(),
     };
-    let mut foreign = Vec::new();
-    for (n, _) in files_under(dir)? {
-        let top = n.split('/').next().unwrap_or_default();
-        // Hidden partial folders of shards being written (removed by their next run).
-        let partial = top.starts_with('.') && top.contains(".partial-");
-        if n != MANIFEST && !partial && !listed.contains(&n) {
-            foreign.push(n);
-        }
-    }
+    let listed: Vec<&str> = listed.iter().map(String::as_str).collect();
+    let foreign = unlisted_files(dir, &listed)?;
     if foreign.is_empty() {
         Ok(())
     } else {
-        foreign.sort();
         Err(OutputError::Foreign {
             path: dir.to_path_buf(),
             files: foreign.join(", "),

@@ -44,7 +44,8 @@ const ALLOWED: &[(&str, &[&str])] = &[
         "report",
         &["agent", "dataset", "pipeline", "render", "store"],
     ),
-    // The stages use everything above; the engine runs the stages; benchmarks time pieces.
+    // The stages use everything above; the engine runs the stages (and publishes a run's report);
+    // benchmarks time pieces.
     (
         "stage",
         &[
@@ -65,7 +66,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
     ),
     (
         "engine",
-        &["dataset", "memory", "pipeline", "stage", "store"],
+        &["dataset", "memory", "pipeline", "report", "stage", "store"],
     ),
     // The API for agents outside fovea (the Python package): the scene and the evaluate stage.
     (
@@ -81,12 +82,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "stage",
         ],
     ),
-    (
-        "bench",
-        &[
-            "agent", "dataset", "nn", "pipeline", "render", "rng", "scene", "stage",
-        ],
-    ),
+    ("bench", &["dataset", "pipeline", "render", "scene"]),
 ];
 
 /// Every `.rs` file under `dir`.

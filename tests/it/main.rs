@@ -19,6 +19,7 @@ mod pipeline_errors;
 mod python_gym;
 mod python_interop;
 mod python_reads_pipeline;
+mod reliability;
 mod report_browser;
 mod report_config;
 mod report_pipeline;
