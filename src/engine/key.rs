@@ -9,7 +9,7 @@
 //! file's, and whose recorded outputs are present and unchanged, is up to date.
 
 use super::hash::HashCache;
-use super::lock::{LockEntry, Outputs};
+use super::lock::{LockEntry, OutputRecord};
 use crate::pipeline::Pipeline;
 use serde_json::Value;
 use std::collections::BTreeMap;
@@ -30,7 +30,7 @@ pub(crate) struct Expected {
 
 impl Expected {
     /// The lock entry recording a stage made from this with `outputs`.
-    pub(crate) fn entry(&self, outputs: Outputs) -> LockEntry {
+    pub(crate) fn entry(&self, outputs: OutputRecord) -> LockEntry {
         LockEntry {
             kind: self.kind.clone(),
             key: self.key.clone(),
@@ -140,9 +140,9 @@ fn diff(old: &Value, new: &Value, path: &str, out: &mut Vec<String>) {
     }
 }
 
-/// Checks that the recorded outputs are all present with the recorded content; the reason
-/// otherwise.
-pub(crate) fn verify(outputs: &Outputs, root: &Path, cache: &HashCache) -> Result<(), String> {
+/// Checks that the recorded outputs are all present with the recorded content, and that the
+/// folder holds nothing else; the reason otherwise.
+pub(crate) fn verify(outputs: &OutputRecord, root: &Path, cache: &HashCache) -> Result<(), String> {
     let dir = root.join(&outputs.dir);
     if outputs.files.is_empty() {
         return Err(format!("{} records no files", outputs.dir));
@@ -157,12 +157,20 @@ pub(crate) fn verify(outputs: &Outputs, root: &Path, cache: &HashCache) -> Resul
             Some(_) => {}
         }
     }
-    // Readers read only the shards the manifest lists (`store::split_files`); one it does not
-    // list is output changed since it was recorded.
-    let stray = crate::store::unlisted_shards(&dir, outputs.files.keys().map(String::as_str));
-    if let Some(s) = stray.first() {
+    // Readers read only the files the manifest lists (`store::split_files`); any other file in
+    // the folder (a copied-in split, a `--shard` run after the merge) is output changed since
+    // it was recorded.
+    let listed: Vec<&str> = outputs.files.keys().map(String::as_str).collect();
+    let unlisted = crate::store::unlisted_files(&dir, &listed)
+        .map_err(|e| format!("{} cannot be listed: {e}", outputs.dir))?;
+    if let Some(f) = unlisted.first() {
+        let hint = if f.starts_with("shard=") {
+            " (a --shard run after the merge?)"
+        } else {
+            ""
+        };
         return Err(format!(
-            "{}/{s} is not in its recorded outputs (a --shard run after the merge?)",
+            "{}/{f} is not in its recorded outputs{hint}",
             outputs.dir
         ));
     }
@@ -243,7 +251,7 @@ mod tests {
     }
 
     fn entry(e: &Expected) -> LockEntry {
-        e.entry(Outputs {
+        e.entry(OutputRecord {
             dir: "d".into(),
             files: BTreeMap::new(),
         })
