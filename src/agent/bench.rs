@@ -146,7 +146,7 @@ pub fn run(
             loss: LossKind::Huber,
             double_dqn: false,
             advantage_learning: 0.0,
-            // The reference step (torch_reference.py) does not clip.
+            // The reference step (bench/torch_net.py) does not clip.
             max_grad_norm: None,
             expert: Vec::new(),
             margin: None,

@@ -26,7 +26,7 @@ pub(crate) mod training;
 pub(crate) mod training_scene;
 
 pub(crate) use crate::nn::{Adam, AdamConfig};
-pub(crate) use net::{Batch, TdLoss};
+pub(crate) use net::Batch;
 pub use net::{NetConfig, QNet};
 
 use std::path::PathBuf;

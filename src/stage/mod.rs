@@ -195,8 +195,17 @@ pub enum StageError {
     Render(#[from] crate::render::RenderError),
     #[error(transparent)]
     Report(#[from] crate::report::ReportError),
+    /// A stage's own check failed: its message says what.
     #[error("stage {stage}: {message}")]
     Input { stage: String, message: String },
+    /// A learner's, a loader's or a file's own error, kept whole as the source (a caller walks
+    /// its chain), under the stage's name.
+    #[error("stage {stage}: {source}")]
+    Failed {
+        stage: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     #[error("stage {stage}: {source}")]
     Evaluation {
         stage: String,
@@ -213,6 +222,18 @@ impl StageError {
         StageError::Input {
             stage: stage.to_string(),
             message: message.to_string(),
+        }
+    }
+
+    /// A stage's failure caused by `source`, an error of a layer below (kept, not flattened
+    /// to text).
+    pub(crate) fn failed(
+        stage: &str,
+        source: impl std::error::Error + Send + Sync + 'static,
+    ) -> Self {
+        StageError::Failed {
+            stage: stage.to_string(),
+            source: Box::new(source),
         }
     }
 }

@@ -97,7 +97,7 @@ fn read_frames(hooks: &Hooks, split: Split) -> Result<Option<Vec<FrameRecord>>, 
 fn stage_error(name: &str, e: TrainError<StageError>) -> StageError {
     match e {
         TrainError::Hook(e) => e,
-        learner => StageError::input(name, learner),
+        learner => StageError::failed(name, learner),
     }
 }
 
@@ -129,7 +129,7 @@ pub(crate) fn run(
     // The finished output supersedes any checkpoint.
     checkpoints(ctx, name)
         .clear()
-        .map_err(|e| StageError::input(name, e))?;
+        .map_err(|e| StageError::failed(name, e))?;
     Ok(StageSummary {
         stage: name.to_string(),
         kind: StageKind::Train,
@@ -186,7 +186,7 @@ fn train_dqn(
     }
     .run(hooks)
     .map_err(|e| stage_error(name, e))?;
-    let ae = |e: crate::agent::AgentError| StageError::input(name, e);
+    let ae = |e: crate::agent::AgentError| StageError::failed(name, e);
     let model = dir.file("model.safetensors")?;
     trained
         .model
@@ -213,7 +213,7 @@ fn train_tabular(
     dir: &StageDir,
 ) -> Result<(u64, TrainRecord), StageError> {
     let (name, cfg) = (hooks.name, hooks.cfg);
-    let te = |e: tabular::TabularError| StageError::input(name, e);
+    let te = |e: tabular::TabularError| StageError::failed(name, e);
     let trained = tabular::Trainer { cfg, scene }.run(hooks).map_err(te)?;
     trained
         .q
@@ -260,11 +260,11 @@ fn train_supervised(
         seed: ctx.pipeline.config.seed,
     }
     .run(hooks)
-    .map_err(|e| StageError::input(name, e))?;
+    .map_err(|e| StageError::failed(name, e))?;
     trained
         .model
         .save(&dir.file("model.safetensors")?, None)
-        .map_err(|e| StageError::input(name, e))?;
+        .map_err(|e| StageError::failed(name, e))?;
     write_log(name, &trained.log, dir)?;
     let record = TrainRecord {
         precision: Some(trained.precision),
@@ -280,5 +280,5 @@ fn write_log(
     dir: &StageDir,
 ) -> Result<(), StageError> {
     log.write(dir.partial())
-        .map_err(|e| StageError::input(name, e))
+        .map_err(|e| StageError::failed(name, e))
 }

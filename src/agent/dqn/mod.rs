@@ -27,7 +27,7 @@ use super::observation::observation;
 use super::replay::{Frame, ReplayBuffer, Transition};
 use super::run_state::{BestMark, BestWeights, Counters, Resumed};
 use super::training_scene::TrainingScene;
-use super::{AdamConfig, Batch, NetConfig, QNet, Result, TdLoss};
+use super::{AdamConfig, Batch, NetConfig, QNet, Result};
 use crate::dataset::{FrameRecord, Split};
 use crate::env::Environment;
 use crate::nn::Adam;
@@ -171,7 +171,7 @@ pub(crate) struct Dqn<'c> {
     pub counters: Counters,
     cfg: &'c TrainConfig,
     seed: u64,
-    loss: TdLoss,
+    loss: LossKind,
     shaping: Shaping,
     /// DQfD's demonstrations with the demonstrator's action (empty: none), kept apart from
     /// the replay ring so that they are never evicted.
@@ -229,10 +229,7 @@ impl<'c> Dqn<'c> {
         shaping: Shaping,
         seed: u64,
     ) -> Self {
-        let loss = match cfg.loss {
-            LossKind::Huber => TdLoss::Huber,
-            LossKind::Mse => TdLoss::Mse,
-        };
+        let loss = cfg.loss;
         Dqn {
             online,
             target,
@@ -477,7 +474,7 @@ impl<'c> Dqn<'c> {
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct BatchRule {
     pub gamma: f32,
-    pub loss: TdLoss,
+    pub loss: LossKind,
     pub double_dqn: bool,
     pub advantage_learning: f32,
     pub max_grad_norm: Option<f64>,
@@ -774,7 +771,7 @@ mod tests {
         for n_step in [1, 3] {
             let rule = BatchRule {
                 gamma: 0.9,
-                loss: TdLoss::Huber,
+                loss: LossKind::Huber,
                 double_dqn: true,
                 advantage_learning: 0.0,
                 max_grad_norm: None,

@@ -6,11 +6,9 @@ use super::super::{AgentError, Result};
 use super::{NetConfig, QNet};
 use crate::nn::optim::Adam;
 use crate::pipeline::config::LossKind;
+use crate::pipeline::limits::GAMMA;
 use candle_core::{DType, Device, Tensor};
 use rand::Rng;
-
-/// The name `agent::dqn` knows the TD loss by: the pipeline's [`LossKind`] itself, one type.
-pub(crate) type TdLoss = LossKind;
 
 /// One minibatch of transitions. Frames are `resolution^2 * 3` RGB bytes; `dones` marks
 /// terminated transitions only (a time-limit truncation must keep bootstrapping, so pass
@@ -92,10 +90,11 @@ impl Batch<'_> {
                 cfg.actions
             )));
         }
-        if !(self.gamma.is_finite() && (0.0..=1.0).contains(&self.gamma)) {
+        if !GAMMA.allows_num(self.gamma as f64) {
             return Err(AgentError::Batch(format!(
-                "gamma {} is outside [0, 1]",
-                self.gamma
+                "gamma {} must be {}",
+                self.gamma,
+                GAMMA.describe()
             )));
         }
         if let Some(c) = self.max_grad_norm.filter(|c| !(c.is_finite() && *c > 0.0)) {

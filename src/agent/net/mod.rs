@@ -28,7 +28,7 @@ mod tests;
 
 pub use config::NetConfig;
 pub(crate) use config::{resolve_precision, NO_PREVIOUS_ACTION};
-pub(crate) use loss::{Batch, MarginLoss, StepStats, TdLoss};
+pub(crate) use loss::{Batch, MarginLoss, StepStats};
 
 use super::{AgentError, Result};
 use crate::nn::init::{kaiming_uniform_bound, uniform_tensor};

@@ -7,6 +7,7 @@ use super::forward::dueling_q;
 use super::loss::{advantage_learning, td_targets};
 use super::*;
 use crate::agent::AdamConfig;
+use crate::pipeline::config::LossKind;
 use candle_core::{DType, Device, Tensor};
 use rand::Rng;
 
@@ -207,7 +208,7 @@ fn a_dueling_head_adds_the_state_value_output_and_centres_the_advantages() {
 #[test]
 fn presets_keep_the_shape() {
     let p64 = NetConfig::preset64(4);
-    assert_eq!(p64.param_count(), 2_224_068); // torch_reference.py --resolution 64
+    assert_eq!(p64.param_count(), 2_224_068); // bench/torch_net.py --resolution 64
     assert_eq!(p64.flat_features(), 8 * 8 * 128);
     // Odd sizes floor at each pooling, as PyTorch: 84 -> 42 -> 21 -> 10.
     let p84 = NetConfig {
@@ -249,7 +250,7 @@ fn check_against_reference(cfg: &NetConfig, dtype: DType, n: usize, tol: f64) {
     let y: Vec<f64> = (0..n).map(|i| [2.0, -0.3, 0.05][i % 3]).collect();
 
     let (loss, q) = net
-        .loss_graph(&x, None, &actions, &y, &masks, TdLoss::Huber)
+        .loss_graph(&x, None, &actions, &y, &masks, LossKind::Huber)
         .unwrap();
     let q_ref = reference_forward(&net, &x, &masks, &mut Vec::new());
     let (qv, qr) = (values(&q), values(&q_ref));
@@ -413,7 +414,7 @@ fn gradient_matches_finite_differences(cfg: NetConfig) {
     let y = [2.0, -0.3, 0.05];
     let eps = 1e-6;
     let mut worst: f64 = 0.0;
-    for kind in [TdLoss::Huber, TdLoss::Mse] {
+    for kind in [LossKind::Huber, LossKind::Mse] {
         let loss_of = |net: &QNet| -> f64 {
             net.loss_graph(&x, prev, &actions, &y, &masks, kind)
                 .unwrap()
@@ -479,7 +480,7 @@ pub(super) fn batch<'a>(states: &'a [Vec<u8>], next: &'a [Vec<u8>], actions: usi
         dones: (0..n).map(|i| i % 4 == 3).collect(),
         steps: Vec::new(),
         gamma: 0.9,
-        loss: TdLoss::Huber,
+        loss: LossKind::Huber,
         double_dqn: false,
         advantage_learning: 0.0,
         max_grad_norm: None,
@@ -591,7 +592,7 @@ fn double_dqn_mse_and_dropout_steps_run() {
     let ns = frames(&cfg, 4, 31);
     let mut b = batch(&s, &ns, cfg.actions);
     b.double_dqn = true;
-    b.loss = TdLoss::Mse;
+    b.loss = LossKind::Mse;
     let mut online = QNet::new(cfg.clone(), 1).unwrap();
     let target = QNet::new(cfg.clone(), 2).unwrap();
     let mut opt = online.adam(AdamConfig::default()).unwrap();
@@ -626,7 +627,7 @@ fn advantage_learning_reaches_the_trained_and_the_logged_loss() {
     let plain = batch(&s, &ns, cfg.actions);
     let mut al = plain.clone();
     al.advantage_learning = 0.9;
-    al.loss = TdLoss::Mse;
+    al.loss = LossKind::Mse;
     let online = QNet::new(cfg.clone(), 1).unwrap();
     let target = QNet::new(cfg.clone(), 2).unwrap();
     // The logged loss recomputed by hand from the plain targets and the target network's gaps.
@@ -654,7 +655,7 @@ fn advantage_learning_reaches_the_trained_and_the_logged_loss() {
     let got = online.td_loss(&target, &al).unwrap();
     assert!((got - want).abs() < 1e-5 * want.max(1.0), "{got} vs {want}");
     let mut mse = plain.clone();
-    mse.loss = TdLoss::Mse;
+    mse.loss = LossKind::Mse;
     assert_ne!(online.td_loss(&target, &mse).unwrap(), got);
     // The training step uses the same targets: from the same weights and dropout draws, its
     // loss differs from the plain step's.
