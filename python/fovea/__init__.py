@@ -10,8 +10,9 @@ evaluation for policies written in Python.
 
 The scene, its frames, rewards and labels are computed by the fovea library (the native module
 ``fovea._fovea``); nothing here re-implements them. Anything fovea refuses (an unknown override,
-a wrong split, an action outside the action set) raises :class:`FoveaError` (a ``ValueError``)
-with fovea's own message.
+a wrong split, an action outside the action set, a seed, count or name of the wrong type or out
+of range, a vector env too large for this machine's memory, a call after ``close()``) raises
+:class:`FoveaError` (a ``ValueError``) with fovea's own message.
 """
 
 from __future__ import annotations
@@ -49,12 +50,19 @@ def _settings(overrides: Optional[Mapping[str, Any]]) -> list[str]:
     if overrides is None:
         return []
     if not isinstance(overrides, Mapping):
-        raise TypeError(f"overrides must be a mapping of field paths to values, not {type(overrides).__name__}")
-    return [f"{path}={json.dumps(value)}" for path, value in overrides.items()]
+        raise FoveaError(f"overrides must be a mapping of field paths to values, not {type(overrides).__name__}")
+    settings = []
+    for path, value in overrides.items():
+        try:
+            settings.append(f"{path}={json.dumps(value)}")
+        except (TypeError, ValueError) as e:
+            raise FoveaError(f"overrides[{path!r}] = {value!r}: {e}") from None
+    return settings
 
 
 def _spec(pipeline, split, stage, overrides, lost_marker_penalty) -> "_fovea.Spec":
-    return _fovea.Spec(str(pipeline), split, stage, _settings(overrides), bool(lost_marker_penalty))
+    # Types and ranges are checked natively (fovea._fovea), each with fovea's message.
+    return _fovea.Spec(pipeline, split, stage, _settings(overrides), bool(lost_marker_penalty))
 
 
 def _action(action) -> int:
@@ -84,6 +92,9 @@ class FoveaEnv(gym.Env):
     Episodes: ``reset(seed=k)`` plays episode ``k`` of the split's scene stream (the train
     stage's for ``split="train"``, never an evaluation scene; the evaluate stage's held-out
     scenes for ``"test"``); ``reset()`` plays the next episode after the last one.
+
+    ``close()`` frees the scene; ``step``, ``reset`` and ``render`` after it raise
+    :class:`FoveaError`, and a second ``close()`` does nothing.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -93,10 +104,7 @@ class FoveaEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise FoveaError(f"render_mode {render_mode!r}: fovea renders \"rgb_array\" frames")
         self.fovea_spec = _spec(pipeline, split, stage, overrides, lost_marker_penalty)
-        first = 0 if seed is None else operator.index(seed)
-        if first < 0:
-            raise FoveaError(f"seed {first}: the seed picks an episode of the scene stream, from 0")
-        self._env = _fovea.Env(self.fovea_spec, first)
+        self._env = _fovea.Env(self.fovea_spec, 0 if seed is None else seed, 1)
         self.render_mode = render_mode
         self.metadata = {**self.metadata, "render_fps": 1.0 / self.fovea_spec.control_period_s}
         res = self.fovea_spec.resolution
@@ -109,10 +117,9 @@ class FoveaEnv(gym.Env):
         return np.frombuffer(rgb, dtype=np.uint8).reshape(self._shape)
 
     def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        if seed is not None and seed < 0:
-            raise FoveaError(f"seed {seed}: the seed picks an episode of the scene stream, from 0")
+        # fovea checks the seed first (Gymnasium's seeding takes any integer).
         rgb, labels = self._env.reset(seed)
+        super().reset(seed=seed)
         return self._frame(rgb), _info(labels)
 
     def step(self, action):
@@ -123,24 +130,31 @@ class FoveaEnv(gym.Env):
         rgb = self._env.frame()
         return None if rgb is None else self._frame(rgb)
 
+    def close(self):
+        self._env.close()
+        super().close()
+
 
 class FoveaVectorEnv(VectorEnv):
     """``num_envs`` fovea scenes stepped together in Rust on the pipeline's thread pool (the
     GIL released). Sub-environment ``i`` plays episodes ``seed + i, seed + i + N, ...``.
     Autoreset is Gymnasium's default, ``NEXT_STEP``: the step after an episode ends resets that
     environment (its action ignored, reward 0). ``info`` holds each label as an array over the
-    environments, with Gymnasium's ``_key`` masks."""
+    environments, with Gymnasium's ``_key`` masks.
+
+    Memory: ``memory_bytes`` is the estimated peak of all ``num_envs`` scenes and their frames;
+    more than half of this machine's memory is refused with :class:`FoveaError` before
+    anything is allocated. ``close()`` frees them; ``step`` and ``reset`` after it raise
+    :class:`FoveaError`, and a second ``close()`` does nothing."""
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": ["rgb_array"]}
 
     def __init__(self, num_envs, pipeline="pipelines/quick.yaml", split="train", seed=0,
                  overrides=None, stage=None, lost_marker_penalty=False):
         self.fovea_spec = _spec(pipeline, split, stage, overrides, lost_marker_penalty)
-        first = 0 if seed is None else operator.index(seed)
-        if first < 0:
-            raise FoveaError(f"seed {first}: the seed picks an episode of the scene stream, from 0")
-        self._env = _fovea.VecEnv(self.fovea_spec, operator.index(num_envs), first)
-        self.num_envs = int(num_envs)
+        self._env = _fovea.VecEnv(self.fovea_spec, num_envs, 0 if seed is None else seed)
+        self.num_envs = operator.index(num_envs)
+        self.memory_bytes = self.fovea_spec.vector_memory_bytes(self.num_envs)
         res = self.fovea_spec.resolution
         self._shape = (self.num_envs, res, res, 3)
         self.action_names = list(self.fovea_spec.action_names)
@@ -161,8 +175,7 @@ class FoveaVectorEnv(VectorEnv):
         return out
 
     def reset(self, *, seed=None, options=None):
-        if seed is not None and not isinstance(seed, (int, np.integer)):
-            raise FoveaError("seed: one integer, the first environment's episode (the others follow)")
+        # seed: one integer, the first environment's episode (the others follow).
         rgb, labels = self._env.reset(seed)
         self._last = np.frombuffer(rgb, dtype=np.uint8).reshape(self._shape)
         return self._last, self._infos(labels)
@@ -179,6 +192,11 @@ class FoveaVectorEnv(VectorEnv):
 
     def render(self):
         return self._last
+
+    def close_extras(self, **kwargs):
+        # Gymnasium's VectorEnv.close calls this once, then sets `closed`.
+        self._env.close()
+        self._last = None
 
 
 # Registered so that `gymnasium.make(ENV_ID, pipeline=...)` works, and so that environments
@@ -248,5 +266,5 @@ def evaluate(policy: Callable, pipeline="pipelines/quick.yaml", out="evaluation"
             scores = np.asarray(scores, dtype=np.float64).reshape((len(actions), -1)).tolist()
         return actions.tolist(), scores
 
-    return _fovea.evaluate(decide, str(pipeline), str(out), str(root), stage, name,
-                           _settings(overrides), bool(with_labels))
+    return _fovea.evaluate(decide, pipeline, out, root, stage, name, _settings(overrides),
+                           bool(with_labels))

@@ -6,10 +6,16 @@
 //!
 //! Errors: whatever fovea refuses is a `fovea.FoveaError` (a `ValueError`) carrying fovea's
 //! message; an exception raised by a Python policy during `evaluate` is re-raised as itself.
+//! Arguments arrive as Python objects and are converted here ([`whole`], [`text`], ...), so a
+//! wrong type or an integer out of range (a seed of 2**64, an action of -2**70) is a
+//! `FoveaError` naming the argument too, never pyo3's `OverflowError` or `TypeError`.
+//!
+//! `close()` frees an environment's scenes and frames; any later call but `close()` is a
+//! `FoveaError`.
 
 use fovea::gym::{
-    self, batch::Batch, Env as GymEnv, EnvSpec, ExternalDecision, ExternalPolicy, Frame, GymError,
-    Labels,
+    self, batch, batch::Batch, Env as GymEnv, EnvSpec, ExternalDecision, ExternalPolicy, Frame,
+    GymError, Labels,
 };
 use pyo3::create_exception;
 use pyo3::exceptions::PyValueError;
@@ -29,22 +35,95 @@ fn refused(e: impl std::fmt::Display) -> PyErr {
     FoveaError::new_err(e.to_string())
 }
 
-/// An episode index from Python (Gymnasium's `seed`): 0 ..= u32::MAX.
-fn episode_index(seed: Option<u64>) -> PyResult<Option<u32>> {
-    seed.map(|s| {
-        u32::try_from(s).map_err(|_| {
-            refused(format!(
-                "seed {s}: the seed picks an episode of the scene stream, 0..={}",
-                u32::MAX
-            ))
-        })
-    })
-    .transpose()
+/// `v`'s `repr()`, for a message about it.
+fn shown(v: &Bound<'_, PyAny>) -> String {
+    v.repr()
+        .map_or_else(|_| "<unprintable>".to_string(), |r| r.to_string())
 }
 
-fn lock<T>(m: &Mutex<T>) -> PyResult<std::sync::MutexGuard<'_, T>> {
-    m.lock()
-        .map_err(|_| refused("an earlier call panicked while holding this environment"))
+/// A whole number from Python in `0..=max`, or a `FoveaError` saying what `what` is (`what`
+/// follows the value in the message: "seed -1: the seed picks ...").
+fn whole(v: &Bound<'_, PyAny>, max: u64, name: &str, what: &str) -> PyResult<u64> {
+    v.extract::<i128>()
+        .ok()
+        .and_then(|x| u64::try_from(x).ok())
+        .filter(|&x| x <= max)
+        .ok_or_else(|| refused(format!("{name} {}: {what}, 0..={max}", shown(v))))
+}
+
+/// An episode index from Python (Gymnasium's `seed`): 0 ..= u32::MAX.
+fn episode_index(seed: Option<&Bound<'_, PyAny>>) -> PyResult<Option<u32>> {
+    let what = "the seed picks an episode of the scene stream";
+    seed.filter(|s| !s.is_none())
+        .map(|s| whole(s, u32::MAX.into(), "seed", what).map(|e| e as u32))
+        .transpose()
+}
+
+/// A count or an episode index from Python that fovea keeps as a `u32`.
+fn index_u32(v: &Bound<'_, PyAny>, name: &str, what: &str) -> PyResult<u32> {
+    whole(v, u32::MAX.into(), name, what).map(|x| x as u32)
+}
+
+/// An action from Python: any integer, which [`GymEnv::step`] checks against the action set;
+/// one too large for an `i64` is refused here with the same words.
+fn action(v: &Bound<'_, PyAny>, spec: &EnvSpec) -> PyResult<i64> {
+    v.extract::<i64>().map_err(|_| {
+        let names = spec.action_names();
+        refused(format!(
+            "action {}: an action is an integer index into the scene's {} actions, 0..{} ({})",
+            shown(v),
+            names.len(),
+            names.len() - 1,
+            names.join(", ")
+        ))
+    })
+}
+
+/// A string argument from Python.
+fn text(v: &Bound<'_, PyAny>, name: &str) -> PyResult<String> {
+    v.extract::<String>()
+        .map_err(|_| refused(format!("{name} {}: expected a string", shown(v))))
+}
+
+/// An optional string argument from Python (`None`: absent).
+fn optional_text(v: &Bound<'_, PyAny>, name: &str) -> PyResult<Option<String>> {
+    (!v.is_none()).then(|| text(v, name)).transpose()
+}
+
+/// A path argument from Python (a string or an `os.PathLike`).
+fn path(v: &Bound<'_, PyAny>, name: &str) -> PyResult<PathBuf> {
+    v.extract::<PathBuf>()
+        .map_err(|_| refused(format!("{name} {}: expected a path", shown(v))))
+}
+
+/// `-S` settings from Python: a list of `PATH=VALUE` strings.
+fn settings(v: &Bound<'_, PyAny>) -> PyResult<Vec<String>> {
+    v.extract::<Vec<String>>().map_err(|_| {
+        refused(format!(
+            "overrides {}: expected a list of PATH=VALUE strings",
+            shown(v)
+        ))
+    })
+}
+
+/// `f` on the environment behind `m`, or a `FoveaError` once `close()` has freed it.
+fn with_open<T, R>(m: &Mutex<Option<T>>, f: impl FnOnce(&mut T) -> PyResult<R>) -> PyResult<R> {
+    let mut guard = m
+        .lock()
+        .map_err(|_| refused("an earlier call panicked while holding this environment"))?;
+    match guard.as_mut() {
+        Some(env) => f(env),
+        None => Err(refused(
+            "this environment is closed: make a new one to step or reset",
+        )),
+    }
+}
+
+/// Frees the environment behind `m` (a second close is a no-op).
+fn close<T>(m: &Mutex<Option<T>>) {
+    // A poisoned lock still holds the environment; free it all the same.
+    let mut guard = m.lock().unwrap_or_else(|p| p.into_inner());
+    guard.take();
 }
 
 /// The labels of one frame as a dict (vectors as tuples).
@@ -106,16 +185,18 @@ struct Spec {
 impl Spec {
     /// `overrides`: `PATH=VALUE` strings, as after `fovea run -S`.
     #[new]
-    #[pyo3(signature = (pipeline, split="train", stage=None, overrides=Vec::new(), lost_marker_penalty=false))]
     fn new(
-        pipeline: PathBuf,
-        split: &str,
-        stage: Option<&str>,
-        overrides: Vec<String>,
+        pipeline: &Bound<'_, PyAny>,
+        split: &Bound<'_, PyAny>,
+        stage: &Bound<'_, PyAny>,
+        overrides: &Bound<'_, PyAny>,
         lost_marker_penalty: bool,
     ) -> PyResult<Self> {
-        let p = gym::load_pipeline(&pipeline, &overrides).map_err(refused)?;
-        let inner = EnvSpec::new(&p, split, stage, lost_marker_penalty).map_err(refused)?;
+        let (pipeline, split) = (path(pipeline, "pipeline")?, text(split, "split")?);
+        let stage = optional_text(stage, "stage")?;
+        let p = gym::load_pipeline(&pipeline, &settings(overrides)?).map_err(refused)?;
+        let inner =
+            EnvSpec::new(&p, &split, stage.as_deref(), lost_marker_penalty).map_err(refused)?;
         Ok(Spec {
             inner: Arc::new(inner),
         })
@@ -158,29 +239,49 @@ impl Spec {
         self.inner.stage().to_string()
     }
 
+    /// Estimated peak memory of `n` environments stepped together, bytes
+    /// (`fovea::gym::batch::memory_bytes`).
+    fn vector_memory_bytes(&self, n: &Bound<'_, PyAny>) -> PyResult<u128> {
+        let n = whole(n, u64::MAX, "num_envs", "a count of environments")?;
+        Ok(batch::memory_bytes(&self.inner, n))
+    }
+
     /// Steps per second of `n_envs` environments stepped `steps` times in Rust alone (the
     /// baseline of the Python overhead; `fovea::gym::rust_steps_per_second`).
-    fn rust_steps_per_second(&self, py: Python<'_>, n_envs: usize, steps: u32) -> PyResult<f64> {
+    fn rust_steps_per_second(
+        &self,
+        py: Python<'_>,
+        n_envs: &Bound<'_, PyAny>,
+        steps: &Bound<'_, PyAny>,
+    ) -> PyResult<f64> {
+        let n_envs = index_u32(n_envs, "n_envs", "a count of environments")? as usize;
+        let steps = index_u32(steps, "steps", "a count of steps")?;
         let spec = self.inner.clone();
         py.detach(move || gym::rust_steps_per_second(&spec, n_envs, steps))
             .map_err(refused)
     }
 }
 
-/// One environment (`fovea::gym::Env`).
+/// One environment (`fovea::gym::Env`); `None` once closed.
 #[pyclass(module = "fovea._fovea", frozen)]
 struct Env {
-    inner: Mutex<GymEnv>,
+    inner: Mutex<Option<GymEnv>>,
 }
 
 #[pymethods]
 impl Env {
+    /// Episodes `first, first + stride, ...` of `spec`'s scene stream.
     #[new]
-    #[pyo3(signature = (spec, first=0, stride=1))]
-    fn new(spec: &Spec, first: u32, stride: u32) -> Self {
-        Env {
-            inner: Mutex::new(GymEnv::new(spec.inner.clone(), first, stride)),
-        }
+    fn new(spec: &Spec, first: &Bound<'_, PyAny>, stride: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let first = index_u32(
+            first,
+            "seed",
+            "the seed picks an episode of the scene stream",
+        )?;
+        let stride = index_u32(stride, "stride", "episodes between two resets")?;
+        Ok(Env {
+            inner: Mutex::new(Some(GymEnv::new(spec.inner.clone(), first, stride))),
+        })
     }
 
     /// Starts episode `seed` (or the next one): `(rgb bytearray, labels)`.
@@ -188,12 +289,12 @@ impl Env {
     fn reset<'py>(
         &self,
         py: Python<'py>,
-        seed: Option<u64>,
+        seed: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<(Bound<'py, PyByteArray>, Bound<'py, PyDict>)> {
         let episode = episode_index(seed)?;
-        let mut guard = lock(&self.inner)?;
-        let env: &mut GymEnv = &mut guard;
-        let o = py.detach(|| env.reset(episode)).map_err(refused)?;
+        let o = with_open(&self.inner, |env| {
+            py.detach(|| env.reset(episode)).map_err(refused)
+        })?;
         Ok((PyByteArray::new(py, &o.rgb), labels_dict(py, &o.labels)?))
     }
 
@@ -202,11 +303,12 @@ impl Env {
     fn step<'py>(
         &self,
         py: Python<'py>,
-        action: i64,
+        action: &Bound<'py, PyAny>,
     ) -> PyResult<(Bound<'py, PyByteArray>, f64, bool, bool, Bound<'py, PyDict>)> {
-        let mut guard = lock(&self.inner)?;
-        let env: &mut GymEnv = &mut guard;
-        let s = py.detach(|| env.step(action)).map_err(refused)?;
+        let s = with_open(&self.inner, |env| {
+            let a = self::action(action, env.spec())?;
+            py.detach(|| env.step(a)).map_err(refused)
+        })?;
         Ok((
             PyByteArray::new(py, &s.observation.rgb),
             s.reward_mm,
@@ -218,26 +320,47 @@ impl Env {
 
     /// The latest frame, or None before the first reset.
     fn frame<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyByteArray>>> {
-        let env = lock(&self.inner)?;
-        Ok(env.frame().map(|f| PyByteArray::new(py, f)))
+        with_open(&self.inner, |env| {
+            Ok(env.frame().map(|f| PyByteArray::new(py, f)))
+        })
+    }
+
+    /// Frees the scene and its frames; later calls but `close()` raise `FoveaError`.
+    fn close(&self) {
+        close(&self.inner);
     }
 }
 
-/// N environments stepped together on the pipeline's rayon pool (`fovea::gym::batch::Batch`).
+/// N environments stepped together on the pipeline's rayon pool (`fovea::gym::batch::Batch`);
+/// `None` once closed.
 #[pyclass(module = "fovea._fovea", frozen)]
 struct VecEnv {
-    inner: Mutex<Batch>,
+    inner: Mutex<Option<Batch>>,
 }
 
 #[pymethods]
 impl VecEnv {
+    /// `n` environments, the first playing episode `first` (refused past the memory cap,
+    /// `fovea::gym::batch::memory_bytes`, before anything is allocated).
     #[new]
-    #[pyo3(signature = (spec, n, first=0))]
-    fn new(spec: &Spec, n: usize, first: u32) -> PyResult<Self> {
+    fn new(spec: &Spec, n: &Bound<'_, PyAny>, first: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let what = "a count of environments";
+        let n = whole(n, u64::MAX, "num_envs", what)?;
+        let first = index_u32(
+            first,
+            "seed",
+            "the seed picks an episode of the scene stream",
+        )?;
+        let n = usize::try_from(n).map_err(refused)?;
         let b = Batch::new(spec.inner.clone(), n, first).map_err(refused)?;
         Ok(VecEnv {
-            inner: Mutex::new(b),
+            inner: Mutex::new(Some(b)),
         })
+    }
+
+    /// Frees the environments and their frames; later calls but `close()` raise `FoveaError`.
+    fn close(&self) {
+        close(&self.inner);
     }
 
     /// `(rgb of all N frames, labels columns)`.
@@ -245,19 +368,18 @@ impl VecEnv {
     fn reset<'py>(
         &self,
         py: Python<'py>,
-        seed: Option<u64>,
+        seed: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<(Bound<'py, PyByteArray>, Bound<'py, PyDict>)> {
         let first = episode_index(seed)?;
-        let mut guard = lock(&self.inner)?;
-        let b: &mut Batch = &mut guard;
-        let (rgb, labels) = py
-            .detach(|| {
+        let (rgb, labels) = with_open(&self.inner, |b| {
+            py.detach(|| {
                 b.reset(first).map(|obs| {
                     let rgb = obs.iter().flat_map(|o| o.rgb.iter().copied()).collect();
                     (rgb, obs.into_iter().map(|o| o.labels).collect::<Vec<_>>())
                 })
             })
-            .map_err(refused)?;
+            .map_err(refused)
+        })?;
         let rgb: Vec<u8> = rgb;
         let refs: Vec<&Labels> = labels.iter().collect();
         Ok((PyByteArray::new(py, &rgb), labels_columns(py, &refs)?))
@@ -269,7 +391,7 @@ impl VecEnv {
     fn step<'py>(
         &self,
         py: Python<'py>,
-        actions: Vec<i64>,
+        actions: &Bound<'py, PyAny>,
     ) -> PyResult<(
         Bound<'py, PyByteArray>,
         Vec<f64>,
@@ -278,10 +400,13 @@ impl VecEnv {
         Vec<bool>,
         Bound<'py, PyDict>,
     )> {
-        let mut guard = lock(&self.inner)?;
-        let b: &mut Batch = &mut guard;
-        let (steps, rgb) = py
-            .detach(|| {
+        let (steps, rgb) = with_open(&self.inner, |b| {
+            let actions = actions
+                .try_iter()
+                .map_err(|_| refused(format!("actions {}: expected a list", shown(actions))))?
+                .map(|a| self::action(&a?, b.spec()))
+                .collect::<PyResult<Vec<i64>>>()?;
+            py.detach(|| {
                 b.step(&actions).map(|steps| {
                     let rgb: Vec<u8> = steps
                         .iter()
@@ -290,7 +415,8 @@ impl VecEnv {
                     (steps, rgb)
                 })
             })
-            .map_err(refused)?;
+            .map_err(refused)
+        })?;
         let labels: Vec<&Labels> = steps
             .iter()
             .map(|s| &s.transition.observation.labels)
@@ -365,28 +491,31 @@ impl ExternalPolicy for PyPolicy {
 /// Plays `decide` on the evaluate stage's test scenes and frames (`fovea::gym::evaluate`);
 /// returns `{"stage", "metrics", "predictions", "rows"}`.
 #[pyfunction]
-#[pyo3(signature = (decide, pipeline, out, root=PathBuf::from("."), stage=None, name="python", overrides=Vec::new(), with_labels=false))]
 #[allow(clippy::too_many_arguments)]
 fn evaluate<'py>(
     py: Python<'py>,
     decide: Py<PyAny>,
-    pipeline: PathBuf,
-    out: PathBuf,
-    root: PathBuf,
-    stage: Option<&str>,
-    name: &str,
-    overrides: Vec<String>,
+    pipeline: &Bound<'py, PyAny>,
+    out: &Bound<'py, PyAny>,
+    root: &Bound<'py, PyAny>,
+    stage: &Bound<'py, PyAny>,
+    name: &Bound<'py, PyAny>,
+    overrides: &Bound<'py, PyAny>,
     with_labels: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let p = gym::load_pipeline(&pipeline, &overrides).map_err(refused)?;
+    let (pipeline, out, root) = (
+        path(pipeline, "pipeline")?,
+        path(out, "out")?,
+        path(root, "root")?,
+    );
+    let (stage, name) = (optional_text(stage, "stage")?, text(name, "name")?);
+    let p = gym::load_pipeline(&pipeline, &settings(overrides)?).map_err(refused)?;
     let policy = Arc::new(PyPolicy {
         decide,
         with_labels,
         raised: Mutex::new(None),
     });
     let external: Arc<dyn ExternalPolicy> = policy.clone();
-    let stage = stage.map(str::to_string);
-    let name = name.to_string();
     let result: Result<gym::evaluate::Evaluated, GymError> =
         py.detach(|| gym::evaluate::evaluate(&p, &root, stage.as_deref(), &name, external, &out));
     let done = match result {

@@ -7,6 +7,11 @@
 //! sub-environment's episode returns its last frame; the next `step` resets it instead of
 //! acting (reward 0, neither terminated nor truncated) and returns the new episode's first
 //! frame.
+//!
+//! Memory: a batch's size is estimated before anything is allocated ([`memory_bytes`]) and
+//! refused past half of this machine's memory ([`Batch::new`]), so too many environments are
+//! an error naming both figures instead of an allocation failure that aborts the process
+//! (and with it the Python interpreter).
 
 use super::{Env, EnvSpec, GymError, Observation, Transition};
 use rayon::prelude::*;
@@ -20,6 +25,50 @@ pub struct BatchStep {
     pub reset: bool,
 }
 
+/// Bytes of one running environment that do not grow with the resolution: the scene's state,
+/// the renderer's fundus texture and light grid.
+pub const SCENE_STATE_BYTES: u64 = 230_000;
+
+/// Bytes per pixel of one running environment: the renderer's working planes, the noise
+/// source and the frame's copies alive at a step's peak (the environment's latest frame, the
+/// step's observation, the joined batch, the Python `bytearray` and the one before it).
+pub const BYTES_PER_PIXEL: u64 = 280;
+
+/// Estimated peak memory of `n` environments of `spec` stepped from Python, bytes: an upper
+/// bound of the measured resident-set growth per environment after a reset and three steps
+/// from Python (2000 environments up to 96 px, 1000 at 128, 200 at 256), which was 271 KB at
+/// 16 px, 317 KB at 24, 955 KB at 64, 2.25 MB at 96, 4.04 MB at 128 and 18.1 MB at 256
+/// (estimated: 302 KB, 391 KB, 1.38 MB, 2.81 MB, 4.82 MB, 18.6 MB).
+pub fn memory_bytes(spec: &EnvSpec, n: u64) -> u128 {
+    let pixels = u128::from(spec.resolution()).pow(2);
+    u128::from(n) * (u128::from(SCENE_STATE_BYTES) + u128::from(BYTES_PER_PIXEL) * pixels)
+}
+
+/// Refuses `n` environments whose [`memory_bytes`] exceed half of `physical_bytes` (the
+/// learner beside them, its replay buffer and network, needs the rest); no check where the
+/// machine's memory is unknown.
+fn check_memory(spec: &EnvSpec, n: u64, physical_bytes: Option<u64>) -> Result<(), GymError> {
+    let Some(physical) = physical_bytes else {
+        return Ok(());
+    };
+    let (need, cap) = (memory_bytes(spec, n), u128::from(physical / 2));
+    if need <= cap {
+        return Ok(());
+    }
+    let gib = |b: u128| b as f64 / (1u64 << 30) as f64;
+    let per_env = memory_bytes(spec, 1);
+    Err(GymError::Invalid(format!(
+        "{n} environments at {} px need about {:.1} GiB ({per_env} bytes each), more than the \
+         cap of {:.1} GiB (half of this machine's {:.1} GiB of memory); use at most {} \
+         environments",
+        spec.resolution(),
+        gib(need),
+        gib(cap),
+        gib(u128::from(physical)),
+        cap / per_env
+    )))
+}
+
 /// N environments and the pool that steps them.
 pub struct Batch {
     envs: Vec<Env>,
@@ -29,12 +78,17 @@ pub struct Batch {
 }
 
 impl Batch {
-    /// `n` environments of `spec`, the first playing episode `first`.
+    /// `n` environments of `spec`, the first playing episode `first`: at least 1, at most
+    /// `u32::MAX` (each plays its own episodes of a `u32` stream), and within the memory cap
+    /// ([`memory_bytes`]), all checked before anything is allocated.
     pub fn new(spec: Arc<EnvSpec>, n: usize, first: u32) -> Result<Batch, GymError> {
-        let stride = u32::try_from(n)
-            .ok()
-            .filter(|&n| n >= 1)
-            .ok_or_else(|| GymError::Invalid(format!("a batch of {n} environments")))?;
+        let stride = u32::try_from(n).ok().filter(|&n| n >= 1).ok_or_else(|| {
+            GymError::Invalid(format!(
+                "a batch of {n} environments: expected 1 to {}",
+                u32::MAX
+            ))
+        })?;
+        check_memory(&spec, n as u64, crate::memory::physical_memory_bytes())?;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(spec.threads())
             .build()
@@ -203,5 +257,41 @@ stages:
         let want = env.step(1).unwrap();
         assert_eq!(batch.step(&[1, 1]).unwrap()[0].transition, want);
         assert!(Batch::new(spec(1), 0, 0).is_err());
+    }
+
+    #[test]
+    fn too_many_environments_are_refused_before_any_is_made() {
+        let spec = spec(1);
+        let one = memory_bytes(&spec, 1);
+        assert_eq!(
+            one,
+            (SCENE_STATE_BYTES + BYTES_PER_PIXEL * 16 * 16) as u128
+        );
+        assert_eq!(memory_bytes(&spec, 1000), 1000 * one);
+        // Within half of a machine: fine; one environment more: refused, naming both figures.
+        let machine = 2 * 1000 * one as u64;
+        assert!(check_memory(&spec, 1000, Some(machine)).is_ok());
+        let e = check_memory(&spec, 1001, Some(machine))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("1001 environments at 16 px") && e.contains("at most 1000"),
+            "{e}"
+        );
+        assert!(
+            check_memory(&spec, 1001, None).is_ok(),
+            "unknown memory: no cap"
+        );
+        // More than any machine holds, at once (issue 26: 200,000 aborted the interpreter).
+        let e = Batch::new(spec.clone(), u32::MAX as usize, 0)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("GiB"), "{e}");
+        let e = Batch::new(spec, u32::MAX as usize + 1, 0)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("expected 1 to 4294967295"), "{e}");
     }
 }

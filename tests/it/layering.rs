@@ -74,6 +74,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "dataset",
             "env",
             "evaluation",
+            "memory",
             "pipeline",
             "progress",
             "rng",

@@ -412,12 +412,6 @@ pub(super) fn check_demonstrations(t: &TrainConfig, base: &FieldPath, out: &mut 
             ));
         }
     }
-    if d.pretrain_steps > 1_000_000 {
-        out.push(Issue::value(
-            at.key("pretrain_steps"),
-            format!("expected an integer <= 1000000, got {}", d.pretrain_steps),
-        ));
-    }
 }
 
 /// An evaluate stage's `near_optimal_epsilon_mm` below its scene's action step (at a whole step

@@ -49,35 +49,51 @@ pub(crate) struct FieldRule {
     pub scope: Scope,
     pub field: &'static str,
     pub rule: Rule,
+    /// The field may be absent (an option left off, or one inside an absent block); present,
+    /// it must satisfy the rule.
+    pub optional: bool,
 }
 
 use Bound::{Excl, Free, Incl};
 use Scope::{Evaluate, Render, Report, Simulate, Top, Train};
 
 const fn rule(scope: Scope, field: &'static str, rule: Rule) -> FieldRule {
-    FieldRule { scope, field, rule }
-}
-const fn int(scope: Scope, field: &'static str, min: u64, max: Option<u64>) -> FieldRule {
     FieldRule {
         scope,
         field,
-        rule: Rule::Int { min, max },
+        rule,
+        optional: false,
+    }
+}
+/// A count: every one has an upper limit (a typo such as 4e9 must not run until killed).
+const fn int(scope: Scope, field: &'static str, min: u64, max: u64) -> FieldRule {
+    rule(
+        scope,
+        field,
+        Rule::Int {
+            min,
+            max: Some(max),
+        },
+    )
+}
+/// A count that may be left off.
+const fn opt_int(scope: Scope, field: &'static str, min: u64, max: u64) -> FieldRule {
+    FieldRule {
+        optional: true,
+        ..int(scope, field, min, max)
     }
 }
 const fn num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
-    FieldRule {
-        scope,
-        field,
-        rule: Rule::Num { low, high },
-    }
+    rule(scope, field, Rule::Num { low, high })
 }
 const fn range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
-    FieldRule {
-        scope,
-        field,
-        rule: Rule::Range { low, high },
-    }
+    rule(scope, field, Rule::Range { low, high })
 }
+
+/// Episodes of a simulate or train stage, and the episode periods of a train stage.
+const MAX_EPISODES: u64 = 1_000_000;
+/// An episode's step limit, control steps (simulate and evaluate stages).
+const MAX_STEPS_PER_EPISODE: u64 = 100_000;
 
 /// Single-field limits. Physical reasons, where not obvious: an eye globe is 10-13 mm in
 /// radius, so (5, 20) mm admits every real eye and rejects unit mistakes (m, cm, µm); a trocar
@@ -86,17 +102,18 @@ const fn range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> Fi
 /// amplitudes, speeds and rates may be 0 (the effect switched off); colour temperatures of
 /// real light sources lie in 1000-20000 K.
 pub(crate) const RULES: &[FieldRule] = &[
-    int(Top, "threads", 1, Some(256)),
+    int(Top, "threads", 1, 256),
     // Upper bounds keep allocations and loops sane (a typo such as 4e9 steps was a 1.4 TB
-    // allocation): a million episodes, 100,000 steps (2.8 h of surgery at 10 Hz).
-    int(Simulate, "episodes", 1, Some(1_000_000)),
-    int(Simulate, "steps_per_episode", 1, Some(100_000)),
+    // allocation): a million episodes, 100,000 steps (2.8 h of surgery at 10 Hz, longer than a
+    // whole vitrectomy, let alone one phase of it).
+    int(Simulate, "episodes", 1, MAX_EPISODES),
+    int(Simulate, "steps_per_episode", 1, MAX_STEPS_PER_EPISODE),
     num(Simulate, "splits.train", Incl(0.0), Incl(1.0)),
     num(Simulate, "splits.val", Incl(0.0), Incl(1.0)),
     num(Simulate, "splits.test", Incl(0.0), Incl(1.0)),
     // Microscope cameras run at 30-120 Hz; above 1 kHz the time step underflows `time_s`.
     num(Simulate, "control_hz", Excl(0.0), Incl(1000.0)),
-    int(Simulate, "physics_substeps", 1, Some(1000)),
+    int(Simulate, "physics_substeps", 1, 1000),
     num(Simulate, "eye.radius_mm", Excl(5.0), Excl(20.0)),
     num(Simulate, "eye.wall_thickness_mm", Excl(0.0), Free),
     num(Simulate, "eye.motion_mm", Incl(0.0), Free),
@@ -159,7 +176,9 @@ pub(crate) const RULES: &[FieldRule] = &[
     num(Simulate, "microscope.servo_hz", Excl(0.0), Free),
     num(Simulate, "behaviour.random_fraction", Incl(0.0), Incl(1.0)),
     rule(Render, "resolution", limits::RESOLUTION_PX),
-    int(Render, "row_group_rows", 1, None),
+    // The Parquet writer holds a row group in memory: 65,536 frames at the paper's 128 px are
+    // 3.2 GB (the default 4096, 200 MB).
+    int(Render, "row_group_rows", 1, 65_536),
     range(Render, "lighting.spot_offset_mm", Incl(0.0), Free),
     range(Render, "lighting.spot_radius_mm", Excl(0.0), Free),
     range(Render, "lighting.intensity", Incl(0.0), Free),
@@ -175,18 +194,35 @@ pub(crate) const RULES: &[FieldRule] = &[
     range(Render, "optics.noise_sigma", Incl(0.0), Free),
     num(Render, "optics.defocus_px_per_mm", Incl(0.0), Free),
     range(Render, "optics.focus_height_mm", Free, Free),
-    int(Train, "episodes", 1, None),
-    int(Train, "episodes_per_round", 1, Some(256)),
+    // The paper trains 1000 episodes; a million (any agent, tabular too) at 100 steps is 10^8
+    // environment steps, days of training.
+    int(Train, "episodes", 1, MAX_EPISODES),
+    int(Train, "episodes_per_round", 1, 256),
     num(Train, "gamma", Incl(0.0), Excl(1.0)),
     num(Train, "learning_rate", Excl(0.0), Incl(1.0)),
     num(Train, "learning_rate_final_fraction", Excl(0.0), Incl(1.0)),
-    int(Train, "batch_size", 1, Some(4096)),
-    int(Train, "buffer_size", 1, None),
-    int(Train, "train_every", 1, None),
-    int(Train, "target_update_every", 1, None),
+    int(Train, "batch_size", 1, 4096),
+    // Transitions: Atari DQN's buffer holds 1 million; `cross::check_memory` refuses any
+    // buffer whose frames do not fit this machine's memory, this one any that no machine's do.
+    int(Train, "buffer_size", 1, 10_000_000),
+    // Environment steps: the most a train stage can take (episodes x steps at their limits),
+    // past which learning would never start.
+    int(
+        Train,
+        "learning_starts",
+        0,
+        MAX_EPISODES * MAX_STEPS_PER_EPISODE,
+    ),
+    // Environment steps per gradient step: at one per 10,000 (100 of the paper's episodes) a
+    // network barely learns.
+    int(Train, "train_every", 1, 10_000),
+    // Gradient steps between refreshes: Atari DQN's is 10,000; 10 million is more gradient
+    // steps than a run at the default train_every takes in a million 40-step episodes, so a
+    // larger period would never refresh.
+    int(Train, "target_update_every", 1, 10_000_000),
     num(Train, "tau", Excl(0.0), Incl(1.0)),
     num(Train, "advantage_learning", Incl(0.0), Excl(1.0)),
-    int(Train, "n_step", 1, Some(10)),
+    int(Train, "n_step", 1, 10),
     num(Train, "max_grad_norm", Excl(0.0), Free),
     rule(
         Train,
@@ -199,14 +235,21 @@ pub(crate) const RULES: &[FieldRule] = &[
     num(Train, "exploration.initial", Incl(0.0), Incl(1.0)),
     num(Train, "exploration.final", Incl(0.0), Incl(1.0)),
     num(Train, "exploration.fraction", Excl(0.0), Incl(1.0)),
-    int(Train, "eval_every", 1, None),
-    int(Train, "eval_frames", 1, None),
-    int(Train, "checkpoint_every", 1, None),
-    int(Train, "network.channels.0", 1, Some(1024)),
-    int(Train, "network.channels.1", 1, Some(1024)),
-    int(Train, "network.channels.2", 1, Some(1024)),
-    int(Train, "network.dense.0", 1, Some(65536)),
-    int(Train, "network.dense.1", 1, Some(65536)),
+    // Episodes, as `episodes` (the last episode is always evaluated and checkpointed).
+    int(Train, "eval_every", 1, MAX_EPISODES),
+    // Frames per split and evaluation: a million frames at 128 px are 49 GB read and scored
+    // at every evaluation.
+    int(Train, "eval_frames", 1, 1_000_000),
+    int(Train, "checkpoint_every", 1, MAX_EPISODES),
+    // Epochs without a better val accuracy (supervised): 1000 is far past any useful wait.
+    opt_int(Train, "early_stopping_patience", 0, 1000),
+    // DQfD's pre-training phase, gradient steps (Hester et al.: 750,000 for Atari).
+    opt_int(Train, "demonstrations.pretrain_steps", 0, 1_000_000),
+    int(Train, "network.channels.0", 1, 1024),
+    int(Train, "network.channels.1", 1, 1024),
+    int(Train, "network.channels.2", 1, 1024),
+    int(Train, "network.dense.0", 1, 65536),
+    int(Train, "network.dense.1", 1, 65536),
     rule(Train, "network.dropout", limits::NETWORK_DROPOUT),
     rule(
         Train,
@@ -219,15 +262,18 @@ pub(crate) const RULES: &[FieldRule] = &[
         "tabular.learning_rate",
         limits::TABULAR_LEARNING_RATE,
     ),
-    int(Evaluate, "episodes", 1, None),
-    int(Evaluate, "steps_per_episode", 1, None),
+    // Test scenes each policy plays: 100,000 give bootstrap intervals far narrower than any
+    // difference the report resolves, at 10^7 steps per policy with 100-step episodes.
+    int(Evaluate, "episodes", 1, 100_000),
+    // As a simulate stage's episodes: 2.8 h of surgery at 10 Hz.
+    int(Evaluate, "steps_per_episode", 1, MAX_STEPS_PER_EPISODE),
     num(Evaluate, "tolerance_mm", Excl(0.0), Free),
-    int(Evaluate, "bootstrap_resamples", 1, Some(1_000_000)),
+    int(Evaluate, "bootstrap_resamples", 1, 1_000_000),
     num(Evaluate, "unambiguous_min_error_mm", Incl(0.0), Free),
     num(Evaluate, "unambiguous_axis_ratio", Incl(1.0), Free),
     // Below the action step too: a cross-field check with the scene (`cross::check_epsilon`).
     num(Evaluate, "near_optimal_epsilon_mm", Incl(0.0), Free),
-    int(Report, "sample_frames", 0, Some(64)),
+    int(Report, "sample_frames", 0, 64),
 ];
 
 /// The rule for `field` (a path relative to its scope), if the table has one.
@@ -248,7 +294,11 @@ pub(super) fn check(
     let mut out = Vec::new();
     for r in RULES.iter().filter(|r| r.scope == scope) {
         let rel = FieldPath::from_dotted(r.field);
-        let v = json_at(root, &rel).unwrap_or(&Json::Null);
+        let v = match json_at(root, &rel) {
+            Some(v) => v,
+            None if r.optional => continue,
+            None => &Json::Null,
+        };
         if !r.rule.accepts(v) {
             let path = base.join(&rel);
             let message = format!("expected {}, got {}", r.rule.describe(), got(&path, v));

@@ -19,11 +19,18 @@ fn every_rule_names_a_field_of_its_scope() {
     // on a report stage alone.
     let report: StageConfig = serde_yaml::from_str("{kind: report, inputs: [e]}").unwrap();
     let report = serde_json::to_value(&report).unwrap();
+    // The optional fields, set to their defaults where they have one.
+    let options: TrainConfig = serde_yaml::from_str(
+        "{inputs: [sim, ren], episodes: 3, early_stopping_patience: 3, demonstrations: {}}",
+    )
+    .unwrap();
+    let options = serde_json::to_value(&options).unwrap();
     for r in RULES {
         let root = match r.scope {
             Scope::Top => &json,
             Scope::Simulate => &json["stages"]["sim"],
             Scope::Render => &json["stages"]["ren"],
+            Scope::Train if r.optional => &options,
             Scope::Train => &json["stages"]["tr"],
             Scope::Evaluate => &json["stages"]["ev"],
             Scope::Report => &report,
@@ -499,5 +506,161 @@ fn a_train_stage_whose_frames_exceed_the_memory_is_refused() {
     assert_eq!(
         cross::train_frame_bytes(t, sim, ren),
         50_000 * 128 * 128 * 3
+    );
+}
+
+#[test]
+fn every_count_has_an_upper_limit() {
+    for r in RULES {
+        if let Rule::Int { max, .. } = r.rule {
+            assert!(max.is_some(), "{} has no upper limit", r.field);
+        }
+    }
+}
+
+#[test]
+fn counts_past_their_limits_are_refused() {
+    // Issue 26: 4e9 test steps were accepted and ran until killed; train and tabular episodes
+    // were uncapped too.
+    let train = "    kind: train\n";
+    let cases = [
+        (
+            "    steps_per_episode: 4\n",
+            "    steps_per_episode: 4000000000\n",
+            "ev.steps_per_episode",
+            "<= 100000",
+        ),
+        (
+            "    episodes: 2\n",
+            "    episodes: 100001\n",
+            "ev.episodes",
+            "<= 100000",
+        ),
+        (
+            "    episodes: 3\n",
+            "    episodes: 1000001\n",
+            "tr.episodes",
+            "<= 1000000",
+        ),
+        (
+            train,
+            "    kind: train\n    learning_starts: 100000000001\n",
+            "tr.learning_starts",
+            "<= 100000000000",
+        ),
+        (
+            train,
+            "    kind: train\n    buffer_size: 10000001\n",
+            "tr.buffer_size",
+            "<= 10000000",
+        ),
+        (
+            train,
+            "    kind: train\n    train_every: 10001\n",
+            "tr.train_every",
+            "<= 10000",
+        ),
+        (
+            train,
+            "    kind: train\n    target_update_every: 10000001\n",
+            "tr.target_update_every",
+            "<= 10000000",
+        ),
+        (
+            train,
+            "    kind: train\n    eval_every: 1000001\n",
+            "tr.eval_every",
+            "<= 1000000",
+        ),
+        (
+            train,
+            "    kind: train\n    eval_frames: 1000001\n",
+            "tr.eval_frames",
+            "<= 1000000",
+        ),
+        (
+            train,
+            "    kind: train\n    checkpoint_every: 1000001\n",
+            "tr.checkpoint_every",
+            "<= 1000000",
+        ),
+        (
+            "    kind: render\n",
+            "    kind: render\n    row_group_rows: 65537\n",
+            "ren.row_group_rows",
+            "<= 65536",
+        ),
+    ];
+    for (from, to, field, limit) in cases {
+        let text = MINIMAL.replacen(from, to, 1);
+        let (config, map) = parse(&text);
+        let issues = check(&config, &map);
+        assert_eq!(issues.len(), 1, "{field}: {issues:?}");
+        assert_eq!(issues[0].path.to_string(), format!("stages.{field}"));
+        assert!(
+            issues[0].message.contains(limit),
+            "{field}: {}",
+            issues[0].message
+        );
+    }
+    // At the limit: accepted.
+    let text = MINIMAL.replacen(
+        "    steps_per_episode: 4\n",
+        "    steps_per_episode: 100000\n",
+        1,
+    );
+    let (config, map) = parse(&text);
+    assert_eq!(check(&config, &map), vec![]);
+}
+
+#[test]
+fn optional_counts_are_checked_when_present() {
+    let text = MINIMAL.replacen(
+        "    kind: train\n",
+        "    kind: train\n    demonstrations: {pretrain_steps: 1000001}\n",
+        1,
+    );
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    assert_eq!(issues.len(), 1, "{issues:?}");
+    assert_eq!(
+        issues[0].path.to_string(),
+        "stages.tr.demonstrations.pretrain_steps"
+    );
+    assert_eq!(
+        issues[0].message,
+        "expected an integer >= 0 and <= 1000000, got 1000001"
+    );
+    let text = MINIMAL.replacen(
+        "    kind: train\n",
+        "    kind: train\n    agent: supervised\n    early_stopping_patience: 1001\n",
+        1,
+    );
+    let text = text.replace(
+        "      dqn: {kind: dqn, model: tr}\n",
+        "      sup: {kind: supervised, model: tr}\n",
+    );
+    let (config, map) = parse(&text);
+    let issues = check(&config, &map);
+    assert_eq!(issues.len(), 1, "{issues:?}");
+    assert_eq!(
+        issues[0].path.to_string(),
+        "stages.tr.early_stopping_patience"
+    );
+}
+
+#[test]
+fn a_count_past_its_limit_names_the_file_line_and_column() {
+    let text = MINIMAL.replacen(
+        "    steps_per_episode: 4\n",
+        "    steps_per_episode: 4000000000\n",
+        1,
+    );
+    let e = crate::pipeline::parse(&text, "big.yaml")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.starts_with("big.yaml:19:24: stages.ev.steps_per_episode: expected an integer >= 1 and <= 100000, got 4000000000"),
+        "{e}"
     );
 }
