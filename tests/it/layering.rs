@@ -76,6 +76,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "dataset",
             "env",
             "evaluation",
+            "memory",
             "pipeline",
             "progress",
             "rng",
