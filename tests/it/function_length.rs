@@ -1,4 +1,4 @@
-//! Stage files, the engine and the CLI stay thin shells (ARCHITECTURE.md, "Code map"): no
+//! Stage files, the engine and the CLI stay thin shells (ARCHITECTURE.md, "Code Map"): no
 //! function in `src/stage/`, `src/engine/` or `src/main.rs` is longer than
 //! [`MAX_LINES`] lines, from its `fn` line to its closing brace. A loop that grows past that
 //! belongs in `agent/` or `evaluation/`, a long match in functions of its own.

@@ -1,10 +1,15 @@
 //! The layering of `src/`: which top-level module may import which (ARCHITECTURE.md,
 //! "Layers"). Read from the source text: every `crate::<module>` in code (comments left out)
 //! is an edge, and each edge must be one the table allows. The table itself must be acyclic,
-//! so no import cycle between top-level modules can pass.
+//! so no import cycle between top-level modules can pass; it allows no edge that no file uses,
+//! so it says what the code does, not what it once did; and ARCHITECTURE.md's layer table must
+//! list exactly its modules and edges, so the document cannot drift from it.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
+
+/// A layering: each top-level module and the top-level modules it imports (or may import).
+type Graph = BTreeMap<String, BTreeSet<String>>;
 
 /// Each top-level module and the modules it may import. Lower layers first.
 const ALLOWED: &[(&str, &[&str])] = &[
@@ -44,14 +49,13 @@ const ALLOWED: &[(&str, &[&str])] = &[
         "report",
         &["agent", "dataset", "pipeline", "render", "store"],
     ),
-    // The stages use everything above; the engine runs the stages (and publishes a run's report);
-    // benchmarks time pieces.
+    // The stages join the domain modules to the store; the engine runs the stages (and
+    // publishes a run's report); benchmarks time pieces.
     (
         "stage",
         &[
             "agent",
             "dataset",
-            "env",
             "evaluation",
             "memory",
             "nn",
@@ -59,7 +63,6 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "progress",
             "render",
             "report",
-            "rng",
             "scene",
             "store",
         ],
@@ -137,10 +140,10 @@ fn imports(text: &str) -> BTreeSet<String> {
 }
 
 /// The import graph of `src/`: top-level module -> the other top-level modules it names.
-fn graph(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
+fn graph(src: &Path) -> Graph {
     let mut files = Vec::new();
     sources(src, &mut files);
-    let mut g: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    let mut g = Graph::new();
     for f in files {
         let rel = f.strip_prefix(src).expect("under src/");
         let first = rel.components().next().expect("a path");
@@ -160,10 +163,10 @@ fn graph(src: &Path) -> BTreeMap<String, BTreeSet<String>> {
 }
 
 /// A cycle in `g`, if there is one (as the modules along it).
-fn cycle(g: &BTreeMap<String, BTreeSet<String>>) -> Option<Vec<String>> {
+fn cycle(g: &Graph) -> Option<Vec<String>> {
     fn visit(
         n: &str,
-        g: &BTreeMap<String, BTreeSet<String>>,
+        g: &Graph,
         state: &mut BTreeMap<String, u8>,
         path: &mut Vec<String>,
     ) -> Option<Vec<String>> {
@@ -197,11 +200,124 @@ fn cycle(g: &BTreeMap<String, BTreeSet<String>>) -> Option<Vec<String>> {
     None
 }
 
-fn allowed() -> BTreeMap<String, BTreeSet<String>> {
+fn allowed() -> Graph {
     ALLOWED
         .iter()
         .map(|(m, deps)| (m.to_string(), deps.iter().map(|d| d.to_string()).collect()))
         .collect()
+}
+
+/// What `allowed` permits that `used` does not need: each edge no file uses, as
+/// `module -> dep`, and each module that `src/` does not have.
+fn unused(allowed: &Graph, used: &Graph) -> Vec<String> {
+    let mut out = Vec::new();
+    for (module, deps) in allowed {
+        let Some(have) = used.get(module) else {
+            out.push(format!("{module}: no such top-level module in src/"));
+            continue;
+        };
+        out.extend(deps.difference(have).map(|d| format!("{module} -> {d}")));
+    }
+    out
+}
+
+/// The lines of the first fenced code block under the `## Layers` heading of `doc`.
+fn layers_block(doc: &str) -> Result<Vec<&str>, String> {
+    let mut lines = doc.lines();
+    lines
+        .by_ref()
+        .find(|l| l.trim_end() == "## Layers")
+        .ok_or("no `## Layers` heading")?;
+    let fence = lines
+        .by_ref()
+        .find(|l| l.starts_with("```") || l.starts_with("## "));
+    if !fence.is_some_and(|l| l.starts_with("```")) {
+        return Err("no code block under `## Layers`".into());
+    }
+    let mut block = Vec::new();
+    for l in lines {
+        if l.starts_with("```") {
+            return Ok(block);
+        }
+        block.push(l);
+    }
+    Err("the `## Layers` code block is not closed".into())
+}
+
+/// A top-level module's name as the layer table writes it: a Rust identifier.
+fn is_name(n: &str) -> bool {
+    !n.is_empty() && n.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+}
+
+/// One line of the layer table: `<module> -> a, b, c   note` (a module and the modules it may
+/// import) or `a  b  c   note` (modules that import nothing of ours). A note starts after a run
+/// of three or more spaces; anything else that is not a module name is an error naming the line.
+fn layer_line(line: &str) -> Result<Vec<(String, BTreeSet<String>)>, String> {
+    let (module, rest) = match line.split_once("->") {
+        Some((m, rest)) => (Some(m.trim()), rest.trim_start()),
+        None => (None, line.trim_start()),
+    };
+    let list = rest.split("   ").next().unwrap_or("");
+    let names: Vec<&str> = match module {
+        Some(_) => list.split(',').map(str::trim).collect(),
+        None => list.split_whitespace().collect(),
+    };
+    if let Some(n) = module.iter().chain(&names).find(|n| !is_name(n)) {
+        return Err(format!("{line:?}: {n:?} is not a module name"));
+    }
+    Ok(match module {
+        Some(m) => vec![(m.to_string(), names.iter().map(|n| n.to_string()).collect())],
+        None => names
+            .iter()
+            .map(|n| (n.to_string(), BTreeSet::new()))
+            .collect(),
+    })
+}
+
+/// The layering ARCHITECTURE.md's `## Layers` code block states (blank lines skipped).
+fn parse_layers(doc: &str) -> Result<Graph, String> {
+    let mut g = Graph::new();
+    for line in layers_block(doc)? {
+        if line.trim().is_empty() {
+            continue;
+        }
+        for (module, deps) in layer_line(line)? {
+            if g.insert(module.clone(), deps).is_some() {
+                return Err(format!("{module}: listed twice"));
+            }
+        }
+    }
+    Ok(g)
+}
+
+/// How the document's layering `doc` differs from `allowed`: the modules only one of them
+/// lists, and for the others the edges only one of them has.
+fn differences(doc: &Graph, allowed: &Graph) -> Vec<String> {
+    let (here, there) = (
+        "in ARCHITECTURE.md, not in ALLOWED",
+        "in ALLOWED, not in ARCHITECTURE.md",
+    );
+    let mut out: Vec<String> = doc
+        .keys()
+        .filter(|m| !allowed.contains_key(*m))
+        .map(|m| format!("{m}: {here}"))
+        .collect();
+    for (m, deps) in allowed {
+        let Some(listed) = doc.get(m) else {
+            out.push(format!("{m}: {there}"));
+            continue;
+        };
+        out.extend(
+            deps.difference(listed)
+                .map(|d| format!("{m} -> {d}: {there}")),
+        );
+        out.extend(
+            listed
+                .difference(deps)
+                .map(|d| format!("{m} -> {d}: {here}")),
+        );
+    }
+    out
 }
 
 #[test]
@@ -248,4 +364,79 @@ fn the_checker_sees_edges_and_cycles() {
         c.contains(&"engine".to_string()) && c.contains(&"store".to_string()),
         "{c:?}"
     );
+}
+
+#[test]
+fn every_allowed_edge_is_used() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let spare = unused(&allowed(), &graph(&src));
+    assert!(
+        spare.is_empty(),
+        "ALLOWED permits what no file of src/ uses (remove it there and from ARCHITECTURE.md):\n  {}",
+        spare.join("\n  ")
+    );
+}
+
+#[test]
+fn the_architecture_layer_table_is_allowed() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("ARCHITECTURE.md");
+    let doc = std::fs::read_to_string(&path).expect("read ARCHITECTURE.md");
+    let table = parse_layers(&doc).unwrap_or_else(|e| panic!("ARCHITECTURE.md, Layers: {e}"));
+    let diff = differences(&table, &allowed());
+    assert!(
+        diff.is_empty(),
+        "ARCHITECTURE.md's layer table and ALLOWED differ:\n  {}",
+        diff.join("\n  ")
+    );
+}
+
+#[test]
+fn the_layer_table_checks_see_differences() {
+    let doc = "# A\n\n## Layers\n\nprose -> not in the block\n\n```\n\
+               rng  geometry      leaves, a note\n\
+               nn    -> rng       a note, with a comma\n\
+               \n\
+               store -> nn, rng\n\
+               ```\n\n## Invariants\n";
+    fn set(names: &[&str]) -> BTreeSet<String> {
+        names.iter().map(|n| n.to_string()).collect()
+    }
+    let want: Graph = [
+        ("geometry", set(&[])),
+        ("nn", set(&["rng"])),
+        ("rng", set(&[])),
+        ("store", set(&["nn", "rng"])),
+    ]
+    .into_iter()
+    .map(|(m, d)| (m.to_string(), d))
+    .collect();
+    assert_eq!(parse_layers(doc), Ok(want.clone()));
+
+    let mut other = want.clone();
+    other.get_mut("store").unwrap().remove("rng");
+    other.insert("env".into(), set(&["rng"]));
+    assert_eq!(
+        differences(&want, &other),
+        [
+            "env: in ALLOWED, not in ARCHITECTURE.md",
+            "store -> rng: in ARCHITECTURE.md, not in ALLOWED"
+        ]
+    );
+    assert_eq!(
+        unused(&other, &want),
+        ["env: no such top-level module in src/"]
+    );
+    assert_eq!(unused(&want, &other), ["store -> rng"]);
+
+    for bad in [
+        "main.rs -> the library's public API",
+        "nn -> rng  a note after only two spaces",
+        "nn ->",
+        "rng, geometry",
+    ] {
+        assert!(layer_line(bad).is_err(), "{bad:?} was read");
+    }
+    assert!(parse_layers("## Layers\nno block\n## Next\n```\nrng\n```\n").is_err());
+    assert!(parse_layers("## Layers\n```\nrng\n").is_err());
+    assert!(parse_layers("## Layers\n```\nrng\nnn -> rng\nrng\n```\n").is_err());
 }
