@@ -17,6 +17,8 @@
 //! - [`control`]: closed-loop control metrics over episodes (centring error, time in view and
 //!   within tolerance, lost episodes, re-centring after quick moves, retina contacts).
 //! - [`stats`]: means, percentiles and the seeded episode bootstrap for 95% intervals.
+//! - [`aggregate`]: rliable-style aggregates of one metric over training seeds and scenes (mean,
+//!   IQM, stratified-bootstrap intervals, probability of improvement, performance profiles).
 //! - [`decision`]: what a policy is shown and what it answers; [`policy`]: the evaluated
 //!   policies behind one interface (action, scores, Q-values); [`external`]: a policy decided
 //!   outside fovea (the Python package's callables), and the checks that turn its answers into
@@ -28,6 +30,9 @@
 //!
 //! Everything here is deterministic given its inputs (the bootstrap given its RNG).
 
+// Not used yet: the lead wires the aggregates into the sweep's seeds summary (issue 22).
+#[cfg_attr(not(test), allow(dead_code))]
+pub(crate) mod aggregate;
 pub(crate) mod blocks;
 pub(crate) mod classification;
 pub(crate) mod control;

@@ -263,10 +263,7 @@ stages:
     fn too_many_environments_are_refused_before_any_is_made() {
         let spec = spec(1);
         let one = memory_bytes(&spec, 1);
-        assert_eq!(
-            one,
-            (SCENE_STATE_BYTES + BYTES_PER_PIXEL * 16 * 16) as u128
-        );
+        assert_eq!(one, (SCENE_STATE_BYTES + BYTES_PER_PIXEL * 16 * 16) as u128);
         assert_eq!(memory_bytes(&spec, 1000), 1000 * one);
         // Within half of a machine: fine; one environment more: refused, naming both figures.
         let machine = 2 * 1000 * one as u64;
