@@ -453,7 +453,13 @@ pub(crate) fn profile_thresholds(policies: &[&Scores], points: usize) -> Vec<f64
     };
     // The last is the highest exactly (as numpy's linspace), not lo + (hi - lo) rounded.
     (0..points)
-        .map(|k| if k > 0 && k + 1 == points { hi } else { lo + step * k as f64 })
+        .map(|k| {
+            if k > 0 && k + 1 == points {
+                hi
+            } else {
+                lo + step * k as f64
+            }
+        })
         .collect()
 }
 
@@ -513,6 +519,7 @@ mod tests {
         // for equal columns, averaged); np.mean(X > tau) and np.mean(X < tau); and trim_mean
         // of X[np.ix_([2, 0, 2], [1, 1, 4, 0, 3])].
         let (x, y) = (x(), y());
+        assert_eq!((x.seeds(), x.scenes(), y.seeds()), (3, 5, 4));
         let boot = Bootstrap::new(1, 1).unwrap();
         let ax = aggregate("x", &x, Basis::Runs, &boot);
         close(ax.mean, 0.7699999999999999);
@@ -650,9 +657,9 @@ mod tests {
         );
         let taus = profile_thresholds(&[&x, &y], 9);
         let prof = profile("x", &x, &taus, Orientation::LowerIsBetter, &boot).unwrap();
-        for t in 0..taus.len() {
+        for (t, tau) in taus.iter().enumerate() {
             let (lo, f, hi) = (prof.lower[t], prof.fractions[t], prof.upper[t]);
-            assert!(lo <= f && f <= hi, "tau {}: {lo} {f} {hi}", taus[t]);
+            assert!(lo <= f && f <= hi, "tau {tau}: {lo} {f} {hi}");
         }
         assert_eq!(
             prof,
