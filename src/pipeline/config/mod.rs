@@ -16,12 +16,17 @@
 //! pipeline file itself and the stage enum. Every type is re-exported here, so
 //! `pipeline::config::X` is the one path to it.
 
+mod conditions;
 mod evaluate;
 mod render;
 mod report;
 mod simulate;
 mod train;
 
+pub use conditions::{
+    BlobConfig, ConditionsConfig, DistractorsConfig, FloatersConfig, GlareConfig, HazeConfig,
+    MotionBlurConfig, SecondInstrumentConfig,
+};
 pub use evaluate::{EvaluateConfig, PolicyConfig, PolicyKind};
 pub use render::{LightingConfig, OpticsConfig, RenderConfig};
 pub use report::ReportConfig;

@@ -1,5 +1,7 @@
-//! The `render` stage's parameters: resolution, row groups, lighting and optics.
+//! The `render` stage's parameters: resolution, row groups, lighting, optics and the surgical
+//! image conditions.
 
+use super::conditions::ConditionsConfig;
 use serde::{Deserialize, Serialize};
 
 /// Parameters of a `render` stage.
@@ -15,6 +17,11 @@ pub struct RenderConfig {
     pub lighting: LightingConfig,
     #[serde(default)]
     pub optics: OpticsConfig,
+    /// Surgical image conditions (glare, a second instrument, blur, haze...), all off unless
+    /// written. Left out of the serialised config while off, so the stage's key is the one it
+    /// had before conditions existed.
+    #[serde(default, skip_serializing_if = "ConditionsConfig::is_off")]
+    pub conditions: ConditionsConfig,
     /// Rows per Parquet row group (bounded so a group stays well under ~100 MB).
     #[serde(default = "d_row_group")]
     pub row_group_rows: usize,
@@ -36,6 +43,7 @@ impl RenderConfig {
             resolution,
             lighting: LightingConfig::default(),
             optics: OpticsConfig::default(),
+            conditions: ConditionsConfig::default(),
             row_group_rows: d_row_group(),
         }
     }

@@ -90,6 +90,20 @@ const fn range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> Fi
     rule(scope, field, Rule::Range { low, high })
 }
 
+/// A number or range inside a block that may be left off (a render stage's conditions).
+const fn opt_num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
+    FieldRule {
+        optional: true,
+        ..num(scope, field, low, high)
+    }
+}
+const fn opt_range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
+    FieldRule {
+        optional: true,
+        ..range(scope, field, low, high)
+    }
+}
+
 /// Episodes of a simulate or train stage, and the episode periods of a train stage.
 const MAX_EPISODES: u64 = 1_000_000;
 /// An episode's step limit, control steps (simulate and evaluate stages).
@@ -194,6 +208,120 @@ pub(crate) const RULES: &[FieldRule] = &[
     range(Render, "optics.noise_sigma", Incl(0.0), Free),
     num(Render, "optics.defocus_px_per_mm", Incl(0.0), Free),
     range(Render, "optics.focus_height_mm", Free, Free),
+    // Surgical image conditions (each block optional; `config::conditions` says where each
+    // range comes from). Counts: 16 of anything fills a 10 mm field. Sizes: a reflex, floater,
+    // blob or distractor larger than 5 mm (half the field) is no longer that thing; a second
+    // instrument is 0.3 (30 G) to 1.5 mm (a wide 17 G light pipe) and works 0-10 mm above the
+    // retina (beyond, it is out of the posterior segment). Speeds: the vitreous drifts well
+    // under 5 mm/s. Times: a camera exposure is at most 0.1 s (10 Hz); a hand's motion takes
+    // 0.2-60 s. Fractions and opacities lie in [0, 1]; haze below 1 (a total veil shows
+    // nothing).
+    opt_range(Render, "conditions.glare.count", Incl(0.0), Incl(16.0)),
+    opt_range(Render, "conditions.glare.radius_mm", Excl(0.0), Incl(5.0)),
+    opt_range(Render, "conditions.glare.offset_mm", Incl(0.0), Incl(10.0)),
+    opt_range(Render, "conditions.glare.strength", Incl(0.0), Incl(1.0)),
+    opt_range(
+        Render,
+        "conditions.glare.marker_strength",
+        Incl(0.0),
+        Incl(1.0),
+    ),
+    opt_range(
+        Render,
+        "conditions.second_instrument.diameter_mm",
+        Incl(0.3),
+        Incl(1.5),
+    ),
+    opt_range(
+        Render,
+        "conditions.second_instrument.height_mm",
+        Incl(0.0),
+        Incl(10.0),
+    ),
+    opt_range(
+        Render,
+        "conditions.second_instrument.reach_fraction",
+        Incl(0.0),
+        Incl(2.0),
+    ),
+    opt_range(
+        Render,
+        "conditions.second_instrument.period_s",
+        Incl(0.2),
+        Incl(60.0),
+    ),
+    opt_range(
+        Render,
+        "conditions.second_instrument.sweep_rad",
+        Incl(0.0),
+        Incl(1.5),
+    ),
+    opt_range(
+        Render,
+        "conditions.second_instrument.brightness",
+        Incl(0.0),
+        Incl(1.0),
+    ),
+    opt_range(
+        Render,
+        "conditions.motion_blur.exposure_s",
+        Incl(0.0),
+        Incl(0.1),
+    ),
+    opt_range(Render, "conditions.haze.strength", Incl(0.0), Excl(1.0)),
+    opt_range(Render, "conditions.floaters.count", Incl(0.0), Incl(16.0)),
+    opt_range(
+        Render,
+        "conditions.floaters.radius_mm",
+        Excl(0.0),
+        Incl(5.0),
+    ),
+    opt_range(Render, "conditions.floaters.darkness", Incl(0.0), Incl(1.0)),
+    opt_range(
+        Render,
+        "conditions.floaters.drift_speed_mm_s",
+        Incl(0.0),
+        Incl(5.0),
+    ),
+    opt_range(Render, "conditions.blob.radius_mm", Excl(0.0), Incl(5.0)),
+    opt_range(Render, "conditions.blob.opacity", Incl(0.0), Incl(1.0)),
+    opt_num(
+        Render,
+        "conditions.blob.bubble_probability",
+        Incl(0.0),
+        Incl(1.0),
+    ),
+    opt_range(
+        Render,
+        "conditions.blob.drift_speed_mm_s",
+        Incl(0.0),
+        Incl(5.0),
+    ),
+    opt_range(
+        Render,
+        "conditions.distractors.count",
+        Incl(0.0),
+        Incl(16.0),
+    ),
+    opt_range(
+        Render,
+        "conditions.distractors.radius_mm",
+        Excl(0.0),
+        Incl(5.0),
+    ),
+    // A quarter turn of hue makes green yellow or cyan: past it a distractor is not green-ish.
+    opt_range(
+        Render,
+        "conditions.distractors.hue_offset_rad",
+        Incl(0.0),
+        Incl(std::f64::consts::FRAC_PI_2),
+    ),
+    opt_range(
+        Render,
+        "conditions.distractors.opacity",
+        Incl(0.0),
+        Incl(1.0),
+    ),
     // The paper trains 1000 episodes; a million (any agent, tabular too) at 100 steps is 10^8
     // environment steps, days of training.
     int(Train, "episodes", 1, MAX_EPISODES),

@@ -25,10 +25,18 @@ fn every_rule_names_a_field_of_its_scope() {
     )
     .unwrap();
     let options = serde_json::to_value(&options).unwrap();
+    // Every condition on, at its defaults.
+    let conditions: StageConfig = serde_yaml::from_str(
+        "{kind: render, inputs: [sim], conditions: {glare: {}, second_instrument: {}, \
+         motion_blur: {}, haze: {}, floaters: {}, blob: {}, distractors: {}}}",
+    )
+    .unwrap();
+    let conditions = serde_json::to_value(&conditions).unwrap();
     for r in RULES {
         let root = match r.scope {
             Scope::Top => &json,
             Scope::Simulate => &json["stages"]["sim"],
+            Scope::Render if r.optional => &conditions,
             Scope::Render => &json["stages"]["ren"],
             Scope::Train if r.optional => &options,
             Scope::Train => &json["stages"]["tr"],
@@ -663,4 +671,77 @@ fn a_count_past_its_limit_names_the_file_line_and_column() {
         e.starts_with("big.yaml:19:24: stages.ev.steps_per_episode: expected an integer >= 1 and <= 100000, got 4000000000"),
         "{e}"
     );
+}
+
+#[test]
+fn surgical_conditions_are_checked_when_written_and_absent_by_default() {
+    let (config, _) = parse(MINIMAL);
+    let json = serde_json::to_value(&config).unwrap();
+    assert!(json["stages"]["ren"].get("conditions").is_none());
+    let with = |block: &str| {
+        MINIMAL.replacen(
+            "    kind: render\n",
+            &format!("    kind: render\n    conditions:\n{block}"),
+            1,
+        )
+    };
+    // Written at their defaults: valid.
+    let text = with("      glare: {}\n      haze: {}\n      floaters: {count: [0, 16]}\n");
+    let (config, map) = parse(&text);
+    assert_eq!(check(&config, &map), vec![]);
+    let cases = [
+        (
+            "      glare: {count: [1, 17]}\n",
+            "conditions.glare.count",
+            "<= 16",
+        ),
+        (
+            "      motion_blur: {exposure_s: [0.01, 0.2]}\n",
+            "conditions.motion_blur.exposure_s",
+            "<= 0.1",
+        ),
+        (
+            "      haze: {strength: [0.5, 1.0]}\n",
+            "conditions.haze.strength",
+            "< 1",
+        ),
+        (
+            "      second_instrument: {diameter_mm: [0.9, 0.5]}\n",
+            "conditions.second_instrument.diameter_mm",
+            "",
+        ),
+        (
+            "      blob: {bubble_probability: 1.5}\n",
+            "conditions.blob.bubble_probability",
+            "<= 1",
+        ),
+        (
+            "      distractors: {hue_offset_rad: [0.0, 2.0]}\n",
+            "conditions.distractors.hue_offset_rad",
+            "<= 1.57",
+        ),
+        (
+            "      floaters: {radius_mm: [0.0, 0.5]}\n",
+            "conditions.floaters.radius_mm",
+            "0 < low",
+        ),
+    ];
+    for (block, field, words) in cases {
+        let (config, map) = parse(&with(block));
+        let issues = check(&config, &map);
+        assert_eq!(issues.len(), 1, "{field}: {issues:?}");
+        assert_eq!(issues[0].path.to_string(), format!("stages.ren.{field}"));
+        assert!(
+            issues[0].message.contains(words),
+            "{field}: {}",
+            issues[0].message
+        );
+    }
+    // An unknown condition or field is a parse error.
+    for block in ["      smoke: {}\n", "      glare: {size_mm: 1}\n"] {
+        assert!(
+            serde_yaml::from_str::<PipelineConfig>(&with(block)).is_err(),
+            "{block}"
+        );
+    }
 }
