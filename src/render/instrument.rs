@@ -65,6 +65,11 @@ impl Layer {
         px[3] = cover + px[3] * keep;
     }
 
+    /// Marks every row as possibly holding something (after an effect spread the layer).
+    pub(crate) fn touch_all(&mut self) {
+        self.dirty = (0, self.size);
+    }
+
     fn mark(&mut self, rows: (usize, usize)) {
         self.dirty = (self.dirty.0.min(rows.0), self.dirty.1.max(rows.1));
     }

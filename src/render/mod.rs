@@ -24,6 +24,7 @@
 //! shadow, composite, stop, noise, quantise) plus the instrument's pixels; per episode the
 //! look is drawn and the fundus tiles a frame needs are painted once. See the `timing` test.
 
+pub(crate) mod conditions;
 mod conic;
 pub mod episode;
 pub(crate) mod field_stop;
@@ -47,6 +48,7 @@ use crate::geometry::{project_disc, Ellipse, Pinhole, Point3};
 use crate::pipeline::config::{MicroscopeConfig, RenderConfig};
 use crate::rng::FoveaRng;
 use crate::scene::SceneSnapshot;
+use conditions::{Conditions, FrameGeometry};
 use field_stop::FieldStop;
 use fundus::FundusRecipe;
 use instrument::{Layer, MARKER_RGB};
@@ -176,6 +178,15 @@ fn labels(k: &Pinhole, snap: &SceneSnapshot, e: Option<&Ellipse>) -> PixelLabels
     }
 }
 
+/// The light of `look` reaching a point at retina-plane offset `xy` mm from the pole, per
+/// channel, scaled to the exposure (unshadowed; 1 is full scale).
+fn light_at(look: &LookParams, xy: [f64; 2]) -> [f32; 3] {
+    let d2 = (xy[0] - look.light_spot_x_mm).powi(2) + (xy[1] - look.light_spot_y_mm).powi(2);
+    let level =
+        look.light_ambient + look.light_intensity * spot_profile(d2, look.light_spot_radius_mm);
+    colour_temperature_rgb(look.light_colour_temperature_k).map(|c| c * level as f32 * EXPOSURE)
+}
+
 /// Renders one episode's frames. Holds the episode's look, fundus texture, random streams and
 /// every buffer a frame needs, so rendering allocates only the output image.
 #[derive(Debug, Clone)]
@@ -196,6 +207,8 @@ pub(crate) struct Renderer {
     /// One row of the spot's profile, per pixel.
     light_row: Vec<f32>,
     layer: Layer,
+    /// The episode's surgical image conditions; `None` (the nominal render) when all are off.
+    conditions: Option<Conditions>,
 }
 
 impl Renderer {
@@ -208,11 +221,12 @@ impl Renderer {
     pub(crate) fn new(render: &RenderConfig, microscope: &MicroscopeConfig, seed: u64) -> Self {
         let mut rng = FoveaRng::seed_from_u64(seed);
         let look = draw_look(&render.lighting, &render.optics, &mut rng);
-        Self::build(render, microscope, look, Effects::ALL, rng)
+        Self::build(render, microscope, look, Effects::ALL, (seed, rng))
     }
 
     /// A renderer with a given look and choice of effects (e.g. [`plain_look`] and
-    /// [`Effects::NONE`] for clean geometry). `seed` seeds the drift and noise streams.
+    /// [`Effects::NONE`] for clean geometry). `seed` seeds the drift and noise streams, and the
+    /// conditions' stream as [`Renderer::new`]'s does.
     #[cfg(test)]
     pub(crate) fn with_look(
         render: &RenderConfig,
@@ -226,7 +240,7 @@ impl Renderer {
             microscope,
             look,
             effects,
-            FoveaRng::seed_from_u64(seed),
+            (seed, FoveaRng::seed_from_u64(seed)),
         )
     }
 
@@ -235,7 +249,7 @@ impl Renderer {
         microscope: &MicroscopeConfig,
         look: LookParams,
         effects: Effects,
-        mut rng: FoveaRng,
+        (seed, mut rng): (u64, FoveaRng),
     ) -> Self {
         let k = pinhole(render, microscope);
         let size = render.resolution as usize;
@@ -265,6 +279,7 @@ impl Renderer {
             grid: LightGrid::new(size),
             light_row: vec![0.0; size],
             layer: Layer::new(size),
+            conditions: Conditions::new(&render.conditions, seed, size, stop_radius),
         }
     }
 
@@ -288,6 +303,10 @@ impl Renderer {
         let tool_blur_px = self.blur_px(marker_height - look.focus_height_mm);
 
         self.draw_instrument(snap, &look, ellipse.as_ref(), tool_blur_px as f32);
+        let geo = self.frame_geometry(snap, &look, ellipse.as_ref());
+        if let (Some(c), Some(g)) = (&mut self.conditions, &geo) {
+            c.on_layer(g, &mut self.layer);
+        }
         let shading = Shading::prepare(
             &self.k,
             snap,
@@ -304,20 +323,55 @@ impl Renderer {
         } else {
             0.0
         };
-        let noise = Some((&mut self.noise, sigma));
-        shading.compose(
-            &self.grid,
-            &mut self.light_row,
-            &self.layer,
-            &self.stop,
-            noise,
-            &mut rgb,
-        );
+        match (&mut self.conditions, &geo) {
+            (Some(c), Some(g)) => {
+                let (open, linear) = c.buffers();
+                shading.compose(
+                    &self.grid,
+                    &mut self.light_row,
+                    &self.layer,
+                    open,
+                    None,
+                    linear,
+                );
+                c.on_frame(g, &self.layer);
+                c.finish(&self.stop, &mut self.noise, sigma, &mut rgb);
+            }
+            _ => {
+                let noise = Some((&mut self.noise, sigma));
+                shading.compose(
+                    &self.grid,
+                    &mut self.light_row,
+                    &self.layer,
+                    &self.stop,
+                    noise,
+                    &mut rgb,
+                );
+            }
+        }
         RenderedFrame {
             rgb,
             look,
             pixels: labels(&self.k, snap, ellipse.as_ref()),
         }
+    }
+
+    /// The conditions' view of a frame; made only when there are conditions.
+    fn frame_geometry<'a>(
+        &self,
+        snap: &'a SceneSnapshot,
+        look: &'a LookParams,
+        marker: Option<&'a Ellipse>,
+    ) -> Option<FrameGeometry<'a>> {
+        self.conditions.as_ref().map(|_| FrameGeometry {
+            k: self.k,
+            snap,
+            look,
+            marker,
+            // Blur per mm from the focal plane (0 with defocus off).
+            defocus_px_per_mm: self.blur_px(1.0),
+            rays: retina::RayMap::new(&self.k, snap),
+        })
     }
 
     /// Box radius of the defocus, px, at a distance from the focal plane, mm.
@@ -332,10 +386,7 @@ impl Renderer {
     /// The light reaching a point at retina-plane offset `xy` mm from the pole, per channel,
     /// scaled to the exposure (unshadowed).
     fn light_at(&self, look: &LookParams, xy: [f64; 2]) -> [f32; 3] {
-        let d2 = (xy[0] - look.light_spot_x_mm).powi(2) + (xy[1] - look.light_spot_y_mm).powi(2);
-        let level =
-            look.light_ambient + look.light_intensity * spot_profile(d2, look.light_spot_radius_mm);
-        colour_temperature_rgb(look.light_colour_temperature_k).map(|c| c * level as f32 * EXPOSURE)
+        light_at(look, xy)
     }
 
     /// Paints the instrument layer: lower shaft, marker disc, upper shaft (back to front),

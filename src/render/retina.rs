@@ -152,17 +152,19 @@ impl<'a> Shading<'a> {
         }
     }
 
-    /// Shades the retina and composes the frame into `out` (`size * size * 3` bytes, zeros
-    /// outside the field stop): retina under the instrument `layer`, times the stop's gain,
-    /// plus the sensor noise (`sigma` grey levels) where the stop is open.
-    pub(crate) fn compose(
+    /// Shades the retina and composes the frame into `out` (`size * size * 3` values, left as
+    /// they are outside the field stop): retina under the instrument `layer`, times the stop's
+    /// gain, plus the sensor noise (`sigma` grey levels) where the stop is open. `u8` output
+    /// is the finished frame; `f32` keeps the grey levels unquantised and unclipped, for the
+    /// surgical conditions to work on before the sensor (`super::conditions`).
+    pub(crate) fn compose<T: Level>(
         &self,
         grid: &LightGrid,
         light_row: &mut [f32],
         layer: &Layer,
         stop: &FieldStop,
         noise: Option<(&mut NoiseSource, f32)>,
-        out: &mut [u8],
+        out: &mut [T],
     ) {
         let size = layer.size;
         let to32 = |v: Vec3| [v.x as f32, v.y as f32, v.z as f32];
@@ -211,14 +213,14 @@ impl<'a> Shading<'a> {
                 None => (false, &mut unused),
             };
             match (shadowed, layered, noisy) {
-                (true, true, true) => self.row::<true, true, true>(&row, dst, src),
-                (true, false, true) => self.row::<true, false, true>(&row, dst, src),
-                (false, true, true) => self.row::<false, true, true>(&row, dst, src),
-                (false, false, true) => self.row::<false, false, true>(&row, dst, src),
-                (true, true, false) => self.row::<true, true, false>(&row, dst, src),
-                (true, false, false) => self.row::<true, false, false>(&row, dst, src),
-                (false, true, false) => self.row::<false, true, false>(&row, dst, src),
-                (false, false, false) => self.row::<false, false, false>(&row, dst, src),
+                (true, true, true) => self.row::<true, true, true, T>(&row, dst, src),
+                (true, false, true) => self.row::<true, false, true, T>(&row, dst, src),
+                (false, true, true) => self.row::<false, true, true, T>(&row, dst, src),
+                (false, false, true) => self.row::<false, false, true, T>(&row, dst, src),
+                (true, true, false) => self.row::<true, true, false, T>(&row, dst, src),
+                (true, false, false) => self.row::<true, false, false, T>(&row, dst, src),
+                (false, true, false) => self.row::<false, true, false, T>(&row, dst, src),
+                (false, false, false) => self.row::<false, false, false, T>(&row, dst, src),
             }
         }
     }
@@ -227,10 +229,10 @@ impl<'a> Shading<'a> {
     /// instrument layer may hold something on it; `NOISE`: add sensor noise. Monomorphised so
     /// that the per-pixel loop carries no tests of its own options.
     #[inline(always)]
-    fn row<const SHADOW: bool, const LAYER: bool, const NOISE: bool>(
+    fn row<const SHADOW: bool, const LAYER: bool, const NOISE: bool, T: Level>(
         &self,
         row: &Row,
-        dst: &mut [u8],
+        dst: &mut [T],
         noise: &mut NoiseSource,
     ) {
         let origin = self.rays.origin;
@@ -291,10 +293,29 @@ impl<'a> Shading<'a> {
                 b += z[2] * amp;
             }
             let o = &mut dst[k * 3..k * 3 + 3];
-            o[0] = to_u8(r);
-            o[1] = to_u8(g);
-            o[2] = to_u8(b);
+            o[0] = T::from_level(r);
+            o[1] = T::from_level(g);
+            o[2] = T::from_level(b);
         }
+    }
+}
+
+/// What a composed pixel's channel is stored as: the 8-bit frame, or an unquantised grey level.
+pub(crate) trait Level: Copy {
+    fn from_level(x: f32) -> Self;
+}
+
+impl Level for u8 {
+    #[inline(always)]
+    fn from_level(x: f32) -> u8 {
+        to_u8(x)
+    }
+}
+
+impl Level for f32 {
+    #[inline(always)]
+    fn from_level(x: f32) -> f32 {
+        x
     }
 }
 
@@ -302,7 +323,7 @@ impl<'a> Shading<'a> {
 /// 2^23 (the f32 whose unit in the last place is 1, so the addition rounds to an integer held
 /// in the low mantissa bits). Cheaper than a saturating float-to-int `as` conversion.
 #[inline(always)]
-fn to_u8(x: f32) -> u8 {
+pub(crate) fn to_u8(x: f32) -> u8 {
     let clamped = if x > 0.0 {
         if x < 255.0 {
             x
