@@ -19,9 +19,10 @@ pub struct RenderConfig {
     pub optics: OpticsConfig,
     /// Surgical image conditions (glare, a second instrument, blur, haze...), all off unless
     /// written. Left out of the serialised config while off, so the stage's key is the one it
-    /// had before conditions existed.
+    /// had before conditions existed. (Boxed: seven blocks would make a render stage's config
+    /// twice the size of any other stage's.)
     #[serde(default, skip_serializing_if = "ConditionsConfig::is_off")]
-    pub conditions: ConditionsConfig,
+    pub conditions: Box<ConditionsConfig>,
     /// Rows per Parquet row group (bounded so a group stays well under ~100 MB).
     #[serde(default = "d_row_group")]
     pub row_group_rows: usize,
@@ -43,7 +44,7 @@ impl RenderConfig {
             resolution,
             lighting: LightingConfig::default(),
             optics: OpticsConfig::default(),
-            conditions: ConditionsConfig::default(),
+            conditions: Box::default(),
             row_group_rows: d_row_group(),
         }
     }

@@ -127,8 +127,8 @@ impl Patch {
             let a = self.opacity * inside.clamp(0.0, 1.0) as f32 * seen;
             if a > 0.0 {
                 let px = &mut img.rgb[i * 3..i * 3 + 3];
-                for ch in 0..3 {
-                    px[ch] = px[ch] * (1.0 - a) + self.colour[ch] * a;
+                for (x, c) in px.iter_mut().zip(self.colour) {
+                    *x = *x * (1.0 - a) + c * a;
                 }
             }
         });

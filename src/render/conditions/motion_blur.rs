@@ -34,11 +34,20 @@ pub(crate) struct Motion {
     pub dt_s: f64,
 }
 
+/// What a frame showed where.
+#[derive(Debug, Clone, Copy)]
+struct Seen {
+    time_s: f64,
+    /// The marker's image, px.
+    marker_px: Option<[f64; 2]>,
+    /// The retina point at the image centre, mm from the pole.
+    anchor_mm: Option<[f64; 2]>,
+}
+
 /// What the previous frame showed where, to measure this frame's [`Motion`].
 #[derive(Debug, Clone, Default)]
 pub(crate) struct MotionTracker {
-    /// Time, the marker's image and the retina point at the image centre (mm from the pole).
-    previous: Option<(f64, Option<[f64; 2]>, Option<[f64; 2]>)>,
+    previous: Option<Seen>,
     motion: Motion,
 }
 
@@ -50,7 +59,12 @@ impl MotionTracker {
         let centre = geo.centre_px();
         let anchor = geo.retina_at(centre);
         self.motion = Motion::default();
-        if let Some((t0, m0, a0)) = self.previous {
+        if let Some(Seen {
+            time_s: t0,
+            marker_px: m0,
+            anchor_mm: a0,
+        }) = self.previous
+        {
             if t > t0 {
                 let view = a0.and_then(|a| geo.retina_px(a)).map(|p| sub(p, centre));
                 let view_px = view.unwrap_or_default();
@@ -64,8 +78,12 @@ impl MotionTracker {
                 };
             }
         }
-        if self.previous.is_none_or(|(t0, _, _)| t > t0) {
-            self.previous = Some((t, marker, anchor));
+        if self.previous.is_none_or(|p| t > p.time_s) {
+            self.previous = Some(Seen {
+                time_s: t,
+                marker_px: marker,
+                anchor_mm: anchor,
+            });
         }
     }
 

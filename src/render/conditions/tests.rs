@@ -13,7 +13,7 @@ const SIZE: usize = 128;
 
 fn configs(conditions: ConditionsConfig) -> (RenderConfig, MicroscopeConfig) {
     let render = RenderConfig {
-        conditions,
+        conditions: Box::new(conditions),
         ..RenderConfig::with_defaults(vec!["sim".into()], SIZE as u32)
     };
     (render, MicroscopeConfig::default())
@@ -84,7 +84,7 @@ fn without_conditions_frames_and_configs_are_the_nominal_ones() {
     for seed in [1, 7] {
         let (a, b) = (
             episode(ConditionsConfig::default(), seed, 4),
-            episode(parsed.conditions.clone(), seed, 4),
+            episode((*parsed.conditions).clone(), seed, 4),
         );
         assert_eq!(a, b);
     }
