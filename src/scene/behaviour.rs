@@ -101,6 +101,69 @@ mod tests {
         assert_ne!(a, c);
     }
 
+    /// Every scene condition at its off value, written out (the values a file may write to
+    /// switch one off), with the parameters that only matter when it is on set away from their
+    /// defaults: none of them may change a draw or a row.
+    fn conditions_written_off(mut c: SimulateConfig) -> SimulateConfig {
+        c.eye.saccade_rate_hz = 0.0;
+        c.eye.saccade_amplitude_mm = [0.5, 0.9];
+        c.eye.saccade_duration_s = 0.03;
+        c
+    }
+
+    #[test]
+    fn scene_conditions_left_off_leave_every_row_as_it_was() {
+        let mut c = cfg();
+        c.steps_per_episode = 60;
+        c.behaviour.random_fraction = 0.3;
+        c.instrument.quick_move_rate_hz = 0.5;
+        for eye_motion_mm in [0.0, 0.4] {
+            c.eye.motion_mm = eye_motion_mm;
+            for episode in 0..3 {
+                let nominal = record_episode(&c, 7, episode, Split::Train);
+                let off =
+                    record_episode(&conditions_written_off(c.clone()), 7, episode, Split::Train);
+                assert_eq!(
+                    nominal, off,
+                    "episode {episode}, eye motion {eye_motion_mm} mm"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn saccades_jump_the_eye_and_the_marker_across_the_view() {
+        let mut c = cfg();
+        c.steps_per_episode = 100;
+        let still = record_episode(&c, 3, 1, Split::Train);
+        c.eye.saccade_rate_hz = 1.0;
+        c.eye.saccade_amplitude_mm = [0.5, 1.0];
+        let moving = record_episode(&c, 3, 1, Split::Train);
+        assert!(still.iter().all(|r| r.eye_centre_mm == [0.0, 0.0, 0.0]));
+        // Within one 100 ms control step the eye jumps by at least the smallest amplitude
+        // (a saccade lasts 50 ms, so one always completes between two rows), several times.
+        let jumps = moving
+            .windows(2)
+            .filter(|w| {
+                let d = |i: usize| w[1].eye_centre_mm[i] - w[0].eye_centre_mm[i];
+                (d(0).powi(2) + d(1).powi(2)).sqrt() > 0.3
+            })
+            .count();
+        assert!(jumps >= 3, "{jumps} saccades in 10 s at 1 Hz");
+        assert!(moving.iter().all(|r| r.eye_centre_mm[2] == 0.0));
+        // The instrument rides in its trocar with the eye: the trocar moves with the eye
+        // centre, so the marker's offset from the view changes with each jump.
+        for (a, b) in still.iter().zip(&moving) {
+            for i in 0..2 {
+                let shift = b.trocar_mm[i] - a.trocar_mm[i];
+                // rapier's f32 positions, at about 10 mm from the eye centre.
+                assert!((shift - b.eye_centre_mm[i]).abs() < 1e-4);
+            }
+        }
+        // The scene's own draws are untouched: the instrument's motion parameters agree.
+        assert_eq!(still[0].params, moving[0].params);
+    }
+
     #[test]
     fn an_idle_microscope_loses_a_wandering_marker() {
         // With the random policy and a fast wander the marker leaves the view: terminated.

@@ -7,12 +7,18 @@
 //! physics runs `physics_substeps` steps while the instrument's set-point moves; the reward is
 //! Eq. 8 measured after the step. Terminated: the marker's centre left the field stop.
 //! Truncated: the step limit was reached first. The two are never both true.
+//!
+//! The eye moves the whole scene but the microscope: its slow drift (`eye.motion_mm`) and its
+//! saccades (`super::saccade`) shift the eye centre, and the retina, the trocar and the
+//! instrument's set-point (relative to the eye centre) with it. Each condition that is off by
+//! default draws from its own stream, so that with it off every draw and row is as before.
 
 use super::action::ActionSet;
 use super::kinematics::{rcm_joints, retina_distance_mm, sphere_point};
 use super::motion::InstrumentMotion;
 use super::oracle::oracle_action;
 use super::physics::{ArmJoints, PhysicsParams, SurgicalPhysics};
+use super::saccade::{EyeSaccades, SaccadeParams};
 use super::snapshot::SceneSnapshot;
 use crate::dataset::{SceneParams, Split, StateRecord};
 use crate::geometry::{plane_distance_mm, CameraPose, Pinhole, Point3, Vec3};
@@ -48,6 +54,10 @@ pub(crate) struct Simulation {
     trocar_in_eye: Vec3,
     /// The eye centre's drift in the retina plane, mm.
     eye_offset: Vec3,
+    /// The eye's saccades (None: off, the default), and their offset of the eye centre in the
+    /// retina plane now, mm, added to the drift.
+    saccades: Option<EyeSaccades>,
+    saccade_offset: Vec3,
     retina_radius_mm: f64,
     step: u32,
     time_s: f64,
@@ -108,6 +118,9 @@ impl Simulation {
             ),
             trocar_in_eye,
             eye_offset: Vec3::zeros(),
+            saccades: SaccadeParams::of(&cfg.eye)
+                .map(|p| EyeSaccades::new(p, episode_rng(seed, "eye-saccades", episode))),
+            saccade_offset: Vec3::zeros(),
             retina_radius_mm,
             step: 0,
             time_s: 0.0,
@@ -124,8 +137,13 @@ impl Simulation {
         &self.actions
     }
 
+    /// The eye centre now: the drift, plus the saccades' offset when they are on (left out
+    /// otherwise, so that a still eye's coordinates keep their exact bits, signed zeros too).
     pub(crate) fn eye_centre(&self) -> Point3 {
-        Point3::from(self.eye_offset)
+        match self.saccades {
+            Some(_) => Point3::from(self.eye_offset + self.saccade_offset),
+            None => Point3::from(self.eye_offset),
+        }
     }
 
     /// The instrument's set-point now: trocar position and desired tip, world frame. The tip is
@@ -258,6 +276,10 @@ impl Simulation {
                 let kick = eye.motion_mm * (1.0 - decay * decay).sqrt();
                 self.eye_offset.x = self.eye_offset.x * decay + kick * gaussian(&mut self.rng);
                 self.eye_offset.y = self.eye_offset.y * decay + kick * gaussian(&mut self.rng);
+            }
+            if let Some(s) = self.saccades.as_mut() {
+                let [x, y] = s.offset_at(self.time_s);
+                self.saccade_offset = Vec3::new(x, y, 0.0);
             }
             let (trocar, tip) = self.instrument_setpoint();
             self.physics

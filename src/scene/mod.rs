@@ -5,6 +5,7 @@ pub(crate) mod kinematics;
 pub(crate) mod motion;
 pub(crate) mod oracle;
 pub(crate) mod physics;
+pub(crate) mod saccade;
 pub(crate) mod snapshot;
 pub(crate) use action::ActionSet;
 pub(crate) use snapshot::SceneSnapshot;

@@ -86,6 +86,48 @@ pub struct EyeConfig {
     pub motion_mm: f64,
     /// Time constant of that drift, s.
     pub motion_time_constant_s: f64,
+    /// Mean rate of saccades, per second (Poisson, with a dead time of one saccade's duration);
+    /// 0 = none, the default. Under local (topical, sub-Tenon) or an incomplete peribulbar
+    /// block the patient's eye still makes sudden small rotations that carry the retina, and
+    /// the instrument in its trocar, across the view. How often is not well measured; an eye
+    /// that views freely makes about three a second, a blocked one far fewer, so 0.1-1 Hz
+    /// spans rare to frequent (the rule's ceiling, 5 Hz, is above any fixating eye).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub saccade_rate_hz: f64,
+    /// Range of a saccade's displacement of the globe in the retina plane, mm, drawn per
+    /// saccade. 0.2-1 mm is 0.7-3.5 degrees of rotation (one degree is about 0.29 mm on the
+    /// retina): the small saccades an eye under a block still makes. Left out when it is the
+    /// default.
+    #[serde(
+        default = "d_saccade_amplitude_mm",
+        skip_serializing_if = "is_default_saccade_amplitude_mm"
+    )]
+    pub saccade_amplitude_mm: [f64; 2],
+    /// Duration of a saccade, s (minimum-jerk profile). The main sequence gives about
+    /// 21 ms + 2.2 ms per degree, 23-29 ms for 0.7-3.5 degrees; 50 ms, the default, is the slow
+    /// end, as an eye under a block moves sluggishly. Either way the move is over within one
+    /// 100 ms control step. Left out when it is the default.
+    #[serde(
+        default = "d_saccade_duration_s",
+        skip_serializing_if = "is_default_saccade_duration_s"
+    )]
+    pub saccade_duration_s: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+fn d_saccade_amplitude_mm() -> [f64; 2] {
+    [0.2, 1.0]
+}
+fn is_default_saccade_amplitude_mm(x: &[f64; 2]) -> bool {
+    *x == d_saccade_amplitude_mm()
+}
+fn d_saccade_duration_s() -> f64 {
+    0.05
+}
+fn is_default_saccade_duration_s(x: &f64) -> bool {
+    *x == d_saccade_duration_s()
 }
 
 impl Default for EyeConfig {
@@ -95,6 +137,9 @@ impl Default for EyeConfig {
             wall_thickness_mm: 1.0,
             motion_mm: 0.0,
             motion_time_constant_s: 4.0,
+            saccade_rate_hz: 0.0,
+            saccade_amplitude_mm: d_saccade_amplitude_mm(),
+            saccade_duration_s: d_saccade_duration_s(),
         }
     }
 }
@@ -226,5 +271,46 @@ impl MicroscopeConfig {
         self.working_distance_mm
             * (self.field_of_view_deg.to_radians() / 2.0).tan()
             * self.field_stop_fraction
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The scene conditions' keys (block, field), each off by default.
+    const CONDITION_KEYS: [(&str, &str); 3] = [
+        ("eye", "saccade_rate_hz"),
+        ("eye", "saccade_amplitude_mm"),
+        ("eye", "saccade_duration_s"),
+    ];
+
+    #[test]
+    fn conditions_left_off_are_absent_from_the_serialized_config() {
+        let json = serde_json::to_value(SimulateConfig::with_defaults(10, 5)).unwrap();
+        let text = json.to_string();
+        for (_, key) in CONDITION_KEYS {
+            assert!(!text.contains(key), "{key} in {text}");
+        }
+        // Read back, the file means the same scene.
+        let back: SimulateConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(back, SimulateConfig::with_defaults(10, 5));
+    }
+
+    #[test]
+    fn conditions_switched_on_are_written_and_read_back() {
+        let mut c = SimulateConfig::with_defaults(10, 5);
+        c.eye.saccade_rate_hz = 0.5;
+        c.eye.saccade_amplitude_mm = [0.3, 0.6];
+        c.eye.saccade_duration_s = 0.04;
+        let json = serde_json::to_value(&c).unwrap();
+        for (block, key) in CONDITION_KEYS {
+            assert!(
+                json[block].get(key).is_some(),
+                "{block}.{key} missing from {json}"
+            );
+        }
+        let back: SimulateConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(back, c);
     }
 }

@@ -89,6 +89,20 @@ const fn num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> Fiel
 const fn range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
     rule(scope, field, Rule::Range { low, high })
 }
+/// A number that may be left off (a condition off by default, absent from the resolved file).
+const fn opt_num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
+    FieldRule {
+        optional: true,
+        ..num(scope, field, low, high)
+    }
+}
+/// A range that may be left off.
+const fn opt_range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
+    FieldRule {
+        optional: true,
+        ..range(scope, field, low, high)
+    }
+}
 
 /// Episodes of a simulate or train stage, and the episode periods of a train stage.
 const MAX_EPISODES: u64 = 1_000_000;
@@ -118,6 +132,13 @@ pub(crate) const RULES: &[FieldRule] = &[
     num(Simulate, "eye.wall_thickness_mm", Excl(0.0), Free),
     num(Simulate, "eye.motion_mm", Incl(0.0), Free),
     num(Simulate, "eye.motion_time_constant_s", Excl(0.0), Free),
+    // Saccades (off by default, so absent from a resolved file that leaves them off): a
+    // fixating eye makes at most a few a second, so 5 Hz is a typo's ceiling; 5 mm (about 17
+    // degrees) is past the view's radius and no longer a small saccade under a block; the main
+    // sequence's longest saccades (40 degrees and more) last 100-150 ms.
+    opt_num(Simulate, "eye.saccade_rate_hz", Incl(0.0), Incl(5.0)),
+    opt_range(Simulate, "eye.saccade_amplitude_mm", Incl(0.0), Incl(5.0)),
+    opt_num(Simulate, "eye.saccade_duration_s", Excl(0.0), Incl(0.2)),
     num(Simulate, "instrument.shaft_diameter_mm", Excl(0.0), Free),
     num(Simulate, "instrument.marker_diameter_mm", Excl(0.0), Free),
     num(Simulate, "instrument.marker_offset_mm", Excl(0.0), Free),

@@ -2,10 +2,13 @@
 
 use super::rules::RULES;
 use super::*;
-use crate::pipeline::config::{PenaltySetting, TrainConfig};
+use crate::pipeline::config::{PenaltySetting, SimulateConfig, TrainConfig};
 use crate::pipeline::positions::walk;
 
 const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n  ev:\n    kind: evaluate\n    inputs: [sim, ren, tr]\n    episodes: 2\n    steps_per_episode: 4\n    policies:\n      dqn: {kind: dqn, model: tr}\n      servo: {kind: visual_servo}\n";
+
+/// A simulate stage with every scene condition on, each value inside its rule.
+const SCENE_CONDITIONS_ON: &str = "{episodes: 10, steps_per_episode: 5, eye: {saccade_rate_hz: 0.5, saccade_amplitude_mm: [0.3, 0.8], saccade_duration_s: 0.04}}";
 
 fn parse(text: &str) -> (PipelineConfig, PositionMap) {
     (serde_yaml::from_str(text).unwrap(), walk(text).map)
@@ -25,9 +28,13 @@ fn every_rule_names_a_field_of_its_scope() {
     )
     .unwrap();
     let options = serde_json::to_value(&options).unwrap();
+    // The simulate stage's conditions, off by default and so absent from `json`, switched on.
+    let conditions: SimulateConfig = serde_yaml::from_str(SCENE_CONDITIONS_ON).unwrap();
+    let conditions = serde_json::to_value(&conditions).unwrap();
     for r in RULES {
         let root = match r.scope {
             Scope::Top => &json,
+            Scope::Simulate if r.optional => &conditions,
             Scope::Simulate => &json["stages"]["sim"],
             Scope::Render => &json["stages"]["ren"],
             Scope::Train if r.optional => &options,
@@ -663,4 +670,48 @@ fn a_count_past_its_limit_names_the_file_line_and_column() {
         e.starts_with("big.yaml:19:24: stages.ev.steps_per_episode: expected an integer >= 1 and <= 100000, got 4000000000"),
         "{e}"
     );
+}
+
+#[test]
+fn scene_conditions_are_checked_where_they_are_written() {
+    let with = |eye: &str| {
+        let text = MINIMAL.replacen(
+            "    steps_per_episode: 5\n",
+            &format!("    steps_per_episode: 5\n    eye: {{{eye}}}\n"),
+            1,
+        );
+        let (config, map) = parse(&text);
+        check(&config, &map)
+    };
+    assert_eq!(
+        with("saccade_rate_hz: 1.0, saccade_amplitude_mm: [0.2, 1.0], saccade_duration_s: 0.05"),
+        vec![]
+    );
+    let bad = [
+        ("saccade_rate_hz: -0.1", "stages.sim.eye.saccade_rate_hz"),
+        ("saccade_rate_hz: 30.0", "stages.sim.eye.saccade_rate_hz"),
+        (
+            "saccade_amplitude_mm: [1.0, 0.2]",
+            "stages.sim.eye.saccade_amplitude_mm",
+        ),
+        (
+            "saccade_amplitude_mm: [0.2, 200.0]",
+            "stages.sim.eye.saccade_amplitude_mm",
+        ),
+        (
+            "saccade_duration_s: 0.0",
+            "stages.sim.eye.saccade_duration_s",
+        ),
+        (
+            "saccade_duration_s: 50.0",
+            "stages.sim.eye.saccade_duration_s",
+        ),
+    ];
+    for (eye, path) in bad {
+        let issues = with(eye);
+        assert!(
+            issues.len() == 1 && issues[0].path.to_string() == path,
+            "{eye}: {issues:?}"
+        );
+    }
 }
