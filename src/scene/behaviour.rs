@@ -108,6 +108,7 @@ mod tests {
         c.eye.saccade_rate_hz = 0.0;
         c.eye.saccade_amplitude_mm = [0.5, 0.9];
         c.eye.saccade_duration_s = 0.03;
+        c.instrument.start_offset_fraction = None;
         c
     }
 
@@ -162,6 +163,47 @@ mod tests {
         }
         // The scene's own draws are untouched: the instrument's motion parameters agree.
         assert_eq!(still[0].params, moving[0].params);
+    }
+
+    #[test]
+    fn episodes_can_start_with_the_marker_near_the_field_stop() {
+        use crate::geometry::Pinhole;
+        let mut c = cfg();
+        c.steps_per_episode = 60;
+        c.instrument.start_offset_fraction = Some([0.85, 0.85]);
+        let k = Pinhole::from_fov(1024, c.microscope.field_of_view_deg.to_radians());
+        let stop_px = k.field_stop_radius_px(c.microscope.field_stop_fraction);
+        let mut directions = Vec::new();
+        for episode in 0..4 {
+            let rows = record_episode(&c, 2, episode, Split::Train);
+            let first = crate::scene::episode::snapshot_from_record(&c, &rows[0]);
+            let [u, v] = first.camera.project(&k, &first.marker_centre_mm).unwrap();
+            let r = ((u - k.cx).powi(2) + (v - k.cy).powi(2)).sqrt();
+            assert!(
+                (r / stop_px - 0.85).abs() < 1e-3,
+                "starts at {} of the stop",
+                r / stop_px
+            );
+            assert!(rows[0].marker_visible && rows[0].centring_error_mm > 3.0);
+            directions.push((v - k.cy).atan2(u - k.cx));
+            assert!(rows[1].marker_visible, "one step later it is still in view");
+            // And the oracle brings the marker back to the centre.
+            let last = rows.last().unwrap();
+            assert!(
+                last.centring_error_mm < 1.0,
+                "{} mm",
+                last.centring_error_mm
+            );
+        }
+        // Directions are drawn per episode.
+        assert!(directions.windows(2).all(|w| (w[0] - w[1]).abs() > 1e-3));
+        // The start does not touch the scene's own draws.
+        c.instrument.start_offset_fraction = None;
+        let centred = record_episode(&c, 2, 0, Split::Train);
+        c.instrument.start_offset_fraction = Some([0.85, 0.85]);
+        let off = record_episode(&c, 2, 0, Split::Train);
+        assert_eq!(centred[0].params, off[0].params);
+        assert_eq!(centred[0].marker_mm, off[0].marker_mm);
     }
 
     #[test]

@@ -3,7 +3,8 @@
 //! `crate::env` adds the rendered observation on top.
 //!
 //! Each episode starts with the arm at the same home pose and the marker at the centre of the
-//! view (paper 3.4). Per control step the action shifts the arm's x/y joint targets, then the
+//! view (paper 3.4), or, with `instrument.start_offset_fraction`, with the arm placed so that
+//! the marker starts off-centre, towards the field stop. Per control step the action shifts the arm's x/y joint targets, then the
 //! physics runs `physics_substeps` steps while the instrument's set-point moves; the reward is
 //! Eq. 8 measured after the step. Terminated: the marker's centre left the field stop.
 //! Truncated: the step limit was reached first. The two are never both true.
@@ -23,7 +24,7 @@ use super::snapshot::SceneSnapshot;
 use crate::dataset::{SceneParams, Split, StateRecord};
 use crate::geometry::{plane_distance_mm, CameraPose, Pinhole, Point3, Vec3};
 use crate::pipeline::config::SimulateConfig;
-use crate::rng::{episode_rng, gaussian, uniform, FoveaRng};
+use crate::rng::{episode_rng, gaussian, uniform, unit, FoveaRng};
 
 /// Servo bandwidth of the instrument holder, Hz: well above tremor so tremor reaches the tip.
 const INSTRUMENT_SERVO_HZ: f64 = 25.0;
@@ -130,7 +131,36 @@ impl Simulation {
         // Place the instrument exactly at its starting set-point (marker centred in the view).
         let (trocar, tip) = sim.instrument_setpoint();
         sim.physics = SurgicalPhysics::new(physics_params, home, trocar, rcm_joints(&trocar, &tip));
+        if let Some(fraction) = cfg.instrument.start_offset_fraction {
+            let mut start = episode_rng(seed, "instrument-start", episode);
+            let f = uniform(&mut start, fraction);
+            let angle = std::f64::consts::TAU * unit(&mut start);
+            sim.place_view_off_marker(f, angle);
+        }
         sim
+    }
+
+    /// Places the arm (at rest, before the first step) so that the marker's centre images at
+    /// `fraction` of the field stop's radius from the image centre, in the direction `angle_rad`
+    /// from world +x. The camera looks straight down, so an image radius is a lateral offset
+    /// over depth: the arm moves the camera sideways by what is missing.
+    fn place_view_off_marker(&mut self, fraction: f64, angle_rad: f64) {
+        let snap = self.snapshot();
+        let cam = snap.camera.position();
+        let m = snap.marker_centre_mm;
+        let m_cfg = &self.cfg.microscope;
+        // Tangent of the angle from the optical axis to the marker wanted.
+        let tan = fraction
+            * m_cfg.field_stop_fraction
+            * (m_cfg.field_of_view_deg.to_radians() / 2.0).tan();
+        let lateral = tan * (cam.z - m.z);
+        let want = [
+            m.x - lateral * angle_rad.cos(),
+            m.y - lateral * angle_rad.sin(),
+        ];
+        let j = self.physics.arm_joints();
+        self.physics
+            .place_arm(j.x_mm + want[0] - cam.x, j.y_mm + want[1] - cam.y);
     }
 
     pub(crate) fn actions(&self) -> &ActionSet {

@@ -236,6 +236,29 @@ impl SurgicalPhysics {
         }
     }
 
+    /// Puts the arm at rest at joint values `x_mm`, `y_mm` (clamped to the travel; focus and
+    /// tilt at home) and holds it there: a start state, set before the first step, not a
+    /// motion. The links are moved where those joint values put them, so no servo has an
+    /// error to correct.
+    pub(crate) fn place_arm(&mut self, x_mm: f64, y_mm: f64) {
+        self.command_arm(ArmJoints {
+            x_mm,
+            y_mm,
+            focus_mm: 0.0,
+            tilt_rad: 0.0,
+        });
+        let t = self.arm_target;
+        let home = v3(&self.home_mm.coords);
+        let x = Vector::new(t.x_mm as f32, 0.0, 0.0);
+        let xy = Vector::new(t.x_mm as f32, t.y_mm as f32, 0.0);
+        for (i, h) in self.arm_bodies.iter().enumerate() {
+            if let Some(b) = self.world.bodies.get_mut(*h) {
+                b.set_translation(home + if i == 0 { x } else { xy }, true);
+                b.set_linvel(Vector::ZERO, true);
+            }
+        }
+    }
+
     /// The arm's current joint targets (after clamping).
     pub(crate) fn arm_target(&self) -> ArmJoints {
         self.arm_target
@@ -350,6 +373,35 @@ mod tests {
             tilt_rad: 0.0,
         });
         assert_eq!(ph.arm_target().x_mm, 8.0);
+    }
+
+    #[test]
+    fn a_placed_arm_starts_and_stays_at_its_joint_values() {
+        let trocar = sphere_point(&Point3::origin(), 12.0, 50f64.to_radians(), 3.1);
+        let tip = Point3::new(0.0, 0.0, -9.0);
+        let home = Point3::new(0.0, 0.0, 29.0);
+        let mut ph = SurgicalPhysics::new(params(), home, trocar, rcm_joints(&trocar, &tip));
+        ph.place_arm(-3.0, 2.5);
+        let j = ph.arm_joints();
+        assert!(
+            (j.x_mm + 3.0).abs() < 1e-5 && (j.y_mm - 2.5).abs() < 1e-5,
+            "{j:?}"
+        );
+        for _ in 0..80 {
+            ph.step();
+        }
+        let j = ph.arm_joints();
+        assert!(
+            (j.x_mm + 3.0).abs() < 1e-3 && (j.y_mm - 2.5).abs() < 1e-3,
+            "{j:?}"
+        );
+        assert!(j.focus_mm.abs() < 1e-3 && j.tilt_rad.abs() < 1e-3, "{j:?}");
+        let head = ph.arm_head_pose().translation.vector;
+        assert!((head.x + 3.0).abs() < 1e-3 && (head.y - 2.5).abs() < 1e-3);
+        assert_eq!(ph.arm_target().x_mm, -3.0);
+        // Past the travel, the arm is placed at its limit.
+        ph.place_arm(20.0, 0.0);
+        assert!((ph.arm_joints().x_mm - 8.0).abs() < 1e-5);
     }
 
     #[test]

@@ -178,6 +178,15 @@ pub struct InstrumentConfig {
     pub quick_move_duration_s: f64,
     /// Tip-to-retina distance below which the tip counts as touching the retina, mm.
     pub contact_distance_mm: f64,
+    /// Range of the marker's distance from the view's centre when an episode starts, as a
+    /// fraction of the field stop's radius in the image (so under 1 the marker starts in view
+    /// at any height), drawn per episode with a uniform direction; the arm starts displaced,
+    /// at rest. Absent (the default): the marker starts centred, as paper 3.4 starts every
+    /// episode. Surgery often begins a tracking phase this way: an instrument brought in from
+    /// the periphery, or the view left behind by a quick move or a saccade, puts the marker
+    /// near the edge of the view; 0.5-0.9 covers mid-field to nearly at the stop.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_offset_fraction: Option<[f64; 2]>,
 }
 
 impl Default for InstrumentConfig {
@@ -198,6 +207,7 @@ impl Default for InstrumentConfig {
             quick_move_distance_mm: [1.0, 2.0],
             quick_move_duration_s: 0.3,
             contact_distance_mm: 0.05,
+            start_offset_fraction: None,
         }
     }
 }
@@ -279,10 +289,11 @@ mod tests {
     use super::*;
 
     /// The scene conditions' keys (block, field), each off by default.
-    const CONDITION_KEYS: [(&str, &str); 3] = [
+    const CONDITION_KEYS: [(&str, &str); 4] = [
         ("eye", "saccade_rate_hz"),
         ("eye", "saccade_amplitude_mm"),
         ("eye", "saccade_duration_s"),
+        ("instrument", "start_offset_fraction"),
     ];
 
     #[test]
@@ -303,6 +314,7 @@ mod tests {
         c.eye.saccade_rate_hz = 0.5;
         c.eye.saccade_amplitude_mm = [0.3, 0.6];
         c.eye.saccade_duration_s = 0.04;
+        c.instrument.start_offset_fraction = Some([0.6, 0.9]);
         let json = serde_json::to_value(&c).unwrap();
         for (block, key) in CONDITION_KEYS {
             assert!(

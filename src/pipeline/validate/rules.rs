@@ -179,6 +179,14 @@ pub(crate) const RULES: &[FieldRule] = &[
         Free,
     ),
     num(Simulate, "instrument.contact_distance_mm", Incl(0.0), Free),
+    // A fraction of the field stop's radius: at 1 the marker would start on the stop's edge,
+    // and the first step could end the episode.
+    opt_range(
+        Simulate,
+        "instrument.start_offset_fraction",
+        Incl(0.0),
+        Excl(1.0),
+    ),
     num(Simulate, "microscope.working_distance_mm", Excl(0.0), Free),
     num(
         Simulate,

@@ -8,7 +8,7 @@ use crate::pipeline::positions::walk;
 const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n  ev:\n    kind: evaluate\n    inputs: [sim, ren, tr]\n    episodes: 2\n    steps_per_episode: 4\n    policies:\n      dqn: {kind: dqn, model: tr}\n      servo: {kind: visual_servo}\n";
 
 /// A simulate stage with every scene condition on, each value inside its rule.
-const SCENE_CONDITIONS_ON: &str = "{episodes: 10, steps_per_episode: 5, eye: {saccade_rate_hz: 0.5, saccade_amplitude_mm: [0.3, 0.8], saccade_duration_s: 0.04}}";
+const SCENE_CONDITIONS_ON: &str = "{episodes: 10, steps_per_episode: 5, eye: {saccade_rate_hz: 0.5, saccade_amplitude_mm: [0.3, 0.8], saccade_duration_s: 0.04}, instrument: {start_offset_fraction: [0.5, 0.9]}}";
 
 fn parse(text: &str) -> (PipelineConfig, PositionMap) {
     (serde_yaml::from_str(text).unwrap(), walk(text).map)
@@ -674,44 +674,68 @@ fn a_count_past_its_limit_names_the_file_line_and_column() {
 
 #[test]
 fn scene_conditions_are_checked_where_they_are_written() {
-    let with = |eye: &str| {
+    let with = |block: &str| {
         let text = MINIMAL.replacen(
             "    steps_per_episode: 5\n",
-            &format!("    steps_per_episode: 5\n    eye: {{{eye}}}\n"),
+            &format!("    steps_per_episode: 5\n    {block}\n"),
             1,
         );
         let (config, map) = parse(&text);
         check(&config, &map)
     };
-    assert_eq!(
-        with("saccade_rate_hz: 1.0, saccade_amplitude_mm: [0.2, 1.0], saccade_duration_s: 0.05"),
-        vec![]
-    );
+    let good = [
+        "eye: {saccade_rate_hz: 1.0, saccade_amplitude_mm: [0.2, 1.0], saccade_duration_s: 0.05}",
+        "eye: {saccade_rate_hz: 0.1, saccade_amplitude_mm: [0.5, 0.5], saccade_duration_s: 0.03}",
+        "instrument: {start_offset_fraction: [0.0, 0.95]}",
+    ];
+    for block in good {
+        assert_eq!(with(block), vec![], "{block}");
+    }
+    let eye = "stages.sim.eye";
+    let start = "stages.sim.instrument.start_offset_fraction";
     let bad = [
-        ("saccade_rate_hz: -0.1", "stages.sim.eye.saccade_rate_hz"),
-        ("saccade_rate_hz: 30.0", "stages.sim.eye.saccade_rate_hz"),
         (
-            "saccade_amplitude_mm: [1.0, 0.2]",
-            "stages.sim.eye.saccade_amplitude_mm",
+            "eye: {saccade_rate_hz: -0.1}",
+            format!("{eye}.saccade_rate_hz"),
         ),
         (
-            "saccade_amplitude_mm: [0.2, 200.0]",
-            "stages.sim.eye.saccade_amplitude_mm",
+            "eye: {saccade_rate_hz: 30.0}",
+            format!("{eye}.saccade_rate_hz"),
         ),
         (
-            "saccade_duration_s: 0.0",
-            "stages.sim.eye.saccade_duration_s",
+            "eye: {saccade_amplitude_mm: [1.0, 0.2]}",
+            format!("{eye}.saccade_amplitude_mm"),
         ),
         (
-            "saccade_duration_s: 50.0",
-            "stages.sim.eye.saccade_duration_s",
+            "eye: {saccade_amplitude_mm: [0.2, 200.0]}",
+            format!("{eye}.saccade_amplitude_mm"),
+        ),
+        (
+            "eye: {saccade_duration_s: 0.0}",
+            format!("{eye}.saccade_duration_s"),
+        ),
+        (
+            "eye: {saccade_duration_s: 50.0}",
+            format!("{eye}.saccade_duration_s"),
+        ),
+        (
+            "instrument: {start_offset_fraction: [0.5, 1.0]}",
+            start.into(),
+        ),
+        (
+            "instrument: {start_offset_fraction: [-0.1, 0.5]}",
+            start.into(),
+        ),
+        (
+            "instrument: {start_offset_fraction: [0.9, 0.5]}",
+            start.into(),
         ),
     ];
-    for (eye, path) in bad {
-        let issues = with(eye);
+    for (block, path) in bad {
+        let issues = with(block);
         assert!(
             issues.len() == 1 && issues[0].path.to_string() == path,
-            "{eye}: {issues:?}"
+            "{block}: {issues:?}"
         );
     }
 }
