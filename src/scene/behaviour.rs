@@ -109,6 +109,7 @@ mod tests {
         c.eye.saccade_amplitude_mm = [0.5, 0.9];
         c.eye.saccade_duration_s = 0.03;
         c.instrument.start_offset_fraction = None;
+        c.microscope.latency_steps = 0;
         c
     }
 
@@ -204,6 +205,44 @@ mod tests {
         let off = record_episode(&c, 2, 0, Split::Train);
         assert_eq!(centred[0].params, off[0].params);
         assert_eq!(centred[0].marker_mm, off[0].marker_mm);
+    }
+
+    #[test]
+    fn with_latency_rows_still_chain_and_labels_follow_the_frame() {
+        let mut c = cfg();
+        c.steps_per_episode = 100;
+        c.microscope.latency_steps = 2;
+        let rows = record_episode(&c, 5, 3, Split::Train);
+        assert_eq!(
+            rows.len(),
+            101,
+            "the oracle keeps the marker in view through 200 ms"
+        );
+        for w in rows.windows(2) {
+            // The reward is Eq. 8 on the scene as it is after the step.
+            assert!((w[0].reward.unwrap() + w[1].centring_error_mm).abs() < 1e-12);
+        }
+        // The recorded action is the one commanded at that frame (the oracle's label).
+        assert!(rows[..100]
+            .iter()
+            .all(|r| r.action == Some(r.oracle_action)));
+        // The first two commands are still pending after their steps: the view has not moved.
+        let nominal = {
+            let mut n = c.clone();
+            n.microscope.latency_steps = 0;
+            record_episode(&n, 5, 3, Split::Train)
+        };
+        assert_eq!(rows[1].fov_centre_mm, rows[0].fov_centre_mm);
+        assert_ne!(nominal[1].fov_centre_mm, nominal[0].fov_centre_mm);
+        let mean = |rows: &[StateRecord]| {
+            rows.iter().map(|r| r.centring_error_mm).sum::<f64>() / rows.len() as f64
+        };
+        assert!(
+            mean(&rows) > mean(&nominal),
+            "a late oracle centres worse: {} vs {} mm",
+            mean(&rows),
+            mean(&nominal)
+        );
     }
 
     #[test]

@@ -4,9 +4,12 @@
 //!
 //! Each episode starts with the arm at the same home pose and the marker at the centre of the
 //! view (paper 3.4), or, with `instrument.start_offset_fraction`, with the arm placed so that
-//! the marker starts off-centre, towards the field stop. Per control step the action shifts the arm's x/y joint targets, then the
-//! physics runs `physics_substeps` steps while the instrument's set-point moves; the reward is
-//! Eq. 8 measured after the step. Terminated: the marker's centre left the field stop.
+//! the marker starts off-centre, towards the field stop. Per control step the action shifts the
+//! arm's x/y joint targets (with `microscope.latency_steps`, the action commanded that many
+//! steps earlier: the queue of pending moves lives here, so the recorder and the online
+//! `Environment` share it; see `super::latency`), then the physics runs `physics_substeps`
+//! steps while the instrument's set-point moves; the reward is Eq. 8 measured after the step.
+//! Terminated: the marker's centre left the field stop.
 //! Truncated: the step limit was reached first. The two are never both true.
 //!
 //! The eye moves the whole scene but the microscope: its slow drift (`eye.motion_mm`) and its
@@ -16,6 +19,7 @@
 
 use super::action::ActionSet;
 use super::kinematics::{rcm_joints, retina_distance_mm, sphere_point};
+use super::latency::LatencyQueue;
 use super::motion::InstrumentMotion;
 use super::oracle::oracle_action;
 use super::physics::{ArmJoints, PhysicsParams, SurgicalPhysics};
@@ -59,6 +63,8 @@ pub(crate) struct Simulation {
     /// retina plane now, mm, added to the drift.
     saccades: Option<EyeSaccades>,
     saccade_offset: Vec3,
+    /// Commanded actions (indices into `actions`) not yet in effect.
+    latency: LatencyQueue<usize>,
     retina_radius_mm: f64,
     step: u32,
     time_s: f64,
@@ -122,6 +128,7 @@ impl Simulation {
             saccades: SaccadeParams::of(&cfg.eye)
                 .map(|p| EyeSaccades::new(p, episode_rng(seed, "eye-saccades", episode))),
             saccade_offset: Vec3::zeros(),
+            latency: LatencyQueue::new(cfg.microscope.latency_steps),
             retina_radius_mm,
             step: 0,
             time_s: 0.0,
@@ -276,22 +283,27 @@ impl Simulation {
         self.done
     }
 
-    /// Applies an action (an index into `actions()`) and advances one control step.
+    /// Commands an action (an index into `actions()`) and advances one control step; the
+    /// action takes effect now, or `microscope.latency_steps` steps later, when the action
+    /// commanded then takes effect instead (none in an episode's first steps).
     /// Stepping a finished episode, or with an out-of-range action, is a programming error and
     /// panics.
     pub(crate) fn step(&mut self, action: usize) -> StepOutcome {
         assert!(!self.done, "step() on a finished episode");
-        let a = self
-            .actions
-            .get(action)
-            .expect("action index out of range")
-            .delta_mm;
-        let t = self.physics.arm_target();
-        self.physics.command_arm(ArmJoints {
-            x_mm: t.x_mm + a[0],
-            y_mm: t.y_mm + a[1],
-            ..t
-        });
+        assert!(action < self.actions.len(), "action index out of range");
+        if let Some(applied) = self.latency.push(action) {
+            let a = self
+                .actions
+                .get(applied)
+                .expect("checked when queued")
+                .delta_mm;
+            let t = self.physics.arm_target();
+            self.physics.command_arm(ArmJoints {
+                x_mm: t.x_mm + a[0],
+                y_mm: t.y_mm + a[1],
+                ..t
+            });
+        }
         let substeps = self.cfg.physics_substeps;
         let dt = 1.0 / (self.cfg.control_hz * substeps as f64);
         let eye = self.cfg.eye.clone();
@@ -403,5 +415,51 @@ pub(crate) fn snapshot_from_record(cfg: &SimulateConfig, r: &StateRecord) -> Sce
         marker_centre_mm: p(r.marker_mm),
         marker_radius_mm: cfg.instrument.marker_diameter_mm / 2.0,
         shaft_radius_mm: cfg.instrument.shaft_diameter_mm / 2.0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The arm's x/y targets after each of `actions`, with `latency_steps`.
+    fn arm_targets(latency_steps: u32, actions: &[usize]) -> Vec<[f64; 2]> {
+        let mut c = SimulateConfig::with_defaults(1, 20);
+        c.microscope.latency_steps = latency_steps;
+        let mut sim = Simulation::new(&c, 4, 0);
+        actions
+            .iter()
+            .map(|&a| {
+                sim.step(a);
+                let t = sim.physics.arm_target();
+                [t.x_mm, t.y_mm]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_commanded_move_takes_effect_after_the_latency() {
+        let actions = [0, 1, 2, 3, 0, 0, 1, 2];
+        let now = arm_targets(0, &actions);
+        assert_ne!(
+            now[0],
+            [0.0, 0.0],
+            "without latency the first move is made at once"
+        );
+        let late = arm_targets(2, &actions);
+        assert_eq!(
+            &late[..2],
+            &[[0.0, 0.0]; 2],
+            "nothing was commanded before the episode"
+        );
+        assert_eq!(&late[2..], &now[..actions.len() - 2]);
+    }
+
+    #[test]
+    #[should_panic(expected = "action index out of range")]
+    fn an_unknown_action_is_refused_when_commanded_not_when_applied() {
+        let mut c = SimulateConfig::with_defaults(1, 20);
+        c.microscope.latency_steps = 3;
+        Simulation::new(&c, 4, 0).step(9);
     }
 }

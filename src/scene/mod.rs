@@ -2,6 +2,7 @@ pub(crate) mod action;
 pub(crate) mod behaviour;
 pub(crate) mod episode;
 pub(crate) mod kinematics;
+pub(crate) mod latency;
 pub(crate) mod motion;
 pub(crate) mod oracle;
 pub(crate) mod physics;

@@ -230,6 +230,17 @@ pub struct MicroscopeConfig {
     pub joint_travel_mm: f64,
     /// Natural frequency of the arm's joint position servos, Hz.
     pub servo_hz: f64,
+    /// Control latency, control steps: a move commanded at one step takes effect this many
+    /// steps later (0, the default: at once, as in the paper). Camera exposure, image
+    /// processing and the robot's actuation add up to 50-200 ms in real microscope and robot
+    /// loops, 1-2 steps at 10 Hz. An episode starts with nothing pending, so its first
+    /// `latency_steps` steps move nothing (see `scene::latency`).
+    #[serde(default, skip_serializing_if = "is_zero_steps")]
+    pub latency_steps: u32,
+}
+
+fn is_zero_steps(x: &u32) -> bool {
+    *x == 0
 }
 
 impl Default for MicroscopeConfig {
@@ -242,6 +253,7 @@ impl Default for MicroscopeConfig {
             stay_action: false,
             joint_travel_mm: 8.0,
             servo_hz: 6.0,
+            latency_steps: 0,
         }
     }
 }
@@ -289,11 +301,12 @@ mod tests {
     use super::*;
 
     /// The scene conditions' keys (block, field), each off by default.
-    const CONDITION_KEYS: [(&str, &str); 4] = [
+    const CONDITION_KEYS: [(&str, &str); 5] = [
         ("eye", "saccade_rate_hz"),
         ("eye", "saccade_amplitude_mm"),
         ("eye", "saccade_duration_s"),
         ("instrument", "start_offset_fraction"),
+        ("microscope", "latency_steps"),
     ];
 
     #[test]
@@ -315,6 +328,7 @@ mod tests {
         c.eye.saccade_amplitude_mm = [0.3, 0.6];
         c.eye.saccade_duration_s = 0.04;
         c.instrument.start_offset_fraction = Some([0.6, 0.9]);
+        c.microscope.latency_steps = 2;
         let json = serde_json::to_value(&c).unwrap();
         for (block, key) in CONDITION_KEYS {
             assert!(

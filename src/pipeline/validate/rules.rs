@@ -203,6 +203,9 @@ pub(crate) const RULES: &[FieldRule] = &[
     num(Simulate, "microscope.action_step_mm", Excl(0.0), Free),
     num(Simulate, "microscope.joint_travel_mm", Excl(0.0), Free),
     num(Simulate, "microscope.servo_hz", Excl(0.0), Free),
+    // Control steps of latency: real loops take 50-200 ms; 20 steps is 2 s at 10 Hz, far past
+    // any microscope, and 200 ms at 100 Hz.
+    opt_int(Simulate, "microscope.latency_steps", 0, 20),
     num(Simulate, "behaviour.random_fraction", Incl(0.0), Incl(1.0)),
     rule(Render, "resolution", limits::RESOLUTION_PX),
     // The Parquet writer holds a row group in memory: 65,536 frames at the paper's 128 px are

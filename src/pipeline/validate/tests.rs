@@ -8,7 +8,9 @@ use crate::pipeline::positions::walk;
 const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n  ev:\n    kind: evaluate\n    inputs: [sim, ren, tr]\n    episodes: 2\n    steps_per_episode: 4\n    policies:\n      dqn: {kind: dqn, model: tr}\n      servo: {kind: visual_servo}\n";
 
 /// A simulate stage with every scene condition on, each value inside its rule.
-const SCENE_CONDITIONS_ON: &str = "{episodes: 10, steps_per_episode: 5, eye: {saccade_rate_hz: 0.5, saccade_amplitude_mm: [0.3, 0.8], saccade_duration_s: 0.04}, instrument: {start_offset_fraction: [0.5, 0.9]}}";
+const SCENE_CONDITIONS_ON: &str = "{episodes: 10, steps_per_episode: 5, \
+    eye: {saccade_rate_hz: 0.5, saccade_amplitude_mm: [0.3, 0.8], saccade_duration_s: 0.04}, \
+    instrument: {start_offset_fraction: [0.5, 0.9]}, microscope: {latency_steps: 2}}";
 
 fn parse(text: &str) -> (PipelineConfig, PositionMap) {
     (serde_yaml::from_str(text).unwrap(), walk(text).map)
@@ -687,6 +689,7 @@ fn scene_conditions_are_checked_where_they_are_written() {
         "eye: {saccade_rate_hz: 1.0, saccade_amplitude_mm: [0.2, 1.0], saccade_duration_s: 0.05}",
         "eye: {saccade_rate_hz: 0.1, saccade_amplitude_mm: [0.5, 0.5], saccade_duration_s: 0.03}",
         "instrument: {start_offset_fraction: [0.0, 0.95]}",
+        "microscope: {latency_steps: 2}",
     ];
     for block in good {
         assert_eq!(with(block), vec![], "{block}");
@@ -729,6 +732,10 @@ fn scene_conditions_are_checked_where_they_are_written() {
         (
             "instrument: {start_offset_fraction: [0.9, 0.5]}",
             start.into(),
+        ),
+        (
+            "microscope: {latency_steps: 21}",
+            "stages.sim.microscope.latency_steps".into(),
         ),
     ];
     for (block, path) in bad {
