@@ -210,6 +210,41 @@ mod tests {
     }
 
     #[test]
+    fn a_fast_wander_moves_at_its_drawn_speed() {
+        // Faster instrument motion (issue 23's 2-4 mm/s) is this wander at a higher speed. The
+        // per-axis RMS velocity is speed / sqrt(3) in x and y, so the RMS speed in the retina
+        // plane is sqrt(2/3) of the drawn speed; reflections at the workspace's wall keep it.
+        let cfg = InstrumentConfig {
+            wander_speed_mm_s: [2.0, 4.0],
+            quick_move_rate_hz: 0.0,
+            ..Default::default()
+        };
+        let dt = 0.0125;
+        let (mut sum_sq, mut expected_sq, mut n) = (0.0, 0.0, 0.0);
+        for episode in 0..8 {
+            let mut rng = episode_rng(8, "scene", episode);
+            let mut m = InstrumentMotion::new(&cfg, &mut rng);
+            let speed = m.params.wander_speed_mm_s;
+            assert!((2.0..=4.0).contains(&speed));
+            for i in 1..=4000 {
+                m.advance(i as f64 * dt, dt, &mut rng);
+                if i > 400 {
+                    sum_sq += m.velocity.x.powi(2) + m.velocity.y.powi(2);
+                    expected_sq += 2.0 / 3.0 * speed * speed;
+                    n += 1.0;
+                }
+            }
+        }
+        let ratio = (sum_sq / expected_sq).sqrt();
+        assert!(
+            (ratio - 1.0).abs() < 0.1,
+            "RMS planar speed {ratio} of the expected"
+        );
+        let rms = (sum_sq / n).sqrt();
+        assert!((1.6..=3.3).contains(&rms), "RMS planar speed {rms} mm/s");
+    }
+
+    #[test]
     fn tremor_has_the_drawn_amplitude() {
         let cfg = InstrumentConfig::default();
         let mut rng = episode_rng(5, "scene", 2);

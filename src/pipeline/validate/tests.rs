@@ -690,6 +690,8 @@ fn scene_conditions_are_checked_where_they_are_written() {
         "eye: {saccade_rate_hz: 0.1, saccade_amplitude_mm: [0.5, 0.5], saccade_duration_s: 0.03}",
         "instrument: {start_offset_fraction: [0.0, 0.95]}",
         "microscope: {latency_steps: 2}",
+        // Faster instrument motion is the existing wander speed (issue 23: 2-4 mm/s).
+        "instrument: {wander_speed_mm_s: [2.0, 4.0]}",
     ];
     for block in good {
         assert_eq!(with(block), vec![], "{block}");
