@@ -3,21 +3,32 @@
 //! `crate::env` adds the rendered observation on top.
 //!
 //! Each episode starts with the arm at the same home pose and the marker at the centre of the
-//! view (paper 3.4). Per control step the action shifts the arm's x/y joint targets, then the
-//! physics runs `physics_substeps` steps while the instrument's set-point moves; the reward is
-//! Eq. 8 measured after the step. Terminated: the marker's centre left the field stop.
+//! view (paper 3.4), or, with `instrument.start_offset_fraction`, with the arm placed so that
+//! the marker starts off-centre, towards the field stop. Per control step the action shifts the
+//! arm's x/y joint targets (with `microscope.latency_steps`, the action commanded that many
+//! steps earlier: the queue of pending moves lives here, so the recorder and the online
+//! `Environment` share it; see `super::latency`), then the physics runs `physics_substeps`
+//! steps while the instrument's set-point moves; the reward is Eq. 8 measured after the step.
+//! Terminated: the marker's centre left the field stop.
 //! Truncated: the step limit was reached first. The two are never both true.
+//!
+//! The eye moves the whole scene but the microscope: its slow drift (`eye.motion_mm`) and its
+//! saccades (`super::saccade`) shift the eye centre, and the retina, the trocar and the
+//! instrument's set-point (relative to the eye centre) with it. Each condition that is off by
+//! default draws from its own stream, so that with it off every draw and row is as before.
 
 use super::action::ActionSet;
 use super::kinematics::{rcm_joints, retina_distance_mm, sphere_point};
+use super::latency::LatencyQueue;
 use super::motion::InstrumentMotion;
 use super::oracle::oracle_action;
 use super::physics::{ArmJoints, PhysicsParams, SurgicalPhysics};
+use super::saccade::{EyeSaccades, SaccadeParams};
 use super::snapshot::SceneSnapshot;
 use crate::dataset::{SceneParams, Split, StateRecord};
 use crate::geometry::{plane_distance_mm, CameraPose, Pinhole, Point3, Vec3};
 use crate::pipeline::config::SimulateConfig;
-use crate::rng::{episode_rng, gaussian, uniform, FoveaRng};
+use crate::rng::{episode_rng, gaussian, uniform, unit, FoveaRng};
 
 /// Servo bandwidth of the instrument holder, Hz: well above tremor so tremor reaches the tip.
 const INSTRUMENT_SERVO_HZ: f64 = 25.0;
@@ -48,6 +59,12 @@ pub(crate) struct Simulation {
     trocar_in_eye: Vec3,
     /// The eye centre's drift in the retina plane, mm.
     eye_offset: Vec3,
+    /// The eye's saccades (None: off, the default), and their offset of the eye centre in the
+    /// retina plane now, mm, added to the drift.
+    saccades: Option<EyeSaccades>,
+    saccade_offset: Vec3,
+    /// Commanded actions (indices into `actions`) not yet in effect.
+    latency: LatencyQueue<usize>,
     retina_radius_mm: f64,
     step: u32,
     time_s: f64,
@@ -108,6 +125,10 @@ impl Simulation {
             ),
             trocar_in_eye,
             eye_offset: Vec3::zeros(),
+            saccades: SaccadeParams::of(&cfg.eye)
+                .map(|p| EyeSaccades::new(p, episode_rng(seed, "eye-saccades", episode))),
+            saccade_offset: Vec3::zeros(),
+            latency: LatencyQueue::new(cfg.microscope.latency_steps),
             retina_radius_mm,
             step: 0,
             time_s: 0.0,
@@ -117,15 +138,49 @@ impl Simulation {
         // Place the instrument exactly at its starting set-point (marker centred in the view).
         let (trocar, tip) = sim.instrument_setpoint();
         sim.physics = SurgicalPhysics::new(physics_params, home, trocar, rcm_joints(&trocar, &tip));
+        if let Some(fraction) = cfg.instrument.start_offset_fraction {
+            let mut start = episode_rng(seed, "instrument-start", episode);
+            let f = uniform(&mut start, fraction);
+            let angle = std::f64::consts::TAU * unit(&mut start);
+            sim.place_view_off_marker(f, angle);
+        }
         sim
+    }
+
+    /// Places the arm (at rest, before the first step) so that the marker's centre images at
+    /// `fraction` of the field stop's radius from the image centre, in the direction `angle_rad`
+    /// from world +x. The camera looks straight down, so an image radius is a lateral offset
+    /// over depth: the arm moves the camera sideways by what is missing.
+    fn place_view_off_marker(&mut self, fraction: f64, angle_rad: f64) {
+        let snap = self.snapshot();
+        let cam = snap.camera.position();
+        let m = snap.marker_centre_mm;
+        let m_cfg = &self.cfg.microscope;
+        // Tangent of the angle from the optical axis to the marker wanted.
+        let tan = fraction
+            * m_cfg.field_stop_fraction
+            * (m_cfg.field_of_view_deg.to_radians() / 2.0).tan();
+        let lateral = tan * (cam.z - m.z);
+        let want = [
+            m.x - lateral * angle_rad.cos(),
+            m.y - lateral * angle_rad.sin(),
+        ];
+        let j = self.physics.arm_joints();
+        self.physics
+            .place_arm(j.x_mm + want[0] - cam.x, j.y_mm + want[1] - cam.y);
     }
 
     pub(crate) fn actions(&self) -> &ActionSet {
         &self.actions
     }
 
+    /// The eye centre now: the drift, plus the saccades' offset when they are on (left out
+    /// otherwise, so that a still eye's coordinates keep their exact bits, signed zeros too).
     pub(crate) fn eye_centre(&self) -> Point3 {
-        Point3::from(self.eye_offset)
+        match self.saccades {
+            Some(_) => Point3::from(self.eye_offset + self.saccade_offset),
+            None => Point3::from(self.eye_offset),
+        }
     }
 
     /// The instrument's set-point now: trocar position and desired tip, world frame. The tip is
@@ -228,22 +283,27 @@ impl Simulation {
         self.done
     }
 
-    /// Applies an action (an index into `actions()`) and advances one control step.
+    /// Commands an action (an index into `actions()`) and advances one control step; the
+    /// action takes effect now, or `microscope.latency_steps` steps later, when the action
+    /// commanded then takes effect instead (none in an episode's first steps).
     /// Stepping a finished episode, or with an out-of-range action, is a programming error and
     /// panics.
     pub(crate) fn step(&mut self, action: usize) -> StepOutcome {
         assert!(!self.done, "step() on a finished episode");
-        let a = self
-            .actions
-            .get(action)
-            .expect("action index out of range")
-            .delta_mm;
-        let t = self.physics.arm_target();
-        self.physics.command_arm(ArmJoints {
-            x_mm: t.x_mm + a[0],
-            y_mm: t.y_mm + a[1],
-            ..t
-        });
+        assert!(action < self.actions.len(), "action index out of range");
+        if let Some(applied) = self.latency.push(action) {
+            let a = self
+                .actions
+                .get(applied)
+                .expect("checked when queued")
+                .delta_mm;
+            let t = self.physics.arm_target();
+            self.physics.command_arm(ArmJoints {
+                x_mm: t.x_mm + a[0],
+                y_mm: t.y_mm + a[1],
+                ..t
+            });
+        }
         let substeps = self.cfg.physics_substeps;
         let dt = 1.0 / (self.cfg.control_hz * substeps as f64);
         let eye = self.cfg.eye.clone();
@@ -258,6 +318,10 @@ impl Simulation {
                 let kick = eye.motion_mm * (1.0 - decay * decay).sqrt();
                 self.eye_offset.x = self.eye_offset.x * decay + kick * gaussian(&mut self.rng);
                 self.eye_offset.y = self.eye_offset.y * decay + kick * gaussian(&mut self.rng);
+            }
+            if let Some(s) = self.saccades.as_mut() {
+                let [x, y] = s.offset_at(self.time_s);
+                self.saccade_offset = Vec3::new(x, y, 0.0);
             }
             let (trocar, tip) = self.instrument_setpoint();
             self.physics
@@ -351,5 +415,51 @@ pub(crate) fn snapshot_from_record(cfg: &SimulateConfig, r: &StateRecord) -> Sce
         marker_centre_mm: p(r.marker_mm),
         marker_radius_mm: cfg.instrument.marker_diameter_mm / 2.0,
         shaft_radius_mm: cfg.instrument.shaft_diameter_mm / 2.0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The arm's x/y targets after each of `actions`, with `latency_steps`.
+    fn arm_targets(latency_steps: u32, actions: &[usize]) -> Vec<[f64; 2]> {
+        let mut c = SimulateConfig::with_defaults(1, 20);
+        c.microscope.latency_steps = latency_steps;
+        let mut sim = Simulation::new(&c, 4, 0);
+        actions
+            .iter()
+            .map(|&a| {
+                sim.step(a);
+                let t = sim.physics.arm_target();
+                [t.x_mm, t.y_mm]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_commanded_move_takes_effect_after_the_latency() {
+        let actions = [0, 1, 2, 3, 0, 0, 1, 2];
+        let now = arm_targets(0, &actions);
+        assert_ne!(
+            now[0],
+            [0.0, 0.0],
+            "without latency the first move is made at once"
+        );
+        let late = arm_targets(2, &actions);
+        assert_eq!(
+            &late[..2],
+            &[[0.0, 0.0]; 2],
+            "nothing was commanded before the episode"
+        );
+        assert_eq!(&late[2..], &now[..actions.len() - 2]);
+    }
+
+    #[test]
+    #[should_panic(expected = "action index out of range")]
+    fn an_unknown_action_is_refused_when_commanded_not_when_applied() {
+        let mut c = SimulateConfig::with_defaults(1, 20);
+        c.microscope.latency_steps = 3;
+        Simulation::new(&c, 4, 0).step(9);
     }
 }

@@ -86,6 +86,48 @@ pub struct EyeConfig {
     pub motion_mm: f64,
     /// Time constant of that drift, s.
     pub motion_time_constant_s: f64,
+    /// Mean rate of saccades, per second (Poisson, with a dead time of one saccade's duration);
+    /// 0 = none, the default. Under local (topical, sub-Tenon) or an incomplete peribulbar
+    /// block the patient's eye still makes sudden small rotations that carry the retina, and
+    /// the instrument in its trocar, across the view. How often is not well measured; an eye
+    /// that views freely makes about three a second, a blocked one far fewer, so 0.1-1 Hz
+    /// spans rare to frequent (the rule's ceiling, 5 Hz, is above any fixating eye).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub saccade_rate_hz: f64,
+    /// Range of a saccade's displacement of the globe in the retina plane, mm, drawn per
+    /// saccade. 0.2-1 mm is 0.7-3.5 degrees of rotation (one degree is about 0.29 mm on the
+    /// retina): the small saccades an eye under a block still makes. Left out when it is the
+    /// default.
+    #[serde(
+        default = "d_saccade_amplitude_mm",
+        skip_serializing_if = "is_default_saccade_amplitude_mm"
+    )]
+    pub saccade_amplitude_mm: [f64; 2],
+    /// Duration of a saccade, s (minimum-jerk profile). The main sequence gives about
+    /// 21 ms + 2.2 ms per degree, 23-29 ms for 0.7-3.5 degrees; 50 ms, the default, is the slow
+    /// end, as an eye under a block moves sluggishly. Either way the move is over within one
+    /// 100 ms control step. Left out when it is the default.
+    #[serde(
+        default = "d_saccade_duration_s",
+        skip_serializing_if = "is_default_saccade_duration_s"
+    )]
+    pub saccade_duration_s: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+fn d_saccade_amplitude_mm() -> [f64; 2] {
+    [0.2, 1.0]
+}
+fn is_default_saccade_amplitude_mm(x: &[f64; 2]) -> bool {
+    *x == d_saccade_amplitude_mm()
+}
+fn d_saccade_duration_s() -> f64 {
+    0.05
+}
+fn is_default_saccade_duration_s(x: &f64) -> bool {
+    *x == d_saccade_duration_s()
 }
 
 impl Default for EyeConfig {
@@ -95,6 +137,9 @@ impl Default for EyeConfig {
             wall_thickness_mm: 1.0,
             motion_mm: 0.0,
             motion_time_constant_s: 4.0,
+            saccade_rate_hz: 0.0,
+            saccade_amplitude_mm: d_saccade_amplitude_mm(),
+            saccade_duration_s: d_saccade_duration_s(),
         }
     }
 }
@@ -133,6 +178,15 @@ pub struct InstrumentConfig {
     pub quick_move_duration_s: f64,
     /// Tip-to-retina distance below which the tip counts as touching the retina, mm.
     pub contact_distance_mm: f64,
+    /// Range of the marker's distance from the view's centre when an episode starts, as a
+    /// fraction of the field stop's radius in the image (so under 1 the marker starts in view
+    /// at any height), drawn per episode with a uniform direction; the arm starts displaced,
+    /// at rest. Absent (the default): the marker starts centred, as paper 3.4 starts every
+    /// episode. Surgery often begins a tracking phase this way: an instrument brought in from
+    /// the periphery, or the view left behind by a quick move or a saccade, puts the marker
+    /// near the edge of the view; 0.5-0.9 covers mid-field to nearly at the stop.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub start_offset_fraction: Option<[f64; 2]>,
 }
 
 impl Default for InstrumentConfig {
@@ -153,6 +207,7 @@ impl Default for InstrumentConfig {
             quick_move_distance_mm: [1.0, 2.0],
             quick_move_duration_s: 0.3,
             contact_distance_mm: 0.05,
+            start_offset_fraction: None,
         }
     }
 }
@@ -175,6 +230,17 @@ pub struct MicroscopeConfig {
     pub joint_travel_mm: f64,
     /// Natural frequency of the arm's joint position servos, Hz.
     pub servo_hz: f64,
+    /// Control latency, control steps: a move commanded at one step takes effect this many
+    /// steps later (0, the default: at once, as in the paper). Camera exposure, image
+    /// processing and the robot's actuation add up to 50-200 ms in real microscope and robot
+    /// loops, 1-2 steps at 10 Hz. An episode starts with nothing pending, so its first
+    /// `latency_steps` steps move nothing (see `scene::latency`).
+    #[serde(default, skip_serializing_if = "is_zero_steps")]
+    pub latency_steps: u32,
+}
+
+fn is_zero_steps(x: &u32) -> bool {
+    *x == 0
 }
 
 impl Default for MicroscopeConfig {
@@ -187,6 +253,7 @@ impl Default for MicroscopeConfig {
             stay_action: false,
             joint_travel_mm: 8.0,
             servo_hz: 6.0,
+            latency_steps: 0,
         }
     }
 }
@@ -226,5 +293,50 @@ impl MicroscopeConfig {
         self.working_distance_mm
             * (self.field_of_view_deg.to_radians() / 2.0).tan()
             * self.field_stop_fraction
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The scene conditions' keys (block, field), each off by default.
+    const CONDITION_KEYS: [(&str, &str); 5] = [
+        ("eye", "saccade_rate_hz"),
+        ("eye", "saccade_amplitude_mm"),
+        ("eye", "saccade_duration_s"),
+        ("instrument", "start_offset_fraction"),
+        ("microscope", "latency_steps"),
+    ];
+
+    #[test]
+    fn conditions_left_off_are_absent_from_the_serialized_config() {
+        let json = serde_json::to_value(SimulateConfig::with_defaults(10, 5)).unwrap();
+        let text = json.to_string();
+        for (_, key) in CONDITION_KEYS {
+            assert!(!text.contains(key), "{key} in {text}");
+        }
+        // Read back, the file means the same scene.
+        let back: SimulateConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(back, SimulateConfig::with_defaults(10, 5));
+    }
+
+    #[test]
+    fn conditions_switched_on_are_written_and_read_back() {
+        let mut c = SimulateConfig::with_defaults(10, 5);
+        c.eye.saccade_rate_hz = 0.5;
+        c.eye.saccade_amplitude_mm = [0.3, 0.6];
+        c.eye.saccade_duration_s = 0.04;
+        c.instrument.start_offset_fraction = Some([0.6, 0.9]);
+        c.microscope.latency_steps = 2;
+        let json = serde_json::to_value(&c).unwrap();
+        for (block, key) in CONDITION_KEYS {
+            assert!(
+                json[block].get(key).is_some(),
+                "{block}.{key} missing from {json}"
+            );
+        }
+        let back: SimulateConfig = serde_json::from_value(json).unwrap();
+        assert_eq!(back, c);
     }
 }

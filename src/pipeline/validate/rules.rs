@@ -89,6 +89,20 @@ const fn num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> Fiel
 const fn range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
     rule(scope, field, Rule::Range { low, high })
 }
+/// A number that may be left off (a condition off by default, absent from the resolved file).
+const fn opt_num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
+    FieldRule {
+        optional: true,
+        ..num(scope, field, low, high)
+    }
+}
+/// A range that may be left off.
+const fn opt_range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
+    FieldRule {
+        optional: true,
+        ..range(scope, field, low, high)
+    }
+}
 
 /// A number or range inside a block that may be left off (a render stage's conditions).
 const fn opt_num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
@@ -132,6 +146,13 @@ pub(crate) const RULES: &[FieldRule] = &[
     num(Simulate, "eye.wall_thickness_mm", Excl(0.0), Free),
     num(Simulate, "eye.motion_mm", Incl(0.0), Free),
     num(Simulate, "eye.motion_time_constant_s", Excl(0.0), Free),
+    // Saccades (off by default, so absent from a resolved file that leaves them off): a
+    // fixating eye makes at most a few a second, so 5 Hz is a typo's ceiling; 5 mm (about 17
+    // degrees) is past the view's radius and no longer a small saccade under a block; the main
+    // sequence's longest saccades (40 degrees and more) last 100-150 ms.
+    opt_num(Simulate, "eye.saccade_rate_hz", Incl(0.0), Incl(5.0)),
+    opt_range(Simulate, "eye.saccade_amplitude_mm", Incl(0.0), Incl(5.0)),
+    opt_num(Simulate, "eye.saccade_duration_s", Excl(0.0), Incl(0.2)),
     num(Simulate, "instrument.shaft_diameter_mm", Excl(0.0), Free),
     num(Simulate, "instrument.marker_diameter_mm", Excl(0.0), Free),
     num(Simulate, "instrument.marker_offset_mm", Excl(0.0), Free),
@@ -172,6 +193,14 @@ pub(crate) const RULES: &[FieldRule] = &[
         Free,
     ),
     num(Simulate, "instrument.contact_distance_mm", Incl(0.0), Free),
+    // A fraction of the field stop's radius: at 1 the marker would start on the stop's edge,
+    // and the first step could end the episode.
+    opt_range(
+        Simulate,
+        "instrument.start_offset_fraction",
+        Incl(0.0),
+        Excl(1.0),
+    ),
     num(Simulate, "microscope.working_distance_mm", Excl(0.0), Free),
     num(
         Simulate,
@@ -188,6 +217,9 @@ pub(crate) const RULES: &[FieldRule] = &[
     num(Simulate, "microscope.action_step_mm", Excl(0.0), Free),
     num(Simulate, "microscope.joint_travel_mm", Excl(0.0), Free),
     num(Simulate, "microscope.servo_hz", Excl(0.0), Free),
+    // Control steps of latency: real loops take 50-200 ms; 20 steps is 2 s at 10 Hz, far past
+    // any microscope, and 200 ms at 100 Hz.
+    opt_int(Simulate, "microscope.latency_steps", 0, 20),
     num(Simulate, "behaviour.random_fraction", Incl(0.0), Incl(1.0)),
     rule(Render, "resolution", limits::RESOLUTION_PX),
     // The Parquet writer holds a row group in memory: 65,536 frames at the paper's 128 px are

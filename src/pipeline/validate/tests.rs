@@ -2,7 +2,7 @@
 
 use super::rules::RULES;
 use super::*;
-use crate::pipeline::config::{PenaltySetting, TrainConfig};
+use crate::pipeline::config::{PenaltySetting, SimulateConfig, TrainConfig};
 use crate::pipeline::positions::walk;
 
 const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n    episodes: 10\n    steps_per_episode: 5\n  ren:\n    kind: render\n    inputs: [sim]\n  tr:\n    kind: train\n    inputs: [sim, ren]\n    episodes: 3\n  ev:\n    kind: evaluate\n    inputs: [sim, ren, tr]\n    episodes: 2\n    steps_per_episode: 4\n    policies:\n      dqn: {kind: dqn, model: tr}\n      servo: {kind: visual_servo}\n";
@@ -10,6 +10,11 @@ const MINIMAL: &str = "name: t\nseed: 1\nstages:\n  sim:\n    kind: simulate\n  
 fn parse(text: &str) -> (PipelineConfig, PositionMap) {
     (serde_yaml::from_str(text).unwrap(), walk(text).map)
 }
+
+/// A simulate stage with every scene condition on, each value inside its rule.
+const SCENE_CONDITIONS_ON: &str = "{episodes: 10, steps_per_episode: 5, \
+    eye: {saccade_rate_hz: 0.5, saccade_amplitude_mm: [0.3, 0.8], saccade_duration_s: 0.04}, \
+    instrument: {start_offset_fraction: [0.5, 0.9]}, microscope: {latency_steps: 2}}";
 
 #[test]
 fn every_rule_names_a_field_of_its_scope() {
@@ -26,17 +31,21 @@ fn every_rule_names_a_field_of_its_scope() {
     .unwrap();
     let options = serde_json::to_value(&options).unwrap();
     // Every condition on, at its defaults.
-    let conditions: StageConfig = serde_yaml::from_str(
+    let render_conditions: StageConfig = serde_yaml::from_str(
         "{kind: render, inputs: [sim], conditions: {glare: {}, second_instrument: {}, \
          motion_blur: {}, haze: {}, floaters: {}, blob: {}, distractors: {}}}",
     )
     .unwrap();
+    let render_conditions = serde_json::to_value(&render_conditions).unwrap();
+    // The simulate stage's conditions, off by default and so absent from `json`, switched on.
+    let conditions: SimulateConfig = serde_yaml::from_str(SCENE_CONDITIONS_ON).unwrap();
     let conditions = serde_json::to_value(&conditions).unwrap();
     for r in RULES {
         let root = match r.scope {
             Scope::Top => &json,
             Scope::Simulate => &json["stages"]["sim"],
-            Scope::Render if r.optional => &conditions,
+            Scope::Simulate if r.optional => &conditions,
+            Scope::Render if r.optional => &render_conditions,
             Scope::Render => &json["stages"]["ren"],
             Scope::Train if r.optional => &options,
             Scope::Train => &json["stages"]["tr"],
@@ -742,6 +751,81 @@ fn surgical_conditions_are_checked_when_written_and_absent_by_default() {
         assert!(
             serde_yaml::from_str::<PipelineConfig>(&with(block)).is_err(),
             "{block}"
+        );
+    }
+}
+
+#[test]
+fn scene_conditions_are_checked_where_they_are_written() {
+    let with = |block: &str| {
+        let text = MINIMAL.replacen(
+            "    steps_per_episode: 5\n",
+            &format!("    steps_per_episode: 5\n    {block}\n"),
+            1,
+        );
+        let (config, map) = parse(&text);
+        check(&config, &map)
+    };
+    let good = [
+        "eye: {saccade_rate_hz: 1.0, saccade_amplitude_mm: [0.2, 1.0], saccade_duration_s: 0.05}",
+        "eye: {saccade_rate_hz: 0.1, saccade_amplitude_mm: [0.5, 0.5], saccade_duration_s: 0.03}",
+        "instrument: {start_offset_fraction: [0.0, 0.95]}",
+        "microscope: {latency_steps: 2}",
+        // Faster instrument motion is the existing wander speed (issue 23: 2-4 mm/s).
+        "instrument: {wander_speed_mm_s: [2.0, 4.0]}",
+    ];
+    for block in good {
+        assert_eq!(with(block), vec![], "{block}");
+    }
+    let eye = "stages.sim.eye";
+    let start = "stages.sim.instrument.start_offset_fraction";
+    let bad = [
+        (
+            "eye: {saccade_rate_hz: -0.1}",
+            format!("{eye}.saccade_rate_hz"),
+        ),
+        (
+            "eye: {saccade_rate_hz: 30.0}",
+            format!("{eye}.saccade_rate_hz"),
+        ),
+        (
+            "eye: {saccade_amplitude_mm: [1.0, 0.2]}",
+            format!("{eye}.saccade_amplitude_mm"),
+        ),
+        (
+            "eye: {saccade_amplitude_mm: [0.2, 200.0]}",
+            format!("{eye}.saccade_amplitude_mm"),
+        ),
+        (
+            "eye: {saccade_duration_s: 0.0}",
+            format!("{eye}.saccade_duration_s"),
+        ),
+        (
+            "eye: {saccade_duration_s: 50.0}",
+            format!("{eye}.saccade_duration_s"),
+        ),
+        (
+            "instrument: {start_offset_fraction: [0.5, 1.0]}",
+            start.into(),
+        ),
+        (
+            "instrument: {start_offset_fraction: [-0.1, 0.5]}",
+            start.into(),
+        ),
+        (
+            "instrument: {start_offset_fraction: [0.9, 0.5]}",
+            start.into(),
+        ),
+        (
+            "microscope: {latency_steps: 21}",
+            "stages.sim.microscope.latency_steps".into(),
+        ),
+    ];
+    for (block, path) in bad {
+        let issues = with(block);
+        assert!(
+            issues.len() == 1 && issues[0].path.to_string() == path,
+            "{block}: {issues:?}"
         );
     }
 }
