@@ -174,7 +174,8 @@ pub(crate) struct Trainer<'a> {
     /// The DQN's evaluation sets: the train split's is scored after each epoch, so the logs of
     /// both learners use the same frames.
     pub eval_sets: &'a [EvalSet],
-    /// The pipeline's seed.
+    /// The training seed (`Pipeline::training_seed`): initialisation, exploration,
+    /// mini-batches and dropout; the scenes come from the pipeline seed.
     pub seed: u64,
 }
 

@@ -10,7 +10,7 @@
 
 use super::hash::HashCache;
 use super::lock::{LockEntry, OutputRecord};
-use crate::pipeline::Pipeline;
+use crate::pipeline::{Pipeline, StageKind};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -23,6 +23,8 @@ pub(crate) struct Expected {
     pub kind: String,
     pub key: String,
     pub seed: u64,
+    /// A train stage's training seed, where the pipeline sets one (part of the key then).
+    pub training_seed: Option<u64>,
     pub fovea_version: String,
     pub params: Value,
     pub inputs: BTreeMap<String, String>,
@@ -35,6 +37,7 @@ impl Expected {
             kind: self.kind.clone(),
             key: self.key.clone(),
             seed: self.seed,
+            training_seed: self.training_seed,
             fovea_version: self.fovea_version.clone(),
             params: self.params.clone(),
             inputs: self.inputs.clone(),
@@ -58,19 +61,29 @@ pub(crate) fn expected(
     let fovea_version = env!("CARGO_PKG_VERSION").to_string();
     let mut h = blake3::Hasher::new();
     h.update(KEY_DOMAIN);
-    let parts = serde_json::json!({
+    let mut parts = serde_json::json!({
         "kind": kind,
         "params": params,
         "seed": seed,
         "fovea_version": fovea_version,
         "inputs": inputs,
     });
+    // A train stage also draws from the training seed; keyed only where the file sets it, so
+    // a pipeline without one keeps its keys.
+    let training_seed = pipeline
+        .config
+        .training_seed
+        .filter(|_| config.map(|c| c.kind()) == Some(StageKind::Train));
+    if let Some(t) = training_seed {
+        parts["training_seed"] = t.into();
+    }
     // serde_json::Value maps are sorted, so this is canonical.
     h.update(parts.to_string().as_bytes());
     Expected {
         kind,
         key: h.finalize().to_hex().to_string(),
         seed,
+        training_seed,
         fovea_version,
         params,
         inputs,
@@ -102,6 +115,14 @@ pub(crate) fn key_change(old: &LockEntry, new: &Expected, stage: &str) -> Option
     }
     if old.seed != new.seed {
         return Some(format!("seed changed ({} -> {})", old.seed, new.seed));
+    }
+    if old.training_seed != new.training_seed {
+        let shown = |s: Option<u64>| s.map_or("none".to_string(), |s| s.to_string());
+        return Some(format!(
+            "training seed changed ({} -> {})",
+            shown(old.training_seed),
+            shown(new.training_seed)
+        ));
     }
     if old.fovea_version != new.fovea_version {
         return Some(format!(
@@ -238,6 +259,35 @@ mod tests {
             assert_ne!(key(&base).key, on.key, "{set}");
             assert!(key_change(&entry(&key(&base)), &on, "dqn").is_some());
         }
+    }
+
+    #[test]
+    fn the_training_seed_keys_train_stages_only_and_only_when_set() {
+        use crate::pipeline::overrides::{apply, Setting};
+        let quick = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/quick.yaml");
+        let base = crate::pipeline::load(&quick).unwrap();
+        let seeded = |t: u64| {
+            let s = Setting::parse(&format!("training_seed={t}")).unwrap();
+            apply(&base, &[s]).unwrap()
+        };
+        let (three, four) = (seeded(3), seeded(4));
+        for stage in ["simulate", "render", "evaluate", "report"] {
+            let k = |p: &Pipeline| expected(p, stage, BTreeMap::new()).key;
+            assert_eq!(k(&base), k(&three), "{stage} keeps its key");
+        }
+        let k = |p: &Pipeline| expected(p, "dqn", BTreeMap::new());
+        assert_ne!(k(&base).key, k(&three).key);
+        assert_ne!(k(&three).key, k(&four).key);
+        assert_eq!(
+            key_change(&entry(&k(&three)), &k(&four), "dqn").unwrap(),
+            "training seed changed (3 -> 4)"
+        );
+        assert_eq!(
+            key_change(&entry(&k(&base)), &k(&three), "dqn").unwrap(),
+            "training seed changed (none -> 3)"
+        );
+        assert_eq!(base.training_seed(), base.config.seed);
+        assert_eq!(three.training_seed(), 3);
     }
 
     fn pipeline(lr: &str) -> Pipeline {

@@ -26,6 +26,9 @@ pub struct LockEntry {
     /// `engine::key::stage_key` of everything below.
     pub key: String,
     pub seed: u64,
+    /// A train stage's training seed, where the pipeline sets one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training_seed: Option<u64>,
     pub fovea_version: String,
     /// The stage's resolved parameters (defaults filled in).
     pub params: serde_json::Value,

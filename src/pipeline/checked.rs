@@ -60,6 +60,12 @@ impl Pipeline {
         hash_json(STAGE_HASH_DOMAIN, &v)
     }
 
+    /// The seed of every learner's own draws: `training_seed`, or the pipeline seed where the
+    /// file leaves it out.
+    pub(crate) fn training_seed(&self) -> u64 {
+        self.config.training_seed.unwrap_or(self.config.seed)
+    }
+
     /// The stage called `name`.
     pub(crate) fn stage(&self, name: &str) -> Option<&StageConfig> {
         self.config.stages.get(name)

@@ -32,17 +32,20 @@ fn checkpoints(ctx: &StageContext, name: &str) -> Checkpoints {
     Checkpoints::new(&ctx.outputs().datasets(), name)
 }
 
-/// What a checkpoint must match to be resumed from: the seed, the fovea version and the
+/// What a checkpoint must match to be resumed from: the seeds, the fovea version and the
 /// resolved configurations of this stage and its two inputs. Not the thread count (it changes
 /// only floating-point summation order) and not unrelated stages.
 fn resume_key(ctx: &StageContext, name: &str, cfg: &TrainConfig) -> String {
     let p = ctx.pipeline;
-    let parts = serde_json::json!({
+    let mut parts = serde_json::json!({
         "seed": p.config.seed,
         "version": env!("CARGO_PKG_VERSION"),
         "stage": p.stage_hash(name),
         "inputs": cfg.inputs.iter().map(|i| p.stage_hash(i)).collect::<Vec<_>>(),
     });
+    if let Some(t) = p.config.training_seed {
+        parts["training_seed"] = t.into();
+    }
     blake3::hash(parts.to_string().as_bytes())
         .to_hex()
         .to_string()
@@ -178,7 +181,7 @@ fn train_dqn(
         cfg,
         scene,
         eval_sets,
-        seed: ctx.pipeline.config.seed,
+        seed: ctx.pipeline.training_seed(),
         checkpoints: &checkpoints(ctx, name),
         resume_key: &resume_key(ctx, name, cfg),
         start_over: ctx.force,
@@ -214,7 +217,13 @@ fn train_tabular(
 ) -> Result<(u64, TrainRecord), StageError> {
     let (name, cfg) = (hooks.name, hooks.cfg);
     let te = |e: tabular::TabularError| StageError::failed(name, e);
-    let trained = tabular::Trainer { cfg, scene }.run(hooks).map_err(te)?;
+    let trained = tabular::Trainer {
+        cfg,
+        scene,
+        seed: hooks.ctx.pipeline.training_seed(),
+    }
+    .run(hooks)
+    .map_err(te)?;
     trained
         .q
         .save_json(&dir.file("q_table.json")?, Some(&trained.bins))
@@ -257,7 +266,7 @@ fn train_supervised(
         train: labelled(Split::Train)?,
         val: labelled(Split::Val)?,
         eval_sets,
-        seed: ctx.pipeline.config.seed,
+        seed: ctx.pipeline.training_seed(),
     }
     .run(hooks)
     .map_err(|e| StageError::failed(name, e))?;

@@ -25,7 +25,8 @@ pub(crate) struct Trainer<'a> {
     pub scene: TrainingScene<'a>,
     /// The periodic greedy evaluations' labelled frames (render's train and val splits).
     pub eval_sets: &'a [EvalSet],
-    /// The pipeline's seed.
+    /// The training seed (`Pipeline::training_seed`): initialisation, exploration,
+    /// mini-batches and dropout; the scenes come from the pipeline seed.
     pub seed: u64,
     /// The stage's checkpoints, and the key a checkpoint must carry to be resumed.
     pub checkpoints: &'a Checkpoints,

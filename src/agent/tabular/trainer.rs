@@ -5,7 +5,7 @@ use super::{train, Penalised, SceneStates, StateBins, TabularError, TabularQ, Ta
 use crate::agent::explore::EpsilonSchedule;
 use crate::agent::log::TrainingLog;
 use crate::agent::training::{penalty_note, TrainingHooks};
-use crate::agent::training_scene::TrainingScene;
+use crate::agent::training_scene::{TrainingScene, SCENE_STREAM};
 use crate::dataset::Split;
 use crate::pipeline::config::TrainConfig;
 use crate::rng::derive_seed;
@@ -15,6 +15,8 @@ use crate::scene::ActionSet;
 pub(crate) struct Trainer<'a> {
     pub cfg: &'a TrainConfig,
     pub scene: TrainingScene<'a>,
+    /// The training seed (`Pipeline::training_seed`): the root of the exploration draws.
+    pub seed: u64,
 }
 
 /// What a finished tabular run leaves for the stage to write.
@@ -61,7 +63,9 @@ impl Trainer<'_> {
                 episodes: cfg.episodes,
                 first_episode: 0,
                 schedule: EpsilonSchedule::of_stage(cfg, sim)?,
-                seed: derive_seed(scene_seed, "tabular", 0),
+                // Derived through the scene stream's name, as when this seed was the scene
+                // seed, so a pipeline without a training seed explores as it always did.
+                seed: derive_seed(derive_seed(self.seed, SCENE_STREAM, 0), "tabular", 0),
                 max_steps_per_episode: sim.steps_per_episode,
             },
         );
