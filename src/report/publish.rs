@@ -60,7 +60,7 @@ pub fn publish(
         let bytes = f.read()?;
         write_file(&partial.join(&f.name), &bytes)?;
     }
-    let run = serde_json::to_string_pretty(&run_facts(pipeline, &outputs)).map_err(|e| {
+    let run = serde_json::to_string_pretty(&run_facts(pipeline, &outputs)?).map_err(|e| {
         ReportError::Input {
             path: partial.join(RUN),
             message: e.to_string(),
@@ -213,8 +213,10 @@ const RUN: &str = "run.json";
 
 /// What the results page says of a run beside its figures: the pipeline's `description`, and
 /// each train stage's agent, network precision (as it ran: bf16 on AMX or fp32) and wall time,
-/// from the stage manifests (absent when a stage was not run).
-fn run_facts(pipeline: &Pipeline, outputs: &Outputs) -> Json {
+/// from the stage manifests (absent when a stage was not run); the training seed; and every
+/// opening of the pipeline's sealed test in its ledger (`store::ledger`), so the page can say
+/// how often the test was looked at.
+fn run_facts(pipeline: &Pipeline, outputs: &Outputs) -> Result<Json, ReportError> {
     let mut train = serde_json::Map::new();
     for (name, stage) in &pipeline.config.stages {
         let crate::pipeline::config::StageConfig::Train(t) = stage else {
@@ -232,10 +234,17 @@ fn run_facts(pipeline: &Pipeline, outputs: &Outputs) -> Json {
             }),
         );
     }
-    serde_json::json!({
+    let ledger = outputs.test_ledger();
+    let openings = crate::store::ledger::read(&ledger)?;
+    let mut facts = serde_json::json!({
         "description": pipeline.config.description,
         "train": train,
-    })
+        "test_openings": openings,
+    });
+    if let Some(t) = pipeline.config.training_seed {
+        facts["training_seed"] = t.into();
+    }
+    Ok(facts)
 }
 
 /// One published run: its folder's name, `metrics.json` and `run.json` (older publications
@@ -375,7 +384,19 @@ fn about_run(facts: &Json) -> String {
     if !trained.is_empty() {
         let _ = write!(s, " Trained: {}.", trained.join(", "));
     }
+    if let Some(openings) = facts.get("test_openings").and_then(Json::as_array) {
+        let _ = write!(s, " {}", test_openings_sentence(openings.len()));
+    }
     s
+}
+
+/// How often the sealed test was opened, from the ledger entries in `run.json`.
+fn test_openings_sentence(n: usize) -> String {
+    match n {
+        0 => "No test opening is recorded (the evaluation ran before the test ledger).".to_string(),
+        1 => "The test was opened once (run.json).".to_string(),
+        n => format!("The test was opened {n} times (run.json lists each, with its settings)."),
+    }
 }
 
 /// What the page says of a run's visual servo, from its `metrics.json`: how well its detector

@@ -8,9 +8,11 @@
 //!   manifest by one swap.
 //! * [`Manifest`]: what a finished folder holds (files, sizes, BLAKE3, key, provenance).
 //! * [`Shard`]: the `--shard K/N` slice of a dataset stage's episodes.
+//! * [`ledger`]: the test ledger, every opening of a pipeline's sealed test.
 //!
 //! The store knows stage kinds only through [`StageKind`]; it runs nothing.
 
+pub(crate) mod ledger;
 mod manifest;
 mod shard;
 mod stage_dir;
@@ -38,6 +40,12 @@ pub enum OutputError {
     Escapes { name: String },
     #[error("{path}: manifest is not valid: {message}")]
     BadManifest { path: PathBuf, message: String },
+    #[error("{path}: line {line} is not a test opening: {message}")]
+    BadLedger {
+        path: PathBuf,
+        line: usize,
+        message: String,
+    },
     /// Writing a file atomically or syncing a file or folder to disk failed (the message names
     /// it).
     #[error(transparent)]
@@ -227,6 +235,14 @@ impl Outputs {
             self.stage(stage),
             self.root.join("reports").join(&self.pipeline).join(stage),
         ]
+    }
+
+    /// The pipeline's test ledger (`store::ledger`):
+    /// `<root>/datasets/<pipeline>.test-openings.jsonl`.
+    pub(crate) fn test_ledger(&self) -> PathBuf {
+        self.root
+            .join("datasets")
+            .join(format!("{}.test-openings.jsonl", self.pipeline))
     }
 
     /// The folder a sweep's comparison table goes into (`reports/<pipeline>/`).
