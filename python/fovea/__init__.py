@@ -90,8 +90,9 @@ class FoveaEnv(gym.Env):
     ``episode``, which Gymnasium's and SB3's episode statistics use).
 
     Episodes: ``reset(seed=k)`` plays episode ``k`` of the split's scene stream (the train
-    stage's for ``split="train"``, never an evaluation scene; the evaluate stage's held-out
-    scenes for ``"test"``); ``reset()`` plays the next episode after the last one.
+    stage's for ``split="train"``, never an evaluation scene; the evaluate stage's validation
+    scenes for ``"val"`` and its held-out test scenes for ``"test"``); ``reset()`` plays the
+    next episode after the last one.
 
     ``close()`` frees the scene; ``step``, ``reset`` and ``render`` after it raise
     :class:`FoveaError`, and a second ``close()`` does nothing.
@@ -210,8 +211,9 @@ def make_env(pipeline="pipelines/quick.yaml", split="train", seed=0, overrides=N
              lost_marker_penalty=False, render_mode="rgb_array") -> FoveaEnv:
     """A :class:`FoveaEnv` of ``pipeline``'s scene.
 
-    ``split``: ``"train"`` (the train stage ``stage``'s scenes, default the first train stage)
-    or ``"test"`` (evaluate stage ``stage``'s held-out scenes and step limit). ``seed``: the
+    ``split``: ``"train"`` (the train stage ``stage``'s scenes, default the first train stage),
+    ``"val"`` (evaluate stage ``stage``'s validation scenes and step limit: develop here) or
+    ``"test"`` (its held-out test scenes: the sealed test). ``seed``: the
     first episode's index. ``overrides``: field paths to values, as ``fovea run -S`` takes them
     (``{"stages.render.resolution": 128}``), checked the same way.
     """
@@ -242,6 +244,10 @@ def evaluate(policy: Callable, pipeline="pipelines/quick.yaml", out="evaluation"
     (``oracle_action``, ``marker_offset_px``, ...), for baselines that read the exact state.
     The render stage's outputs must exist under ``root`` (``fovea run PIPELINE --until RENDER``).
     Returns the paths written and the number of prediction rows.
+
+    It scores on the split the evaluate stage names (``split: test`` unless the pipeline or
+    ``overrides={"stages.evaluate.split": "val"}`` says ``val``); an evaluation on the test is
+    recorded in the pipeline's test ledger under ``root``, which ``fovea publish`` reports.
     """
 
     def decide(rgb, n, res, labels):

@@ -44,9 +44,12 @@ pub enum EvaluationError {
         /// The PNG decoder's message.
         message: String,
     },
-    /// The open loop needs the render stage's test split, and there is none.
+    /// The open loop needs the render stage's held-out split (test, or val), and there is none.
     #[error("{} is missing: run the render stage {render_stage} first", path.display())]
-    MissingTestSplit { path: PathBuf, render_stage: String },
+    MissingHeldOutSplit { path: PathBuf, render_stage: String },
+    /// Rendering a held-out episode under a condition failed.
+    #[error(transparent)]
+    Render(#[from] crate::render::RenderError),
     /// The metrics did not serialise (a key that is not a string: a bug).
     #[error("metrics.json: {0}")]
     Json(#[from] serde_json::Error),

@@ -10,6 +10,7 @@ use super::marker::Localisation;
 use super::metrics_json::Definitions;
 use super::servo::Calibration;
 use super::stats::{mean, percentile};
+use crate::pipeline::config::EvalSplit;
 use serde::{Serialize, Serializer};
 use std::collections::BTreeMap;
 
@@ -45,6 +46,14 @@ pub(crate) struct Metrics {
     /// Present when a visual servo is evaluated and the open loop ran.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub marker_localisation: Option<LocalisationBlock>,
+    /// Each policy's figures on each test scene (closed loop, in scene order) and each held-out
+    /// episode (open loop, in episode order): what an aggregate over training seeds and scenes
+    /// resamples (`fovea run` of a `training_seed` matrix).
+    pub per_scene: BTreeMap<String, PerScene>,
+    /// Present when the evaluate stage has held-out conditions: condition -> severity levels
+    /// -> policy -> figure under the level beside nominal (`evaluation::conditions`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robustness: Option<super::conditions::Robustness>,
 }
 
 /// The closed-loop test scenes.
@@ -53,8 +62,11 @@ pub(crate) struct TestScenes {
     pub episodes: u32,
     pub steps_per_episode: u32,
     pub seed_stream: &'static str,
-    /// `<render stage>/test.parquet`.
+    /// `<render stage>/test.parquet` (`<render stage>/val.parquet` on val).
     pub open_loop_split: String,
+    /// `val` for a development evaluation; left out for the test (as before the option).
+    #[serde(skip_serializing_if = "EvalSplit::is_test")]
+    pub split: EvalSplit,
 }
 
 /// The rule of `classification_unambiguous`.
@@ -79,6 +91,19 @@ pub(crate) struct PolicyMetrics {
     #[serde(flatten)]
     pub blocks: Blocks,
     pub control: ControlBlock,
+}
+
+/// One policy's figures per scene: each closed-loop figure is the `control` block's, measured on
+/// that scene alone.
+#[derive(Debug, Clone, Serialize)]
+pub(crate) struct PerScene {
+    pub centring_error_mm_mean: Vec<Option<f64>>,
+    pub centring_error_mm_budget_mean: Vec<Option<f64>>,
+    pub within_tolerance_fraction: Vec<f64>,
+    pub lost: Vec<bool>,
+    /// Per held-out episode labelled open loop: the share of its frames whose chosen action is
+    /// the oracle's label (empty without an open loop).
+    pub open_loop_accuracy: Vec<f64>,
 }
 
 /// The classification blocks of one policy's rows in one mode; each `null` without rows.

@@ -35,6 +35,7 @@
 pub(crate) mod aggregate;
 pub(crate) mod blocks;
 pub(crate) mod classification;
+pub(crate) mod conditions;
 pub(crate) mod control;
 pub(crate) mod decision;
 pub(crate) mod error;
@@ -52,7 +53,7 @@ pub(crate) mod servo;
 pub(crate) mod stats;
 
 pub use error::EvaluationError;
-pub(crate) use run::{Evaluation, SCENE_STREAM};
+pub(crate) use run::{scene_stream, Evaluation};
 
 /// Softmax of `values` as f32 scores that sum to 1 (computed in f64 after subtracting the
 /// maximum, so large Q-values cannot overflow). Non-finite inputs give uniform scores.

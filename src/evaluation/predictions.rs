@@ -98,10 +98,50 @@ pub(crate) fn write_predictions(
     meta: &DatasetMeta,
     rows: &[PredictionRow],
 ) -> Result<u64, DatasetError> {
+    write_columns(path, meta, columns(rows))?;
+    Ok(rows.len() as u64)
+}
+
+/// Writes the rows of the robustness benchmark's levels to `path` (`robustness.parquet`): the
+/// columns of `predictions.parquet` after two of their own, `condition` and `severity` (1 the
+/// mildest), so any figure of `metrics.json`'s `robustness` block recomputes from it beside
+/// the nominal rows of `predictions.parquet`.
+pub(crate) fn write_level_rows(
+    path: &Path,
+    meta: &DatasetMeta,
+    levels: &[(&str, u32, &[PredictionRow])],
+) -> Result<u64, DatasetError> {
+    let rows: Vec<PredictionRow> = levels
+        .iter()
+        .flat_map(|(_, _, r)| r.iter().cloned())
+        .collect();
+    let condition = levels
+        .iter()
+        .flat_map(|(c, _, r)| std::iter::repeat_n(*c, r.len()));
+    let severity = levels
+        .iter()
+        .flat_map(|(_, s, r)| std::iter::repeat_n(*s, r.len()));
+    let mut all: Vec<(&str, ArrayRef)> = vec![
+        (
+            "condition",
+            Arc::new(StringArray::from_iter_values(condition)),
+        ),
+        (
+            "severity",
+            Arc::new(UInt32Array::from_iter_values(severity)),
+        ),
+    ];
+    all.extend(columns(&rows));
+    write_columns(path, meta, all)?;
+    Ok(rows.len() as u64)
+}
+
+/// The columns of `rows`, in the file's order.
+fn columns(rows: &[PredictionRow]) -> Vec<(&'static str, ArrayRef)> {
     let f64s = |f: fn(&PredictionRow) -> f64| -> ArrayRef {
         Arc::new(Float64Array::from_iter_values(rows.iter().map(f)))
     };
-    let columns: Vec<(&str, ArrayRef)> = vec![
+    vec![
         (
             "mode",
             Arc::new(StringArray::from_iter_values(
@@ -171,7 +211,16 @@ pub(crate) fn write_predictions(
             "terminated",
             Arc::new(rows.iter().map(|r| r.terminated).collect::<BooleanArray>()),
         ),
-    ];
+    ]
+}
+
+/// Writes `columns` as one Parquet file at `path` (atomically), with the `fovea.*` metadata of
+/// `meta` and this layout's version.
+fn write_columns(
+    path: &Path,
+    meta: &DatasetMeta,
+    columns: Vec<(&str, ArrayRef)>,
+) -> Result<(), DatasetError> {
     let mut kv = schema::fovea_metadata(meta);
     // The frame layout's version does not describe this file; its own does.
     kv.retain(|(k, _)| !k.ends_with("schema_version"));
@@ -213,5 +262,5 @@ pub(crate) fn write_predictions(
         .into_inner()
         .map_err(|e| DatasetError::parquet(output.temp(), e))?;
     output.commit(file)?;
-    Ok(rows.len() as u64)
+    Ok(())
 }

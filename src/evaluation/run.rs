@@ -7,7 +7,8 @@
 //!
 //! Test scenes: episodes `0..episodes` of the online environment seeded from their own stream,
 //! `derive_seed(seed, SCENE_STREAM, 0)`: never a training scene (`train-scenes`) nor a dataset
-//! episode. Every policy sees the same scenes: the instrument's and the eye's motion come from
+//! episode. With `split: val` (development) the scenes come from `VAL_SCENE_STREAM` and the
+//! open-loop frames are the render stage's val split instead, so no choice sees the test. Every policy sees the same scenes: the instrument's and the eye's motion come from
 //! the scene's own random stream, which the microscope's actions never draw from, so two
 //! policies face identical instrument motion until one of them loses the marker.
 //!
@@ -17,6 +18,7 @@
 //! thread count (the Q-network's parallel kernels may sum in another order under another
 //! thread count).
 
+use super::conditions::{Level, LevelRows};
 use super::control::{recentre_steps, EpisodeTrace, StateAfter};
 use super::decision::{Decision, View};
 use super::error::EvaluationError;
@@ -24,14 +26,14 @@ use super::marker::{locate_marker, Localisation};
 use super::metrics::Metrics;
 use super::metrics_json;
 use super::policy::{Agent, Memory, Policy};
-use super::predictions::{write_predictions, Mode, PredictionRow};
+use super::predictions::{write_level_rows, write_predictions, Mode, PredictionRow};
 use super::regret::{predicted_distances_mm, regrets_mm};
 use super::scoring::{self, Played};
 use crate::agent::observation::previous_action;
 use crate::dataset::atomic::write_file;
 use crate::dataset::{episode_ranges, DatasetMeta, FrameRecord, PixelLabels, Split, StateRecord};
 use crate::env::Environment;
-use crate::pipeline::config::{EvaluateConfig, RenderConfig, SimulateConfig};
+use crate::pipeline::config::{EvalSplit, EvaluateConfig, RenderConfig, SimulateConfig};
 use crate::pipeline::Pipeline;
 use crate::render::decode_png;
 use crate::rng::{derive_seed, episode_rng};
@@ -41,6 +43,17 @@ use std::path::Path;
 
 /// The seed stream of the closed-loop test scenes.
 pub(crate) const SCENE_STREAM: &str = "evaluate-scenes";
+/// The seed stream of the closed-loop validation scenes (`split: val`): disjoint from the test
+/// scenes, the training scenes and the dataset episodes, so development never sees a test scene.
+pub(crate) const VAL_SCENE_STREAM: &str = "val-scenes";
+
+/// The seed stream of the closed-loop scenes an evaluation on `split` plays.
+pub(crate) fn scene_stream(split: EvalSplit) -> &'static str {
+    match split {
+        EvalSplit::Val => VAL_SCENE_STREAM,
+        EvalSplit::Test => SCENE_STREAM,
+    }
+}
 
 /// One evaluate stage's measurement: its settings, the scene its policies play (the simulate
 /// and render stages its inputs start with) and the pool it runs on.
@@ -53,6 +66,8 @@ pub(crate) struct Evaluation<'a> {
     pub ren: &'a RenderConfig,
     /// The render stage's name (its splits are named in `metrics.json`).
     pub render_stage: &'a str,
+    /// The held-out conditions' levels (the robustness benchmark; none: nominal only).
+    pub levels: &'a [Level],
     pub pool: &'a rayon::ThreadPool,
 }
 
@@ -61,6 +76,8 @@ pub(crate) struct Evaluated {
     pub metrics: Metrics,
     /// Every prediction row: closed loop, then open loop, each by policy.
     pub rows: Vec<PredictionRow>,
+    /// Each condition level's rows, as `rows` (empty without conditions).
+    pub level_rows: Vec<LevelRows>,
 }
 
 impl Evaluation<'_> {
@@ -83,17 +100,7 @@ impl Evaluation<'_> {
         test_frames: &[FrameRecord],
         on_episode: &(dyn Fn() + Sync),
     ) -> Result<Evaluated, EvaluationError> {
-        let seed = self.pipeline.config.seed;
-        let scene = Scene {
-            sim: SimulateConfig {
-                steps_per_episode: self.cfg.steps_per_episode,
-                ..self.sim.clone()
-            },
-            ren: self.ren,
-            actions: ActionSet::from_config(&self.sim.microscope),
-            seed: derive_seed(seed, SCENE_STREAM, 0),
-            tolerance_mm: self.cfg.tolerance_mm,
-        };
+        let scene = self.scene(self.sim, self.ren);
         let mut played = self.closed_loop(&scene, policies, on_episode)?;
         let calibration = policies.iter().find_map(|p| match &p.agent {
             Agent::VisualServo(_, c) => Some(*c),
@@ -101,23 +108,65 @@ impl Evaluation<'_> {
         });
         if !test_frames.is_empty() {
             let localise = calibration.is_some();
-            let (rows, l) = label_frames(test_frames, policies, &scene.actions, seed, localise)?;
+            let (rows, l) = self.label_frames(test_frames, policies, &scene, localise)?;
             played.open_rows = rows;
             played.localisation = localise.then_some(l);
         }
-        let metrics = scoring::metrics(self, policies, &played, calibration);
+        let mut metrics = scoring::metrics(self, policies, &played, calibration);
+        let mut level_rows = Vec::new();
+        if !self.levels.is_empty() {
+            let open_episodes: Vec<u32> = episode_ranges(test_frames, |r| r.state.episode)
+                .into_iter()
+                .map(|r| test_frames[r.start].state.episode)
+                .collect();
+            let (robustness, rows) =
+                self.conditions(policies, &played, &open_episodes, on_episode)?;
+            metrics.robustness = Some(robustness);
+            level_rows = rows;
+        }
         let rows = played
             .closed_rows
             .into_iter()
             .flatten()
             .chain(played.open_rows.into_iter().flatten())
             .collect();
-        Ok(Evaluated { metrics, rows })
+        Ok(Evaluated {
+            metrics,
+            rows,
+            level_rows,
+        })
+    }
+
+    /// The closed-loop scene of this evaluation under `sim` and `ren` (the nominal ones, or a
+    /// condition level's): the evaluation's step limit, scene stream and split.
+    pub(super) fn scene<'s>(&self, sim: &SimulateConfig, ren: &'s RenderConfig) -> Scene<'s> {
+        Scene {
+            sim: SimulateConfig {
+                steps_per_episode: self.cfg.steps_per_episode,
+                ..sim.clone()
+            },
+            ren,
+            actions: ActionSet::from_config(&sim.microscope),
+            seed: derive_seed(self.pipeline.config.seed, scene_stream(self.cfg.split), 0),
+            split: self.cfg.split.dataset_split(),
+            tolerance_mm: self.cfg.tolerance_mm,
+        }
+    }
+
+    /// Every policy's decisions on `frames` (see [`label_frames`]).
+    pub(super) fn label_frames(
+        &self,
+        frames: &[FrameRecord],
+        policies: &[Policy],
+        scene: &Scene,
+        localise: bool,
+    ) -> Result<(Vec<Vec<PredictionRow>>, Localisation), EvaluationError> {
+        label_frames(frames, policies, scene, self.pipeline.config.seed, localise)
     }
 
     /// Every (policy, episode) pair, in parallel, collected in order: each policy's rows and
     /// episode traces (no open-loop rows yet).
-    fn closed_loop(
+    pub(super) fn closed_loop(
         &self,
         scene: &Scene,
         policies: &[Policy],
@@ -153,15 +202,27 @@ impl Evaluation<'_> {
 
 impl Evaluated {
     /// Writes `metrics.json` at `metrics` and `predictions.parquet` at `predictions` (each to
-    /// a temporary name, synced and renamed), the rows under `meta`; returns the rows written.
+    /// a temporary name, synced and renamed), the rows under `meta`, and the condition levels'
+    /// rows at `robustness` (`robustness.parquet`; the caller names one exactly when the
+    /// evaluation has conditions); returns the rows written.
     pub(crate) fn write(
         &self,
         metrics: &Path,
         predictions: &Path,
+        robustness: Option<&Path>,
         meta: &DatasetMeta,
     ) -> Result<u64, EvaluationError> {
         write_file(metrics, metrics_json::text(&self.metrics)?.as_bytes())?;
-        Ok(write_predictions(predictions, meta, &self.rows)?)
+        let mut n = write_predictions(predictions, meta, &self.rows)?;
+        if let Some(path) = robustness {
+            let levels: Vec<(&str, u32, &[PredictionRow])> = self
+                .level_rows
+                .iter()
+                .map(|l| (l.condition.as_str(), l.severity, l.rows.as_slice()))
+                .collect();
+            n += write_level_rows(path, meta, &levels)?;
+        }
+        Ok(n)
     }
 }
 
@@ -209,11 +270,13 @@ fn row(
 }
 
 /// The test scene: the simulate stage's scene with the evaluation's step limit.
-struct Scene<'a> {
+pub(super) struct Scene<'a> {
     sim: SimulateConfig,
     ren: &'a RenderConfig,
     actions: ActionSet,
     seed: u64,
+    /// The held-out split the scenes and frames stand for (`EvaluateConfig::split`).
+    split: Split,
     tolerance_mm: f64,
 }
 
@@ -226,7 +289,7 @@ fn play(
 ) -> Result<(Vec<PredictionRow>, EpisodeTrace), EvaluationError> {
     let res = scene.ren.resolution;
     let mut env = Environment::new(&scene.sim, scene.ren, scene.seed);
-    let mut rgb = env.reset(episode, Split::Test).rgb;
+    let mut rgb = env.reset(episode, scene.split).rgb;
     let first = env
         .observed()
         .cloned()
@@ -304,10 +367,11 @@ fn play(
 fn label_frames(
     recs: &[FrameRecord],
     policies: &[Policy],
-    actions: &ActionSet,
+    scene: &Scene,
     pipeline_seed: u64,
     localise: bool,
 ) -> Result<(Vec<Vec<PredictionRow>>, Localisation), EvaluationError> {
+    let actions = &scene.actions;
     let mut rows: Vec<Vec<PredictionRow>> = policies
         .iter()
         .map(|_| Vec::with_capacity(recs.len()))
@@ -321,7 +385,7 @@ fn label_frames(
             .map(|r| decode_png(&r.png))
             .collect::<Result<Vec<_>, _>>()
             .map_err(|message| EvaluationError::Frame {
-                split: Split::Test.name(),
+                split: scene.split.name(),
                 episode: ep,
                 message,
             })?;

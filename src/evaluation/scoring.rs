@@ -6,16 +6,17 @@
 use super::blocks::{
     accuracy_by_epsilon, episode_groups, epsilon_grid, intervals, measure, LabelRule,
 };
-use super::control::{control_metrics, EpisodeTrace};
+use super::control::{control_metrics, ControlMetrics, EpisodeTrace};
 use super::marker::Localisation;
 use super::metrics::{
     AccuracyCurve, Blocks, CalibrationBlock, ClassificationBlock, ControlBlock, Intervals,
-    LocalisationBlock, Metrics, NearOptimal, Paired, PolicyMetrics, Ratio, TestScenes, Unambiguous,
+    LocalisationBlock, Metrics, NearOptimal, Paired, PerScene, PolicyMetrics, Ratio, TestScenes,
+    Unambiguous,
 };
 use super::metrics_json::{Definitions, LABEL};
 use super::policy::Policy;
 use super::predictions::PredictionRow;
-use super::run::{Evaluation, SCENE_STREAM};
+use super::run::{scene_stream, Evaluation};
 use super::servo::Calibration;
 use super::stats::{interval95, paired, resamples};
 use super::unambiguous;
@@ -96,6 +97,7 @@ pub(crate) fn metrics(
     let mut policies_out = BTreeMap::new();
     let mut open_loop = BTreeMap::new();
     let mut controls = Vec::with_capacity(policies.len());
+    let mut per_scene = BTreeMap::new();
     for (p, policy) in policies.iter().enumerate() {
         let (control, samples) = control_of(&played.traces[p], &boot, cfg.tolerance_mm);
         let metrics = PolicyMetrics {
@@ -104,6 +106,10 @@ pub(crate) fn metrics(
             control,
         };
         policies_out.insert(policy.name.clone(), metrics);
+        per_scene.insert(
+            policy.name.clone(),
+            per_scene_of(&played.traces[p], &played.open_rows[p], cfg.tolerance_mm),
+        );
         controls.push(samples);
         if !played.open_rows[p].is_empty() {
             let blocks = scoring.blocks(&played.open_rows[p], &open_boot);
@@ -124,8 +130,9 @@ pub(crate) fn metrics(
         test_scenes: TestScenes {
             episodes: cfg.episodes,
             steps_per_episode: cfg.steps_per_episode,
-            seed_stream: SCENE_STREAM,
-            open_loop_split: split("test"),
+            seed_stream: scene_stream(cfg.split),
+            open_loop_split: split(cfg.split.dataset_split().name()),
+            split: cfg.split,
         },
         unambiguous: Unambiguous {
             min_error_mm: cfg.unambiguous_min_error_mm,
@@ -139,12 +146,36 @@ pub(crate) fn metrics(
         policies: policies_out,
         open_loop,
         paired_differences: paired_differences(policies, &controls),
+        per_scene,
+        robustness: None,
         // The visual servo's detector and calibration, when one is evaluated.
         servo_calibration: calibration
             .map(|c| c.map(|c| CalibrationBlock::new(&c, split("train")))),
         marker_localisation: calibration
             .and(played.localisation.as_ref())
-            .map(|l| LocalisationBlock::new(l, split("test"))),
+            .map(|l| LocalisationBlock::new(l, split(cfg.split.dataset_split().name()))),
+    }
+}
+
+/// One policy's figures per closed-loop scene and per open-loop episode.
+fn per_scene_of(traces: &[EpisodeTrace], open: &[PredictionRow], tolerance_mm: f64) -> PerScene {
+    let each: Vec<ControlMetrics> = traces
+        .iter()
+        .map(|t| control_metrics(&[t], tolerance_mm))
+        .collect();
+    let open_loop_accuracy = episode_groups(&open.iter().collect::<Vec<_>>())
+        .iter()
+        .map(|g| g.iter().filter(|r| r.action == r.label).count() as f64 / g.len() as f64)
+        .collect();
+    PerScene {
+        centring_error_mm_mean: each.iter().map(|m| m.centring_error_mm_mean).collect(),
+        centring_error_mm_budget_mean: each
+            .iter()
+            .map(|m| m.centring_error_mm_budget_mean)
+            .collect(),
+        within_tolerance_fraction: each.iter().map(|m| m.within_tolerance_fraction).collect(),
+        lost: traces.iter().map(|t| t.lost).collect(),
+        open_loop_accuracy,
     }
 }
 

@@ -5,7 +5,7 @@
 //! compares it with the stage's policies.
 
 use super::{pick_stage, scene_of, GymError};
-use crate::dataset::{read_frames_of, DatasetMeta, FrameRecord};
+use crate::dataset::{read_frames_of, DatasetMeta, FrameRecord, Split};
 use crate::evaluation::external::ExternalPolicy;
 use crate::evaluation::policy::{Agent, Policy};
 use crate::evaluation::{Evaluation, EvaluationError};
@@ -13,6 +13,7 @@ use crate::pipeline::config::StageConfig;
 use crate::pipeline::{Pipeline, StageKind};
 use crate::progress::Progress;
 use crate::scene::ActionSet;
+use crate::store::ledger::{self, TestOpening};
 use crate::store::{split_files, Outputs};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -67,7 +68,7 @@ pub fn evaluate(
         .map_err(|e| GymError::Invalid(format!("cannot create {}: {e}", out.display())))?;
     let actions = ActionSet::from_config(&sim.microscope);
     let test_frames = match cfg.open_loop {
-        true => test_split(p, root, render_stage, &actions)?,
+        true => held_out_frames(p, root, render_stage, cfg.split.dataset_split(), &actions)?,
         false => Vec::new(),
     };
     let policies = [Policy {
@@ -81,8 +82,16 @@ pub fn evaluate(
         sim,
         ren,
         render_stage,
+        // Held-out conditions are the evaluate stage's: a policy from outside is scored on
+        // nominal conditions.
+        levels: &[],
         pool: &pool,
     };
+    if cfg.split.is_test() {
+        let by = format!("python: {name}");
+        let opening = TestOpening::now(stage, p.stage_hash(stage), by, cfg.episodes);
+        ledger::record(&Outputs::new(root, &p.config.name).test_ledger(), &opening)?;
+    }
     let progress = Progress::new(stage, cfg.episodes as u64, "episodes", true);
     let evaluated = evaluation.run(&policies, &test_frames, &|| progress.inc(1))?;
     progress.finish();
@@ -95,7 +104,7 @@ pub fn evaluate(
         action_names: actions.names(),
     };
     let (metrics, predictions) = (out.join("metrics.json"), out.join("predictions.parquet"));
-    let rows = evaluated.write(&metrics, &predictions, &meta)?;
+    let rows = evaluated.write(&metrics, &predictions, None, &meta)?;
     Ok(Evaluated {
         stage: stage.to_string(),
         metrics,
@@ -104,19 +113,22 @@ pub fn evaluate(
     })
 }
 
-/// The test split of render stage `render_stage` under output root `root` (a merged stage's
-/// shards as its manifest lists them), checked to hold this pipeline's action set.
-fn test_split(
+/// Split `split` (the evaluate stage's held-out one) of render stage `render_stage` under
+/// output root `root` (a merged stage's shards as its manifest lists them), checked to hold
+/// this pipeline's action set.
+fn held_out_frames(
     p: &Pipeline,
     root: &Path,
     render_stage: &str,
+    split: Split,
     actions: &ActionSet,
 ) -> Result<Vec<FrameRecord>, GymError> {
     let dir = Outputs::new(root, &p.config.name).stage(render_stage);
-    let files = split_files(&dir, "test.parquet")?;
+    let file = format!("{}.parquet", split.name());
+    let files = split_files(&dir, &file)?;
     if files.is_empty() {
-        return Err(EvaluationError::MissingTestSplit {
-            path: dir.join("test.parquet"),
+        return Err(EvaluationError::MissingHeldOutSplit {
+            path: dir.join(&file),
             render_stage: render_stage.to_string(),
         }
         .into());

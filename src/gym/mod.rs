@@ -4,8 +4,9 @@
 //!
 //! - [`EnvSpec`] picks a pipeline's scene for a split: `train` is a train stage's scene drawn
 //!   from the train stream (`agent::training_scene::SCENE_STREAM`), the very scenes fovea's own agents
-//!   train on and never an evaluation scene; `test` is the evaluate stage's held-out scenes
-//!   (`evaluation::SCENE_STREAM`) with its step limit.
+//!   train on and never an evaluation scene; `val` is the evaluate stage's validation scenes
+//!   (`evaluation::VAL_SCENE_STREAM`), for development, and `test` its held-out test scenes
+//!   (`evaluation::SCENE_STREAM`), both with its step limit.
 //! - [`Env`] is one environment with Gymnasium's contract (reset, step -> reward in mm,
 //!   terminated, truncated, exact labels); [`batch::Batch`] steps N of them on a rayon pool.
 //! - [`evaluate::evaluate`] plays an [`ExternalPolicy`] on the evaluate stage's test scenes and
@@ -23,7 +24,7 @@ pub use crate::evaluation::external::{ExternalDecision, ExternalPolicy, Frame};
 
 use crate::dataset::Split;
 use crate::env::Environment;
-use crate::pipeline::config::{RenderConfig, SimulateConfig, StageConfig};
+use crate::pipeline::config::{EvalSplit, RenderConfig, SimulateConfig, StageConfig};
 use crate::pipeline::overrides::{self, OverrideError, Setting};
 use crate::pipeline::{ConfigError, Pipeline};
 use crate::rng::derive_seed;
@@ -146,8 +147,8 @@ pub struct EnvSpec {
 
 impl EnvSpec {
     /// The scene of `split` in pipeline `p`: `"train"` plays train stage `stage` (default: the
-    /// first train stage in stage order), `"test"` evaluate stage `stage`'s held-out scenes
-    /// (default: the first evaluate stage). `lost_marker_penalty` adds the train stage's
+    /// first train stage in stage order), `"val"` and `"test"` evaluate stage `stage`'s
+    /// validation and held-out test scenes (default: the first evaluate stage). `lost_marker_penalty` adds the train stage's
     /// `lost_marker_penalty_mm` to terminating steps, as its learner sees them (train only:
     /// the evaluation scores Eq. 8 alone).
     pub fn new(
@@ -182,26 +183,30 @@ impl EnvSpec {
                     t.episodes,
                 )
             }
-            "test" => {
+            held_out @ ("test" | "val") => {
                 let (name, s) = pick_stage(p, stage, StageKind::Evaluate)?;
                 let StageConfig::Evaluate(e) = s else {
                     unreachable!("pick_stage returns a stage of the kind asked for")
                 };
                 if lost_marker_penalty {
                     return Err(GymError::Invalid(
-                        "lost_marker_penalty is a train stage's reward shaping: the test split \
-                         scores Eq. 8 alone"
+                        "lost_marker_penalty is a train stage's reward shaping: the held-out \
+                         splits score Eq. 8 alone"
                             .into(),
                     ));
                 }
                 let (sim, ren) = scene_of(p, name, &e.inputs)?;
-                let stream = crate::evaluation::SCENE_STREAM;
+                let split = if held_out == "val" {
+                    EvalSplit::Val
+                } else {
+                    EvalSplit::Test
+                };
                 (
-                    Split::Test,
+                    split.dataset_split(),
                     name,
                     sim,
                     ren,
-                    stream,
+                    crate::evaluation::scene_stream(split),
                     e.steps_per_episode,
                     0.0,
                     e.episodes,
@@ -209,9 +214,9 @@ impl EnvSpec {
             }
             other => {
                 return Err(GymError::Invalid(format!(
-                    "split {other:?}: an environment plays \"train\" (a train stage's scenes) or \
-                     \"test\" (the evaluate stage's held-out scenes); the render stage's val \
-                     frames are a dataset, not a scene stream"
+                    "split {other:?}: an environment plays \"train\" (a train stage's scenes), \
+                     \"val\" (the evaluate stage's validation scenes, for development) or \
+                     \"test\" (its held-out test scenes)"
                 )))
             }
         };
@@ -260,7 +265,7 @@ impl EnvSpec {
         self.penalty_mm
     }
 
-    /// `"train"` or `"test"`.
+    /// `"train"`, `"val"` or `"test"`.
     pub fn split(&self) -> &'static str {
         self.split.name()
     }
@@ -507,6 +512,21 @@ stages:
     }
 
     #[test]
+    fn the_val_split_plays_the_evaluate_stages_validation_scenes() {
+        let p = pipeline();
+        let play = |split: &str| {
+            let spec = EnvSpec::new(&p, split, None, false).unwrap();
+            assert_eq!((spec.split(), spec.steps_per_episode()), (split, 9));
+            Env::new(std::sync::Arc::new(spec), 0, 1)
+                .reset(None)
+                .unwrap()
+                .rgb
+        };
+        // Their own stream: never a test scene.
+        assert_ne!(play("val"), play("test"));
+    }
+
+    #[test]
     fn the_test_split_has_the_evaluate_stages_step_limit() {
         let p = pipeline();
         let spec = EnvSpec::new(&p, "test", None, false).unwrap();
@@ -566,7 +586,7 @@ stages:
     fn bad_arguments_are_errors_with_messages() {
         let p = pipeline();
         let msg = |r: Result<EnvSpec, GymError>| r.unwrap_err().to_string();
-        assert!(msg(EnvSpec::new(&p, "val", None, false)).contains("split \"val\""));
+        assert!(msg(EnvSpec::new(&p, "dev", None, false)).contains("split \"dev\""));
         assert!(msg(EnvSpec::new(&p, "train", Some("render"), false)).contains("not a train"));
         assert!(msg(EnvSpec::new(&p, "train", Some("nope"), false)).contains("no stage \"nope\""));
         assert!(msg(EnvSpec::new(&p, "test", None, true)).contains("Eq. 8 alone"));

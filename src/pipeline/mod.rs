@@ -8,6 +8,7 @@
 
 mod bounds;
 mod checked;
+pub(crate) mod conditions;
 pub mod config;
 pub(crate) mod error;
 pub(crate) mod graph;
@@ -49,7 +50,13 @@ pub(crate) fn load_all_errors(path: &Path) -> Result<Pipeline, Vec<ConfigError>>
 /// block's included.
 pub fn parse_all_errors(text: &str, source_name: &str) -> Result<Pipeline, Vec<ConfigError>> {
     let (pipeline, positions) = load::parse_document(text, source_name)?;
-    match overrides::check_matrix(&pipeline, &positions, source_name) {
+    let mut errors = overrides::check_matrix(&pipeline, &positions, source_name);
+    errors.extend(conditions::check_conditions(
+        &pipeline,
+        &positions,
+        source_name,
+    ));
+    match errors {
         errors if errors.is_empty() => Ok(pipeline),
         errors => Err(errors),
     }

@@ -105,14 +105,15 @@ pub fn apply(pipeline: &Pipeline, settings: &[Setting]) -> Result<Pipeline, Over
     apply_config(&pipeline.config, settings, pipeline)
 }
 
-fn apply_config(
+pub(super) fn apply_config(
     config: &PipelineConfig,
     settings: &[Setting],
     pipeline: &Pipeline,
 ) -> Result<Pipeline, OverrideError> {
     let mut value = to_value(config);
+    let mut created = Vec::new();
     for s in settings {
-        set(&mut value, s)?;
+        created.extend(set(&mut value, s)?);
     }
     // serde_yaml writes every value it read back exactly (floats shortest round-trip).
     let text = serde_yaml::to_string(&value).map_err(|e| OverrideError::Invalid {
@@ -122,7 +123,9 @@ fn apply_config(
     })?;
     let name = pipeline.source.display().to_string();
     let checked = parse_document(&text, &name).and_then(|(p, positions)| {
-        match check_matrix(&p, &positions, &name) {
+        let mut errors = check_matrix(&p, &positions, &name);
+        errors.extend(super::conditions::check_conditions(&p, &positions, &name));
+        match errors {
             errors if errors.is_empty() => Ok(p),
             errors => Err(errors),
         }
@@ -133,6 +136,17 @@ fn apply_config(
             Ok(p)
         }
         Err(errors) => {
+            // A field the setting created that the schema does not have: the setting's typo.
+            let refused = |c: &OverrideError| match c {
+                OverrideError::NoField { path, .. } => errors.iter().any(|e| {
+                    let parent = path.rsplit_once('.').map_or("", |(p, _)| p);
+                    e.kind == ErrorKind::Schema && e.path.starts_with(parent)
+                }),
+                _ => false,
+            };
+            if let Some(no_field) = created.into_iter().find(|c| refused(c)) {
+                return Err(no_field);
+            }
             let e = errors.into_iter().next().unwrap_or_else(|| ConfigError {
                 file: String::new(),
                 line: 1,
@@ -161,12 +175,15 @@ fn to_value(config: &PipelineConfig) -> Value {
     serde_yaml::to_value(config).unwrap_or(Value::Null)
 }
 
-/// Sets the value at the setting's path; every step but the last must exist (the resolved
-/// config has every field), the last must exist too unless its parent is a free-form mapping.
-fn set(root: &mut Value, s: &Setting) -> Result<(), OverrideError> {
+/// Sets the value at the setting's path. A key the resolved config lacks is created: an
+/// optional block that is off serialises as nothing (`render.conditions`, a policy's `model`),
+/// so setting it means adding it. Returns, for each key created, the error to report if the
+/// reloaded file's schema refuses it (then it was no field at all, a typo).
+fn set(root: &mut Value, s: &Setting) -> Result<Option<OverrideError>, OverrideError> {
     let path = FieldPath::from_dotted(&s.path);
     let mut node = root;
     let mut walked = FieldPath::root();
+    let mut created = None;
     for seg in path.segments() {
         let next = match (seg, &mut *node) {
             (Seg::Key(k), Value::Mapping(m)) => {
@@ -175,7 +192,7 @@ fn set(root: &mut Value, s: &Setting) -> Result<(), OverrideError> {
                         .keys()
                         .filter_map(|k| k.as_str().map(str::to_string))
                         .collect();
-                    return Err(OverrideError::NoField {
+                    created.get_or_insert(OverrideError::NoField {
                         arg: s.display(),
                         path: walked.key(k).to_string(),
                         known: if known.is_empty() {
@@ -184,6 +201,7 @@ fn set(root: &mut Value, s: &Setting) -> Result<(), OverrideError> {
                             format!(" (fields here: {})", known.join(", "))
                         },
                     });
+                    m.insert(Value::from(k.as_str()), Value::Mapping(Default::default()));
                 }
                 m.get_mut(k.as_str())
             }
@@ -206,7 +224,7 @@ fn set(root: &mut Value, s: &Setting) -> Result<(), OverrideError> {
         };
     }
     *node = s.value.clone();
-    Ok(())
+    Ok(created)
 }
 
 /// One variant of a `matrix:` block: its name (the pipeline name plus its values), the

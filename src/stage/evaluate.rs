@@ -1,5 +1,6 @@
 //! The `evaluate` stage: reads its inputs (the train stages' models, the render stage's train
-//! split for a visual servo's calibration, its test split for the open loop), runs
+//! split for a visual servo's calibration, its test split (val with `split: val`) for the open
+//! loop), records a test opening in the pipeline's test ledger (`store::ledger`), runs
 //! [`Evaluation`] (the loop, the test scenes and why the files are deterministic:
 //! `evaluation::run`) and writes `metrics.json` and `predictions.parquet` (both documented in
 //! `datasets/README.md`).
@@ -7,16 +8,19 @@
 use super::{StageContext, StageError, StageSummary};
 use crate::agent::NetConfig;
 use crate::dataset::{FrameRecord, Split};
+use crate::evaluation::conditions::Level;
 use crate::evaluation::load::{self, TrainedModel};
 use crate::evaluation::policy::{Agent, Policy};
 use crate::evaluation::servo::Calibration;
 use crate::evaluation::{Evaluation, EvaluationError};
+use crate::pipeline::conditions::condition_pipeline;
 use crate::pipeline::config::{
     EvaluateConfig, PolicyConfig, PolicyKind, RenderConfig, SimulateConfig, StageConfig,
 };
 use crate::pipeline::StageKind;
 use crate::progress::Progress;
 use crate::scene::ActionSet;
+use crate::store::ledger::{self, TestOpening};
 use crate::store::Manifest;
 
 pub(crate) fn run(
@@ -26,12 +30,20 @@ pub(crate) fn run(
 ) -> Result<StageSummary, StageError> {
     let (sim, ren, render_stage) = ctx.scene_inputs(name, &cfg.inputs)?;
     let policies = load_policies(ctx, name, cfg, sim, ren, &render_stage)?;
+    let levels = condition_levels(ctx, name, cfg)?;
     let dir = ctx.outputs().begin_stage(name, None, ctx.force)?;
-    let episodes = policies.len() as u64 * cfg.episodes as u64;
+    // Each policy plays every scene nominally and under each condition level.
+    let episodes = policies.len() as u64 * cfg.episodes as u64 * (1 + levels.len() as u64);
     let progress = Progress::new(name, episodes, "episodes", ctx.quiet);
     let actions = ActionSet::from_config(&sim.microscope);
     let test_frames = match cfg.open_loop {
-        true => open_loop_frames(ctx, name, &render_stage, &actions)?,
+        true => open_loop_frames(
+            ctx,
+            name,
+            &render_stage,
+            cfg.split.dataset_split(),
+            &actions,
+        )?,
         false => Vec::new(),
     };
     let evaluation = Evaluation {
@@ -41,15 +53,29 @@ pub(crate) fn run(
         sim,
         ren,
         render_stage: &render_stage,
+        levels: &levels,
         pool: ctx.pool,
     };
+    if cfg.split.is_test() {
+        let opening = TestOpening::now(
+            name,
+            ctx.pipeline.stage_hash(name),
+            "fovea run".into(),
+            cfg.episodes,
+        );
+        ledger::record(&ctx.outputs().test_ledger(), &opening)?;
+    }
     let evaluated = evaluation
         .run(&policies, &test_frames, &|| progress.inc(1))
         .map_err(failed(name))?;
     let meta = ctx.meta(name, actions.names());
     let (metrics, predictions) = (dir.file("metrics.json")?, dir.file("predictions.parquet")?);
+    let robustness = match levels.is_empty() {
+        true => None,
+        false => Some(dir.file("robustness.parquet")?),
+    };
     let written = evaluated
-        .write(&metrics, &predictions, &meta)
+        .write(&metrics, &predictions, robustness.as_deref(), &meta)
         .map_err(failed(name))?;
     let wall_s = progress.elapsed_s();
     progress.finish();
@@ -61,6 +87,41 @@ pub(crate) fn run(
         rows: written,
         wall_s,
     })
+}
+
+/// Every severity level of every held-out condition of evaluate stage `name`, resolved: the
+/// simulate and render configurations under it (checked when the pipeline loaded).
+fn condition_levels(
+    ctx: &StageContext,
+    name: &str,
+    cfg: &EvaluateConfig,
+) -> Result<Vec<Level>, StageError> {
+    let mut levels = Vec::new();
+    for (condition, settings) in &cfg.conditions {
+        for (i, level) in settings.iter().enumerate() {
+            let p = condition_pipeline(ctx.pipeline, name, level)
+                .map_err(|e| StageError::failed(name, e))?;
+            let (sim, ren) = match (p.stage(&cfg.inputs[0]), p.stage(&cfg.inputs[1])) {
+                (Some(StageConfig::Simulate(s)), Some(StageConfig::Render(r))) => (s, r),
+                _ => {
+                    let message =
+                        "its first two inputs are no longer a simulate and a render stage";
+                    return Err(StageError::input(
+                        name,
+                        format!("condition {condition}: {message}"),
+                    ));
+                }
+            };
+            levels.push(Level {
+                condition: condition.clone(),
+                severity: i as u32 + 1,
+                settings: level.clone(),
+                sim: sim.clone(),
+                ren: ren.clone(),
+            });
+        }
+    }
+    Ok(levels)
 }
 
 /// The stage error of an evaluation error of stage `name`.
@@ -183,18 +244,22 @@ fn servo_calibration(
     Ok(Calibration::fit(&samples))
 }
 
-/// The render stage's test split, in file order (episodes in step order), images still PNG:
-/// the evaluation decodes each episode only while the policies label it.
+/// The render stage's split `split` (the held-out one the stage scores on), in file order
+/// (episodes in step order), images still PNG: the evaluation decodes each episode only while
+/// the policies label it.
 fn open_loop_frames(
     ctx: &StageContext,
     name: &str,
     render_stage: &str,
+    split: Split,
     actions: &ActionSet,
 ) -> Result<Vec<FrameRecord>, StageError> {
-    let missing = || EvaluationError::MissingTestSplit {
-        path: ctx.dataset_dir(render_stage).join("test.parquet"),
+    let missing = || EvaluationError::MissingHeldOutSplit {
+        path: ctx
+            .dataset_dir(render_stage)
+            .join(format!("{}.parquet", split.name())),
         render_stage: render_stage.to_string(),
     };
-    ctx.read_frames(name, render_stage, Split::Test, actions)?
+    ctx.read_frames(name, render_stage, split, actions)?
         .ok_or_else(|| failed(name)(missing()))
 }

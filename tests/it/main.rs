@@ -26,4 +26,7 @@ mod report_browser;
 mod report_config;
 mod report_pipeline;
 mod report_stage;
+mod robustness;
+mod sealed_test;
 mod train_stage;
+mod training_seeds;

@@ -102,7 +102,7 @@ report["errors"] = {
     "unknown_key": message(lambda: fovea.make_env(pipeline, overrides={"stages.render.nope": 1})),
     "bad_value": message(lambda: fovea.make_env(pipeline, overrides={"stages.render.resolution": -3})),
     "unknown_stage": message(lambda: fovea.make_env(pipeline, stage="nope")),
-    "split": message(lambda: fovea.make_env(pipeline, split="val")),
+    "split": message(lambda: fovea.make_env(pipeline, split="dev")),
     "action": message(lambda: stepped(fovea.make_env(pipeline), 7)),
     "float_action": message(lambda: stepped(fovea.make_env(pipeline), 1.5)),
     "vector_action": message(lambda: (venv.reset(), venv.step(np.array([0, 4, 0])))),
@@ -110,7 +110,30 @@ report["errors"] = {
                                                      out=out + "/bad", root=root)),
     "missing_render": message(lambda: fovea.evaluate(lambda f: np.zeros(len(f), int), pipeline=pipeline,
                                                       out=out + "/bad", root=out + "/nowhere")),
+    # Issue 26: out-of-range integers are fovea's error, not pyo3's OverflowError.
+    "huge_seed": message(lambda: fovea.make_env(pipeline).reset(seed=2**64)),
+    "negative_seed": message(lambda: fovea.make_env(pipeline, seed=-1)),
+    "text_seed": message(lambda: fovea.make_env(pipeline).reset(seed="three")),
+    "huge_action": message(lambda: stepped(fovea.make_env(pipeline), -2**70)),
+    "no_envs": message(lambda: fovea.make_vector_env(0, pipeline)),
+    # 200,000 environments once aborted the interpreter on allocation; now refused up front.
+    "too_many_envs": message(lambda: fovea.make_vector_env(200_000, pipeline)),
+    "bad_override": message(lambda: fovea.make_env(pipeline, overrides={"stages.render.resolution": object()})),
 }
+
+# close() frees the scenes: a call after it is refused, a second close() does nothing.
+env = fovea.make_env(pipeline)
+env.reset()
+env.close()
+env.close()
+report["errors"]["closed_step"] = message(lambda: env.step(0))
+report["errors"]["closed_reset"] = message(lambda: env.reset())
+venv = fovea.make_vector_env(2, pipeline)
+venv.reset()
+report["vector_memory_bytes"] = venv.memory_bytes
+venv.close()
+venv.close()
+report["errors"]["closed_vector_step"] = message(lambda: venv.step(np.array([0, 0])))
 
 class Boom(Exception):
     pass
@@ -248,11 +271,36 @@ fn the_python_package_is_fovea_seen_from_gymnasium() {
     has("unknown_key", &["stages.render.nope", "no such field"]);
     has("bad_value", &["stages.render.resolution"]);
     has("unknown_stage", &["no stage \"nope\""]);
-    has("split", &["split \"val\"", "\"train\"", "\"test\""]);
+    has(
+        "split",
+        &["split \"dev\"", "\"train\"", "\"val\"", "\"test\""],
+    );
     has("action", &["action 7", "4 actions"]);
     has("float_action", &["1.5"]);
     has("vector_action", &["action 4"]);
     has("policy_action", &["action 9", "4 actions"]);
     has("missing_render", &["test.parquet is missing"]);
+    has(
+        "huge_seed",
+        &["seed 18446744073709551616", "0..=4294967295"],
+    );
+    has("negative_seed", &["seed -1"]);
+    has("text_seed", &["seed 'three'"]);
+    has(
+        "huge_action",
+        &["action -1180591620717411303424", "4 actions"],
+    );
+    has("no_envs", &["0 environments"]);
+    has(
+        "too_many_envs",
+        &["200000 environments", "GiB", "use at most"],
+    );
+    has("bad_override", &["stages.render.resolution"]);
+    for k in ["closed_step", "closed_reset", "closed_vector_step"] {
+        has(k, &["closed"]);
+    }
+    // Two 24 px environments: the estimate is per environment, linear in the pixels.
+    let bytes = r["vector_memory_bytes"].as_u64().unwrap();
+    assert_eq!(bytes, 2 * (230_000 + 280 * 24 * 24), "{bytes}");
     assert_eq!(r["policy_exception"], "the policy's own error");
 }

@@ -45,6 +45,48 @@ pub struct EvaluateConfig {
     pub near_optimal_epsilon_mm: f64,
     /// The policies, by name (names appear in `metrics.json` and `predictions.parquet`).
     pub policies: BTreeMap<String, PolicyConfig>,
+    /// Which held-out data the policies are scored on: `val` while developing (every choice of
+    /// a setting, an ablation's winner, a constant is made there), `test` for a published
+    /// result (each test evaluation run is recorded in the pipeline's test ledger, which
+    /// `fovea publish` copies into `run.json`). Left out: `test`, as before the option existed.
+    #[serde(default, skip_serializing_if = "EvalSplit::is_test")]
+    pub split: EvalSplit,
+    /// Held-out surgical conditions, applied at evaluation only (the robustness benchmark):
+    /// condition name -> its severity levels, mildest first, each a map of fields of the
+    /// evaluate stage's simulate stage (`simulate.eye.motion_mm`) or render stage
+    /// (`render.optics.noise_sigma`) to the values they take under it. Every policy plays the
+    /// same closed-loop scenes, and labels the same held-out episodes re-simulated and
+    /// re-rendered, under each level; models and the servo's calibration stay as trained on
+    /// nominal conditions. A level is checked like a `-S` setting of the pipeline. Left out:
+    /// none, as before the option.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub conditions: BTreeMap<String, Vec<BTreeMap<String, serde_yaml::Value>>>,
+}
+
+/// The held-out data an evaluate stage scores on.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalSplit {
+    /// Closed-loop scenes from the `val-scenes` stream and the render stage's val split.
+    Val,
+    /// Closed-loop scenes from the `evaluate-scenes` stream and the render stage's test split:
+    /// the sealed test.
+    #[default]
+    Test,
+}
+
+impl EvalSplit {
+    pub(crate) fn is_test(&self) -> bool {
+        *self == EvalSplit::Test
+    }
+
+    /// The dataset split whose frames are labelled open loop.
+    pub(crate) fn dataset_split(self) -> crate::dataset::Split {
+        match self {
+            EvalSplit::Val => crate::dataset::Split::Val,
+            EvalSplit::Test => crate::dataset::Split::Test,
+        }
+    }
 }
 
 fn d_tolerance() -> f64 {

@@ -27,7 +27,7 @@ pub use conditions::{
     BlobConfig, ConditionsConfig, DistractorsConfig, FloatersConfig, GlareConfig, HazeConfig,
     MotionBlurConfig, SecondInstrumentConfig,
 };
-pub use evaluate::{EvaluateConfig, PolicyConfig, PolicyKind};
+pub use evaluate::{EvalSplit, EvaluateConfig, PolicyConfig, PolicyKind};
 pub use render::{LightingConfig, OpticsConfig, RenderConfig};
 pub use report::ReportConfig;
 pub use simulate::{
@@ -55,6 +55,13 @@ pub struct PipelineConfig {
     pub description: Option<String>,
     /// Root of every random draw in the run.
     pub seed: u64,
+    /// The training seed: the root of what a learner draws (network initialisation,
+    /// exploration, mini-batches, dropout masks, the supervised shuffle), never of a scene or a
+    /// frame, which stay on `seed`. So a `matrix:` over it trains the same learners on the same
+    /// datasets, training scenes and test scenes, differing only in those draws. Absent: `seed`
+    /// (and left out of every key, so pipelines that do not set it keep their stages).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub training_seed: Option<u64>,
     /// Worker threads for episode-parallel stages.
     #[serde(default = "default_threads")]
     pub threads: usize,

@@ -89,7 +89,8 @@ const fn num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> Fiel
 const fn range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
     rule(scope, field, Rule::Range { low, high })
 }
-/// A number that may be left off (a condition off by default, absent from the resolved file).
+/// A number that may be left off (a condition off by default, absent from the resolved file:
+/// a scene condition, or a field of a render stage's conditions).
 const fn opt_num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
     FieldRule {
         optional: true,
@@ -97,20 +98,6 @@ const fn opt_num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> 
     }
 }
 /// A range that may be left off.
-const fn opt_range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
-    FieldRule {
-        optional: true,
-        ..range(scope, field, low, high)
-    }
-}
-
-/// A number or range inside a block that may be left off (a render stage's conditions).
-const fn opt_num(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
-    FieldRule {
-        optional: true,
-        ..num(scope, field, low, high)
-    }
-}
 const fn opt_range(scope: Scope, field: &'static str, low: Bound, high: Bound) -> FieldRule {
     FieldRule {
         optional: true,

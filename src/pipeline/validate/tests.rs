@@ -43,8 +43,8 @@ fn every_rule_names_a_field_of_its_scope() {
     for r in RULES {
         let root = match r.scope {
             Scope::Top => &json,
-            Scope::Simulate => &json["stages"]["sim"],
             Scope::Simulate if r.optional => &conditions,
+            Scope::Simulate => &json["stages"]["sim"],
             Scope::Render if r.optional => &render_conditions,
             Scope::Render => &json["stages"]["ren"],
             Scope::Train if r.optional => &options,

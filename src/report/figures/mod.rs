@@ -7,6 +7,7 @@
 pub(crate) mod behaviour;
 pub(crate) mod evaluation;
 pub(crate) mod frames;
+pub(crate) mod robustness;
 pub(crate) mod servo;
 pub(crate) mod training;
 
