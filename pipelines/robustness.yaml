@@ -1,11 +1,12 @@
-# The robustness benchmark (issue 23): quick-sized learners trained on nominal conditions, and
-# the same DQN trained under randomised conditions (domain randomisation: a second simulate and
-# render pair with wider ranges), all evaluated, frozen, on held-out surgical conditions at
-# three severities each, beside the calibrated visual servo, random and the oracle. Every
-# choice here is made on val (the development run: `-S stages.evaluate.split=val`); the test
-# is opened once per published result (docs/results/robustness/run.json).
+# The robustness benchmark (issue 23): quick-sized learners (the CNN-DQN with DQfD
+# demonstrations, and the supervised network) trained on nominal conditions, then evaluated,
+# frozen, on held-out surgical conditions at three severities each, beside the calibrated visual
+# servo, random and the oracle, on the same scenes. Training under randomised conditions is not
+# here yet: an evaluate stage scores only learners trained on its own simulate and render stages.
+# Every choice is made on val (`-S stages.evaluate.split=val`); the test is opened once per
+# published result (docs/results/robustness/run.json).
 name: robustness
-description: "Held-out surgical conditions at three severities: nominal-trained and randomisation-trained DQN, supervised net and calibrated visual servo on the same scenes."
+description: "Held-out surgical conditions at three severities: the nominal-trained DQN and supervised net beside the calibrated visual servo on the same scenes."
 seed: 11
 threads: 2
 stages:
@@ -26,58 +27,9 @@ stages:
     kind: render
     inputs: [simulate]
     resolution: 64
-  # Domain randomisation: the same scene with the nuisance ranges widened to span the milder
-  # half of the held-out conditions (never their strongest level), so what it buys on the
-  # unseen severities shows.
-  simulate_randomised:
-    kind: simulate
-    episodes: 160
-    steps_per_episode: 60
-    splits: {train: 0.7, val: 0.15, test: 0.15}
-    eye: {radius_mm: 12.0, motion_mm: 0.3}
-    instrument:
-      shaft_diameter_mm: 0.6
-      marker_diameter_mm: 1.2
-      wander_speed_mm_s: [0.4, 2.0]
-      quick_move_rate_hz: 0.3
-    microscope: {working_distance_mm: 40.0, field_of_view_deg: 14.0, action_step_mm: 0.3, stay_action: false}
-    behaviour: {policy: oracle, random_fraction: 0.2}
-  render_randomised:
-    kind: render
-    inputs: [simulate_randomised]
-    resolution: 64
-    lighting:
-      intensity: [0.35, 1.2]
-      ambient: [0.06, 0.35]
-      shadow_strength: [0.3, 0.85]
-    optics:
-      noise_sigma: [1.0, 10.0]
-      focus_height_mm: [0.0, 3.5]
   dqn:
     kind: train
     inputs: [simulate, render]
-    agent: dqn
-    episodes: 160
-    network: {channels: [16, 32, 64], dense: [128, 64], dropout: 0.1}
-    gamma: 0.5
-    learning_rate: 5.0e-4
-    learning_rate_final_fraction: 0.1
-    batch_size: 64
-    buffer_size: 20000
-    learning_starts: 1000
-    train_every: 2
-    target_update_every: 100
-    max_grad_norm: 10.0
-    loss: huber
-    exploration: {initial: 1.0, final: 0.05, fraction: 0.3}
-    lost_marker_penalty_mm: 10.0
-    demonstrations: {share: 0.25, margin_mm: 0.1, weight: 1.0, pretrain_steps: 500}
-    eval_every: 40
-    eval_frames: 512
-    checkpoint_every: 40
-  dqn_randomised:
-    kind: train
-    inputs: [simulate_randomised, render_randomised]
     agent: dqn
     episodes: 160
     network: {channels: [16, 32, 64], dense: [128, 64], dropout: 0.1}
@@ -110,14 +62,13 @@ stages:
   # each level. Ranges: see each condition's comment.
   evaluate:
     kind: evaluate
-    inputs: [simulate, render, dqn, dqn_randomised, supervised]
+    inputs: [simulate, render, dqn, supervised]
     episodes: 12
     steps_per_episode: 60
     tolerance_mm: 0.5
     bootstrap_resamples: 1000
     policies:
       dqn: {kind: dqn, model: dqn}
-      dqn_randomised: {kind: dqn, model: dqn_randomised}
       supervised: {kind: supervised, model: supervised}
       servo: {kind: visual_servo}
       random: {kind: random}
