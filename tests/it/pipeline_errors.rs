@@ -115,7 +115,7 @@ fn unknown_top_level_key() {
     assert_error(
         &edit("threads: 2\n", "threads: 2\nverbose: true\n"),
         "pipelines/x.yaml:4:1: verbose: ",
-        r#"unknown field "verbose", expected one of "name", "description", "seed", "threads", "stages""#,
+        r#"unknown field "verbose", expected one of "name", "description", "seed", "training_seed", "threads", "stages""#,
         ErrorKind::Schema,
     );
 }
