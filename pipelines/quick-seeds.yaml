@@ -83,8 +83,8 @@ stages:
     eval_frames: 512
     checkpoint_every: 40
   # The paper's simpler variant: tabular Q-learning (Eq. 10) on the marker's binned image
-  # offset: 11 bins per axis over +-0.4 of the half-frame (2.3 px = 0.36 mm each); how the bins
-  # were chosen (on the test scenes): docs/results/quick/notes.md.
+  # offset: 11 bins per axis over +-0.4 of the half-frame (2.3 px = 0.36 mm each); what was
+  # tried for the bins, and what it was judged on: docs/results/quick/notes.md.
   tabular:
     kind: train
     inputs: [simulate, render]
