@@ -1,6 +1,6 @@
 //! `fovea publish`: a finished run's results copied into a folder meant to be committed
-//! (`<dest>/<pipeline>/`: `metrics.json`, `predictions.parquet`, `robustness.parquet` where the
-//! evaluation had held-out conditions, `report.md` and its figures),
+//! (`<dest>/<pipeline>/`: `metrics.json`, `predictions.parquet`, `report.md` and its figures;
+//! not an evaluation's `robustness.parquet`, tens of MB, which stays with the run's outputs),
 //! and the one results table over every published run (`<dest>.md`, e.g. `docs/results.md`).
 //! The page is written from the copied `metrics.json` files alone, so it always says what the
 //! files beside it say; nothing in it is typed by hand. A publication's `notes.md` is the one
@@ -25,9 +25,6 @@ const KIND_ORDER: [&str; 6] = [
     "random",
     "oracle",
 ];
-
-/// The evaluate stage's rows under held-out conditions (`evaluation::conditions`).
-const ROBUSTNESS: &str = "robustness.parquet";
 
 /// The file a publication keeps from the folder it replaces: notes written there by hand.
 const NOTES: &str = "notes.md";
@@ -162,10 +159,6 @@ fn published_files(pipeline: &Pipeline, outputs: &Outputs) -> Result<Vec<Source>
         metrics,
         listed(&eval, &eval_dir, PREDICTIONS)?,
     ];
-    // The held-out conditions' rows, where the evaluation had conditions.
-    if eval.hashes.contains_key(ROBUSTNESS) {
-        files.push(listed(&eval, &eval_dir, ROBUSTNESS)?);
-    }
     for (file, _) in &report.files {
         let is_figure = file
             .strip_prefix("figures/")
