@@ -11,14 +11,14 @@
 //! their own streams. The bootstrap draws from `evaluate-bootstrap-conditions`.
 
 use super::blocks::episode_groups;
-use super::control::{control_metrics, EpisodeTrace};
+
 use super::error::EvaluationError;
 use super::marker::Localisation;
 use super::policy::Policy;
 use super::predictions::PredictionRow;
 use super::regret::near_optimal;
 use super::run::Evaluation;
-use super::scoring::Played;
+use super::scoring::{control_samples, ControlSamples, Played};
 use super::stats::{mean, paired, resamples};
 use crate::dataset::{FrameRecord, Split};
 use crate::pipeline::config::{RenderConfig, SimulateConfig};
@@ -94,6 +94,14 @@ impl Evaluation<'_> {
     ) -> Result<(Robustness, Vec<LevelRows>), EvaluationError> {
         let mut out = Robustness::new();
         let mut rows = Vec::new();
+        // One set of resamples for every level, and the nominal figures on them measured once.
+        let resampled = self.resamples(nominal);
+        let tolerance_mm = self.cfg.tolerance_mm;
+        let nominal_control: Vec<ControlSamples> = nominal
+            .traces
+            .iter()
+            .map(|t| control_samples(t, &resampled.0, tolerance_mm))
+            .collect();
         for level in self.levels {
             let scene = self.scene(&level.sim, &level.ren);
             let mut played = self.closed_loop(&scene, policies, on_episode)?;
@@ -106,7 +114,7 @@ impl Evaluation<'_> {
                 played.open_rows = open;
                 played.localisation = localise.then_some(l);
             }
-            let metrics = self.compare(policies, nominal, &played);
+            let metrics = self.compare(policies, nominal, &nominal_control, &played, &resampled);
             out.entry(level.condition.clone())
                 .or_default()
                 .push(LevelMetrics {
@@ -129,38 +137,50 @@ impl Evaluation<'_> {
         Ok((out, rows))
     }
 
-    /// Each policy's figures under a level against nominal, paired on the same resamples.
-    fn compare(
-        &self,
-        policies: &[Policy],
-        nominal: &Played,
-        shifted: &Played,
-    ) -> BTreeMap<String, BTreeMap<&'static str, Change>> {
-        let (cfg, seed) = (self.cfg, self.pipeline.config.seed);
-        let count = cfg.bootstrap_resamples as usize;
-        let mut rng = episode_rng(seed, "evaluate-bootstrap-conditions", 0);
-        let boot = resamples(cfg.episodes as usize, count, &mut rng);
+    /// The resamples of the closed-loop scenes and of the open-loop episodes that every level
+    /// is paired on (drawn from `evaluate-bootstrap-conditions`).
+    fn resamples(&self, nominal: &Played) -> (Vec<Vec<usize>>, Vec<Vec<usize>>) {
+        let count = self.cfg.bootstrap_resamples as usize;
+        let mut rng = episode_rng(
+            self.pipeline.config.seed,
+            "evaluate-bootstrap-conditions",
+            0,
+        );
+        let boot = resamples(self.cfg.episodes as usize, count, &mut rng);
         let open_n = nominal
             .open_rows
             .first()
             .map_or(0, |r| episode_groups(&r.iter().collect::<Vec<_>>()).len());
-        let open_boot = resamples(open_n, count, &mut rng);
-        let eps = cfg.near_optimal_epsilon_mm;
+        (boot, resamples(open_n, count, &mut rng))
+    }
+
+    /// Each policy's figures under a level against nominal (`nominal_control`: each policy's
+    /// nominal control figures on `resampled`), paired on the same resamples.
+    fn compare(
+        &self,
+        policies: &[Policy],
+        nominal: &Played,
+        nominal_control: &[ControlSamples],
+        shifted: &Played,
+        (boot, open_boot): &(Vec<Vec<usize>>, Vec<Vec<usize>>),
+    ) -> BTreeMap<String, BTreeMap<&'static str, Change>> {
+        let eps = self.cfg.near_optimal_epsilon_mm;
         let mut out = BTreeMap::new();
         for (p, policy) in policies.iter().enumerate() {
-            let (a, b) = (&shifted.traces[p], &nominal.traces[p]);
+            let a = control_samples(&shifted.traces[p], boot, self.cfg.tolerance_mm);
+            let b = &nominal_control[p];
             let mut m: BTreeMap<&'static str, Change> = CONTROL
                 .iter()
-                .map(|&key| (key, control_change(a, b, &boot, cfg.tolerance_mm, key)))
+                .map(|&key| (key, control_change(&a, b, key)))
                 .collect();
             if !nominal.open_rows[p].is_empty() {
                 let (a, b) = (&shifted.open_rows[p], &nominal.open_rows[p]);
                 let strict = |r: &PredictionRow| r.action == r.label;
                 let near = |r: &PredictionRow| near_optimal(r.regret_mm(), eps);
-                m.insert("accuracy", accuracy_change(a, b, &open_boot, &strict));
+                m.insert("accuracy", accuracy_change(a, b, open_boot, &strict));
                 m.insert(
                     "near_optimal_accuracy",
-                    accuracy_change(a, b, &open_boot, &near),
+                    accuracy_change(a, b, open_boot, &near),
                 );
             }
             let servo = policy.agent.kind_name() == "visual_servo";
@@ -198,29 +218,18 @@ pub(crate) fn held_out_frames(
     Ok(per_episode.into_iter().flatten().collect())
 }
 
-/// The change of control metric `key` from `nominal` to `shifted` traces of the same scenes.
-fn control_change(
-    shifted: &[EpisodeTrace],
-    nominal: &[EpisodeTrace],
-    boot: &[Vec<usize>],
-    tolerance_mm: f64,
-    key: &str,
-) -> Change {
-    let value = |traces: &[EpisodeTrace], idx: Option<&[usize]>| -> Option<f64> {
-        let eps: Vec<&EpisodeTrace> = match idx {
-            Some(idx) => idx.iter().map(|&i| &traces[i]).collect(),
-            None => traces.iter().collect(),
-        };
-        let m = control_metrics(&eps, tolerance_mm).interval_metrics();
-        m.into_iter().find(|(k, _)| *k == key).and_then(|(_, v)| v)
-    };
-    let per = |traces: &[EpisodeTrace]| -> Vec<Option<f64>> {
-        boot.par_iter()
-            .map(|idx| value(traces, Some(idx.as_slice())))
-            .collect()
-    };
-    let (a, b) = (value(shifted, None), value(nominal, None));
-    change(a, b, &per(shifted), &per(nominal))
+/// The change of control metric `key` from the nominal to the shifted figures of the same
+/// scenes.
+fn control_change(shifted: &ControlSamples, nominal: &ControlSamples, key: &str) -> Change {
+    let pick =
+        |m: &[(&'static str, Option<f64>)]| m.iter().find(|(k, _)| *k == key).and_then(|(_, v)| *v);
+    let per = |s: &ControlSamples| -> Vec<Option<f64>> { s.1.iter().map(|m| pick(m)).collect() };
+    change(
+        pick(&shifted.0),
+        pick(&nominal.0),
+        &per(shifted),
+        &per(nominal),
+    )
 }
 
 /// The change of an open-loop accuracy (the share of frames `correct`), paired on resampled

@@ -40,7 +40,7 @@ const PAIRED: [(&str, bool); 4] = [
 ];
 
 /// One policy's control metrics on all episodes and on each resample (same resamples for all).
-type ControlSamples = (
+pub(super) type ControlSamples = (
     Vec<(&'static str, Option<f64>)>,
     Vec<Vec<(&'static str, Option<f64>)>>,
 );
@@ -232,6 +232,27 @@ fn classification_of(
     Some(block)
 }
 
+/// One policy's control figures (by `metrics.json` key) on all its scenes and on each
+/// resample in `boot` (the same resamples for every policy, so figures pair).
+pub(super) fn control_samples(
+    traces: &[EpisodeTrace],
+    boot: &[Vec<usize>],
+    tolerance_mm: f64,
+) -> ControlSamples {
+    let all: Vec<&EpisodeTrace> = traces.iter().collect();
+    let per_resample = boot
+        .par_iter()
+        .map(|idx| {
+            let eps: Vec<&EpisodeTrace> = idx.iter().map(|&i| &traces[i]).collect();
+            control_metrics(&eps, tolerance_mm).interval_metrics()
+        })
+        .collect();
+    (
+        control_metrics(&all, tolerance_mm).interval_metrics(),
+        per_resample,
+    )
+}
+
 /// A policy's control block on its episode `traces`, with intervals over the `boot`
 /// resamples, and the samples its paired differences are taken from.
 fn control_of(
@@ -241,13 +262,7 @@ fn control_of(
 ) -> (ControlBlock, ControlSamples) {
     let all: Vec<&EpisodeTrace> = traces.iter().collect();
     let control = control_metrics(&all, tolerance_mm);
-    let per_resample: Vec<Vec<(&'static str, Option<f64>)>> = boot
-        .par_iter()
-        .map(|idx| {
-            let eps: Vec<&EpisodeTrace> = idx.iter().map(|&i| &traces[i]).collect();
-            control_metrics(&eps, tolerance_mm).interval_metrics()
-        })
-        .collect();
+    let (_, per_resample) = control_samples(traces, boot, tolerance_mm);
     let ci = control
         .interval_metrics()
         .iter()
