@@ -40,6 +40,10 @@ pub(crate) struct Metrics {
     /// Learned policy -> baseline -> metric -> paired difference (learned policies with at
     /// least one baseline only).
     pub paired_differences: BTreeMap<String, BTreeMap<String, BTreeMap<&'static str, Paired>>>,
+    /// Learned policy -> baseline -> McNemar's exact test on the open-loop frames (both
+    /// labelled the same frames; absent without an open loop).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub open_loop_mcnemar: BTreeMap<String, BTreeMap<String, McNemar>>,
     /// Present when a visual servo is evaluated; `null` inside when it has no calibration.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub servo_calibration: Option<Option<CalibrationBlock>>,
@@ -135,6 +139,9 @@ pub(crate) struct ClassificationBlock {
     pub recall_weighted: f64,
     pub f1_weighted: f64,
     pub auc_macro: Option<f64>,
+    /// Why `auc_macro` and the per-action AUCs are null although they could be computed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub auc_not_applicable: Option<&'static str>,
     pub regret_mm_mean: Option<f64>,
     pub regret_mm_p95: Option<f64>,
     pub per_action: BTreeMap<String, PerAction>,
@@ -159,6 +166,7 @@ impl ClassificationBlock {
             recall_weighted: c.recall_weighted,
             f1_weighted: c.f1_weighted,
             auc_macro: c.auc_macro,
+            auc_not_applicable: None,
             regret_mm_mean: c.regret_mm_mean,
             regret_mm_p95: c.regret_mm_p95,
             per_action: c
@@ -176,6 +184,25 @@ impl ClassificationBlock {
                 .collect(),
             ci95: None,
         }
+    }
+}
+
+impl ClassificationBlock {
+    /// Nulls every AUC (macro, per action, and the macro's interval) for `reason`; the ROC
+    /// points stay, as what the scores do show.
+    pub(crate) fn withdraw_auc(&mut self, reason: &'static str) {
+        self.auc_macro = None;
+        for p in self.per_action.values_mut() {
+            p.auc = None;
+        }
+        if let Some(ci) = &mut self.ci95 {
+            for (key, v) in &mut ci.0 {
+                if *key == "auc_macro" {
+                    *v = None;
+                }
+            }
+        }
+        self.auc_not_applicable = Some(reason);
     }
 }
 
@@ -206,6 +233,19 @@ pub(crate) struct Paired {
     /// For the metrics whose ratio is reported too (the centring errors).
     #[serde(flatten)]
     pub ratio: Option<Ratio>,
+}
+
+/// Two policies' open-loop answers on the same frames, against the oracle's label.
+#[derive(Debug, Clone, Serialize)]
+pub(crate) struct McNemar {
+    pub frames: u64,
+    pub both_right: u64,
+    /// The learned policy right, the baseline wrong.
+    pub only_learned_right: u64,
+    pub only_baseline_right: u64,
+    pub both_wrong: u64,
+    /// `stats::mcnemar_exact` of the two discordant counts.
+    pub p_value: f64,
 }
 
 /// A paired ratio and its interval.

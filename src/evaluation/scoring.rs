@@ -10,15 +10,15 @@ use super::control::{control_metrics, ControlMetrics, EpisodeTrace};
 use super::marker::Localisation;
 use super::metrics::{
     AccuracyCurve, Blocks, CalibrationBlock, ClassificationBlock, ControlBlock, Intervals,
-    LocalisationBlock, Metrics, NearOptimal, Paired, PerScene, PolicyMetrics, Ratio, TestScenes,
-    Unambiguous,
+    LocalisationBlock, McNemar, Metrics, NearOptimal, Paired, PerScene, PolicyMetrics, Ratio,
+    TestScenes, Unambiguous,
 };
 use super::metrics_json::{Definitions, LABEL};
 use super::policy::Policy;
 use super::predictions::PredictionRow;
 use super::run::{scene_stream, Evaluation};
 use super::servo::Calibration;
-use super::stats::{interval95, paired, resamples};
+use super::stats::{interval95, mcnemar_exact, paired, resamples};
 use super::unambiguous;
 use crate::render::pinhole;
 use crate::rng::episode_rng;
@@ -146,6 +146,7 @@ pub(crate) fn metrics(
         policies: policies_out,
         open_loop,
         paired_differences: paired_differences(policies, &controls),
+        open_loop_mcnemar: open_loop_mcnemar(policies, &played.open_rows),
         per_scene,
         robustness: None,
         // The visual servo's detector and calibration, when one is evaluated.
@@ -229,7 +230,36 @@ fn classification_of(
         let ci = intervals(&episode_groups(rows), r, names.len(), rule);
         block.ci95 = Some(Intervals(ci));
     }
+    if let Some(reason) = hard_decision(rows) {
+        block.withdraw_auc(reason);
+    }
     Some(block)
+}
+
+/// Why AUC says nothing about these rows' policy, if it does not: each action's score takes
+/// at most two values over the frames (a one-hot choice, like the servo's and the oracle's, or
+/// a constant, like the random policy's), so the ROC has one threshold and its area is fixed
+/// by the kind of score, not by how well the policy ranks frames.
+fn hard_decision(rows: &[&PredictionRow]) -> Option<&'static str> {
+    let actions = rows.first()?.margins.len();
+    let two_values = |k: usize| {
+        let mut seen: Vec<u32> = Vec::with_capacity(3);
+        for r in rows {
+            let bits = r.margins.get(k).copied().unwrap_or(f32::NAN).to_bits();
+            if !seen.contains(&bits) {
+                seen.push(bits);
+                if seen.len() > 2 {
+                    return false;
+                }
+            }
+        }
+        true
+    };
+    (0..actions).all(two_values).then_some(
+        "not applicable: each action's score takes at most two values over these frames \
+(a one-hot choice or a constant), so the ROC has a single threshold and its area measures the \
+score type, not the policy's ranking",
+    )
 }
 
 /// One policy's control figures (by `metrics.json` key) on all its scenes and on each
@@ -300,6 +330,60 @@ fn paired_differences(
         }
     }
     out
+}
+
+/// Each learned policy against each baseline on the open-loop frames both labelled (rows
+/// paired by episode and step); a pair without shared frames is left out.
+fn open_loop_mcnemar(
+    policies: &[Policy],
+    open: &[Vec<PredictionRow>],
+) -> BTreeMap<String, BTreeMap<String, McNemar>> {
+    let mut out = BTreeMap::new();
+    for (l, learned) in policies.iter().enumerate() {
+        if !learned.agent.is_learned() {
+            continue;
+        }
+        let versus: BTreeMap<String, McNemar> = policies
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| !b.agent.is_learned())
+            .filter_map(|(b, base)| Some((base.name.clone(), mcnemar_of(&open[l], &open[b])?)))
+            .collect();
+        if !versus.is_empty() {
+            out.insert(learned.name.clone(), versus);
+        }
+    }
+    out
+}
+
+/// McNemar's table of `a`'s rows against `b`'s on the frames (episode, step) both labelled.
+fn mcnemar_of(a: &[PredictionRow], b: &[PredictionRow]) -> Option<McNemar> {
+    let right: BTreeMap<(u32, u32), bool> = b
+        .iter()
+        .map(|r| ((r.episode, r.step), r.action == r.label))
+        .collect();
+    let mut t = McNemar {
+        frames: 0,
+        both_right: 0,
+        only_learned_right: 0,
+        only_baseline_right: 0,
+        both_wrong: 0,
+        p_value: 1.0,
+    };
+    for r in a {
+        let Some(&other) = right.get(&(r.episode, r.step)) else {
+            continue;
+        };
+        t.frames += 1;
+        match (r.action == r.label, other) {
+            (true, true) => t.both_right += 1,
+            (true, false) => t.only_learned_right += 1,
+            (false, true) => t.only_baseline_right += 1,
+            (false, false) => t.both_wrong += 1,
+        }
+    }
+    t.p_value = mcnemar_exact(t.only_learned_right, t.only_baseline_right);
+    (t.frames > 0).then_some(t)
 }
 
 /// `{metric: paired difference (and ratio)}` of policy `a` minus policy `b`.

@@ -82,10 +82,52 @@ pub(crate) fn paired(
     (point.filter(|x| x.is_finite()), ci)
 }
 
+/// McNemar's exact test of two classifiers on the same frames: `b` frames only the first got
+/// right, `c` only the second. The two-sided p-value of `min(b, c)` under Binomial(b + c, 1/2),
+/// `min(1, 2 P(X <= min(b, c)))`, as statsmodels' `mcnemar(table, exact=True)`; 1 when the two
+/// never disagree. Summed in log space, so thousands of discordant frames do not underflow.
+pub(crate) fn mcnemar_exact(b: u64, c: u64) -> f64 {
+    let n = b + c;
+    if n == 0 {
+        return 1.0;
+    }
+    let k_max = b.min(c);
+    // ln P(X = k) = ln C(n, k) - n ln 2, stepped from k = 0.
+    let mut ln_pmf = -(n as f64) * std::f64::consts::LN_2;
+    let mut ln_cdf = ln_pmf;
+    for k in 0..k_max {
+        ln_pmf += ((n - k) as f64).ln() - ((k + 1) as f64).ln();
+        let (hi, lo) = if ln_cdf > ln_pmf {
+            (ln_cdf, ln_pmf)
+        } else {
+            (ln_pmf, ln_cdf)
+        };
+        ln_cdf = hi + (lo - hi).exp().ln_1p();
+    }
+    (2.0 * ln_cdf.exp()).min(1.0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::rng::episode_rng;
+
+    /// Values from scipy.stats.binomtest(min(b, c), b + c, 0.5).pvalue (two-sided; symmetric
+    /// at p = 1/2, so equal to statsmodels' exact McNemar).
+    #[test]
+    fn mcnemar_matches_the_exact_binomial_test() {
+        assert_eq!(mcnemar_exact(0, 0), 1.0);
+        assert_eq!(mcnemar_exact(3, 3), 1.0);
+        // binomtest(0, 5): 2 * 0.5^5 = 0.0625
+        assert!((mcnemar_exact(5, 0) - 0.0625).abs() < 1e-12);
+        // binomtest(2, 12): 2 * (1 + 12 + 66) / 4096 = 0.03857421875
+        assert!((mcnemar_exact(2, 10) - 0.038_574_218_75).abs() < 1e-12);
+        assert_eq!(mcnemar_exact(10, 2), mcnemar_exact(2, 10));
+        // 3,000 discordant frames, 1,450 against 1,550: finite and between 0 and 1 (scipy:
+        // 0.070669...), where 0.5^3000 alone underflows.
+        let p = mcnemar_exact(1450, 1550);
+        assert!((p - 0.070_669_044_811_757_74).abs() < 1e-9, "{p}");
+    }
 
     /// The 95% percentile-bootstrap interval `[2.5th, 97.5th percentile]` of `stat` over the
     /// resamples. Resamples on which the statistic is undefined (None) are left out; None when it

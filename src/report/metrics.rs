@@ -196,6 +196,16 @@ pub(crate) fn show(v: Option<f64>) -> String {
     show_as(v, false)
 }
 
+/// A p-value as a reader expects it: three decimals down to 0.001, then scientific
+/// (`4.2e-5`).
+pub(crate) fn p_value(p: f64) -> String {
+    if p >= 0.001 {
+        format!("{p:.3}")
+    } else {
+        format!("{p:.1e}")
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -73,6 +73,12 @@ for mode, root in [("closed_loop", "policies"), ("open_loop", "open_loop")]:
             if len(fpr) != len(roc["fpr"]) or not (np.allclose(fpr, roc["fpr"]) and np.allclose(tpr, roc["tpr"])):
                 bad.append([mode, p, name, list(fpr), roc["fpr"], list(tpr), roc["tpr"]])
             auc = roc_auc_score(pos, s[:, k])
+            hard = all(len(set(s[:, j])) <= 2 for j in range(s.shape[1]))
+            if hard:
+                # One-hot or constant scores: the AUC is withheld, with the reason.
+                if c["per_action"][name]["auc"] is not None or "auc_not_applicable" not in c:
+                    bad.append([mode, p, name, "auc should be null with a reason"])
+                continue
             if abs(auc - c["per_action"][name]["auc"]) > 1e-9:
                 bad.append([mode, p, name, "auc", auc, c["per_action"][name]["auc"]])
         pr, rc, f1, _ = precision_recall_fscore_support(y, a, average="macro", zero_division=0)
@@ -225,7 +231,15 @@ fn every_policy_is_measured_on_the_same_test_scenes_and_the_files_are_reproducib
     let clear = &policies["oracle"]["classification_unambiguous"];
     assert!(clear["frames"].as_u64().unwrap() > 0);
     assert_eq!(clear["accuracy"], 1.0);
-    assert_eq!(policies["random"]["classification"]["auc_macro"], 0.5);
+    // Constant (random) and one-hot (oracle, servo) scores rank nothing: no AUC, a reason.
+    for hard in ["random", "oracle", "servo"] {
+        let c = &policies[hard]["classification"];
+        assert!(c["auc_macro"].is_null(), "{hard}: {}", c["auc_macro"]);
+        assert!(c["auc_not_applicable"]
+            .as_str()
+            .unwrap()
+            .starts_with("not applicable"));
+    }
     assert_eq!(policies["oracle"]["kind"], "oracle");
     assert_eq!(policies["servo"]["kind"], "visual_servo");
     // The kinds with Q-values report an AUC from their margins.

@@ -555,7 +555,47 @@ pub(crate) fn main_tables(m: &Metrics, raw: &Json) -> Vec<Block> {
     }
     out.push(Block::Para(SCOPE_NOTE.into()));
     out.extend(paired_table(raw));
+    out.extend(mcnemar_table(raw));
     out
+}
+
+/// Each learned policy against each baseline on the open-loop frames: McNemar's exact test.
+fn mcnemar_table(raw: &Json) -> Vec<Block> {
+    let Some(all) = raw.get("open_loop_mcnemar").and_then(Json::as_object) else {
+        return Vec::new();
+    };
+    let count = |t: &Json, k: &str| t.get(k).map_or("-".into(), |v| v.to_string());
+    let mut rows = Vec::new();
+    for (learned, versus) in all {
+        for (baseline, t) in versus.as_object().into_iter().flatten() {
+            let p = t.get("p_value").and_then(Json::as_f64);
+            rows.push(vec![
+                format!("{learned} vs {baseline}"),
+                count(t, "frames"),
+                count(t, "only_learned_right"),
+                count(t, "only_baseline_right"),
+                p.map_or("-".into(), metrics::p_value),
+            ]);
+        }
+    }
+    if rows.is_empty() {
+        return Vec::new();
+    }
+    vec![
+        Block::Para("McNemar's exact test on the open-loop frames both policies labelled: the frames only one of the two got right (the action is the oracle's label), and the two-sided p-value of that split under no difference.".into()),
+        Block::Table {
+            header: [
+                "comparison",
+                "frames",
+                "only learned right",
+                "only baseline right",
+                "p",
+            ]
+            .map(String::from)
+            .to_vec(),
+            rows,
+        },
+    ]
 }
 
 /// Each learned policy minus each baseline, paired over the same resampled test scenes.
