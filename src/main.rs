@@ -130,6 +130,10 @@ struct Settings {
     /// -S stages.train.learning_rate=3e-4.
     #[arg(short = 'S', long = "set", value_name = "PATH=VALUE")]
     set: Vec<String>,
+    /// Of a `matrix:` sweep, only this variant (its name as the sweep prints it, e.g.
+    /// quick-seeds-training_seed_3): one variant per job, in any order.
+    #[arg(long, value_name = "NAME")]
+    variant: Option<String>,
 }
 
 impl Settings {
@@ -150,7 +154,22 @@ impl Settings {
         } else {
             overrides::apply(&p, &settings)?
         };
-        Ok(overrides::variants(&p)?)
+        let all = overrides::variants(&p)?;
+        match &self.variant {
+            None => Ok(all),
+            Some(name) => match all.iter().position(|v| &v.name == name) {
+                Some(i) => Ok(vec![all[i].clone()]),
+                None => {
+                    let names: Vec<&str> = all.iter().map(|v| v.name.as_str()).collect();
+                    Err(format!(
+                        "{}: no variant {name}; its variants: {}",
+                        file.display(),
+                        names.join(", ")
+                    )
+                    .into())
+                }
+            },
+        }
     }
 }
 
@@ -329,6 +348,15 @@ fn run_pipeline(args: RunArgs, quiet: bool) -> CliResult {
         let path = fovea::store::Outputs::new(&args.out, &base).matrix_table();
         fovea::dataset::atomic::write_file(&path, table.to_csv().as_bytes())?;
         println!("\n{}-> {}", table.to_text(), path.display());
+        let base = fovea::pipeline::load(&args.file)?;
+        use fovea::stage::seeds::{summarise, Outcome};
+        match summarise(&base, &variants, &args.out).map_err(|e| e.to_string())? {
+            Outcome::Written(dir) => {
+                println!("seeds aggregate -> {}", dir.join("seeds.md").display())
+            }
+            Outcome::Waiting(v) => println!("seeds aggregate: waiting for {}", v.join(", ")),
+            Outcome::NotASeedsSweep => {}
+        }
     }
     Ok(())
 }
@@ -390,6 +418,22 @@ fn inspect(path: &Path) -> CliResult {
         fovea::dataset::inspect_files(path, &files)?
     };
     print!("{summary}");
+    // A stage folder's files are checked against the sizes and BLAKE3 its manifest recorded.
+    if let Some(integrity) = fovea::store::verify(path)? {
+        if !integrity.damaged.is_empty() {
+            return Err(format!(
+                "{}: {} of the files its manifest lists are not as recorded:\n  {}",
+                path.display(),
+                integrity.damaged.len(),
+                integrity.damaged.join("\n  ")
+            )
+            .into());
+        }
+        println!(
+            "integrity: all {} listed files have their recorded size and BLAKE3",
+            integrity.intact
+        );
+    }
     Ok(())
 }
 
@@ -402,7 +446,25 @@ fn publish(args: PublishArgs) -> CliResult {
         dest: args.dest,
         wait: args.wait,
     };
-    let dir = fovea::engine::publish::publish(&pipeline, &opts)?;
+    let dir = if pipeline.config.matrix.is_empty() {
+        fovea::engine::publish::publish(&pipeline, &opts)?
+    } else {
+        let variants: Vec<_> = fovea::pipeline::overrides::variants(&pipeline)?
+            .into_iter()
+            .map(|v| v.pipeline)
+            .collect();
+        let seeds = fovea::store::Outputs::new(&opts.root, &pipeline.config.name).seeds_summary();
+        if !seeds.join("seeds.json").is_file() {
+            return Err(format!(
+                "{}: a sweep is published with its seeds aggregate ({}), which `fovea run` of \
+                 a matrix over training_seed alone writes when every variant is evaluated",
+                args.file.display(),
+                seeds.display()
+            )
+            .into());
+        }
+        fovea::engine::publish::publish_seeds(&pipeline.config.name, &variants, &seeds, &opts)?
+    };
     println!("published {} and {}", dir.display(), opts.page.display());
     Ok(())
 }

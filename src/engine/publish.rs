@@ -28,15 +28,46 @@ pub struct PublishOptions {
 
 /// Publishes `pipeline`'s current results; returns the folder written.
 pub fn publish(pipeline: &Pipeline, opts: &PublishOptions) -> Result<PathBuf, EngineError> {
-    let run = RunOptions {
-        root: opts.root.clone(),
-        lock_path: Some(opts.lock_path.clone()),
-        ..RunOptions::default()
-    };
+    let run = run_options(opts);
     let _guard = runlock::acquire(
         &super::guards(std::slice::from_ref(pipeline), &run),
         opts.wait,
     )?;
+    report_up_to_date(pipeline, &run)?;
+    Ok(crate::report::publish::publish(
+        pipeline, &opts.root, &opts.dest, &opts.page,
+    )?)
+}
+
+/// Publishes a `training_seed` sweep of `base` (its `variants`, every one's report stage up
+/// to date, and the aggregate in `seeds_dir`), under every variant's run lock; returns the
+/// folder written.
+pub fn publish_seeds(
+    base: &str,
+    variants: &[Pipeline],
+    seeds_dir: &std::path::Path,
+    opts: &PublishOptions,
+) -> Result<PathBuf, EngineError> {
+    let run = run_options(opts);
+    let _guard = runlock::acquire(&super::guards(variants, &run), opts.wait)?;
+    for v in variants {
+        report_up_to_date(v, &run)?;
+    }
+    Ok(crate::report::publish::publish_seeds(
+        base, variants, &opts.root, seeds_dir, &opts.dest, &opts.page,
+    )?)
+}
+
+fn run_options(opts: &PublishOptions) -> RunOptions {
+    RunOptions {
+        root: opts.root.clone(),
+        lock_path: Some(opts.lock_path.clone()),
+        ..RunOptions::default()
+    }
+}
+
+/// Refuses unless `status` calls `pipeline`'s report stage up to date.
+fn report_up_to_date(pipeline: &Pipeline, run: &RunOptions) -> Result<(), EngineError> {
     let report = pipeline
         .order
         .iter()
@@ -51,25 +82,19 @@ pub fn publish(pipeline: &Pipeline, opts: &PublishOptions) -> Result<PathBuf, En
                 pipeline.config.name
             ))
         })?;
-    let decisions = status(std::slice::from_ref(pipeline), &run)?;
+    let decisions = status(std::slice::from_ref(pipeline), run)?;
     match decisions
         .iter()
         .find(|d| &d.stage == report)
         .map(|d| &d.action)
     {
-        Some(Action::UpToDate) => {}
-        Some(Action::Run(why)) => {
-            return Err(EngineError::Unpublishable(format!(
-                "stage {report} is stale ({why}): run the pipeline to its report stage first"
-            )))
-        }
-        _ => {
-            return Err(EngineError::Unpublishable(format!(
-                "stage {report} was not decided"
-            )))
-        }
+        Some(Action::UpToDate) => Ok(()),
+        Some(Action::Run(why)) => Err(EngineError::Unpublishable(format!(
+            "stage {report} is stale ({why}) in {}: run the pipeline to its report stage first",
+            pipeline.config.name
+        ))),
+        _ => Err(EngineError::Unpublishable(format!(
+            "stage {report} was not decided"
+        ))),
     }
-    Ok(crate::report::publish::publish(
-        pipeline, &opts.root, &opts.dest, &opts.page,
-    )?)
 }

@@ -49,6 +49,7 @@ pub(crate) mod predictions;
 pub(crate) mod regret;
 pub(crate) mod run;
 pub(crate) mod scoring;
+pub mod seeds;
 pub(crate) mod servo;
 pub(crate) mod stats;
 

@@ -23,6 +23,7 @@ pub(crate) mod metrics;
 pub(crate) mod plot;
 pub(crate) mod provenance;
 pub mod publish;
+pub mod seeds;
 pub mod sources;
 pub(crate) mod tables;
 

@@ -78,6 +78,80 @@ pub fn publish(
     Ok(target)
 }
 
+/// Publishes a `training_seed` sweep into `dest/<base>/`: each variant's `metrics.json`,
+/// `predictions.parquet` and `run.json` under `seeds/<variant>/` (checked as [`publish`]
+/// checks one run), and the aggregate `seeds.json` of `seeds_dir`, accepted only if it names
+/// exactly those `metrics.json` files by hash; `seeds.md` and its figures are drawn again
+/// from the copied `seeds.json`. Whether the runs are current is the caller's.
+pub fn publish_seeds(
+    base: &str,
+    variants: &[Pipeline],
+    root: &Path,
+    seeds_dir: &Path,
+    dest: &Path,
+    page: &Path,
+) -> Result<PathBuf, ReportError> {
+    let target = dest.join(base);
+    let partial = dest.join(format!(".{base}.partial"));
+    let old = dest.join(format!(".{base}.old"));
+    recover_swap(&target, &old)?;
+    if partial.exists() {
+        std::fs::remove_dir_all(&partial).map_err(|e| ReportError::io(&partial, e))?;
+    }
+    let summary_path = seeds_dir.join("seeds.json");
+    let summary = std::fs::read(&summary_path).map_err(|e| ReportError::io(&summary_path, e))?;
+    let json: Json = serde_json::from_slice(&summary).map_err(|e| ReportError::Input {
+        path: summary_path.clone(),
+        message: e.to_string(),
+    })?;
+    let named: Vec<(String, String)> = json["runs"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .map(|r| (text_of(&r["variant"]), text_of(&r["metrics_blake3"])))
+        .collect();
+    let mut copied = Vec::new();
+    for v in variants {
+        let name = &v.config.name;
+        let outputs = Outputs::new(root, name);
+        let folder = partial.join("seeds").join(name);
+        std::fs::create_dir_all(&folder).map_err(|e| ReportError::io(&folder, e))?;
+        for f in published_files(v, &outputs)? {
+            if f.name == METRICS || f.name == PREDICTIONS {
+                if f.name == METRICS {
+                    copied.push((name.clone(), f.blake3.clone()));
+                }
+                write_file(&folder.join(&f.name), &f.read()?)?;
+            }
+        }
+        let run = serde_json::to_string_pretty(&run_facts(v, &outputs)?)
+            .map_err(|e| ReportError::io(&folder, std::io::Error::other(e)))?;
+        write_file(&folder.join(RUN), run.as_bytes())?;
+    }
+    if copied != named {
+        return Err(ReportError::Input {
+            path: summary_path,
+            message: "not the aggregate of these variants' current metrics.json: run the \
+                      sweep to the end again (fovea run), which rewrites it"
+                .into(),
+        });
+    }
+    write_file(&partial.join("seeds.json"), &summary)?;
+    super::seeds::write(&partial)?;
+    let notes = target.join(NOTES);
+    if notes.is_file() {
+        let bytes = std::fs::read(&notes).map_err(|e| ReportError::io(&notes, e))?;
+        write_file(&partial.join(NOTES), &bytes)?;
+    }
+    swap_in(&partial, &target, &old)?;
+    write_page(dest, page, variants.first().and_then(|v| v.source.parent()))?;
+    Ok(target)
+}
+
+fn text_of(v: &Json) -> String {
+    v.as_str().unwrap_or_default().to_string()
+}
+
 /// One file to publish: where it is, its name in the publication, and the BLAKE3 its stage's
 /// manifest recorded.
 struct Source {
@@ -307,8 +381,99 @@ pub(crate) fn write_page(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "results".into());
-    write_file(page, results_page(&runs, &rel).as_bytes())?;
+    let mut text = results_page(&runs, &rel);
+    text.push_str(&seeds_sections(dest, &rel)?);
+    write_file(page, text.as_bytes())?;
     Ok(())
+}
+
+/// The results page's part on each published seeds sweep (`dest/*/seeds.json`): each policy's
+/// IQM of strict accuracy and centring error over (seed, scene) runs with its interval, and
+/// the probability that each learned policy improves on the servo.
+fn seeds_sections(dest: &Path, folder: &str) -> Result<String, ReportError> {
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(dest)
+        .map_err(|e| ReportError::io(dest, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            !p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+        })
+        .filter(|p| p.join("seeds.json").is_file())
+        .collect();
+    dirs.sort();
+    let mut s = String::new();
+    for d in dirs {
+        let path = d.join("seeds.json");
+        let text = std::fs::read(&path).map_err(|e| ReportError::io(&path, e))?;
+        let j: Json = serde_json::from_slice(&text).map_err(|e| ReportError::Input {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+        let name = d
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        s.push_str(&seeds_section(&j, &name, folder));
+    }
+    Ok(s)
+}
+
+fn seeds_section(j: &Json, name: &str, folder: &str) -> String {
+    let runs = j["runs"].as_array().map_or(0, Vec::len);
+    let mut s = format!(
+        "\n## {name}: {runs} training seeds\n\nInterquartile mean over every (seed, scene) \
+         run, with its 95% stratified-bootstrap interval over seeds and scenes; P(> servo): \
+         rliable's probability that a random training of the policy beats the servo on a random \
+         scene, with its interval. [The seeds page]({folder}/{name}/seeds.md) has the means, \
+         the per-seed table and the performance profiles.\n\n\
+         | policy | trained | IQM strict accuracy, % | IQM centring error, um | P(> servo), accuracy | P(> servo), centring error |\n|---|---|---|---|---|---|\n"
+    );
+    let (acc, err) = (
+        &j["metrics"]["strict_accuracy"],
+        &j["metrics"]["centring_error_mm"],
+    );
+    let iqm = |m: &Json, p: &str, scale: f64| {
+        let r = &m["policies"][p]["runs"];
+        match (
+            r["iqm"].as_f64(),
+            r["iqm_ci"][0].as_f64(),
+            r["iqm_ci"][1].as_f64(),
+        ) {
+            (Some(v), Some(lo), Some(hi)) => {
+                format!("{:.1} [{:.1}, {:.1}]", v * scale, lo * scale, hi * scale)
+            }
+            _ => "n/a".into(),
+        }
+    };
+    let servo = acc["policies"]
+        .as_object()
+        .and_then(|p| p.iter().find(|(_, v)| v["kind"] == "visual_servo"))
+        .map(|(n, _)| n.clone());
+    let beats = |m: &Json, p: &str| {
+        let imp = servo
+            .as_ref()
+            .map(|sv| &m["probability_of_improvement"][p][sv]);
+        match imp.map(|i| (i["p"].as_f64(), i["ci"][0].as_f64(), i["ci"][1].as_f64())) {
+            Some((Some(v), Some(lo), Some(hi))) => format!("{v:.3} [{lo:.3}, {hi:.3}]"),
+            _ => "n/a".into(),
+        }
+    };
+    for (p, v) in acc["policies"].as_object().into_iter().flatten() {
+        let trained = if v["trained"].as_bool() == Some(true) {
+            "yes"
+        } else {
+            "no"
+        };
+        let _ = writeln!(
+            s,
+            "| {p} | {trained} | {} | {} | {} | {} |",
+            iqm(acc, p, 100.0),
+            iqm(err, p, 1000.0),
+            beats(acc, p),
+            beats(err, p)
+        );
+    }
+    s
 }
 
 fn num(v: Option<&Json>) -> Option<f64> {

@@ -4,6 +4,7 @@
 pub(crate) mod evaluate;
 pub mod render;
 pub mod report;
+pub mod seeds;
 pub(crate) mod simulate;
 pub mod train;
 

@@ -109,6 +109,63 @@ fn manifest_if_any(dir: &Path) -> Result<Option<Manifest>, OutputError> {
     }
 }
 
+/// What `fovea inspect` found of a stage folder's files against its manifest.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Integrity {
+    /// Listed files whose size and BLAKE3 are the recorded ones.
+    pub intact: usize,
+    /// Each listed file that is missing, of another size or other bytes, with what differs.
+    pub damaged: Vec<String>,
+}
+
+/// Checks every file `dir`'s manifest lists against the size and BLAKE3 it recorded (hashing
+/// each file); None for a folder without a manifest.
+pub fn verify(dir: &Path) -> Result<Option<Integrity>, OutputError> {
+    if !dir.is_dir() {
+        return Ok(None);
+    }
+    let Some(m) = manifest_if_any(dir)? else {
+        return Ok(None);
+    };
+    let mut out = Integrity {
+        intact: 0,
+        damaged: Vec::new(),
+    };
+    for (name, bytes) in &m.files {
+        let relative = Path::new(name);
+        if !relative
+            .components()
+            .all(|c| matches!(c, Component::Normal(_)))
+        {
+            return Err(OutputError::Escapes { name: name.clone() });
+        }
+        let path = dir.join(relative);
+        let size = match std::fs::metadata(&path) {
+            Ok(meta) => meta.len(),
+            Err(e) => {
+                out.damaged.push(format!("{name}: {e}"));
+                continue;
+            }
+        };
+        if size != *bytes {
+            out.damaged.push(format!(
+                "{name}: {size} bytes, the manifest recorded {bytes}"
+            ));
+            continue;
+        }
+        match m.hashes.get(name) {
+            Some(recorded) if *recorded != hash_file(&path)? => out.damaged.push(format!(
+                "{name}: its BLAKE3 is not the one the manifest recorded"
+            )),
+            Some(_) => out.intact += 1,
+            None => out
+                .damaged
+                .push(format!("{name}: the manifest records no BLAKE3")),
+        }
+    }
+    Ok(Some(out))
+}
+
 /// A manifest-listed name `shard=K/<file>` as `(K, <file>)`; `None` for any other name.
 fn in_shard(name: &str) -> Option<(u32, &str)> {
     let (dir, rest) = name.split_once('/')?;
@@ -248,6 +305,12 @@ impl Outputs {
     /// The folder a sweep's comparison table goes into (`reports/<pipeline>/`).
     pub fn matrix_table(&self) -> PathBuf {
         self.report().join("matrix.csv")
+    }
+
+    /// The folder of a `training_seed` sweep's aggregate (`reports/<pipeline>/seeds/`:
+    /// `seeds.json`, `seeds.md`, `figures/`).
+    pub fn seeds_summary(&self) -> PathBuf {
+        self.report().join("seeds")
     }
 
     /// The machine-local hash cache of one pipeline's files

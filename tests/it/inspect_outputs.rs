@@ -85,6 +85,23 @@ fn inspect_and_the_report_read_evaluate_output_and_merged_shards() {
         "{folder_summary}"
     );
 
+    // Every listed file is checked against its recorded BLAKE3: one flipped bit is reported.
+    assert!(
+        render.contains("integrity: all ")
+            && render.contains(" listed files have their recorded size and BLAKE3"),
+        "{render}"
+    );
+    let victim = base.join("render/shard=1/test.parquet");
+    let mut bytes = std::fs::read(&victim).unwrap();
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x10;
+    std::fs::write(&victim, &bytes).unwrap();
+    let err = inspect(&base.join("render")).unwrap_err();
+    assert!(
+        err.contains("shard=1/test.parquet: its BLAKE3 is not the one the manifest recorded"),
+        "{err}"
+    );
+
     // The report found render's sharded test split for its sample frames.
     let md = std::fs::read_to_string(out.join("reports/insp/report.md")).unwrap();
     assert!(md.contains("Sample test frames"), "{md}");

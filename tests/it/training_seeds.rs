@@ -25,7 +25,11 @@ fn training_seeds_share_the_scenes_and_differ_only_in_learning() {
     let (plain, sweep) = (dir.join("seeds.yaml"), dir.join("sweep.yaml"));
     // evtiny's pipeline seed is 4.
     std::fs::write(&plain, common::tiny("evtiny", &["name=seeds"])).unwrap();
-    let matrix = ["name=seeds", "matrix={training_seed: [4, 5]}"];
+    let matrix = [
+        "name=seeds",
+        "matrix={training_seed: [4, 5]}",
+        "stages.report={kind: report, inputs: [evaluate]}",
+    ];
     std::fs::write(&sweep, common::tiny("evtiny", &matrix)).unwrap();
     let out = dir.join("out");
     run(&plain, &out);
@@ -66,4 +70,86 @@ fn training_seeds_share_the_scenes_and_differ_only_in_learning() {
     };
     assert_eq!(metrics(four)["test_scenes"], metrics(five)["test_scenes"]);
     assert_eq!(metrics("seeds")["policies"], metrics(four)["policies"]);
+    seeds_aggregate_is_written_and_published(&dir, &sweep, &out, &swept, [four, five]);
+}
+
+/// The sweep's end wrote the seeds aggregate, and `fovea publish` copies it with every
+/// variant's files (the same bytes), the page drawn again from the copy.
+fn seeds_aggregate_is_written_and_published(
+    dir: &Path,
+    sweep: &Path,
+    out: &Path,
+    swept: &str,
+    variants: [&str; 2],
+) {
+    assert!(swept.contains("seeds aggregate -> "), "{swept}");
+    let seeds_dir = out.join("reports/seeds/seeds");
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(seeds_dir.join("seeds.json")).unwrap()).unwrap();
+    let runs = summary["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    assert_eq!(runs[1]["training_seed"], 5);
+    let dqn = &summary["metrics"]["strict_accuracy"]["policies"]["dqn"];
+    assert_eq!(dqn["trained"], true);
+    assert_eq!(dqn["runs"]["seeds"], 2);
+    let servo = &summary["metrics"]["centring_error_mm"]["policies"]["servo"];
+    assert_eq!(servo["trained"], false, "the servo is not trained");
+    let md = std::fs::read_to_string(seeds_dir.join("seeds.md")).unwrap();
+    assert!(md.contains("training seeds 4, 5"), "{md}");
+    assert!(seeds_dir
+        .join("figures/seeds_profile_strict_accuracy.png")
+        .is_file());
+    let dest = dir.join("published");
+    let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
+        .args(["--quiet", "publish"])
+        .arg(sweep)
+        .arg("--out")
+        .arg(out)
+        .arg("--dest")
+        .arg(&dest)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let published = dest.join("seeds");
+    for v in variants {
+        let copied = std::fs::read(published.join(format!("seeds/{v}/metrics.json"))).unwrap();
+        let made = std::fs::read(out.join(format!("datasets/{v}/evaluate/metrics.json"))).unwrap();
+        assert_eq!(copied, made, "{v}");
+        assert!(published
+            .join(format!("seeds/{v}/predictions.parquet"))
+            .is_file());
+        let run: serde_json::Value = serde_json::from_slice(
+            &std::fs::read(published.join(format!("seeds/{v}/run.json"))).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(
+            run["test_openings"].as_array().unwrap().len(),
+            1,
+            "{v}: {run}"
+        );
+    }
+    assert_eq!(
+        std::fs::read(published.join("seeds.json")).unwrap(),
+        std::fs::read(seeds_dir.join("seeds.json")).unwrap()
+    );
+    assert_eq!(
+        std::fs::read_to_string(published.join("seeds.md")).unwrap(),
+        md
+    );
+    let page = std::fs::read_to_string(dir.join("published.md")).unwrap();
+    assert!(page.contains("## seeds: 2 training seeds"), "{page}");
+    // Recomputed outside fovea (numpy, scipy, scikit-learn) from the published files.
+    let o = Command::new(common::python())
+        .arg(common::repo_root().join("scripts/check-seeds.py"))
+        .arg(&published)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let checked: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+    assert!(checked["checked"].as_u64().unwrap() > 50, "{checked}");
 }
