@@ -5,7 +5,7 @@
 # same in every variant and made once.
 #
 # `fovea run pipelines/quick-ablation.yaml` prints the table of the four variants and writes
-# reports/quick-ablation/matrix.csv; each variant's report is in reports/quick-ablation-*/.
+# sweeps/quick-ablation/matrix.csv; each variant's report is in reports/quick-ablation-*/.
 # What the variants scored: docs/results/quick-ablation/notes.md.
 name: quick-ablation
 seed: 7

@@ -4,7 +4,7 @@
 # in every variant and made once.
 #
 # `fovea run pipelines/quick-n-step.yaml` prints the table of the variants and writes
-# reports/quick-n-step/matrix.csv; each variant's report is in reports/quick-n-step-*/.
+# sweeps/quick-n-step/matrix.csv; each variant's report is in reports/quick-n-step-*/.
 # What the variants scored: docs/results/quick-n-step/notes.md.
 name: quick-n-step
 seed: 7

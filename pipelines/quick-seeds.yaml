@@ -2,7 +2,8 @@
 # fixed, so the variants differ only in the learners' initialisation, exploration and sampling,
 # the larger source of variance in RL (Henderson et al. 2018). `fovea run` makes simulate and
 # render once and links them into every variant, trains and evaluates each seed, and prints the
-# comparison table (reports/quick-seeds/matrix.csv). About 10 minutes a seed on 2 cores;
+# comparison table (sweeps/quick-seeds/matrix.csv) and the seeds aggregate
+# (sweeps/quick-seeds/seeds/seeds.md). About 10 minutes a seed on 2 cores;
 # interrupted, it resumes (finished variants are up to date, a DQN from its last checkpoint).
 name: quick-seeds
 description: "quick over 10 training seeds: the same datasets, training scenes and test scenes, the learners differing only in their own draws."

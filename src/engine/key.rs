@@ -178,6 +178,13 @@ pub(crate) fn verify(outputs: &OutputRecord, root: &Path, cache: &HashCache) -> 
             Some(_) => {}
         }
     }
+    // The manifest is what readers go by: one that no longer parses is a changed stage.
+    if let Err(e) = crate::store::Manifest::read(&dir) {
+        return Err(format!(
+            "{}: its manifest cannot be read ({e})",
+            outputs.dir
+        ));
+    }
     // Readers read only the files the manifest lists (`store::split_files`); any other file in
     // the folder (a copied-in split, a `--shard` run after the merge) is output changed since
     // it was recorded.

@@ -102,6 +102,13 @@ impl Engine<'_> {
         let dirs = self.stage_dirs(p, stage);
         for dir in &dirs {
             if let Some((m, outputs)) = self.manifest_outputs(dir) {
+                // A shard is its slice: `shard=0` of 3 shards is not `shard=0` of 4.
+                let slice = m.shard.as_ref().map(|s| (s.index, s.count));
+                let wanted = self.opts.shard.map(|s| (s.index, s.count));
+                if self.opts.shard.is_some() && slice != wanted {
+                    let (k, n) = slice.unwrap_or((0, 1));
+                    return Err(format!("made as shard {k}/{n}, not this run's slice"));
+                }
                 if m.key.as_deref() == Some(expected.key.as_str()) {
                     return Ok((expected.entry(outputs), true));
                 }

@@ -40,6 +40,8 @@ pub enum OutputError {
     Escapes { name: String },
     #[error("{path}: manifest is not valid: {message}")]
     BadManifest { path: PathBuf, message: String },
+    #[error("{path}: its manifest cannot be read ({message}), so fovea cannot tell the files it wrote from others; move the folder away or pass --force")]
+    UnreadableManifest { path: PathBuf, message: String },
     #[error("{path}: line {line} is not a test opening: {message}")]
     BadLedger {
         path: PathBuf,
@@ -302,15 +304,22 @@ impl Outputs {
             .join(format!("{}.test-openings.jsonl", self.pipeline))
     }
 
-    /// The folder a sweep's comparison table goes into (`reports/<pipeline>/`).
-    pub fn matrix_table(&self) -> PathBuf {
-        self.report().join("matrix.csv")
+    /// `<root>/sweeps/<pipeline>/`: what a `matrix:` sweep writes about all its variants,
+    /// apart from the pipeline's own report folder (which a run of the same pipeline without
+    /// a matrix owns, and would otherwise find holding files it did not write).
+    pub fn sweep(&self) -> PathBuf {
+        self.root.join("sweeps").join(&self.pipeline)
     }
 
-    /// The folder of a `training_seed` sweep's aggregate (`reports/<pipeline>/seeds/`:
+    /// A sweep's comparison table (`sweeps/<pipeline>/matrix.csv`).
+    pub fn matrix_table(&self) -> PathBuf {
+        self.sweep().join("matrix.csv")
+    }
+
+    /// The folder of a `training_seed` sweep's aggregate (`sweeps/<pipeline>/seeds/`:
     /// `seeds.json`, `seeds.md`, `figures/`).
     pub fn seeds_summary(&self) -> PathBuf {
-        self.report().join("seeds")
+        self.sweep().join("seeds")
     }
 
     /// The machine-local hash cache of one pipeline's files

@@ -438,6 +438,12 @@ pub(super) fn files_under(dir: &Path) -> Result<Vec<(String, u64)>, OutputError>
 fn check_owned(dir: &Path) -> Result<(), OutputError> {
     let listed: Vec<String> = match Manifest::read(dir) {
         Ok(m) => m.files.into_iter().map(|(n, _)| n).collect(),
+        Err(OutputError::BadManifest { message, .. }) => {
+            return Err(OutputError::UnreadableManifest {
+                path: dir.to_path_buf(),
+                message,
+            })
+        }
         Err(_) => Vec::new(),
     };
     let listed: Vec<&str> = listed.iter().map(String::as_str).collect();

@@ -103,7 +103,7 @@ fn variants_have_their_own_outputs_and_a_comparison_table() {
     assert_ne!(sim(names[0]), sim(names[2]));
 
     // The table: one row per variant, its values, and the figures its stages wrote.
-    let csv = std::fs::read_to_string(out.join("reports/sweep/matrix.csv")).unwrap();
+    let csv = std::fs::read_to_string(out.join("sweeps/sweep/matrix.csv")).unwrap();
     let mut lines = csv.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert_eq!(
@@ -132,6 +132,32 @@ fn variants_have_their_own_outputs_and_a_comparison_table() {
     for n in names {
         assert!(lock.contains(&format!("  {n}:")), "{lock}");
     }
+
+    // The sweep's table is its own, not in the report folder of the pipeline of the same name
+    // run without a matrix (which it used to block: "holds files fovea did not write").
+    assert!(!out.join("reports/sweep").exists());
+    let plain = dir.join("plain.yaml");
+    let text = common::tiny(
+        "evtiny",
+        &[
+            "name=sweep",
+            "stages.report={kind: report, inputs: [evaluate]}",
+        ],
+    );
+    std::fs::write(&plain, text).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
+        .args(["--quiet", "run"])
+        .arg(&plain)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.join("reports/sweep/report.md").is_file());
+    assert!(
+        out.join("sweeps/sweep/matrix.csv").is_file(),
+        "the table stays"
+    );
 }
 
 #[test]

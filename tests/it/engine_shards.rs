@@ -117,6 +117,26 @@ fn the_union_of_the_shards_is_the_unsharded_run_and_later_stages_read_it() {
     // A shard rerun is up to date (its folder's manifest has its key).
     let again = ok("run", &s.file, &parts, &["--shard", "1/3"]);
     assert!(again.contains("render: up to date"), "{again}");
+
+    // Re-sharded into 4, a shard of 3 is another slice: made again, and the 4 merge into the
+    // same rows as the whole run.
+    let four = ok("run", &s.file, &parts, &["--shard", "0/4"]);
+    assert!(
+        four.contains("render: made as shard 0/3, not this run's slice"),
+        "{four}"
+    );
+    for k in 1..4 {
+        ok("run", &s.file, &parts, &["--shard", &format!("{k}/4")]);
+    }
+    let merged = ok("merge", &s.file, &parts, &["--shards", "4"]);
+    assert!(
+        merged.contains("sharded/render: 4 shards, 49 rows merged"),
+        "{merged}"
+    );
+    let dir = parts.join("datasets/sharded/render");
+    let (b, _) = read_frames_of(&split_files(&dir, "test.parquet").unwrap()).unwrap();
+    let (a, _) = read_frames(&whole.join("datasets/sharded/render/test.parquet")).unwrap();
+    assert_eq!(a, b, "the 4 shards are the whole run's test split");
 }
 
 #[test]

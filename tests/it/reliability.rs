@@ -1,6 +1,7 @@
 //! Cases that once gave a wrong result without a word (issue 26), each as the user met it:
 //! a stray file in a merged stage folder read as a split, and `fovea publish` mixing the
-//! files of two runs. Listed in docs/reliability.md.
+//! files of two runs; and a stage whose manifest no longer parses. Listed in
+//! docs/reliability.md.
 
 use crate::common;
 
@@ -201,4 +202,30 @@ fn publish_refuses_while_a_run_holds_the_pipeline() {
     assert!(!dest.join("pub").exists());
     drop(guard);
     ok("publish", &file, &out, &["--dest", dest.to_str().unwrap()]);
+}
+
+/// A stage manifest that no longer parses (here cut short) is not up to date: `status` says
+/// the manifest cannot be read, and the next run refuses the folder saying the same, not that
+/// it holds files fovea did not write; `--force` remakes it.
+#[test]
+fn an_unreadable_manifest_makes_its_stage_stale_and_is_named() {
+    let (dir, file) = setup("manifest", SHARDED);
+    let out = dir.join("out");
+    ok("run", &file, &out, &["--until", "render"]);
+    let manifest = out.join("datasets/stray/render/fovea-stage.json");
+    let text = std::fs::read(&manifest).unwrap();
+    std::fs::write(&manifest, &text[..text.len() / 2]).unwrap();
+    let status = ok("status", &file, &out, &[]);
+    assert!(
+        status.contains("render: stale") && status.contains("its manifest cannot be read"),
+        "{status}"
+    );
+    let (success, _, err) = fovea("run", &file, &out, &["--until", "render"]);
+    assert!(!success);
+    assert!(
+        err.contains("its manifest cannot be read") && !err.contains("did not write"),
+        "{err}"
+    );
+    ok("run", &file, &out, &["--until", "render", "--force=render"]);
+    assert!(fovea::store::Manifest::read(&out.join("datasets/stray/render")).is_ok());
 }

@@ -83,7 +83,7 @@ fn seeds_aggregate_is_written_and_published(
     variants: [&str; 2],
 ) {
     assert!(swept.contains("seeds aggregate -> "), "{swept}");
-    let seeds_dir = out.join("reports/seeds/seeds");
+    let seeds_dir = out.join("sweeps/seeds/seeds");
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(seeds_dir.join("seeds.json")).unwrap()).unwrap();
     let runs = summary["runs"].as_array().unwrap();
