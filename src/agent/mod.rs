@@ -10,6 +10,7 @@
 //! All randomness (initial weights, dropout masks) comes from `crate::rng`, so a seed and a
 //! thread count fix a run bit for bit.
 
+pub(crate) mod augment;
 pub mod bench;
 pub(crate) mod checkpoint;
 pub(crate) mod dqn;

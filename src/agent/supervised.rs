@@ -84,6 +84,8 @@ pub(crate) struct SupervisedRun {
     pub batch_size: usize,
     pub max_grad_norm: Option<f64>,
     pub seed: u64,
+    /// `train.augment`: the batches' frames augmented (`agent::augment`), each its own draw.
+    pub augment: Option<crate::pipeline::config::AugmentConfig>,
 }
 
 /// One epoch's figures.
@@ -117,6 +119,10 @@ pub(crate) fn train(
         )));
     }
     let batch = run.batch_size.max(1);
+    let augment = run
+        .augment
+        .as_ref()
+        .and_then(|a| super::augment::Augment::new(a, net.config().resolution));
     let mut epochs = Vec::new();
     let mut best_accuracy = f64::NEG_INFINITY;
     let mut since_best = 0u32;
@@ -132,6 +138,13 @@ pub(crate) fn train(
         let mut steps = 0usize;
         for idx in order.chunks(batch) {
             let (views, labels) = train.views(idx);
+            let augmented = augment
+                .as_ref()
+                .map(|a| a.frames(&views, run.seed, step * batch as u64));
+            let views: Vec<&[u8]> = match &augmented {
+                Some(frames) => frames.iter().map(|f| &f[..]).collect(),
+                None => views,
+            };
             let mut rng = episode_rng(run.seed, "supervised-step", step);
             total +=
                 net.cross_entropy_step(&views, &labels, opt, run.max_grad_norm, &mut rng)? as f64;
@@ -215,6 +228,7 @@ impl Trainer<'_> {
             batch_size: cfg.batch_size,
             max_grad_norm: Some(cfg.max_grad_norm),
             seed: derive_seed(self.seed, "supervised", 0),
+            augment: cfg.augment,
         };
         let train_eval = self.eval_sets.iter().find(|s| s.split == Split::Train);
         let mut log = TrainingLog::default();
@@ -339,6 +353,7 @@ mod tests {
             batch_size: 16,
             max_grad_norm: None,
             seed: 5,
+            augment: None,
         };
         let epochs = train(&mut net, &mut best, &mut opt, &tr, &va, run, &mut |_, _| {
             Ok(())

@@ -294,3 +294,55 @@ fn an_action_index_outside_the_action_set_is_a_stage_error_naming_file_row_and_v
         assert!(err.contains(part), "{part}: {err}");
     }
 }
+
+/// `train.augment` changes what the DQN and the supervised network learn from (their weights
+/// differ from the run without it), is seeded (the same run twice gives the same weights), and
+/// is refused for the tabular agent, which learns from no frames.
+#[test]
+fn augmented_training_is_seeded_and_changes_what_is_learnt() {
+    let augment = "{gain: [0.6, 1.4], channel_gain: 0.15, noise_sigma: [0, 8], \
+                   blur_probability: 0.3, cutout_probability: 0.3}";
+    let sup = "stages.sup={kind: train, inputs: [simulate, render], agent: supervised, \
+               episodes: 2, batch_size: 8, network: {channels: [4, 8, 8], dense: [16, 8]}}";
+    let base = common::tiny(
+        "evtiny",
+        &["name=augtiny", "seed=3", "stages.evaluate=~", sup],
+    );
+    let with = common::tiny(
+        "evtiny",
+        &[
+            "name=augtiny",
+            "seed=3",
+            "stages.evaluate=~",
+            sup,
+            &format!("stages.dqn.augment={augment}"),
+            &format!("stages.sup.augment={augment}"),
+        ],
+    );
+    let model = |text: &str, tag: &str, stage: &str| {
+        let dir = common::scratch(&format!("train-aug-{tag}"));
+        let p = parse(text, "augtiny.yaml").unwrap();
+        run_pipeline(&p, &dir, true, false).unwrap();
+        let m = std::fs::read(dir.join(format!("datasets/augtiny/{stage}/model.safetensors")));
+        let other = if stage == "dqn" { "sup" } else { "dqn" };
+        let o = std::fs::read(dir.join(format!("datasets/augtiny/{other}/model.safetensors")));
+        (m.unwrap(), o.unwrap())
+    };
+    let (dqn_plain, sup_plain) = model(&base, "plain", "dqn");
+    let (dqn_aug, sup_aug) = model(&with, "aug", "dqn");
+    let (dqn_again, sup_again) = model(&with, "again", "dqn");
+    assert_ne!(dqn_plain, dqn_aug, "the DQN learnt from augmented frames");
+    assert_ne!(sup_plain, sup_aug, "the supervised network did too");
+    assert_eq!(dqn_aug, dqn_again, "augmentation is seeded");
+    assert_eq!(sup_aug, sup_again);
+
+    let bad = common::tiny("evtiny", &["stages.tab.augment={gain: [0.5, 1.5]}"]);
+    let e = parse(&bad, "bad.yaml").unwrap_err().to_string();
+    assert!(
+        e.contains("stages.tab.augment: expected no augment for the tabular agent"),
+        "{e}"
+    );
+    let bad = common::tiny("evtiny", &["stages.dqn.augment={noise_sigma: [0, 100]}"]);
+    let e = parse(&bad, "bad.yaml").unwrap_err().to_string();
+    assert!(e.contains("stages.dqn.augment.noise_sigma"), "{e}");
+}

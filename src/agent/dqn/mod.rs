@@ -20,6 +20,7 @@ mod trainer;
 
 pub(crate) use trainer::Trainer;
 
+use super::augment::Augment;
 use super::explore::{greedy, EpsilonSchedule};
 use super::log::StepRow;
 use super::n_step::n_step_returns;
@@ -325,6 +326,23 @@ impl<'c> Dqn<'c> {
             expert.push(Some(*e));
         }
         let mut batch = self.batch_rule().batch(&sample);
+        // `train.augment`: each state and next state its own draw, from this step's streams.
+        let augment = cfg
+            .augment
+            .as_ref()
+            .and_then(|a| Augment::new(a, self.online.config().resolution));
+        let augmented = augment.map(|a| {
+            let first = self.counters.grad_steps * 2 * batch.states.len() as u64;
+            let n = batch.states.len() as u64;
+            (
+                a.frames(&batch.states, self.seed, first),
+                a.frames(&batch.next_states, self.seed, first + n),
+            )
+        });
+        if let Some((states, next_states)) = &augmented {
+            batch.states = states.iter().map(|f| &f[..]).collect();
+            batch.next_states = next_states.iter().map(|f| &f[..]).collect();
+        }
         if let Some(d) = demo_cfg.filter(|_| from_demos > 0) {
             batch.expert = expert;
             batch.margin = Some(super::net::MarginLoss {

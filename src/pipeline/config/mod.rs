@@ -36,8 +36,8 @@ pub use simulate::{
 };
 pub(crate) use train::drop_options_left_off;
 pub use train::{
-    AgentKind, DemonstrationConfig, ExplorationConfig, LossKind, ModelSelection, NetworkConfig,
-    PenaltySetting, Precision, TabularConfig, TrainConfig,
+    AgentKind, AugmentConfig, DemonstrationConfig, ExplorationConfig, LossKind, ModelSelection,
+    NetworkConfig, PenaltySetting, Precision, TabularConfig, TrainConfig,
 };
 
 use serde::{Deserialize, Serialize};

@@ -100,6 +100,11 @@ pub struct TrainConfig {
     /// paper's plain DQN).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub demonstrations: Option<DemonstrationConfig>,
+    /// Image augmentation of the frames the network learns from (DQN mini-batches, the
+    /// supervised agent's batches; never evaluation or acting): each frame of a batch gets its
+    /// own draw. Absent: off, as before the option (the stage key is unchanged).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub augment: Option<AugmentConfig>,
     /// `agent: supervised` only: stop after this many epochs without a better val accuracy
     /// (default 3).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -294,6 +299,45 @@ impl Default for DemonstrationConfig {
             margin_mm: 0.1,
             weight: 1.0,
             pretrain_steps: 0,
+        }
+    }
+}
+
+/// Image augmentation of training frames, each part a nuisance of the operating microscope
+/// that does not change where the marker is (so the label stays right). Every part is off at
+/// its default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AugmentConfig {
+    /// Overall gain range: the endo-illuminator's irradiance on the retina falls with the
+    /// square of its distance, and a light pipe moved between 5 and 10 mm from the retina
+    /// halves or doubles it; [1, 1]: off.
+    pub gain: [f64; 2],
+    /// Largest per-channel gain change (fraction): the colour of xenon, halogen and LED
+    /// sources differs by some 10-30% between channels; 0: off.
+    pub channel_gain: f64,
+    /// Range of the sigma of added Gaussian sensor noise, 8-bit levels (the render stage's
+    /// noise is 1-4 by default; low light raises it); [0, 0]: off.
+    pub noise_sigma: [f64; 2],
+    /// Probability of a 3x3 box blur (defocus of a fraction of a depth of field, or motion
+    /// blur over one exposure).
+    pub blur_probability: f64,
+    /// Probability of one dark square patch (cutout, DeVries and Taylor 2017): a shadow or a
+    /// second instrument passing over part of the fundus.
+    pub cutout_probability: f64,
+    /// The patch's side as a fraction of the frame's side.
+    pub cutout_size_fraction: f64,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        AugmentConfig {
+            gain: [1.0, 1.0],
+            channel_gain: 0.0,
+            noise_sigma: [0.0, 0.0],
+            blur_probability: 0.0,
+            cutout_probability: 0.0,
+            cutout_size_fraction: 0.25,
         }
     }
 }

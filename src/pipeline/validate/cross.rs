@@ -369,6 +369,18 @@ pub(super) fn check_agent_options(t: &TrainConfig, base: &FieldPath, out: &mut V
     }
 }
 
+/// A train stage's `augment` block trains a network on frames: not the tabular agent.
+pub(super) fn check_augment(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
+    if t.augment.is_some() && t.agent == AgentKind::Tabular {
+        out.push(Issue::value(
+            base.key("augment"),
+            "expected no augment for the tabular agent (it learns from the marker's binned \
+             offset, not from frames)"
+                .to_string(),
+        ));
+    }
+}
+
 /// A train stage's `demonstrations` block: shares and weights in range, a DQN agent.
 pub(super) fn check_demonstrations(t: &TrainConfig, base: &FieldPath, out: &mut Vec<Issue>) {
     let Some(d) = &t.demonstrations else {

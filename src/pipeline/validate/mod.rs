@@ -243,6 +243,7 @@ pub(crate) fn check(config: &PipelineConfig, written: &PositionMap) -> Vec<Issue
                 }
             }
             cross::check_demonstrations(t, &base, &mut out);
+            cross::check_augment(t, &base, &mut out);
             cross::check_agent_options(t, &base, &mut out);
         }
     }

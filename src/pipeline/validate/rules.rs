@@ -392,6 +392,13 @@ pub(crate) const RULES: &[FieldRule] = &[
     opt_int(Train, "early_stopping_patience", 0, 1000),
     // DQfD's pre-training phase, gradient steps (Hester et al.: 750,000 for Atari).
     opt_int(Train, "demonstrations.pretrain_steps", 0, 1_000_000),
+    // Image augmentation: a gain past 4x or below 1/4 saturates or blacks out most frames.
+    opt_range(Train, "augment.gain", Incl(0.25), Incl(4.0)),
+    opt_num(Train, "augment.channel_gain", Incl(0.0), Incl(0.5)),
+    opt_range(Train, "augment.noise_sigma", Incl(0.0), Incl(64.0)),
+    opt_num(Train, "augment.blur_probability", Incl(0.0), Incl(1.0)),
+    opt_num(Train, "augment.cutout_probability", Incl(0.0), Incl(1.0)),
+    opt_num(Train, "augment.cutout_size_fraction", Excl(0.0), Incl(0.5)),
     int(Train, "network.channels.0", 1, 1024),
     int(Train, "network.channels.1", 1, 1024),
     int(Train, "network.channels.2", 1, 1024),

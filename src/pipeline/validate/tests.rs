@@ -26,7 +26,8 @@ fn every_rule_names_a_field_of_its_scope() {
     let report = serde_json::to_value(&report).unwrap();
     // The optional fields, set to their defaults where they have one.
     let options: TrainConfig = serde_yaml::from_str(
-        "{inputs: [sim, ren], episodes: 3, early_stopping_patience: 3, demonstrations: {}}",
+        "{inputs: [sim, ren], episodes: 3, early_stopping_patience: 3, demonstrations: {}, \
+         augment: {}}",
     )
     .unwrap();
     let options = serde_json::to_value(&options).unwrap();
