@@ -68,6 +68,30 @@ pub(crate) struct LevelRows {
     pub condition: String,
     pub severity: u32,
     pub rows: Vec<PredictionRow>,
+    /// The middle frame of the first held-out episode under the level, PNG (for the report's
+    /// strip of sample frames; None without an open loop).
+    pub sample_png: Option<Vec<u8>>,
+}
+
+/// Index of the middle frame of the first episode in `frames` (in episode order).
+pub(crate) fn sample_index(frames: &[FrameRecord]) -> Option<usize> {
+    let first = frames.first()?.state.episode;
+    let n = frames
+        .iter()
+        .take_while(|f| f.state.episode == first)
+        .count();
+    Some(n / 2)
+}
+
+/// The file a level's (or, for severity 0, the nominal) sample frame is written to in the
+/// evaluate stage's folder: `condition-<condition>-<severity>.png`, or None for a condition
+/// name that is not a plain file-name part.
+pub(crate) fn sample_file(condition: &str, severity: u32) -> Option<String> {
+    let plain = !condition.is_empty()
+        && condition
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+    plain.then(|| format!("condition-{condition}-{severity}.png"))
 }
 
 /// The closed-loop figures compared under a condition, `metrics.json` keys of the control
@@ -105,11 +129,13 @@ impl Evaluation<'_> {
         for level in self.levels {
             let scene = self.scene(&level.sim, &level.ren);
             let mut played = self.closed_loop(&scene, policies, on_episode)?;
+            let mut sample_png = None;
             if !open_episodes.is_empty() {
                 let split = self.cfg.split.dataset_split();
                 let seed = self.pipeline.config.seed;
                 let frames = held_out_frames(&level.sim, &level.ren, seed, open_episodes, split)?;
                 let localise = nominal.localisation.is_some();
+                sample_png = sample_index(&frames).map(|i| frames[i].png.clone());
                 let (open, l) = self.label_frames(&frames, policies, &scene, localise)?;
                 played.open_rows = open;
                 played.localisation = localise.then_some(l);
@@ -132,6 +158,7 @@ impl Evaluation<'_> {
                 condition: level.condition.clone(),
                 severity: level.severity,
                 rows: level_rows,
+                sample_png,
             });
         }
         Ok((out, rows))

@@ -18,7 +18,7 @@
 //! thread count (the Q-network's parallel kernels may sum in another order under another
 //! thread count).
 
-use super::conditions::{Level, LevelRows};
+use super::conditions::{sample_file, sample_index, Level, LevelRows};
 use super::control::{recentre_steps, EpisodeTrace, StateAfter};
 use super::decision::{Decision, View};
 use super::error::EvaluationError;
@@ -78,6 +78,9 @@ pub(crate) struct Evaluated {
     pub rows: Vec<PredictionRow>,
     /// Each condition level's rows, as `rows` (empty without conditions).
     pub level_rows: Vec<LevelRows>,
+    /// With conditions and an open loop: the nominal sample frame (PNG) the levels' samples
+    /// are shown beside (the render stage's own frame of the same episode and step).
+    pub nominal_sample_png: Option<Vec<u8>>,
 }
 
 impl Evaluation<'_> {
@@ -130,10 +133,14 @@ impl Evaluation<'_> {
             .flatten()
             .chain(played.open_rows.into_iter().flatten())
             .collect();
+        let nominal_sample_png = (!level_rows.is_empty())
+            .then(|| sample_index(test_frames).map(|i| test_frames[i].png.clone()))
+            .flatten();
         Ok(Evaluated {
             metrics,
             rows,
             level_rows,
+            nominal_sample_png,
         })
     }
 
@@ -223,6 +230,26 @@ impl Evaluated {
             n += write_level_rows(path, meta, &levels)?;
         }
         Ok(n)
+    }
+
+    /// The sample frames of the held-out conditions, as `(file name, PNG)`: each level's
+    /// (`conditions::sample_file`) and the nominal one of each condition (severity 0).
+    pub(crate) fn condition_samples(&self) -> Vec<(String, &[u8])> {
+        let mut out = Vec::new();
+        for l in &self.level_rows {
+            let Some(png) = &l.sample_png else { continue };
+            if l.severity == 1 {
+                if let (Some(file), Some(nominal)) =
+                    (sample_file(&l.condition, 0), &self.nominal_sample_png)
+                {
+                    out.push((file, &nominal[..]));
+                }
+            }
+            if let Some(file) = sample_file(&l.condition, l.severity) {
+                out.push((file, &png[..]));
+            }
+        }
+        out
     }
 }
 

@@ -236,7 +236,7 @@ pub(crate) fn build(
     blocks.extend(figures::evaluation::main_tables(&m, &raw));
     blocks.extend(figures::evaluation::bar_table(&m, &raw, primary.as_deref()));
     blocks.extend(figures::servo::servo_section(&raw));
-    blocks.extend(figures::robustness::section(&raw)?);
+    blocks.extend(figures::robustness::section(&raw, eval_dir)?);
     blocks.push(Block::Heading(2, "Test-set classification".into()));
     blocks.extend(figures::evaluation::figures(&m, primary.as_deref())?);
     blocks.extend(figures::evaluation::per_action_table(

@@ -77,6 +77,9 @@ pub(crate) fn run(
     let written = evaluated
         .write(&metrics, &predictions, robustness.as_deref(), &meta)
         .map_err(failed(name))?;
+    for (file, png) in evaluated.condition_samples() {
+        crate::dataset::atomic::write_file(&dir.file(&file)?, png)?;
+    }
     let wall_s = progress.elapsed_s();
     progress.finish();
     let out = dir.commit(ctx.manifest(name, StageKind::Evaluate, written, wall_s))?;

@@ -283,3 +283,35 @@ fn polars_and_duckdb_read_the_shards_as_one_dataset() {
     assert_eq!(v["duckdb_shards"], 3);
     assert_eq!(v["episodes"], serde_json::json!([0, 1, 2, 3, 4, 5, 6]));
 }
+
+/// A merged stage re-made unsharded after a setting change replaces the merged folder (its
+/// shard folders and their manifests are fovea's own), and its rows are the unsharded run's.
+#[test]
+fn a_merged_stage_is_remade_unsharded_after_a_setting_change() {
+    let s = setup("remade");
+    let (out, whole) = (s.dir.join("out"), s.dir.join("whole"));
+    for k in 0..2 {
+        ok(
+            "run",
+            &s.file,
+            &out,
+            &["--until", "render", "--shard", &format!("{k}/2")],
+        );
+    }
+    ok("merge", &s.file, &out, &[]);
+    let other = ["--until", "render", "-S", "stages.render.resolution=20"];
+    let after = ok("run", &s.file, &out, &other);
+    assert!(after.contains("render (render)"), "{after}");
+    let render = out.join("datasets/sharded/render");
+    assert!(
+        !render.join("shard=0").exists(),
+        "the shards went with the merged stage"
+    );
+    ok("run", &s.file, &whole, &other);
+    for split in ["train", "test"] {
+        let (a, _) = read_frames(&render.join(format!("{split}.parquet"))).unwrap();
+        let (b, _) =
+            read_frames(&whole.join(format!("datasets/sharded/render/{split}.parquet"))).unwrap();
+        assert_eq!(a, b, "{split}");
+    }
+}

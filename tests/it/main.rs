@@ -18,6 +18,7 @@ mod inspect_outputs;
 mod layering;
 mod model_integrity;
 mod pipeline_errors;
+mod property_operations;
 mod python_gym;
 mod python_interop;
 mod python_reads_pipeline;

@@ -58,9 +58,10 @@ fn conditions_shift_only_the_evaluation_and_recompute_from_the_rows() {
     // nothing; `noise` has two levels.
     let conditions = "stages.evaluate.conditions={same: [{render.optics.noise_sigma: [1.0, 4.0]}], \
          noise: [{render.optics.noise_sigma: [12.0, 14.0]}, {render.optics.noise_sigma: [30.0, 40.0], render.lighting.intensity: [0.3, 0.4]}]}";
+    let report = "stages.report={kind: report, inputs: [evaluate]}";
     std::fs::write(
         &shifted,
-        common::tiny("evtiny", &["name=robust", conditions]),
+        common::tiny("evtiny", &["name=robust", conditions, report]),
     )
     .unwrap();
     run(&plain, &out);
@@ -103,6 +104,27 @@ fn conditions_shift_only_the_evaluation_and_recompute_from_the_rows() {
     let oracle = &r["noise"][1]["policies"]["oracle"];
     assert_eq!(oracle["accuracy"]["change"], 0.0, "{oracle}");
     assert!(oracle.get("servo_located_fraction").is_none(), "{oracle}");
+
+    // A sample frame per level beside the nominal one: the nominal is the render stage's own
+    // frame (the first held-out episode's middle one), the noisier level another image; the
+    // report shows them side by side.
+    let sample = |c: &str, k: u32| std::fs::read(dir_of.join(format!("condition-{c}-{k}.png")));
+    let nominal_png = sample("noise", 0).unwrap();
+    assert_eq!(sample("same", 0).unwrap(), nominal_png);
+    assert_ne!(sample("noise", 2).unwrap(), nominal_png);
+    assert!(sample("noise", 3).is_err(), "two levels");
+    let (test, _) =
+        fovea::dataset::read_frames(&out.join("datasets/robust/render/test.parquet")).unwrap();
+    let first: Vec<_> = test
+        .iter()
+        .filter(|f| f.state.episode == test[0].state.episode)
+        .collect();
+    assert_eq!(first[first.len() / 2].png, nominal_png);
+    let md = std::fs::read_to_string(out.join("reports/robust/report.md")).unwrap();
+    assert!(md.contains("Sample frames: noise"), "{md}");
+    assert!(out
+        .join("reports/robust/figures/robustness_noise_frames.png")
+        .is_file());
 
     // pandas, reading the rows, gets the same figures.
     let script = dir.join("recompute.py");

@@ -165,6 +165,42 @@ pub(crate) fn strip(
     )?])
 }
 
+/// A row of frames (PNG), each enlarged to a tile with its caption below: what a condition
+/// does to one frame at each severity.
+pub(crate) fn captioned_row(tiles: &[(String, Vec<u8>)]) -> Result<Vec<u8>, plot::PlotError> {
+    let err = |e: String| plot::PlotError(e);
+    let n = tiles.len().max(1) as u32;
+    let (w, h) = (GAP + n * (TILE + GAP), GAP + TILE + 24 + GAP);
+    plot::canvas(w, h, |root| {
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        for (k, (caption, png)) in tiles.iter().enumerate() {
+            let (x0, y0) = ((GAP + k as u32 * (TILE + GAP)) as i32, GAP as i32);
+            let Some((side, rgb)) = decode(png) else {
+                return Err(err(format!("sample frame {k} is not a square RGB PNG")));
+            };
+            let s = TILE as f64 / side as f64;
+            for ty in 0..TILE {
+                for tx in 0..TILE {
+                    let (sx, sy) = ((tx as f64 / s) as u32, (ty as f64 / s) as u32);
+                    let p = ((sy.min(side - 1) * side + sx.min(side - 1)) * 3) as usize;
+                    root.draw_pixel(
+                        (x0 + tx as i32, y0 + ty as i32),
+                        &RGBColor(rgb[p], rgb[p + 1], rgb[p + 2]),
+                    )
+                    .map_err(|e| err(e.to_string()))?;
+                }
+            }
+            root.draw(&Text::new(
+                caption.clone(),
+                (x0, y0 + TILE as i32 + 4),
+                (FONT, 13).into_font().color(&BLACK),
+            ))
+            .map_err(|e| err(e.to_string()))?;
+        }
+        Ok(())
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -10,6 +10,7 @@ use super::super::ReportError;
 use super::figure;
 use serde_json::Value as Json;
 use std::collections::BTreeMap;
+use std::path::Path;
 
 /// The figures a table shows per policy and level: `(metrics key, column title, scale)`; the
 /// scale turns mm into um and fractions into percentage points.
@@ -22,7 +23,7 @@ const COLUMNS: [(&str, &str, f64); 5] = [
 ];
 
 /// The robustness section, or nothing when the run has no conditions.
-pub(crate) fn section(raw: &Json) -> Result<Vec<Block>, ReportError> {
+pub(crate) fn section(raw: &Json, eval_dir: &Path) -> Result<Vec<Block>, ReportError> {
     let Some(conditions) = raw.get("robustness").and_then(Json::as_object) else {
         return Ok(Vec::new());
     };
@@ -50,6 +51,7 @@ pub(crate) fn section(raw: &Json) -> Result<Vec<Block>, ReportError> {
         ));
         out.push(table(levels));
         out.push(degradation_figure(condition, levels)?);
+        out.extend(sample_strip(condition, levels.len(), eval_dir)?);
     }
     Ok(out)
 }
@@ -154,4 +156,42 @@ fn degradation_figure(condition: &str, levels: &[Json]) -> Result<Block, ReportE
         ),
         plot::line_chart(&axes, &series, false),
     )
+}
+
+/// The evaluate stage's sample frame of `condition` at nominal and at each of its `levels`
+/// severities (`condition-<name>-<severity>.png`, severity 0 nominal), as its manifest lists
+/// them, side by side; nothing when the stage wrote none (no open loop, or an evaluation made
+/// before the samples existed).
+fn sample_strip(
+    condition: &str,
+    levels: usize,
+    eval_dir: &Path,
+) -> Result<Vec<Block>, ReportError> {
+    let Ok(manifest) = crate::store::Manifest::read(eval_dir) else {
+        return Ok(Vec::new());
+    };
+    let mut tiles = Vec::new();
+    for severity in 0..=levels {
+        let file = format!("condition-{condition}-{severity}.png");
+        if !manifest.files.iter().any(|(f, _)| *f == file) {
+            return Ok(Vec::new());
+        }
+        let path = eval_dir.join(&file);
+        let png = std::fs::read(&path).map_err(|e| ReportError::io(&path, e))?;
+        let caption = match severity {
+            0 => "nominal".to_string(),
+            s => format!("severity {s}"),
+        };
+        tiles.push((caption, png));
+    }
+    Ok(vec![figure(
+        &format!("robustness_{condition}_frames.png"),
+        &format!("Sample frames: {condition}"),
+        format!(
+            "The middle frame of the first held-out episode, re-simulated and re-rendered under \
+             each severity of {condition}, beside the same frame on nominal conditions \
+             (the evaluate stage's condition-{condition}-*.png), enlarged."
+        ),
+        super::frames::captioned_row(&tiles),
+    )?])
 }
