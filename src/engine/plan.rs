@@ -325,6 +325,11 @@ impl Engine<'_> {
             return (why, None);
         };
         let key = (name.to_string(), expected.key.clone());
+        if !made.contains_key(&key) {
+            if let Some(dir) = self.recorded_elsewhere(p, name, &expected.key) {
+                made.insert(key.clone(), Made::Dir(dir));
+            }
+        }
         match made.get(&key) {
             Some(m) => {
                 let from = match m {
@@ -341,6 +346,25 @@ impl Engine<'_> {
                 (why, None)
             }
         }
+    }
+}
+
+impl Engine<'_> {
+    /// Another pipeline's stage of this name and key that the lock file records, its files
+    /// still as recorded: made by an earlier run of another variant of the same sweep
+    /// (`fovea run --variant`, one variant at a time), so that this one links it as a sweep
+    /// run in one go would.
+    fn recorded_elsewhere(&self, p: &Pipeline, name: &str, key: &str) -> Option<PathBuf> {
+        let lock = self.lock.lock().ok()?;
+        let (_, entry) = lock
+            .pipelines
+            .iter()
+            .filter(|(other, _)| **other != p.config.name)
+            .filter_map(|(other, stages)| Some((other, stages.get(name)?)))
+            .find(|(_, e)| {
+                e.key == key && key::verify(&e.outputs, &self.opts.root, &self.cache).is_ok()
+            })?;
+        Some(self.opts.root.join(&entry.outputs.dir))
     }
 }
 

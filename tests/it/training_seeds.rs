@@ -153,3 +153,48 @@ fn seeds_aggregate_is_written_and_published(
     let checked: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
     assert!(checked["checked"].as_u64().unwrap() > 50, "{checked}");
 }
+
+/// `fovea run --variant NAME` runs one variant of a sweep; a later variant links the datasets
+/// an earlier one made (the lock file records them), as one run of the whole sweep does; the
+/// whole sweep afterwards finds every stage up to date and writes the seeds aggregate; an
+/// unknown name is refused, listing the variants.
+#[test]
+fn variants_run_one_at_a_time_link_and_aggregate() {
+    let dir = common::scratch("training-seeds-variants");
+    let sweep = dir.join("sweep.yaml");
+    let matrix = ["name=one", "matrix={training_seed: [4, 5]}"];
+    std::fs::write(&sweep, common::tiny("evtiny", &matrix)).unwrap();
+    let out = dir.join("out");
+    let variant = |name: &str| {
+        Command::new(env!("CARGO_BIN_EXE_fovea"))
+            .args(["--quiet", "run"])
+            .arg(&sweep)
+            .arg("--out")
+            .arg(&out)
+            .args(["--variant", name])
+            .output()
+            .unwrap()
+    };
+    let o = variant("one-training_seed_4");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = variant("one-training_seed_5");
+    let second = String::from_utf8_lossy(&o.stdout);
+    for stage in ["simulate", "render"] {
+        let line = format!("identical to datasets/one-training_seed_4/{stage}: linked");
+        assert!(second.contains(&line), "{line}\n{second}");
+    }
+    assert!(
+        !second.contains("dqn: not run before; identical"),
+        "{second}"
+    );
+    let o = variant("one-training_seed_6");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("no variant one-training_seed_6; its variants: one-training_seed_4, one-training_seed_5"),
+        "{err}"
+    );
+    let all = run(&sweep, &out);
+    assert_eq!(all.matches(": up to date").count(), 10, "{all}");
+    assert!(out.join("sweeps/one/seeds/seeds.json").is_file(), "{all}");
+}
