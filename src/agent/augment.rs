@@ -39,10 +39,7 @@ impl Augment {
             && cfg.noise_sigma == [0.0, 0.0]
             && cfg.blur_probability == 0.0
             && cfg.cutout_probability == 0.0;
-        (!off).then(|| Augment {
-            cfg: cfg.clone(),
-            side,
-        })
+        (!off).then_some(Augment { cfg: *cfg, side })
     }
 
     /// `frames` augmented, frame `i` from stream `(seed, "augment", first + i)`: a batch's
@@ -235,7 +232,7 @@ mod tests {
     #[test]
     fn blur_is_the_three_by_three_mean_with_replicated_borders() {
         let mut f = vec![0u8; 3 * 3 * 3];
-        f[(1 * 3 + 1) * 3] = 90; // the centre's red
+        f[4 * 3] = 90; // the centre pixel (1, 1), its red
         let out = apply(
             &f,
             3,
