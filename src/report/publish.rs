@@ -618,7 +618,10 @@ pub(crate) fn results_page(runs: &[Published], folder: &str) -> String {
          over the states it visited itself. Open loop: every policy labels the same render test \
          split, the like-for-like comparison. Label: the oracle's action (the move that brings \
          the field-of-view centre closest to the marker). Macro means are unweighted over the \
-         actions; AUC ranks each action's margin `q_k - max_{j!=k} q_j` one-vs-rest. Intervals \
+         actions; AUC ranks each action's margin `q_k - max_{j!=k} q_j` one-vs-rest (a run \
+         evaluated since `auc_not_applicable` exists leaves it n/a where every action's score \
+         takes at most two values, the servo's and the oracle's one-hot choices and the random \
+         policy's constant, which it would rank by score type, not by policy). Intervals \
          are 95% episode-bootstrap intervals. Centring error: Eq. 8's distance over the whole \
          step budget (a step never played after losing the marker counts at the distance where \
          it was lost). A run is reproducible from its pipeline and seed on a machine with the \
