@@ -300,10 +300,32 @@ fn guards(pipelines: &[Pipeline], opts: &RunOptions) -> Vec<PathBuf> {
             }
         })
         .collect();
-    if opts.shard.is_none() {
-        what.extend(opts.lock_path.clone());
+    // One guard per pipeline beside the lock file (`.<x>.lock.yaml.<pipeline>.fovea-run.lock`):
+    // two runs of one pipeline into different output folders exclude each other, while a
+    // sweep's variants run apart (`--variant`, one job each) may run at once; their writes to
+    // the shared lock file are serialised by `lock_file_writer`.
+    if let (None, Some(lock)) = (opts.shard, &opts.lock_path) {
+        for p in pipelines {
+            what.push(beside(lock, &p.config.name));
+        }
     }
     what
+}
+
+/// `<lock file>.<suffix>`, beside the lock file: the name a guard file is made from.
+fn beside(lock: &Path, suffix: &str) -> PathBuf {
+    let name = lock
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    lock.with_file_name(format!("{name}.{suffix}"))
+}
+
+/// The guard held while one run reads, changes and rewrites the lock file: runs of different
+/// variants of one sweep share the file, so each write starts from what is on disk.
+pub(crate) fn lock_file_writer(lock: &Path) -> Result<runlock::RunGuard, EngineError> {
+    // `.` cannot be in a pipeline name, so no pipeline's run guard has this name.
+    Ok(runlock::acquire(&[beside(lock, "writer.")], true)?)
 }
 
 /// Finishes or undoes folder swaps that a kill or power cut interrupted (`store::StageDir`),

@@ -182,6 +182,16 @@ impl Engine<'_> {
             .lock
             .lock()
             .map_err(|_| EngineError::Io("lock file state poisoned".into()))?;
+        // Another variant's run may have written the file since it was read: start from disk.
+        let _writer = super::lock_file_writer(path)?;
+        if path.exists() {
+            let on_disk = LockFile::read(path)?;
+            for (other, stages) in on_disk.pipelines {
+                if other != p.config.name {
+                    lock.pipelines.insert(other, stages);
+                }
+            }
+        }
         lock.set(&p.config.name, stage, entry);
         // Stages no longer in the pipeline have nothing to compare against.
         if let Some(stages) = lock.pipelines.get_mut(&p.config.name) {

@@ -198,3 +198,38 @@ fn variants_run_one_at_a_time_link_and_aggregate() {
     assert_eq!(all.matches(": up to date").count(), 10, "{all}");
     assert!(out.join("sweeps/one/seeds/seeds.json").is_file(), "{all}");
 }
+
+/// Two variants of one sweep run at once (two `fovea run --variant` processes, as two cluster
+/// jobs would): neither refuses the other, and the shared lock file ends with both variants'
+/// entries, so a run of the whole sweep finds every stage up to date.
+#[test]
+fn two_variants_run_at_once_and_keep_both_lock_entries() {
+    let dir = common::scratch("training-seeds-parallel");
+    let sweep = dir.join("par.yaml");
+    let matrix = ["name=par", "matrix={training_seed: [4, 5]}", "threads=1"];
+    std::fs::write(&sweep, common::tiny("evtiny", &matrix)).unwrap();
+    let out = dir.join("out");
+    let start = |name: &str| {
+        Command::new(env!("CARGO_BIN_EXE_fovea"))
+            .args(["--quiet", "run"])
+            .arg(&sweep)
+            .arg("--out")
+            .arg(&out)
+            .args(["--variant", name])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (a, b) = (start("par-training_seed_4"), start("par-training_seed_5"));
+    for child in [a, b] {
+        let o = child.wait_with_output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    }
+    let lock = std::fs::read_to_string(dir.join("par.lock.yaml")).unwrap();
+    for v in ["par-training_seed_4", "par-training_seed_5"] {
+        assert!(lock.contains(&format!("  {v}:")), "{v}\n{lock}");
+    }
+    let all = run(&sweep, &out);
+    assert_eq!(all.matches(": up to date").count(), 10, "{all}");
+}
