@@ -42,6 +42,9 @@ enum Command {
     /// figures) into DEST/<pipeline>/, replacing an earlier copy, and rewrite the results page
     /// DEST.md from every run in DEST.
     Publish(PublishArgs),
+    /// Submit a pipeline's out-of-date work (each variant of a sweep one job) to a cluster and
+    /// return with the job ids; the jobs run `fovea run` with the same settings.
+    Submit(SubmitArgs),
     /// Throughput benchmarks.
     Bench {
         #[command(subcommand)]
@@ -123,6 +126,32 @@ struct PublishArgs {
     wait: bool,
 }
 
+#[derive(clap::Args)]
+struct SubmitArgs {
+    file: PathBuf,
+    /// Output root the jobs write (a folder every node sees).
+    #[arg(long, default_value = ".")]
+    out: PathBuf,
+    #[command(flatten)]
+    settings: Settings,
+    #[arg(long, value_enum, default_value = "slurm")]
+    executor: Executor,
+    /// The partition (default: the cluster's default one).
+    #[arg(long)]
+    partition: Option<String>,
+    /// Array tasks that may run at once.
+    #[arg(long, default_value_t = 4)]
+    max_parallel: u32,
+    /// Write the job scripts and print the sbatch commands; submit nothing.
+    #[arg(long)]
+    dry_run: bool,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Executor {
+    Slurm,
+}
+
 /// `-S PATH=VALUE` overrides.
 #[derive(clap::Args)]
 struct Settings {
@@ -137,11 +166,11 @@ struct Settings {
 }
 
 impl Settings {
-    /// The pipeline file with the overrides applied, expanded into its matrix variants.
-    fn load(
+    /// The pipeline file with the overrides applied (its matrix not yet expanded).
+    fn pipeline(
         &self,
         file: &std::path::Path,
-    ) -> Result<Vec<fovea::pipeline::overrides::Variant>, Box<dyn std::error::Error>> {
+    ) -> Result<fovea::pipeline::Pipeline, Box<dyn std::error::Error>> {
         use fovea::pipeline::overrides;
         let p = fovea::pipeline::load(file)?;
         let settings = self
@@ -149,11 +178,20 @@ impl Settings {
             .iter()
             .map(|s| overrides::Setting::parse(s))
             .collect::<Result<Vec<_>, _>>()?;
-        let p = if settings.is_empty() {
+        Ok(if settings.is_empty() {
             p
         } else {
             overrides::apply(&p, &settings)?
-        };
+        })
+    }
+
+    /// The pipeline file with the overrides applied, expanded into its matrix variants.
+    fn load(
+        &self,
+        file: &std::path::Path,
+    ) -> Result<Vec<fovea::pipeline::overrides::Variant>, Box<dyn std::error::Error>> {
+        use fovea::pipeline::overrides;
+        let p = self.pipeline(file)?;
         let all = overrides::variants(&p)?;
         match &self.variant {
             None => Ok(all),
@@ -268,6 +306,7 @@ fn run(cli: Cli) -> CliResult {
         Command::Inspect { path } => inspect(&path),
         Command::Diff(args) => diff(args),
         Command::Publish(args) => publish(args),
+        Command::Submit(args) => submit(args),
         Command::Bench {
             what: BenchCommand::Net(args),
         } => bench_net(args),
@@ -466,6 +505,47 @@ fn publish(args: PublishArgs) -> CliResult {
         fovea::engine::publish::publish_seeds(&pipeline.config.name, &variants, &seeds, &opts)?
     };
     println!("published {} and {}", dir.display(), opts.page.display());
+    Ok(())
+}
+
+fn submit(args: SubmitArgs) -> CliResult {
+    let Executor::Slurm = args.executor;
+    let abs = |p: &Path| std::path::absolute(p).map_err(|e| format!("{}: {e}", p.display()));
+    let file = abs(&args.file)?;
+    let variants = args.settings.load(&file)?;
+    if args.settings.variant.is_some() {
+        return Err("submit: --variant is for `fovea run`; submit plans every variant".into());
+    }
+    let base = args.settings.pipeline(&file)?;
+    let opts = fovea::engine::submit::SubmitOptions {
+        root: abs(&args.out)?,
+        lock_path: fovea::engine::lock::lock_path_for(&file),
+        file,
+        settings: args.settings.set.clone(),
+        fovea: std::env::current_exe()?,
+        partition: args.partition,
+        max_parallel: args.max_parallel,
+        dry_run: args.dry_run,
+    };
+    let jobs = fovea::engine::submit::submit(&base, &variants, &opts)?;
+    if jobs.is_empty() {
+        println!("every stage of every variant is up to date: nothing to submit");
+    }
+    for j in &jobs {
+        println!(
+            "{} {}: {}",
+            if args.dry_run {
+                "would submit"
+            } else {
+                "submitted job"
+            },
+            j.id,
+            j.what
+        );
+        if args.dry_run {
+            println!("  sbatch {}", j.args.join(" "));
+        }
+    }
     Ok(())
 }
 

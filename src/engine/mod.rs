@@ -25,6 +25,7 @@ pub mod lock;
 pub mod merge;
 pub mod publish;
 pub mod runlock;
+pub mod submit;
 pub mod table;
 
 mod exec;
@@ -173,6 +174,8 @@ pub enum EngineError {
     Merge(String),
     #[error("publish: {0}; nothing was published")]
     Unpublishable(String),
+    #[error("submit: {0}")]
+    Submit(String),
     #[error(transparent)]
     Report(#[from] crate::report::ReportError),
     #[error("{0}")]

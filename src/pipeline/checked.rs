@@ -43,6 +43,7 @@ impl Pipeline {
     pub(crate) fn config_hash(&self) -> String {
         let mut c = self.config.clone();
         c.threads = 0;
+        c.resources = None;
         let mut v = canonical(&c);
         if let Some(stages) = v.get_mut("stages").and_then(|s| s.as_object_mut()) {
             stages.values_mut().for_each(drop_options_left_off);
@@ -117,6 +118,7 @@ mod tests {
         // The hash a fovea without the options would have given: the same JSON without them.
         let mut c = p.config.clone();
         c.threads = 0;
+        c.resources = None;
         let mut v = serde_json::to_value(&c).unwrap();
         let stages = v["stages"].as_object_mut().unwrap();
         for s in stages.values_mut() {

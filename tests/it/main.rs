@@ -29,5 +29,6 @@ mod report_pipeline;
 mod report_stage;
 mod robustness;
 mod sealed_test;
+mod slurm;
 mod train_stage;
 mod training_seeds;

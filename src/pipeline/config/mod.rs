@@ -72,6 +72,44 @@ pub struct PipelineConfig {
     /// (`pipeline::overrides::variants`). Empty: no sweep (and left out of the config hash).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub matrix: BTreeMap<String, Vec<serde_yaml::Value>>,
+    /// What one job asks a cluster for when `fovea submit` runs the pipeline there (each
+    /// variant of a sweep one job). Not part of any stage's key. Absent: `threads` CPUs,
+    /// 4096 MB, 120 minutes.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resources: Option<Resources>,
+}
+
+/// A cluster job's request (`fovea submit`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Resources {
+    /// CPUs of the job (Slurm's `--cpus-per-task`); default: the pipeline's `threads`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpus: Option<u32>,
+    /// Memory of the job, MB (`--mem`).
+    #[serde(default = "default_memory_mb")]
+    pub memory_mb: u64,
+    /// Wall-time limit of the job, minutes (`--time`).
+    #[serde(default = "default_time_min")]
+    pub time_min: u64,
+}
+
+fn default_memory_mb() -> u64 {
+    4096
+}
+
+fn default_time_min() -> u64 {
+    120
+}
+
+impl Default for Resources {
+    fn default() -> Self {
+        Resources {
+            cpus: None,
+            memory_mb: default_memory_mb(),
+            time_min: default_time_min(),
+        }
+    }
 }
 
 fn default_threads() -> usize {

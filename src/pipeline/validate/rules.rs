@@ -118,6 +118,10 @@ const MAX_STEPS_PER_EPISODE: u64 = 100_000;
 /// real light sources lie in 1000-20000 K.
 pub(crate) const RULES: &[FieldRule] = &[
     int(Top, "threads", 1, 256),
+    // A cluster job's request (`fovea submit`): past these no cluster node is that large.
+    opt_int(Top, "resources.cpus", 1, 4096),
+    opt_int(Top, "resources.memory_mb", 1, 16_777_216),
+    opt_int(Top, "resources.time_min", 1, 525_600),
     // Upper bounds keep allocations and loops sane (a typo such as 4e9 steps was a 1.4 TB
     // allocation): a million episodes, 100,000 steps (2.8 h of surgery at 10 Hz, longer than a
     // whole vitrectomy, let alone one phase of it).

@@ -41,8 +41,12 @@ fn every_rule_names_a_field_of_its_scope() {
     // The simulate stage's conditions, off by default and so absent from `json`, switched on.
     let conditions: SimulateConfig = serde_yaml::from_str(SCENE_CONDITIONS_ON).unwrap();
     let conditions = serde_json::to_value(&conditions).unwrap();
+    // The top level's optional `resources`, every field set.
+    let mut top = json.clone();
+    top["resources"] = serde_json::json!({"cpus": 2, "memory_mb": 4096, "time_min": 120});
     for r in RULES {
         let root = match r.scope {
+            Scope::Top if r.optional => &top,
             Scope::Top => &json,
             Scope::Simulate if r.optional => &conditions,
             Scope::Simulate => &json["stages"]["sim"],
