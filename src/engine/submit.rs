@@ -176,7 +176,10 @@ impl Request {
             a.push(format!("--partition={p}"));
         }
         if let Some(id) = after {
+            // A failed earlier wave cancels this one rather than leaving it pending for ever
+            // (DependencyNeverSatisfied), so a resubmission is the only copy.
             a.push(format!("--dependency=afterok:{id}"));
+            a.push("--kill-on-invalid-dep=yes".to_string());
         }
         a.push(script.display().to_string());
         a
