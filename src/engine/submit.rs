@@ -164,6 +164,10 @@ impl Request {
             format!("--cpus-per-task={}", self.cpus),
             format!("--mem={}M", self.res.memory_mb),
             format!("--time={}", self.res.time_min),
+            // Preempted or requeued, a task starts again and resumes from its checkpoints; its
+            // log keeps every start (progress lines every 5 s, and "resuming from ...").
+            "--requeue".to_string(),
+            "--open-mode=append".to_string(),
         ];
         match array {
             Some((tasks, cap)) => {
@@ -191,7 +195,7 @@ fn array_script(opts: &SubmitOptions, names: &[String]) -> String {
     let quoted: Vec<String> = names.iter().map(|n| quote(n)).collect();
     format!(
         "#!/bin/sh\n# Written by fovea submit: one task per variant.\nset -eu\nset -- {}\n\
-         shift \"${{SLURM_ARRAY_TASK_ID:-0}}\"\nexec {} --quiet run {} --out {}{} --variant \"$1\"\n",
+         shift \"${{SLURM_ARRAY_TASK_ID:-0}}\"\nexec {} run {} --out {}{} --variant \"$1\"\n",
         quoted.join(" "),
         quote(&opts.fovea.display().to_string()),
         quote(&opts.file.display().to_string()),
@@ -205,7 +209,7 @@ fn array_script(opts: &SubmitOptions, names: &[String]) -> String {
 fn sweep_script(opts: &SubmitOptions) -> String {
     format!(
         "#!/bin/sh\n# Written by fovea submit: the sweep's table and aggregate.\nset -eu\n\
-         exec {} --quiet run {} --out {}{}\n",
+         exec {} run {} --out {}{}\n",
         quote(&opts.fovea.display().to_string()),
         quote(&opts.file.display().to_string()),
         quote(&opts.root.display().to_string()),
@@ -440,7 +444,7 @@ mod tests {
         assert!(s.contains("set -- 's-a' 's-b'\n"), "{s}");
         assert!(
             s.contains(
-                "exec '/bin/fovea' --quiet run '/p/s.yaml' --out '/o ut' -S 'stages.a.b='\\''x y'\\''' --variant \"$1\""
+                "exec '/bin/fovea' run '/p/s.yaml' --out '/o ut' -S 'stages.a.b='\\''x y'\\''' --variant \"$1\""
             ),
             "{s}"
         );

@@ -184,23 +184,7 @@ fn a_seeds_sweep_submitted_to_slurm_equals_the_local_run() {
     let (ok, stdout, err) = fovea(Some(&cluster), &["submit"], &file, &out);
     assert!(ok, "{err}");
     assert_eq!(stdout.matches("submitted job ").count(), 3, "{stdout}");
-    let deadline = submitted + Duration::from_secs(180);
-    loop {
-        let q = Command::new("squeue")
-            .env("SLURM_CONF", &cluster.conf)
-            .arg("-h")
-            .output()
-            .unwrap();
-        if String::from_utf8_lossy(&q.stdout).trim().is_empty() {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "jobs still queued: {}",
-            String::from_utf8_lossy(&q.stdout)
-        );
-        std::thread::sleep(Duration::from_millis(300));
-    }
+    wait_for_empty_queue(&cluster, submitted + Duration::from_secs(180));
     eprintln!(
         "the sweep's 3 jobs ran in {:.1} s",
         submitted.elapsed().as_secs_f64()
@@ -266,4 +250,24 @@ fn a_seeds_sweep_submitted_to_slurm_equals_the_local_run() {
         "nothing was submitted"
     );
     drop(cluster);
+}
+
+fn queue(c: &Cluster) -> String {
+    let q = Command::new("squeue")
+        .env("SLURM_CONF", &c.conf)
+        .arg("-h")
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&q.stdout).trim().to_string()
+}
+
+fn wait_for_empty_queue(c: &Cluster, deadline: Instant) {
+    loop {
+        let q = queue(c);
+        if q.is_empty() {
+            return;
+        }
+        assert!(Instant::now() < deadline, "jobs still queued: {q}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
 }
