@@ -2,7 +2,8 @@
 //! (slurmctld, slurmd, munge; `scripts/test-deps` installs them when run as root): a two-seed
 //! sweep submitted with one command ends with the same models and metrics, byte for byte, as a
 //! local `fovea run`; the second variant links the first's datasets; resubmitting finds
-//! nothing to do; a request no node can meet is refused before anything is submitted. The
+//! nothing to do; a request no node can meet is refused before anything is submitted; a
+//! training task requeued after its first checkpoint resumes from it to the same model. The
 //! daemons this test starts are stopped by the pids they wrote, never by name. Without root or
 //! without the packages the test says why and is skipped, as the browser test is.
 
@@ -249,6 +250,7 @@ fn a_seeds_sweep_submitted_to_slurm_equals_the_local_run() {
         String::from_utf8_lossy(&q.stdout).trim().is_empty(),
         "nothing was submitted"
     );
+    a_requeued_training_task_resumes_to_the_same_model(&cluster, &dir);
     drop(cluster);
 }
 
@@ -269,5 +271,95 @@ fn wait_for_empty_queue(c: &Cluster, deadline: Instant) {
         }
         assert!(Instant::now() < deadline, "jobs still queued: {q}");
         std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// Preemption: a training task requeued (`scontrol requeue`: Slurm stops it and queues it
+/// again) after its DQN's first checkpoint resumes from that checkpoint and ends with the model
+/// of an uninterrupted local run.
+fn a_requeued_training_task_resumes_to_the_same_model(c: &Cluster, dir: &Path) {
+    let text = common::tiny(
+        "evtiny",
+        &[
+            "name=req",
+            "stages.dqn.episodes=400",
+            "stages.dqn.checkpoint_every=20",
+            "stages.dqn.eval_every=100",
+            "stages.evaluate=~",
+            "resources={memory_mb: 1000, time_min: 10}",
+        ],
+    );
+    let (local, remote) = (dir.join("req-local"), dir.join("req-remote"));
+    for d in [&local, &remote] {
+        std::fs::create_dir_all(d).unwrap();
+        std::fs::write(d.join("req.yaml"), &text).unwrap();
+    }
+    let (ok, _, err) = fovea(None, &["run"], &local.join("req.yaml"), &local.join("out"));
+    assert!(ok, "{err}");
+    let (file, out) = (remote.join("req.yaml"), remote.join("out"));
+    let (ok, stdout, err) = fovea(Some(c), &["submit"], &file, &out);
+    assert!(ok, "{err}");
+    let id = stdout
+        .split_whitespace()
+        .nth(2)
+        .and_then(|s| s.strip_suffix(':'))
+        .unwrap_or_else(|| panic!("no job id in {stdout}"))
+        .to_string();
+    // Requeue once the first checkpoint is complete (its state file is written last), while
+    // the DQN still trains.
+    let ckpt = out.join("datasets/req/.dqn.checkpoint-00000020/checkpoint.json");
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !ckpt.exists() {
+        assert!(Instant::now() < deadline, "no checkpoint: {}", queue(c));
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let scontrol = |args: &[&str]| {
+        let o = Command::new("scontrol")
+            .env("SLURM_CONF", &c.conf)
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "scontrol {args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    let task = format!("{id}_0");
+    scontrol(&["requeue", &task]);
+    // A requeued job is held back a while (Reason=BeginTime) before it may start again; once
+    // the requeue has settled there, let it start now.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let o = Command::new("squeue")
+            .env("SLURM_CONF", &c.conf)
+            .args(["-h", "-j", &task, "-o", "%T %r"])
+            .output()
+            .unwrap();
+        if String::from_utf8_lossy(&o.stdout).contains("PENDING BeginTime") {
+            break;
+        }
+        assert!(Instant::now() < deadline, "not requeued: {}", queue(c));
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    scontrol(&["update", &format!("JobId={task}"), "StartTime=now"]);
+    wait_for_empty_queue(c, Instant::now() + Duration::from_secs(120));
+    let log: String = std::fs::read_dir(out.join("logs/slurm"))
+        .unwrap()
+        .flatten()
+        .map(|e| std::fs::read_to_string(e.path()).unwrap_or_default())
+        .collect();
+    assert!(log.contains("DUE TO JOB REQUEUE"), "{log}");
+    assert!(
+        log.contains("resuming from") && log.contains(".dqn.checkpoint-"),
+        "the second start resumed from a checkpoint:\n{log}"
+    );
+    for f in [
+        "dqn/model.safetensors",
+        "dqn/target.safetensors",
+        "dqn/eval.csv",
+    ] {
+        let read = |root: &Path| std::fs::read(root.join(format!("out/datasets/req/{f}")));
+        assert_eq!(read(&local).unwrap(), read(&remote).unwrap(), "{f}");
     }
 }
