@@ -248,7 +248,12 @@ impl Checkpoints {
         for (episodes, folder) in self.folders()? {
             let state_path = folder.join(STATE_FILE);
             let Ok(text) = std::fs::read(&state_path) else {
+                // Its state file is written last: a checkpoint without one was cut short.
                 std::fs::remove_dir_all(&folder).map_err(io(&folder))?;
+                warn(&format!(
+                    "checkpoint after {episodes} episodes was not finished (no {STATE_FILE}: \
+                     the run was stopped while writing it); removed"
+                ));
                 continue;
             };
             match load(&folder, &text, key, net, capacity, resolution) {
@@ -554,11 +559,19 @@ mod tests {
         let partial = dir.join(".dqn.checkpoint-00000008");
         std::fs::create_dir_all(&partial).unwrap();
         std::fs::write(partial.join(ONLINE), "half").unwrap();
-        let Found::Resumable(r) = c.find("key", &net(), 10, 8, &|_| {}).unwrap() else {
+        let said = std::cell::RefCell::new(String::new());
+        let note = |m: &str| said.borrow_mut().push_str(m);
+        let Found::Resumable(r) = c.find("key", &net(), 10, 8, &note).unwrap() else {
             panic!("the complete checkpoint should be found")
         };
         assert_eq!(r.counters, k);
         assert!(!partial.exists());
+        assert!(
+            said.borrow()
+                .contains("checkpoint after 8 episodes was not finished"),
+            "the removal is said: {}",
+            said.borrow()
+        );
         // A checkpoint that does not load into the network is set aside, the tensor named.
         let other = NetConfig {
             dense: [5, 4],
