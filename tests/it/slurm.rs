@@ -3,7 +3,8 @@
 //! sweep submitted with one command ends with the same models and metrics, byte for byte, as a
 //! local `fovea run`; the second variant links the first's datasets; resubmitting finds
 //! nothing to do; a request no node can meet is refused before anything is submitted; a
-//! training task requeued after its first checkpoint resumes from it to the same model. The
+//! training task requeued after its first checkpoint resumes from it to the same model; a
+//! failed first wave cancels the later ones and a resubmission finishes the work. The
 //! daemons this test starts are stopped by the pids they wrote, never by name. Without root or
 //! without the packages the test says why and is skipped, as the browser test is.
 
@@ -251,7 +252,48 @@ fn a_seeds_sweep_submitted_to_slurm_equals_the_local_run() {
         "nothing was submitted"
     );
     a_requeued_training_task_resumes_to_the_same_model(&cluster, &dir);
+    a_failed_wave_cancels_the_next_and_a_resubmission_finishes(&cluster, &dir);
     drop(cluster);
+}
+
+/// A first wave that fails (here made to abort while committing its first stage) cancels the
+/// waves that depend on it instead of leaving them pending for ever, and `fovea submit` again
+/// submits the work that is still not done, which then finishes.
+fn a_failed_wave_cancels_the_next_and_a_resubmission_finishes(c: &Cluster, dir: &Path) {
+    let text = common::tiny(
+        "evtiny",
+        &[
+            "name=fail",
+            "matrix={training_seed: [4, 5]}",
+            "resources={memory_mb: 1000, time_min: 10}",
+        ],
+    );
+    let remote = dir.join("fail");
+    std::fs::create_dir_all(&remote).unwrap();
+    let (file, out) = (remote.join("fail.yaml"), remote.join("out"));
+    std::fs::write(&file, &text).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
+        .env("SLURM_CONF", &c.conf)
+        .env(fovea::store::FAULT_ABORT_IN_SWAP, "manifest")
+        .arg("submit")
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    wait_for_empty_queue(c, Instant::now() + Duration::from_secs(60));
+    assert!(
+        !out.join("sweeps/fail/seeds").exists(),
+        "the later waves did not run"
+    );
+    let (ok, stdout, err) = fovea(Some(c), &["submit"], &file, &out);
+    assert!(ok, "{err}");
+    assert_eq!(stdout.matches("submitted job ").count(), 3, "{stdout}");
+    wait_for_empty_queue(c, Instant::now() + Duration::from_secs(120));
+    assert!(out.join("sweeps/fail/seeds/seeds.json").is_file());
+    let (ok, stdout, _) = fovea(Some(c), &["submit"], &file, &out);
+    assert!(ok && stdout.contains("nothing to submit"), "{stdout}");
 }
 
 fn queue(c: &Cluster) -> String {
