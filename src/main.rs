@@ -383,11 +383,10 @@ fn run_pipeline(args: RunArgs, quiet: bool) -> CliResult {
     }
     if qualified {
         let table = fovea::engine::table::compare(&variants, &args.out);
-        let base = fovea::pipeline::load(&args.file)?.config.name;
-        let path = fovea::store::Outputs::new(&args.out, &base).matrix_table();
+        let base = fovea::pipeline::load(&args.file)?;
+        let path = fovea::store::Outputs::new(&args.out, &base.config.name).matrix_table();
         fovea::dataset::atomic::write_file(&path, table.to_csv().as_bytes())?;
         println!("\n{}-> {}", table.to_text(), path.display());
-        let base = fovea::pipeline::load(&args.file)?;
         use fovea::stage::seeds::{summarise, Outcome};
         match summarise(&base, &variants, &args.out).map_err(|e| e.to_string())? {
             Outcome::Written(dir) => {
@@ -512,11 +511,11 @@ fn submit(args: SubmitArgs) -> CliResult {
     let Executor::Slurm = args.executor;
     let abs = |p: &Path| std::path::absolute(p).map_err(|e| format!("{}: {e}", p.display()));
     let file = abs(&args.file)?;
-    let variants = args.settings.load(&file)?;
     if args.settings.variant.is_some() {
         return Err("submit: --variant is for `fovea run`; submit plans every variant".into());
     }
     let base = args.settings.pipeline(&file)?;
+    let variants = fovea::pipeline::overrides::variants(&base)?;
     let opts = fovea::engine::submit::SubmitOptions {
         root: abs(&args.out)?,
         lock_path: fovea::engine::lock::lock_path_for(&file),

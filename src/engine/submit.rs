@@ -130,14 +130,17 @@ fn out_of_date(variants: &[Variant], opts: &SubmitOptions) -> Result<Vec<String>
         quiet: true,
         ..RunOptions::default()
     };
-    let mut out = Vec::new();
-    for v in variants {
-        let decisions = status(std::slice::from_ref(&v.pipeline), &run)?;
-        if decisions.iter().any(|d| matches!(d.action, Action::Run(_))) {
-            out.push(v.name.clone());
-        }
-    }
-    Ok(out)
+    let pipelines: Vec<Pipeline> = variants.iter().map(|v| v.pipeline.clone()).collect();
+    let stale: std::collections::BTreeSet<String> = status(&pipelines, &run)?
+        .into_iter()
+        .filter(|d| matches!(d.action, Action::Run(_)))
+        .map(|d| d.pipeline)
+        .collect();
+    Ok(variants
+        .iter()
+        .filter(|v| stale.contains(&v.pipeline.config.name))
+        .map(|v| v.name.clone())
+        .collect())
 }
 
 /// What every job asks for.

@@ -341,28 +341,7 @@ pub(crate) fn write_page(
     pipelines: Option<&Path>,
 ) -> Result<(), ReportError> {
     let mut runs: Vec<Published> = Vec::new();
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(dest)
-        .map_err(|e| ReportError::io(dest, e))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        // Not a publication being built or replaced (`.<name>.partial`, `.<name>.old`).
-        .filter(|p| {
-            !p.file_name()
-                .is_some_and(|n| n.to_string_lossy().starts_with('.'))
-        })
-        .filter(|p| p.join(METRICS).is_file())
-        .collect();
-    dirs.sort();
-    for d in dirs {
-        let path = d.join(METRICS);
-        let text = std::fs::read_to_string(&path).map_err(|e| ReportError::io(&path, e))?;
-        let json: Json = serde_json::from_str(&text).map_err(|e| ReportError::Input {
-            path: path.clone(),
-            message: e.to_string(),
-        })?;
-        let name = d
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
+    for (d, name, json) in publications(dest, METRICS)? {
         let run = std::fs::read_to_string(d.join(RUN))
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
@@ -391,6 +370,16 @@ pub(crate) fn write_page(
 /// IQM of strict accuracy and centring error over (seed, scene) runs with its interval, and
 /// the probability that each learned policy improves on the servo.
 fn seeds_sections(dest: &Path, folder: &str) -> Result<String, ReportError> {
+    let mut s = String::new();
+    for (_, name, j) in publications(dest, "seeds.json")? {
+        s.push_str(&seeds_section(&j, &name, folder));
+    }
+    Ok(s)
+}
+
+/// Every publication in `dest` holding `file` (not one being built or replaced,
+/// `.<name>.partial`, `.<name>.old`), in name order: its folder, name and `file` parsed.
+fn publications(dest: &Path, file: &str) -> Result<Vec<(PathBuf, String, Json)>, ReportError> {
     let mut dirs: Vec<PathBuf> = std::fs::read_dir(dest)
         .map_err(|e| ReportError::io(dest, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -398,24 +387,28 @@ fn seeds_sections(dest: &Path, folder: &str) -> Result<String, ReportError> {
             !p.file_name()
                 .is_some_and(|n| n.to_string_lossy().starts_with('.'))
         })
-        .filter(|p| p.join("seeds.json").is_file())
+        .filter(|p| p.join(file).is_file())
         .collect();
     dirs.sort();
-    let mut s = String::new();
+    let mut out = Vec::with_capacity(dirs.len());
     for d in dirs {
-        let path = d.join("seeds.json");
-        let text = std::fs::read(&path).map_err(|e| ReportError::io(&path, e))?;
-        let j: Json = serde_json::from_slice(&text).map_err(|e| ReportError::Input {
-            path: path.clone(),
-            message: e.to_string(),
-        })?;
+        let json = read_json(&d.join(file))?;
         let name = d
             .file_name()
             .map(|n| n.to_string_lossy().into_owned())
             .unwrap_or_default();
-        s.push_str(&seeds_section(&j, &name, folder));
+        out.push((d, name, json));
     }
-    Ok(s)
+    Ok(out)
+}
+
+/// A JSON file, parsed.
+pub(crate) fn read_json(path: &Path) -> Result<Json, ReportError> {
+    let bytes = std::fs::read(path).map_err(|e| ReportError::io(path, e))?;
+    serde_json::from_slice(&bytes).map_err(|e| ReportError::Input {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 fn seeds_section(j: &Json, name: &str, folder: &str) -> String {

@@ -29,12 +29,7 @@ const METRICS: [(&str, &str, f64, &str); 3] = [
 
 /// Writes `seeds.md` and `figures/seeds_profile_<metric>.png` into `dir` from `dir/seeds.json`.
 pub fn write(dir: &Path) -> Result<(), ReportError> {
-    let path = dir.join("seeds.json");
-    let text = std::fs::read(&path).map_err(|e| ReportError::io(&path, e))?;
-    let raw: Json = serde_json::from_slice(&text).map_err(|e| ReportError::Input {
-        path: path.clone(),
-        message: e.to_string(),
-    })?;
+    let raw = super::publish::read_json(&dir.join("seeds.json"))?;
     let doc = document(&raw)?;
     std::fs::create_dir_all(dir.join("figures")).map_err(|e| ReportError::io(dir, e))?;
     for f in doc.figures() {
@@ -160,13 +155,6 @@ fn aggregate_table(m: &Json, scale: f64) -> Block {
 
 /// X | Y | P(X improves on Y) [95% CI], for every learned X.
 fn improvement_table(m: &Json) -> Block {
-    Block::Table {
-        header: vec!["X".into(), "Y".into(), "P(X improves on Y) [95% CI]".into()],
-        rows: improvement_rows(m),
-    }
-}
-
-fn improvement_rows(m: &Json) -> Vec<Vec<String>> {
     let p3 = |v: &Json| {
         v.as_f64()
             .map_or_else(|| "n/a".into(), |x| format!("{x:.3}"))
@@ -190,7 +178,10 @@ fn improvement_rows(m: &Json) -> Vec<Vec<String>> {
             ]);
         }
     }
-    rows
+    Block::Table {
+        header: vec!["X".into(), "Y".into(), "P(X improves on Y) [95% CI]".into()],
+        rows,
+    }
 }
 
 /// Each policy's performance profile (the fraction of runs better than each threshold).

@@ -151,3 +151,16 @@ pub fn position_of(text: &str, needle: &str) -> String {
     let column = at - before.rfind('\n').map_or(0, |n| n + 1) + 1;
     format!("{line}:{column}")
 }
+
+/// `fovea --quiet run FILE --out OUT`, which must succeed; its standard output.
+pub fn run(file: &Path, out: &Path) -> String {
+    let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
+        .args(["--quiet", "run"])
+        .arg(file)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}

@@ -4,20 +4,7 @@
 
 use crate::common;
 
-use std::path::Path;
 use std::process::Command;
-
-fn run(file: &Path, out: &Path) -> String {
-    let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
-        .args(["--quiet", "run"])
-        .arg(file)
-        .arg("--out")
-        .arg(out)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
 
 /// Recomputes each level's open-loop strict and near-optimal accuracies (nominal and shifted)
 /// from the rows and prints them as JSON: `{condition: [{policy: {accuracy: [nominal,
@@ -64,9 +51,9 @@ fn conditions_shift_only_the_evaluation_and_recompute_from_the_rows() {
         common::tiny("evtiny", &["name=robust", conditions, report]),
     )
     .unwrap();
-    run(&plain, &out);
+    common::run(&plain, &out);
     let nominal_metrics = std::fs::read(out.join("datasets/robust/evaluate/metrics.json")).unwrap();
-    let second = run(&shifted, &out);
+    let second = common::run(&shifted, &out);
     // Conditions are the evaluate stage's alone: nothing upstream reruns.
     for stage in ["simulate", "render", "dqn", "tab"] {
         assert!(second.contains(&format!("{stage}: up to date")), "{second}");

@@ -7,18 +7,6 @@ use crate::common;
 use std::path::Path;
 use std::process::Command;
 
-fn run(file: &Path, out: &Path) -> String {
-    let o = Command::new(env!("CARGO_BIN_EXE_fovea"))
-        .args(["--quiet", "run"])
-        .arg(file)
-        .arg("--out")
-        .arg(out)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
 #[test]
 fn training_seeds_share_the_scenes_and_differ_only_in_learning() {
     let dir = common::scratch("training-seeds");
@@ -32,8 +20,8 @@ fn training_seeds_share_the_scenes_and_differ_only_in_learning() {
     ];
     std::fs::write(&sweep, common::tiny("evtiny", &matrix)).unwrap();
     let out = dir.join("out");
-    run(&plain, &out);
-    let swept = run(&sweep, &out);
+    common::run(&plain, &out);
+    let swept = common::run(&sweep, &out);
     let file = |variant: &str, path: &str| {
         std::fs::read(out.join(format!("datasets/{variant}/{path}")))
             .unwrap_or_else(|e| panic!("{variant}/{path}: {e}"))
@@ -71,6 +59,17 @@ fn training_seeds_share_the_scenes_and_differ_only_in_learning() {
     assert_eq!(metrics(four)["test_scenes"], metrics(five)["test_scenes"]);
     assert_eq!(metrics("seeds")["policies"], metrics(four)["policies"]);
     seeds_aggregate_is_written_and_published(&dir, &sweep, &out, &swept, [four, five]);
+}
+
+/// `fovea --quiet run FILE --out OUT --variant NAME`, to be run.
+fn run_variant(file: &Path, out: &Path, name: &str) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_fovea"));
+    c.args(["--quiet", "run"])
+        .arg(file)
+        .arg("--out")
+        .arg(out)
+        .args(["--variant", name]);
+    c
 }
 
 /// The sweep's end wrote the seeds aggregate, and `fovea publish` copies it with every
@@ -165,16 +164,7 @@ fn variants_run_one_at_a_time_link_and_aggregate() {
     let matrix = ["name=one", "matrix={training_seed: [4, 5]}"];
     std::fs::write(&sweep, common::tiny("evtiny", &matrix)).unwrap();
     let out = dir.join("out");
-    let variant = |name: &str| {
-        Command::new(env!("CARGO_BIN_EXE_fovea"))
-            .args(["--quiet", "run"])
-            .arg(&sweep)
-            .arg("--out")
-            .arg(&out)
-            .args(["--variant", name])
-            .output()
-            .unwrap()
-    };
+    let variant = |name: &str| run_variant(&sweep, &out, name).output().unwrap();
     let o = variant("one-training_seed_4");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let o = variant("one-training_seed_5");
@@ -194,7 +184,7 @@ fn variants_run_one_at_a_time_link_and_aggregate() {
         err.contains("no variant one-training_seed_6; its variants: one-training_seed_4, one-training_seed_5"),
         "{err}"
     );
-    let all = run(&sweep, &out);
+    let all = common::run(&sweep, &out);
     assert_eq!(all.matches(": up to date").count(), 10, "{all}");
     assert!(out.join("sweeps/one/seeds/seeds.json").is_file(), "{all}");
 }
@@ -210,12 +200,7 @@ fn two_variants_run_at_once_and_keep_both_lock_entries() {
     std::fs::write(&sweep, common::tiny("evtiny", &matrix)).unwrap();
     let out = dir.join("out");
     let start = |name: &str| {
-        Command::new(env!("CARGO_BIN_EXE_fovea"))
-            .args(["--quiet", "run"])
-            .arg(&sweep)
-            .arg("--out")
-            .arg(&out)
-            .args(["--variant", name])
+        run_variant(&sweep, &out, name)
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::piped())
             .spawn()
@@ -230,6 +215,6 @@ fn two_variants_run_at_once_and_keep_both_lock_entries() {
     for v in ["par-training_seed_4", "par-training_seed_5"] {
         assert!(lock.contains(&format!("  {v}:")), "{v}\n{lock}");
     }
-    let all = run(&sweep, &out);
+    let all = common::run(&sweep, &out);
     assert_eq!(all.matches(": up to date").count(), 10, "{all}");
 }

@@ -78,18 +78,7 @@ pub(crate) fn strip(
                 return Err(err(format!("test frame {k} is not a square RGB PNG")));
             };
             let s = TILE as f64 / side as f64;
-            // Nearest-neighbour enlargement, pixel by pixel.
-            for ty in 0..TILE {
-                for tx in 0..TILE {
-                    let (sx, sy) = ((tx as f64 / s) as u32, (ty as f64 / s) as u32);
-                    let p = ((sy.min(side - 1) * side + sx.min(side - 1)) * 3) as usize;
-                    root.draw_pixel(
-                        (x0 + tx as i32, y0 + ty as i32),
-                        &RGBColor(rgb[p], rgb[p + 1], rgb[p + 2]),
-                    )
-                    .map_err(|e| err(e.to_string()))?;
-                }
-            }
+            enlarge(root, (x0, y0), side, &rgb)?;
             let to_tile =
                 |u: f64, v: f64| (x0 + (u * s).round() as i32, y0 + (v * s).round() as i32);
             // Field-of-view centre.
@@ -165,6 +154,29 @@ pub(crate) fn strip(
     )?])
 }
 
+/// Draws a `side x side` RGB frame enlarged to a `TILE`-pixel square at `(x0, y0)`, nearest
+/// neighbour, pixel by pixel.
+fn enlarge(
+    root: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
+    (x0, y0): (i32, i32),
+    side: u32,
+    rgb: &[u8],
+) -> Result<(), plot::PlotError> {
+    let s = TILE as f64 / side as f64;
+    for ty in 0..TILE {
+        for tx in 0..TILE {
+            let (sx, sy) = ((tx as f64 / s) as u32, (ty as f64 / s) as u32);
+            let p = ((sy.min(side - 1) * side + sx.min(side - 1)) * 3) as usize;
+            root.draw_pixel(
+                (x0 + tx as i32, y0 + ty as i32),
+                &RGBColor(rgb[p], rgb[p + 1], rgb[p + 2]),
+            )
+            .map_err(|e| plot::PlotError(e.to_string()))?;
+        }
+    }
+    Ok(())
+}
+
 /// A row of frames (PNG), each enlarged to a tile with its caption below: what a condition
 /// does to one frame at each severity.
 pub(crate) fn captioned_row(tiles: &[(String, Vec<u8>)]) -> Result<Vec<u8>, plot::PlotError> {
@@ -178,18 +190,7 @@ pub(crate) fn captioned_row(tiles: &[(String, Vec<u8>)]) -> Result<Vec<u8>, plot
             let Some((side, rgb)) = decode(png) else {
                 return Err(err(format!("sample frame {k} is not a square RGB PNG")));
             };
-            let s = TILE as f64 / side as f64;
-            for ty in 0..TILE {
-                for tx in 0..TILE {
-                    let (sx, sy) = ((tx as f64 / s) as u32, (ty as f64 / s) as u32);
-                    let p = ((sy.min(side - 1) * side + sx.min(side - 1)) * 3) as usize;
-                    root.draw_pixel(
-                        (x0 + tx as i32, y0 + ty as i32),
-                        &RGBColor(rgb[p], rgb[p + 1], rgb[p + 2]),
-                    )
-                    .map_err(|e| err(e.to_string()))?;
-                }
-            }
+            enlarge(root, (x0, y0), side, &rgb)?;
             root.draw(&Text::new(
                 caption.clone(),
                 (x0, y0 + TILE as i32 + 4),
